@@ -1,0 +1,408 @@
+//! The command line: one binary, `ptp-calib`, with a subcommand per task (SPEC section 10).
+
+use crate::calib::holm::{Alpha, OnEmpty};
+use clap::{Args, Parser, Subcommand, ValueEnum};
+use std::net::SocketAddr;
+use std::path::PathBuf;
+
+/// Human calibration for Prune-Then-Plan exploration.
+#[derive(Debug, Parser)]
+#[command(name = "ptp-calib", version, about, long_about = None)]
+pub struct Cli {
+    /// Data folder holding the SQLite database and the image store.
+    #[arg(long, global = true, env = "PTP_DATA", default_value = "ptp-data")]
+    pub data: PathBuf,
+
+    /// The task to run.
+    #[command(subcommand)]
+    pub command: Command,
+}
+
+/// Every subcommand.
+#[derive(Debug, Subcommand)]
+pub enum Command {
+    /// Import a logged run folder (SPEC section 2), all or nothing.
+    Import(ImportArgs),
+    /// Counts of runs, steps, frontiers, labels and labelling progress.
+    Status(StatusArgs),
+    /// Write a realistic demo run folder (OpenEQA questions, generated houses).
+    Demo(DemoArgs),
+    /// Start the annotation web app and JSON API.
+    Serve(ServeArgs),
+    /// Manage annotator, adjudicator and admin accounts.
+    #[command(subcommand)]
+    Annotators(AnnotatorsCmd),
+    /// Import or export labels as CSV (SPEC section 5).
+    #[command(subcommand)]
+    Labels(LabelsCmd),
+    /// Inter-annotator agreement: percent, Cohen's kappa with CI, Krippendorff's alpha.
+    Agreement(AgreementArgs),
+    /// Export adjudication decisions.
+    #[command(subcommand)]
+    Adjudications(AdjudicationsCmd),
+    /// Export the bad-frontier pool and its ECDF artifact (SPEC section 8).
+    Export(ExportArgs),
+    /// Build ECDF artifacts.
+    #[command(subcommand)]
+    Ecdf(EcdfCmd),
+    /// Prune steps read as JSON Lines on stdin (SPEC section 4).
+    Prune(PruneArgs),
+    /// Offline replay of the pruning core over labelled steps at one alpha.
+    Replay(ReplayArgs),
+    /// Replay at several alphas, with a tuning plot.
+    SweepAlpha(SweepArgs),
+    /// Label-noise ablation: invert a share of labels and measure what changes.
+    AblateNoise(AblateArgs),
+    /// Consistent copy of the database and image store, safe while the server runs.
+    Backup(BackupArgs),
+    /// Restore a backup into an empty data folder.
+    Restore(RestoreArgs),
+    /// Verify the database and every stored image against its hash.
+    Check(CheckArgs),
+    /// Benchmarks of the hot paths (figures quoted in the README).
+    #[command(subcommand)]
+    Bench(BenchCmd),
+}
+
+/// `import RUN`.
+#[derive(Debug, Args)]
+pub struct ImportArgs {
+    /// The run folder (holding run.json and episodes/).
+    pub run: PathBuf,
+    /// Print the import summary as JSON.
+    #[arg(long)]
+    pub json: bool,
+}
+
+/// `status`.
+#[derive(Debug, Args)]
+pub struct StatusArgs {
+    /// Print JSON instead of a table.
+    #[arg(long)]
+    pub json: bool,
+    /// Annotators a step needs to count as done.
+    #[arg(long, default_value_t = 2)]
+    pub per_step: u32,
+}
+
+/// `demo --out RUN`.
+#[derive(Debug, Args)]
+pub struct DemoArgs {
+    /// Folder to write the run into (must not exist or be empty).
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Number of episodes.
+    #[arg(long, default_value_t = 12)]
+    pub episodes: u32,
+    /// Seed of the generator: the same seed writes the same files.
+    #[arg(long, default_value_t = 7)]
+    pub seed: u64,
+}
+
+/// `serve`.
+#[derive(Debug, Args)]
+pub struct ServeArgs {
+    /// Address to listen on.
+    #[arg(long, default_value = "127.0.0.1:8080")]
+    pub addr: SocketAddr,
+    /// Annotators each step needs.
+    #[arg(long, default_value_t = 2)]
+    pub per_step: u32,
+    /// ECDF artifact used by `POST /api/prune`.
+    #[arg(long)]
+    pub ecdf: Option<PathBuf>,
+    /// Prepare the demo dataset (and demo accounts) first when the data folder is empty.
+    #[arg(long)]
+    pub demo: bool,
+    /// Base URL printed in login links (default: http://ADDR).
+    #[arg(long)]
+    pub base_url: Option<String>,
+}
+
+/// Account roles.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum Role {
+    /// Labels steps.
+    Annotator,
+    /// Resolves disagreements.
+    Adjudicator,
+    /// Sees progress, exports.
+    Admin,
+}
+
+impl Role {
+    /// The role as stored in the database.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Role::Annotator => "annotator",
+            Role::Adjudicator => "adjudicator",
+            Role::Admin => "admin",
+        }
+    }
+}
+
+/// `annotators ...`.
+#[derive(Debug, Subcommand)]
+pub enum AnnotatorsCmd {
+    /// Create an account and print its token and login link, once.
+    Add {
+        /// Account name.
+        name: String,
+        /// Role of the account.
+        #[arg(long, value_enum, default_value_t = Role::Annotator)]
+        role: Role,
+        /// Print JSON.
+        #[arg(long)]
+        json: bool,
+        /// Base of the login link.
+        #[arg(long, default_value = "http://127.0.0.1:8080")]
+        base_url: String,
+    },
+    /// List accounts.
+    List {
+        /// Print JSON.
+        #[arg(long)]
+        json: bool,
+    },
+    /// Revoke an account's token; its sessions stop working at once.
+    Revoke {
+        /// Account name.
+        name: String,
+    },
+}
+
+/// `labels ...`.
+#[derive(Debug, Subcommand)]
+pub enum LabelsCmd {
+    /// Import labels from CSV (episode_id,step,frontier,annotator,label), all or nothing.
+    Import {
+        /// The CSV file.
+        file: PathBuf,
+    },
+    /// Export every current label as CSV.
+    Export {
+        /// The CSV file to write.
+        file: PathBuf,
+    },
+}
+
+/// Merge policies (SPEC section 6).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum, Default)]
+pub enum Policy {
+    /// At least two annotators, all saying bad.
+    #[default]
+    Both,
+    /// At least one annotator saying bad.
+    Either,
+    /// Adjudication where one exists, else a unanimous pair.
+    Adjudicated,
+}
+
+impl Policy {
+    /// The policy's name as written in artifacts.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Policy::Both => "both",
+            Policy::Either => "either",
+            Policy::Adjudicated => "adjudicated",
+        }
+    }
+}
+
+/// `agreement`.
+#[derive(Debug, Args)]
+pub struct AgreementArgs {
+    /// Print JSON (SPEC section 7).
+    #[arg(long)]
+    pub json: bool,
+    /// Seed of the bootstrap.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Bootstrap resamples.
+    #[arg(long, default_value_t = 1000)]
+    pub bootstrap: u32,
+}
+
+/// `adjudications ...`.
+#[derive(Debug, Subcommand)]
+pub enum AdjudicationsCmd {
+    /// Export decisions as CSV.
+    Export {
+        /// The CSV file to write.
+        file: PathBuf,
+    },
+}
+
+/// `export`.
+#[derive(Debug, Args)]
+pub struct ExportArgs {
+    /// Which frontiers count as bad.
+    #[arg(long, value_enum, default_value_t = Policy::Both)]
+    pub policy: Policy,
+    /// Output folder (must not exist).
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Also write one ECDF per category.
+    #[arg(long)]
+    pub by_category: bool,
+    /// Print the manifest as JSON.
+    #[arg(long)]
+    pub json: bool,
+}
+
+/// `ecdf ...`.
+#[derive(Debug, Subcommand)]
+pub enum EcdfCmd {
+    /// Build an artifact from a list of scores (one per line, or CSV with a `score` column).
+    Build {
+        /// The scores file.
+        #[arg(long)]
+        scores: PathBuf,
+        /// The artifact to write.
+        #[arg(long)]
+        out: PathBuf,
+    },
+}
+
+/// `prune`.
+#[derive(Debug, Args)]
+pub struct PruneArgs {
+    /// ECDF artifact of the bad pool.
+    #[arg(long)]
+    pub ecdf: PathBuf,
+    /// Family-wise level, in (0, 1].
+    #[arg(long)]
+    pub alpha: Alpha,
+    /// What to keep when nothing is rejected.
+    #[arg(long, default_value = "keep-all")]
+    pub on_empty: OnEmpty,
+}
+
+/// Options shared by the offline evaluations.
+#[derive(Debug, Args, Clone)]
+pub struct EvalArgs {
+    /// Which frontiers count as bad.
+    #[arg(long, value_enum, default_value_t = Policy::Both)]
+    pub policy: Policy,
+    /// Number of episode folds.
+    #[arg(long, default_value_t = 5)]
+    pub folds: u32,
+    /// Seed of the fold split (and of the noise).
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// What to keep when nothing is rejected.
+    #[arg(long, default_value = "keep-all")]
+    pub on_empty: OnEmpty,
+    /// Output folder.
+    #[arg(long)]
+    pub out: Option<PathBuf>,
+    /// Print the summary as JSON.
+    #[arg(long)]
+    pub json: bool,
+}
+
+/// `replay`.
+#[derive(Debug, Args)]
+pub struct ReplayArgs {
+    /// Family-wise level.
+    #[arg(long)]
+    pub alpha: Alpha,
+    /// Also judge with per-category ECDFs and report both.
+    #[arg(long)]
+    pub by_category: bool,
+    /// Shared options.
+    #[command(flatten)]
+    pub eval: EvalArgs,
+}
+
+/// `sweep-alpha`.
+#[derive(Debug, Args)]
+pub struct SweepArgs {
+    /// Comma-separated alphas.
+    #[arg(
+        long,
+        value_delimiter = ',',
+        default_value = "0.05,0.1,0.2,0.3,0.4,0.5,0.6,0.7,0.8,0.9"
+    )]
+    pub alphas: Vec<Alpha>,
+    /// Shared options.
+    #[command(flatten)]
+    pub eval: EvalArgs,
+}
+
+/// `ablate-noise`.
+#[derive(Debug, Args)]
+pub struct AblateArgs {
+    /// Comma-separated noise levels in [0, 1].
+    #[arg(long, value_delimiter = ',', default_value = "0,0.05,0.1,0.2")]
+    pub levels: Vec<f64>,
+    /// Repetitions per level.
+    #[arg(long, default_value_t = 100)]
+    pub reps: u32,
+    /// Family-wise level.
+    #[arg(long, default_value = "0.5")]
+    pub alpha: Alpha,
+    /// Shared options.
+    #[command(flatten)]
+    pub eval: EvalArgs,
+}
+
+/// `backup OUT`.
+#[derive(Debug, Args)]
+pub struct BackupArgs {
+    /// Folder to write (must not exist).
+    pub out: PathBuf,
+}
+
+/// `restore BACKUP`.
+#[derive(Debug, Args)]
+pub struct RestoreArgs {
+    /// A folder written by `backup`.
+    pub backup: PathBuf,
+}
+
+/// `check`.
+#[derive(Debug, Args)]
+pub struct CheckArgs {
+    /// Print JSON.
+    #[arg(long)]
+    pub json: bool,
+}
+
+/// `bench ...`: reproducible measurements whose figures the README quotes.
+#[derive(Debug, Subcommand)]
+pub enum BenchCmd {
+    /// Import throughput against the decode + thumbnail floor, and `status` latency.
+    Import {
+        /// Episodes of the generated run.
+        #[arg(long, default_value_t = 200)]
+        episodes: u32,
+    },
+    /// `prune` end to end on generated JSON Lines.
+    Prune {
+        /// Number of lines.
+        #[arg(long, default_value_t = 1_000_000)]
+        lines: u64,
+    },
+    /// Concurrent simulated annotators against a live server on loopback.
+    Serve {
+        /// Simulated annotators.
+        #[arg(long, default_value_t = 32)]
+        clients: u32,
+        /// Seconds to run.
+        #[arg(long, default_value_t = 30)]
+        seconds: u64,
+    },
+    /// Agreement and export on a generated store.
+    Export {
+        /// Steps in the generated store.
+        #[arg(long, default_value_t = 10_000)]
+        steps: u32,
+    },
+    /// The noise ablation on generated labels.
+    Ablate {
+        /// Repetitions per level.
+        #[arg(long, default_value_t = 1000)]
+        reps: u32,
+    },
+}

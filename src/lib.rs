@@ -1,0 +1,12 @@
+//! ptp-calib: the human-calibration stage of Prune-Then-Plan.
+//!
+//! Data flows one way: run folder → `run_format` → [`store`] → `web` (annotators label) →
+//! [`store`] → [`calib`] (agreement, pool, ECDF, prune, replay) → `exports/`.
+
+pub mod atomic;
+pub mod calib;
+pub mod cli;
+pub mod commands;
+pub mod images;
+pub mod prune_line;
+pub mod store;

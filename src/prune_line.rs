@@ -1,0 +1,347 @@
+//! The JSON contract of one pruning step (SPEC section 4), shared by `ptp-calib prune` (JSON
+//! Lines on stdin/stdout) and `POST /api/prune`.
+
+use crate::calib::ecdf::Ecdf;
+use crate::calib::grid::{DistanceField, Grid};
+use crate::calib::holm::{Alpha, OnEmpty};
+use crate::calib::prune::{StepOutcome, prune_step_into};
+use crate::calib::score::Signal;
+use serde::{Deserialize, Serialize};
+use std::fmt;
+use std::path::Path;
+
+/// One input step.
+#[derive(Debug, Deserialize)]
+pub struct StepIn {
+    /// Any JSON value, echoed in the answer (null when absent).
+    #[serde(default)]
+    pub step: serde_json::Value,
+    /// The frontiers, in the agent's order.
+    pub frontiers: Vec<FrontierIn>,
+    /// Occupancy grid, needed when a frontier gives a `cell` instead of `distance_m`.
+    #[serde(default)]
+    pub occupancy: Option<OccupancyIn>,
+    /// The agent's cell `[row, col]`, needed with `occupancy`.
+    #[serde(default)]
+    pub agent: Option<[i64; 2]>,
+}
+
+/// One input frontier.
+#[derive(Debug, Deserialize)]
+pub struct FrontierIn {
+    /// The frontier's letter.
+    pub id: String,
+    /// Next-token logit (exactly one of logit / confidence).
+    #[serde(default)]
+    pub logit: Option<f64>,
+    /// Confidence in (0, 1].
+    #[serde(default)]
+    pub confidence: Option<f64>,
+    /// Geodesic distance in metres, used as given.
+    #[serde(default)]
+    pub distance_m: Option<f64>,
+    /// Cell `[row, col]` on the occupancy grid.
+    #[serde(default)]
+    pub cell: Option<[i64; 2]>,
+}
+
+/// An occupancy grid in either form of SPEC section 2.
+#[derive(Debug, Deserialize)]
+pub struct OccupancyIn {
+    /// Text rows: `.` free, `#` occupied, `?` unknown.
+    #[serde(default)]
+    pub rows: Option<Vec<String>>,
+    /// Path of an 8-bit grey PNG.
+    #[serde(default)]
+    pub image: Option<String>,
+    /// Metres per cell.
+    pub resolution_m: f64,
+}
+
+/// One answer line, arrays in the input's frontier order.
+#[derive(Debug, Serialize)]
+pub struct StepOut<'a> {
+    /// The input's `step`, echoed.
+    pub step: &'a serde_json::Value,
+    /// Softmax of logits, or the given confidences.
+    pub confidences: &'a [f64],
+    /// Step scores.
+    pub scores: &'a [f64],
+    /// p-values against the bad pool.
+    pub p_values: &'a [f64],
+    /// Distances in metres, null when unreachable.
+    pub distances: &'a [Option<f64>],
+    /// Kept frontier ids.
+    pub kept: Vec<&'a str>,
+    /// Pruned frontier ids.
+    pub pruned: Vec<&'a str>,
+    /// The chosen frontier id, null when no kept frontier is reachable.
+    pub chosen: Option<&'a str>,
+    /// Whether the empty-set policy decided what is kept.
+    pub fallback: bool,
+}
+
+/// A malformed step: the JSON path of the field and what is wrong with it.
+#[derive(Debug, Clone, PartialEq)]
+pub struct FieldError {
+    /// JSON path such as `frontiers[1].logit`, or empty for the whole line.
+    pub field: String,
+    /// What is wrong.
+    pub message: String,
+}
+
+impl FieldError {
+    fn new(field: impl Into<String>, message: impl Into<String>) -> Self {
+        FieldError {
+            field: field.into(),
+            message: message.into(),
+        }
+    }
+}
+
+impl fmt::Display for FieldError {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        if self.field.is_empty() {
+            write!(f, "{}", self.message)
+        } else {
+            write!(f, "{}: {}", self.field, self.message)
+        }
+    }
+}
+
+impl std::error::Error for FieldError {}
+
+/// Parses one step from JSON text, naming the field on failure.
+pub fn parse_step(json: &str) -> Result<StepIn, FieldError> {
+    let de = &mut serde_json::Deserializer::from_str(json);
+    serde_path_to_error::deserialize(de).map_err(|e| {
+        let path = e.path().to_string();
+        let inner = e.into_inner();
+        let field = if path == "." { String::new() } else { path };
+        let message = if inner.is_syntax() || inner.is_eof() {
+            format!("invalid JSON: {inner}")
+        } else {
+            inner.to_string()
+        };
+        FieldError::new(field, message)
+    })
+}
+
+/// Where occupancy PNG paths may be read from.
+#[derive(Debug, Clone, Copy)]
+pub enum ImageAccess<'a> {
+    /// Relative paths resolve against this folder (the CLI uses the working directory).
+    Files(&'a Path),
+    /// Refused: the HTTP endpoint never reads server files named by a client.
+    Refused,
+}
+
+/// Reusable buffers for a stream of steps.
+#[derive(Debug, Default)]
+pub struct Scratch {
+    values: Vec<f64>,
+    distances: Vec<Option<f64>>,
+    outcome: StepOutcome,
+}
+
+/// Validates a parsed step, prunes it, and hands the answer to `emit`.
+pub fn answer<R>(
+    ecdf: &Ecdf,
+    alpha: Alpha,
+    on_empty: OnEmpty,
+    step: &StepIn,
+    images: ImageAccess<'_>,
+    scratch: &mut Scratch,
+    emit: impl FnOnce(&StepOut<'_>) -> R,
+) -> Result<R, FieldError> {
+    if step.frontiers.is_empty() {
+        return Err(FieldError::new("frontiers", "needs at least one frontier"));
+    }
+    let mut uses_logits = None;
+    scratch.values.clear();
+    let mut needs_grid = None;
+    for (i, f) in step.frontiers.iter().enumerate() {
+        if step.frontiers[..i].iter().any(|g| g.id == f.id) {
+            return Err(FieldError::new(
+                format!("frontiers[{i}].id"),
+                format!("duplicate id {:?}", f.id),
+            ));
+        }
+        let (is_logit, v) = match (f.logit, f.confidence) {
+            (Some(z), None) => (true, z),
+            (None, Some(c)) => (false, c),
+            _ => {
+                return Err(FieldError::new(
+                    format!("frontiers[{i}]"),
+                    "needs exactly one of logit, confidence",
+                ));
+            }
+        };
+        match uses_logits {
+            None => uses_logits = Some(is_logit),
+            Some(u) if u != is_logit => {
+                return Err(FieldError::new(
+                    format!("frontiers[{i}]"),
+                    "mixes logit and confidence within one step; use one kind for every frontier",
+                ));
+            }
+            _ => {}
+        }
+        if is_logit && !v.is_finite() {
+            return Err(FieldError::new(
+                format!("frontiers[{i}].logit"),
+                "must be a finite number",
+            ));
+        }
+        if !is_logit && !(v.is_finite() && v > 0.0 && v <= 1.0) {
+            return Err(FieldError::new(
+                format!("frontiers[{i}].confidence"),
+                format!("must be in (0, 1], got {v}"),
+            ));
+        }
+        scratch.values.push(v);
+        match (f.distance_m, f.cell) {
+            (Some(d), _) => {
+                if !(d.is_finite() && d >= 0.0) {
+                    return Err(FieldError::new(
+                        format!("frontiers[{i}].distance_m"),
+                        format!("must be ≥ 0, got {d}"),
+                    ));
+                }
+            }
+            (None, Some(_)) => needs_grid = needs_grid.or(Some(i)),
+            (None, None) => {
+                return Err(FieldError::new(
+                    format!("frontiers[{i}]"),
+                    "needs distance_m or cell",
+                ));
+            }
+        }
+    }
+    let field = match needs_grid {
+        Some(i) => Some(distance_field(step, i, images)?),
+        None => None,
+    };
+    scratch.distances.clear();
+    for (i, f) in step.frontiers.iter().enumerate() {
+        let d = match (f.distance_m, f.cell, &field) {
+            (Some(d), _, _) => Some(d),
+            (None, Some([r, c]), Some((grid, field))) => {
+                if !grid.contains(r, c) {
+                    return Err(FieldError::new(
+                        format!("frontiers[{i}].cell"),
+                        format!(
+                            "[{r}, {c}] is outside the {}×{} grid",
+                            grid.rows(),
+                            grid.cols()
+                        ),
+                    ));
+                }
+                field.distance_m_signed(r, c)
+            }
+            _ => unreachable!("validated above"),
+        };
+        scratch.distances.push(d);
+    }
+    let signal = if uses_logits == Some(true) {
+        Signal::Logits(&scratch.values)
+    } else {
+        Signal::Confidences(&scratch.values)
+    };
+    prune_step_into(
+        ecdf,
+        signal,
+        &scratch.distances,
+        alpha,
+        on_empty,
+        &mut scratch.outcome,
+    )
+    .map_err(|e| FieldError::new("frontiers", e.to_string()))?;
+    let o = &scratch.outcome;
+    let ids = |want: bool| -> Vec<&str> {
+        step.frontiers
+            .iter()
+            .zip(&o.kept)
+            .filter(|(_, k)| **k == want)
+            .map(|(f, _)| f.id.as_str())
+            .collect()
+    };
+    let out = StepOut {
+        step: &step.step,
+        confidences: &o.confidences,
+        scores: &o.scores,
+        p_values: &o.p_values,
+        distances: &scratch.distances,
+        kept: ids(true),
+        pruned: ids(false),
+        chosen: o.chosen.map(|i| step.frontiers[i].id.as_str()),
+        fallback: o.fallback,
+    };
+    Ok(emit(&out))
+}
+
+fn distance_field(
+    step: &StepIn,
+    first: usize,
+    images: ImageAccess<'_>,
+) -> Result<(Grid, DistanceField), FieldError> {
+    let Some(occ) = &step.occupancy else {
+        return Err(FieldError::new(
+            "occupancy",
+            format!("needed because frontiers[{first}] gives a cell, not distance_m"),
+        ));
+    };
+    let Some([ar, ac]) = step.agent else {
+        return Err(FieldError::new(
+            "agent",
+            format!("needed because frontiers[{first}] gives a cell, not distance_m"),
+        ));
+    };
+    let grid = match (&occ.rows, &occ.image) {
+        (Some(rows), None) => Grid::from_rows(rows, occ.resolution_m).map_err(|e| match e {
+            crate::calib::grid::GridError::BadResolution(_) => FieldError::new(
+                "occupancy.resolution_m",
+                e.to_string().replace("resolution_m: ", ""),
+            ),
+            _ => FieldError::new("occupancy", e.to_string()),
+        })?,
+        (None, Some(path)) => {
+            let ImageAccess::Files(base) = images else {
+                return Err(FieldError::new(
+                    "occupancy.image",
+                    "not accepted here; send the grid as rows",
+                ));
+            };
+            let full = base.join(path);
+            let bytes = std::fs::read(&full).map_err(|e| {
+                FieldError::new(
+                    "occupancy.image",
+                    format!("cannot read {}: {e}", full.display()),
+                )
+            })?;
+            crate::images::grid_from_png(&bytes, occ.resolution_m).map_err(|e| {
+                FieldError::new("occupancy.image", format!("{}: {e}", full.display()))
+            })?
+        }
+        _ => {
+            return Err(FieldError::new(
+                "occupancy",
+                "needs exactly one of rows, image",
+            ));
+        }
+    };
+    if !grid.contains(ar, ac) {
+        return Err(FieldError::new(
+            "agent",
+            format!(
+                "[{ar}, {ac}] is outside the {}×{} grid",
+                grid.rows(),
+                grid.cols()
+            ),
+        ));
+    }
+    let field = grid
+        .geodesic_from((ar as usize, ac as usize))
+        .expect("agent checked inside");
+    Ok((grid, field))
+}
