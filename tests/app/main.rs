@@ -1,0 +1,4 @@
+//! The integration test binary: one module per area, sharing the helpers below.
+
+mod helpers;
+mod prune_cli;

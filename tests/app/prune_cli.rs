@@ -1,0 +1,322 @@
+//! The `prune` and `ecdf build` command lines on the JSON Lines contract (SPEC section 4).
+
+use crate::helpers::bin;
+use std::io::Write;
+use std::path::Path;
+use std::process::{Command, Stdio};
+
+fn write_ecdf(dir: &Path, scores: &[f64]) -> std::path::PathBuf {
+    let p = dir.join("ecdf.json");
+    let json = serde_json::json!({"format": "ptp-ecdf", "version": 1, "n": scores.len(), "scores": scores, "source": {}});
+    std::fs::write(&p, json.to_string()).unwrap();
+    p
+}
+
+fn prune(ecdf: &Path, alpha: &str, extra: &[&str], stdin: &str) -> (i32, String, String) {
+    let mut child = Command::new(bin())
+        .args(["prune", "--ecdf"])
+        .arg(ecdf)
+        .args(["--alpha", alpha])
+        .args(extra)
+        .stdin(Stdio::piped())
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    child
+        .stdin
+        .take()
+        .unwrap()
+        .write_all(stdin.as_bytes())
+        .unwrap();
+    let out = child.wait_with_output().unwrap();
+    (
+        out.status.code().unwrap_or(-1),
+        String::from_utf8(out.stdout).unwrap(),
+        String::from_utf8(out.stderr).unwrap(),
+    )
+}
+
+#[test]
+fn answers_each_line_in_order_with_echoed_step() {
+    let dir = tempfile::tempdir().unwrap();
+    let ecdf = write_ecdf(dir.path(), &[0.05, 0.1, 0.2, 0.3]);
+    let input = concat!(
+        r#"{"step": {"episode": "e1", "t": 3}, "frontiers": [{"id": "A", "confidence": 0.6, "distance_m": 4.0}, {"id": "B", "confidence": 0.3, "distance_m": 1.0}, {"id": "C", "confidence": 0.06, "distance_m": 0.5}]}"#,
+        "\n\n",
+        r#"{"step": 2, "frontiers": [{"id": "A", "logit": 0.0, "cell": [0, 3]}, {"id": "B", "logit": -9.0, "cell": [2, 0]}], "occupancy": {"rows": ["....", ".##.", "...?"], "resolution_m": 0.5}, "agent": [0, 0]}"#,
+        "\n"
+    );
+    let (code, out, err) = prune(&ecdf, "0.5", &[], input);
+    assert_eq!(code, 0, "{err}");
+    let lines: Vec<serde_json::Value> = out
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect();
+    assert_eq!(lines.len(), 2);
+    let a = &lines[0];
+    assert_eq!(a["step"], serde_json::json!({"episode": "e1", "t": 3}));
+    assert_eq!(a["confidences"], serde_json::json!([0.6, 0.3, 0.06]));
+    assert_eq!(a["scores"], serde_json::json!([1.0, 0.5, 0.1]));
+    assert_eq!(a["p_values"], serde_json::json!([0.2, 0.2, 0.6]));
+    assert_eq!(a["kept"], serde_json::json!(["A", "B", "C"]));
+    assert_eq!(a["pruned"], serde_json::json!([]));
+    assert_eq!(a["fallback"], true);
+    assert_eq!(a["chosen"], "C");
+    assert_eq!(a["distances"], serde_json::json!([4.0, 1.0, 0.5]));
+    let b = &lines[1];
+    assert_eq!(b["step"], 2);
+    // A at (0,3): three steps along row 0 → 1.5 m. B at (2,0): (1,0) then (2,0) → 1.0 m.
+    assert_eq!(b["distances"], serde_json::json!([1.5, 1.0]));
+    // scores 1, e^-9: p = 1/5 and 5/5; α = 0.5: 0.2 ≤ 0.25 kept, 1 > 0.5 pruned
+    assert_eq!(b["kept"], serde_json::json!(["A"]));
+    assert_eq!(b["pruned"], serde_json::json!(["B"]));
+    assert_eq!(b["chosen"], "A");
+    assert_eq!(b["fallback"], false);
+}
+
+#[test]
+fn on_empty_argmax_and_unreachable_gives_null() {
+    let dir = tempfile::tempdir().unwrap();
+    let ecdf = write_ecdf(dir.path(), &[0.05, 0.1, 0.2, 0.3]);
+    let input = r#"{"frontiers": [{"id": "A", "logit": 1.0, "cell": [0, 3]}, {"id": "B", "logit": 1.0, "distance_m": 2.0}, {"id": "C", "logit": -1.0, "distance_m": 0.1}], "occupancy": {"rows": ["..#."], "resolution_m": 1}, "agent": [0, 0]}"#;
+    let (code, out, err) = prune(&ecdf, "0.01", &["--on-empty", "argmax"], input);
+    assert_eq!(code, 0, "{err}");
+    let v: serde_json::Value = serde_json::from_str(out.trim()).unwrap();
+    assert_eq!(v["step"], serde_json::Value::Null);
+    assert_eq!(v["fallback"], true);
+    assert_eq!(v["kept"], serde_json::json!(["A", "B"]));
+    assert_eq!(v["distances"], serde_json::json!([null, 2.0, 0.1]));
+    assert_eq!(v["chosen"], "B");
+    // Only the unreachable one kept → chosen null.
+    let input = r#"{"frontiers": [{"id": "A", "logit": 1.0, "cell": [0, 3]}, {"id": "C", "logit": -1.0, "distance_m": 0.1}], "occupancy": {"rows": ["..#."], "resolution_m": 1}, "agent": [0, 0]}"#;
+    let (_, out, _) = prune(&ecdf, "0.01", &["--on-empty", "argmax"], input);
+    let v: serde_json::Value = serde_json::from_str(out.trim()).unwrap();
+    assert_eq!(v["chosen"], serde_json::Value::Null);
+}
+
+#[test]
+fn malformed_lines_exit_2_naming_line_and_field() {
+    let dir = tempfile::tempdir().unwrap();
+    let ecdf = write_ecdf(dir.path(), &[0.5]);
+    let good = r#"{"frontiers": [{"id": "A", "logit": 1.0, "distance_m": 1.0}]}"#;
+    let cases: &[(&str, &str)] = &[
+        (
+            r#"{"frontiers": [{"id": "A", "logit": 1.0, "distance_m": 1.0}"#,
+            "invalid JSON",
+        ),
+        ("not json", "invalid JSON"),
+        (r#"{"step": 1}"#, "frontiers"),
+        (
+            r#"{"frontiers": []}"#,
+            "frontiers: needs at least one frontier",
+        ),
+        (
+            r#"{"frontiers": [{"logit": 1.0, "distance_m": 1.0}]}"#,
+            "frontiers[0]: missing field `id`",
+        ),
+        (
+            r#"{"frontiers": [{"id": "A", "distance_m": 1.0}]}"#,
+            "frontiers[0]: needs exactly one of logit, confidence",
+        ),
+        (
+            r#"{"frontiers": [{"id": "A", "logit": 1, "confidence": 0.5, "distance_m": 1.0}]}"#,
+            "frontiers[0]: needs exactly one of logit, confidence",
+        ),
+        (
+            r#"{"frontiers": [{"id": "A", "logit": "high", "distance_m": 1.0}]}"#,
+            "frontiers[0].logit",
+        ),
+        (
+            r#"{"frontiers": [{"id": "A", "confidence": 0, "distance_m": 1.0}]}"#,
+            "frontiers[0].confidence: must be in (0, 1]",
+        ),
+        (
+            r#"{"frontiers": [{"id": "A", "confidence": 1.5, "distance_m": 1.0}]}"#,
+            "frontiers[0].confidence: must be in (0, 1]",
+        ),
+        (
+            r#"{"frontiers": [{"id": "A", "logit": 1.0, "distance_m": -1}]}"#,
+            "frontiers[0].distance_m: must be ≥ 0",
+        ),
+        (
+            r#"{"frontiers": [{"id": "A", "logit": 1.0}]}"#,
+            "frontiers[0]: needs distance_m or cell",
+        ),
+        (
+            r#"{"frontiers": [{"id": "A", "logit": 1.0, "distance_m": 1}, {"id": "A", "logit": 2.0, "distance_m": 1}]}"#,
+            "frontiers[1].id: duplicate id",
+        ),
+        (
+            r#"{"frontiers": [{"id": "A", "logit": 1.0, "distance_m": 1}, {"id": "B", "confidence": 0.2, "distance_m": 1}]}"#,
+            "frontiers[1]: mixes logit and confidence",
+        ),
+        (
+            r#"{"frontiers": [{"id": "A", "logit": 1.0, "cell": [0, 0]}]}"#,
+            "occupancy: needed",
+        ),
+        (
+            r#"{"frontiers": [{"id": "A", "logit": 1.0, "cell": [0, 0]}], "occupancy": {"rows": [".."], "resolution_m": 1}}"#,
+            "agent: needed",
+        ),
+        (
+            r#"{"frontiers": [{"id": "A", "logit": 1.0, "cell": [5, 0]}], "occupancy": {"rows": [".."], "resolution_m": 1}, "agent": [0, 0]}"#,
+            "frontiers[0].cell: [5, 0] is outside the 1×2 grid",
+        ),
+        (
+            r#"{"frontiers": [{"id": "A", "logit": 1.0, "cell": [0, 0]}], "occupancy": {"rows": [".."], "resolution_m": 1}, "agent": [3, 0]}"#,
+            "agent: [3, 0] is outside",
+        ),
+        (
+            r#"{"frontiers": [{"id": "A", "logit": 1.0, "cell": [0, 0]}], "occupancy": {"rows": ["..", "."], "resolution_m": 1}, "agent": [0, 0]}"#,
+            "occupancy: rows[1]",
+        ),
+        (
+            r#"{"frontiers": [{"id": "A", "logit": 1.0, "cell": [0, 0]}], "occupancy": {"rows": [".x"], "resolution_m": 1}, "agent": [0, 0]}"#,
+            "occupancy: rows[0]: column 1",
+        ),
+        (
+            r#"{"frontiers": [{"id": "A", "logit": 1.0, "cell": [0, 0]}], "occupancy": {"rows": [".."], "resolution_m": 0}, "agent": [0, 0]}"#,
+            "occupancy.resolution_m",
+        ),
+        (
+            r#"{"frontiers": [{"id": "A", "logit": 1.0, "cell": [0, 0]}], "occupancy": {"resolution_m": 1}, "agent": [0, 0]}"#,
+            "occupancy: needs exactly one of rows, image",
+        ),
+        (
+            r#"{"frontiers": [{"id": "A", "logit": 1.0, "cell": [0, 0]}], "occupancy": {"image": "missing.png", "resolution_m": 1}, "agent": [0, 0]}"#,
+            "occupancy.image: cannot read",
+        ),
+        (
+            r#"{"frontiers": [{"id": "A", "logit": 1e999, "distance_m": 1.0}]}"#,
+            "frontiers[0].logit",
+        ),
+    ];
+    for (bad, needle) in cases {
+        let input = format!("{good}\n{good}\n{bad}\n{good}\n");
+        let (code, out, err) = prune(&ecdf, "0.5", &[], &input);
+        assert_eq!(code, 2, "{bad}: {err}");
+        assert!(err.contains("line 3: "), "{bad}: {err}");
+        assert!(err.contains(needle), "{bad}: wanted {needle:?} in {err}");
+        // The lines before the bad one were answered.
+        assert_eq!(out.lines().count(), 2, "{bad}");
+    }
+}
+
+#[test]
+fn alpha_out_of_range_and_bad_ecdf_are_refused() {
+    let dir = tempfile::tempdir().unwrap();
+    let ecdf = write_ecdf(dir.path(), &[0.5]);
+    for a in ["0", "1.5", "-0.1", "nan", "x"] {
+        let (code, _, err) = prune(&ecdf, a, &[], "");
+        assert_ne!(code, 0, "alpha {a}");
+        assert!(err.contains("alpha"), "{a}: {err}");
+    }
+    let (code, _, _) = prune(&ecdf, "1", &[], "");
+    assert_eq!(code, 0);
+    let bad = dir.path().join("bad.json");
+    std::fs::write(
+        &bad,
+        r#"{"format":"ptp-ecdf","version":1,"n":2,"scores":[0.7,0.2]}"#,
+    )
+    .unwrap();
+    let (code, _, err) = prune(&bad, "0.5", &[], "");
+    assert_eq!(code, 2);
+    assert!(err.contains("bad.json") && err.contains("sorted"), "{err}");
+}
+
+#[test]
+fn occupancy_png_form() {
+    let dir = tempfile::tempdir().unwrap();
+    let ecdf = write_ecdf(dir.path(), &[0.5]);
+    // 1 × 4 grey grid: free, free, occupied, free
+    let img = image::GrayImage::from_raw(4, 1, vec![255, 255, 0, 255]).unwrap();
+    img.save(dir.path().join("occ.png")).unwrap();
+    let bad = image::GrayImage::from_raw(2, 1, vec![255, 37]).unwrap();
+    bad.save(dir.path().join("bad.png")).unwrap();
+    let line = |name: &str| {
+        format!(
+            r#"{{"frontiers": [{{"id": "A", "logit": 1.0, "cell": [0, 1]}}, {{"id": "B", "logit": 1.0, "cell": [0, 3]}}], "occupancy": {{"image": "{}", "resolution_m": 0.1}}, "agent": [0, 0]}}"#,
+            dir.path().join(name).display()
+        )
+    };
+    let (code, out, err) = prune(&ecdf, "0.5", &[], &line("occ.png"));
+    assert_eq!(code, 0, "{err}");
+    let v: serde_json::Value = serde_json::from_str(out.trim()).unwrap();
+    assert_eq!(v["distances"], serde_json::json!([0.1, null]));
+    let (code, _, err) = prune(&ecdf, "0.5", &[], &line("bad.png"));
+    assert_eq!(code, 2);
+    assert!(err.contains("grey value 37"), "{err}");
+}
+
+#[test]
+fn ecdf_build_from_list_and_csv() {
+    let dir = tempfile::tempdir().unwrap();
+    let list = dir.path().join("scores.txt");
+    std::fs::write(&list, "0.3\n0.1\n\n0.2\n").unwrap();
+    let out = dir.path().join("e.json");
+    let st = Command::new(bin())
+        .args(["ecdf", "build", "--scores"])
+        .arg(&list)
+        .arg("--out")
+        .arg(&out)
+        .output()
+        .unwrap();
+    assert!(
+        st.status.success(),
+        "{}",
+        String::from_utf8_lossy(&st.stderr)
+    );
+    let (e, a) =
+        ptp_calib::calib::ecdf::Ecdf::from_artifact_json(&std::fs::read_to_string(&out).unwrap())
+            .unwrap();
+    assert_eq!(e.scores(), &[0.1, 0.2, 0.3]);
+    assert_eq!(
+        a.source["tool"],
+        format!("ptp-calib {}", env!("CARGO_PKG_VERSION"))
+    );
+
+    let csv = dir.path().join("pool.csv");
+    std::fs::write(
+        &csv,
+        "episode_id,step,frontier,score,category\ne1,0,A,0.4,x\ne1,0,B,0.25,x\n",
+    )
+    .unwrap();
+    let out2 = dir.path().join("e2.json");
+    let st = Command::new(bin())
+        .args(["ecdf", "build", "--scores"])
+        .arg(&csv)
+        .arg("--out")
+        .arg(&out2)
+        .output()
+        .unwrap();
+    assert!(st.status.success());
+    let (e, _) =
+        ptp_calib::calib::ecdf::Ecdf::from_artifact_json(&std::fs::read_to_string(&out2).unwrap())
+            .unwrap();
+    assert_eq!(e.scores(), &[0.25, 0.4]);
+
+    for (text, needle) in [
+        ("0.3\nabc\n", ":2: \"abc\" is not a number"),
+        ("0.3\n1.5\n", ":2: score 1.5 is outside (0, 1]"),
+        ("0.3\n0\n", ":2: score 0 is outside"),
+        ("", "no scores"),
+        ("a,b\n1,2\n", "no `score` column"),
+        ("id,score\nx,0.5\ny,zz\n", ":3: \"zz\" is not a number"),
+    ] {
+        let f = dir.path().join("in.txt");
+        std::fs::write(&f, text).unwrap();
+        let dest = dir.path().join("never.json");
+        let st = Command::new(bin())
+            .args(["ecdf", "build", "--scores"])
+            .arg(&f)
+            .arg("--out")
+            .arg(&dest)
+            .output()
+            .unwrap();
+        let err = String::from_utf8_lossy(&st.stderr);
+        assert!(!st.status.success());
+        assert!(err.contains(needle), "{text:?}: {err}");
+        assert!(!dest.exists());
+    }
+}
