@@ -198,13 +198,12 @@ pub enum Policy {
     Adjudicated,
 }
 
-impl Policy {
-    /// The policy's name as written in artifacts.
-    pub fn as_str(self) -> &'static str {
-        match self {
-            Policy::Both => "both",
-            Policy::Either => "either",
-            Policy::Adjudicated => "adjudicated",
+impl From<Policy> for crate::calib::policy::Policy {
+    fn from(p: Policy) -> Self {
+        match p {
+            Policy::Both => crate::calib::policy::Policy::Both,
+            Policy::Either => crate::calib::policy::Policy::Either,
+            Policy::Adjudicated => crate::calib::policy::Policy::Adjudicated,
         }
     }
 }

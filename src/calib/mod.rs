@@ -15,5 +15,6 @@
 pub mod ecdf;
 pub mod grid;
 pub mod holm;
+pub mod policy;
 pub mod prune;
 pub mod score;

@@ -2,3 +2,4 @@
 
 mod helpers;
 mod prune_cli;
+mod store_dataset;

@@ -1,0 +1,153 @@
+//! Everything the calibration needs from the store, as plain values: every step with its
+//! frontiers' scores, distances, every annotator's label and any adjudication.
+//!
+//! Agreement, export and the offline evaluation all start from [`load`] and hand the result to
+//! the pure core, which never reaches back into the store.
+
+use crate::calib::policy::{Label, Policy};
+use sqlx::SqlitePool;
+use std::collections::HashMap;
+
+/// One frontier with its labels.
+#[derive(Debug, Clone, PartialEq)]
+pub struct FrontierRecord {
+    /// Database id.
+    pub frontier_id: i64,
+    /// The letter shown to the VLM.
+    pub letter: String,
+    /// The recomputed step score in (0, 1].
+    pub score: f64,
+    /// Geodesic distance in metres, `None` when unreachable or unknown.
+    pub distance_m: Option<f64>,
+    /// Every annotator's current label, ordered by annotator name.
+    pub labels: Vec<(String, Label)>,
+    /// The adjudicator's decision, if any.
+    pub adjudication: Option<Label>,
+}
+
+impl FrontierRecord {
+    /// The final label under `policy` (see [`Policy::final_label`]).
+    pub fn final_label(&self, policy: Policy) -> Option<Label> {
+        let labels: Vec<Label> = self.labels.iter().map(|(_, l)| *l).collect();
+        policy.final_label(&labels, self.adjudication)
+    }
+}
+
+/// One step with its frontiers in the logger's order.
+#[derive(Debug, Clone, PartialEq)]
+pub struct StepRecord {
+    /// Database id.
+    pub step_id: i64,
+    /// The run's name.
+    pub run: String,
+    /// The logger's episode id.
+    pub episode_id: String,
+    /// Step number within the episode.
+    pub step: i64,
+    /// The question's category, if logged.
+    pub category: Option<String>,
+    /// True when an annotator flagged the step and the flag is unresolved: such steps are left
+    /// out of agreement, export and evaluation.
+    pub flagged: bool,
+    /// Frontiers in input order.
+    pub frontiers: Vec<FrontierRecord>,
+}
+
+#[derive(sqlx::FromRow)]
+struct Row {
+    step_id: i64,
+    run: String,
+    episode_id: String,
+    step: i64,
+    category: Option<String>,
+    frontier_id: i64,
+    letter: String,
+    score: f64,
+    distance_m: Option<f64>,
+    adjudication: Option<String>,
+}
+
+#[derive(sqlx::FromRow)]
+struct LabelRow {
+    frontier_id: i64,
+    name: String,
+    label: String,
+}
+
+/// Loads every step, ordered by run, episode id and step number.
+pub async fn load(pool: &SqlitePool) -> anyhow::Result<Vec<StepRecord>> {
+    let rows: Vec<Row> = sqlx::query_as(
+        "SELECT s.id AS step_id, r.name AS run, e.episode_id, s.step, e.category,
+                f.id AS frontier_id, f.letter, f.score, f.distance_m, a.label AS adjudication
+         FROM steps s
+         JOIN episodes e ON e.id = s.episode_id
+         JOIN runs r ON r.id = e.run_id
+         JOIN frontiers f ON f.step_id = s.id
+         LEFT JOIN adjudications a ON a.frontier_id = f.id
+         ORDER BY r.name, e.episode_id, s.step, f.position",
+    )
+    .fetch_all(pool)
+    .await?;
+    let label_rows: Vec<LabelRow> = sqlx::query_as(
+        "SELECT l.frontier_id, an.name, l.label FROM labels l
+         JOIN annotators an ON an.id = l.annotator_id
+         ORDER BY l.frontier_id, an.name",
+    )
+    .fetch_all(pool)
+    .await?;
+    let flagged: Vec<(i64,)> =
+        sqlx::query_as("SELECT DISTINCT step_id FROM flags WHERE resolved_at_ms IS NULL")
+            .fetch_all(pool)
+            .await?;
+    let flagged: std::collections::HashSet<i64> = flagged.into_iter().map(|(s,)| s).collect();
+    let mut labels: HashMap<i64, Vec<(String, Label)>> = HashMap::new();
+    for r in label_rows {
+        let label = Label::parse(&r.label).ok_or_else(|| {
+            anyhow::anyhow!(
+                "labels: frontier {} has invalid label {:?}",
+                r.frontier_id,
+                r.label
+            )
+        })?;
+        labels
+            .entry(r.frontier_id)
+            .or_default()
+            .push((r.name, label));
+    }
+    let mut steps: Vec<StepRecord> = Vec::new();
+    for r in rows {
+        if steps.last().map(|s| s.step_id) != Some(r.step_id) {
+            steps.push(StepRecord {
+                step_id: r.step_id,
+                run: r.run,
+                episode_id: r.episode_id,
+                step: r.step,
+                category: r.category,
+                flagged: flagged.contains(&r.step_id),
+                frontiers: Vec::new(),
+            });
+        }
+        let adjudication = match r.adjudication.as_deref() {
+            None => None,
+            Some(s) => Some(Label::parse(s).ok_or_else(|| {
+                anyhow::anyhow!(
+                    "adjudications: frontier {} has invalid label {s:?}",
+                    r.frontier_id
+                )
+            })?),
+        };
+        steps
+            .last_mut()
+            .expect("pushed")
+            .frontiers
+            .push(FrontierRecord {
+                frontier_id: r.frontier_id,
+                letter: r.letter,
+                score: r.score,
+                distance_m: r.distance_m,
+                labels: labels.remove(&r.frontier_id).unwrap_or_default(),
+                adjudication,
+            });
+    }
+    Ok(steps)
+}

@@ -1,0 +1,172 @@
+//! Synthetic stores for benchmarks and tests: many steps, frontiers and labels written straight
+//! into the database, without image decoding, so a bench can measure the path under test alone.
+
+use crate::calib::score::{Signal, step_scores};
+use crate::store::{DataDir, now_ms};
+use anyhow::Context;
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use sha2::{Digest, Sha256};
+use sqlx::SqlitePool;
+
+/// What to generate.
+#[derive(Debug, Clone)]
+pub struct SynthSpec {
+    /// Number of steps (episodes of 8 steps each).
+    pub steps: u32,
+    /// Frontiers per step.
+    pub frontiers_per_step: u32,
+    /// Annotators who label every frontier (created as accounts with random tokens).
+    pub annotators: Vec<String>,
+    /// Chance that the second and later annotators disagree with the first on a frontier.
+    pub disagreement: f64,
+    /// Seed of the generator.
+    pub seed: u64,
+}
+
+impl Default for SynthSpec {
+    fn default() -> Self {
+        SynthSpec {
+            steps: 800,
+            frontiers_per_step: 7,
+            annotators: vec!["ana".into(), "ben".into()],
+            disagreement: 0.08,
+            seed: 1,
+        }
+    }
+}
+
+const CATEGORIES: [&str; 7] = [
+    "object recognition",
+    "object localization",
+    "attribute recognition",
+    "spatial understanding",
+    "object state recognition",
+    "functional reasoning",
+    "world knowledge",
+];
+
+/// A 1 × 1 grey PNG, stored once and shared by every synthetic frontier.
+fn tiny_png() -> Vec<u8> {
+    let img = image::GrayImage::from_raw(1, 1, vec![200]).expect("1x1");
+    let mut out = std::io::Cursor::new(Vec::new());
+    img.write_to(&mut out, image::ImageFormat::Png)
+        .expect("encode png");
+    out.into_inner()
+}
+
+/// Writes a synthetic run into an empty store. Labels correlate with the VLM score (low scores
+/// are more often bad), like real ones; the result is the same for the same spec.
+pub async fn generate(pool: &SqlitePool, data: &DataDir, spec: &SynthSpec) -> anyhow::Result<()> {
+    let mut rng = ChaCha8Rng::seed_from_u64(spec.seed);
+    let png = tiny_png();
+    let sha = hex::encode(Sha256::digest(&png));
+    let path = data.image_path(&sha);
+    std::fs::create_dir_all(path.parent().expect("parent")).context("image folder")?;
+    std::fs::write(&path, &png).context("write synthetic image")?;
+    let thumb = data.thumb_path(&sha);
+    std::fs::create_dir_all(thumb.parent().expect("parent")).context("thumb folder")?;
+    std::fs::write(&thumb, &png).context("write synthetic thumbnail")?;
+    let thumb_sha = hex::encode(Sha256::digest(&png));
+
+    let mut tx = pool.begin().await?;
+    let now = now_ms();
+    sqlx::query("INSERT OR IGNORE INTO images (sha256, mime, width, height, size_bytes, thumb_sha256) VALUES (?, 'image/png', 1, 1, ?, ?)")
+        .bind(&sha)
+        .bind(png.len() as i64)
+        .bind(&thumb_sha)
+        .execute(&mut *tx)
+        .await?;
+    let run_id: i64 = sqlx::query_scalar(
+        "INSERT INTO runs (name, source, dataset, notes, run_json_sha256, imported_at_ms) VALUES (?, 'synthetic', 'synthetic', NULL, '', ?) RETURNING id",
+    )
+    .bind(format!("synthetic-{}", spec.seed))
+    .bind(now)
+    .fetch_one(&mut *tx)
+    .await?;
+    let mut annotator_ids = Vec::new();
+    for name in &spec.annotators {
+        let token: [u8; 16] = rng.random();
+        let id: i64 = sqlx::query_scalar(
+            "INSERT INTO annotators (name, role, token_sha256, created_at_ms) VALUES (?, 'annotator', ?, ?) RETURNING id",
+        )
+        .bind(name)
+        .bind(hex::encode(Sha256::digest(token)))
+        .bind(now)
+        .fetch_one(&mut *tx)
+        .await?;
+        annotator_ids.push(id);
+    }
+    let episodes = spec.steps.div_ceil(8);
+    let mut made = 0;
+    for e in 0..episodes {
+        let category = CATEGORIES[e as usize % CATEGORIES.len()];
+        let episode_id: i64 = sqlx::query_scalar(
+            "INSERT INTO episodes (run_id, episode_id, scene_id, question, answer, category, content_sha256) VALUES (?, ?, 'synthetic', ?, NULL, ?, '') RETURNING id",
+        )
+        .bind(run_id)
+        .bind(format!("synth-{e:05}"))
+        .bind(format!("Synthetic question {e}?"))
+        .bind(category)
+        .fetch_one(&mut *tx)
+        .await?;
+        for t in 0..8 {
+            if made == spec.steps {
+                break;
+            }
+            made += 1;
+            let step_id: i64 = sqlx::query_scalar(
+                "INSERT INTO steps (episode_id, step) VALUES (?, ?) RETURNING id",
+            )
+            .bind(episode_id)
+            .bind(t)
+            .fetch_one(&mut *tx)
+            .await?;
+            let logits: Vec<f64> = (0..spec.frontiers_per_step)
+                .map(|_| rng.random_range(-4.0..4.0))
+                .collect();
+            let scores = step_scores(Signal::Logits(&logits)).expect("finite logits");
+            for (i, (z, s)) in logits.iter().zip(&scores).enumerate() {
+                let letter = ((b'A' + i as u8) as char).to_string();
+                let distance: f64 = rng.random_range(0.5..12.0);
+                let fid: i64 = sqlx::query_scalar(
+                    "INSERT INTO frontiers (step_id, position, letter, image_sha256, logit, score, distance_m, distance_source) VALUES (?, ?, ?, ?, ?, ?, ?, 'logged') RETURNING id",
+                )
+                .bind(step_id)
+                .bind(i as i64)
+                .bind(&letter)
+                .bind(&sha)
+                .bind(z)
+                .bind(s)
+                .bind(distance)
+                .fetch_one(&mut *tx)
+                .await?;
+                let first_bad = rng.random_bool((1.0 - s).clamp(0.05, 0.95));
+                for (k, aid) in annotator_ids.iter().enumerate() {
+                    let bad = if k > 0 && rng.random_bool(spec.disagreement) {
+                        !first_bad
+                    } else {
+                        first_bad
+                    };
+                    let label = if bad { "bad" } else { "not_bad" };
+                    sqlx::query("INSERT INTO labels (frontier_id, annotator_id, label, updated_at_ms) VALUES (?, ?, ?, ?)")
+                        .bind(fid)
+                        .bind(aid)
+                        .bind(label)
+                        .bind(now)
+                        .execute(&mut *tx)
+                        .await?;
+                    sqlx::query("INSERT INTO label_history (frontier_id, annotator_id, old_label, new_label, source, changed_at_ms) VALUES (?, ?, NULL, ?, 'import', ?)")
+                        .bind(fid)
+                        .bind(aid)
+                        .bind(label)
+                        .bind(now)
+                        .execute(&mut *tx)
+                        .await?;
+                }
+            }
+        }
+    }
+    tx.commit().await?;
+    Ok(())
+}

@@ -1,0 +1,56 @@
+//! The synthetic store and the dataset loader every calibration command starts from.
+
+use crate::helpers::fresh_data;
+use ptp_calib::calib::policy::{Label, Policy};
+use ptp_calib::store::{dataset, synth};
+
+#[tokio::test]
+async fn synthetic_store_loads_back_whole() {
+    let t = fresh_data().await;
+    let spec = synth::SynthSpec {
+        steps: 20,
+        frontiers_per_step: 5,
+        ..Default::default()
+    };
+    synth::generate(&t.pool, &t.data, &spec).await.unwrap();
+    let steps = dataset::load(&t.pool).await.unwrap();
+    assert_eq!(steps.len(), 20);
+    assert!(steps.iter().all(|s| s.frontiers.len() == 5));
+    for s in &steps {
+        assert!(
+            s.frontiers.iter().any(|f| f.score == 1.0),
+            "every step has an argmax"
+        );
+        for f in &s.frontiers {
+            assert_eq!(f.labels.len(), 2);
+            assert_eq!(f.labels[0].0, "ana");
+            assert!(f.final_label(Policy::Both).is_some());
+        }
+    }
+    // Flag one step: the loader marks it.
+    let sid = steps[3].step_id;
+    let aid: i64 = sqlx::query_scalar("SELECT id FROM annotators WHERE name = 'ana'")
+        .fetch_one(&t.pool)
+        .await
+        .unwrap();
+    sqlx::query("INSERT INTO flags (step_id, annotator_id, reason, created_at_ms) VALUES (?, ?, 'broken', 0)")
+        .bind(sid)
+        .bind(aid)
+        .execute(&t.pool)
+        .await
+        .unwrap();
+    let fid = steps[0].frontiers[0].frontier_id;
+    sqlx::query("INSERT INTO adjudications (frontier_id, adjudicator_id, label, decided_at_ms) VALUES (?, ?, 'bad', 0)")
+        .bind(fid)
+        .bind(aid)
+        .execute(&t.pool)
+        .await
+        .unwrap();
+    let again = dataset::load(&t.pool).await.unwrap();
+    assert!(again[3].flagged && !again[2].flagged);
+    assert_eq!(again[0].frontiers[0].adjudication, Some(Label::Bad));
+    assert_eq!(
+        again[0].frontiers[0].final_label(Policy::Adjudicated),
+        Some(Label::Bad)
+    );
+}
