@@ -193,7 +193,8 @@ pub fn answer<R>(
                 "must be a finite number",
             ));
         }
-        if !is_logit && !(v > 0.0 && v <= 1.0) {
+        let in_unit = v > 0.0 && v <= 1.0;
+        if !is_logit && !in_unit {
             return Err(FieldError::new(
                 format!("frontiers[{i}].confidence"),
                 format!("must be in (0, 1], got {v}"),
