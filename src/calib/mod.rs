@@ -15,6 +15,7 @@
 pub mod ecdf;
 pub mod grid;
 pub mod holm;
+pub mod labelled;
 pub mod policy;
 pub mod prune;
 pub mod score;

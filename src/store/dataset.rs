@@ -1,57 +1,13 @@
 //! Everything the calibration needs from the store, as plain values: every step with its
 //! frontiers' scores, distances, every annotator's label and any adjudication.
 //!
-//! Agreement, export and the offline evaluation all start from [`load`] and hand the result to
-//! the pure core, which never reaches back into the store.
+//! Agreement, export and the offline evaluation all start from [`load`] and hand the result (plain
+//! values of [`crate::calib::labelled`]) to the pure core, which never reaches back into the store.
 
-use crate::calib::policy::{Label, Policy};
+use crate::calib::labelled::{FrontierRecord, StepRecord};
+use crate::calib::policy::Label;
 use sqlx::SqlitePool;
 use std::collections::HashMap;
-
-/// One frontier with its labels.
-#[derive(Debug, Clone, PartialEq)]
-pub struct FrontierRecord {
-    /// Database id.
-    pub frontier_id: i64,
-    /// The letter shown to the VLM.
-    pub letter: String,
-    /// The recomputed step score in (0, 1].
-    pub score: f64,
-    /// Geodesic distance in metres, `None` when unreachable or unknown.
-    pub distance_m: Option<f64>,
-    /// Every annotator's current label, ordered by annotator name.
-    pub labels: Vec<(String, Label)>,
-    /// The adjudicator's decision, if any.
-    pub adjudication: Option<Label>,
-}
-
-impl FrontierRecord {
-    /// The final label under `policy` (see [`Policy::final_label`]).
-    pub fn final_label(&self, policy: Policy) -> Option<Label> {
-        let labels: Vec<Label> = self.labels.iter().map(|(_, l)| *l).collect();
-        policy.final_label(&labels, self.adjudication)
-    }
-}
-
-/// One step with its frontiers in the logger's order.
-#[derive(Debug, Clone, PartialEq)]
-pub struct StepRecord {
-    /// Database id.
-    pub step_id: i64,
-    /// The run's name.
-    pub run: String,
-    /// The logger's episode id.
-    pub episode_id: String,
-    /// Step number within the episode.
-    pub step: i64,
-    /// The question's category, if logged.
-    pub category: Option<String>,
-    /// True when an annotator flagged the step and the flag is unresolved: such steps are left
-    /// out of agreement, export and evaluation.
-    pub flagged: bool,
-    /// Frontiers in input order.
-    pub frontiers: Vec<FrontierRecord>,
-}
 
 #[derive(sqlx::FromRow)]
 struct Row {

@@ -1,6 +1,7 @@
 //! The synthetic store and the dataset loader every calibration command starts from.
 
 use crate::helpers::fresh_data;
+use ptp_calib::calib::labelled::policy_pool;
 use ptp_calib::calib::policy::{Label, Policy};
 use ptp_calib::store::{dataset, synth};
 
@@ -46,7 +47,18 @@ async fn synthetic_store_loads_back_whole() {
         .execute(&t.pool)
         .await
         .unwrap();
+    let before = policy_pool(&steps, Policy::Both);
     let again = dataset::load(&t.pool).await.unwrap();
+    let after = policy_pool(&again, Policy::Both);
+    assert_eq!(after.flagged_steps, 1);
+    assert_eq!(after.labelled, before.labelled - 5);
+    assert!(
+        before
+            .excluded
+            .iter()
+            .all(|e| steps[e.step].frontiers[e.frontier].score == 1.0)
+    );
+    assert!(before.scores.iter().all(|s| *s < 1.0));
     assert!(again[3].flagged && !again[2].flagged);
     assert_eq!(again[0].frontiers[0].adjudication, Some(Label::Bad));
     assert_eq!(
