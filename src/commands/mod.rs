@@ -1,9 +1,10 @@
 //! One module per subcommand; `run` dispatches the parsed command line.
 
-use crate::cli::{Cli, Command, EcdfCmd};
+use crate::cli::{BenchCmd, Cli, Command, EcdfCmd};
 use crate::store::DataDir;
 use std::fmt;
 
+pub mod bench_prune;
 pub mod ecdf;
 pub mod prune;
 
@@ -39,6 +40,7 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
     match cli.command {
         Command::Prune(args) => prune::run(&args),
         Command::Ecdf(EcdfCmd::Build { scores, out }) => ecdf::build(&scores, &out),
+        Command::Bench(BenchCmd::Prune { lines }) => bench_prune::run(lines),
         other => {
             let rt = tokio::runtime::Builder::new_multi_thread()
                 .enable_all()

@@ -2,4 +2,5 @@
 
 mod helpers;
 mod prune_cli;
+mod python_agent;
 mod store_dataset;

@@ -1,0 +1,128 @@
+//! `ptp-calib bench prune`: the `prune` command end to end (this binary as a child process, JSON
+//! Lines through real pipes), with its throughput and resident memory sampled during the run.
+
+use crate::calib::ecdf::{Ecdf, EcdfArtifact};
+use anyhow::Context;
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use std::io::{BufRead, BufReader, Write};
+use std::process::{Command, Stdio};
+use std::time::Instant;
+
+/// Distinct generated lines, cycled to reach the requested count.
+const DISTINCT: usize = 10_000;
+
+fn lines(seed: u64) -> Vec<u8> {
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    let mut out = Vec::new();
+    for i in 0..DISTINCT {
+        let k = rng.random_range(2..=10);
+        let frontiers: Vec<serde_json::Value> = (0..k)
+            .map(|j| {
+                serde_json::json!({
+                    "id": ((b'A' + j as u8) as char).to_string(),
+                    "logit": (rng.random_range(-40.0..40.0f64) * 100.0).round() / 100.0,
+                    "distance_m": (rng.random_range(0.3..25.0f64) * 100.0).round() / 100.0,
+                })
+            })
+            .collect();
+        serde_json::to_writer(
+            &mut out,
+            &serde_json::json!({"step": i, "frontiers": frontiers}),
+        )
+        .expect("json");
+        out.push(b'\n');
+    }
+    out
+}
+
+fn rss_kib(pid: u32) -> Option<u64> {
+    let s = std::fs::read_to_string(format!("/proc/{pid}/status")).ok()?;
+    s.lines()
+        .find(|l| l.starts_with("VmRSS:"))?
+        .split_whitespace()
+        .nth(1)?
+        .parse()
+        .ok()
+}
+
+/// Runs the bench and prints one line of figures.
+pub fn run(total: u64) -> anyhow::Result<()> {
+    let dir = tempfile_dir()?;
+    let mut rng = ChaCha8Rng::seed_from_u64(9);
+    let ecdf = Ecdf::from_scores(
+        (0..3600)
+            .map(|_| rng.random_range(0.0005..0.999f64).powi(2))
+            .collect(),
+    )
+    .map_err(|e| anyhow::anyhow!("{e}"))?;
+    let ecdf_path = dir.join("ecdf.json");
+    std::fs::write(
+        &ecdf_path,
+        serde_json::to_vec(&EcdfArtifact::new(&ecdf, serde_json::json!({})))?,
+    )?;
+    let input = lines(3);
+    let exe = std::env::current_exe().context("cannot find this binary")?;
+    let start = Instant::now();
+    let mut child = Command::new(exe)
+        .args(["prune", "--alpha", "0.5", "--ecdf"])
+        .arg(&ecdf_path)
+        .stdin(Stdio::piped())
+        .stdout(Stdio::piped())
+        .stderr(Stdio::inherit())
+        .spawn()
+        .context("cannot start `ptp-calib prune`")?;
+    let pid = child.id();
+    let mut stdin = child.stdin.take().expect("piped");
+    let writer = std::thread::spawn(move || -> std::io::Result<()> {
+        let per_cycle = DISTINCT as u64;
+        let mut left = total;
+        while left >= per_cycle {
+            stdin.write_all(&input)?;
+            left -= per_cycle;
+        }
+        let mut rest = 0;
+        for _ in 0..left {
+            rest += input[rest..]
+                .iter()
+                .position(|b| *b == b'\n')
+                .expect("newline")
+                + 1;
+        }
+        stdin.write_all(&input[..rest])?;
+        Ok(())
+    });
+    let mut reader = BufReader::with_capacity(1 << 16, child.stdout.take().expect("piped"));
+    let (mut answered, mut peak, mut buf) = (0u64, 0u64, Vec::new());
+    loop {
+        buf.clear();
+        if reader.read_until(b'\n', &mut buf)? == 0 {
+            break;
+        }
+        answered += 1;
+        if answered % 100_000 == 0 {
+            peak = peak.max(rss_kib(pid).unwrap_or(0));
+        }
+    }
+    let status = child.wait()?;
+    writer.join().expect("writer thread")?;
+    let secs = start.elapsed().as_secs_f64();
+    anyhow::ensure!(status.success(), "prune exited with {status}");
+    anyhow::ensure!(
+        answered == total,
+        "expected {total} answers, got {answered}"
+    );
+    println!(
+        "bench prune: {answered} steps (K 2..10, distances given, N = 3600) in {secs:.2} s = {:.0} steps/s end to end; peak RSS of the prune process {:.1} MiB",
+        answered as f64 / secs,
+        peak as f64 / 1024.0
+    );
+    let _ = std::fs::remove_dir_all(&dir);
+    Ok(())
+}
+
+fn tempfile_dir() -> anyhow::Result<std::path::PathBuf> {
+    let dir = std::env::temp_dir().join(format!("ptp-bench-prune-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).with_context(|| format!("cannot create {}", dir.display()))?;
+    Ok(dir)
+}

@@ -1,0 +1,110 @@
+//! The README's numpy snippet, run against the Rust core: a Python agent loading `ecdf.json`
+//! must get exactly the same p-values and kept sets.
+//!
+//! Skips (with a notice) when python3 with numpy is missing, unless `PTP_PYTHON_TESTS=required`.
+
+use ptp_calib::calib::ecdf::{Ecdf, EcdfArtifact};
+use ptp_calib::calib::holm::{Alpha, OnEmpty};
+use ptp_calib::calib::prune::prune_step;
+use ptp_calib::calib::score::Signal;
+use rand::{Rng, SeedableRng};
+use std::process::Command;
+
+fn snippet() -> String {
+    let readme =
+        std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/README.md")).unwrap();
+    let start = readme
+        .find("<!-- python-agent-snippet -->")
+        .expect("snippet start marker");
+    let end = readme
+        .find("<!-- /python-agent-snippet -->")
+        .expect("snippet end marker");
+    let block = &readme[start..end];
+    let code = block
+        .split("```python")
+        .nth(1)
+        .expect("python block")
+        .split("```")
+        .next()
+        .unwrap();
+    assert!(
+        code.lines().filter(|l| !l.trim().is_empty()).count() <= 10,
+        "the snippet should stay ten lines"
+    );
+    code.to_string()
+}
+
+#[test]
+fn python_agent_matches() {
+    let has_numpy = Command::new("python3")
+        .args(["-c", "import numpy"])
+        .status()
+        .map(|s| s.success())
+        .unwrap_or(false);
+    if !has_numpy {
+        if std::env::var("PTP_PYTHON_TESTS").as_deref() == Ok("required") {
+            panic!("python3 with numpy is required (PTP_PYTHON_TESTS=required) but missing");
+        }
+        eprintln!("skipping python_agent_matches: python3 with numpy not found");
+        return;
+    }
+    let dir = tempfile::tempdir().unwrap();
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(5);
+    // Coarse values so that ties between pool values and scores occur.
+    let ecdf = Ecdf::from_scores(
+        (0..300)
+            .map(|_| rng.random_range(1..=100) as f64 / 100.0)
+            .collect(),
+    )
+    .unwrap();
+    std::fs::write(
+        dir.path().join("ecdf.json"),
+        serde_json::to_vec(&EcdfArtifact::new(&ecdf, serde_json::json!({}))).unwrap(),
+    )
+    .unwrap();
+    let mut cases = Vec::new();
+    let mut expected = Vec::new();
+    for i in 0..400 {
+        let k = rng.random_range(1..=9);
+        let logits: Vec<f64> = (0..k)
+            .map(|_| rng.random_range(-30..=5) as f64 / 10.0)
+            .collect();
+        let alpha = [0.05, 0.1, 0.3, 0.5, 0.9, 1.0][i % 6];
+        let d = vec![Some(1.0); k];
+        let out = prune_step(
+            &ecdf,
+            Signal::Logits(&logits),
+            &d,
+            Alpha::new(alpha).unwrap(),
+            OnEmpty::KeepAll,
+        )
+        .unwrap();
+        cases.push(serde_json::json!({"logits": logits, "alpha": alpha}));
+        expected.push(serde_json::json!({"p": out.p_values, "kept": out.kept}));
+    }
+    std::fs::write(
+        dir.path().join("cases.json"),
+        serde_json::to_vec(&cases).unwrap(),
+    )
+    .unwrap();
+    let driver = format!(
+        "{}\nout = []\nfor c in json.load(open('cases.json')):\n    p, kept = prune(c['logits'], c['alpha'])\n    out.append({{'p': [float(x) for x in p], 'kept': [bool(x) for x in kept]}})\nprint(json.dumps(out))\n",
+        snippet()
+    );
+    std::fs::write(dir.path().join("agent.py"), driver).unwrap();
+    let run = Command::new("python3")
+        .arg("agent.py")
+        .current_dir(dir.path())
+        .output()
+        .unwrap();
+    assert!(
+        run.status.success(),
+        "{}",
+        String::from_utf8_lossy(&run.stderr)
+    );
+    let got: Vec<serde_json::Value> = serde_json::from_slice(&run.stdout).unwrap();
+    assert_eq!(got.len(), expected.len());
+    for (i, (g, e)) in got.iter().zip(&expected).enumerate() {
+        assert_eq!(g, e, "case {i}: {}", cases[i]);
+    }
+}
