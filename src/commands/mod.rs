@@ -6,6 +6,7 @@ use std::fmt;
 
 pub mod bench_prune;
 pub mod ecdf;
+pub mod maintenance;
 pub mod prune;
 
 /// What every command gets: where the data folder is.
@@ -50,9 +51,11 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
     }
 }
 
-async fn run_async(command: Command, _ctx: Ctx) -> anyhow::Result<()> {
-    #[allow(clippy::match_single_binding)]
+async fn run_async(command: Command, ctx: Ctx) -> anyhow::Result<()> {
     match command {
+        Command::Backup(args) => maintenance::backup(&args, &ctx).await,
+        Command::Restore(args) => maintenance::restore(&args, &ctx).await,
+        Command::Check(args) => maintenance::check(&args, &ctx).await,
         other => anyhow::bail!("{other:?}: this subcommand is not implemented in this build yet"),
     }
 }

@@ -1,0 +1,55 @@
+//! `backup`, `restore` and `check`.
+
+use super::Ctx;
+use crate::cli::{BackupArgs, CheckArgs, RestoreArgs};
+use crate::store::{self, backup};
+
+/// `ptp-calib backup OUT`.
+pub async fn backup(args: &BackupArgs, ctx: &Ctx) -> anyhow::Result<()> {
+    if ctx.data.is_fresh() {
+        anyhow::bail!("{}: no database to back up", ctx.data.root().display());
+    }
+    let pool = store::open(&ctx.data).await?;
+    let m = backup::backup(&pool, &ctx.data, &args.out).await?;
+    pool.close().await;
+    println!(
+        "backup written to {} ({} files, manifest.json lists their SHA-256)",
+        args.out.display(),
+        m.files.len()
+    );
+    Ok(())
+}
+
+/// `ptp-calib restore BACKUP`.
+pub async fn restore(args: &RestoreArgs, ctx: &Ctx) -> anyhow::Result<()> {
+    let n = backup::restore(&args.backup, &ctx.data).await?;
+    println!("restored {n} files into {}", ctx.data.root().display());
+    Ok(())
+}
+
+/// `ptp-calib check`: exit code 1 and a list when anything is wrong.
+pub async fn check(args: &CheckArgs, ctx: &Ctx) -> anyhow::Result<()> {
+    if ctx.data.is_fresh() {
+        anyhow::bail!("{}: no database to check", ctx.data.root().display());
+    }
+    let pool = store::open(&ctx.data).await?;
+    let problems = backup::check(&pool, &ctx.data).await?;
+    pool.close().await;
+    if args.json {
+        println!(
+            "{}",
+            serde_json::json!({"ok": problems.is_empty(), "problems": problems})
+        );
+    } else if problems.is_empty() {
+        println!("check: ok (database integrity, foreign keys, every image and thumbnail hash)");
+    } else {
+        for p in &problems {
+            println!("{}: {}", p.kind, p.detail);
+        }
+    }
+    if problems.is_empty() {
+        Ok(())
+    } else {
+        Err(anyhow::anyhow!("check found {} problem(s)", problems.len()))
+    }
+}

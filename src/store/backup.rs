@@ -1,0 +1,243 @@
+//! Backups, restores and integrity checks of a data folder (SPEC section 10).
+//!
+//! A backup is a folder: `ptp.sqlite` (a consistent online snapshot made with `VACUUM INTO`,
+//! safe while the server writes), the image store (`images/`, `thumbs/`), and `manifest.json`
+//! listing the SHA-256 of every file. Images are content-addressed and never change once
+//! written, and a row only references an image whose file was written before the row's commit,
+//! so copying the files after the snapshot always covers every image the snapshot references.
+
+use crate::atomic::AtomicDir;
+use crate::store::{self, DB_FILE, DataDir};
+use anyhow::{Context, bail};
+use serde::{Deserialize, Serialize};
+use sha2::{Digest, Sha256};
+use sqlx::SqlitePool;
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+/// `manifest.json` of a backup.
+#[derive(Debug, Serialize, Deserialize)]
+pub struct Manifest {
+    /// Always `"ptp-backup"`.
+    pub format: String,
+    /// Always 1.
+    pub version: u32,
+    /// The tool that wrote it.
+    pub tool: String,
+    /// When it was written (RFC 3339).
+    pub created_at: String,
+    /// Relative path → SHA-256 of every file in the backup but the manifest.
+    pub files: BTreeMap<String, String>,
+}
+
+fn sha256_file(path: &Path) -> anyhow::Result<String> {
+    let bytes = std::fs::read(path).with_context(|| format!("cannot read {}", path.display()))?;
+    Ok(hex::encode(Sha256::digest(&bytes)))
+}
+
+fn files_under(root: &Path, sub: &str) -> anyhow::Result<Vec<PathBuf>> {
+    let mut out = Vec::new();
+    let dir = root.join(sub);
+    if !dir.exists() {
+        return Ok(out);
+    }
+    let mut stack = vec![dir];
+    while let Some(d) = stack.pop() {
+        for entry in
+            std::fs::read_dir(&d).with_context(|| format!("cannot list {}", d.display()))?
+        {
+            let entry = entry?;
+            let p = entry.path();
+            if entry.file_type()?.is_dir() {
+                stack.push(p);
+            } else {
+                out.push(p);
+            }
+        }
+    }
+    out.sort();
+    Ok(out)
+}
+
+/// Writes a backup of the open store into `out` (which must not exist), atomically.
+pub async fn backup(pool: &SqlitePool, data: &DataDir, out: &Path) -> anyhow::Result<Manifest> {
+    let dir = AtomicDir::create(out)?;
+    let db = dir.join(DB_FILE);
+    let db_str = db
+        .to_str()
+        .context("backup path is not valid UTF-8")?
+        .to_string();
+    sqlx::query("VACUUM INTO ?")
+        .bind(&db_str)
+        .execute(pool)
+        .await
+        .context("VACUUM INTO failed")?;
+    let mut files = BTreeMap::new();
+    files.insert(DB_FILE.to_string(), sha256_file(&db)?);
+    for sub in ["images", "thumbs"] {
+        for src in files_under(data.root(), sub)? {
+            let rel = src
+                .strip_prefix(data.root())
+                .expect("under root")
+                .to_string_lossy()
+                .replace('\\', "/");
+            let dst = dir.path().join(&rel);
+            std::fs::create_dir_all(dst.parent().expect("parent"))?;
+            std::fs::copy(&src, &dst).with_context(|| format!("cannot copy {}", src.display()))?;
+            files.insert(rel, sha256_file(&dst)?);
+        }
+    }
+    let manifest = Manifest {
+        format: "ptp-backup".into(),
+        version: 1,
+        tool: crate::commands::ecdf::tool_name(),
+        created_at: crate::commands::ecdf::now_rfc3339(),
+        files,
+    };
+    std::fs::write(
+        dir.join("manifest.json"),
+        serde_json::to_vec_pretty(&manifest)?,
+    )?;
+    dir.commit()?;
+    Ok(manifest)
+}
+
+/// Restores a backup into `data`, which must be absent or an empty folder. Every file is
+/// checked against the manifest first; nothing is written unless all match.
+pub async fn restore(backup: &Path, data: &DataDir) -> anyhow::Result<usize> {
+    let text = std::fs::read_to_string(backup.join("manifest.json")).with_context(|| {
+        format!(
+            "{}: no manifest.json (not a ptp-calib backup?)",
+            backup.display()
+        )
+    })?;
+    let manifest: Manifest = serde_json::from_str(&text)
+        .with_context(|| format!("{}/manifest.json: not a backup manifest", backup.display()))?;
+    if manifest.format != "ptp-backup" || manifest.version != 1 {
+        bail!(
+            "{}/manifest.json: format {:?} version {} is not a ptp-calib backup v1",
+            backup.display(),
+            manifest.format,
+            manifest.version
+        );
+    }
+    if !manifest.files.contains_key(DB_FILE) {
+        bail!("{}/manifest.json: lists no {DB_FILE}", backup.display());
+    }
+    let root = data.root();
+    if root.exists() {
+        let empty = std::fs::read_dir(root)
+            .with_context(|| format!("cannot read {}", root.display()))?
+            .next()
+            .is_none();
+        if !empty {
+            bail!(
+                "{}: the data folder is not empty; restore only into an empty or new folder",
+                root.display()
+            );
+        }
+        std::fs::remove_dir(root)
+            .with_context(|| format!("cannot replace empty {}", root.display()))?;
+    }
+    let dir = AtomicDir::create(root)?;
+    for (rel, sha) in &manifest.files {
+        if rel.split('/').any(|p| p == ".." || p.is_empty()) || rel.starts_with('/') {
+            bail!("{}/manifest.json: unsafe path {rel:?}", backup.display());
+        }
+        let src = backup.join(rel);
+        let got = sha256_file(&src)?;
+        if &got != sha {
+            bail!(
+                "{}: SHA-256 {got} does not match the manifest's {sha}; the backup is damaged",
+                src.display()
+            );
+        }
+        let dst = dir.path().join(rel);
+        std::fs::create_dir_all(dst.parent().expect("parent"))?;
+        std::fs::copy(&src, &dst).with_context(|| format!("cannot copy {}", src.display()))?;
+    }
+    dir.commit()?;
+    // Open once so the schema is brought up to date and WAL mode is set.
+    let pool = store::open(data).await?;
+    pool.close().await;
+    Ok(manifest.files.len())
+}
+
+/// One problem found by [`check`].
+#[derive(Debug, Clone, Serialize, PartialEq)]
+pub struct Problem {
+    /// What kind of problem (`integrity`, `foreign_key`, `image_missing`, `image_hash`, ...).
+    pub kind: String,
+    /// Human-readable detail.
+    pub detail: String,
+}
+
+/// Checks the database (`integrity_check`, `foreign_key_check`) and every stored image and
+/// thumbnail against its hash. An empty list means all is well.
+pub async fn check(pool: &SqlitePool, data: &DataDir) -> anyhow::Result<Vec<Problem>> {
+    let mut problems = Vec::new();
+    let rows: Vec<(String,)> = sqlx::query_as("PRAGMA integrity_check")
+        .fetch_all(pool)
+        .await?;
+    for (r,) in rows {
+        if r != "ok" {
+            problems.push(Problem {
+                kind: "integrity".into(),
+                detail: r,
+            });
+        }
+    }
+    let fk: Vec<(String, i64, String, i64)> = sqlx::query_as("PRAGMA foreign_key_check")
+        .fetch_all(pool)
+        .await?;
+    for (table, rowid, parent, _) in fk {
+        problems.push(Problem {
+            kind: "foreign_key".into(),
+            detail: format!("{table} row {rowid} references a missing {parent} row"),
+        });
+    }
+    let images: Vec<(String, Option<String>)> =
+        sqlx::query_as("SELECT sha256, thumb_sha256 FROM images ORDER BY sha256")
+            .fetch_all(pool)
+            .await?;
+    for (sha, thumb) in images {
+        let path = data.image_path(&sha);
+        match std::fs::read(&path) {
+            Err(_) => problems.push(Problem {
+                kind: "image_missing".into(),
+                detail: format!("{} is missing", path.display()),
+            }),
+            Ok(bytes) => {
+                let got = hex::encode(Sha256::digest(&bytes));
+                if got != sha {
+                    problems.push(Problem {
+                        kind: "image_hash".into(),
+                        detail: format!("{} has SHA-256 {got}", path.display()),
+                    });
+                }
+            }
+        }
+        if let Some(thumb) = thumb {
+            let path = data.thumb_path(&sha);
+            match std::fs::read(&path) {
+                Err(_) => problems.push(Problem {
+                    kind: "thumb_missing".into(),
+                    detail: format!("{} is missing", path.display()),
+                }),
+                Ok(bytes) => {
+                    let got = hex::encode(Sha256::digest(&bytes));
+                    if got != thumb {
+                        problems.push(Problem {
+                            kind: "thumb_hash".into(),
+                            detail: format!(
+                                "{} has SHA-256 {got}, expected {thumb}",
+                                path.display()
+                            ),
+                        });
+                    }
+                }
+            }
+        }
+    }
+    Ok(problems)
+}
