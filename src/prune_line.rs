@@ -346,3 +346,93 @@ fn distance_field(
         .expect("agent checked inside");
     Ok((grid, field))
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use proptest::prelude::*;
+
+    fn run(json: &str) -> Result<String, FieldError> {
+        let ecdf = Ecdf::from_scores(vec![0.1, 0.5, 0.9]).unwrap();
+        let step = parse_step(json)?;
+        answer(
+            &ecdf,
+            Alpha::new(0.5).unwrap(),
+            OnEmpty::KeepAll,
+            &step,
+            ImageAccess::Refused,
+            &mut Scratch::default(),
+            |o| serde_json::to_string(o).unwrap(),
+        )
+    }
+
+    fn json_value() -> impl Strategy<Value = serde_json::Value> {
+        let leaf = prop_oneof![
+            Just(serde_json::Value::Null),
+            any::<bool>().prop_map(serde_json::Value::from),
+            (-1e6f64..1e6).prop_map(serde_json::Value::from),
+            prop::sample::select(vec![0.0, 1.0, -1.0, 1e308, 0.5, 2.0])
+                .prop_map(serde_json::Value::from),
+            "[A-C.#?]{0,4}".prop_map(serde_json::Value::from),
+        ];
+        leaf.prop_recursive(3, 24, 4, |inner| {
+            prop_oneof![
+                prop::collection::vec(inner.clone(), 0..4).prop_map(serde_json::Value::from),
+                prop::collection::btree_map(
+                    prop::sample::select(vec![
+                        "id",
+                        "logit",
+                        "confidence",
+                        "distance_m",
+                        "cell",
+                        "frontiers",
+                        "occupancy",
+                        "rows",
+                        "resolution_m",
+                        "agent",
+                        "image",
+                        "step",
+                    ])
+                    .prop_map(String::from),
+                    inner,
+                    0..6
+                )
+                .prop_map(|m| serde_json::Value::Object(m.into_iter().collect())),
+            ]
+        })
+    }
+
+    proptest! {
+        #![proptest_config(ProptestConfig { cases: 2000, ..ProptestConfig::default() })]
+
+        #[test]
+        fn arbitrary_text_never_panics(s in "\\PC{0,200}") {
+            let _ = run(&s);
+        }
+
+        #[test]
+        fn arbitrary_json_never_panics_and_refusals_name_a_field(v in json_value()) {
+            match run(&v.to_string()) {
+                Ok(out) => prop_assert!(out.starts_with('{'), "answer is an object: {}", out),
+                Err(e) => prop_assert!(!e.message.is_empty()),
+            }
+        }
+
+        #[test]
+        fn well_formed_steps_always_answer(
+            z in prop::collection::vec(-50.0f64..50.0, 1..8),
+            d in prop::collection::vec(0.0f64..30.0, 8),
+        ) {
+            let frontiers: Vec<serde_json::Value> = z.iter().enumerate()
+                .map(|(i, z)| serde_json::json!({"id": format!("F{i}"), "logit": z, "distance_m": d[i]}))
+                .collect();
+            let line = serde_json::json!({"step": 1, "frontiers": frontiers}).to_string();
+            let out: serde_json::Value = serde_json::from_str(&run(&line).unwrap()).unwrap();
+            let kept = out["kept"].as_array().unwrap().len();
+            let pruned = out["pruned"].as_array().unwrap().len();
+            prop_assert_eq!(kept + pruned, z.len());
+            prop_assert!(kept >= 1);
+            prop_assert!(!out["chosen"].is_null());
+        }
+    }
+}
