@@ -275,20 +275,25 @@ impl Grid {
             return None;
         }
         let (rows, cols) = (self.rows, self.cols);
-        let start = agent.0 * cols + agent.1;
-        let walkable: Vec<bool> = self
-            .cells
-            .iter()
-            .enumerate()
-            .map(|(i, c)| *c == Cell::Free || i == start)
-            .collect();
-        let mut dist = vec![f64::INFINITY; rows * cols];
-        let mut done = vec![false; rows * cols];
+        // Work on a copy padded with one non-walkable cell on every side: neighbour offsets are
+        // then fixed and no move needs a bounds check.
+        let w = cols + 2;
+        let mut walkable = vec![false; (rows + 2) * w];
+        for r in 0..rows {
+            let src = &self.cells[r * cols..(r + 1) * cols];
+            for (c, cell) in src.iter().enumerate() {
+                walkable[(r + 1) * w + c + 1] = *cell == Cell::Free;
+            }
+        }
+        let start = (agent.0 + 1) * w + agent.1 + 1;
+        walkable[start] = true;
+        let mut dist = vec![f64::INFINITY; (rows + 2) * w];
         // Only two edge weights exist (1 and √2), so Dijkstra needs no heap: one FIFO queue per
         // weight stays sorted, because nodes settle in non-decreasing order of distance and each
         // queue only ever receives "settled distance + its own weight". Pop the smaller front.
-        let mut q1: VecDeque<(f64, u32)> = VecDeque::new();
-        let mut q2: VecDeque<(f64, u32)> = VecDeque::new();
+        // An entry is stale when a shorter distance was found after it was queued.
+        let mut q1: VecDeque<(f64, u32)> = VecDeque::with_capacity(4 * (rows + cols));
+        let mut q2: VecDeque<(f64, u32)> = VecDeque::with_capacity(4 * (rows + cols));
         dist[start] = 0.0;
         q1.push_back((0.0, start as u32));
         let diag = std::f64::consts::SQRT_2;
@@ -306,46 +311,48 @@ impl Grid {
             }
             .expect("non-empty");
             let u = u as usize;
-            if done[u] || d > dist[u] {
+            if d > dist[u] {
                 continue;
             }
-            done[u] = true;
-            let (r, c) = (u / cols, u % cols);
-            let up = r > 0 && walkable[u - cols];
-            let down = r + 1 < rows && walkable[u + cols];
-            let left = c > 0 && walkable[u - 1];
-            let right = c + 1 < cols && walkable[u + 1];
-            let mut relax = |v: usize, w: f64, q: &mut VecDeque<(f64, u32)>| {
-                let nd = d + w;
-                if !done[v] && nd < dist[v] {
+            let (up, down, left, right) = (u - w, u + w, u - 1, u + 1);
+            let (wu, wd, wl, wr) = (
+                walkable[up],
+                walkable[down],
+                walkable[left],
+                walkable[right],
+            );
+            let mut relax = |v: usize, nd: f64, q: &mut VecDeque<(f64, u32)>| {
+                if nd < dist[v] {
                     dist[v] = nd;
                     q.push_back((nd, v as u32));
                 }
             };
-            if up {
-                relax(u - cols, 1.0, &mut q1);
+            let d1 = d + 1.0;
+            if wu {
+                relax(up, d1, &mut q1);
             }
-            if down {
-                relax(u + cols, 1.0, &mut q1);
+            if wd {
+                relax(down, d1, &mut q1);
             }
-            if left {
-                relax(u - 1, 1.0, &mut q1);
+            if wl {
+                relax(left, d1, &mut q1);
             }
-            if right {
-                relax(u + 1, 1.0, &mut q1);
+            if wr {
+                relax(right, d1, &mut q1);
             }
             // Diagonals: the target and both cells cut past must be walkable.
-            if up && left && walkable[u - cols - 1] {
-                relax(u - cols - 1, diag, &mut q2);
+            let d2 = d + diag;
+            if wu && wl && walkable[up - 1] {
+                relax(up - 1, d2, &mut q2);
             }
-            if up && right && walkable[u - cols + 1] {
-                relax(u - cols + 1, diag, &mut q2);
+            if wu && wr && walkable[up + 1] {
+                relax(up + 1, d2, &mut q2);
             }
-            if down && left && walkable[u + cols - 1] {
-                relax(u + cols - 1, diag, &mut q2);
+            if wd && wl && walkable[down - 1] {
+                relax(down - 1, d2, &mut q2);
             }
-            if down && right && walkable[u + cols + 1] {
-                relax(u + cols + 1, diag, &mut q2);
+            if wd && wr && walkable[down + 1] {
+                relax(down + 1, d2, &mut q2);
             }
         }
         Some(DistanceField {
@@ -362,6 +369,7 @@ impl Grid {
 pub struct DistanceField {
     rows: usize,
     cols: usize,
+    /// Padded with one cell on every side, `(rows + 2) × (cols + 2)`.
     dist: Vec<f64>,
     resolution_m: f64,
 }
@@ -379,7 +387,7 @@ impl DistanceField {
         if cell.0 >= self.rows || cell.1 >= self.cols {
             return None;
         }
-        let d = self.dist[cell.0 * self.cols + cell.1];
+        let d = self.dist[(cell.0 + 1) * (self.cols + 2) + cell.1 + 1];
         d.is_finite().then_some(d)
     }
 
@@ -503,6 +511,62 @@ mod tests {
         })
     }
 
+    /// Obviously-correct reference: relax every allowed move until nothing changes.
+    fn reference(g: &Grid, agent: (usize, usize)) -> Vec<f64> {
+        let (rows, cols) = (g.rows(), g.cols());
+        let walk = |r: i64, c: i64| {
+            g.contains(r, c)
+                && ((r as usize, c as usize) == agent
+                    || g.cell(r as usize, c as usize) == Some(Cell::Free))
+        };
+        let mut d = vec![f64::INFINITY; rows * cols];
+        d[agent.0 * cols + agent.1] = 0.0;
+        loop {
+            let mut changed = false;
+            for r in 0..rows as i64 {
+                for c in 0..cols as i64 {
+                    let du = d[r as usize * cols + c as usize];
+                    if !du.is_finite() {
+                        continue;
+                    }
+                    for (dr, dc) in [
+                        (-1i64, -1i64),
+                        (-1, 0),
+                        (-1, 1),
+                        (0, -1),
+                        (0, 1),
+                        (1, -1),
+                        (1, 0),
+                        (1, 1),
+                    ] {
+                        let (nr, nc) = (r + dr, c + dc);
+                        if !walk(nr, nc) {
+                            continue;
+                        }
+                        let diagonal = dr != 0 && dc != 0;
+                        if diagonal && !(walk(r + dr, c) && walk(r, c + dc)) {
+                            continue;
+                        }
+                        let nd = du
+                            + if diagonal {
+                                std::f64::consts::SQRT_2
+                            } else {
+                                1.0
+                            };
+                        let v = &mut d[nr as usize * cols + nc as usize];
+                        if nd < *v - 1e-12 {
+                            *v = nd;
+                            changed = true;
+                        }
+                    }
+                }
+            }
+            if !changed {
+                return d;
+            }
+        }
+    }
+
     proptest! {
         #[test]
         fn geodesic_at_least_euclidean((rows, agent) in grid_strategy(), res in 1u32..10) {
@@ -516,6 +580,22 @@ mod tests {
                         let dc = c as f64 - agent.1 as f64;
                         let e = (dr * dr + dc * dc).sqrt() * res;
                         prop_assert!(m >= e - 1e-9, "geodesic {m} < euclid {e}");
+                    }
+                }
+            }
+        }
+
+        #[test]
+        fn two_queue_search_equals_reference((rows, agent) in grid_strategy()) {
+            let g = Grid::from_rows(&rows, 1.0).unwrap();
+            let d = g.geodesic_from(agent).unwrap();
+            let want = reference(&g, agent);
+            for r in 0..g.rows() {
+                for c in 0..g.cols() {
+                    let w = want[r * g.cols() + c];
+                    match d.cost((r, c)) {
+                        None => prop_assert!(w.is_infinite(), "({r},{c}) unreachable but reference says {w}"),
+                        Some(x) => prop_assert!((x - w).abs() < 1e-9, "({r},{c}): {x} vs {w}"),
                     }
                 }
             }
