@@ -7,17 +7,20 @@ use crate::calib::holm::{Alpha, OnEmpty};
 use crate::calib::prune::{StepOutcome, prune_step_into};
 use crate::calib::score::Signal;
 use serde::{Deserialize, Serialize};
+use serde_json::value::RawValue;
+use std::borrow::Cow;
 use std::fmt;
 use std::path::Path;
 
-/// One input step.
+/// One input step, borrowing from the JSON text it was parsed from.
 #[derive(Debug, Deserialize)]
-pub struct StepIn {
-    /// Any JSON value, echoed in the answer (null when absent).
-    #[serde(default)]
-    pub step: serde_json::Value,
+pub struct StepIn<'a> {
+    /// Any JSON value, echoed verbatim in the answer (null when absent).
+    #[serde(default, borrow)]
+    pub step: Option<&'a RawValue>,
     /// The frontiers, in the agent's order.
-    pub frontiers: Vec<FrontierIn>,
+    #[serde(borrow)]
+    pub frontiers: Vec<FrontierIn<'a>>,
     /// Occupancy grid, needed when a frontier gives a `cell` instead of `distance_m`.
     #[serde(default)]
     pub occupancy: Option<OccupancyIn>,
@@ -28,9 +31,10 @@ pub struct StepIn {
 
 /// One input frontier.
 #[derive(Debug, Deserialize)]
-pub struct FrontierIn {
+pub struct FrontierIn<'a> {
     /// The frontier's letter.
-    pub id: String,
+    #[serde(borrow)]
+    pub id: Cow<'a, str>,
     /// Next-token logit (exactly one of logit / confidence).
     #[serde(default)]
     pub logit: Option<f64>,
@@ -62,7 +66,7 @@ pub struct OccupancyIn {
 #[derive(Debug, Serialize)]
 pub struct StepOut<'a> {
     /// The input's `step`, echoed.
-    pub step: &'a serde_json::Value,
+    pub step: &'a RawValue,
     /// Softmax of logits, or the given confidences.
     pub confidences: &'a [f64],
     /// Step scores.
@@ -111,8 +115,17 @@ impl fmt::Display for FieldError {
 
 impl std::error::Error for FieldError {}
 
+fn null_raw() -> &'static RawValue {
+    static NULL: std::sync::OnceLock<Box<RawValue>> = std::sync::OnceLock::new();
+    NULL.get_or_init(|| RawValue::from_string("null".to_string()).expect("valid JSON"))
+}
+
 /// Parses one step from JSON text, naming the field on failure.
-pub fn parse_step(json: &str) -> Result<StepIn, FieldError> {
+pub fn parse_step(json: &str) -> Result<StepIn<'_>, FieldError> {
+    // Fast path without path tracking; on failure parse again to name the field.
+    if let Ok(step) = serde_json::from_str(json) {
+        return Ok(step);
+    }
     let de = &mut serde_json::Deserializer::from_str(json);
     serde_path_to_error::deserialize(de).map_err(|e| {
         let path = e.path().to_string();
@@ -149,7 +162,7 @@ pub fn answer<R>(
     ecdf: &Ecdf,
     alpha: Alpha,
     on_empty: OnEmpty,
-    step: &StepIn,
+    step: &StepIn<'_>,
     images: ImageAccess<'_>,
     scratch: &mut Scratch,
     emit: impl FnOnce(&StepOut<'_>) -> R,
@@ -264,18 +277,21 @@ pub fn answer<R>(
             .iter()
             .zip(&o.kept)
             .filter(|(_, k)| **k == want)
-            .map(|(f, _)| f.id.as_str())
+            .map(|(f, _)| f.id.as_ref())
             .collect()
     };
     let out = StepOut {
-        step: &step.step,
+        step: match step.step {
+            Some(raw) => raw,
+            None => null_raw(),
+        },
         confidences: &o.confidences,
         scores: &o.scores,
         p_values: &o.p_values,
         distances: &scratch.distances,
         kept: ids(true),
         pruned: ids(false),
-        chosen: o.chosen.map(|i| step.frontiers[i].id.as_str()),
+        chosen: o.chosen.map(|i| step.frontiers[i].id.as_ref()),
         fallback: o.fallback,
     };
     Ok(emit(&out))
