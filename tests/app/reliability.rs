@@ -1,0 +1,363 @@
+//! Issue 7's fault and load suite, black-box against the real binary over loopback:
+//! SIGKILL mid-stream, import killed half-way, 64 concurrent clients, abuse.
+//!
+//! Each test appends its figures as one line to `target/ptp-reliability.txt`, which `.ci/run`
+//! prints after the tests.
+
+use crate::helpers::{bin, fresh_data};
+use ptp_calib::store::{self, synth, DataDir};
+use std::collections::{BTreeSet, HashMap};
+use std::io::{BufRead, BufReader};
+use std::path::Path;
+use std::process::{Child, Command, Stdio};
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+
+/// Appends one line of figures to the suite's summary file.
+pub fn record(line: &str) {
+    use std::io::Write;
+    let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("target").join("ptp-reliability.txt");
+    if let Ok(mut f) = std::fs::OpenOptions::new().create(true).append(true).open(path) {
+        let _ = writeln!(f, "{line}");
+    }
+    eprintln!("{line}");
+}
+
+/// The real server binary on a loopback port chosen by the OS.
+pub struct Server {
+    pub child: Child,
+    pub base: String,
+}
+
+impl Server {
+    /// Starts `ptp-calib serve --addr 127.0.0.1:0` and waits for the line announcing its address.
+    pub fn start(data: &Path, extra: &[&str]) -> Server {
+        let mut child = Command::new(bin())
+            .arg("--data")
+            .arg(data)
+            .args(["serve", "--addr", "127.0.0.1:0"])
+            .args(extra)
+            .env("PTP_LOG", "warn")
+            .stdout(Stdio::piped())
+            .stderr(Stdio::inherit())
+            .spawn()
+            .expect("start server");
+        let stdout = child.stdout.take().expect("piped");
+        let mut reader = BufReader::new(stdout);
+        let deadline = Instant::now() + Duration::from_secs(60);
+        let mut line = String::new();
+        let base = loop {
+            line.clear();
+            assert!(Instant::now() < deadline, "server did not announce its address");
+            let n = reader.read_line(&mut line).expect("read server stdout");
+            assert!(n > 0, "server exited before announcing its address");
+            if let Some(i) = line.find("listening on http://") {
+                break line[i + "listening on ".len()..].trim().trim_end_matches('/').to_string();
+            }
+        };
+        // Keep draining stdout so the server never blocks on a full pipe.
+        std::thread::spawn(move || {
+            let mut sink = String::new();
+            while reader.read_line(&mut sink).map(|n| n > 0).unwrap_or(false) {
+                sink.clear();
+            }
+        });
+        Server { child, base }
+    }
+
+    pub fn kill(mut self) {
+        let _ = self.child.kill(); // SIGKILL on Unix
+        let _ = self.child.wait();
+    }
+}
+
+impl Drop for Server {
+    fn drop(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+}
+
+/// Creates an account with the CLI and returns its token.
+pub fn add_account(data: &Path, name: &str, role: &str) -> String {
+    let out = Command::new(bin())
+        .arg("--data")
+        .arg(data)
+        .args(["annotators", "add", name, "--role", role, "--json"])
+        .output()
+        .expect("annotators add");
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).expect("json");
+    v["token"].as_str().expect("token").to_string()
+}
+
+/// A synthetic store in a fresh folder, closed again so a server process can own it.
+async fn synthetic_store(steps: u32, frontiers: u32) -> (tempfile::TempDir, DataDir) {
+    let t = fresh_data().await;
+    let spec = synth::SynthSpec { steps, frontiers_per_step: frontiers, annotators: vec![], ..Default::default() };
+    synth::generate(&t.pool, &t.data, &spec).await.expect("synthetic store");
+    t.pool.close().await;
+    (t.dir, t.data)
+}
+
+fn client() -> reqwest::Client {
+    reqwest::Client::builder().timeout(Duration::from_secs(20)).build().expect("client")
+}
+
+/// One annotator's loop: next → get → put, until `stop`. Returns acknowledged writes:
+/// step id → the set of frontier ids marked bad in the last acknowledged PUT.
+async fn annotate_loop(
+    base: String,
+    token: String,
+    stop: Instant,
+    seed: u64,
+    errors: Arc<Mutex<Vec<String>>>,
+) -> HashMap<i64, BTreeSet<String>> {
+    let http = client();
+    let mut acked = HashMap::new();
+    let mut n = seed;
+    while Instant::now() < stop {
+        let Ok(r) = http.get(format!("{base}/api/next")).bearer_auth(&token).send().await else { break };
+        if !r.status().is_success() {
+            errors.lock().unwrap().push(format!("next: {}", r.status()));
+            break;
+        }
+        let Ok(v) = r.json::<serde_json::Value>().await else { break };
+        let Some(step_id) = v["step_id"].as_i64() else { break };
+        let Ok(r) = http.get(format!("{base}/api/steps/{step_id}")).bearer_auth(&token).send().await else { break };
+        let Ok(step) = r.json::<serde_json::Value>().await else { break };
+        let ids: Vec<String> =
+            step["frontiers"].as_array().unwrap().iter().map(|f| f["id"].as_str().unwrap().to_string()).collect();
+        n = n.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+        let bad: BTreeSet<String> = ids.iter().enumerate().filter(|(i, _)| (n >> (33 + i)) & 1 == 1).map(|(_, id)| id.clone()).collect();
+        let body = serde_json::json!({"bad": bad, "flag": null});
+        match http.put(format!("{base}/api/steps/{step_id}/labels")).bearer_auth(&token).json(&body).send().await {
+            Ok(r) if r.status().is_success() => {
+                acked.insert(step_id, bad);
+            }
+            Ok(r) if r.status().as_u16() == 409 => {}
+            Ok(r) => {
+                let status = r.status();
+                let text = r.text().await.unwrap_or_default();
+                errors.lock().unwrap().push(format!("put: {status} {text}"));
+            }
+            Err(_) => break, // the server is gone (killed): stop this client
+        }
+    }
+    acked
+}
+
+/// Reads the database directly: (step id, annotator name) → frontier letters labelled bad.
+async fn labels_in_db(data: &DataDir) -> HashMap<(i64, String), BTreeSet<String>> {
+    let pool = store::open(data).await.unwrap();
+    let rows: Vec<(i64, String, String, String)> = sqlx::query_as(
+        "SELECT f.step_id, a.name, f.letter, l.label FROM labels l JOIN frontiers f ON f.id = l.frontier_id JOIN annotators a ON a.id = l.annotator_id",
+    )
+    .fetch_all(&pool)
+    .await
+    .unwrap();
+    pool.close().await;
+    let mut out: HashMap<(i64, String), BTreeSet<String>> = HashMap::new();
+    for (step, who, letter, label) in rows {
+        let e = out.entry((step, who)).or_default();
+        if label == "bad" {
+            e.insert(letter);
+        }
+    }
+    out
+}
+
+fn check_passes(data: &DataDir) {
+    let out = Command::new(bin()).arg("--data").arg(data.root()).arg("check").output().unwrap();
+    assert!(out.status.success(), "check failed: {}{}", String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr));
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn sigkill_mid_stream_loses_no_acknowledged_write() {
+    let (_dir, data) = synthetic_store(400, 5).await;
+    let names: Vec<String> = (0..6).map(|i| format!("crash{i}")).collect();
+    let tokens: Vec<String> = names.iter().map(|n| add_account(data.root(), n, "annotator")).collect();
+    let server = Server::start(data.root(), &[]);
+    let errors = Arc::new(Mutex::new(Vec::new()));
+    let stop = Instant::now() + Duration::from_secs(20);
+    let tasks: Vec<_> = tokens
+        .iter()
+        .enumerate()
+        .map(|(i, t)| tokio::spawn(annotate_loop(server.base.clone(), t.clone(), stop, i as u64 + 1, errors.clone())))
+        .collect();
+    tokio::time::sleep(Duration::from_millis(1500)).await;
+    server.kill();
+    let mut acked = HashMap::new();
+    for (i, t) in tasks.into_iter().enumerate() {
+        for (step, bad) in t.await.unwrap() {
+            acked.insert((step, names[i].clone()), bad);
+        }
+    }
+    assert!(errors.lock().unwrap().is_empty(), "{:?}", errors.lock().unwrap());
+    assert!(acked.len() > 10, "too few writes before the kill to mean anything: {}", acked.len());
+    // Restart on the same data: it must come up, and hold every acknowledged write.
+    let server = Server::start(data.root(), &[]);
+    let r = client().get(format!("{}/api/next", server.base)).bearer_auth(&tokens[0]).send().await.unwrap();
+    assert!(r.status().is_success());
+    server.kill();
+    let db = labels_in_db(&data).await;
+    let mut lost = 0;
+    for (key, bad) in &acked {
+        if db.get(key) != Some(bad) {
+            lost += 1;
+        }
+    }
+    check_passes(&data);
+    record(&format!(
+        "reliability: SIGKILL mid-stream survived: {} acknowledged step writes from {} clients, labels lost = {lost}, check ok",
+        acked.len(),
+        names.len()
+    ));
+    assert_eq!(lost, 0);
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn sixty_four_clients_on_a_few_steps() {
+    let (_dir, data) = synthetic_store(6, 4).await;
+    let tokens: Vec<String> = (0..64).map(|i| add_account(data.root(), &format!("load{i:02}"), "annotator")).collect();
+    let server = Server::start(data.root(), &[]);
+    let base = server.base.clone();
+    let stop = Instant::now() + Duration::from_secs(4);
+    let stats = Arc::new(Mutex::new((0u64, 0u64, Vec::<String>::new()))); // (requests, conflicts, errors)
+    let acked: Arc<Mutex<HashMap<(i64, usize), BTreeSet<String>>>> = Arc::new(Mutex::new(HashMap::new()));
+    let step_ids: Vec<i64> = {
+        let pool = store::open(&data).await.unwrap();
+        let ids: Vec<(i64,)> = sqlx::query_as("SELECT id FROM steps ORDER BY id").fetch_all(&pool).await.unwrap();
+        pool.close().await;
+        ids.into_iter().map(|(i,)| i).collect()
+    };
+    let mut tasks = Vec::new();
+    for (who, token) in tokens.iter().enumerate() {
+        let (base, token, stats, acked, step_ids) = (base.clone(), token.clone(), stats.clone(), acked.clone(), step_ids.clone());
+        tasks.push(tokio::spawn(async move {
+            let http = client();
+            let mut n = who as u64 * 7919 + 1;
+            while Instant::now() < stop {
+                n = n.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+                let step = step_ids[(n >> 40) as usize % step_ids.len()];
+                let (kind, resp) = match (n >> 20) % 3 {
+                    0 => ("next", http.get(format!("{base}/api/next")).bearer_auth(&token).send().await),
+                    1 => ("get", http.get(format!("{base}/api/steps/{step}")).bearer_auth(&token).send().await),
+                    _ => {
+                        let letters = ["A", "B", "C", "D"];
+                        let bad: BTreeSet<String> =
+                            letters.iter().enumerate().filter(|(i, _)| (n >> (10 + i)) & 1 == 1).map(|(_, l)| l.to_string()).collect();
+                        let body = serde_json::json!({"bad": bad, "flag": null});
+                        let r = http.put(format!("{base}/api/steps/{step}/labels")).bearer_auth(&token).json(&body).send().await;
+                        if let Ok(r) = &r {
+                            if r.status().is_success() {
+                                acked.lock().unwrap().insert((step, who), bad);
+                            }
+                        }
+                        ("put", r)
+                    }
+                };
+                let mut s = stats.lock().unwrap();
+                s.0 += 1;
+                match resp {
+                    Ok(r) if r.status().is_success() => {}
+                    Ok(r) if r.status().as_u16() == 409 && kind == "put" => s.1 += 1,
+                    Ok(r) => s.2.push(format!("{kind}: {}", r.status())),
+                    Err(e) => s.2.push(format!("{kind}: {e}")),
+                }
+            }
+        }));
+    }
+    for t in tasks {
+        t.await.unwrap();
+    }
+    server.kill();
+    let (requests, conflicts, errors) = stats.lock().unwrap().clone();
+    let db = labels_in_db(&data).await;
+    let acked = acked.lock().unwrap().clone();
+    let mut lost = 0;
+    for ((step, who), bad) in &acked {
+        if db.get(&(*step, format!("load{who:02}"))) != Some(bad) {
+            lost += 1;
+        }
+    }
+    let mut per_step: HashMap<i64, usize> = HashMap::new();
+    for (step, _) in db.keys() {
+        *per_step.entry(*step).or_default() += 1;
+    }
+    let over = per_step.values().filter(|n| **n > 2).count();
+    let pool = store::open(&data).await.unwrap();
+    let dup: i64 = sqlx::query_scalar("SELECT COUNT(*) FROM (SELECT frontier_id, annotator_id FROM labels GROUP BY 1, 2 HAVING COUNT(*) > 1)")
+        .fetch_one(&pool)
+        .await
+        .unwrap();
+    pool.close().await;
+    check_passes(&data);
+    record(&format!(
+        "reliability: 64 clients × 4 s on {} steps held: {requests} requests, {} acknowledged writes, {conflicts} refused as full (409), server errors = {}, labels lost = {lost}, duplicated = {dup}, steps over 2 annotators = {over}",
+        step_ids.len(),
+        acked.len(),
+        errors.len()
+    ));
+    assert!(errors.is_empty(), "{:?}", &errors[..errors.len().min(10)]);
+    assert_eq!((lost, dup, over), (0, 0, 0));
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn import_killed_half_way_leaves_all_or_nothing() {
+    let dir = tempfile::tempdir().unwrap();
+    let run = dir.path().join("run");
+    ptp_calib::demo::write_demo(&run, 60, 11).unwrap();
+    let data = DataDir::new(dir.path().join("data"));
+    // Let an import complete once elsewhere to learn the full counts and how long it takes.
+    let reference = DataDir::new(dir.path().join("reference"));
+    let t0 = Instant::now();
+    let out = Command::new(bin()).arg("--data").arg(reference.root()).arg("import").arg(&run).output().unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let full_ms = t0.elapsed().as_millis() as u64;
+    let full = status(&reference);
+    let mut kills = 0;
+    let mut outcomes = Vec::new();
+    for frac in [0.2, 0.5, 0.8, 0.95] {
+        let mut child = Command::new(bin())
+            .arg("--data")
+            .arg(data.root())
+            .arg("import")
+            .arg(&run)
+            .stdout(Stdio::null())
+            .stderr(Stdio::null())
+            .spawn()
+            .unwrap();
+        std::thread::sleep(Duration::from_millis((full_ms as f64 * frac) as u64));
+        let killed = child.try_wait().unwrap().is_none();
+        let _ = child.kill();
+        let _ = child.wait();
+        kills += killed as u32;
+        let s = status(&data);
+        let whole = s["episodes"] == full["episodes"] && s["steps"] == full["steps"] && s["frontiers"] == full["frontiers"];
+        let none = s["episodes"] == 0 && s["steps"] == 0;
+        assert!(whole || none, "after a kill at {frac}: {s} (full: {full})");
+        outcomes.push(if whole { "whole" } else { "nothing" });
+        if data.db_path().exists() {
+            check_passes(&data);
+        }
+    }
+    // A final import completes and equals the reference.
+    let out = Command::new(bin()).arg("--data").arg(data.root()).arg("import").arg(&run).output().unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    assert_eq!(status(&data)["frontiers"], full["frontiers"]);
+    check_passes(&data);
+    record(&format!(
+        "reliability: import killed {kills} times mid-run ({}), store whole or empty every time, check ok",
+        outcomes.join(", ")
+    ));
+}
+
+fn status(data: &DataDir) -> serde_json::Value {
+    if !data.db_path().exists() {
+        return serde_json::json!({"episodes": 0, "steps": 0, "frontiers": 0});
+    }
+    let out = Command::new(bin()).arg("--data").arg(data.root()).args(["status", "--json"]).output().unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    serde_json::from_slice(&out.stdout).unwrap()
+}
