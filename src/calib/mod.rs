@@ -13,6 +13,7 @@
 #![deny(missing_docs)]
 
 pub mod ecdf;
+pub mod eval;
 pub mod grid;
 pub mod holm;
 pub mod labelled;

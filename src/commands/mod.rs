@@ -1,11 +1,15 @@
 //! One module per subcommand; `run` dispatches the parsed command line.
 
-use crate::cli::{Cli, Command, EcdfCmd};
+use crate::cli::{BenchCmd, Cli, Command, EcdfCmd};
 use crate::store::DataDir;
 use std::fmt;
 
+pub mod ablate;
+pub mod bench_ablate;
 pub mod ecdf;
 pub mod prune;
+pub mod replay;
+pub mod sweep;
 
 /// What every command gets: where the data folder is.
 #[derive(Debug, Clone)]
@@ -48,9 +52,12 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
     }
 }
 
-async fn run_async(command: Command, _ctx: Ctx) -> anyhow::Result<()> {
-    #[allow(clippy::match_single_binding)]
+async fn run_async(command: Command, ctx: Ctx) -> anyhow::Result<()> {
     match command {
+        Command::Replay(args) => replay::run(&args, &ctx).await,
+        Command::SweepAlpha(args) => sweep::run(&args, &ctx).await,
+        Command::AblateNoise(args) => ablate::run(&args, &ctx).await,
+        Command::Bench(BenchCmd::Ablate { reps }) => bench_ablate::run(reps, &ctx).await,
         other => anyhow::bail!("{other:?}: this subcommand is not implemented in this build yet"),
     }
 }

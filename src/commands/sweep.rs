@@ -1,0 +1,32 @@
+//! `ptp-calib sweep-alpha`: the replay at several αs, with the tuning plot (SPEC section 9).
+
+use super::Ctx;
+use super::replay::{default_out, finish, inputs, load, progress};
+use crate::cli::SweepArgs;
+use crate::eval_report;
+
+/// Runs `sweep-alpha`.
+pub async fn run(args: &SweepArgs, ctx: &Ctx) -> anyhow::Result<()> {
+    if args.alphas.is_empty() {
+        anyhow::bail!("--alphas: give at least one alpha");
+    }
+    let (steps, prepared) = load(ctx, &args.eval).await?;
+    let bar = progress(args.alphas.len() as u64, "sweep-alpha");
+    let replays = prepared
+        .sweep(&args.alphas, args.eval.on_empty, &|| bar.inc(1))
+        .map_err(|e| anyhow::anyhow!("{e}"))?;
+    bar.finish_and_clear();
+    let inputs = inputs(
+        "sweep-alpha",
+        &args.eval,
+        &steps,
+        args.alphas.iter().map(|a| a.get()).collect(),
+    );
+    let output = eval_report::replay_output(&prepared, &steps, &inputs, &replays)?;
+    let out = args
+        .eval
+        .out
+        .clone()
+        .unwrap_or_else(|| default_out("sweep-alpha".into()));
+    finish(&output, &out, args.eval.json)
+}
