@@ -226,6 +226,8 @@ struct JStep {
 #[derive(Debug, Clone, Copy)]
 struct Cand {
     score: f64,
+    /// Clean label is bad.
+    bad: bool,
     lab: usize,
     episode: usize,
     category: usize,
@@ -519,10 +521,11 @@ impl Metric {
     }
 }
 
-/// Running mean and variance (Welford), in a fixed order so results are reproducible.
+/// Running sum and variance (Welford), in a fixed order so results are reproducible.
 #[derive(Debug, Clone, Copy, Default, PartialEq)]
 pub struct Stat {
     n: usize,
+    sum: f64,
     mean: f64,
     m2: f64,
 }
@@ -538,6 +541,7 @@ impl Stat {
     /// ```
     pub fn push(&mut self, x: f64) {
         self.n += 1;
+        self.sum += x;
         let d = x - self.mean;
         self.mean += d / self.n as f64;
         self.m2 += d * (x - self.mean);
@@ -546,9 +550,9 @@ impl Stat {
     pub fn n(&self) -> usize {
         self.n
     }
-    /// The mean, `None` without values.
+    /// The mean `sum / n` (exact for counts and 0/1 rates), `None` without values.
     pub fn mean(&self) -> Option<f64> {
-        (self.n > 0).then_some(self.mean)
+        (self.n > 0).then(|| self.sum / self.n as f64)
     }
     /// The sample standard deviation (n − 1), `None` when n < 2.
     pub fn sd(&self) -> Option<f64> {
@@ -568,7 +572,8 @@ impl Stat {
     pub fn interval95(&self, rate: bool) -> Option<(f64, f64)> {
         let sd = self.sd()?;
         let h = 1.96 * sd / (self.n as f64).sqrt();
-        let (lo, hi) = (self.mean - h, self.mean + h);
+        let mean = self.sum / self.n as f64;
+        let (lo, hi) = (mean - h, mean + h);
         Some(if rate {
             (lo.max(0.0), hi.min(1.0))
         } else {
@@ -892,6 +897,7 @@ impl Prepared {
                     if f.score < 1.0 {
                         p.cand.push(Cand {
                             score: f.score,
+                            bad,
                             lab,
                             episode,
                             category,
@@ -991,11 +997,10 @@ impl Prepared {
         m
     }
 
-    fn is_bad(&self, lab: usize, flips: Option<&[bool]>) -> bool {
-        let clean = self.clean[self.labelled[lab].2] == Some(true);
+    fn is_bad(c: &Cand, flips: Option<&[bool]>) -> bool {
         match flips {
-            Some(f) => clean != f[lab],
-            None => clean,
+            Some(f) => c.bad != f[c.lab],
+            None => c.bad,
         }
     }
 
@@ -1004,7 +1009,7 @@ impl Prepared {
     pub fn pool_scores(&self, flips: Option<&[bool]>) -> Vec<f64> {
         self.cand
             .iter()
-            .filter(|c| self.is_bad(c.lab, flips))
+            .filter(|c| Self::is_bad(c, flips))
             .map(|c| c.score)
             .collect()
     }
@@ -1029,7 +1034,7 @@ impl Prepared {
                 for c in &self.cand {
                     if c.fold != f
                         && (mode == EcdfMode::Pooled || c.category == g)
-                        && self.is_bad(c.lab, flips)
+                        && Self::is_bad(c, flips)
                     {
                         v.push(c.score);
                         if track {
@@ -1136,7 +1141,7 @@ impl Prepared {
     fn pool_sizes(&self, mode: EcdfMode) -> Vec<usize> {
         let mut per_cat = vec![0usize; self.categories.len()];
         for c in &self.cand {
-            if self.is_bad(c.lab, None) {
+            if Self::is_bad(c, None) {
                 per_cat[c.category] += 1;
             }
         }
