@@ -521,13 +521,13 @@ impl Metric {
     }
 }
 
-/// Running sum and variance (Welford), in a fixed order so results are reproducible.
+/// Running sum and sum of squares, added in a fixed order so results are reproducible. (No
+/// division per value: the ablation pushes millions of them.)
 #[derive(Debug, Clone, Copy, Default, PartialEq)]
 pub struct Stat {
     n: usize,
     sum: f64,
-    mean: f64,
-    m2: f64,
+    sumsq: f64,
 }
 
 impl Stat {
@@ -542,9 +542,7 @@ impl Stat {
     pub fn push(&mut self, x: f64) {
         self.n += 1;
         self.sum += x;
-        let d = x - self.mean;
-        self.mean += d / self.n as f64;
-        self.m2 += d * (x - self.mean);
+        self.sumsq += x * x;
     }
     /// Number of values.
     pub fn n(&self) -> usize {
@@ -556,7 +554,10 @@ impl Stat {
     }
     /// The sample standard deviation (n − 1), `None` when n < 2.
     pub fn sd(&self) -> Option<f64> {
-        (self.n > 1).then(|| (self.m2.max(0.0) / (self.n - 1) as f64).sqrt())
+        (self.n > 1).then(|| {
+            let n = self.n as f64;
+            ((self.sumsq - self.sum * self.sum / n).max(0.0) / (n - 1.0)).sqrt()
+        })
     }
     /// The normal-approximation 95 % interval `mean ± 1.96·sd/√n`, clipped to [0, 1] when
     /// `rate`; `None` when n < 2.
@@ -1644,6 +1645,20 @@ mod tests {
         assert_eq!(p.inversions(0.1, 1, 0), p.inversions(0.1, 1, 0));
         assert_ne!(p.inversions(0.1, 1, 0), p.inversions(0.1, 2, 0));
         assert_ne!(p.inversions(0.1, 1, 0), p.inversions(0.1, 1, 1));
+        let bad = |levels: Vec<f64>, reps| {
+            let spec = NoiseSpec {
+                levels,
+                reps,
+                seed: 0,
+            };
+            p.ablate(settings(0.5), &spec, &|| {})
+                .unwrap_err()
+                .to_string()
+        };
+        assert!(bad(vec![1.5], 2).contains("[0, 1]"));
+        assert!(bad(vec![f64::NAN], 2).contains("[0, 1]"));
+        assert!(bad(vec![0.1], 0).contains("reps"));
+        assert!(bad(vec![], 2).contains("level"));
     }
 
     #[test]
