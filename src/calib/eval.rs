@@ -67,7 +67,12 @@
 //! let replay = prepared.replay(settings, EcdfMode::Pooled).unwrap();
 //! let all = &replay.summaries[0];
 //! assert_eq!(all.steps, 3);
-//! assert_eq!(all.mean(ptp_calib::calib::eval::Metric::ChosenBadRate), Some(0.0));
+//! // Each step's pool is the other two episodes' bad scores {0.01, 0.01}: B's score is not
+//! // below any of them, so p(B) = 1/3 ≤ α/2 and B survives; being closest, it is chosen.
+//! use ptp_calib::calib::eval::Metric;
+//! assert_eq!(all.mean(Metric::KeptMean), Some(2.0));
+//! assert_eq!(all.mean(Metric::ChosenBadRate), Some(1.0));
+//! assert_eq!(all.mean(Metric::SameAsArgmaxRate), Some(0.0));
 //! ```
 
 use super::ecdf::Ecdf;
