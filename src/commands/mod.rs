@@ -5,9 +5,13 @@ use crate::store::DataDir;
 use std::fmt;
 
 pub mod bench_prune;
+pub mod ablate;
+pub mod bench_ablate;
 pub mod ecdf;
 pub mod maintenance;
 pub mod prune;
+pub mod replay;
+pub mod sweep;
 
 /// What every command gets: where the data folder is.
 #[derive(Debug, Clone)]
@@ -56,6 +60,10 @@ async fn run_async(command: Command, ctx: Ctx) -> anyhow::Result<()> {
         Command::Backup(args) => maintenance::backup(&args, &ctx).await,
         Command::Restore(args) => maintenance::restore(&args, &ctx).await,
         Command::Check(args) => maintenance::check(&args, &ctx).await,
+        Command::Replay(args) => replay::run(&args, &ctx).await,
+        Command::SweepAlpha(args) => sweep::run(&args, &ctx).await,
+        Command::AblateNoise(args) => ablate::run(&args, &ctx).await,
+        Command::Bench(BenchCmd::Ablate { reps }) => bench_ablate::run(reps, &ctx).await,
         other => anyhow::bail!("{other:?}: this subcommand is not implemented in this build yet"),
     }
 }
