@@ -12,6 +12,7 @@
 //! ```
 #![deny(missing_docs)]
 
+pub mod agreement;
 pub mod ecdf;
 pub mod grid;
 pub mod holm;
