@@ -7,6 +7,7 @@ pub mod atomic;
 pub mod calib;
 pub mod cli;
 pub mod commands;
+pub mod export;
 pub mod images;
 pub mod prune_line;
 pub mod store;

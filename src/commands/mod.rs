@@ -1,10 +1,15 @@
 //! One module per subcommand; `run` dispatches the parsed command line.
 
-use crate::cli::{Cli, Command, EcdfCmd};
+use crate::cli::{BenchCmd, Cli, Command, EcdfCmd};
 use crate::store::DataDir;
 use std::fmt;
 
+pub mod adjudications;
+pub mod agreement;
+pub mod bench_export;
 pub mod ecdf;
+pub mod export;
+pub mod labels;
 pub mod prune;
 
 /// What every command gets: where the data folder is.
@@ -48,9 +53,25 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
     }
 }
 
-async fn run_async(command: Command, _ctx: Ctx) -> anyhow::Result<()> {
-    #[allow(clippy::match_single_binding)]
+/// Opens the data folder's database, refusing a folder that has none (a typo in `--data` should
+/// not silently create an empty store).
+pub async fn open_existing(ctx: &Ctx) -> anyhow::Result<sqlx::SqlitePool> {
+    if ctx.data.is_fresh() {
+        anyhow::bail!(
+            "{}: no ptp-calib database here (import a run first, or pass --data)",
+            ctx.data.root().display()
+        );
+    }
+    crate::store::open(&ctx.data).await
+}
+
+async fn run_async(command: Command, ctx: Ctx) -> anyhow::Result<()> {
     match command {
+        Command::Labels(cmd) => labels::run(cmd, &ctx).await,
+        Command::Agreement(args) => agreement::run(&args, &ctx).await,
+        Command::Adjudications(cmd) => adjudications::run(cmd, &ctx).await,
+        Command::Export(args) => export::run(&args, &ctx).await,
+        Command::Bench(BenchCmd::Export { steps }) => bench_export::run(steps).await,
         other => anyhow::bail!("{other:?}: this subcommand is not implemented in this build yet"),
     }
 }

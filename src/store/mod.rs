@@ -10,7 +10,9 @@ use std::path::{Path, PathBuf};
 use std::str::FromStr;
 use std::time::Duration;
 
+pub mod adjudication;
 pub mod dataset;
+pub mod labels_csv;
 pub mod synth;
 
 /// The schema, embedded at compile time from `migrations/`.

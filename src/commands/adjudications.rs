@@ -1,0 +1,19 @@
+//! `ptp-calib adjudications export FILE`: every adjudication decision as CSV.
+
+use super::{Ctx, open_existing};
+use crate::atomic;
+use crate::cli::AdjudicationsCmd;
+use crate::store::adjudication;
+
+/// Runs `adjudications export`.
+pub async fn run(cmd: AdjudicationsCmd, ctx: &Ctx) -> anyhow::Result<()> {
+    let pool = open_existing(ctx).await?;
+    match cmd {
+        AdjudicationsCmd::Export { file } => {
+            let (bytes, rows) = adjudication::export_csv(&pool).await?;
+            atomic::write_file(&file, &bytes)?;
+            eprintln!("wrote {} ({rows} decisions)", file.display());
+        }
+    }
+    Ok(())
+}

@@ -1,0 +1,90 @@
+//! `ptp-calib bench export [--steps N]`: `agreement` and `export` on a synthetic store of N steps
+//! × 6 frontiers with two annotators, timed end to end (store read included, process start
+//! excluded). The figures the README quotes come from this command in a release build.
+
+use crate::calib::agreement::{AgreementOptions, agreement};
+use crate::calib::policy::Policy;
+use crate::store::{self, DataDir, dataset, synth};
+use std::time::Instant;
+
+/// Frontiers per synthetic step.
+const FRONTIERS: u32 = 6;
+
+/// Runs the bench in a temporary data folder (removed afterwards) and prints the timings as
+/// one JSON object on stdout.
+pub async fn run(steps: u32) -> anyhow::Result<()> {
+    let root = std::env::temp_dir().join(format!("ptp-bench-export-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&root);
+    let result = bench(&root, steps).await;
+    let _ = std::fs::remove_dir_all(&root);
+    result
+}
+
+async fn bench(root: &std::path::Path, steps: u32) -> anyhow::Result<()> {
+    let data = DataDir::new(root.join("data"));
+    let pool = store::open(&data).await?;
+    let t = Instant::now();
+    synth::generate(
+        &pool,
+        &data,
+        &synth::SynthSpec {
+            steps,
+            frontiers_per_step: FRONTIERS,
+            annotators: vec!["ana".into(), "ben".into()],
+            disagreement: 0.08,
+            seed: 1,
+        },
+    )
+    .await?;
+    let generate_s = t.elapsed().as_secs_f64();
+
+    // agreement, as the command runs it: load the store, compute with 1000 resamples.
+    let t = Instant::now();
+    let loaded = dataset::load(&pool).await?;
+    let load_s = t.elapsed().as_secs_f64();
+    let report = agreement(&loaded, &AgreementOptions::default());
+    let agreement_s = t.elapsed().as_secs_f64();
+    drop(loaded);
+
+    // export, as the command runs it: load, build every file, write the folder atomically.
+    let t = Instant::now();
+    let manifest = crate::export::export(&pool, Policy::Both, &root.join("out"), false).await?;
+    let export_s = t.elapsed().as_secs_f64();
+    let t = Instant::now();
+    let by_cat = crate::export::export(&pool, Policy::Both, &root.join("out-cat"), true).await?;
+    let export_cat_s = t.elapsed().as_secs_f64();
+    pool.close().await;
+
+    let frontiers = steps as u64 * FRONTIERS as u64;
+    eprintln!(
+        "synthetic store: {steps} steps, {frontiers} frontiers, 2 annotators ({generate_s:.1} s to generate)"
+    );
+    eprintln!(
+        "agreement (load {load_s:.3} s + 1000 bootstrap resamples): {agreement_s:.3} s  [kappa {:.3}, items {}]",
+        report.cohen_kappa.unwrap_or(f64::NAN),
+        report.items
+    );
+    eprintln!(
+        "export --policy both: {export_s:.3} s  [N = {}]",
+        manifest.n
+    );
+    eprintln!(
+        "export --policy both --by-category: {export_cat_s:.3} s  [{} category files]",
+        by_cat.categories.len()
+    );
+    println!(
+        "{}",
+        serde_json::json!({
+            "steps": steps,
+            "frontiers": frontiers,
+            "annotators": 2,
+            "load_s": load_s,
+            "agreement_s": agreement_s,
+            "export_s": export_s,
+            "export_by_category_s": export_cat_s,
+            "pool_n": manifest.n,
+            "items": report.items,
+        })
+    );
+    Ok(())
+}

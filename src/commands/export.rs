@@ -1,0 +1,42 @@
+//! `ptp-calib export --policy P --out exports/NAME [--by-category]` (SPEC section 8).
+
+use super::{Ctx, open_existing};
+use crate::cli::ExportArgs;
+use crate::export;
+
+/// Runs the command: a summary on stderr, the manifest on stdout with `--json`.
+pub async fn run(args: &ExportArgs, ctx: &Ctx) -> anyhow::Result<()> {
+    if args.out.exists() {
+        anyhow::bail!(
+            "{}: already exists; choose a new output folder",
+            args.out.display()
+        );
+    }
+    let pool = open_existing(ctx).await?;
+    let manifest = export::export(&pool, args.policy.into(), &args.out, args.by_category).await?;
+    if args.json {
+        println!("{}", serde_json::to_string_pretty(&manifest)?);
+    } else {
+        let eps = manifest
+            .precision
+            .epsilon
+            .map(|e| format!("{e:.4}"))
+            .unwrap_or_default();
+        eprintln!(
+            "wrote {}: policy {}, N = {} (labelled {}, bad {}, argmax excluded {}, flagged steps left out {}), DKW ε = {eps}; {} more bad labels for ε ≤ {}",
+            args.out.display(),
+            manifest.policy,
+            manifest.n,
+            manifest.labelled_frontiers,
+            manifest.bad,
+            manifest.excluded_argmax,
+            manifest.flagged_steps,
+            manifest.precision.more_needed,
+            manifest.precision.target,
+        );
+        for c in &manifest.categories {
+            eprintln!("  {} ({}): N = {}", c.category, c.file, c.n);
+        }
+    }
+    Ok(())
+}

@@ -1,0 +1,685 @@
+//! The calibration export (SPEC section 8): from the labelled steps to the folder the agent uses.
+//!
+//! `exports/NAME/` holds
+//!
+//! - `pool.csv` — `episode_id,step,frontier,score,category`, one row per pooled bad frontier;
+//! - `ecdf.json` — the section 3 artifact built from exactly those scores, with provenance;
+//! - `excluded.csv` — `episode_id,step,frontier,score,category,reason`, the bad frontiers left
+//!   out because s = 1 (a per-step argmax, ties included);
+//! - `ecdf.svg` — the pool's ECDF as a step plot with its 95 % DKW band, N and the policy in the
+//!   title;
+//! - with `--by-category`, `ecdf-<slug>.json` for each category with at least one score;
+//! - `manifest.json` — every count (including the flagged steps left out) and the file list.
+//!
+//! The folder is written under a temporary name and renamed into place ([`AtomicDir`]), so a
+//! failed export (empty pool, unwritable or existing folder, a write error) leaves nothing.
+//!
+//! ## `labels_sha256`
+//!
+//! The SHA-256 (lowercase hex) of a canonical serialisation of the labels the pool was built
+//! from: the labels CSV of SPEC section 5 (header `episode_id,step,frontier,annotator,label`,
+//! LF line endings, quoting as the `csv` crate writes it) holding every annotator label of every
+//! frontier that has a final label under the policy in a non-flagged step; under `adjudicated`
+//! each adjudication of such a frontier adds a row whose annotator is `@adjudication`. Rows are
+//! sorted by episode id (bytes), step number, frontier letter (bytes), annotator (bytes). The
+//! same labels give the same hash whatever the database's row order or ids; a category's
+//! artifact hashes only that category's rows.
+
+use crate::atomic::AtomicDir;
+use crate::calib::ecdf::{Ecdf, EcdfArtifact, dkw_epsilon, dkw_n_for};
+use crate::calib::labelled::{Pool, StepRecord, build_pool};
+use crate::calib::policy::Policy;
+use serde::Serialize;
+use sha2::{Digest, Sha256};
+use std::collections::BTreeSet;
+use std::io::Write;
+use std::path::{Path, PathBuf};
+
+/// The `format` tag of `manifest.json`.
+pub const MANIFEST_FORMAT: &str = "ptp-export";
+
+/// The default target half-width of the DKW band ("how much labelling is enough").
+pub const DEFAULT_TARGET_EPSILON: f64 = 0.02;
+
+/// Most points drawn for the ECDF curve; larger pools are thinned by a fixed stride, which moves
+/// the curve by at most 1/`MAX_PLOT_POINTS` of its height (under a pixel).
+const MAX_PLOT_POINTS: usize = 2000;
+
+/// How precise the calibration is and how much more labelling a target needs.
+///
+/// ```
+/// use ptp_calib::export::precision;
+/// let p = precision(3600, 600, 0.02).unwrap();
+/// assert!((p.epsilon.unwrap() - 0.02263).abs() < 1e-5);
+/// assert_eq!(p.n_needed, 4612);
+/// assert_eq!(p.more_needed, 1012);
+/// assert_eq!(p.more_steps, Some(169)); // 6 pooled scores per labelled step
+/// ```
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct Precision {
+    /// Pool size N (bad, non-argmax frontiers under the policy).
+    pub n: usize,
+    /// Half-width of the 95 % DKW band, √(ln(2/0.05) / 2N); null when N = 0.
+    pub epsilon: Option<f64>,
+    /// The target half-width.
+    pub target: f64,
+    /// Smallest N whose ε is at most the target.
+    pub n_needed: usize,
+    /// How many more pooled bad labels reach the target (0 when reached).
+    pub more_needed: usize,
+    /// Pooled scores per step with a final label, so far; null before any.
+    pub pool_per_step: Option<f64>,
+    /// At that rate, about how many more steps to label; null when the rate is unknown or 0.
+    pub more_steps: Option<usize>,
+}
+
+/// [`Precision`] of a pool of `n` scores drawn from `labelled_steps` steps, for a target ε in
+/// (0, 1]; `None` for a target outside it.
+///
+/// ```
+/// use ptp_calib::export::precision;
+/// let p = precision(0, 0, 0.02).unwrap();
+/// assert_eq!((p.epsilon, p.more_needed, p.more_steps), (None, 4612, None));
+/// assert_eq!(precision(5000, 10, 0.02).unwrap().more_needed, 0);
+/// assert!(precision(10, 1, 0.0).is_none());
+/// ```
+pub fn precision(n: usize, labelled_steps: usize, target: f64) -> Option<Precision> {
+    if !(target > 0.0 && target <= 1.0) {
+        return None;
+    }
+    let n_needed = dkw_n_for(target);
+    let more_needed = n_needed.saturating_sub(n);
+    let pool_per_step = (labelled_steps > 0).then(|| n as f64 / labelled_steps as f64);
+    let more_steps = pool_per_step
+        .filter(|r| *r > 0.0)
+        .map(|r| (more_needed as f64 / r).ceil() as usize);
+    Some(Precision {
+        n,
+        epsilon: (n > 0).then(|| dkw_epsilon(n)),
+        target,
+        n_needed,
+        more_needed,
+        pool_per_step,
+        more_steps,
+    })
+}
+
+/// [`precision`] of the pool under `policy` (what the admin page shows live).
+///
+/// ```
+/// use ptp_calib::calib::policy::Policy;
+/// use ptp_calib::export::policy_precision;
+/// let p = policy_precision(&[], Policy::Both, 0.02).unwrap();
+/// assert_eq!(p.n, 0);
+/// ```
+pub fn policy_precision(steps: &[StepRecord], policy: Policy, target: f64) -> Option<Precision> {
+    let pool = policy_pool_of(steps, policy, |_| true);
+    precision(pool.scores.len(), labelled_steps(steps, policy), target)
+}
+
+/// Steps (unflagged) with at least one frontier labelled under the policy.
+fn labelled_steps(steps: &[StepRecord], policy: Policy) -> usize {
+    steps
+        .iter()
+        .filter(|s| !s.flagged && s.frontiers.iter().any(|f| f.final_label(policy).is_some()))
+        .count()
+}
+
+fn policy_pool_of(steps: &[StepRecord], policy: Policy, include: impl Fn(usize) -> bool) -> Pool {
+    build_pool(steps, include, |s, f| {
+        steps[s].frontiers[f].final_label(policy)
+    })
+}
+
+/// A file-name slug of a category: lowercase ASCII letters and digits, every other run of
+/// characters one `-`, no leading or trailing `-`; `category` when nothing is left.
+///
+/// ```
+/// use ptp_calib::export::slug;
+/// assert_eq!(slug("Object localization"), "object-localization");
+/// assert_eq!(slug("  what/where?? "), "what-where");
+/// assert_eq!(slug("???"), "category");
+/// ```
+pub fn slug(category: &str) -> String {
+    let mut s = String::new();
+    for c in category.chars() {
+        if c.is_ascii_alphanumeric() {
+            s.push(c.to_ascii_lowercase());
+        } else if !s.is_empty() && !s.ends_with('-') {
+            s.push('-');
+        }
+    }
+    while s.ends_with('-') {
+        s.pop();
+    }
+    if s.is_empty() { "category".into() } else { s }
+}
+
+/// The canonical labels serialisation of the module docs, over the steps `include` selects.
+fn labels_canonical(
+    steps: &[StepRecord],
+    policy: Policy,
+    include: impl Fn(usize) -> bool,
+) -> Vec<u8> {
+    let mut rows: Vec<(&str, i64, &str, &str, &str)> = Vec::new();
+    for (si, s) in steps.iter().enumerate() {
+        if s.flagged || !include(si) {
+            continue;
+        }
+        for f in &s.frontiers {
+            if f.final_label(policy).is_none() {
+                continue;
+            }
+            for (who, l) in &f.labels {
+                rows.push((&s.episode_id, s.step, &f.letter, who, l.as_str()));
+            }
+            if policy == Policy::Adjudicated {
+                if let Some(l) = f.adjudication {
+                    rows.push((
+                        &s.episode_id,
+                        s.step,
+                        &f.letter,
+                        "@adjudication",
+                        l.as_str(),
+                    ));
+                }
+            }
+        }
+    }
+    rows.sort_unstable();
+    let mut w = csv::WriterBuilder::new()
+        .terminator(csv::Terminator::Any(b'\n'))
+        .from_writer(Vec::new());
+    w.write_record(crate::store::labels_csv::HEADER)
+        .expect("write to memory");
+    for (e, step, f, who, l) in rows {
+        let step = step.to_string();
+        w.write_record([e, step.as_str(), f, who, l])
+            .expect("write to memory");
+    }
+    w.into_inner().expect("flush to memory")
+}
+
+/// `labels_sha256` of the module docs over every step.
+///
+/// ```
+/// use ptp_calib::calib::policy::Policy;
+/// use ptp_calib::export::labels_sha256;
+/// // No labels: the hash of the header line alone.
+/// assert_eq!(labels_sha256(&[], Policy::Both).len(), 64);
+/// ```
+pub fn labels_sha256(steps: &[StepRecord], policy: Policy) -> String {
+    hex::encode(Sha256::digest(labels_canonical(steps, policy, |_| true)))
+}
+
+/// Why an export was not written (nothing was left behind).
+#[derive(Debug, thiserror::Error)]
+pub enum ExportError {
+    /// No bad, non-argmax frontier under the policy: an ECDF needs N ≥ 1.
+    #[error(
+        "the pool under policy {policy} is empty ({labelled} frontiers labelled, {bad} bad, {excluded} of them argmax with s = 1): nothing to export"
+    )]
+    EmptyPool {
+        /// The policy.
+        policy: &'static str,
+        /// Frontiers labelled under it.
+        labelled: usize,
+        /// Of those, bad.
+        bad: usize,
+        /// Bad but excluded as argmax.
+        excluded: usize,
+    },
+    /// The output folder exists already.
+    #[error("{0}: already exists; choose a new output folder")]
+    Exists(PathBuf),
+    /// Reading the store failed.
+    #[error("cannot read the store: {0}")]
+    Store(#[source] anyhow::Error),
+    /// Writing the folder failed.
+    #[error("cannot write the export: {0:#}")]
+    Write(#[source] anyhow::Error),
+}
+
+/// One per-category artifact in the manifest.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct CategoryEntry {
+    /// The category as logged.
+    pub category: String,
+    /// Its file, `ecdf-<slug>.json`.
+    pub file: String,
+    /// Pool size.
+    pub n: usize,
+    /// Frontiers labelled under the policy in the category.
+    pub labelled_frontiers: usize,
+    /// Of those, bad.
+    pub bad: usize,
+    /// Bad frontiers left out as argmax.
+    pub excluded_argmax: usize,
+}
+
+/// `manifest.json`.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct Manifest {
+    /// Always `ptp-export`.
+    pub format: &'static str,
+    /// Always 1.
+    pub version: u32,
+    /// The merge policy.
+    pub policy: &'static str,
+    /// When the export was made (RFC 3339, UTC).
+    pub created_at: String,
+    /// `ptp-calib <version>`.
+    pub tool: String,
+    /// Runs contributing labelled frontiers, by name.
+    pub runs: Vec<String>,
+    /// See the module docs.
+    pub labels_sha256: String,
+    /// Steps in the store.
+    pub steps: usize,
+    /// Steps left out because an annotator flagged them (unresolved).
+    pub flagged_steps: usize,
+    /// Unflagged steps with at least one frontier labelled under the policy.
+    pub labelled_steps: usize,
+    /// Frontiers labelled under the policy.
+    pub labelled_frontiers: usize,
+    /// Of those, bad.
+    pub bad: usize,
+    /// Bad frontiers left out because s = 1.
+    pub excluded_argmax: usize,
+    /// Pool size N (rows of `pool.csv`, scores of `ecdf.json`).
+    pub n: usize,
+    /// Precision of the pool against the default target ε = 0.02.
+    pub precision: Precision,
+    /// Per-category artifacts (with `--by-category`).
+    pub categories: Vec<CategoryEntry>,
+    /// Pooled scores of episodes without a category (in no per-category artifact).
+    pub uncategorised_scores: usize,
+    /// Every file of the folder, manifest included.
+    pub files: Vec<String>,
+}
+
+/// A built export: the files' bytes, ready to write.
+#[derive(Debug, Clone)]
+pub struct Export {
+    /// The manifest (also among `files` as `manifest.json`).
+    pub manifest: Manifest,
+    /// `(file name, bytes)` in write order.
+    pub files: Vec<(String, Vec<u8>)>,
+}
+
+fn csv_writer() -> csv::Writer<Vec<u8>> {
+    csv::WriterBuilder::new()
+        .terminator(csv::Terminator::Any(b'\n'))
+        .from_writer(Vec::new())
+}
+
+fn source_json(
+    policy: Policy,
+    pool: &Pool,
+    category: Option<&str>,
+    runs: &[String],
+    labels_sha: &str,
+    created_at: &str,
+    tool: &str,
+) -> serde_json::Value {
+    serde_json::json!({
+        "policy": policy.as_str(),
+        "runs": runs,
+        "labels_sha256": labels_sha,
+        "created_at": created_at,
+        "tool": tool,
+        "labelled_frontiers": pool.labelled,
+        "bad": pool.bad,
+        "excluded_argmax": pool.excluded.len(),
+        "flagged_steps": pool.flagged_steps,
+        "category": category,
+    })
+}
+
+/// Builds every file of an export from the loaded steps; pure (the time and tool name are
+/// passed in), so the same inputs give the same bytes.
+pub fn build(
+    steps: &[StepRecord],
+    policy: Policy,
+    by_category: bool,
+    created_at: &str,
+    tool: &str,
+) -> Result<Export, ExportError> {
+    let pool = policy_pool_of(steps, policy, |_| true);
+    let empty = || ExportError::EmptyPool {
+        policy: policy.as_str(),
+        labelled: pool.labelled,
+        bad: pool.bad,
+        excluded: pool.excluded.len(),
+    };
+    let ecdf = Ecdf::from_scores(pool.scores.clone()).map_err(|_| empty())?;
+    let category_of = |si: usize| steps[si].category.as_deref().unwrap_or("");
+
+    let mut pool_csv = csv_writer();
+    pool_csv
+        .write_record(["episode_id", "step", "frontier", "score", "category"])
+        .expect("write to memory");
+    for &(si, fi) in &pool.members {
+        let (s, f) = (&steps[si], &steps[si].frontiers[fi]);
+        pool_csv
+            .write_record([
+                s.episode_id.as_str(),
+                &s.step.to_string(),
+                &f.letter,
+                &f.score.to_string(),
+                category_of(si),
+            ])
+            .expect("write to memory");
+    }
+    let mut excluded_csv = csv_writer();
+    excluded_csv
+        .write_record([
+            "episode_id",
+            "step",
+            "frontier",
+            "score",
+            "category",
+            "reason",
+        ])
+        .expect("write to memory");
+    for e in &pool.excluded {
+        let (s, f) = (&steps[e.step], &steps[e.step].frontiers[e.frontier]);
+        excluded_csv
+            .write_record([
+                s.episode_id.as_str(),
+                &s.step.to_string(),
+                &f.letter,
+                &f.score.to_string(),
+                category_of(e.step),
+                e.reason,
+            ])
+            .expect("write to memory");
+    }
+
+    let runs: Vec<String> = steps
+        .iter()
+        .filter(|s| !s.flagged && s.frontiers.iter().any(|f| f.final_label(policy).is_some()))
+        .map(|s| s.run.clone())
+        .collect::<BTreeSet<_>>()
+        .into_iter()
+        .collect();
+    let labels_sha = labels_sha256(steps, policy);
+    let artifact = EcdfArtifact::new(
+        &ecdf,
+        source_json(policy, &pool, None, &runs, &labels_sha, created_at, tool),
+    );
+    let svg = ecdf_svg(ecdf.scores(), policy).map_err(ExportError::Write)?;
+
+    let mut files: Vec<(String, Vec<u8>)> = vec![
+        (
+            "pool.csv".into(),
+            pool_csv.into_inner().expect("flush to memory"),
+        ),
+        ("ecdf.json".into(), artifact_bytes(&artifact)),
+        (
+            "excluded.csv".into(),
+            excluded_csv.into_inner().expect("flush to memory"),
+        ),
+        ("ecdf.svg".into(), svg.into_bytes()),
+    ];
+
+    let mut categories = Vec::new();
+    let uncategorised_scores = pool
+        .members
+        .iter()
+        .filter(|(si, _)| steps[*si].category.is_none())
+        .count();
+    if by_category {
+        let names: BTreeSet<&str> = steps.iter().filter_map(|s| s.category.as_deref()).collect();
+        let mut used: BTreeSet<String> = BTreeSet::new();
+        for cat in names {
+            let in_cat = |si: usize| steps[si].category.as_deref() == Some(cat);
+            let cpool = policy_pool_of(steps, policy, in_cat);
+            let Ok(cecdf) = Ecdf::from_scores(cpool.scores.clone()) else {
+                continue;
+            };
+            let base = slug(cat);
+            let mut file = format!("ecdf-{base}.json");
+            let mut k = 2;
+            while used.contains(&file) {
+                file = format!("ecdf-{base}-{k}.json");
+                k += 1;
+            }
+            used.insert(file.clone());
+            let csha = hex::encode(Sha256::digest(labels_canonical(steps, policy, in_cat)));
+            let cruns: Vec<String> = steps
+                .iter()
+                .filter(|s| {
+                    !s.flagged
+                        && s.category.as_deref() == Some(cat)
+                        && s.frontiers.iter().any(|f| f.final_label(policy).is_some())
+                })
+                .map(|s| s.run.clone())
+                .collect::<BTreeSet<_>>()
+                .into_iter()
+                .collect();
+            let cart = EcdfArtifact::new(
+                &cecdf,
+                source_json(policy, &cpool, Some(cat), &cruns, &csha, created_at, tool),
+            );
+            categories.push(CategoryEntry {
+                category: cat.to_string(),
+                file: file.clone(),
+                n: cecdf.n(),
+                labelled_frontiers: cpool.labelled,
+                bad: cpool.bad,
+                excluded_argmax: cpool.excluded.len(),
+            });
+            files.push((file, artifact_bytes(&cart)));
+        }
+    }
+
+    let mut names: Vec<String> = files.iter().map(|(n, _)| n.clone()).collect();
+    names.push("manifest.json".into());
+    let lsteps = labelled_steps(steps, policy);
+    let manifest = Manifest {
+        format: MANIFEST_FORMAT,
+        version: 1,
+        policy: policy.as_str(),
+        created_at: created_at.to_string(),
+        tool: tool.to_string(),
+        runs,
+        labels_sha256: labels_sha,
+        steps: steps.len(),
+        flagged_steps: pool.flagged_steps,
+        labelled_steps: lsteps,
+        labelled_frontiers: pool.labelled,
+        bad: pool.bad,
+        excluded_argmax: pool.excluded.len(),
+        n: ecdf.n(),
+        precision: precision(ecdf.n(), lsteps, DEFAULT_TARGET_EPSILON).expect("valid target"),
+        categories,
+        uncategorised_scores,
+        files: names,
+    };
+    let mut mbytes = serde_json::to_vec_pretty(&manifest).expect("serialise manifest");
+    mbytes.push(b'\n');
+    files.push(("manifest.json".into(), mbytes));
+    Ok(Export { manifest, files })
+}
+
+fn artifact_bytes(a: &EcdfArtifact) -> Vec<u8> {
+    let mut bytes = serde_json::to_vec(a).expect("serialise artifact");
+    bytes.push(b'\n');
+    bytes
+}
+
+/// Writes files into a new folder `out` atomically: a temporary sibling, each file synced, then
+/// one rename. On any error the temporary folder is removed and `out` does not exist.
+pub fn write_files(files: &[(String, Vec<u8>)], out: &Path) -> Result<PathBuf, ExportError> {
+    if out.exists() {
+        return Err(ExportError::Exists(out.to_path_buf()));
+    }
+    let dir = AtomicDir::create(out).map_err(ExportError::Write)?;
+    for (name, bytes) in files {
+        let path = dir.join(name);
+        let write = || -> std::io::Result<()> {
+            let mut f = std::fs::File::create(&path)?;
+            f.write_all(bytes)?;
+            f.sync_all()
+        };
+        write().map_err(|e| {
+            ExportError::Write(anyhow::anyhow!("{}: {e}", out.join(name).display()))
+        })?;
+    }
+    dir.commit().map_err(ExportError::Write)
+}
+
+/// Loads the store, builds the export and writes it to `out` (see the module docs).
+pub async fn export(
+    pool: &sqlx::SqlitePool,
+    policy: Policy,
+    out: &Path,
+    by_category: bool,
+) -> Result<Manifest, ExportError> {
+    if out.exists() {
+        return Err(ExportError::Exists(out.to_path_buf()));
+    }
+    let steps = crate::store::dataset::load(pool)
+        .await
+        .map_err(ExportError::Store)?;
+    let export = build(
+        &steps,
+        policy,
+        by_category,
+        &crate::commands::ecdf::now_rfc3339(),
+        &crate::commands::ecdf::tool_name(),
+    )?;
+    write_files(&export.files, out)?;
+    Ok(export.manifest)
+}
+
+/// Loads the store and computes [`precision`] under `policy` (the admin page's live figures).
+pub async fn store_precision(
+    pool: &sqlx::SqlitePool,
+    policy: Policy,
+    target: f64,
+) -> anyhow::Result<Precision> {
+    let steps = crate::store::dataset::load(pool).await?;
+    policy_precision(&steps, policy, target)
+        .ok_or_else(|| anyhow::anyhow!("target ε must be in (0, 1], got {target}"))
+}
+
+/// Step-function points of an ECDF over sorted scores: from (0, 0) right to each jump, up,
+/// and on to (1, 1); pools above [`MAX_PLOT_POINTS`] are thinned by a fixed stride.
+fn step_points(sorted: &[f64]) -> Vec<(f64, f64)> {
+    let n = sorted.len();
+    let stride = n.div_ceil(MAX_PLOT_POINTS).max(1);
+    let mut pts = vec![(0.0, 0.0)];
+    let mut y = 0.0;
+    let mut i = 0;
+    while i < n {
+        // Jump at sorted[i] to the ECDF value after every copy of it (and after the stride).
+        let mut j = (i + stride).min(n);
+        while j < n && sorted[j] == sorted[j - 1] {
+            j += 1;
+        }
+        let x = sorted[j - 1];
+        pts.push((sorted[i], y));
+        y = j as f64 / n as f64;
+        pts.push((x, y));
+        i = j;
+    }
+    pts.push((1.0, 1.0));
+    pts
+}
+
+/// The pool's ECDF as an SVG step plot with the 95 % DKW band, N, ε and the policy in the title.
+///
+/// Text is drawn as SVG `<text>` by plotters' SVG backend (no font files needed: without the
+/// `ttf` feature plotters only estimates text extents for layout).
+fn ecdf_svg(sorted: &[f64], policy: Policy) -> anyhow::Result<String> {
+    use plotters::prelude::*;
+    let n = sorted.len();
+    let eps = dkw_epsilon(n);
+    let pts = step_points(sorted);
+    let mut buf = String::new();
+    {
+        let root = SVGBackend::with_string(&mut buf, (820, 580)).into_drawing_area();
+        root.fill(&WHITE)?;
+        let title = format!("Bad-frontier ECDF, policy {}, N = {n}", policy.as_str());
+        let mut chart = ChartBuilder::on(&root)
+            .caption(title, ("sans-serif", 22))
+            .margin(18)
+            .x_label_area_size(44)
+            .y_label_area_size(56)
+            .build_cartesian_2d(0f64..1f64, 0f64..1f64)?;
+        chart
+            .configure_mesh()
+            .x_desc("step score s")
+            .y_desc("F(s) = share of pooled bad scores ≤ s")
+            .draw()?;
+        let band = RGBColor(70, 130, 180).mix(0.22);
+        let mut poly: Vec<(f64, f64)> = pts.iter().map(|(x, y)| (*x, (y + eps).min(1.0))).collect();
+        poly.extend(pts.iter().rev().map(|(x, y)| (*x, (y - eps).max(0.0))));
+        chart
+            .draw_series(std::iter::once(Polygon::new(poly, band.filled())))?
+            .label(format!("95% DKW band, ε = {eps:.4}"))
+            .legend(move |(x, y)| Rectangle::new([(x, y - 5), (x + 18, y + 5)], band.filled()));
+        chart
+            .draw_series(LineSeries::new(pts, RGBColor(20, 60, 140).stroke_width(2)))?
+            .label(format!("ECDF (N = {n})"))
+            .legend(|(x, y)| {
+                PathElement::new(
+                    vec![(x, y), (x + 18, y)],
+                    RGBColor(20, 60, 140).stroke_width(2),
+                )
+            });
+        chart
+            .configure_series_labels()
+            .position(SeriesLabelPosition::LowerRight)
+            .background_style(WHITE.mix(0.9))
+            .border_style(BLACK.mix(0.4))
+            .draw()?;
+        root.present()?;
+    }
+    Ok(buf)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn step_points_small_pool_is_exact() {
+        let p = step_points(&[0.2, 0.2, 0.5]);
+        assert_eq!(
+            p,
+            vec![
+                (0.0, 0.0),
+                (0.2, 0.0),
+                (0.2, 2.0 / 3.0),
+                (0.5, 2.0 / 3.0),
+                (0.5, 1.0),
+                (1.0, 1.0)
+            ]
+        );
+    }
+
+    #[test]
+    fn step_points_thin_large_pools_within_a_stride() {
+        let sorted: Vec<f64> = (1..=10_000).map(|i| i as f64 / 10_000.0).collect();
+        let p = step_points(&sorted);
+        assert!(p.len() <= 2 * MAX_PLOT_POINTS + 2, "{}", p.len());
+        // Every drawn level is a true ECDF value at its x.
+        let e = Ecdf::from_sorted(sorted.clone()).unwrap();
+        for w in p.windows(2) {
+            if w[0].0 == w[1].0 && w[1].1 > w[0].1 {
+                assert_eq!(e.cdf(w[1].0), w[1].1);
+            }
+        }
+        assert_eq!(p.last(), Some(&(1.0, 1.0)));
+    }
+
+    #[test]
+    fn slug_collisions_and_shapes() {
+        assert_eq!(slug("World Knowledge"), "world-knowledge");
+        assert_eq!(slug("a--b"), "a-b");
+        assert_eq!(slug("Ünïcode"), "n-code");
+    }
+}

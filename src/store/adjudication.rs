@@ -1,0 +1,469 @@
+//! Adjudication: the queue of steps where annotators disagree, the adjudicator's view of a step
+//! (every annotator's label with their name, the only place labels are shown to someone else),
+//! decisions with their append-only history, and the CSV export.
+//!
+//! A frontier is *disputed* when it has labels from two or more annotators and they are not all
+//! the same. A step is in the queue while it is not flagged and some disputed frontier of it has
+//! no decision yet.
+
+use crate::calib::policy::Label;
+use crate::store::now_ms;
+use sqlx::SqlitePool;
+use std::collections::HashMap;
+
+/// Longest note accepted, in characters.
+pub const MAX_NOTE_CHARS: usize = 2000;
+
+/// A step in the adjudication queue.
+#[derive(Debug, Clone, PartialEq, Eq, sqlx::FromRow, serde::Serialize)]
+pub struct QueueItem {
+    /// Database id of the step.
+    pub step_id: i64,
+    /// The logger's episode id.
+    pub episode_id: String,
+    /// Step number.
+    pub step: i64,
+    /// The episode's category.
+    pub category: Option<String>,
+    /// The question.
+    pub question: String,
+    /// Disputed frontiers of the step.
+    pub disputed: i64,
+    /// Of those, how many have a decision.
+    pub decided: i64,
+}
+
+/// Steps with disputed frontiers, by episode id and step number; with `include_decided` false
+/// (the queue proper) only those where some disputed frontier still lacks a decision. Flagged
+/// steps are left out: they are out of agreement and export anyway.
+pub async fn queue(pool: &SqlitePool, include_decided: bool) -> sqlx::Result<Vec<QueueItem>> {
+    sqlx::query_as(
+        "WITH disputed AS (
+             SELECT frontier_id FROM labels GROUP BY frontier_id HAVING COUNT(DISTINCT label) > 1
+         )
+         SELECT s.id AS step_id, e.episode_id, s.step, e.category, e.question,
+                COUNT(*) AS disputed, COUNT(a.frontier_id) AS decided
+         FROM disputed d
+         JOIN frontiers f ON f.id = d.frontier_id
+         JOIN steps s ON s.id = f.step_id
+         JOIN episodes e ON e.id = s.episode_id
+         LEFT JOIN adjudications a ON a.frontier_id = d.frontier_id
+         WHERE NOT EXISTS (SELECT 1 FROM flags fl WHERE fl.step_id = s.id AND fl.resolved_at_ms IS NULL)
+         GROUP BY s.id
+         HAVING ? OR COUNT(a.frontier_id) < COUNT(*)
+         ORDER BY e.episode_id, s.step",
+    )
+    .bind(include_decided)
+    .fetch_all(pool)
+    .await
+}
+
+/// A decision as shown to the adjudicator.
+#[derive(Debug, Clone, PartialEq, Eq, serde::Serialize)]
+pub struct DecisionView {
+    /// The decided label.
+    #[serde(serialize_with = "ser_label")]
+    pub label: Label,
+    /// Who decided.
+    pub adjudicator: String,
+    /// Their note.
+    pub note: Option<String>,
+    /// When (Unix ms).
+    pub decided_at_ms: i64,
+}
+
+/// One frontier of a step as the adjudicator sees it.
+#[derive(Debug, Clone, PartialEq, Eq, serde::Serialize)]
+pub struct FrontierView {
+    /// Database id (what [`decide`] takes).
+    pub frontier_id: i64,
+    /// The letter shown to the VLM and the annotators.
+    pub letter: String,
+    /// SHA-256 of the frontier's image in the image store.
+    pub image_sha256: String,
+    /// Each annotator's label, aligned with [`StepView::annotators`] (`None`: not labelled).
+    #[serde(serialize_with = "ser_labels")]
+    pub labels: Vec<Option<Label>>,
+    /// True when the annotators disagree on this frontier.
+    pub disputed: bool,
+    /// The current decision, if any.
+    pub decision: Option<DecisionView>,
+}
+
+/// A step as the adjudicator sees it: no logits, scores or answer, every annotator's labels with
+/// their names.
+#[derive(Debug, Clone, PartialEq, Eq, serde::Serialize)]
+pub struct StepView {
+    /// Database id.
+    pub step_id: i64,
+    /// The logger's episode id.
+    pub episode_id: String,
+    /// Step number.
+    pub step: i64,
+    /// The question.
+    pub question: String,
+    /// The episode's category.
+    pub category: Option<String>,
+    /// SHA-256 of the map rendered for annotators, if any.
+    pub map_sha256: Option<String>,
+    /// True when an annotator's flag on the step is unresolved.
+    pub flagged: bool,
+    /// Every annotator with a label on this step, by name.
+    pub annotators: Vec<String>,
+    /// The frontiers in the logger's order.
+    pub frontiers: Vec<FrontierView>,
+}
+
+fn ser_label<S: serde::Serializer>(l: &Label, s: S) -> Result<S::Ok, S::Error> {
+    s.serialize_str(l.as_str())
+}
+
+fn ser_labels<S: serde::Serializer>(labels: &[Option<Label>], s: S) -> Result<S::Ok, S::Error> {
+    s.collect_seq(labels.iter().map(|l| l.map(Label::as_str)))
+}
+
+fn parse_label(s: &str) -> sqlx::Result<Label> {
+    Label::parse(s).ok_or_else(|| sqlx::Error::Decode(format!("invalid label {s:?}").into()))
+}
+
+#[derive(sqlx::FromRow)]
+struct StepRow {
+    step_id: i64,
+    episode_id: String,
+    step: i64,
+    question: String,
+    category: Option<String>,
+    map_sha256: Option<String>,
+    flagged: bool,
+}
+
+#[derive(sqlx::FromRow)]
+struct FrontierRow {
+    frontier_id: i64,
+    letter: String,
+    image_sha256: String,
+    label: Option<String>,
+    note: Option<String>,
+    decided_at_ms: Option<i64>,
+    adjudicator: Option<String>,
+}
+
+#[derive(sqlx::FromRow)]
+struct LabelRow {
+    frontier_id: i64,
+    name: String,
+    label: String,
+}
+
+/// The adjudicator's view of a step, `None` when there is no such step.
+pub async fn step_view(pool: &SqlitePool, step_id: i64) -> sqlx::Result<Option<StepView>> {
+    let Some(step): Option<StepRow> = sqlx::query_as(
+        "SELECT s.id AS step_id, e.episode_id, s.step, e.question, e.category, s.map_sha256,
+                EXISTS (SELECT 1 FROM flags fl WHERE fl.step_id = s.id AND fl.resolved_at_ms IS NULL) AS flagged
+         FROM steps s JOIN episodes e ON e.id = s.episode_id WHERE s.id = ?",
+    )
+    .bind(step_id)
+    .fetch_optional(pool)
+    .await?
+    else {
+        return Ok(None);
+    };
+    let frontiers: Vec<FrontierRow> = sqlx::query_as(
+        "SELECT f.id AS frontier_id, f.letter, f.image_sha256, a.label, a.note, a.decided_at_ms,
+                adj.name AS adjudicator
+         FROM frontiers f
+         LEFT JOIN adjudications a ON a.frontier_id = f.id
+         LEFT JOIN annotators adj ON adj.id = a.adjudicator_id
+         WHERE f.step_id = ? ORDER BY f.position",
+    )
+    .bind(step_id)
+    .fetch_all(pool)
+    .await?;
+    let labels: Vec<LabelRow> = sqlx::query_as(
+        "SELECT l.frontier_id, an.name, l.label FROM labels l
+         JOIN annotators an ON an.id = l.annotator_id
+         JOIN frontiers f ON f.id = l.frontier_id
+         WHERE f.step_id = ? ORDER BY an.name",
+    )
+    .bind(step_id)
+    .fetch_all(pool)
+    .await?;
+    let mut annotators: Vec<String> = labels.iter().map(|l| l.name.clone()).collect();
+    annotators.dedup(); // sorted by name already
+    let column: HashMap<&str, usize> = annotators
+        .iter()
+        .enumerate()
+        .map(|(i, n)| (n.as_str(), i))
+        .collect();
+    let mut by_frontier: HashMap<i64, Vec<Option<Label>>> = HashMap::new();
+    for l in &labels {
+        by_frontier
+            .entry(l.frontier_id)
+            .or_insert_with(|| vec![None; annotators.len()])[column[l.name.as_str()]] =
+            Some(parse_label(&l.label)?);
+    }
+    let mut out = Vec::with_capacity(frontiers.len());
+    for f in frontiers {
+        let labels = by_frontier
+            .remove(&f.frontier_id)
+            .unwrap_or_else(|| vec![None; annotators.len()]);
+        let given: Vec<Label> = labels.iter().flatten().copied().collect();
+        let disputed = given.iter().any(|l| *l != given[0]);
+        let decision = match (f.label, f.decided_at_ms) {
+            (Some(label), Some(at)) => Some(DecisionView {
+                label: parse_label(&label)?,
+                adjudicator: f.adjudicator.unwrap_or_default(),
+                note: f.note,
+                decided_at_ms: at,
+            }),
+            _ => None,
+        };
+        out.push(FrontierView {
+            frontier_id: f.frontier_id,
+            letter: f.letter,
+            image_sha256: f.image_sha256,
+            labels,
+            disputed,
+            decision,
+        });
+    }
+    Ok(Some(StepView {
+        step_id: step.step_id,
+        episode_id: step.episode_id,
+        step: step.step,
+        question: step.question,
+        category: step.category,
+        map_sha256: step.map_sha256,
+        flagged: step.flagged,
+        annotators,
+        frontiers: out,
+    }))
+}
+
+/// Why a decision was refused (nothing was written).
+#[derive(Debug, thiserror::Error)]
+pub enum AdjudicationError {
+    /// No such frontier (404).
+    #[error("no frontier with id {0}")]
+    FrontierNotFound(i64),
+    /// The account does not exist, is revoked, or is not an adjudicator or admin (403).
+    #[error("account {0} may not adjudicate (it must be an active adjudicator or admin)")]
+    NotAllowed(i64),
+    /// The annotators agree on the frontier (or fewer than two labelled it) (409).
+    #[error("frontier {0} is not disputed: there is no disagreement to decide")]
+    NotDisputed(i64),
+    /// The note is longer than [`MAX_NOTE_CHARS`] (422).
+    #[error("the note is longer than {MAX_NOTE_CHARS} characters")]
+    NoteTooLong,
+    /// The database failed (500).
+    #[error("database error: {0}")]
+    Db(#[from] sqlx::Error),
+}
+
+/// One decision to record.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Decision {
+    /// The disputed frontier.
+    pub frontier_id: i64,
+    /// The final label.
+    pub label: Label,
+    /// An optional note (trimmed; empty means none).
+    pub note: Option<String>,
+}
+
+/// Records one decision; see [`decide_all`]. Returns whether anything changed.
+pub async fn decide(
+    pool: &SqlitePool,
+    adjudicator_id: i64,
+    frontier_id: i64,
+    label: Label,
+    note: Option<&str>,
+) -> Result<bool, AdjudicationError> {
+    let changed = decide_all(
+        pool,
+        adjudicator_id,
+        &[Decision {
+            frontier_id,
+            label,
+            note: note.map(str::to_string),
+        }],
+    )
+    .await?;
+    Ok(changed > 0)
+}
+
+/// Records decisions in one transaction, all or none. A decision equal to the current one
+/// (same label, same note) changes nothing; any other replaces it and appends an
+/// `adjudication_history` row. Returns how many decisions changed.
+pub async fn decide_all(
+    pool: &SqlitePool,
+    adjudicator_id: i64,
+    decisions: &[Decision],
+) -> Result<usize, AdjudicationError> {
+    let mut tx = pool.begin_with("BEGIN IMMEDIATE").await?;
+    let allowed: Option<(String, Option<i64>)> =
+        sqlx::query_as("SELECT role, revoked_at_ms FROM annotators WHERE id = ?")
+            .bind(adjudicator_id)
+            .fetch_optional(&mut *tx)
+            .await?;
+    match allowed {
+        Some((role, None)) if role == "adjudicator" || role == "admin" => {}
+        _ => return Err(AdjudicationError::NotAllowed(adjudicator_id)),
+    }
+    let now = now_ms();
+    let mut changed = 0;
+    for d in decisions {
+        let note = d
+            .note
+            .as_deref()
+            .map(str::trim)
+            .filter(|n| !n.is_empty())
+            .map(str::to_string);
+        if note
+            .as_ref()
+            .is_some_and(|n| n.chars().count() > MAX_NOTE_CHARS)
+        {
+            return Err(AdjudicationError::NoteTooLong);
+        }
+        let exists: Option<i64> = sqlx::query_scalar("SELECT id FROM frontiers WHERE id = ?")
+            .bind(d.frontier_id)
+            .fetch_optional(&mut *tx)
+            .await?;
+        if exists.is_none() {
+            return Err(AdjudicationError::FrontierNotFound(d.frontier_id));
+        }
+        let distinct: i64 =
+            sqlx::query_scalar("SELECT COUNT(DISTINCT label) FROM labels WHERE frontier_id = ?")
+                .bind(d.frontier_id)
+                .fetch_one(&mut *tx)
+                .await?;
+        if distinct < 2 {
+            return Err(AdjudicationError::NotDisputed(d.frontier_id));
+        }
+        let old: Option<(String, Option<String>)> =
+            sqlx::query_as("SELECT label, note FROM adjudications WHERE frontier_id = ?")
+                .bind(d.frontier_id)
+                .fetch_optional(&mut *tx)
+                .await?;
+        if let Some((l, n)) = &old {
+            if l == d.label.as_str() && *n == note {
+                continue;
+            }
+        }
+        sqlx::query(
+            "INSERT INTO adjudications (frontier_id, adjudicator_id, label, note, decided_at_ms)
+             VALUES (?, ?, ?, ?, ?)
+             ON CONFLICT (frontier_id) DO UPDATE SET adjudicator_id = excluded.adjudicator_id,
+                 label = excluded.label, note = excluded.note, decided_at_ms = excluded.decided_at_ms",
+        )
+        .bind(d.frontier_id)
+        .bind(adjudicator_id)
+        .bind(d.label.as_str())
+        .bind(&note)
+        .bind(now)
+        .execute(&mut *tx)
+        .await?;
+        sqlx::query(
+            "INSERT INTO adjudication_history (frontier_id, adjudicator_id, old_label, new_label, note, changed_at_ms)
+             VALUES (?, ?, ?, ?, ?, ?)",
+        )
+        .bind(d.frontier_id)
+        .bind(adjudicator_id)
+        .bind(old.map(|(l, _)| l))
+        .bind(d.label.as_str())
+        .bind(&note)
+        .bind(now)
+        .execute(&mut *tx)
+        .await?;
+        changed += 1;
+    }
+    tx.commit().await?;
+    Ok(changed)
+}
+
+/// The header of the adjudications CSV.
+pub const CSV_HEADER: [&str; 8] = [
+    "episode_id",
+    "step",
+    "frontier",
+    "label",
+    "adjudicator",
+    "note",
+    "decided_at",
+    "annotator_labels",
+];
+
+#[derive(sqlx::FromRow)]
+struct ExportRow {
+    frontier_id: i64,
+    episode_id: String,
+    step: i64,
+    frontier: String,
+    label: String,
+    adjudicator: String,
+    note: Option<String>,
+    decided_at_ms: i64,
+}
+
+/// RFC 3339 UTC time with milliseconds of a Unix-ms timestamp.
+pub fn rfc3339_ms(ms: i64) -> String {
+    let t = std::time::UNIX_EPOCH + std::time::Duration::from_millis(ms.max(0) as u64);
+    humantime::format_rfc3339_millis(t).to_string()
+}
+
+/// Every current decision as CSV (header [`CSV_HEADER`], LF line endings), sorted by episode id,
+/// step number and frontier position; `annotator_labels` lists the annotators' labels as
+/// `name=label` joined by `;`, by name. Returns the bytes and the number of rows.
+pub async fn export_csv(pool: &SqlitePool) -> sqlx::Result<(Vec<u8>, usize)> {
+    let rows: Vec<ExportRow> = sqlx::query_as(
+        "SELECT a.frontier_id, e.episode_id, s.step, f.letter AS frontier, a.label,
+                adj.name AS adjudicator, a.note, a.decided_at_ms
+         FROM adjudications a
+         JOIN frontiers f ON f.id = a.frontier_id
+         JOIN steps s ON s.id = f.step_id
+         JOIN episodes e ON e.id = s.episode_id
+         JOIN annotators adj ON adj.id = a.adjudicator_id
+         ORDER BY e.episode_id, s.step, f.position",
+    )
+    .fetch_all(pool)
+    .await?;
+    let labels: Vec<LabelRow> = sqlx::query_as(
+        "SELECT l.frontier_id, an.name, l.label FROM labels l
+         JOIN annotators an ON an.id = l.annotator_id
+         WHERE l.frontier_id IN (SELECT frontier_id FROM adjudications)
+         ORDER BY l.frontier_id, an.name",
+    )
+    .fetch_all(pool)
+    .await?;
+    let mut by_frontier: HashMap<i64, Vec<String>> = HashMap::new();
+    for l in labels {
+        by_frontier
+            .entry(l.frontier_id)
+            .or_default()
+            .push(format!("{}={}", l.name, l.label));
+    }
+    let mut w = csv::WriterBuilder::new()
+        .terminator(csv::Terminator::Any(b'\n'))
+        .from_writer(Vec::new());
+    w.write_record(CSV_HEADER).expect("write to memory");
+    for r in &rows {
+        let step = r.step.to_string();
+        let at = rfc3339_ms(r.decided_at_ms);
+        let labels = by_frontier
+            .get(&r.frontier_id)
+            .map(|v| v.join(";"))
+            .unwrap_or_default();
+        w.write_record([
+            r.episode_id.as_str(),
+            step.as_str(),
+            r.frontier.as_str(),
+            r.label.as_str(),
+            r.adjudicator.as_str(),
+            r.note.as_deref().unwrap_or(""),
+            at.as_str(),
+            labels.as_str(),
+        ])
+        .expect("write to memory");
+    }
+    Ok((w.into_inner().expect("flush to memory"), rows.len()))
+}
