@@ -172,6 +172,20 @@ fn validate(
     let people: HashMap<&str, &AnnotatorRow> =
         annotators.iter().map(|a| (a.name.as_str(), a)).collect();
 
+    // Physical line numbers from byte offsets: the csv crate's own line count skips blank lines.
+    let newlines: Vec<usize> = bytes
+        .iter()
+        .enumerate()
+        .filter(|(_, b)| **b == b'\n')
+        .map(|(i, _)| i)
+        .collect();
+    let line_of = |byte: u64| -> u64 {
+        let mut b = byte as usize;
+        while b < bytes.len() && (bytes[b] == b'\n' || bytes[b] == b'\r') {
+            b += 1;
+        }
+        1 + newlines.partition_point(|n| *n < b) as u64
+    };
     let mut rows = Vec::new();
     let mut seen: HashMap<(i64, i64), u64> = HashMap::new();
     let mut last_line = 1;
@@ -179,7 +193,10 @@ fn validate(
         let rec = match rec {
             Ok(r) => r,
             Err(e) => {
-                let line = e.position().map(|p| p.line()).unwrap_or(last_line + 1);
+                let line = e
+                    .position()
+                    .map(|p| line_of(p.byte()))
+                    .unwrap_or(last_line + 1);
                 problems.push(Problem {
                     line,
                     message: format!("cannot read the row: {e}"),
@@ -187,7 +204,10 @@ fn validate(
                 continue;
             }
         };
-        let line = rec.position().map(|p| p.line()).unwrap_or(last_line + 1);
+        let line = rec
+            .position()
+            .map(|p| line_of(p.byte()))
+            .unwrap_or(last_line + 1);
         last_line = line;
         if rec.len() != HEADER.len() {
             problems.push(Problem {

@@ -1,0 +1,316 @@
+//! `labels import` / `labels export` (SPEC section 5): round trip, history, every malformed row.
+
+use crate::export::{Fx, build_store, policy_store};
+use crate::helpers::bin;
+use ptp_calib::store::labels_csv::{self, ImportError};
+use std::process::Command;
+
+const HEADER: &str = "episode_id,step,frontier,annotator,label\n";
+
+/// The policy store's structure without any label.
+async fn blank_store() -> Fx {
+    build_store(
+        &[
+            (
+                "ep-a",
+                Some("kitchen"),
+                vec![vec![1.0, 1.0, 0.5, 0.3, 0.2, 0.1]],
+            ),
+            (
+                "ep-b",
+                Some("Hall / stairs"),
+                vec![vec![1.0, 0.6, 0.4], vec![1.0, 0.25]],
+            ),
+        ],
+        &[
+            ("ana", "annotator"),
+            ("ben", "annotator"),
+            ("judy", "adjudicator"),
+        ],
+    )
+    .await
+}
+
+async fn counts(fx: &Fx) -> (i64, i64) {
+    let labels: i64 = sqlx::query_scalar("SELECT COUNT(*) FROM labels")
+        .fetch_one(&fx.t.pool)
+        .await
+        .unwrap();
+    let history: i64 = sqlx::query_scalar("SELECT COUNT(*) FROM label_history")
+        .fetch_one(&fx.t.pool)
+        .await
+        .unwrap();
+    (labels, history)
+}
+
+#[tokio::test]
+async fn export_import_round_trip_and_history() {
+    let src = policy_store().await;
+    let (csv, rows) = labels_csv::export_csv(&src.t.pool).await.unwrap();
+    assert_eq!(rows, 21);
+    let text = String::from_utf8(csv.clone()).unwrap();
+    // Sorted by episode, step, frontier position, annotator.
+    let lines: Vec<&str> = text.lines().collect();
+    assert_eq!(lines[0], HEADER.trim_end());
+    assert_eq!(lines[1], "ep-a,0,A,ana,bad");
+    assert_eq!(lines[2], "ep-a,0,A,ben,bad");
+    assert_eq!(lines[11], "ep-a,0,F,ana,bad");
+    assert_eq!(lines[12], "ep-b,0,A,ana,not_bad");
+    assert_eq!(lines[21], "ep-b,1,B,ben,bad");
+    assert_eq!(lines.len(), 22);
+
+    let dst = blank_store().await;
+    let s = labels_csv::import(&dst.t.pool, &csv).await.unwrap();
+    assert_eq!((s.rows, s.inserted, s.changed, s.unchanged), (21, 21, 0, 0));
+    // ben has no label for ep-a/0/F: that step stays partial for ben.
+    assert_eq!(s.partial_steps, 1);
+    let (again, _) = labels_csv::export_csv(&dst.t.pool).await.unwrap();
+    assert_eq!(again, csv, "export → import → export is the identity");
+    let sources: Vec<(String, Option<String>, String)> =
+        sqlx::query_as("SELECT source, old_label, new_label FROM label_history ORDER BY id")
+            .fetch_all(&dst.t.pool)
+            .await
+            .unwrap();
+    assert_eq!(sources.len(), 21);
+    assert!(
+        sources
+            .iter()
+            .all(|(s, old, _)| s == "import" && old.is_none())
+    );
+
+    // Importing the same file again changes nothing and writes no history.
+    let s = labels_csv::import(&dst.t.pool, &csv).await.unwrap();
+    assert_eq!((s.inserted, s.changed, s.unchanged), (0, 0, 21));
+    assert_eq!(counts(&dst).await, (21, 21));
+
+    // One changed label: one update, one history row with old and new.
+    let changed = text.replace("ep-a,0,C,ben,bad", "ep-a,0,C,ben,not_bad");
+    let s = labels_csv::import(&dst.t.pool, changed.as_bytes())
+        .await
+        .unwrap();
+    assert_eq!((s.inserted, s.changed, s.unchanged), (0, 1, 20));
+    assert_eq!(counts(&dst).await, (21, 22));
+    let last: (String, Option<String>, String) = sqlx::query_as(
+        "SELECT source, old_label, new_label FROM label_history ORDER BY id DESC LIMIT 1",
+    )
+    .fetch_one(&dst.t.pool)
+    .await
+    .unwrap();
+    assert_eq!(
+        last,
+        ("import".into(), Some("bad".into()), "not_bad".into())
+    );
+}
+
+#[tokio::test]
+async fn columns_in_any_order_bom_crlf_and_spaces_are_accepted() {
+    let fx = blank_store().await;
+    let text = "\u{feff}label,annotator,frontier,step,episode_id\r\nbad , ana,A,0,ep-a\r\nnot_bad,ben,A,0,ep-a\r\n";
+    let s = labels_csv::import(&fx.t.pool, text.as_bytes())
+        .await
+        .unwrap();
+    assert_eq!(s.inserted, 2);
+    let (csv, _) = labels_csv::export_csv(&fx.t.pool).await.unwrap();
+    assert_eq!(
+        String::from_utf8(csv).unwrap(),
+        format!("{HEADER}ep-a,0,A,ana,bad\nep-a,0,A,ben,not_bad\n")
+    );
+}
+
+/// Imports `body` after a valid first row and expects a refusal naming `line` and `needle`,
+/// with nothing written.
+async fn refused(fx: &Fx, body: &str, line: u64, needle: &str) {
+    let text = format!("{HEADER}ep-a,0,A,ana,bad\n{body}");
+    let before = counts(fx).await;
+    let err = labels_csv::import(&fx.t.pool, text.as_bytes())
+        .await
+        .unwrap_err();
+    let ImportError::Invalid(problems) = &err else {
+        panic!("{body:?}: expected a validation error, got {err}");
+    };
+    assert!(
+        problems
+            .iter()
+            .any(|p| p.line == line && p.message.contains(needle)),
+        "{body:?}: expected line {line} with {needle:?}, got {err}"
+    );
+    assert!(err.to_string().contains(&format!("line {line}: ")), "{err}");
+    assert_eq!(counts(fx).await, before, "{body:?}: nothing may be written");
+}
+
+#[tokio::test]
+async fn every_malformed_row_is_refused_with_its_line() {
+    let fx = blank_store().await;
+    refused(&fx, "ep-z,0,A,ana,bad\n", 3, "unknown episode \"ep-z\"").await;
+    refused(
+        &fx,
+        "ep-a,7,A,ana,bad\n",
+        3,
+        "episode \"ep-a\" has no step 7",
+    )
+    .await;
+    refused(&fx, "ep-a,0,Q,ana,bad\n", 3, "has no frontier \"Q\"").await;
+    refused(&fx, "ep-a,0,B,zoe,bad\n", 3, "unknown annotator \"zoe\"").await;
+    refused(
+        &fx,
+        "ep-a,0,B,judy,bad\n",
+        3,
+        "adjudicator account, not an annotator",
+    )
+    .await;
+    refused(&fx, "ep-a,0,B,ana,Bad\n", 3, "label \"Bad\" is not one of").await;
+    refused(&fx, "ep-a,0,B,ana,\n", 3, "label \"\" is not one of").await;
+    refused(
+        &fx,
+        "ep-a,x,B,ana,bad\n",
+        3,
+        "step \"x\" is not a step number",
+    )
+    .await;
+    refused(
+        &fx,
+        "ep-a,-1,B,ana,bad\n",
+        3,
+        "step \"-1\" is not a step number",
+    )
+    .await;
+    refused(&fx, "ep-a,0,B,ana\n", 3, "expected 5 fields, found 4").await;
+    refused(
+        &fx,
+        "ep-a,0,B,ana,bad,extra\n",
+        3,
+        "expected 5 fields, found 6",
+    )
+    .await;
+    refused(
+        &fx,
+        "ep-a,0,B,ben,bad\nep-a,0,A,ana,not_bad\n",
+        4,
+        "duplicate row: \"ana\" already labels frontier \"A\" of step 0 of episode \"ep-a\" on line 2",
+    )
+    .await;
+    // Quoted fields spanning lines keep line numbers right.
+    refused(&fx, "\"ep-a\",0,B,ana,\"not\nbad\"\n", 3, "is not one of").await;
+    refused(
+        &fx,
+        "\"ep-a\",0,B,ana,\"not\nbad\"\nep-a,0,C,ana,bad\nep-a,0,D,ana,awful\n",
+        6,
+        "\"awful\"",
+    )
+    .await;
+    refused(&fx, "\r\n\r\nep-a,0,C,ana,nope\r\n", 5, "\"nope\"").await;
+    refused(
+        &fx,
+        "ep-a,0,B,ana,bad\n\nep-a,0,C,ana,worse\n",
+        5,
+        "\"worse\"",
+    )
+    .await;
+    assert_eq!(counts(&fx).await, (0, 0));
+}
+
+#[tokio::test]
+async fn bad_headers_and_empty_files_are_refused() {
+    let fx = blank_store().await;
+    let cases: [(&str, &str); 5] = [
+        ("", "the file is empty"),
+        (
+            "episode_id,step,frontier,annotator\n",
+            "no \"label\" column",
+        ),
+        (
+            "episode_id,step,frontier,annotator,label,score\n",
+            "unknown column \"score\"",
+        ),
+        (
+            "episode,step,frontier,annotator,label\n",
+            "unknown column \"episode\"",
+        ),
+        (
+            "episode_id,step,step,frontier,annotator,label\n",
+            "\"step\" appears twice",
+        ),
+    ];
+    for (text, needle) in cases {
+        let err = labels_csv::import(&fx.t.pool, text.as_bytes())
+            .await
+            .unwrap_err();
+        let msg = err.to_string();
+        assert!(
+            msg.contains("line 1: ") && msg.contains(needle),
+            "{text:?}: {msg}"
+        );
+    }
+    // A header alone is a valid, empty import.
+    let s = labels_csv::import(&fx.t.pool, HEADER.as_bytes())
+        .await
+        .unwrap();
+    assert_eq!(s.rows, 0);
+}
+
+#[tokio::test]
+async fn every_problem_is_listed_in_line_order() {
+    let fx = blank_store().await;
+    let text = format!("{HEADER}ep-a,0,A,ana,maybe\nep-q,0,A,ana,bad\nep-a,0,A,nobody,bad\n");
+    let err = labels_csv::import(&fx.t.pool, text.as_bytes())
+        .await
+        .unwrap_err();
+    let ImportError::Invalid(p) = err else {
+        panic!("expected Invalid")
+    };
+    let lines: Vec<u64> = p.iter().map(|p| p.line).collect();
+    assert_eq!(lines, vec![2, 3, 4]);
+}
+
+#[tokio::test]
+async fn cli_import_and_export() {
+    let fx = blank_store().await;
+    let dir = tempfile::tempdir().unwrap();
+    let good = dir.path().join("good.csv");
+    std::fs::write(
+        &good,
+        format!("{HEADER}ep-b,0,B,ana,bad\nep-b,0,B,ben,bad\n"),
+    )
+    .unwrap();
+    let bad = dir.path().join("bad.csv");
+    std::fs::write(
+        &bad,
+        format!("{HEADER}ep-b,0,C,ana,bad\nep-b,0,C,ana,bad\n"),
+    )
+    .unwrap();
+    let run = |args: &[&std::ffi::OsStr]| {
+        let out = Command::new(bin())
+            .arg("--data")
+            .arg(fx.data_dir())
+            .args(args)
+            .output()
+            .unwrap();
+        (out.status.code(), String::from_utf8(out.stderr).unwrap())
+    };
+    let (code, err) = run(&["labels".as_ref(), "import".as_ref(), bad.as_os_str()]);
+    assert_eq!(code, Some(1));
+    assert!(
+        err.contains("bad.csv") && err.contains("line 3: duplicate row"),
+        "{err}"
+    );
+    let (code, err) = run(&["labels".as_ref(), "import".as_ref(), good.as_os_str()]);
+    assert_eq!(code, Some(0), "{err}");
+    assert!(err.contains("2 new"), "{err}");
+    let out = dir.path().join("out.csv");
+    let (code, err) = run(&["labels".as_ref(), "export".as_ref(), out.as_os_str()]);
+    assert_eq!(code, Some(0), "{err}");
+    assert_eq!(
+        std::fs::read_to_string(&out).unwrap(),
+        format!("{HEADER}ep-b,0,B,ana,bad\nep-b,0,B,ben,bad\n")
+    );
+    // A data folder without a database is an error, not a new empty store.
+    let out = Command::new(bin())
+        .arg("--data")
+        .arg(dir.path().join("nowhere"))
+        .args(["labels", "export"])
+        .arg(dir.path().join("x.csv"))
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+    assert!(!dir.path().join("nowhere").exists());
+}
