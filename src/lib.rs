@@ -8,6 +8,7 @@ pub mod calib;
 pub mod cli;
 pub mod commands;
 pub mod eval_report;
+pub mod export;
 pub mod images;
 pub mod prune_line;
 pub mod store;

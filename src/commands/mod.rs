@@ -4,10 +4,15 @@ use crate::cli::{BenchCmd, Cli, Command, EcdfCmd};
 use crate::store::DataDir;
 use std::fmt;
 
-pub mod bench_prune;
 pub mod ablate;
+pub mod adjudications;
+pub mod agreement;
 pub mod bench_ablate;
+pub mod bench_export;
+pub mod bench_prune;
 pub mod ecdf;
+pub mod export;
+pub mod labels;
 pub mod maintenance;
 pub mod prune;
 pub mod replay;
@@ -55,6 +60,18 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
     }
 }
 
+/// Opens the data folder's database, refusing a folder that has none (a typo in `--data` should
+/// not silently create an empty store).
+pub async fn open_existing(ctx: &Ctx) -> anyhow::Result<sqlx::SqlitePool> {
+    if ctx.data.is_fresh() {
+        anyhow::bail!(
+            "{}: no ptp-calib database here (import a run first, or pass --data)",
+            ctx.data.root().display()
+        );
+    }
+    crate::store::open(&ctx.data).await
+}
+
 async fn run_async(command: Command, ctx: Ctx) -> anyhow::Result<()> {
     match command {
         Command::Backup(args) => maintenance::backup(&args, &ctx).await,
@@ -64,6 +81,11 @@ async fn run_async(command: Command, ctx: Ctx) -> anyhow::Result<()> {
         Command::SweepAlpha(args) => sweep::run(&args, &ctx).await,
         Command::AblateNoise(args) => ablate::run(&args, &ctx).await,
         Command::Bench(BenchCmd::Ablate { reps }) => bench_ablate::run(reps, &ctx).await,
+        Command::Labels(cmd) => labels::run(cmd, &ctx).await,
+        Command::Agreement(args) => agreement::run(&args, &ctx).await,
+        Command::Adjudications(cmd) => adjudications::run(cmd, &ctx).await,
+        Command::Export(args) => export::run(&args, &ctx).await,
+        Command::Bench(BenchCmd::Export { steps }) => bench_export::run(steps).await,
         other => anyhow::bail!("{other:?}: this subcommand is not implemented in this build yet"),
     }
 }
