@@ -83,8 +83,8 @@ pub struct StepOutcome {
 /// ).unwrap();
 /// // scores 1, 0.5, 0.1 → p = 1/5, 1/5, 3/5; thresholds 1/6, 1/4, 1/2
 /// assert_eq!(out.p_values, vec![0.2, 0.2, 0.6]);
-/// assert_eq!(out.kept, vec![false, false, false]); // 0.2 > 1/6: nothing rejected
-/// assert!(out.fallback);                          // so every frontier is kept...
+/// assert!(out.fallback);                         // 0.2 > 1/6: nothing rejected,
+/// assert_eq!(out.kept, vec![true, true, true]);   // so every frontier is kept...
 /// assert_eq!(out.chosen, Some(2));                // ...and the closest one is chosen
 /// ```
 pub fn prune_step(
