@@ -10,6 +10,22 @@ use std::time::Instant;
 /// Frontiers per synthetic step.
 const FRONTIERS: u32 = 6;
 
+/// CPU seconds (user + system) used by this process so far, from `/proc/self/stat` (Linux;
+/// `None` elsewhere). Reported beside wall time because the bench machine may be shared.
+fn cpu_seconds() -> Option<f64> {
+    let stat = std::fs::read_to_string("/proc/self/stat").ok()?;
+    // Fields after the command name (which is in parentheses and may hold spaces).
+    let rest = &stat[stat.rfind(')')? + 2..];
+    let fields: Vec<&str> = rest.split_whitespace().collect();
+    let utime: f64 = fields.get(11)?.parse().ok()?;
+    let stime: f64 = fields.get(12)?.parse().ok()?;
+    Some((utime + stime) / 100.0) // USER_HZ is 100 on Linux
+}
+
+fn cpu_since(start: Option<f64>) -> Option<f64> {
+    Some(cpu_seconds()? - start?)
+}
+
 /// Runs the bench in a temporary data folder (removed afterwards) and prints the timings as
 /// one JSON object on stdout.
 pub async fn run(steps: u32) -> anyhow::Result<()> {
@@ -40,36 +56,46 @@ async fn bench(root: &std::path::Path, steps: u32) -> anyhow::Result<()> {
 
     // agreement, as the command runs it: load the store, compute with 1000 resamples.
     let t = Instant::now();
+    let c = cpu_seconds();
     let loaded = dataset::load(&pool).await?;
     let load_s = t.elapsed().as_secs_f64();
     let report = agreement(&loaded, &AgreementOptions::default());
     let agreement_s = t.elapsed().as_secs_f64();
+    let agreement_cpu = cpu_since(c);
     drop(loaded);
 
     // export, as the command runs it: load, build every file, write the folder atomically.
     let t = Instant::now();
+    let c = cpu_seconds();
     let manifest = crate::export::export(&pool, Policy::Both, &root.join("out"), false).await?;
     let export_s = t.elapsed().as_secs_f64();
+    let export_cpu = cpu_since(c);
     let t = Instant::now();
+    let c = cpu_seconds();
     let by_cat = crate::export::export(&pool, Policy::Both, &root.join("out-cat"), true).await?;
     let export_cat_s = t.elapsed().as_secs_f64();
+    let export_cat_cpu = cpu_since(c);
     pool.close().await;
 
+    let cpu = |v: Option<f64>| v.map(|x| format!("{x:.2} s")).unwrap_or_else(|| "?".into());
     let frontiers = steps as u64 * FRONTIERS as u64;
     eprintln!(
         "synthetic store: {steps} steps, {frontiers} frontiers, 2 annotators ({generate_s:.1} s to generate)"
     );
     eprintln!(
-        "agreement (load {load_s:.3} s + 1000 bootstrap resamples): {agreement_s:.3} s  [kappa {:.3}, items {}]",
+        "agreement (load {load_s:.3} s + 1000 bootstrap resamples): {agreement_s:.3} s wall, {} CPU  [kappa {:.3}, items {}]",
+        cpu(agreement_cpu),
         report.cohen_kappa.unwrap_or(f64::NAN),
         report.items
     );
     eprintln!(
-        "export --policy both: {export_s:.3} s  [N = {}]",
+        "export --policy both: {export_s:.3} s wall, {} CPU  [N = {}]",
+        cpu(export_cpu),
         manifest.n
     );
     eprintln!(
-        "export --policy both --by-category: {export_cat_s:.3} s  [{} category files]",
+        "export --policy both --by-category: {export_cat_s:.3} s wall, {} CPU  [{} category files]",
+        cpu(export_cat_cpu),
         by_cat.categories.len()
     );
     println!(
@@ -82,6 +108,9 @@ async fn bench(root: &std::path::Path, steps: u32) -> anyhow::Result<()> {
             "agreement_s": agreement_s,
             "export_s": export_s,
             "export_by_category_s": export_cat_s,
+            "agreement_cpu_s": agreement_cpu,
+            "export_cpu_s": export_cpu,
+            "export_by_category_cpu_s": export_cat_cpu,
             "pool_n": manifest.n,
             "items": report.items,
         })
