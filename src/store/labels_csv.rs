@@ -5,7 +5,10 @@
 //! annotator, a malformed step or label, a repeated row) and reports every problem with its CSV
 //! line number; then it applies all rows in one transaction or none. Each new or changed label
 //! gets a `label_history` row with source `import`; rows equal to the current label change
-//! nothing. Export writes every current label, sorted by episode id, step number, frontier
+//! nothing. Only accounts with the `annotator` role can be named (adjudicators' decisions are
+//! adjudications, not labels); revoked annotators' historical labels can still be imported.
+//! Line numbers are physical lines of the file (1 is the header; quoted fields spanning lines
+//! and blank lines are counted). Export writes every current label, sorted by episode id, step number, frontier
 //! position and annotator name, so `export` → `import` on the same store is a no-op.
 
 use crate::calib::policy::Label;
