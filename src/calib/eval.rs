@@ -1632,9 +1632,26 @@ mod tests {
         want.sort_by(f64::total_cmp);
         assert_eq!(p.pool_scores(Some(&flips)), want);
         assert_eq!(p.inversions(1.0, 5, 0).len(), n);
+        // At level 1 the judging pools are the complement ones, and judging still uses the
+        // clean labels: the same as judging with those pools directly.
+        let direct = p
+            .judge(&p.fold_pools(Some(&flips), EcdfMode::Pooled), s)
+            .unwrap();
         for r in a.reps.iter().filter(|r| r.level == 2) {
             assert_eq!(r.pool_n, want.len());
+            for (got, want) in r.summaries.iter().zip(&direct.summaries) {
+                for m in Metric::ALL
+                    .iter()
+                    .filter(|m| **m != Metric::SameAsCleanRate)
+                {
+                    assert_eq!(got.stat(*m), want.stat(*m), "{m:?}");
+                }
+            }
         }
+        assert_ne!(
+            direct.summaries[0].mean(Metric::KeptMean),
+            a.clean.summaries[0].mean(Metric::KeptMean)
+        );
     }
 
     #[test]
