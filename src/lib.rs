@@ -10,3 +10,4 @@ pub mod commands;
 pub mod images;
 pub mod prune_line;
 pub mod store;
+pub mod web;

@@ -1,11 +1,14 @@
 //! One module per subcommand; `run` dispatches the parsed command line.
 
-use crate::cli::{Cli, Command, EcdfCmd};
+use crate::cli::{BenchCmd, Cli, Command, EcdfCmd};
 use crate::store::DataDir;
 use std::fmt;
 
+pub mod annotators;
+pub mod bench_serve;
 pub mod ecdf;
 pub mod prune;
+pub mod serve;
 
 /// What every command gets: where the data folder is.
 #[derive(Debug, Clone)]
@@ -48,9 +51,13 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
     }
 }
 
-async fn run_async(command: Command, _ctx: Ctx) -> anyhow::Result<()> {
-    #[allow(clippy::match_single_binding)]
+async fn run_async(command: Command, ctx: Ctx) -> anyhow::Result<()> {
     match command {
+        Command::Serve(args) => serve::run(&args, &ctx).await,
+        Command::Annotators(cmd) => annotators::run(&cmd, &ctx).await,
+        Command::Bench(BenchCmd::Serve { clients, seconds }) => {
+            bench_serve::run(clients, seconds).await
+        }
         other => anyhow::bail!("{other:?}: this subcommand is not implemented in this build yet"),
     }
 }

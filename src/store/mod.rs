@@ -10,7 +10,10 @@ use std::path::{Path, PathBuf};
 use std::str::FromStr;
 use std::time::Duration;
 
+pub mod accounts;
+pub mod annotate;
 pub mod dataset;
+pub mod queue;
 pub mod synth;
 
 /// The schema, embedded at compile time from `migrations/`.

@@ -1,0 +1,59 @@
+//! `ptp-calib annotators add|list|revoke`.
+
+use super::Ctx;
+use crate::cli::AnnotatorsCmd;
+use crate::store::{self, accounts};
+
+/// Runs an `annotators` subcommand.
+pub async fn run(cmd: &AnnotatorsCmd, ctx: &Ctx) -> anyhow::Result<()> {
+    let pool = store::open(&ctx.data).await?;
+    match cmd {
+        AnnotatorsCmd::Add {
+            name,
+            role,
+            json,
+            base_url,
+        } => {
+            let token = accounts::create(&pool, name, role.as_str()).await?;
+            let login_url = format!("{}/login?token={token}", base_url.trim_end_matches('/'));
+            if *json {
+                println!(
+                    "{}",
+                    serde_json::json!({"name": name, "role": role.as_str(), "token": token, "login_url": login_url})
+                );
+            } else {
+                println!("Created {} account {name:?}.", role.as_str());
+                println!("Token (shown this once; only its hash is stored): {token}");
+                println!("Login link: {login_url}");
+            }
+        }
+        AnnotatorsCmd::List { json } => {
+            let rows = accounts::list(&pool).await?;
+            if *json {
+                println!("{}", serde_json::to_string(&rows)?);
+            } else if rows.is_empty() {
+                println!("No accounts. Create one with `ptp-calib annotators add NAME`.");
+            } else {
+                println!("{:<24} {:<12} {:<22} status", "name", "role", "created");
+                for r in rows {
+                    let status = if r.revoked_at_ms.is_some() {
+                        "revoked"
+                    } else {
+                        "active"
+                    };
+                    println!(
+                        "{:<24} {:<12} {:<22} {status}",
+                        r.name,
+                        r.role,
+                        crate::web::annotate::fmt_ms(&r.created_at_ms)
+                    );
+                }
+            }
+        }
+        AnnotatorsCmd::Revoke { name } => {
+            accounts::revoke(&pool, name).await?;
+            println!("Revoked {name:?}: its token and sessions no longer work.");
+        }
+    }
+    Ok(())
+}

@@ -1,0 +1,341 @@
+//! `ptp-calib bench serve`: simulated annotators against a live server on loopback.
+//!
+//! Starts the server in-process on `127.0.0.1:0` over a temporary data folder holding a
+//! synthetic store of 10,000 steps × 7 frontiers, then:
+//! 1. measures the step page's server time (the router called directly, no network) on that
+//!    store;
+//! 2. runs `clients` annotators for `seconds`, each looping `GET /api/next` → `GET /steps/{id}`
+//!    (the HTML page) → `PUT /api/steps/{id}/labels`, and prints p50/p99 latencies and PUTs/s;
+//! 3. checks every acknowledged PUT is in the database exactly as acknowledged, that no step has
+//!    more annotators than it needs, and `PRAGMA integrity_check`.
+
+use crate::store::synth::{self, SynthSpec};
+use crate::store::{self, DataDir, accounts};
+use crate::web::{self, AppState};
+use anyhow::{Context, bail};
+use axum::body::Body;
+use axum::http::{Request, header};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use std::collections::BTreeSet;
+use std::time::{Duration, Instant};
+use tower::ServiceExt;
+
+const STEPS: u32 = 10_000;
+const FRONTIERS: u32 = 7;
+const PER_STEP: u32 = 2;
+
+struct TempDir(std::path::PathBuf);
+
+impl Drop for TempDir {
+    fn drop(&mut self) {
+        let _ = std::fs::remove_dir_all(&self.0);
+    }
+}
+
+/// Percentile (nearest rank) of sorted durations, in milliseconds.
+pub fn percentile_ms(sorted: &[Duration], p: f64) -> f64 {
+    if sorted.is_empty() {
+        return f64::NAN;
+    }
+    let rank = ((p / 100.0) * sorted.len() as f64).ceil() as usize;
+    sorted[rank.clamp(1, sorted.len()) - 1].as_secs_f64() * 1000.0
+}
+
+/// One acknowledged write.
+struct Ack {
+    step: i64,
+    annotator: i64,
+    bad: Vec<String>,
+}
+
+#[derive(Default)]
+struct ClientStats {
+    next: Vec<Duration>,
+    page: Vec<Duration>,
+    put: Vec<Duration>,
+    acks: Vec<Ack>,
+    errors: u64,
+}
+
+/// Runs the benchmark and prints its figures.
+pub async fn run(clients: u32, seconds: u64) -> anyhow::Result<()> {
+    let root = std::env::temp_dir().join(format!(
+        "ptp-bench-serve-{}-{}",
+        std::process::id(),
+        store::now_ms()
+    ));
+    let _guard = TempDir(root.clone());
+    let data = DataDir::new(&root);
+    let pool = store::open(&data).await?;
+    let t = Instant::now();
+    synth::generate(
+        &pool,
+        &data,
+        &SynthSpec {
+            steps: STEPS,
+            frontiers_per_step: FRONTIERS,
+            annotators: vec![],
+            disagreement: 0.0,
+            seed: 7,
+        },
+    )
+    .await?;
+    eprintln!(
+        "synthetic store: {STEPS} steps x {FRONTIERS} frontiers in {:.1}s",
+        t.elapsed().as_secs_f64()
+    );
+    let state = AppState::new(pool.clone(), data.clone(), PER_STEP, None);
+    let app = web::router(state);
+
+    // 1. Step page server time on 10,000 steps.
+    let probe_token = accounts::create(&pool, "probe", "annotator").await?;
+    let probe = accounts::by_token(&pool, &probe_token)
+        .await?
+        .context("probe account")?;
+    let sid = accounts::open_session(&pool, probe.id).await?;
+    let cookie = format!("{}={sid}", web::auth::COOKIE);
+    let samples = 2000i64;
+    let step_ids: Vec<i64> = sqlx::query_scalar("SELECT id FROM steps ORDER BY id DESC LIMIT ?")
+        .bind(samples)
+        .fetch_all(&pool)
+        .await?;
+    let get_page = |id: i64| {
+        Request::get(format!("/steps/{id}"))
+            .header(header::COOKIE, &cookie)
+            .body(Body::empty())
+            .expect("request")
+    };
+    for &id in &step_ids {
+        // First open takes the lease (a write); the timed loop measures the steady state.
+        let r = app.clone().oneshot(get_page(id)).await?;
+        if !r.status().is_success() {
+            bail!("step page {id}: {}", r.status());
+        }
+    }
+    let mut page_times = Vec::with_capacity(step_ids.len());
+    for &id in &step_ids {
+        let t = Instant::now();
+        let r = app.clone().oneshot(get_page(id)).await?;
+        let _ = axum::body::to_bytes(r.into_body(), usize::MAX).await?;
+        page_times.push(t.elapsed());
+    }
+    page_times.sort();
+    println!(
+        "step page server time, {STEPS} steps in store: median {:.2} ms, p99 {:.2} ms ({} requests, router called in-process)",
+        percentile_ms(&page_times, 50.0),
+        percentile_ms(&page_times, 99.0),
+        page_times.len()
+    );
+    sqlx::query("DELETE FROM step_leases WHERE annotator_id = ?")
+        .bind(probe.id)
+        .execute(&pool)
+        .await?;
+
+    // 2. The load.
+    let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await?;
+    let addr = listener.local_addr()?;
+    let server = tokio::spawn(async move { axum::serve(listener, app).await });
+    let base = format!("http://{addr}");
+    let mut accounts_ = Vec::new();
+    for i in 0..clients {
+        let name = format!("bench-{i:02}");
+        let token = accounts::create(&pool, &name, "annotator").await?;
+        let id = accounts::by_token(&pool, &token)
+            .await?
+            .context("account")?
+            .id;
+        let sid = accounts::open_session(&pool, id).await?;
+        accounts_.push((id, token, format!("{}={sid}", web::auth::COOKIE)));
+    }
+    let http = reqwest::Client::builder()
+        .pool_max_idle_per_host(clients as usize * 2)
+        .build()?;
+    let start = Instant::now();
+    let deadline = start + Duration::from_secs(seconds);
+    let mut tasks = Vec::new();
+    for (i, (id, token, cookie)) in accounts_.into_iter().enumerate() {
+        let http = http.clone();
+        let base = base.clone();
+        tasks.push(tokio::spawn(async move {
+            client(http, base, id, token, cookie, i as u64, deadline).await
+        }));
+    }
+    let mut all = ClientStats::default();
+    for t in tasks {
+        let s = t.await??;
+        all.next.extend(s.next);
+        all.page.extend(s.page);
+        all.put.extend(s.put);
+        all.acks.extend(s.acks);
+        all.errors += s.errors;
+    }
+    let elapsed = start.elapsed().as_secs_f64();
+    server.abort();
+    for v in [&mut all.next, &mut all.page, &mut all.put] {
+        v.sort();
+    }
+    println!(
+        "{clients} clients for {elapsed:.1}s over loopback (next -> GET /steps/{{id}} -> PUT labels):"
+    );
+    for (name, v) in [
+        ("GET /api/next", &all.next),
+        ("GET /steps/{id}", &all.page),
+        ("PUT /api/steps/{id}/labels", &all.put),
+    ] {
+        println!(
+            "  {name:<28} n={:<7} p50 {:>6.2} ms  p99 {:>6.2} ms",
+            v.len(),
+            percentile_ms(v, 50.0),
+            percentile_ms(v, 99.0)
+        );
+    }
+    println!(
+        "  label PUTs/s: {:.0} ({} acknowledged, {} errors)",
+        all.acks.len() as f64 / elapsed,
+        all.acks.len(),
+        all.errors
+    );
+
+    // 3. Nothing lost, nothing duplicated.
+    let (lost, dup, over) = verify(&pool, &all.acks).await?;
+    let integrity: String = sqlx::query_scalar("PRAGMA integrity_check")
+        .fetch_one(&pool)
+        .await?;
+    println!(
+        "  verification: {lost} lost or wrong, {dup} duplicated, {over} steps over {PER_STEP} annotators, integrity_check {integrity}"
+    );
+    pool.close().await;
+    if lost + dup + over > 0 || integrity != "ok" || all.errors > 0 {
+        bail!("verification failed");
+    }
+    Ok(())
+}
+
+async fn client(
+    http: reqwest::Client,
+    base: String,
+    annotator: i64,
+    token: String,
+    cookie: String,
+    seed: u64,
+    deadline: Instant,
+) -> anyhow::Result<ClientStats> {
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    let mut s = ClientStats::default();
+    let auth = format!("Bearer {token}");
+    while Instant::now() < deadline {
+        let t = Instant::now();
+        let r = http
+            .get(format!("{base}/api/next"))
+            .header(header::AUTHORIZATION, &auth)
+            .send()
+            .await?;
+        if !r.status().is_success() {
+            s.errors += 1;
+            continue;
+        }
+        let v: serde_json::Value = r.json().await?;
+        s.next.push(t.elapsed());
+        let Some(step) = v["step_id"].as_i64() else {
+            break;
+        };
+        let t = Instant::now();
+        let r = http
+            .get(format!("{base}/steps/{step}"))
+            .header(header::COOKIE, &cookie)
+            .send()
+            .await?;
+        let ok = r.status().is_success();
+        let _ = r.bytes().await?;
+        if !ok {
+            s.errors += 1;
+            continue;
+        }
+        s.page.push(t.elapsed());
+        let bad: Vec<String> = (0..FRONTIERS)
+            .filter(|_| rng.random_bool(0.4))
+            .map(|i| ((b'A' + i as u8) as char).to_string())
+            .collect();
+        let t = Instant::now();
+        let r = http
+            .put(format!("{base}/api/steps/{step}/labels"))
+            .header(header::AUTHORIZATION, &auth)
+            .json(&serde_json::json!({"bad": bad, "flag": null}))
+            .send()
+            .await?;
+        let ok = r.status().is_success();
+        let _ = r.bytes().await?;
+        if ok {
+            s.put.push(t.elapsed());
+            s.acks.push(Ack {
+                step,
+                annotator,
+                bad,
+            });
+        } else {
+            s.errors += 1;
+        }
+    }
+    Ok(s)
+}
+
+/// Checks acknowledged writes against the database: (lost or different, duplicated rows,
+/// steps with more than `PER_STEP` annotators).
+async fn verify(pool: &sqlx::SqlitePool, acks: &[Ack]) -> anyhow::Result<(u64, u64, u64)> {
+    let mut lost = 0;
+    for a in acks {
+        let rows: Vec<(String, String)> = sqlx::query_as(
+            "SELECT f.letter, l.label FROM frontiers f LEFT JOIN labels l \
+             ON l.frontier_id = f.id AND l.annotator_id = ? WHERE f.step_id = ?",
+        )
+        .bind(a.annotator)
+        .bind(a.step)
+        .fetch_all(pool)
+        .await?;
+        let want: BTreeSet<&str> = a.bad.iter().map(String::as_str).collect();
+        let ok = rows.len() == FRONTIERS as usize
+            && rows.iter().all(|(letter, label)| {
+                label
+                    == if want.contains(letter.as_str()) {
+                        "bad"
+                    } else {
+                        "not_bad"
+                    }
+            });
+        if !ok {
+            lost += 1;
+        }
+    }
+    let (total, distinct): (i64, i64) = sqlx::query_as(
+        "SELECT count(*), count(DISTINCT frontier_id || ':' || annotator_id) FROM labels",
+    )
+    .fetch_one(pool)
+    .await?;
+    let acked: BTreeSet<(i64, i64)> = acks.iter().map(|a| (a.step, a.annotator)).collect();
+    let expected = acked.len() as i64 * i64::from(FRONTIERS);
+    let dup = (total - distinct) + (total - expected).max(0);
+    let over: i64 = sqlx::query_scalar(
+        "SELECT count(*) FROM (SELECT f.step_id FROM labels l JOIN frontiers f ON f.id = l.frontier_id \
+         GROUP BY f.step_id HAVING count(DISTINCT l.annotator_id) > ?)",
+    )
+    .bind(i64::from(PER_STEP))
+    .fetch_one(pool)
+    .await?;
+    Ok((lost, dup as u64, over as u64))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::percentile_ms;
+    use std::time::Duration;
+
+    #[test]
+    fn percentiles() {
+        let v: Vec<Duration> = (1..=100).map(Duration::from_millis).collect();
+        assert_eq!(percentile_ms(&v, 50.0), 50.0);
+        assert_eq!(percentile_ms(&v, 99.0), 99.0);
+        assert_eq!(percentile_ms(&v, 100.0), 100.0);
+        assert!(percentile_ms(&[], 50.0).is_nan());
+    }
+}

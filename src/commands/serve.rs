@@ -1,0 +1,92 @@
+//! `ptp-calib serve`: the annotation web app and the JSON API on one address.
+
+use super::Ctx;
+use crate::cli::ServeArgs;
+use crate::store::{self, DataDir, accounts};
+use crate::web::{self, AppState};
+use anyhow::Context;
+use sqlx::SqlitePool;
+
+/// The demo accounts `serve --demo` creates and prints login links for.
+pub const DEMO_ACCOUNTS: [(&str, &str); 3] = [
+    ("ana", "annotator"),
+    ("ben", "annotator"),
+    ("admin", "admin"),
+];
+
+/// Runs the server until Ctrl-C.
+pub async fn run(args: &ServeArgs, ctx: &Ctx) -> anyhow::Result<()> {
+    let fresh = ctx.data.is_fresh();
+    let pool = store::open(&ctx.data).await?;
+    let ecdf = args
+        .ecdf
+        .as_deref()
+        .map(super::prune::load_ecdf)
+        .transpose()?;
+    let base = base_url(args);
+    if args.demo {
+        if fresh {
+            prepare_demo(&pool, &ctx.data).await?;
+        }
+        print_demo_logins(&pool, &base).await?;
+    }
+    let listener = tokio::net::TcpListener::bind(args.addr)
+        .await
+        .with_context(|| format!("cannot listen on {}", args.addr))?;
+    let addr = listener.local_addr()?;
+    let state = AppState::new(pool, ctx.data.clone(), args.per_step, ecdf);
+    eprintln!(
+        "ptp-calib serving {} on http://{addr} ({} annotators per step{})",
+        ctx.data.root().display(),
+        args.per_step,
+        if args.ecdf.is_some() {
+            ", POST /api/prune enabled"
+        } else {
+            ""
+        }
+    );
+    axum::serve(listener, web::router(state))
+        .with_graceful_shutdown(async {
+            let _ = tokio::signal::ctrl_c().await;
+        })
+        .await
+        .context("server failed")?;
+    Ok(())
+}
+
+/// The base of printed login links: `--base-url`, else `http://ADDR`.
+pub fn base_url(args: &ServeArgs) -> String {
+    args.base_url
+        .clone()
+        .unwrap_or_else(|| format!("http://{}", args.addr))
+        .trim_end_matches('/')
+        .to_string()
+}
+
+/// Prepares a fresh data folder for the demo: the demo accounts (two annotators and an admin).
+pub async fn prepare_demo(pool: &SqlitePool, data: &DataDir) -> anyhow::Result<()> {
+    let _ = data;
+    // The demo run import goes here (demo::write_demo + store::import::import_run, at merge).
+    for (name, role) in DEMO_ACCOUNTS {
+        match accounts::create(pool, name, role).await {
+            Ok(_) | Err(accounts::AccountError::Exists(_)) => {}
+            Err(e) => return Err(e.into()),
+        }
+    }
+    Ok(())
+}
+
+/// Mints fresh tokens for the demo accounts (so the printed links always work; only hashes are
+/// stored) and prints their login links.
+pub async fn print_demo_logins(pool: &SqlitePool, base: &str) -> anyhow::Result<()> {
+    println!("Demo accounts (fresh tokens each start; old demo links stop working):");
+    for (name, role) in DEMO_ACCOUNTS {
+        let token = match accounts::rotate_token(pool, name).await {
+            Ok(t) => t,
+            Err(accounts::AccountError::Unknown(_)) => accounts::create(pool, name, role).await?,
+            Err(e) => return Err(e.into()),
+        };
+        println!("  {name:<6} ({role:<9})  {base}/login?token={token}");
+    }
+    Ok(())
+}

@@ -1,0 +1,297 @@
+//! The labelling pages: `/` (next step), the step page, saving, the lease heartbeat, the
+//! prefetch hint and "my recent steps". Pages work without JavaScript (plain forms); the small
+//! script in `static/app.js` adds keys, save status, retries and prefetching.
+
+use super::AppState;
+use super::auth::{PageUser, SameOrigin};
+use super::error::{AppError, PageError};
+use crate::store::accounts::Account;
+use crate::store::annotate::{self, HistoryRow, MyStep, Source, StepView};
+use crate::store::queue::{self, Access};
+use askama::Template;
+use askama_web::WebTemplate;
+use axum::extract::{Path, State};
+use axum::http::{HeaderMap, header};
+use axum::response::{IntoResponse, Redirect, Response};
+use axum::routing::{get, post};
+use axum::{Form, Json, Router};
+use serde_json::json;
+
+/// Routes of this area.
+pub fn router() -> Router<AppState> {
+    Router::new()
+        .route("/", get(home))
+        .route("/steps/{step_id}", get(step_page).post(save))
+        .route("/steps/{step_id}/lease", post(heartbeat))
+        .route("/steps/{step_id}/prefetch", get(prefetch))
+        .route("/mine", get(mine))
+}
+
+fn require_labeller(a: &Account) -> Result<(), AppError> {
+    if a.labels() {
+        Ok(())
+    } else {
+        Err(AppError::Forbidden(
+            "only annotator and adjudicator accounts label steps",
+        ))
+    }
+}
+
+#[derive(Template, WebTemplate)]
+#[template(path = "pages/nothing_left.html")]
+struct NothingLeft {
+    user: Account,
+    done: i64,
+}
+
+/// `/`: an annotator goes to their next step (or learns nothing is left); an admin to progress.
+async fn home(
+    State(state): State<AppState>,
+    PageUser(user): PageUser,
+) -> Result<Response, PageError> {
+    if user.is_admin() {
+        return Ok(Redirect::to("/progress").into_response());
+    }
+    match queue::next_step(state.pool(), user.id, state.per_step()).await? {
+        Some(step) => Ok(Redirect::to(&format!("/steps/{step}")).into_response()),
+        None => {
+            let done = annotate::my_done(state.pool(), user.id).await?;
+            Ok(NothingLeft { user, done }.into_response())
+        }
+    }
+}
+
+/// A frontier card as the template needs it.
+pub struct Card {
+    /// Letter.
+    pub letter: String,
+    /// Thumbnail URL (the full image when no thumbnail exists).
+    pub thumb_url: String,
+    /// Full-resolution URL.
+    pub image_url: String,
+    /// Currently labelled bad by this annotator.
+    pub bad: bool,
+}
+
+/// The cards of a step, in position order.
+pub fn cards(view: &StepView) -> Vec<Card> {
+    view.frontiers
+        .iter()
+        .map(|f| Card {
+            letter: f.letter.clone(),
+            thumb_url: if f.has_thumb {
+                format!("/thumbs/{}", f.image_sha256)
+            } else {
+                format!("/images/{}", f.image_sha256)
+            },
+            image_url: format!("/images/{}", f.image_sha256),
+            bad: view.labels.get(&f.letter).is_some_and(|l| l == "bad"),
+        })
+        .collect()
+}
+
+#[derive(Template, WebTemplate)]
+#[template(path = "pages/step.html")]
+struct StepPage {
+    user: Account,
+    view: StepView,
+    cards: Vec<Card>,
+    map_url: Option<String>,
+    saved: bool,
+    prev: Option<i64>,
+    history: Vec<HistoryRow>,
+    my_done: i64,
+    steps_total: i64,
+    steps_done: i64,
+    percent: i64,
+    flag_key: &'static str,
+}
+
+impl StepPage {
+    fn when(&self, ms: &i64) -> String {
+        fmt_ms(ms)
+    }
+}
+
+/// Opens a step for this annotator or explains why not.
+async fn open_step(state: &AppState, user: &Account, step_id: i64) -> Result<Access, AppError> {
+    require_labeller(user)?;
+    match queue::open(state.pool(), step_id, user.id, state.per_step()).await? {
+        Access::Missing => Err(AppError::NotFound),
+        Access::Full => Err(AppError::Conflict(
+            "this step already has all the annotators it needs".into(),
+        )),
+        a => Ok(a),
+    }
+}
+
+/// `GET /steps/{step_id}`: the step page.
+async fn step_page(
+    State(state): State<AppState>,
+    PageUser(user): PageUser,
+    Path(step_id): Path<i64>,
+) -> Result<Response, PageError> {
+    let access = open_step(&state, &user, step_id).await?;
+    let pool = state.pool();
+    let view = annotate::step_view(pool, step_id, user.id)
+        .await?
+        .ok_or(AppError::NotFound)?;
+    let prev = annotate::previous_step(pool, user.id, step_id).await?;
+    let history = annotate::my_history(pool, step_id, user.id).await?;
+    let my_done = annotate::my_done(pool, user.id).await?;
+    let counts = annotate::counts(pool, state.per_step()).await?;
+    let percent = (counts.steps_done * 100)
+        .checked_div(counts.steps)
+        .unwrap_or(100);
+    let flag_key = if view
+        .frontiers
+        .iter()
+        .any(|f| f.letter.eq_ignore_ascii_case("f"))
+    {
+        "Shift+F"
+    } else {
+        "F"
+    };
+    let page = StepPage {
+        cards: cards(&view),
+        map_url: view.map_sha256.as_ref().map(|s| format!("/images/{s}")),
+        saved: access == Access::Mine,
+        prev,
+        history,
+        my_done,
+        steps_total: counts.steps,
+        steps_done: counts.steps_done,
+        percent,
+        flag_key,
+        user,
+        view,
+    };
+    Ok(([(header::CACHE_CONTROL, "no-store")], page).into_response())
+}
+
+fn wants_json(headers: &HeaderMap) -> bool {
+    headers
+        .get(header::ACCEPT)
+        .and_then(|v| v.to_str().ok())
+        .is_some_and(|v| v.contains("application/json"))
+}
+
+/// `POST /steps/{step_id}`: the step form. Fields: `bad` (repeated letters), `flag` (reason,
+/// empty = none), `then` (`next` to go on, anything else to stay). Answers JSON to the script
+/// (`Accept: application/json`), a redirect to a plain form.
+async fn save(
+    _: SameOrigin,
+    State(state): State<AppState>,
+    PageUser(user): PageUser,
+    Path(step_id): Path<i64>,
+    headers: HeaderMap,
+    Form(fields): Form<Vec<(String, String)>>,
+) -> Response {
+    let json = wants_json(&headers);
+    let result = async {
+        require_labeller(&user)?;
+        let bad: Vec<String> = fields
+            .iter()
+            .filter(|(k, _)| k == "bad")
+            .map(|(_, v)| v.clone())
+            .collect();
+        let flag = fields
+            .iter()
+            .find(|(k, _)| k == "flag")
+            .map(|(_, v)| v.as_str());
+        let saved = annotate::save_labels(
+            state.pool(),
+            step_id,
+            user.id,
+            state.per_step(),
+            &bad,
+            flag,
+            Source::Web,
+        )
+        .await?;
+        Ok::<_, AppError>(saved)
+    }
+    .await;
+    let go_next = fields.iter().any(|(k, v)| k == "then" && v == "next");
+    match (result, json) {
+        (Ok(saved), true) => Json(json!({
+            "saved": true,
+            "labels": saved.labels,
+            "flag": saved.flag,
+            "changed": saved.changed,
+            "next": if go_next { "/".to_string() } else { format!("/steps/{step_id}") },
+        }))
+        .into_response(),
+        (Ok(_), false) if go_next => Redirect::to("/").into_response(),
+        (Ok(_), false) => Redirect::to(&format!("/steps/{step_id}")).into_response(),
+        (Err(e), true) => e.into_response(),
+        (Err(e), false) => PageError(e).into_response(),
+    }
+}
+
+/// `POST /steps/{step_id}/lease`: the page's heartbeat renews the lease while it is open.
+async fn heartbeat(
+    _: SameOrigin,
+    State(state): State<AppState>,
+    PageUser(user): PageUser,
+    Path(step_id): Path<i64>,
+) -> Result<Json<serde_json::Value>, AppError> {
+    require_labeller(&user)?;
+    let held = queue::renew(state.pool(), step_id, user.id, state.per_step()).await?;
+    if held {
+        Ok(Json(json!({"held": true})))
+    } else {
+        Err(AppError::Conflict("this step cannot be held".into()))
+    }
+}
+
+/// `GET /steps/{step_id}/prefetch`: image URLs of the step `next` would most likely give after
+/// this one (not leased), so the script can warm the browser cache.
+async fn prefetch(
+    State(state): State<AppState>,
+    PageUser(user): PageUser,
+    Path(step_id): Path<i64>,
+) -> Result<Json<serde_json::Value>, AppError> {
+    require_labeller(&user)?;
+    let next = queue::peek_after(state.pool(), user.id, state.per_step(), step_id).await?;
+    let mut urls = Vec::new();
+    if let Some(next) = next
+        && let Some(view) = annotate::step_view(state.pool(), next, user.id).await?
+    {
+        if let Some(m) = &view.map_sha256 {
+            urls.push(format!("/images/{m}"));
+        }
+        urls.extend(cards(&view).into_iter().map(|c| c.thumb_url));
+    }
+    Ok(Json(json!({ "urls": urls })))
+}
+
+#[derive(Template, WebTemplate)]
+#[template(path = "pages/mine.html")]
+struct MinePage {
+    user: Account,
+    steps: Vec<MyStep>,
+}
+
+impl MinePage {
+    fn when(&self, ms: &i64) -> String {
+        fmt_ms(ms)
+    }
+}
+
+/// `GET /mine`: my recent steps, to reopen and change.
+async fn mine(
+    State(state): State<AppState>,
+    PageUser(user): PageUser,
+) -> Result<Response, PageError> {
+    require_labeller(&user)?;
+    let steps = annotate::my_recent(state.pool(), user.id, 200).await?;
+    Ok(MinePage { user, steps }.into_response())
+}
+
+/// Formats Unix milliseconds as `YYYY-MM-DD HH:MM:SS UTC` for templates.
+pub fn fmt_ms(ms: &i64) -> String {
+    let t = std::time::UNIX_EPOCH + std::time::Duration::from_millis((*ms).max(0) as u64);
+    let s = humantime::format_rfc3339_seconds(t).to_string();
+    s.replace('T', " ").replace('Z', " UTC")
+}

@@ -1,0 +1,177 @@
+//! The JSON API (SPEC section 11). Every route needs `Authorization: Bearer TOKEN`; the
+//! annotator is always the token's owner, so writing on someone else's behalf is impossible.
+
+use super::AppState;
+use super::annotate::cards;
+use super::auth::ApiUser;
+use super::error::AppError;
+use crate::calib::holm::Alpha;
+use crate::prune_line::{ImageAccess, Scratch, answer, parse_step};
+use crate::store::accounts::Account;
+use crate::store::annotate::{self, Source};
+use crate::store::queue::{self, Access};
+use axum::extract::rejection::JsonRejection;
+use axum::extract::{Path, Query, State};
+use axum::routing::{get, post, put};
+use axum::{Json, Router};
+use serde::Deserialize;
+use serde_json::{Value, json};
+
+/// Routes of this area (nested under `/api`).
+pub fn router() -> Router<AppState> {
+    Router::new()
+        .route("/next", get(next))
+        .route("/steps/{step_id}", get(step))
+        .route("/steps/{step_id}/labels", put(put_labels))
+        .route("/progress", get(progress))
+        .route("/prune", post(prune))
+        .fallback(|| async { AppError::NotFound })
+}
+
+fn require_labeller(a: &Account) -> Result<(), AppError> {
+    if a.labels() {
+        Ok(())
+    } else {
+        Err(AppError::Forbidden(
+            "only annotator and adjudicator accounts label steps",
+        ))
+    }
+}
+
+async fn next(
+    State(state): State<AppState>,
+    ApiUser(user): ApiUser,
+) -> Result<Json<Value>, AppError> {
+    require_labeller(&user)?;
+    let step = queue::next_step(state.pool(), user.id, state.per_step()).await?;
+    Ok(Json(json!({ "step_id": step })))
+}
+
+async fn step(
+    State(state): State<AppState>,
+    ApiUser(user): ApiUser,
+    Path(step_id): Path<i64>,
+) -> Result<Json<Value>, AppError> {
+    require_labeller(&user)?;
+    match queue::open(state.pool(), step_id, user.id, state.per_step()).await? {
+        Access::Missing => return Err(AppError::NotFound),
+        Access::Full => {
+            return Err(AppError::Conflict(
+                "this step already has all the annotators it needs".into(),
+            ));
+        }
+        _ => {}
+    }
+    let view = annotate::step_view(state.pool(), step_id, user.id)
+        .await?
+        .ok_or(AppError::NotFound)?;
+    let frontiers: Vec<Value> = cards(&view)
+        .into_iter()
+        .map(|c| json!({"id": c.letter, "image_url": c.image_url, "thumb_url": c.thumb_url}))
+        .collect();
+    Ok(Json(json!({
+        "step_id": view.step_id,
+        "episode_id": view.episode_id,
+        "step": view.step,
+        "question": view.question,
+        "category": view.category,
+        "map_url": view.map_sha256.as_ref().map(|s| format!("/images/{s}")),
+        "frontiers": frontiers,
+        "labels": view.labels,
+        "flag": view.flag,
+    })))
+}
+
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+struct LabelsBody {
+    bad: Vec<String>,
+    #[serde(default)]
+    flag: Option<String>,
+}
+
+async fn put_labels(
+    State(state): State<AppState>,
+    ApiUser(user): ApiUser,
+    Path(step_id): Path<i64>,
+    body: Result<Json<LabelsBody>, JsonRejection>,
+) -> Result<Json<Value>, AppError> {
+    require_labeller(&user)?;
+    let Json(body) = body.map_err(|e| AppError::Unprocessable {
+        field: "body".into(),
+        message: e.body_text(),
+    })?;
+    let saved = annotate::save_labels(
+        state.pool(),
+        step_id,
+        user.id,
+        state.per_step(),
+        &body.bad,
+        body.flag.as_deref(),
+        Source::Api,
+    )
+    .await?;
+    Ok(Json(json!({
+        "step_id": step_id,
+        "labels": saved.labels,
+        "flag": saved.flag,
+        "changed": saved.changed,
+    })))
+}
+
+async fn progress(
+    State(state): State<AppState>,
+    ApiUser(user): ApiUser,
+) -> Result<Json<Value>, AppError> {
+    let counts = annotate::counts(state.pool(), state.per_step()).await?;
+    let mine = annotate::my_done(state.pool(), user.id).await?;
+    Ok(Json(json!({
+        "annotator": user.name,
+        "mine": {"steps_done": mine},
+        "overall": counts,
+        "per_step": state.per_step(),
+    })))
+}
+
+#[derive(Deserialize)]
+struct AlphaQuery {
+    alpha: Option<String>,
+}
+
+async fn prune(
+    State(state): State<AppState>,
+    ApiUser(_): ApiUser,
+    Query(q): Query<AlphaQuery>,
+    body: String,
+) -> Result<Json<Value>, AppError> {
+    let raw = q
+        .alpha
+        .ok_or_else(|| AppError::BadRequest("missing query parameter alpha".into()))?;
+    let alpha = raw
+        .parse::<f64>()
+        .ok()
+        .and_then(|a| Alpha::new(a).ok())
+        .ok_or_else(|| AppError::BadRequest(format!("alpha must be in (0, 1], got {raw:?}")))?;
+    let ecdf = state.ecdf().ok_or(AppError::Unavailable(
+        "this server has no ECDF: start it with `ptp-calib serve --ecdf FILE`",
+    ))?;
+    let step = parse_step(&body).map_err(|e| AppError::Unprocessable {
+        field: e.field.clone(),
+        message: e.message.clone(),
+    })?;
+    let mut scratch = Scratch::default();
+    let out = answer(
+        ecdf,
+        alpha,
+        state.on_empty(),
+        &step,
+        ImageAccess::Refused,
+        &mut scratch,
+        |o| serde_json::to_value(o),
+    )
+    .map_err(|e| AppError::Unprocessable {
+        field: e.field.clone(),
+        message: e.message.clone(),
+    })?;
+    Ok(Json(out.map_err(anyhow::Error::from)?))
+}

@@ -1,0 +1,299 @@
+//! Accounts on the web: login by link or pasted token, session cookies, logout, and the
+//! extractors every other handler uses (`PageUser` for pages, `ApiUser` for `/api/*`,
+//! `AnyUser` for images) plus the CSRF check (`SameOrigin`) on every state-changing form POST.
+
+use super::AppState;
+use super::error::{AppError, PageError};
+use crate::store::accounts::{self, Account};
+use askama::Template;
+use askama_web::WebTemplate;
+use axum::extract::{FromRequestParts, Query, State};
+use axum::http::request::Parts;
+use axum::http::{HeaderMap, StatusCode, header};
+use axum::response::{IntoResponse, Redirect, Response};
+use axum::routing::{get, post};
+use axum::{Form, Router};
+use serde::Deserialize;
+
+/// Name of the session cookie.
+pub const COOKIE: &str = "ptp_session";
+
+/// Routes of this area.
+pub fn router() -> Router<AppState> {
+    Router::new()
+        .route("/login", get(login_page).post(login_post))
+        .route("/logout", post(logout))
+}
+
+fn session_id(headers: &HeaderMap) -> Option<String> {
+    headers
+        .get_all(header::COOKIE)
+        .iter()
+        .filter_map(|v| v.to_str().ok())
+        .flat_map(|v| v.split(';'))
+        .filter_map(|kv| kv.trim().split_once('='))
+        .find(|(k, _)| *k == COOKIE)
+        .map(|(_, v)| v.to_string())
+        .filter(|v| v.len() == 64 && v.bytes().all(|b| b.is_ascii_hexdigit()))
+}
+
+fn bearer(headers: &HeaderMap) -> Option<&str> {
+    let v = headers.get(header::AUTHORIZATION)?.to_str().ok()?;
+    let (scheme, token) = v.split_once(' ')?;
+    scheme
+        .eq_ignore_ascii_case("bearer")
+        .then_some(token.trim())
+        .filter(|t| !t.is_empty())
+}
+
+/// A signed-in browser user (session cookie). Without one, pages redirect to `/login`.
+pub struct PageUser(pub Account);
+
+impl FromRequestParts<AppState> for PageUser {
+    type Rejection = Response;
+    async fn from_request_parts(parts: &mut Parts, state: &AppState) -> Result<Self, Response> {
+        if let Some(sid) = session_id(&parts.headers) {
+            match accounts::by_session(state.pool(), &sid).await {
+                Ok(Some(a)) => return Ok(PageUser(a)),
+                Ok(None) => {}
+                Err(e) => return Err(PageError(e.into()).into_response()),
+            }
+        }
+        Err(Redirect::to("/login").into_response())
+    }
+}
+
+/// The owner of the request's `Authorization: Bearer TOKEN`; 401 (JSON) otherwise.
+pub struct ApiUser(pub Account);
+
+impl FromRequestParts<AppState> for ApiUser {
+    type Rejection = AppError;
+    async fn from_request_parts(parts: &mut Parts, state: &AppState) -> Result<Self, AppError> {
+        let token = bearer(&parts.headers).ok_or(AppError::Unauthorized)?;
+        accounts::by_token(state.pool(), token)
+            .await?
+            .map(ApiUser)
+            .ok_or(AppError::Unauthorized)
+    }
+}
+
+/// A session or a bearer token (images are fetched by pages and API clients alike).
+pub struct AnyUser(pub Account);
+
+impl FromRequestParts<AppState> for AnyUser {
+    type Rejection = AppError;
+    async fn from_request_parts(parts: &mut Parts, state: &AppState) -> Result<Self, AppError> {
+        if let Some(token) = bearer(&parts.headers) {
+            if let Some(a) = accounts::by_token(state.pool(), token).await? {
+                return Ok(AnyUser(a));
+            }
+        } else if let Some(sid) = session_id(&parts.headers) {
+            if let Some(a) = accounts::by_session(state.pool(), &sid).await? {
+                return Ok(AnyUser(a));
+            }
+        }
+        Err(AppError::Unauthorized)
+    }
+}
+
+/// CSRF defence for state-changing browser requests, on top of the SameSite=Strict cookie:
+/// the `Origin` (or, failing that, `Referer`) must name this server's own host. A request that
+/// carries neither is refused too.
+pub struct SameOrigin;
+
+fn authority(url: &str) -> Option<&str> {
+    let rest = url
+        .strip_prefix("http://")
+        .or_else(|| url.strip_prefix("https://"))?;
+    Some(rest.split(['/', '?', '#']).next().unwrap_or(rest))
+}
+
+/// Whether the request's Origin/Referer names its Host.
+pub fn same_origin(headers: &HeaderMap) -> bool {
+    let Some(host) = headers.get(header::HOST).and_then(|h| h.to_str().ok()) else {
+        return false;
+    };
+    let source = headers
+        .get(header::ORIGIN)
+        .or_else(|| headers.get(header::REFERER))
+        .and_then(|v| v.to_str().ok());
+    matches!(source.and_then(authority), Some(a) if a.eq_ignore_ascii_case(host))
+}
+
+impl<S: Send + Sync> FromRequestParts<S> for SameOrigin {
+    type Rejection = PageError;
+    async fn from_request_parts(parts: &mut Parts, _: &S) -> Result<Self, PageError> {
+        if same_origin(&parts.headers) {
+            Ok(SameOrigin)
+        } else {
+            Err(PageError(AppError::Forbidden(
+                "cross-site request refused (Origin does not match this server)",
+            )))
+        }
+    }
+}
+
+fn session_cookie(sid: &str) -> String {
+    format!(
+        "{COOKIE}={sid}; Path=/; HttpOnly; SameSite=Strict; Max-Age={}",
+        accounts::SESSION_MS / 1000
+    )
+}
+
+#[derive(Template, WebTemplate)]
+#[template(path = "pages/login.html")]
+struct LoginPage {
+    error: Option<&'static str>,
+}
+
+#[derive(Template, WebTemplate)]
+#[template(path = "pages/logged_in.html")]
+struct LoggedIn {
+    name: String,
+}
+
+#[derive(Deserialize)]
+struct TokenQuery {
+    token: Option<String>,
+}
+
+/// `GET /login` shows the paste-a-token form; `GET /login?token=...` (the login link) opens a
+/// session. It answers with a tiny page that refreshes to `/` rather than a 303: a link clicked
+/// in a mail client is a cross-site navigation, and a SameSite=Strict cookie would not be sent
+/// on a redirect that is part of it, while a refresh is a same-site navigation.
+async fn login_page(
+    State(state): State<AppState>,
+    Query(q): Query<TokenQuery>,
+) -> Result<Response, PageError> {
+    let Some(token) = q.token.filter(|t| !t.trim().is_empty()) else {
+        return Ok(LoginPage { error: None }.into_response());
+    };
+    match accounts::by_token(state.pool(), &token).await? {
+        Some(account) => {
+            let sid = accounts::open_session(state.pool(), account.id).await?;
+            Ok((
+                [
+                    (header::SET_COOKIE, session_cookie(&sid)),
+                    (header::CACHE_CONTROL, "no-store".to_string()),
+                ],
+                LoggedIn { name: account.name },
+            )
+                .into_response())
+        }
+        None => Ok((
+            StatusCode::UNAUTHORIZED,
+            LoginPage {
+                error: Some("That token is not valid (or has been revoked)."),
+            },
+        )
+            .into_response()),
+    }
+}
+
+#[derive(Deserialize)]
+struct TokenForm {
+    token: String,
+}
+
+/// `POST /login` with a pasted token: sets the cookie and redirects to `/`.
+async fn login_post(
+    _: SameOrigin,
+    State(state): State<AppState>,
+    Form(f): Form<TokenForm>,
+) -> Result<Response, PageError> {
+    // A pasted login link works as well as a bare token.
+    let raw = f.token.trim();
+    let token = raw
+        .split_once("token=")
+        .map(|(_, t)| t.split('&').next().unwrap_or(t))
+        .unwrap_or(raw);
+    match accounts::by_token(state.pool(), token).await? {
+        Some(account) => {
+            let sid = accounts::open_session(state.pool(), account.id).await?;
+            Ok((
+                [(header::SET_COOKIE, session_cookie(&sid))],
+                Redirect::to("/"),
+            )
+                .into_response())
+        }
+        None => Ok((
+            StatusCode::UNAUTHORIZED,
+            LoginPage {
+                error: Some("That token is not valid (or has been revoked)."),
+            },
+        )
+            .into_response()),
+    }
+}
+
+/// `POST /logout`: ends the session and clears the cookie.
+async fn logout(
+    _: SameOrigin,
+    State(state): State<AppState>,
+    headers: HeaderMap,
+) -> Result<Response, PageError> {
+    if let Some(sid) = session_id(&headers) {
+        accounts::close_session(state.pool(), &sid).await?;
+    }
+    Ok((
+        [(
+            header::SET_COOKIE,
+            format!("{COOKIE}=; Path=/; HttpOnly; SameSite=Strict; Max-Age=0"),
+        )],
+        Redirect::to("/login"),
+    )
+        .into_response())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use axum::http::HeaderValue;
+
+    fn headers(pairs: &[(header::HeaderName, &str)]) -> HeaderMap {
+        let mut h = HeaderMap::new();
+        for (k, v) in pairs {
+            h.append(k.clone(), HeaderValue::from_str(v).unwrap());
+        }
+        h
+    }
+
+    #[test]
+    fn origin_check() {
+        let host = (header::HOST, "127.0.0.1:8080");
+        assert!(same_origin(&headers(&[
+            host.clone(),
+            (header::ORIGIN, "http://127.0.0.1:8080")
+        ])));
+        assert!(same_origin(&headers(&[
+            host.clone(),
+            (header::REFERER, "http://127.0.0.1:8080/steps/3")
+        ])));
+        assert!(!same_origin(&headers(&[
+            host.clone(),
+            (header::ORIGIN, "http://evil.example")
+        ])));
+        assert!(!same_origin(&headers(&[
+            host.clone(),
+            (header::ORIGIN, "http://127.0.0.1:8080.evil.example")
+        ])));
+        assert!(!same_origin(&headers(&[
+            host.clone(),
+            (header::ORIGIN, "null")
+        ])));
+        assert!(!same_origin(&headers(&[host])));
+    }
+
+    #[test]
+    fn cookie_and_bearer_parsing() {
+        let sid = "a".repeat(64);
+        let h = headers(&[(header::COOKIE, &format!("x=1; {COOKIE}={sid}; y=2"))]);
+        assert_eq!(session_id(&h).as_deref(), Some(sid.as_str()));
+        let h = headers(&[(header::COOKIE, &format!("{COOKIE}=short"))]);
+        assert_eq!(session_id(&h), None);
+        let h = headers(&[(header::AUTHORIZATION, "Bearer abc")]);
+        assert_eq!(bearer(&h), Some("abc"));
+        let h = headers(&[(header::AUTHORIZATION, "Basic abc")]);
+        assert_eq!(bearer(&h), None);
+    }
+}

@@ -1,0 +1,184 @@
+//! One error type for every handler: each variant maps to one status; 5xx are logged with
+//! `tracing::error!` and answered with a generic message, never the internal error text.
+
+use crate::store::accounts::AccountError;
+use crate::store::annotate::SaveError;
+use axum::Json;
+use axum::http::StatusCode;
+use axum::response::{Html, IntoResponse, Response};
+use serde_json::json;
+
+/// A handler failure.
+#[derive(Debug, thiserror::Error)]
+pub enum AppError {
+    /// 400.
+    #[error("{0}")]
+    BadRequest(String),
+    /// 401: missing or invalid token (API).
+    #[error("missing or invalid token: send Authorization: Bearer TOKEN")]
+    Unauthorized,
+    /// 403.
+    #[error("{0}")]
+    Forbidden(&'static str),
+    /// 404.
+    #[error("not found")]
+    NotFound,
+    /// 409.
+    #[error("{0}")]
+    Conflict(String),
+    /// 422 with the offending field.
+    #[error("{field}: {message}")]
+    Unprocessable {
+        /// JSON path of the field.
+        field: String,
+        /// What is wrong.
+        message: String,
+    },
+    /// 503.
+    #[error("{0}")]
+    Unavailable(&'static str),
+    /// 500: logged, never shown.
+    #[error(transparent)]
+    Internal(#[from] anyhow::Error),
+}
+
+impl From<sqlx::Error> for AppError {
+    fn from(e: sqlx::Error) -> Self {
+        AppError::Internal(e.into())
+    }
+}
+
+impl From<askama::Error> for AppError {
+    fn from(e: askama::Error) -> Self {
+        AppError::Internal(e.into())
+    }
+}
+
+impl From<SaveError> for AppError {
+    fn from(e: SaveError) -> Self {
+        match e {
+            SaveError::Missing => AppError::NotFound,
+            SaveError::Full => AppError::Conflict(e.to_string()),
+            SaveError::UnknownFrontier(_) => AppError::Unprocessable {
+                field: "bad".into(),
+                message: e.to_string(),
+            },
+            SaveError::FlagTooLong => AppError::Unprocessable {
+                field: "flag".into(),
+                message: e.to_string(),
+            },
+            SaveError::Db(e) => e.into(),
+        }
+    }
+}
+
+impl From<AccountError> for AppError {
+    fn from(e: AccountError) -> Self {
+        match e {
+            AccountError::Db(e) => e.into(),
+            other => AppError::BadRequest(other.to_string()),
+        }
+    }
+}
+
+impl AppError {
+    /// The HTTP status of this error.
+    pub fn status(&self) -> StatusCode {
+        match self {
+            AppError::BadRequest(_) => StatusCode::BAD_REQUEST,
+            AppError::Unauthorized => StatusCode::UNAUTHORIZED,
+            AppError::Forbidden(_) => StatusCode::FORBIDDEN,
+            AppError::NotFound => StatusCode::NOT_FOUND,
+            AppError::Conflict(_) => StatusCode::CONFLICT,
+            AppError::Unprocessable { .. } => StatusCode::UNPROCESSABLE_ENTITY,
+            AppError::Unavailable(_) => StatusCode::SERVICE_UNAVAILABLE,
+            AppError::Internal(_) => StatusCode::INTERNAL_SERVER_ERROR,
+        }
+    }
+
+    /// The message a client may see.
+    fn public_message(&self) -> String {
+        match self {
+            AppError::Internal(e) => {
+                tracing::error!(error = ?e, "internal error");
+                "internal error".to_string()
+            }
+            other => other.to_string(),
+        }
+    }
+}
+
+/// JSON body: `{"error": "...", "field": "..."}`.
+impl IntoResponse for AppError {
+    fn into_response(self) -> Response {
+        let status = self.status();
+        let field = match &self {
+            AppError::Unprocessable { field, .. } => Some(field.clone()),
+            _ => None,
+        };
+        let message = self.public_message();
+        let body = match field {
+            Some(f) => json!({"error": message, "field": f}),
+            None => json!({"error": message}),
+        };
+        (status, Json(body)).into_response()
+    }
+}
+
+/// The same errors, answered as a small HTML page (for browser routes).
+#[derive(Debug)]
+pub struct PageError(pub AppError);
+
+impl<E: Into<AppError>> From<E> for PageError {
+    fn from(e: E) -> Self {
+        PageError(e.into())
+    }
+}
+
+impl IntoResponse for PageError {
+    fn into_response(self) -> Response {
+        let status = self.0.status();
+        let message = escape(&self.0.public_message());
+        let body = format!(
+            "<!doctype html><html lang=\"en\"><head><meta charset=\"utf-8\"><title>{code} · ptp-calib</title>\
+             <link rel=\"stylesheet\" href=\"/static/app.css\"></head><body><main class=\"narrow\">\
+             <h1>{code}</h1><p class=\"error\">{message}</p><p><a href=\"/\">Back to labelling</a></p>\
+             </main></body></html>",
+            code = status.as_u16(),
+        );
+        (status, Html(body)).into_response()
+    }
+}
+
+/// Minimal HTML escaping for the error page.
+pub fn escape(s: &str) -> String {
+    let mut out = String::with_capacity(s.len());
+    for c in s.chars() {
+        match c {
+            '&' => out.push_str("&amp;"),
+            '<' => out.push_str("&lt;"),
+            '>' => out.push_str("&gt;"),
+            '"' => out.push_str("&quot;"),
+            '\'' => out.push_str("&#x27;"),
+            c => out.push(c),
+        }
+    }
+    out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn internal_errors_do_not_leak() {
+        let e = AppError::Internal(anyhow::anyhow!("secret path /etc/db"));
+        assert_eq!(e.status(), StatusCode::INTERNAL_SERVER_ERROR);
+        assert_eq!(e.public_message(), "internal error");
+    }
+
+    #[test]
+    fn escapes() {
+        assert_eq!(escape("<a href='x'>&"), "&lt;a href=&#x27;x&#x27;&gt;&amp;");
+    }
+}
