@@ -3,3 +3,4 @@
 mod helpers;
 mod prune_cli;
 mod store_dataset;
+mod web;

@@ -1,0 +1,1139 @@
+//! Handler tests driving `web::router` with `oneshot`: auth, roles, blindness, the queue, the
+//! label API, CSRF, images, limits and errors.
+
+use crate::helpers::{TestData, fresh_data};
+use axum::Router;
+use axum::body::Body;
+use axum::http::{Request, StatusCode, header};
+use ptp_calib::calib::ecdf::Ecdf;
+use ptp_calib::store::accounts;
+use ptp_calib::store::synth::{SynthSpec, generate};
+use ptp_calib::web::{self, AppState};
+use serde_json::{Value, json};
+use sha2::{Digest, Sha256};
+use tower::ServiceExt;
+
+pub struct App {
+    pub t: TestData,
+    pub router: Router,
+}
+
+pub struct User {
+    pub id: i64,
+    pub token: String,
+    pub cookie: String,
+}
+
+/// A store of `steps` synthetic steps with 3 frontiers each and no labels.
+pub async fn app_with(steps: u32, per_step: u32, ecdf: Option<Ecdf>) -> App {
+    let t = fresh_data().await;
+    generate(
+        &t.pool,
+        &t.data,
+        &SynthSpec {
+            steps,
+            frontiers_per_step: 3,
+            annotators: vec![],
+            disagreement: 0.0,
+            seed: 3,
+        },
+    )
+    .await
+    .expect("synth");
+    let router = web::router(AppState::new(
+        t.pool.clone(),
+        t.data.clone(),
+        per_step,
+        ecdf,
+    ));
+    App { t, router }
+}
+
+impl App {
+    pub async fn user(&self, name: &str, role: &str) -> User {
+        let token = accounts::create(&self.t.pool, name, role).await.unwrap();
+        let id = accounts::by_token(&self.t.pool, &token)
+            .await
+            .unwrap()
+            .unwrap()
+            .id;
+        let sid = accounts::open_session(&self.t.pool, id).await.unwrap();
+        User {
+            id,
+            token,
+            cookie: format!("{}={sid}", web::auth::COOKIE),
+        }
+    }
+
+    pub async fn send(&self, req: Request<Body>) -> (StatusCode, axum::http::HeaderMap, String) {
+        let r = self.router.clone().oneshot(req).await.unwrap();
+        let status = r.status();
+        let headers = r.headers().clone();
+        let body = axum::body::to_bytes(r.into_body(), usize::MAX)
+            .await
+            .unwrap();
+        (status, headers, String::from_utf8_lossy(&body).into_owned())
+    }
+
+    pub async fn page(&self, path: &str, u: &User) -> (StatusCode, String) {
+        let (s, h, b) = self
+            .send(
+                Request::get(path)
+                    .header(header::COOKIE, &u.cookie)
+                    .body(Body::empty())
+                    .unwrap(),
+            )
+            .await;
+        let body = if s.is_redirection() {
+            h[header::LOCATION].to_str().unwrap().to_string()
+        } else {
+            b
+        };
+        (s, body)
+    }
+
+    pub async fn api(
+        &self,
+        method: &str,
+        path: &str,
+        u: &User,
+        body: Option<Value>,
+    ) -> (StatusCode, Value) {
+        let mut req = Request::builder()
+            .method(method)
+            .uri(path)
+            .header(header::AUTHORIZATION, format!("Bearer {}", u.token));
+        let body = match body {
+            Some(v) => {
+                req = req.header(header::CONTENT_TYPE, "application/json");
+                Body::from(v.to_string())
+            }
+            None => Body::empty(),
+        };
+        let (s, _, b) = self.send(req.body(body).unwrap()).await;
+        (s, serde_json::from_str(&b).unwrap_or(Value::String(b)))
+    }
+
+    pub async fn next(&self, u: &User) -> Option<i64> {
+        let (s, v) = self.api("GET", "/api/next", u, None).await;
+        assert_eq!(s, StatusCode::OK, "{v}");
+        v["step_id"].as_i64()
+    }
+
+    pub async fn put(
+        &self,
+        u: &User,
+        step: i64,
+        bad: &[&str],
+        flag: Option<&str>,
+    ) -> (StatusCode, Value) {
+        self.api(
+            "PUT",
+            &format!("/api/steps/{step}/labels"),
+            u,
+            Some(json!({"bad": bad, "flag": flag})),
+        )
+        .await
+    }
+
+    /// A same-origin form POST from the browser session.
+    pub async fn form(
+        &self,
+        path: &str,
+        u: &User,
+        body: &str,
+        origin: Option<&str>,
+    ) -> (StatusCode, axum::http::HeaderMap, String) {
+        let mut req = Request::post(path)
+            .header(header::HOST, "127.0.0.1:8080")
+            .header(header::COOKIE, &u.cookie)
+            .header(header::CONTENT_TYPE, "application/x-www-form-urlencoded");
+        if let Some(o) = origin {
+            req = req.header(header::ORIGIN, o);
+        }
+        self.send(req.body(Body::from(body.to_string())).unwrap())
+            .await
+    }
+
+    pub async fn count(&self, sql: &'static str) -> i64 {
+        sqlx::query_scalar(sql)
+            .fetch_one(&self.t.pool)
+            .await
+            .unwrap()
+    }
+}
+
+const ORIGIN: Option<&str> = Some("http://127.0.0.1:8080");
+
+#[tokio::test]
+async fn pages_without_session_redirect_to_login() {
+    let app = app_with(2, 2, None).await;
+    for path in ["/", "/steps/1", "/mine", "/progress"] {
+        let (s, h, _) = app
+            .send(Request::get(path).body(Body::empty()).unwrap())
+            .await;
+        assert!(s.is_redirection(), "{path}: {s}");
+        assert_eq!(h[header::LOCATION], "/login", "{path}");
+    }
+    // A made-up session cookie is no session.
+    let (s, h, _) = app
+        .send(
+            Request::get("/")
+                .header(
+                    header::COOKIE,
+                    format!("{}={}", web::auth::COOKIE, "ab".repeat(32)),
+                )
+                .body(Body::empty())
+                .unwrap(),
+        )
+        .await;
+    assert!(s.is_redirection());
+    assert_eq!(h[header::LOCATION], "/login");
+    let (s, _, body) = app
+        .send(Request::get("/login").body(Body::empty()).unwrap())
+        .await;
+    assert_eq!(s, StatusCode::OK);
+    assert!(body.contains("name=\"token\""));
+}
+
+#[tokio::test]
+async fn api_without_valid_token_is_401_json() {
+    let app = app_with(2, 2, None).await;
+    let sha = "a".repeat(64);
+    for (method, path) in [
+        ("GET", "/api/next".to_string()),
+        ("GET", "/api/steps/1".to_string()),
+        ("PUT", "/api/steps/1/labels".to_string()),
+        ("GET", "/api/progress".to_string()),
+        ("POST", "/api/prune?alpha=0.1".to_string()),
+        ("GET", format!("/images/{sha}")),
+        ("GET", format!("/thumbs/{sha}")),
+    ] {
+        for auth in [None, Some("Bearer nope"), Some("Basic abc")] {
+            let mut req = Request::builder().method(method).uri(&path);
+            if let Some(a) = auth {
+                req = req.header(header::AUTHORIZATION, a);
+            }
+            let (s, h, b) = app.send(req.body(Body::from("{}")).unwrap()).await;
+            assert_eq!(s, StatusCode::UNAUTHORIZED, "{method} {path} {auth:?}");
+            assert!(h[header::CONTENT_TYPE].to_str().unwrap().contains("json"));
+            let v: Value = serde_json::from_str(&b).unwrap();
+            assert!(v["error"].as_str().unwrap().contains("token"));
+        }
+    }
+}
+
+#[tokio::test]
+async fn wrong_role_is_403() {
+    let app = app_with(2, 2, None).await;
+    let ana = app.user("ana", "annotator").await;
+    let admin = app.user("root", "admin").await;
+    assert_eq!(app.page("/progress", &ana).await.0, StatusCode::FORBIDDEN);
+    assert_eq!(app.page("/progress", &admin).await.0, StatusCode::OK);
+    assert_eq!(app.page("/steps/1", &admin).await.0, StatusCode::FORBIDDEN);
+    assert_eq!(app.page("/mine", &admin).await.0, StatusCode::FORBIDDEN);
+    let (s, _) = app.page("/", &admin).await;
+    assert!(s.is_redirection());
+    assert_eq!(
+        app.api("GET", "/api/next", &admin, None).await.0,
+        StatusCode::FORBIDDEN
+    );
+    assert_eq!(
+        app.api("GET", "/api/steps/1", &admin, None).await.0,
+        StatusCode::FORBIDDEN
+    );
+    assert_eq!(app.put(&admin, 1, &[], None).await.0, StatusCode::FORBIDDEN);
+    // Progress counts are for everyone with a token.
+    assert_eq!(
+        app.api("GET", "/api/progress", &admin, None).await.0,
+        StatusCode::OK
+    );
+    // An adjudicator labels like an annotator.
+    let adj = app.user("judge", "adjudicator").await;
+    assert!(app.next(&adj).await.is_some());
+}
+
+#[tokio::test]
+async fn login_link_sets_a_strict_httponly_cookie_storing_only_a_hash() {
+    let app = app_with(2, 2, None).await;
+    let token = accounts::create(&app.t.pool, "ana", "annotator")
+        .await
+        .unwrap();
+    let (s, h, body) = app
+        .send(
+            Request::get(format!("/login?token={token}"))
+                .body(Body::empty())
+                .unwrap(),
+        )
+        .await;
+    assert_eq!(s, StatusCode::OK);
+    assert!(body.contains("url=/"), "refreshes to /: {body}");
+    let cookie = h[header::SET_COOKIE].to_str().unwrap().to_string();
+    assert!(cookie.contains("HttpOnly"), "{cookie}");
+    assert!(cookie.contains("SameSite=Strict"), "{cookie}");
+    let pair = cookie.split(';').next().unwrap().to_string();
+    let sid = pair.split_once('=').unwrap().1.to_string();
+    let stored: Vec<String> = sqlx::query_scalar("SELECT id_sha256 FROM sessions")
+        .fetch_all(&app.t.pool)
+        .await
+        .unwrap();
+    assert_eq!(stored, vec![hex::encode(Sha256::digest(sid.as_bytes()))]);
+    let tokens: Vec<String> = sqlx::query_scalar("SELECT token_sha256 FROM annotators")
+        .fetch_all(&app.t.pool)
+        .await
+        .unwrap();
+    assert!(!tokens.contains(&token));
+    // The cookie opens the app: `/` sends the annotator to a step.
+    let (s, h, _) = app
+        .send(
+            Request::get("/")
+                .header(header::COOKIE, &pair)
+                .body(Body::empty())
+                .unwrap(),
+        )
+        .await;
+    assert!(s.is_redirection());
+    assert!(h[header::LOCATION].to_str().unwrap().starts_with("/steps/"));
+    // A wrong token does not log in.
+    let (s, h, _) = app
+        .send(
+            Request::get("/login?token=wrong")
+                .body(Body::empty())
+                .unwrap(),
+        )
+        .await;
+    assert_eq!(s, StatusCode::UNAUTHORIZED);
+    assert!(h.get(header::SET_COOKIE).is_none());
+}
+
+#[tokio::test]
+async fn pasted_token_login_needs_same_origin_and_logout_ends_the_session() {
+    let app = app_with(2, 2, None).await;
+    let token = accounts::create(&app.t.pool, "ana", "annotator")
+        .await
+        .unwrap();
+    let post = |origin: Option<&'static str>, body: String| {
+        let mut r = Request::post("/login")
+            .header(header::HOST, "127.0.0.1:8080")
+            .header(header::CONTENT_TYPE, "application/x-www-form-urlencoded");
+        if let Some(o) = origin {
+            r = r.header(header::ORIGIN, o);
+        }
+        r.body(Body::from(body)).unwrap()
+    };
+    let (s, _, _) = app
+        .send(post(Some("http://evil.example"), format!("token={token}")))
+        .await;
+    assert_eq!(s, StatusCode::FORBIDDEN);
+    let (s, _, _) = app.send(post(None, format!("token={token}"))).await;
+    assert_eq!(s, StatusCode::FORBIDDEN);
+    let (s, h, _) = app.send(post(ORIGIN, format!("token={token}"))).await;
+    assert!(s.is_redirection());
+    assert_eq!(h[header::LOCATION], "/");
+    let cookie = h[header::SET_COOKIE]
+        .to_str()
+        .unwrap()
+        .split(';')
+        .next()
+        .unwrap()
+        .to_string();
+    // A whole pasted link works too.
+    let (s, _, _) = app
+        .send(post(
+            ORIGIN,
+            format!("token=http%3A%2F%2Fx%2Flogin%3Ftoken%3D{token}"),
+        ))
+        .await;
+    assert!(s.is_redirection());
+    let user = User {
+        id: 0,
+        token: token.clone(),
+        cookie,
+    };
+    assert!(app.page("/", &user).await.0.is_redirection());
+    assert!(app.page("/", &user).await.1.starts_with("/steps/"));
+    // Logout needs same origin too, then the cookie is dead.
+    let (s, _, _) = app.form("/logout", &user, "", None).await;
+    assert_eq!(s, StatusCode::FORBIDDEN);
+    let (s, h, _) = app.form("/logout", &user, "", ORIGIN).await;
+    assert!(s.is_redirection());
+    assert!(
+        h[header::SET_COOKIE]
+            .to_str()
+            .unwrap()
+            .contains("Max-Age=0")
+    );
+    assert_eq!(app.page("/", &user).await.1, "/login");
+}
+
+#[tokio::test]
+async fn revoked_token_and_sessions_stop_at_once() {
+    let app = app_with(2, 2, None).await;
+    let ana = app.user("ana", "annotator").await;
+    assert!(app.next(&ana).await.is_some());
+    assert_eq!(app.page("/mine", &ana).await.0, StatusCode::OK);
+    accounts::revoke(&app.t.pool, "ana").await.unwrap();
+    assert_eq!(
+        app.api("GET", "/api/next", &ana, None).await.0,
+        StatusCode::UNAUTHORIZED
+    );
+    assert_eq!(app.page("/mine", &ana).await.1, "/login");
+    // Its lease was released: another annotator is not blocked by it.
+    assert_eq!(app.count("SELECT count(*) FROM step_leases").await, 0);
+}
+
+/// Every way a number might be printed.
+fn spellings(x: f64) -> Vec<String> {
+    let mut v = vec![format!("{x}")];
+    for d in 2..=6 {
+        v.push(format!("{x:.d$}"));
+    }
+    v
+}
+
+#[tokio::test]
+async fn step_page_and_api_are_blind() {
+    let app = app_with(3, 2, None).await;
+    let ana = app.user("ana", "annotator").await;
+    let ben = app.user("ben", "annotator").await;
+    // Distinctive values that must never reach an annotator.
+    sqlx::query(
+        "UPDATE frontiers SET logit = 7.654321 + position, distance_m = 4.321987 + position",
+    )
+    .execute(&app.t.pool)
+    .await
+    .unwrap();
+    sqlx::query("UPDATE frontiers SET score = 0.4567891 + position * 0.1")
+        .execute(&app.t.pool)
+        .await
+        .unwrap();
+    sqlx::query("UPDATE episodes SET answer = 'ANSWER-zebra-cupboard'")
+        .execute(&app.t.pool)
+        .await
+        .unwrap();
+    let step = app.next(&ben).await.unwrap();
+    let (s, _) = app
+        .put(&ben, step, &["A", "C"], Some("ben-flag-reason"))
+        .await;
+    assert_eq!(s, StatusCode::OK);
+    assert_eq!(
+        app.next(&ana).await,
+        Some(step),
+        "ana is the second annotator"
+    );
+
+    let (s, html) = app.page(&format!("/steps/{step}"), &ana).await;
+    assert_eq!(s, StatusCode::OK);
+    let (s, api) = app
+        .api("GET", &format!("/api/steps/{step}"), &ana, None)
+        .await;
+    assert_eq!(s, StatusCode::OK);
+    let api_text = api.to_string();
+    let frontiers: Vec<(f64, f64, f64)> =
+        sqlx::query_as("SELECT logit, score, distance_m FROM frontiers WHERE step_id = ?")
+            .bind(step)
+            .fetch_all(&app.t.pool)
+            .await
+            .unwrap();
+    for text in [&html, &api_text] {
+        for (z, sc, d) in &frontiers {
+            for x in [*z, *sc, *d] {
+                for sp in spellings(x) {
+                    assert!(!text.contains(&sp), "leaks {sp}");
+                }
+            }
+        }
+        for secret in [
+            "ANSWER-zebra-cupboard",
+            "ben-flag-reason",
+            "ben",
+            "logit",
+            "score",
+            "distance",
+        ] {
+            assert!(!text.contains(secret), "leaks {secret}");
+        }
+        assert!(
+            !text.contains("checked"),
+            "ben's labels must not show as ana's"
+        );
+    }
+    // Cards in letter (position) order.
+    let order: Vec<&str> = html
+        .match_indices("data-letter=\"")
+        .map(|(i, m)| &html[i + m.len()..i + m.len() + 1])
+        .collect();
+    assert_eq!(order, ["A", "B", "C"]);
+    // The API shape of SPEC section 11, with ana's own (empty) labels.
+    let keys: Vec<&str> = api
+        .as_object()
+        .unwrap()
+        .keys()
+        .map(String::as_str)
+        .collect();
+    let mut want = vec![
+        "category",
+        "episode_id",
+        "flag",
+        "frontiers",
+        "labels",
+        "map_url",
+        "question",
+        "step",
+        "step_id",
+    ];
+    want.sort();
+    let mut keys = keys;
+    keys.sort();
+    assert_eq!(keys, want);
+    assert_eq!(api["labels"], json!({}));
+    assert_eq!(api["flag"], Value::Null);
+    assert_eq!(api["frontiers"][0]["id"], "A");
+    assert!(
+        api["frontiers"][0]["image_url"]
+            .as_str()
+            .unwrap()
+            .starts_with("/images/")
+    );
+    assert!(
+        api["frontiers"][0]["thumb_url"]
+            .as_str()
+            .unwrap()
+            .starts_with("/thumbs/")
+    );
+    for f in api["frontiers"].as_array().unwrap() {
+        assert_eq!(f.as_object().unwrap().len(), 3);
+    }
+    // Ben sees his own labels.
+    let (_, v) = app
+        .api("GET", &format!("/api/steps/{step}"), &ben, None)
+        .await;
+    assert_eq!(v["labels"], json!({"A": "bad", "B": "not_bad", "C": "bad"}));
+    assert_eq!(v["flag"], "ben-flag-reason");
+    let (_, html) = app.page(&format!("/steps/{step}"), &ben).await;
+    assert_eq!(html.matches(" checked").count(), 2);
+}
+
+#[tokio::test]
+async fn question_with_script_renders_as_text() {
+    let app = app_with(1, 2, None).await;
+    sqlx::query(
+        "UPDATE episodes SET question = '<script>alert(1)</script> where?', category = '<b>x</b>'",
+    )
+    .execute(&app.t.pool)
+    .await
+    .unwrap();
+    let ana = app.user("ana", "annotator").await;
+    let (s, html) = app.page("/steps/1", &ana).await;
+    assert_eq!(s, StatusCode::OK);
+    assert!(!html.contains("<script>alert(1)"));
+    assert!(
+        html.contains("&lt;script&gt;alert(1)&lt;/script&gt; where?")
+            || html.contains("&#60;script&#62;alert(1)&#60;/script&#62; where?"),
+        "{html}"
+    );
+    assert!(!html.contains("<b>x</b>"));
+}
+
+#[tokio::test]
+async fn queue_fills_started_steps_first_and_never_over_per_step() {
+    let app = app_with(4, 2, None).await;
+    let ana = app.user("ana", "annotator").await;
+    let ben = app.user("ben", "annotator").await;
+    let carl = app.user("carl", "annotator").await;
+    let s1 = app.next(&ana).await.unwrap();
+    assert_eq!(app.next(&ana).await, Some(s1), "same lease again on reload");
+    assert_eq!(
+        app.next(&ben).await,
+        Some(s1),
+        "second annotator joins the started step"
+    );
+    let s2 = app.next(&carl).await.unwrap();
+    assert_ne!(
+        s2, s1,
+        "a third annotator is not given a step with both slots taken"
+    );
+    // Carl cannot open or write s1.
+    assert_eq!(
+        app.page(&format!("/steps/{s1}"), &carl).await.0,
+        StatusCode::CONFLICT
+    );
+    assert_eq!(
+        app.api("GET", &format!("/api/steps/{s1}"), &carl, None)
+            .await
+            .0,
+        StatusCode::CONFLICT
+    );
+    let (s, v) = app.put(&carl, s1, &[], None).await;
+    assert_eq!(s, StatusCode::CONFLICT, "{v}");
+    // Ana and Ben finish s1; carl still cannot write it.
+    assert_eq!(app.put(&ana, s1, &["A"], None).await.0, StatusCode::OK);
+    assert_eq!(app.put(&ben, s1, &[], None).await.0, StatusCode::OK);
+    assert_eq!(app.put(&carl, s1, &[], None).await.0, StatusCode::CONFLICT);
+    // Ana goes on to the step Carl started (half taken) before an untouched one.
+    assert_eq!(app.next(&ana).await, Some(s2));
+    // Half-labelled beats untouched: Carl finished s2 alone, Ben gets s2 after ana releases it.
+    assert_eq!(app.put(&carl, s2, &["B"], None).await.0, StatusCode::OK);
+    sqlx::query("DELETE FROM step_leases")
+        .execute(&app.t.pool)
+        .await
+        .unwrap();
+    assert_eq!(app.next(&ben).await, Some(s2));
+    // An expired lease frees its slot.
+    let s3 = app.next(&carl).await.unwrap();
+    assert!(s3 != s1 && s3 != s2);
+    sqlx::query("UPDATE step_leases SET expires_at_ms = 0 WHERE annotator_id = ?")
+        .bind(carl.id)
+        .execute(&app.t.pool)
+        .await
+        .unwrap();
+    assert_eq!(app.put(&ben, s2, &[], None).await.0, StatusCode::OK);
+    let dave = app.user("dave", "annotator").await;
+    let erin = app.user("erin", "annotator").await;
+    assert_eq!(app.next(&dave).await, Some(s3));
+    assert_eq!(
+        app.next(&erin).await,
+        Some(s3),
+        "carl's expired lease no longer holds a slot"
+    );
+    assert_eq!(app.put(&carl, s3, &[], None).await.0, StatusCode::CONFLICT);
+    // Nothing left once every step has its annotators.
+    let mut guard = 0;
+    for u in [&ana, &ben, &carl, &dave, &erin] {
+        while let Some(s) = app.next(u).await {
+            assert_eq!(app.put(u, s, &[], None).await.0, StatusCode::OK);
+            guard += 1;
+            assert!(guard < 50);
+        }
+    }
+    let over = app
+        .count("SELECT count(*) FROM (SELECT f.step_id FROM labels l JOIN frontiers f ON f.id = l.frontier_id GROUP BY f.step_id HAVING count(DISTINCT l.annotator_id) > 2)")
+        .await;
+    assert_eq!(over, 0);
+    let (_, v) = app.api("GET", "/api/progress", &ana, None).await;
+    assert_eq!(v["overall"]["steps"], 4);
+    assert_eq!(v["overall"]["steps_done"], 4);
+    assert_eq!(v["overall"]["steps_untouched"], 0);
+    let (s, html) = app.page("/", &ana).await;
+    assert_eq!(s, StatusCode::OK);
+    assert!(html.contains("nothing-left"));
+}
+
+#[tokio::test]
+async fn put_labels_is_idempotent_and_records_history_of_changes_only() {
+    let app = app_with(2, 2, None).await;
+    let ana = app.user("ana", "annotator").await;
+    let s = app.next(&ana).await.unwrap();
+    let (st, v) = app.put(&ana, s, &["B"], None).await;
+    assert_eq!(st, StatusCode::OK);
+    assert_eq!(
+        v["labels"],
+        json!({"A": "not_bad", "B": "bad", "C": "not_bad"})
+    );
+    assert_eq!(app.count("SELECT count(*) FROM label_history").await, 3);
+    for _ in 0..3 {
+        assert_eq!(app.put(&ana, s, &["B"], None).await.0, StatusCode::OK);
+    }
+    assert_eq!(app.count("SELECT count(*) FROM labels").await, 3);
+    assert_eq!(
+        app.count("SELECT count(*) FROM label_history").await,
+        3,
+        "no history for no change"
+    );
+    let (_, v) = app.put(&ana, s, &["B", "C"], Some("broken images")).await;
+    assert_eq!(v["changed"], 1);
+    let rows: Vec<(Option<String>, String, String)> = sqlx::query_as(
+        "SELECT old_label, new_label, source FROM label_history ORDER BY id DESC LIMIT 1",
+    )
+    .fetch_all(&app.t.pool)
+    .await
+    .unwrap();
+    assert_eq!(
+        rows,
+        vec![(Some("not_bad".into()), "bad".into(), "api".into())]
+    );
+    assert_eq!(
+        app.count("SELECT count(*) FROM flags WHERE reason = 'broken images'")
+            .await,
+        1
+    );
+    // Clearing the flag.
+    app.put(&ana, s, &["B", "C"], None).await;
+    assert_eq!(app.count("SELECT count(*) FROM flags").await, 0);
+    // step_work records opening and saving.
+    assert_eq!(
+        app.count("SELECT count(*) FROM step_work WHERE first_saved_at_ms IS NOT NULL AND seconds_spent >= 0").await,
+        1
+    );
+    // Bad input.
+    let (st, v) = app.put(&ana, s, &["Z"], None).await;
+    assert_eq!(st, StatusCode::UNPROCESSABLE_ENTITY);
+    assert_eq!(v["field"], "bad");
+    let (st, _) = app
+        .api(
+            "PUT",
+            &format!("/api/steps/{s}/labels"),
+            &ana,
+            Some(json!({"bad": "A"})),
+        )
+        .await;
+    assert_eq!(st, StatusCode::UNPROCESSABLE_ENTITY);
+    let (st, _) = app
+        .api(
+            "PUT",
+            &format!("/api/steps/{s}/labels"),
+            &ana,
+            Some(json!({"bad": [], "annotator": "ben"})),
+        )
+        .await;
+    assert_eq!(
+        st,
+        StatusCode::UNPROCESSABLE_ENTITY,
+        "no writing on another's behalf"
+    );
+    assert_eq!(app.put(&ana, 999, &[], None).await.0, StatusCode::NOT_FOUND);
+    // Still exactly as last saved.
+    let (_, v) = app.api("GET", &format!("/api/steps/{s}"), &ana, None).await;
+    assert_eq!(v["labels"], json!({"A": "not_bad", "B": "bad", "C": "bad"}));
+}
+
+#[tokio::test]
+async fn request_body_limit() {
+    let app = app_with(1, 2, None).await;
+    let ana = app.user("ana", "annotator").await;
+    let big = format!("{{\"bad\": [], \"flag\": \"{}\"}}", "x".repeat(2 << 20));
+    let (s, _, _) = app
+        .send(
+            Request::put("/api/steps/1/labels")
+                .header(header::AUTHORIZATION, format!("Bearer {}", ana.token))
+                .header(header::CONTENT_TYPE, "application/json")
+                .body(Body::from(big))
+                .unwrap(),
+        )
+        .await;
+    assert!(
+        s == StatusCode::PAYLOAD_TOO_LARGE || s == StatusCode::UNPROCESSABLE_ENTITY,
+        "{s}"
+    );
+    assert_eq!(app.count("SELECT count(*) FROM labels").await, 0);
+    let (s, _, _) = app
+        .send(
+            Request::post("/api/prune?alpha=0.5")
+                .header(header::AUTHORIZATION, format!("Bearer {}", ana.token))
+                .body(Body::from("x".repeat(2 << 20)))
+                .unwrap(),
+        )
+        .await;
+    assert_eq!(s, StatusCode::PAYLOAD_TOO_LARGE);
+}
+
+#[tokio::test]
+async fn step_form_needs_same_origin_and_works_without_js() {
+    let app = app_with(2, 2, None).await;
+    let ana = app.user("ana", "annotator").await;
+    let s = app.next(&ana).await.unwrap();
+    let path = format!("/steps/{s}");
+    let (st, _, _) = app.form(&path, &ana, "bad=A&then=next", None).await;
+    assert_eq!(st, StatusCode::FORBIDDEN);
+    let (st, _, _) = app
+        .form(&path, &ana, "bad=A&then=next", Some("http://evil.example"))
+        .await;
+    assert_eq!(st, StatusCode::FORBIDDEN);
+    assert_eq!(
+        app.count("SELECT count(*) FROM labels").await,
+        0,
+        "refused writes change nothing"
+    );
+    let (st, h, _) = app
+        .form(&path, &ana, "bad=A&bad=C&flag=&then=next", ORIGIN)
+        .await;
+    assert!(st.is_redirection(), "{st}");
+    assert_eq!(h[header::LOCATION], "/");
+    let (_, v) = app.api("GET", &format!("/api/steps/{s}"), &ana, None).await;
+    assert_eq!(v["labels"], json!({"A": "bad", "B": "not_bad", "C": "bad"}));
+    let history: Vec<String> = sqlx::query_scalar("SELECT DISTINCT source FROM label_history")
+        .fetch_all(&app.t.pool)
+        .await
+        .unwrap();
+    assert_eq!(history, vec!["web".to_string()]);
+    // The page now shows them saved, with my history; the next page links back to it.
+    let (_, html) = app.page(&path, &ana).await;
+    assert!(html.contains("saved ✓"));
+    assert_eq!(html.matches("class=\"history-row\"").count(), 3);
+    let s2 = app.next(&ana).await.unwrap();
+    let (_, html) = app.page(&format!("/steps/{s2}"), &ana).await;
+    assert!(
+        html.contains(&format!("data-prev=\"/steps/{s}\"")),
+        "back goes to my previous step"
+    );
+    // JSON answer for the script.
+    let (st, _, body) = app
+        .send(
+            Request::post(&path)
+                .header(header::HOST, "127.0.0.1:8080")
+                .header(header::ORIGIN, "http://127.0.0.1:8080")
+                .header(header::COOKIE, &ana.cookie)
+                .header(header::ACCEPT, "application/json")
+                .header(header::CONTENT_TYPE, "application/x-www-form-urlencoded")
+                .body(Body::from("bad=B&then=stay"))
+                .unwrap(),
+        )
+        .await;
+    assert_eq!(st, StatusCode::OK);
+    let v: Value = serde_json::from_str(&body).unwrap();
+    assert_eq!(v["saved"], true);
+    assert_eq!(v["changed"], 3);
+    // Heartbeat renews the lease on s2 (and is CSRF-checked).
+    assert_eq!(
+        app.form(&format!("/steps/{s2}/lease"), &ana, "", None)
+            .await
+            .0,
+        StatusCode::FORBIDDEN
+    );
+    sqlx::query("UPDATE step_leases SET expires_at_ms = 1")
+        .execute(&app.t.pool)
+        .await
+        .unwrap();
+    assert_eq!(
+        app.form(&format!("/steps/{s2}/lease"), &ana, "", ORIGIN)
+            .await
+            .0,
+        StatusCode::OK
+    );
+    assert_eq!(
+        app.count("SELECT count(*) FROM step_leases WHERE expires_at_ms > 1")
+            .await,
+        1
+    );
+    // Prefetch names image URLs only.
+    let (st, body) = app.page(&format!("/steps/{s2}/prefetch"), &ana).await;
+    assert_eq!(st, StatusCode::OK);
+    let v: Value = serde_json::from_str(&body).unwrap();
+    assert!(
+        v["urls"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .all(|u| u.as_str().unwrap().starts_with("/thumbs/")
+                || u.as_str().unwrap().starts_with("/images/"))
+    );
+}
+
+#[tokio::test]
+async fn my_recent_steps_and_history() {
+    let app = app_with(3, 2, None).await;
+    let ana = app.user("ana", "annotator").await;
+    let s1 = app.next(&ana).await.unwrap();
+    app.put(&ana, s1, &["A"], None).await;
+    let s2 = app.next(&ana).await.unwrap();
+    app.put(&ana, s2, &[], None).await;
+    let (st, html) = app.page("/mine", &ana).await;
+    assert_eq!(st, StatusCode::OK);
+    let i1 = html
+        .find(&format!("href=\"/steps/{s1}\""))
+        .expect("s1 listed");
+    let i2 = html
+        .find(&format!("href=\"/steps/{s2}\""))
+        .expect("s2 listed");
+    assert!(i2 < i1, "newest first");
+    // Reopen s1 and change it: the history shows old -> new.
+    app.put(&ana, s1, &["B"], None).await;
+    let (_, html) = app.page(&format!("/steps/{s1}"), &ana).await;
+    assert!(html.contains("bad → not_bad"));
+    assert!(html.contains("not_bad → bad"));
+    assert_eq!(html.matches("class=\"history-row\"").count(), 5);
+}
+
+#[tokio::test]
+async fn progress_page_for_admin() {
+    let app = app_with(3, 2, None).await;
+    let ana = app.user("ana", "annotator").await;
+    let ben = app.user("ben", "annotator").await;
+    let admin = app.user("root", "admin").await;
+    let s = app.next(&ana).await.unwrap();
+    app.put(&ana, s, &["A"], Some("unclear <question>")).await;
+    assert_eq!(app.next(&ben).await, Some(s));
+    app.put(&ben, s, &[], None).await;
+    let s2 = app.next(&ben).await.unwrap();
+    app.put(&ben, s2, &[], None).await;
+    let (st, html) = app.page("/progress", &admin).await;
+    assert_eq!(st, StatusCode::OK);
+    assert!(html.contains("<td id=\"steps-total\">3</td>"));
+    assert!(html.contains("<td id=\"steps-done\">1</td>"));
+    assert!(html.contains("<td id=\"steps-partial\">1</td>"));
+    assert!(html.contains("<td id=\"steps-untouched\">1</td>"));
+    assert!(
+        html.contains("<td>ana</td><td>annotator</td>\n        <td>1</td><td>3</td>"),
+        "{html}"
+    );
+    assert!(html.contains("<td>ben</td><td>annotator</td>\n        <td>2</td><td>6</td>"));
+    assert!(
+        html.contains("unclear &lt;question&gt;") || html.contains("unclear &#60;question&#62;")
+    );
+    assert!(!html.contains("<td>root</td>"));
+}
+
+#[tokio::test]
+async fn images_by_hash_only() {
+    let app = app_with(1, 2, None).await;
+    let ana = app.user("ana", "annotator").await;
+    let sha: String = sqlx::query_scalar("SELECT sha256 FROM images LIMIT 1")
+        .fetch_one(&app.t.pool)
+        .await
+        .unwrap();
+    let (st, body) = app.page(&format!("/images/{sha}"), &ana).await;
+    assert_eq!(st, StatusCode::OK);
+    assert!(body.contains("PNG"));
+    let (st, h, _) = app
+        .send(
+            Request::get(format!("/thumbs/{sha}"))
+                .header(header::AUTHORIZATION, format!("Bearer {}", ana.token))
+                .body(Body::empty())
+                .unwrap(),
+        )
+        .await;
+    assert_eq!(st, StatusCode::OK);
+    assert!(
+        h[header::CACHE_CONTROL]
+            .to_str()
+            .unwrap()
+            .contains("immutable")
+    );
+    for bad in [
+        sha.to_uppercase(),
+        sha[..63].to_string(),
+        "..%2F..%2Fptp.sqlite".to_string(),
+        format!("{}0", sha),
+        "b".repeat(64),
+    ] {
+        assert_eq!(
+            app.page(&format!("/images/{bad}"), &ana).await.0,
+            StatusCode::NOT_FOUND,
+            "{bad}"
+        );
+    }
+}
+
+#[tokio::test]
+async fn prune_endpoint() {
+    let app = app_with(1, 2, None).await;
+    let ana = app.user("ana", "annotator").await;
+    let step = json!({"step": 1, "frontiers": [{"id": "A", "logit": 2.0, "distance_m": 1.0}, {"id": "B", "logit": -3.0, "distance_m": 2.0}]});
+    let (st, v) = app
+        .api("POST", "/api/prune?alpha=0.5", &ana, Some(step.clone()))
+        .await;
+    assert_eq!(st, StatusCode::SERVICE_UNAVAILABLE);
+    assert!(v["error"].as_str().unwrap().contains("--ecdf"));
+
+    let ecdf = Ecdf::from_scores((1..=50).map(|i| i as f64 / 1000.0).collect()).unwrap();
+    let app = app_with(1, 2, Some(ecdf)).await;
+    let ana = app.user("ana", "annotator").await;
+    let (st, v) = app
+        .api("POST", "/api/prune?alpha=0.5", &ana, Some(step.clone()))
+        .await;
+    assert_eq!(st, StatusCode::OK, "{v}");
+    assert_eq!(v["step"], 1);
+    assert_eq!(v["kept"], json!(["A"]));
+    assert_eq!(v["chosen"], "A");
+    assert_eq!(v["scores"][0], 1.0);
+    for alpha in ["0", "1.5", "x"] {
+        let (st, _) = app
+            .api(
+                "POST",
+                &format!("/api/prune?alpha={alpha}"),
+                &ana,
+                Some(step.clone()),
+            )
+            .await;
+        assert_eq!(st, StatusCode::BAD_REQUEST, "{alpha}");
+    }
+    assert_eq!(
+        app.api("POST", "/api/prune", &ana, Some(step)).await.0,
+        StatusCode::BAD_REQUEST
+    );
+    let (st, v) = app
+        .api(
+            "POST",
+            "/api/prune?alpha=0.5",
+            &ana,
+            Some(json!({"frontiers": [{"id": "A", "logit": "x", "distance_m": 1.0}]})),
+        )
+        .await;
+    assert_eq!(st, StatusCode::UNPROCESSABLE_ENTITY);
+    assert_eq!(v["field"], "frontiers[0].logit");
+    let (st, v) = app
+        .api(
+            "POST",
+            "/api/prune?alpha=0.5",
+            &ana,
+            Some(json!({"frontiers": [{"id": "A", "logit": 1.0}]})),
+        )
+        .await;
+    assert_eq!(st, StatusCode::UNPROCESSABLE_ENTITY);
+    assert_eq!(v["field"], "frontiers[0]");
+}
+
+#[tokio::test]
+async fn server_errors_do_not_leak_internals() {
+    let app = app_with(1, 2, None).await;
+    let ana = app.user("ana", "annotator").await;
+    sqlx::query("DROP TABLE step_fill")
+        .execute(&app.t.pool)
+        .await
+        .unwrap();
+    let (st, v) = app.api("GET", "/api/next", &ana, None).await;
+    assert_eq!(st, StatusCode::INTERNAL_SERVER_ERROR);
+    assert_eq!(v, json!({"error": "internal error"}));
+    let (st, html) = app.page("/", &ana).await;
+    assert_eq!(st, StatusCode::INTERNAL_SERVER_ERROR);
+    assert!(!html.contains("step_fill") && !html.contains("no such table"));
+}
+
+#[tokio::test]
+async fn unknown_api_route_is_json_404_and_security_headers_are_set() {
+    let app = app_with(1, 2, None).await;
+    let ana = app.user("ana", "annotator").await;
+    let (st, v) = app.api("GET", "/api/nope", &ana, None).await;
+    assert_eq!(st, StatusCode::NOT_FOUND);
+    assert_eq!(v["error"], "not found");
+    let (_, h, _) = app
+        .send(Request::get("/login").body(Body::empty()).unwrap())
+        .await;
+    assert_eq!(h[header::X_CONTENT_TYPE_OPTIONS], "nosniff");
+    assert_eq!(h[header::X_FRAME_OPTIONS], "DENY");
+    assert!(
+        h["content-security-policy"]
+            .to_str()
+            .unwrap()
+            .contains("script-src 'self'")
+    );
+}
+
+#[test]
+fn annotators_cli_add_list_revoke() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = dir.path().join("d");
+    let run = |args: &[&str]| {
+        std::process::Command::new(crate::helpers::bin())
+            .arg("--data")
+            .arg(&data)
+            .args(args)
+            .output()
+            .unwrap()
+    };
+    let out = run(&[
+        "annotators",
+        "add",
+        "ana",
+        "--role",
+        "annotator",
+        "--json",
+        "--base-url",
+        "http://h:9/",
+    ]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let v: Value = serde_json::from_slice(&out.stdout).unwrap();
+    let token = v["token"].as_str().unwrap();
+    assert_eq!(v["name"], "ana");
+    assert_eq!(v["role"], "annotator");
+    assert_eq!(v["login_url"], format!("http://h:9/login?token={token}"));
+    let out = run(&["annotators", "add", "boss", "--role", "admin"]);
+    assert!(out.status.success());
+    let text = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        text.contains("http://127.0.0.1:8080/login?token="),
+        "{text}"
+    );
+    let out = run(&["annotators", "add", "ana"]);
+    assert!(!out.status.success());
+    assert!(String::from_utf8_lossy(&out.stderr).contains("already exists"));
+    let out = run(&["annotators", "list", "--json"]);
+    let v: Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(v.as_array().unwrap().len(), 2);
+    assert!(
+        !String::from_utf8_lossy(&out.stdout).contains(token),
+        "list never shows tokens"
+    );
+    let out = run(&["annotators", "revoke", "ana"]);
+    assert!(out.status.success());
+    let out = run(&["annotators", "list", "--json"]);
+    let v: Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert!(v[0]["revoked_at_ms"].is_i64() || v[1]["revoked_at_ms"].is_i64());
+    let out = run(&["annotators", "revoke", "nobody"]);
+    assert!(!out.status.success());
+}
+
+#[test]
+fn serve_demo_prints_working_links_with_fresh_tokens_each_start() {
+    use std::io::{BufRead, BufReader};
+    let dir = tempfile::tempdir().unwrap();
+    let data = dir.path().join("d");
+    let start = || {
+        let mut child = std::process::Command::new(crate::helpers::bin())
+            .arg("--data")
+            .arg(&data)
+            .args([
+                "serve",
+                "--demo",
+                "--addr",
+                "127.0.0.1:0",
+                "--base-url",
+                "http://demo.test",
+            ])
+            .stdout(std::process::Stdio::piped())
+            .stderr(std::process::Stdio::null())
+            .spawn()
+            .unwrap();
+        let mut links = Vec::new();
+        let mut lines = BufReader::new(child.stdout.take().unwrap()).lines();
+        while links.len() < 3 {
+            let line = lines.next().expect("three login links").unwrap();
+            if let Some(i) = line.find("http://demo.test/login?token=") {
+                links.push(line[i..].trim().to_string());
+            }
+        }
+        child.kill().unwrap();
+        child.wait().unwrap();
+        links
+    };
+    let first = start();
+    let second = start();
+    assert_eq!(first.len(), 3);
+    for (a, b) in first.iter().zip(&second) {
+        assert_ne!(a, b, "fresh tokens each start");
+    }
+    let rt = tokio::runtime::Builder::new_current_thread()
+        .enable_all()
+        .build()
+        .unwrap();
+    rt.block_on(async {
+        let pool = ptp_calib::store::open(&ptp_calib::store::DataDir::new(&data))
+            .await
+            .unwrap();
+        let names: Vec<String> =
+            sqlx::query_scalar("SELECT name || ':' || role FROM annotators ORDER BY name")
+                .fetch_all(&pool)
+                .await
+                .unwrap();
+        assert_eq!(names, ["admin:admin", "ana:annotator", "ben:annotator"]);
+        for (old, new) in first.iter().zip(&second) {
+            let tok = |l: &str| l.split("token=").nth(1).unwrap().to_string();
+            assert!(
+                accounts::by_token(&pool, &tok(old))
+                    .await
+                    .unwrap()
+                    .is_none()
+            );
+            assert!(
+                accounts::by_token(&pool, &tok(new))
+                    .await
+                    .unwrap()
+                    .is_some()
+            );
+        }
+    });
+}
