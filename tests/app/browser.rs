@@ -1,0 +1,325 @@
+//! Real-browser tests: chromium + chromedriver over WebDriver, started by the test.
+//!
+//! Skipped with a notice when chromium or chromedriver is missing, unless
+//! `PTP_BROWSER_TESTS=required` (then missing browsers fail the test).
+//! Install them with `apt-get install -y --no-install-recommends chromium chromium-driver`.
+
+use crate::helpers::fresh_data;
+use fantoccini::actions::{InputSource, KeyAction, KeyActions};
+use fantoccini::key::Key;
+use fantoccini::{Client, ClientBuilder};
+use ptp_calib::store::accounts;
+use ptp_calib::store::queue;
+use ptp_calib::store::synth::{SynthSpec, generate};
+use ptp_calib::web::{self, AppState};
+use serde_json::{Value, json};
+use std::path::PathBuf;
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
+
+const TIMEOUT: Duration = Duration::from_secs(20);
+
+fn find_exe(names: &[&str]) -> Option<PathBuf> {
+    let path = std::env::var_os("PATH")?;
+    for dir in std::env::split_paths(&path) {
+        for n in names {
+            let p = dir.join(n);
+            if p.is_file() {
+                return Some(p);
+            }
+        }
+    }
+    None
+}
+
+struct Driver {
+    child: Child,
+    url: String,
+    _profiles: tempfile::TempDir,
+    chromium: PathBuf,
+}
+
+impl Drop for Driver {
+    fn drop(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+}
+
+fn free_port() -> u16 {
+    std::net::TcpListener::bind("127.0.0.1:0")
+        .unwrap()
+        .local_addr()
+        .unwrap()
+        .port()
+}
+
+/// Starts chromedriver, or explains why the test is skipped.
+fn driver() -> Option<Driver> {
+    let chromium = find_exe(&["chromium", "chromium-browser", "google-chrome"]);
+    let chromedriver = find_exe(&["chromedriver"]);
+    let (Some(chromium), Some(chromedriver)) = (chromium, chromedriver) else {
+        if std::env::var("PTP_BROWSER_TESTS").as_deref() == Ok("required") {
+            panic!("PTP_BROWSER_TESTS=required but chromium or chromedriver is missing");
+        }
+        eprintln!(
+            "NOTICE: browser tests skipped: chromium/chromedriver not found \
+             (apt-get install chromium chromium-driver; PTP_BROWSER_TESTS=required to fail instead)"
+        );
+        return None;
+    };
+    let port = free_port();
+    let child = Command::new(chromedriver)
+        .arg(format!("--port={port}"))
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .spawn()
+        .expect("start chromedriver");
+    Some(Driver {
+        child,
+        url: format!("http://127.0.0.1:{port}"),
+        _profiles: tempfile::tempdir().unwrap(),
+        chromium,
+    })
+}
+
+impl Driver {
+    /// A new browser session with its own profile folder.
+    async fn session(&self, name: &str) -> Client {
+        let profile = self._profiles.path().join(name);
+        std::fs::create_dir_all(&profile).unwrap();
+        let mut caps = serde_json::Map::new();
+        caps.insert(
+            "goog:chromeOptions".into(),
+            json!({
+                "binary": self.chromium,
+                "args": [
+                    "--headless=new", "--no-sandbox", "--disable-dev-shm-usage", "--disable-gpu",
+                    "--no-first-run", "--disable-background-networking",
+                    "--disable-component-update", "--disable-sync",
+                    format!("--user-data-dir={}", profile.display()),
+                ]
+            }),
+        );
+        let start = Instant::now();
+        loop {
+            let connector = hyper_util::client::legacy::connect::HttpConnector::new();
+            match ClientBuilder::new(connector)
+                .capabilities(caps.clone())
+                .connect(&self.url)
+                .await
+            {
+                Ok(c) => return c,
+                // chromedriver may not be listening yet: an explicit wait with a deadline.
+                Err(e) if start.elapsed() < TIMEOUT => {
+                    let _ = e;
+                    tokio::time::sleep(Duration::from_millis(100)).await;
+                }
+                Err(e) => panic!("cannot start a browser session: {e}"),
+            }
+        }
+    }
+}
+
+/// The page's state as the test reads it.
+async fn state(c: &Client) -> Value {
+    let v = c
+        .execute(
+            "var s = document.getElementById('status'); \
+             return { path: location.pathname, \
+               bad: Array.prototype.map.call(document.querySelectorAll('.card.bad'), function (e) { return e.dataset.letter; }), \
+               checked: Array.prototype.map.call(document.querySelectorAll('input[name=bad]:checked'), function (e) { return e.value; }), \
+               status: s ? s.textContent : null, \
+               history: Array.prototype.map.call(document.querySelectorAll('.history-row'), function (e) { return e.textContent.replace(/\\s+/g, ' ').trim(); }), \
+               nothing: !!document.getElementById('nothing-left'), \
+               ready: document.readyState };",
+            vec![],
+        )
+        .await;
+    v.unwrap_or(Value::Null)
+}
+
+/// Polls the page until `ok` holds (explicit wait, no fixed sleeps).
+async fn wait_for(c: &Client, what: &str, ok: impl Fn(&Value) -> bool) -> Value {
+    let start = Instant::now();
+    loop {
+        let s = state(c).await;
+        if s["ready"] == "complete" && ok(&s) {
+            return s;
+        }
+        if start.elapsed() > TIMEOUT {
+            panic!("timed out waiting for {what}; page state: {s}");
+        }
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+}
+
+async fn press(c: &Client, keys: &[char]) {
+    let mut a = KeyActions::new("keyboard".into());
+    for &k in keys {
+        a = a
+            .then(KeyAction::Down { value: k })
+            .then(KeyAction::Up { value: k });
+    }
+    c.perform_actions(a).await.unwrap();
+}
+
+fn step_of(path: &Value) -> i64 {
+    path.as_str()
+        .and_then(|p| p.strip_prefix("/steps/"))
+        .and_then(|s| s.parse().ok())
+        .unwrap_or_else(|| panic!("not a step page: {path}"))
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn label_by_keyboard_blind_second_annotator_and_no_third() {
+    let Some(driver) = driver() else { return };
+    let t = fresh_data().await;
+    generate(
+        &t.pool,
+        &t.data,
+        &SynthSpec {
+            steps: 4,
+            frontiers_per_step: 3,
+            annotators: vec![],
+            disagreement: 0.0,
+            seed: 5,
+        },
+    )
+    .await
+    .unwrap();
+    let app = web::router(AppState::new(t.pool.clone(), t.data.clone(), 2, None));
+    let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
+    let base = format!("http://{}", listener.local_addr().unwrap());
+    let server = tokio::spawn(async move { axum::serve(listener, app).await });
+    let ana_token = accounts::create(&t.pool, "ana", "annotator").await.unwrap();
+    let ben_token = accounts::create(&t.pool, "ben", "annotator").await.unwrap();
+    let carl_token = accounts::create(&t.pool, "carl", "annotator")
+        .await
+        .unwrap();
+
+    // Ana logs in by link and lands on her first step.
+    let ana = driver.session("ana").await;
+    ana.goto(&format!("{base}/login?token={ana_token}"))
+        .await
+        .unwrap();
+    let s = wait_for(&ana, "ana's first step", |s| {
+        s["path"].as_str().is_some_and(|p| p.starts_with("/steps/"))
+    })
+    .await;
+    let first = step_of(&s["path"]);
+    assert_eq!(s["bad"], json!([]));
+    assert_eq!(s["status"], "not saved yet");
+
+    // Keyboard only: A and C bad, then B on and off again.
+    press(&ana, &['a', 'c', 'b', 'b']).await;
+    wait_for(&ana, "A and C marked bad", |s| {
+        s["bad"] == json!(["A", "C"])
+    })
+    .await;
+    // Enter saves and goes to the next step.
+    press(&ana, &[Key::Enter.into()]).await;
+    let s = wait_for(&ana, "the next step", |s| {
+        s["path"]
+            .as_str()
+            .is_some_and(|p| p.starts_with("/steps/") && p != format!("/steps/{first}"))
+    })
+    .await;
+    let second = step_of(&s["path"]);
+    assert_eq!(
+        s["bad"],
+        json!([]),
+        "a fresh step starts with nothing marked"
+    );
+
+    // Backspace goes back to the previous step; its labels were kept, also after a reload.
+    press(&ana, &[Key::Backspace.into()]).await;
+    let s = wait_for(&ana, "back to the first step", |s| {
+        s["path"] == format!("/steps/{first}")
+    })
+    .await;
+    assert_eq!(s["checked"], json!(["A", "C"]));
+    assert_eq!(s["status"], "saved ✓");
+    ana.refresh().await.unwrap();
+    let s = wait_for(&ana, "reloaded first step", |s| {
+        s["path"] == format!("/steps/{first}")
+    })
+    .await;
+    assert_eq!(s["bad"], json!(["A", "C"]));
+    assert_eq!(s["history"].as_array().unwrap().len(), 3);
+
+    // Change one (B becomes bad) and save; the history shows the change.
+    press(&ana, &['b', Key::Enter.into()]).await;
+    wait_for(&ana, "next after the change", |s| {
+        s["path"] == format!("/steps/{second}")
+    })
+    .await;
+    ana.goto(&format!("{base}/steps/{first}")).await.unwrap();
+    let s = wait_for(&ana, "first step with history", |s| {
+        s["history"].as_array().is_some_and(|h| h.len() == 4)
+    })
+    .await;
+    assert_eq!(s["bad"], json!(["A", "B", "C"]));
+    let newest = s["history"][0].as_str().unwrap();
+    assert!(
+        newest.contains("B") && newest.contains("not_bad → bad"),
+        "{newest}"
+    );
+    let labels: Vec<(String, String)> = sqlx::query_as(
+        "SELECT f.letter, l.label FROM labels l JOIN frontiers f ON f.id = l.frontier_id \
+         JOIN annotators a ON a.id = l.annotator_id WHERE a.name = 'ana' AND f.step_id = ? ORDER BY f.position",
+    )
+    .bind(first)
+    .fetch_all(&t.pool)
+    .await
+    .unwrap();
+    assert_eq!(
+        labels,
+        [("A", "bad"), ("B", "bad"), ("C", "bad")].map(|(a, b)| (a.to_string(), b.to_string()))
+    );
+
+    // Ben, in a second browser session, gets the same first step as its second annotator, and
+    // does not see Ana's labels.
+    let ben = driver.session("ben").await;
+    ben.goto(&format!("{base}/login?token={ben_token}"))
+        .await
+        .unwrap();
+    let s = wait_for(&ben, "ben's step", |s| {
+        s["path"].as_str().is_some_and(|p| p.starts_with("/steps/"))
+    })
+    .await;
+    assert_eq!(step_of(&s["path"]), first);
+    assert_eq!(s["bad"], json!([]));
+    assert_eq!(s["checked"], json!([]));
+    assert_eq!(s["history"], json!([]));
+    let html = ben.source().await.unwrap();
+    assert!(!html.contains("ana"), "ben's page never names ana");
+
+    // Carl, a third annotator, is not given it (ana is done, ben holds the second slot).
+    let carl = accounts::by_token(&t.pool, &carl_token)
+        .await
+        .unwrap()
+        .unwrap();
+    let carl_step = queue::next_step(&t.pool, carl.id, 2).await.unwrap();
+    assert!(carl_step.is_some());
+    assert_ne!(carl_step, Some(first));
+
+    // Ben labels with "no bad frontiers" (Enter alone).
+    press(&ben, &[Key::Enter.into()]).await;
+    wait_for(&ben, "ben's next step", |s| {
+        s["path"] != format!("/steps/{first}")
+    })
+    .await;
+    let n: i64 = sqlx::query_scalar(
+        "SELECT count(DISTINCT l.annotator_id) FROM labels l JOIN frontiers f ON f.id = l.frontier_id WHERE f.step_id = ?",
+    )
+    .bind(first)
+    .fetch_one(&t.pool)
+    .await
+    .unwrap();
+    assert_eq!(n, 2);
+
+    ana.close().await.unwrap();
+    ben.close().await.unwrap();
+    server.abort();
+}

@@ -1,0 +1,183 @@
+//! 16 tasks as 8 annotators labelling through the API at once, against a real server on
+//! loopback: every acknowledged write is in the database exactly once, no step has more than
+//! two annotators, and the database passes `PRAGMA integrity_check`.
+
+use crate::helpers::fresh_data;
+use ptp_calib::store::accounts;
+use ptp_calib::store::synth::{SynthSpec, generate};
+use ptp_calib::web::{self, AppState};
+use serde_json::{Value, json};
+use std::collections::{BTreeMap, BTreeSet};
+use std::time::{Duration, Instant};
+
+struct Ack {
+    step: i64,
+    annotator: i64,
+    bad: BTreeSet<String>,
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn sixteen_tasks_eight_annotators_nothing_lost_or_duplicated() {
+    let t = fresh_data().await;
+    generate(
+        &t.pool,
+        &t.data,
+        &SynthSpec {
+            steps: 120,
+            frontiers_per_step: 3,
+            annotators: vec![],
+            disagreement: 0.0,
+            seed: 11,
+        },
+    )
+    .await
+    .unwrap();
+    let app = web::router(AppState::new(t.pool.clone(), t.data.clone(), 2, None));
+    let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
+    let base = format!("http://{}", listener.local_addr().unwrap());
+    let server = tokio::spawn(async move { axum::serve(listener, app).await });
+
+    let mut users = Vec::new();
+    for i in 0..8 {
+        let token = accounts::create(&t.pool, &format!("a{i}"), "annotator")
+            .await
+            .unwrap();
+        let id = accounts::by_token(&t.pool, &token)
+            .await
+            .unwrap()
+            .unwrap()
+            .id;
+        users.push((id, token));
+    }
+    let http = reqwest::Client::new();
+    let deadline = Instant::now() + Duration::from_secs(3);
+    let mut tasks = Vec::new();
+    for task in 0..16u64 {
+        let (annotator, token) = users[(task % 8) as usize].clone();
+        let http = http.clone();
+        let base = base.clone();
+        tasks.push(tokio::spawn(async move {
+            let auth = format!("Bearer {token}");
+            let mut acks = Vec::new();
+            let mut failures = Vec::new();
+            let mut n = task;
+            while Instant::now() < deadline {
+                let r = http
+                    .get(format!("{base}/api/next"))
+                    .header("authorization", &auth)
+                    .send()
+                    .await
+                    .unwrap();
+                assert_eq!(r.status(), 200);
+                let v: Value = r.json().await.unwrap();
+                let Some(step) = v["step_id"].as_i64() else {
+                    break;
+                };
+                n = n
+                    .wrapping_mul(6364136223846793005)
+                    .wrapping_add(1442695040888963407);
+                let bad: BTreeSet<String> = ["A", "B", "C"]
+                    .iter()
+                    .enumerate()
+                    .filter(|(i, _)| (n >> (33 + i)) & 1 == 1)
+                    .map(|(_, l)| l.to_string())
+                    .collect();
+                let r = http
+                    .put(format!("{base}/api/steps/{step}/labels"))
+                    .header("authorization", &auth)
+                    .json(&json!({"bad": bad, "flag": null}))
+                    .send()
+                    .await
+                    .unwrap();
+                let status = r.status();
+                if status == 200 {
+                    acks.push(Ack {
+                        step,
+                        annotator,
+                        bad,
+                    });
+                } else {
+                    failures.push((step, status.as_u16(), r.text().await.unwrap()));
+                }
+            }
+            (acks, failures)
+        }));
+    }
+    let mut acks = Vec::new();
+    for task in tasks {
+        let (a, f) = task.await.unwrap();
+        assert!(f.is_empty(), "refused writes after next: {f:?}");
+        acks.extend(a);
+    }
+    server.abort();
+    assert!(
+        acks.len() > 20,
+        "the test must actually write ({} acks)",
+        acks.len()
+    );
+
+    // Every acknowledged (step, annotator) holds one of its acknowledged label sets (two tasks
+    // of one annotator may race on the same step; the later commit wins).
+    let mut by_pair: BTreeMap<(i64, i64), Vec<&BTreeSet<String>>> = BTreeMap::new();
+    for a in &acks {
+        by_pair
+            .entry((a.step, a.annotator))
+            .or_default()
+            .push(&a.bad);
+    }
+    for ((step, annotator), sets) in &by_pair {
+        let rows: Vec<(String, String)> = sqlx::query_as(
+            "SELECT f.letter, l.label FROM frontiers f JOIN labels l ON l.frontier_id = f.id \
+             WHERE f.step_id = ? AND l.annotator_id = ? ORDER BY f.position",
+        )
+        .bind(step)
+        .bind(annotator)
+        .fetch_all(&t.pool)
+        .await
+        .unwrap();
+        assert_eq!(rows.len(), 3, "step {step} annotator {annotator}");
+        let stored: BTreeSet<String> = rows
+            .iter()
+            .filter(|(_, l)| l == "bad")
+            .map(|(f, _)| f.clone())
+            .collect();
+        assert!(
+            sets.contains(&&stored),
+            "step {step}: stored {stored:?} not among {sets:?}"
+        );
+    }
+    let (total, distinct): (i64, i64) = sqlx::query_as(
+        "SELECT count(*), count(DISTINCT frontier_id || ':' || annotator_id) FROM labels",
+    )
+    .fetch_one(&t.pool)
+    .await
+    .unwrap();
+    assert_eq!(total, distinct);
+    assert_eq!(
+        total,
+        by_pair.len() as i64 * 3,
+        "no label without an acknowledged write"
+    );
+    // The history ends in the current label for every (frontier, annotator).
+    let mismatched: i64 = sqlx::query_scalar(
+        "SELECT count(*) FROM labels l WHERE l.label <> (SELECT h.new_label FROM label_history h \
+         WHERE h.frontier_id = l.frontier_id AND h.annotator_id = l.annotator_id ORDER BY h.id DESC LIMIT 1)",
+    )
+    .fetch_one(&t.pool)
+    .await
+    .unwrap();
+    assert_eq!(mismatched, 0);
+    let over: i64 = sqlx::query_scalar(
+        "SELECT count(*) FROM (SELECT f.step_id FROM labels l JOIN frontiers f ON f.id = l.frontier_id \
+         GROUP BY f.step_id HAVING count(DISTINCT l.annotator_id) > 2)",
+    )
+    .fetch_one(&t.pool)
+    .await
+    .unwrap();
+    assert_eq!(over, 0, "no step has more than two annotators");
+    let ok: String = sqlx::query_scalar("PRAGMA integrity_check")
+        .fetch_one(&t.pool)
+        .await
+        .unwrap();
+    assert_eq!(ok, "ok");
+}
