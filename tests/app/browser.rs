@@ -306,10 +306,32 @@ async fn label_by_keyboard_blind_second_annotator_and_no_third() {
 
     // Ben labels with "no bad frontiers" (Enter alone).
     press(&ben, &[Key::Enter.into()]).await;
-    wait_for(&ben, "ben's next step", |s| {
-        s["path"] != format!("/steps/{first}")
+    let s = wait_for(&ben, "ben's next step", |s| {
+        s["path"]
+            .as_str()
+            .is_some_and(|p| p.starts_with("/steps/") && p != format!("/steps/{first}"))
     })
     .await;
+    let ben_second = step_of(&s["path"]);
+    // F flags the step (a reason is proposed and can be edited); Enter saves it.
+    press(&ben, &['f']).await;
+    wait_for(&ben, "the flag field", |s| {
+        s["status"].as_str().is_some_and(|t| t.contains("flag"))
+    })
+    .await;
+    press(&ben, &[Key::Enter.into()]).await;
+    wait_for(&ben, "after flagging", |s| {
+        s["path"] != format!("/steps/{ben_second}")
+    })
+    .await;
+    let reason: String = sqlx::query_scalar(
+        "SELECT reason FROM flags fl JOIN annotators a ON a.id = fl.annotator_id WHERE a.name = 'ben' AND fl.step_id = ?",
+    )
+    .bind(ben_second)
+    .fetch_one(&t.pool)
+    .await
+    .unwrap();
+    assert_eq!(reason, "unclear question");
     let n: i64 = sqlx::query_scalar(
         "SELECT count(DISTINCT l.annotator_id) FROM labels l JOIN frontiers f ON f.id = l.frontier_id WHERE f.step_id = ?",
     )
