@@ -12,3 +12,4 @@ pub mod export;
 pub mod images;
 pub mod prune_line;
 pub mod store;
+pub mod web;

@@ -7,15 +7,18 @@ use std::fmt;
 pub mod ablate;
 pub mod adjudications;
 pub mod agreement;
+pub mod annotators;
 pub mod bench_ablate;
 pub mod bench_export;
 pub mod bench_prune;
+pub mod bench_serve;
 pub mod ecdf;
 pub mod export;
 pub mod labels;
 pub mod maintenance;
 pub mod prune;
 pub mod replay;
+pub mod serve;
 pub mod sweep;
 
 /// What every command gets: where the data folder is.
@@ -86,6 +89,11 @@ async fn run_async(command: Command, ctx: Ctx) -> anyhow::Result<()> {
         Command::Adjudications(cmd) => adjudications::run(cmd, &ctx).await,
         Command::Export(args) => export::run(&args, &ctx).await,
         Command::Bench(BenchCmd::Export { steps }) => bench_export::run(steps).await,
+        Command::Serve(args) => serve::run(&args, &ctx).await,
+        Command::Annotators(cmd) => annotators::run(&cmd, &ctx).await,
+        Command::Bench(BenchCmd::Serve { clients, seconds }) => {
+            bench_serve::run(clients, seconds).await
+        }
         other => anyhow::bail!("{other:?}: this subcommand is not implemented in this build yet"),
     }
 }

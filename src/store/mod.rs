@@ -10,10 +10,13 @@ use std::path::{Path, PathBuf};
 use std::str::FromStr;
 use std::time::Duration;
 
+pub mod accounts;
 pub mod adjudication;
+pub mod annotate;
 pub mod backup;
 pub mod dataset;
 pub mod labels_csv;
+pub mod queue;
 pub mod synth;
 
 /// The schema, embedded at compile time from `migrations/`.

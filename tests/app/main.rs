@@ -1,6 +1,8 @@
 //! The integration test binary: one module per area, sharing the helpers below.
 
 mod agreement;
+mod browser;
+mod concurrency;
 mod eval;
 mod export;
 mod helpers;
@@ -9,3 +11,4 @@ mod maintenance;
 mod prune_cli;
 mod python_agent;
 mod store_dataset;
+mod web;
