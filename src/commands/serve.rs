@@ -34,6 +34,9 @@ pub async fn run(args: &ServeArgs, ctx: &Ctx) -> anyhow::Result<()> {
         .await
         .with_context(|| format!("cannot listen on {}", args.addr))?;
     let addr = listener.local_addr()?;
+    // Announced on stdout so scripts (and the reliability suite) can find a port chosen with :0.
+    println!("listening on http://{addr}");
+    let closer = pool.clone();
     let state = AppState::new(pool, ctx.data.clone(), args.per_step, ecdf);
     eprintln!(
         "ptp-calib serving {} on http://{addr} ({} annotators per step{})",
@@ -46,11 +49,11 @@ pub async fn run(args: &ServeArgs, ctx: &Ctx) -> anyhow::Result<()> {
         }
     );
     axum::serve(listener, web::router(state))
-        .with_graceful_shutdown(async {
-            let _ = tokio::signal::ctrl_c().await;
-        })
+        .with_graceful_shutdown(shutdown_signal())
         .await
         .context("server failed")?;
+    // Checkpoint the WAL and close every connection before exiting.
+    closer.close().await;
     Ok(())
 }
 
@@ -89,4 +92,27 @@ pub async fn print_demo_logins(pool: &SqlitePool, base: &str) -> anyhow::Result<
         println!("  {name:<6} ({role:<9})  {base}/login?token={token}");
     }
     Ok(())
+}
+
+/// Resolves on Ctrl-C or SIGTERM: in-flight requests then finish and the pool closes cleanly.
+async fn shutdown_signal() {
+    let ctrl_c = async {
+        let _ = tokio::signal::ctrl_c().await;
+    };
+    #[cfg(unix)]
+    let term = async {
+        match tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()) {
+            Ok(mut s) => {
+                s.recv().await;
+            }
+            Err(_) => std::future::pending::<()>().await,
+        }
+    };
+    #[cfg(not(unix))]
+    let term = std::future::pending::<()>();
+    tokio::select! {
+        _ = ctrl_c => {}
+        _ = term => {}
+    }
+    tracing::info!("shutting down: finishing in-flight requests");
 }

@@ -84,6 +84,9 @@ pub fn router(state: AppState) -> Router {
         .nest("/api", api::router())
         .merge(assets::router())
         .layer(DefaultBodyLimit::max(BODY_LIMIT))
+        // Refuse an oversized body with 413 before reading it: at once when Content-Length
+        // says so, and as soon as a streamed body passes the limit.
+        .layer(tower_http::limit::RequestBodyLimitLayer::new(BODY_LIMIT))
         .layer(SetResponseHeaderLayer::if_not_present(
             header::X_CONTENT_TYPE_OPTIONS,
             HeaderValue::from_static("nosniff"),
