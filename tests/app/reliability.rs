@@ -13,6 +13,9 @@ use std::process::{Child, Command, Stdio};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
+/// Acknowledged writes: (step id, client index) → frontier ids marked bad.
+type Acked = HashMap<(i64, usize), BTreeSet<String>>;
+
 /// Appends one line of figures to the suite's summary file.
 pub fn record(line: &str) {
     use std::io::Write;
@@ -324,8 +327,7 @@ async fn sixty_four_clients_on_a_few_steps() {
     let stop = Instant::now() + Duration::from_secs(4);
     let stats = Arc::new(Mutex::new((0u64, 0u64, Vec::<String>::new()))); // (requests, conflicts, errors)
     let put_acks = Arc::new(std::sync::atomic::AtomicU64::new(0));
-    let acked: Arc<Mutex<HashMap<(i64, usize), BTreeSet<String>>>> =
-        Arc::new(Mutex::new(HashMap::new()));
+    let acked: Arc<Mutex<Acked>> = Arc::new(Mutex::new(HashMap::new()));
     let step_ids: Vec<i64> = {
         let pool = store::open(&data).await.unwrap();
         let ids: Vec<(i64,)> = sqlx::query_as("SELECT id FROM steps ORDER BY id")
@@ -613,7 +615,11 @@ async fn abuse_over_loopback() {
         .send()
         .await
         .unwrap();
-    assert!(r.status().is_client_error(), "a body naming another annotator: {}", r.status());
+    assert!(
+        r.status().is_client_error(),
+        "a body naming another annotator: {}",
+        r.status()
+    );
     tried += 1;
     assert!(put(ben.clone(), 1, vec!["A"]).await.is_success());
     tried += 1;
