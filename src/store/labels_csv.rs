@@ -470,3 +470,85 @@ impl fmt::Display for ImportSummary {
         Ok(())
     }
 }
+
+#[cfg(test)]
+mod fuzz {
+    use super::*;
+    use proptest::prelude::*;
+
+    fn catalog() -> (Vec<FrontierKey>, Vec<AnnotatorRow>) {
+        let frontiers = (0..3)
+            .flat_map(|s| {
+                ["A", "B"]
+                    .into_iter()
+                    .enumerate()
+                    .map(move |(i, l)| FrontierKey {
+                        episode_id: "ep1".into(),
+                        step: s,
+                        letter: l.into(),
+                        frontier_id: s * 2 + i as i64 + 1,
+                        step_id: s + 1,
+                    })
+            })
+            .collect();
+        let annotators = vec![
+            AnnotatorRow {
+                id: 1,
+                name: "ana".into(),
+                role: "annotator".into(),
+            },
+            AnnotatorRow {
+                id: 2,
+                name: "boss".into(),
+                role: "admin".into(),
+            },
+        ];
+        (frontiers, annotators)
+    }
+
+    fn field() -> impl Strategy<Value = String> {
+        prop_oneof![
+            Just("ep1".to_string()),
+            Just("ana".to_string()),
+            Just("boss".to_string()),
+            Just("bad".to_string()),
+            Just("not_bad".to_string()),
+            Just("A".to_string()),
+            Just("0".to_string()),
+            Just("-1".to_string()),
+            Just("\"q,\nx\"".to_string()),
+            "\\PC{0,6}",
+        ]
+    }
+
+    proptest! {
+        #![proptest_config(ProptestConfig { cases: 3000, ..ProptestConfig::default() })]
+
+        #[test]
+        fn arbitrary_bytes_never_panic(bytes in prop::collection::vec(any::<u8>(), 0..400)) {
+            let (f, a) = catalog();
+            if let Err(problems) = validate(&bytes, &f, &a) {
+                prop_assert!(problems.iter().all(|p| !p.message.is_empty() && p.line >= 1));
+            }
+        }
+
+        #[test]
+        fn csv_shaped_input_never_panics_and_refusals_name_a_line(
+            rows in prop::collection::vec(prop::collection::vec(field(), 0..7), 0..8),
+        ) {
+            let (f, a) = catalog();
+            let mut text = String::from("episode_id,step,frontier,annotator,label\n");
+            for r in &rows {
+                text.push_str(&r.join(","));
+                text.push('\n');
+            }
+            match validate(text.as_bytes(), &f, &a) {
+                Ok(valid) => prop_assert!(valid.len() <= rows.len()),
+                Err(problems) => {
+                    prop_assert!(!problems.is_empty());
+                    prop_assert!(problems.iter().all(|p| !p.message.is_empty() && p.line >= 1));
+                }
+            }
+        }
+    }
+}
