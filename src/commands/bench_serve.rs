@@ -68,6 +68,26 @@ pub async fn run(clients: u32, seconds: u64) -> anyhow::Result<()> {
     let _guard = TempDir(root.clone());
     let data = DataDir::new(&root);
     let pool = store::open(&data).await?;
+    // PTP_BENCH_SYNC=normal measures the same load with synchronous=NORMAL (WAL), to compare
+    // with the store's default FULL; the store itself is never changed by this.
+    let sync_normal = std::env::var("PTP_BENCH_SYNC").is_ok_and(|v| v == "normal");
+    let pool = if sync_normal {
+        pool.close().await;
+        sqlx::sqlite::SqlitePoolOptions::new()
+            .max_connections(8)
+            .connect_with(
+                store::connect_options(&data.db_path())?
+                    .synchronous(sqlx::sqlite::SqliteSynchronous::Normal),
+            )
+            .await?
+    } else {
+        pool
+    };
+    eprintln!(
+        "database: {} (synchronous={})",
+        data.db_path().display(),
+        if sync_normal { "NORMAL" } else { "FULL" }
+    );
     let t = Instant::now();
     synth::generate(
         &pool,

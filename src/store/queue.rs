@@ -237,9 +237,10 @@ async fn pick(
 
 /// Opens a step for an annotator (step page or `GET /api/steps/{id}`): takes a lease when the
 /// step has a free slot, renews one they hold. One `BEGIN IMMEDIATE` transaction, only when a
-/// write is needed.
+/// write is needed, taken in the caller's write lane.
 pub async fn open(
     pool: &SqlitePool,
+    writer: &tokio::sync::Mutex<()>,
     step: i64,
     annotator: i64,
     per_step: u32,
@@ -254,6 +255,7 @@ pub async fn open(
             return Ok(a);
         }
     }
+    let _lane = writer.lock().await;
     let mut tx = pool.begin_with("BEGIN IMMEDIATE").await?;
     let a = access(&mut tx, step, annotator, per_step, now).await?;
     if a == Access::Free {

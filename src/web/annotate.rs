@@ -52,7 +52,10 @@ async fn home(
     if user.is_admin() {
         return Ok(Redirect::to("/progress").into_response());
     }
-    match queue::next_step(state.pool(), user.id, state.per_step()).await? {
+    let lane = state.writer().lock().await;
+    let next = queue::next_step(state.pool(), user.id, state.per_step()).await?;
+    drop(lane);
+    match next {
         Some(step) => Ok(Redirect::to(&format!("/steps/{step}")).into_response()),
         None => {
             let done = annotate::my_done(state.pool(), user.id).await?;
@@ -116,7 +119,15 @@ impl StepPage {
 /// Opens a step for this annotator or explains why not.
 async fn open_step(state: &AppState, user: &Account, step_id: i64) -> Result<Access, AppError> {
     require_labeller(user)?;
-    match queue::open(state.pool(), step_id, user.id, state.per_step()).await? {
+    match queue::open(
+        state.pool(),
+        state.writer(),
+        step_id,
+        user.id,
+        state.per_step(),
+    )
+    .await?
+    {
         Access::Missing => Err(AppError::NotFound),
         Access::Full => Err(AppError::Conflict(
             "this step already has all the annotators it needs".into(),
@@ -199,6 +210,7 @@ async fn save(
             .iter()
             .find(|(k, _)| k == "flag")
             .map(|(_, v)| v.as_str());
+        let _lane = state.writer().lock().await;
         let saved = annotate::save_labels(
             state.pool(),
             step_id,
@@ -237,6 +249,7 @@ async fn heartbeat(
     Path(step_id): Path<i64>,
 ) -> Result<Json<serde_json::Value>, AppError> {
     require_labeller(&user)?;
+    let _lane = state.writer().lock().await;
     let held = queue::renew(state.pool(), step_id, user.id, state.per_step()).await?;
     if held {
         Ok(Json(json!({"held": true})))

@@ -43,7 +43,9 @@ async fn next(
     ApiUser(user): ApiUser,
 ) -> Result<Json<Value>, AppError> {
     require_labeller(&user)?;
+    let lane = state.writer().lock().await;
     let step = queue::next_step(state.pool(), user.id, state.per_step()).await?;
+    drop(lane);
     Ok(Json(json!({ "step_id": step })))
 }
 
@@ -53,7 +55,15 @@ async fn step(
     Path(step_id): Path<i64>,
 ) -> Result<Json<Value>, AppError> {
     require_labeller(&user)?;
-    match queue::open(state.pool(), step_id, user.id, state.per_step()).await? {
+    match queue::open(
+        state.pool(),
+        state.writer(),
+        step_id,
+        user.id,
+        state.per_step(),
+    )
+    .await?
+    {
         Access::Missing => return Err(AppError::NotFound),
         Access::Full => {
             return Err(AppError::Conflict(
@@ -101,6 +111,7 @@ async fn put_labels(
         field: "body".into(),
         message: e.body_text(),
     })?;
+    let lane = state.writer().lock().await;
     let saved = annotate::save_labels(
         state.pool(),
         step_id,
@@ -111,6 +122,7 @@ async fn put_labels(
         Source::Api,
     )
     .await?;
+    drop(lane);
     Ok(Json(json!({
         "step_id": step_id,
         "labels": saved.labels,

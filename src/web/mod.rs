@@ -38,6 +38,7 @@ struct Inner {
     per_step: u32,
     ecdf: Option<Ecdf>,
     on_empty: OnEmpty,
+    writer: tokio::sync::Mutex<()>,
 }
 
 impl AppState {
@@ -50,6 +51,7 @@ impl AppState {
                 per_step: per_step.max(1),
                 ecdf,
                 on_empty: OnEmpty::KeepAll,
+                writer: tokio::sync::Mutex::new(()),
             }),
         }
     }
@@ -68,6 +70,13 @@ impl AppState {
     /// The server's ECDF, if started with `--ecdf`.
     pub fn ecdf(&self) -> Option<&Ecdf> {
         self.inner.ecdf.as_ref()
+    }
+    /// The in-process write lane. SQLite has one writer at a time anyway; queueing writers here
+    /// (FIFO, without holding a pool connection) instead of in SQLite's busy handler (which
+    /// sleeps with backoff while holding a connection) keeps write latency flat under load and
+    /// leaves the pool's connections to readers.
+    pub fn writer(&self) -> &tokio::sync::Mutex<()> {
+        &self.inner.writer
     }
     /// The empty-set policy of `POST /api/prune`.
     pub fn on_empty(&self) -> OnEmpty {
