@@ -15,12 +15,25 @@ CREATE TABLE step_label_counts (
 -- "Steps this annotator has finished", for the progress bar and the progress page.
 CREATE INDEX step_label_counts_done ON step_label_counts(annotator_id, step_id) WHERE n >= needed;
 
--- Per step: how many annotators have finished it. A step with no row is untouched.
+-- Per step: how many annotators have finished it; one row per step (made by a trigger when the
+-- step is inserted), so "the first untouched step" is an index range scan (done = 0), not a scan
+-- of every step.
 CREATE TABLE step_fill (
     step_id INTEGER PRIMARY KEY REFERENCES steps(id),
     done    INTEGER NOT NULL
 );
 CREATE INDEX step_fill_by_done ON step_fill(done, step_id);
+
+CREATE TRIGGER steps_fill_insert AFTER INSERT ON steps
+BEGIN
+    INSERT INTO step_fill (step_id, done) VALUES (NEW.id, 0);
+END;
+-- Whoever deletes a step (after its labels and frontiers) takes its counters with it.
+CREATE TRIGGER steps_fill_delete BEFORE DELETE ON steps
+BEGIN
+    DELETE FROM step_fill WHERE step_id = OLD.id;
+    DELETE FROM step_label_counts WHERE step_id = OLD.id;
+END;
 
 -- Leases are looked up by step when counting a step's occupied slots.
 CREATE INDEX step_leases_by_step ON step_leases(step_id, expires_at_ms);
@@ -57,6 +70,25 @@ BEGIN
           AND annotator_id = OLD.annotator_id;
 END;
 
+-- A frontier added to a step after some annotators labelled it (the synthetic store writes
+-- frontier by frontier) raises what they need; removing one lowers it. Either way the step's
+-- done count is recomputed from the per-annotator counts.
+CREATE TRIGGER frontiers_count_insert AFTER INSERT ON frontiers
+BEGIN
+    UPDATE step_label_counts SET needed = needed + 1 WHERE step_id = NEW.step_id;
+    UPDATE step_fill SET done = (SELECT count(*) FROM step_label_counts c
+                                 WHERE c.step_id = NEW.step_id AND c.n >= c.needed)
+        WHERE step_id = NEW.step_id;
+END;
+
+CREATE TRIGGER frontiers_count_delete AFTER DELETE ON frontiers
+BEGIN
+    UPDATE step_label_counts SET needed = needed - 1 WHERE step_id = OLD.step_id;
+    UPDATE step_fill SET done = (SELECT count(*) FROM step_label_counts c
+                                 WHERE c.step_id = OLD.step_id AND c.n >= c.needed AND c.n > 0)
+        WHERE step_id = OLD.step_id;
+END;
+
 -- Labels already in the store (a database migrated from version 1).
 INSERT INTO step_label_counts (step_id, annotator_id, n, needed)
     SELECT f.step_id, l.annotator_id, count(*),
@@ -64,4 +96,5 @@ INSERT INTO step_label_counts (step_id, annotator_id, n, needed)
     FROM labels l JOIN frontiers f ON f.id = l.frontier_id
     GROUP BY f.step_id, l.annotator_id;
 INSERT INTO step_fill (step_id, done)
-    SELECT step_id, count(*) FROM step_label_counts WHERE n >= needed GROUP BY step_id;
+    SELECT s.id, (SELECT count(*) FROM step_label_counts c WHERE c.step_id = s.id AND c.n >= c.needed)
+    FROM steps s;

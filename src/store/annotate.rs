@@ -194,7 +194,7 @@ pub async fn save_labels(
         return Err(SaveError::UnknownFrontier(unknown.clone()));
     }
     let mut labels = BTreeMap::new();
-    let mut changed = 0;
+    let mut changes = Vec::new();
     for (fid, letter, old) in &current {
         let new = if bad.contains(letter) {
             "bad"
@@ -202,32 +202,38 @@ pub async fn save_labels(
             "not_bad"
         };
         if old.as_deref() != Some(new) {
-            sqlx::query(
-                "INSERT INTO labels (frontier_id, annotator_id, label, updated_at_ms) VALUES (?, ?, ?, ?) \
-                 ON CONFLICT (frontier_id, annotator_id) DO UPDATE \
-                 SET label = excluded.label, updated_at_ms = excluded.updated_at_ms",
-            )
-            .bind(fid)
-            .bind(annotator)
-            .bind(new)
-            .bind(now)
-            .execute(&mut *tx)
-            .await?;
-            sqlx::query(
-                "INSERT INTO label_history (frontier_id, annotator_id, old_label, new_label, source, changed_at_ms) \
-                 VALUES (?, ?, ?, ?, ?, ?)",
-            )
-            .bind(fid)
-            .bind(annotator)
-            .bind(old.as_deref())
-            .bind(new)
-            .bind(source.as_str())
-            .bind(now)
-            .execute(&mut *tx)
-            .await?;
-            changed += 1;
+            changes.push(serde_json::json!({"f": fid, "o": old, "n": new}));
         }
         labels.insert(letter.clone(), new.to_string());
+    }
+    let changed = changes.len();
+    if changed > 0 {
+        // Two statements for the whole step, whatever its size: the changed labels and their
+        // history rows, from one JSON array of {f: frontier, o: old, n: new}.
+        let changes = serde_json::Value::Array(changes).to_string();
+        sqlx::query(
+            "INSERT INTO labels (frontier_id, annotator_id, label, updated_at_ms) \
+             SELECT json_extract(value, '$.f'), ?, json_extract(value, '$.n'), ? \
+             FROM json_each(?) WHERE true \
+             ON CONFLICT (frontier_id, annotator_id) DO UPDATE \
+             SET label = excluded.label, updated_at_ms = excluded.updated_at_ms",
+        )
+        .bind(annotator)
+        .bind(now)
+        .bind(&changes)
+        .execute(&mut *tx)
+        .await?;
+        sqlx::query(
+            "INSERT INTO label_history (frontier_id, annotator_id, old_label, new_label, source, changed_at_ms) \
+             SELECT json_extract(value, '$.f'), ?, json_extract(value, '$.o'), json_extract(value, '$.n'), ?, ? \
+             FROM json_each(?)",
+        )
+        .bind(annotator)
+        .bind(source.as_str())
+        .bind(now)
+        .bind(&changes)
+        .execute(&mut *tx)
+        .await?;
     }
     // Work time: opened -> first save, the figure behind "median seconds per step".
     sqlx::query(

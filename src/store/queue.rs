@@ -44,30 +44,7 @@ pub async fn done_by(
     Ok(n.is_some())
 }
 
-/// Slots of `step` taken by annotators other than `annotator`: finished ones plus live leases.
-pub async fn taken_by_others(
-    conn: &mut SqliteConnection,
-    step: i64,
-    annotator: i64,
-    now: i64,
-) -> Result<i64, sqlx::Error> {
-    sqlx::query_scalar(
-        "SELECT (SELECT count(*) FROM step_label_counts c \
-                 WHERE c.step_id = ?1 AND c.n >= c.needed AND c.annotator_id <> ?2) \
-              + (SELECT count(*) FROM step_leases l \
-                 WHERE l.step_id = ?1 AND l.annotator_id <> ?2 AND l.expires_at_ms > ?3 \
-                   AND NOT EXISTS (SELECT 1 FROM step_label_counts c \
-                                   WHERE c.step_id = l.step_id AND c.annotator_id = l.annotator_id \
-                                     AND c.n >= c.needed))",
-    )
-    .bind(step)
-    .bind(annotator)
-    .bind(now)
-    .fetch_one(&mut *conn)
-    .await
-}
-
-/// Classifies the annotator's access to a step, inside the caller's transaction.
+/// Classifies the annotator's access to a step, inside the caller's transaction (one query).
 pub async fn access(
     conn: &mut SqliteConnection,
     step: i64,
@@ -75,32 +52,33 @@ pub async fn access(
     per_step: u32,
     now: i64,
 ) -> Result<Access, sqlx::Error> {
-    let exists: Option<i64> = sqlx::query_scalar("SELECT id FROM steps WHERE id = ?")
-        .bind(step)
-        .fetch_optional(&mut *conn)
-        .await?;
-    if exists.is_none() {
-        return Ok(Access::Missing);
-    }
-    if done_by(conn, step, annotator).await? {
-        return Ok(Access::Mine);
-    }
-    let leased: Option<i64> = sqlx::query_scalar(
-        "SELECT 1 FROM step_leases WHERE step_id = ? AND annotator_id = ? AND expires_at_ms > ?",
+    let row: Option<(bool, bool, i64)> = sqlx::query_as(
+        "SELECT \
+           EXISTS (SELECT 1 FROM step_label_counts c WHERE c.step_id = s.id \
+                   AND c.annotator_id = ?2 AND c.n >= c.needed), \
+           EXISTS (SELECT 1 FROM step_leases l WHERE l.step_id = s.id \
+                   AND l.annotator_id = ?2 AND l.expires_at_ms > ?3), \
+           (SELECT count(*) FROM step_label_counts c \
+            WHERE c.step_id = s.id AND c.n >= c.needed AND c.annotator_id <> ?2) \
+           + (SELECT count(*) FROM step_leases l \
+              WHERE l.step_id = s.id AND l.annotator_id <> ?2 AND l.expires_at_ms > ?3 \
+                AND NOT EXISTS (SELECT 1 FROM step_label_counts c \
+                                WHERE c.step_id = l.step_id AND c.annotator_id = l.annotator_id \
+                                  AND c.n >= c.needed)) \
+         FROM steps s WHERE s.id = ?1",
     )
     .bind(step)
     .bind(annotator)
     .bind(now)
     .fetch_optional(&mut *conn)
     .await?;
-    if leased.is_some() {
-        return Ok(Access::Leased);
-    }
-    if taken_by_others(conn, step, annotator, now).await? >= i64::from(per_step) {
-        Ok(Access::Full)
-    } else {
-        Ok(Access::Free)
-    }
+    Ok(match row {
+        None => Access::Missing,
+        Some((true, _, _)) => Access::Mine,
+        Some((_, true, _)) => Access::Leased,
+        Some((_, _, taken)) if taken >= i64::from(per_step) => Access::Full,
+        Some(_) => Access::Free,
+    })
 }
 
 /// Takes or renews the annotator's lease on a step and records when they opened it.
@@ -191,7 +169,7 @@ async fn pick(
     //    first, then in import order.
     let started: Option<i64> = sqlx::query_scalar(
         "WITH cand(step_id) AS ( \
-             SELECT step_id FROM step_fill WHERE done < ?2 \
+             SELECT step_id FROM step_fill WHERE done > 0 AND done < ?2 \
              UNION SELECT step_id FROM step_leases WHERE annotator_id <> ?1 AND expires_at_ms > ?3), \
          occ(step_id, taken) AS ( \
              SELECT step_id, \
@@ -218,19 +196,16 @@ async fn pick(
     if started.is_some() {
         return Ok(started);
     }
-    // 3. The first untouched step: nobody finished it, nobody holds it.
+    // 3. The first untouched step (nobody finished it, nobody holds it), by the index on
+    //    step_fill(done, step_id).
     sqlx::query_scalar(
-        "SELECT s.id FROM steps s \
-         WHERE s.id <> ?2 \
-           AND NOT EXISTS (SELECT 1 FROM step_fill f WHERE f.step_id = s.id AND f.done > 0) \
-           AND NOT EXISTS (SELECT 1 FROM step_leases l WHERE l.step_id = s.id AND l.expires_at_ms > ?1) \
-           AND NOT EXISTS (SELECT 1 FROM step_label_counts c WHERE c.step_id = s.id \
-                           AND c.annotator_id = ?3 AND c.n >= c.needed) \
-         ORDER BY s.id LIMIT 1",
+        "SELECT f.step_id FROM step_fill f \
+         WHERE f.done = 0 AND f.step_id <> ?2 \
+           AND NOT EXISTS (SELECT 1 FROM step_leases l WHERE l.step_id = f.step_id AND l.expires_at_ms > ?1) \
+         ORDER BY f.step_id LIMIT 1",
     )
     .bind(now)
     .bind(skip)
-    .bind(annotator)
     .fetch_optional(&mut *conn)
     .await
 }

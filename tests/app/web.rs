@@ -1137,3 +1137,76 @@ fn serve_demo_prints_working_links_with_fresh_tokens_each_start() {
         }
     });
 }
+
+#[tokio::test]
+async fn queue_counts_labels_from_any_writer() {
+    // Labels written straight into the table (as `labels import` or the synthetic store do)
+    // count for the queue and the progress figures, through the triggers of migration 0003.
+    let t = fresh_data().await;
+    generate(
+        &t.pool,
+        &t.data,
+        &SynthSpec {
+            steps: 10,
+            frontiers_per_step: 4,
+            annotators: vec!["ana".into(), "ben".into()],
+            disagreement: 0.1,
+            seed: 9,
+        },
+    )
+    .await
+    .unwrap();
+    let counts = ptp_calib::store::annotate::counts(&t.pool, 2)
+        .await
+        .unwrap();
+    assert_eq!(
+        (counts.steps, counts.steps_done, counts.steps_partial),
+        (10, 10, 0)
+    );
+    let router = web::router(AppState::new(t.pool.clone(), t.data.clone(), 2, None));
+    let app = App { t, router };
+    let carl = app.user("carl", "annotator").await;
+    assert_eq!(
+        app.next(&carl).await,
+        None,
+        "every step already has two annotators"
+    );
+    // Removing one of ben's labels makes that step partial again, and carl may take it.
+    let r = sqlx::query("DELETE FROM labels WHERE id = (SELECT l.id FROM labels l JOIN annotators a ON a.id = l.annotator_id WHERE a.name = 'ben' ORDER BY l.id LIMIT 1)")
+        .execute(&app.t.pool)
+        .await
+        .unwrap();
+    assert_eq!(r.rows_affected(), 1);
+    let counts = ptp_calib::store::annotate::counts(&app.t.pool, 2)
+        .await
+        .unwrap();
+    assert_eq!((counts.steps_done, counts.steps_partial), (9, 1));
+    assert_eq!(app.next(&carl).await, Some(1));
+}
+
+#[tokio::test]
+async fn a_step_is_done_only_when_every_frontier_is_labelled() {
+    let app = app_with(1, 1, None).await;
+    let ana = app.user("ana", "annotator").await;
+    // Two of the three frontiers labelled directly: not done, ana still gets the step.
+    sqlx::query("INSERT INTO labels (frontier_id, annotator_id, label, updated_at_ms) SELECT id, ?, 'bad', 0 FROM frontiers WHERE position < 2")
+        .bind(ana.id)
+        .execute(&app.t.pool)
+        .await
+        .unwrap();
+    assert_eq!(app.next(&ana).await, Some(1));
+    assert_eq!(
+        ptp_calib::store::annotate::my_done(&app.t.pool, ana.id)
+            .await
+            .unwrap(),
+        0
+    );
+    assert_eq!(app.put(&ana, 1, &["A"], None).await.0, StatusCode::OK);
+    assert_eq!(
+        ptp_calib::store::annotate::my_done(&app.t.pool, ana.id)
+            .await
+            .unwrap(),
+        1
+    );
+    assert_eq!(app.next(&ana).await, None);
+}
