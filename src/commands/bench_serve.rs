@@ -147,6 +147,32 @@ pub async fn run(clients: u32, seconds: u64) -> anyhow::Result<()> {
         percentile_ms(&page_times, 99.0),
         page_times.len()
     );
+    // The same for label PUTs, one at a time (server time of one write transaction).
+    let auth = format!("Bearer {probe_token}");
+    let mut put_times = Vec::with_capacity(step_ids.len());
+    for &id in step_ids.iter().take(500) {
+        let req = Request::put(format!("/api/steps/{id}/labels"))
+            .header(header::AUTHORIZATION, &auth)
+            .header(header::CONTENT_TYPE, "application/json")
+            .body(Body::from(r#"{"bad": ["B", "E"], "flag": null}"#))
+            .expect("request");
+        let t = Instant::now();
+        let r = app.clone().oneshot(req).await?;
+        let _ = axum::body::to_bytes(r.into_body(), usize::MAX).await?;
+        put_times.push(t.elapsed());
+    }
+    put_times.sort();
+    println!(
+        "label PUT server time, one at a time: median {:.2} ms, p99 {:.2} ms ({} requests)",
+        percentile_ms(&put_times, 50.0),
+        percentile_ms(&put_times, 99.0),
+        put_times.len()
+    );
+    let probe_labels: i64 =
+        sqlx::query_scalar("SELECT count(*) FROM labels WHERE annotator_id = ?")
+            .bind(probe.id)
+            .fetch_one(&pool)
+            .await?;
     sqlx::query("DELETE FROM step_leases WHERE annotator_id = ?")
         .bind(probe.id)
         .execute(&pool)
@@ -218,7 +244,7 @@ pub async fn run(clients: u32, seconds: u64) -> anyhow::Result<()> {
     );
 
     // 3. Nothing lost, nothing duplicated.
-    let (lost, dup, over) = verify(&pool, &all.acks).await?;
+    let (lost, dup, over) = verify(&pool, &all.acks, probe_labels).await?;
     let integrity: String = sqlx::query_scalar("PRAGMA integrity_check")
         .fetch_one(&pool)
         .await?;
@@ -301,8 +327,12 @@ async fn client(
 }
 
 /// Checks acknowledged writes against the database: (lost or different, duplicated rows,
-/// steps with more than `PER_STEP` annotators).
-async fn verify(pool: &sqlx::SqlitePool, acks: &[Ack]) -> anyhow::Result<(u64, u64, u64)> {
+/// steps with more than `PER_STEP` annotators). `other_labels` were written before the load.
+async fn verify(
+    pool: &sqlx::SqlitePool,
+    acks: &[Ack],
+    other_labels: i64,
+) -> anyhow::Result<(u64, u64, u64)> {
     let mut lost = 0;
     for a in acks {
         let rows: Vec<(String, String)> = sqlx::query_as(
@@ -333,7 +363,7 @@ async fn verify(pool: &sqlx::SqlitePool, acks: &[Ack]) -> anyhow::Result<(u64, u
     .fetch_one(pool)
     .await?;
     let acked: BTreeSet<(i64, i64)> = acks.iter().map(|a| (a.step, a.annotator)).collect();
-    let expected = acked.len() as i64 * i64::from(FRONTIERS);
+    let expected = acked.len() as i64 * i64::from(FRONTIERS) + other_labels;
     let dup = (total - distinct) + (total - expected).max(0);
     let over: i64 = sqlx::query_scalar(
         "SELECT count(*) FROM (SELECT f.step_id FROM labels l JOIN frontiers f ON f.id = l.frontier_id \
