@@ -167,13 +167,81 @@ pub async fn save_labels(
     flag: Option<&str>,
     source: Source,
 ) -> Result<Saved, SaveError> {
-    let flag = flag.map(str::trim).filter(|f| !f.is_empty());
+    let req = SaveRequest {
+        step_id,
+        annotator,
+        per_step,
+        bad: bad.to_vec(),
+        flag: flag.map(str::to_string),
+        source,
+    };
+    let mut tx = pool.begin_with("BEGIN IMMEDIATE").await?;
+    let saved = save_in(&mut tx, &req, now_ms()).await?;
+    tx.commit().await?;
+    Ok(saved)
+}
+
+/// One annotator's save of one step, as queued for a group commit.
+#[derive(Debug, Clone)]
+pub struct SaveRequest {
+    /// `steps.id`.
+    pub step_id: i64,
+    /// The annotator (the token's owner).
+    pub annotator: i64,
+    /// Annotators each step needs.
+    pub per_step: u32,
+    /// Letters labelled bad; every other frontier of the step is not bad.
+    pub bad: Vec<String>,
+    /// Flag reason to set, or `None` to clear.
+    pub flag: Option<String>,
+    /// Where the write came from.
+    pub source: Source,
+}
+
+/// Group commit: every save of the batch in its own savepoint inside ONE transaction, so the
+/// batch costs one WAL sync however many annotators saved at once. A save that fails is rolled
+/// back to its savepoint and answered with its error; the others still commit. The outer `Err`
+/// means the commit itself failed and no save of the batch is durable.
+pub async fn save_batch(
+    pool: &SqlitePool,
+    reqs: &[SaveRequest],
+) -> Result<Vec<Result<Saved, SaveError>>, sqlx::Error> {
+    let now = now_ms();
+    let mut tx = pool.begin_with("BEGIN IMMEDIATE").await?;
+    let mut out = Vec::with_capacity(reqs.len());
+    for req in reqs {
+        sqlx::query("SAVEPOINT save_one").execute(&mut *tx).await?;
+        let r = save_in(&mut tx, req, now).await;
+        if r.is_err() {
+            sqlx::query("ROLLBACK TO save_one")
+                .execute(&mut *tx)
+                .await?;
+        }
+        sqlx::query("RELEASE save_one").execute(&mut *tx).await?;
+        out.push(r);
+    }
+    tx.commit().await?;
+    Ok(out)
+}
+
+/// The body of a save, inside the caller's write transaction.
+async fn save_in(
+    tx: &mut sqlx::SqliteConnection,
+    req: &SaveRequest,
+    now: i64,
+) -> Result<Saved, SaveError> {
+    let (step_id, annotator, per_step, bad, source) = (
+        req.step_id,
+        req.annotator,
+        req.per_step,
+        &req.bad[..],
+        req.source,
+    );
+    let flag = req.flag.as_deref().map(str::trim).filter(|f| !f.is_empty());
     if flag.is_some_and(|f| f.chars().count() > 500) {
         return Err(SaveError::FlagTooLong);
     }
-    let now = now_ms();
-    let mut tx = pool.begin_with("BEGIN IMMEDIATE").await?;
-    match queue::access(&mut tx, step_id, annotator, per_step, now).await? {
+    match queue::access(&mut *tx, step_id, annotator, per_step, now).await? {
         Access::Missing => return Err(SaveError::Missing),
         Access::Full => return Err(SaveError::Full),
         Access::Mine | Access::Leased | Access::Free => {}
@@ -279,7 +347,6 @@ pub async fn save_labels(
         .bind(annotator)
         .execute(&mut *tx)
         .await?;
-    tx.commit().await?;
     Ok(Saved {
         labels,
         flag: flag.map(str::to_string),

@@ -210,17 +210,16 @@ async fn save(
             .iter()
             .find(|(k, _)| k == "flag")
             .map(|(_, v)| v.as_str());
-        let _lane = state.writer().lock().await;
-        let saved = annotate::save_labels(
-            state.pool(),
-            step_id,
-            user.id,
-            state.per_step(),
-            &bad,
-            flag,
-            Source::Web,
-        )
-        .await?;
+        let saved = state
+            .save(annotate::SaveRequest {
+                step_id,
+                annotator: user.id,
+                per_step: state.per_step(),
+                bad,
+                flag: flag.map(str::to_string),
+                source: Source::Web,
+            })
+            .await?;
         Ok::<_, AppError>(saved)
     }
     .await;

@@ -111,18 +111,16 @@ async fn put_labels(
         field: "body".into(),
         message: e.body_text(),
     })?;
-    let lane = state.writer().lock().await;
-    let saved = annotate::save_labels(
-        state.pool(),
-        step_id,
-        user.id,
-        state.per_step(),
-        &body.bad,
-        body.flag.as_deref(),
-        Source::Api,
-    )
-    .await?;
-    drop(lane);
+    let saved = state
+        .save(annotate::SaveRequest {
+            step_id,
+            annotator: user.id,
+            per_step: state.per_step(),
+            bad: body.bad,
+            flag: body.flag,
+            source: Source::Api,
+        })
+        .await?;
     Ok(Json(json!({
         "step_id": step_id,
         "labels": saved.labels,

@@ -6,6 +6,7 @@
 use crate::calib::ecdf::Ecdf;
 use crate::calib::holm::OnEmpty;
 use crate::store::DataDir;
+use crate::store::annotate as saving;
 use axum::Router;
 use axum::extract::DefaultBodyLimit;
 use axum::http::{HeaderName, HeaderValue, header};
@@ -38,12 +39,61 @@ struct Inner {
     per_step: u32,
     ecdf: Option<Ecdf>,
     on_empty: OnEmpty,
-    writer: tokio::sync::Mutex<()>,
+    writer: Arc<tokio::sync::Mutex<()>>,
+    saves: tokio::sync::mpsc::Sender<SaveJob>,
+}
+
+/// A label save waiting for the group committer, with where to send its answer.
+type SaveJob = (
+    saving::SaveRequest,
+    tokio::sync::oneshot::Sender<Result<saving::Saved, saving::SaveError>>,
+);
+
+/// Most saves one group commit takes at once.
+const MAX_BATCH: usize = 64;
+
+/// The group committer: takes every save waiting, commits them in one transaction (one WAL
+/// sync for the lot, in the write lane), then answers each. Under load the batch grows by
+/// itself, because saves queue up while the previous commit syncs; alone, a save commits at
+/// once. Every answer is sent only after its commit is durable.
+async fn group_commit(
+    pool: SqlitePool,
+    writer: Arc<tokio::sync::Mutex<()>>,
+    mut rx: tokio::sync::mpsc::Receiver<SaveJob>,
+) {
+    let mut jobs: Vec<SaveJob> = Vec::with_capacity(MAX_BATCH);
+    while rx.recv_many(&mut jobs, MAX_BATCH).await > 0 {
+        let reqs: Vec<saving::SaveRequest> = jobs.iter().map(|(r, _)| r.clone()).collect();
+        let result = {
+            let _lane = writer.lock().await;
+            saving::save_batch(&pool, &reqs).await
+        };
+        match result {
+            Ok(results) => {
+                for ((_, reply), r) in jobs.drain(..).zip(results) {
+                    let _ = reply.send(r);
+                }
+            }
+            Err(e) => {
+                tracing::error!("group commit of {} saves failed: {e}", jobs.len());
+                for (_, reply) in jobs.drain(..) {
+                    let _ = reply.send(Err(saving::SaveError::Db(sqlx::Error::Protocol(format!(
+                        "group commit failed: {e}"
+                    )))));
+                }
+            }
+        }
+    }
 }
 
 impl AppState {
     /// State over an open store; `per_step` annotators per step; the ECDF for `POST /api/prune`.
+    ///
+    /// Must be called inside a Tokio runtime: it starts the group committer.
     pub fn new(pool: SqlitePool, data: DataDir, per_step: u32, ecdf: Option<Ecdf>) -> Self {
+        let writer = Arc::new(tokio::sync::Mutex::new(()));
+        let (saves, rx) = tokio::sync::mpsc::channel(4 * MAX_BATCH);
+        tokio::spawn(group_commit(pool.clone(), writer.clone(), rx));
         AppState {
             inner: Arc::new(Inner {
                 pool,
@@ -51,9 +101,18 @@ impl AppState {
                 per_step: per_step.max(1),
                 ecdf,
                 on_empty: OnEmpty::KeepAll,
-                writer: tokio::sync::Mutex::new(()),
+                writer,
+                saves,
             }),
         }
+    }
+    /// Saves labels through the group committer; answers once the save is durable.
+    pub async fn save(&self, req: saving::SaveRequest) -> Result<saving::Saved, saving::SaveError> {
+        let (tx, rx) = tokio::sync::oneshot::channel();
+        let gone =
+            || saving::SaveError::Db(sqlx::Error::Protocol("the group committer stopped".into()));
+        self.inner.saves.send((req, tx)).await.map_err(|_| gone())?;
+        rx.await.map_err(|_| gone())?
     }
     /// The database pool.
     pub fn pool(&self) -> &SqlitePool {

@@ -5,6 +5,7 @@ mod browser;
 mod concurrency;
 mod eval;
 mod export;
+mod group_commit;
 mod helpers;
 mod labels_csv;
 mod maintenance;
