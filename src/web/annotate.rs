@@ -53,7 +53,7 @@ async fn home(
         return Ok(Redirect::to("/progress").into_response());
     }
     let lane = state.writer().lock().await;
-    let next = queue::next_step(state.pool(), user.id, state.per_step()).await?;
+    let next = queue::next_step(state.lease_pool(), user.id, state.per_step()).await?;
     drop(lane);
     match next {
         Some(step) => Ok(Redirect::to(&format!("/steps/{step}")).into_response()),
@@ -120,7 +120,7 @@ impl StepPage {
 async fn open_step(state: &AppState, user: &Account, step_id: i64) -> Result<Access, AppError> {
     require_labeller(user)?;
     match queue::open(
-        state.pool(),
+        state.lease_pool(),
         state.writer(),
         step_id,
         user.id,
@@ -249,7 +249,7 @@ async fn heartbeat(
 ) -> Result<Json<serde_json::Value>, AppError> {
     require_labeller(&user)?;
     let _lane = state.writer().lock().await;
-    let held = queue::renew(state.pool(), step_id, user.id, state.per_step()).await?;
+    let held = queue::renew(state.lease_pool(), step_id, user.id, state.per_step()).await?;
     if held {
         Ok(Json(json!({"held": true})))
     } else {
@@ -265,7 +265,7 @@ async fn prefetch(
     Path(step_id): Path<i64>,
 ) -> Result<Json<serde_json::Value>, AppError> {
     require_labeller(&user)?;
-    let next = queue::peek_after(state.pool(), user.id, state.per_step(), step_id).await?;
+    let next = queue::peek_after(state.lease_pool(), user.id, state.per_step(), step_id).await?;
     let mut urls = Vec::new();
     if let Some(next) = next
         && let Some(view) = annotate::step_view(state.pool(), next, user.id).await?

@@ -44,7 +44,7 @@ async fn next(
 ) -> Result<Json<Value>, AppError> {
     require_labeller(&user)?;
     let lane = state.writer().lock().await;
-    let step = queue::next_step(state.pool(), user.id, state.per_step()).await?;
+    let step = queue::next_step(state.lease_pool(), user.id, state.per_step()).await?;
     drop(lane);
     Ok(Json(json!({ "step_id": step })))
 }
@@ -56,7 +56,7 @@ async fn step(
 ) -> Result<Json<Value>, AppError> {
     require_labeller(&user)?;
     match queue::open(
-        state.pool(),
+        state.lease_pool(),
         state.writer(),
         step_id,
         user.id,

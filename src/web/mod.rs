@@ -35,6 +35,7 @@ pub struct AppState {
 
 struct Inner {
     pool: SqlitePool,
+    lease_pool: SqlitePool,
     data: DataDir,
     per_step: u32,
     ecdf: Option<Ecdf>,
@@ -92,11 +93,22 @@ impl AppState {
     /// Must be called inside a Tokio runtime: it starts the group committer.
     pub fn new(pool: SqlitePool, data: DataDir, per_step: u32, ecdf: Option<Ecdf>) -> Self {
         let writer = Arc::new(tokio::sync::Mutex::new(()));
+        // Leases are reservations that expire by themselves: losing the last few to a power cut
+        // is harmless, so their commits skip the WAL sync (synchronous = NORMAL on these
+        // connections only). The next label commit syncs the WAL, leases included. Labels keep
+        // synchronous = FULL.
+        let lease_options = (*pool.connect_options())
+            .clone()
+            .synchronous(sqlx::sqlite::SqliteSynchronous::Normal);
+        let lease_pool = sqlx::sqlite::SqlitePoolOptions::new()
+            .max_connections(2)
+            .connect_lazy_with(lease_options);
         let (saves, rx) = tokio::sync::mpsc::channel(4 * MAX_BATCH);
         tokio::spawn(group_commit(pool.clone(), writer.clone(), rx));
         AppState {
             inner: Arc::new(Inner {
                 pool,
+                lease_pool,
                 data,
                 per_step: per_step.max(1),
                 ecdf,
@@ -117,6 +129,11 @@ impl AppState {
     /// The database pool.
     pub fn pool(&self) -> &SqlitePool {
         &self.inner.pool
+    }
+    /// Connections for lease writes (`next`, opening a step, heartbeats): same database,
+    /// commits without a WAL sync.
+    pub fn lease_pool(&self) -> &SqlitePool {
+        &self.inner.lease_pool
     }
     /// The data folder.
     pub fn data(&self) -> &DataDir {
