@@ -7,6 +7,8 @@ pub mod atomic;
 pub mod calib;
 pub mod cli;
 pub mod commands;
+pub mod demo;
 pub mod images;
 pub mod prune_line;
+pub mod run_format;
 pub mod store;

@@ -193,7 +193,7 @@ pub fn answer<R>(
                 "must be a finite number",
             ));
         }
-        if !is_logit && !(v.is_finite() && v > 0.0 && v <= 1.0) {
+        if !(is_logit || v.is_finite() && v > 0.0 && v <= 1.0) {
             return Err(FieldError::new(
                 format!("frontiers[{i}].confidence"),
                 format!("must be in (0, 1], got {v}"),

@@ -3,6 +3,9 @@
 //! The data folder (`--data`, default `./ptp-data`) holds `ptp.sqlite` and the content-addressed
 //! image store (`images/`, `thumbs/`).
 
+pub mod import;
+pub mod status;
+
 use anyhow::Context;
 use sqlx::SqlitePool;
 use sqlx::sqlite::{SqliteConnectOptions, SqliteJournalMode, SqlitePoolOptions, SqliteSynchronous};

@@ -1,0 +1,136 @@
+//! A hand-made 5×7 bitmap font for `A`–`Z`, `0`–`9` and a few signs, so letters can be drawn on
+//! maps and demo snapshots without any font file. Lower-case letters are drawn as capitals;
+//! anything else is drawn as a hollow box.
+
+use image::{Rgb, RgbImage};
+
+/// Glyph width in font pixels.
+pub const GLYPH_W: u32 = 5;
+/// Glyph height in font pixels.
+pub const GLYPH_H: u32 = 7;
+
+/// Rows of a glyph, top first; bit 4 is the leftmost pixel.
+fn glyph(ch: char) -> [u8; 7] {
+    match ch.to_ascii_uppercase() {
+        'A' => [0x0E, 0x11, 0x11, 0x1F, 0x11, 0x11, 0x11],
+        'B' => [0x1E, 0x11, 0x11, 0x1E, 0x11, 0x11, 0x1E],
+        'C' => [0x0E, 0x11, 0x10, 0x10, 0x10, 0x11, 0x0E],
+        'D' => [0x1E, 0x11, 0x11, 0x11, 0x11, 0x11, 0x1E],
+        'E' => [0x1F, 0x10, 0x10, 0x1E, 0x10, 0x10, 0x1F],
+        'F' => [0x1F, 0x10, 0x10, 0x1E, 0x10, 0x10, 0x10],
+        'G' => [0x0E, 0x11, 0x10, 0x17, 0x11, 0x11, 0x0F],
+        'H' => [0x11, 0x11, 0x11, 0x1F, 0x11, 0x11, 0x11],
+        'I' => [0x0E, 0x04, 0x04, 0x04, 0x04, 0x04, 0x0E],
+        'J' => [0x07, 0x02, 0x02, 0x02, 0x02, 0x12, 0x0C],
+        'K' => [0x11, 0x12, 0x14, 0x18, 0x14, 0x12, 0x11],
+        'L' => [0x10, 0x10, 0x10, 0x10, 0x10, 0x10, 0x1F],
+        'M' => [0x11, 0x1B, 0x15, 0x15, 0x11, 0x11, 0x11],
+        'N' => [0x11, 0x11, 0x19, 0x15, 0x13, 0x11, 0x11],
+        'O' => [0x0E, 0x11, 0x11, 0x11, 0x11, 0x11, 0x0E],
+        'P' => [0x1E, 0x11, 0x11, 0x1E, 0x10, 0x10, 0x10],
+        'Q' => [0x0E, 0x11, 0x11, 0x11, 0x15, 0x12, 0x0D],
+        'R' => [0x1E, 0x11, 0x11, 0x1E, 0x14, 0x12, 0x11],
+        'S' => [0x0F, 0x10, 0x10, 0x0E, 0x01, 0x01, 0x1E],
+        'T' => [0x1F, 0x04, 0x04, 0x04, 0x04, 0x04, 0x04],
+        'U' => [0x11, 0x11, 0x11, 0x11, 0x11, 0x11, 0x0E],
+        'V' => [0x11, 0x11, 0x11, 0x11, 0x11, 0x0A, 0x04],
+        'W' => [0x11, 0x11, 0x11, 0x15, 0x15, 0x15, 0x0A],
+        'X' => [0x11, 0x11, 0x0A, 0x04, 0x0A, 0x11, 0x11],
+        'Y' => [0x11, 0x11, 0x0A, 0x04, 0x04, 0x04, 0x04],
+        'Z' => [0x1F, 0x01, 0x02, 0x04, 0x08, 0x10, 0x1F],
+        '0' => [0x0E, 0x11, 0x13, 0x15, 0x19, 0x11, 0x0E],
+        '1' => [0x04, 0x0C, 0x04, 0x04, 0x04, 0x04, 0x0E],
+        '2' => [0x0E, 0x11, 0x01, 0x02, 0x04, 0x08, 0x1F],
+        '3' => [0x1F, 0x02, 0x04, 0x02, 0x01, 0x11, 0x0E],
+        '4' => [0x02, 0x06, 0x0A, 0x12, 0x1F, 0x02, 0x02],
+        '5' => [0x1F, 0x10, 0x1E, 0x01, 0x01, 0x11, 0x0E],
+        '6' => [0x06, 0x08, 0x10, 0x1E, 0x11, 0x11, 0x0E],
+        '7' => [0x1F, 0x01, 0x02, 0x04, 0x08, 0x08, 0x08],
+        '8' => [0x0E, 0x11, 0x11, 0x0E, 0x11, 0x11, 0x0E],
+        '9' => [0x0E, 0x11, 0x11, 0x0F, 0x01, 0x02, 0x0C],
+        ' ' => [0; 7],
+        '-' => [0, 0, 0, 0x1F, 0, 0, 0],
+        '_' => [0, 0, 0, 0, 0, 0, 0x1F],
+        '.' => [0, 0, 0, 0, 0, 0x0C, 0x0C],
+        ':' => [0, 0x0C, 0x0C, 0, 0x0C, 0x0C, 0],
+        '/' => [0x01, 0x01, 0x02, 0x04, 0x08, 0x10, 0x10],
+        '\'' => [0x04, 0x04, 0x08, 0, 0, 0, 0],
+        '?' => [0x0E, 0x11, 0x01, 0x02, 0x04, 0, 0x04],
+        _ => [0x1F, 0x11, 0x11, 0x11, 0x11, 0x11, 0x1F],
+    }
+}
+
+/// Width in image pixels of `text` drawn at `scale` (one font pixel of spacing between glyphs).
+pub fn text_width(text: &str, scale: u32) -> u32 {
+    let n = text.chars().count() as u32;
+    if n == 0 {
+        0
+    } else {
+        (n * (GLYPH_W + 1) - 1) * scale
+    }
+}
+
+/// Height in image pixels of a line at `scale`.
+pub fn text_height(scale: u32) -> u32 {
+    GLYPH_H * scale
+}
+
+/// Draws `text` with its top-left corner at `(x, y)`; pixels outside the image are skipped.
+pub fn draw_text(img: &mut RgbImage, x: i64, y: i64, text: &str, scale: u32, color: Rgb<u8>) {
+    let (w, h) = (img.width() as i64, img.height() as i64);
+    let s = scale as i64;
+    for (k, ch) in text.chars().enumerate() {
+        let gx = x + k as i64 * (GLYPH_W as i64 + 1) * s;
+        for (row, bits) in glyph(ch).iter().enumerate() {
+            for col in 0..GLYPH_W as i64 {
+                if bits & (0x10 >> col) == 0 {
+                    continue;
+                }
+                for dy in 0..s {
+                    for dx in 0..s {
+                        let px = gx + col * s + dx;
+                        let py = y + row as i64 * s + dy;
+                        if px >= 0 && py >= 0 && px < w && py < h {
+                            img.put_pixel(px as u32, py as u32, color);
+                        }
+                    }
+                }
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn every_letter_and_digit_has_its_own_glyph() {
+        let chars: Vec<char> = ('A'..='Z').chain('0'..='9').collect();
+        let unknown = glyph('\u{263A}');
+        for (i, a) in chars.iter().enumerate() {
+            assert_ne!(glyph(*a), unknown, "{a} falls back to the box");
+            assert_ne!(glyph(*a), [0; 7], "{a} is blank");
+            for b in &chars[i + 1..] {
+                assert_ne!(glyph(*a), glyph(*b), "{a} and {b} look the same");
+            }
+        }
+    }
+
+    #[test]
+    fn draws_inside_its_box() {
+        let mut img = RgbImage::new(20, 20);
+        draw_text(&mut img, 2, 3, "A", 2, Rgb([255, 0, 0]));
+        let lit: Vec<(u32, u32)> = img
+            .enumerate_pixels()
+            .filter(|(_, _, p)| p.0 == [255, 0, 0])
+            .map(|(x, y, _)| (x, y))
+            .collect();
+        assert!(!lit.is_empty());
+        assert!(
+            lit.iter()
+                .all(|&(x, y)| (2..12).contains(&x) && (3..17).contains(&y))
+        );
+        assert_eq!(text_width("AB", 2), 22);
+    }
+}

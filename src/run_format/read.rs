@@ -1,0 +1,771 @@
+//! The validating reader: one pass over the JSON value, every problem collected.
+
+use super::json::{self, NONFINITE};
+use super::{
+    Episode, FORMAT_TAG, FORMAT_VERSION, Frontier, ImageRef, Occupancy, Problem, RunMeta,
+    SCORE_TOLERANCE, Signal, Step,
+};
+use crate::calib::grid::Grid;
+use crate::calib::score;
+use serde_json::{Map, Value};
+use std::collections::HashMap;
+
+/// Collects problems of one file.
+struct Problems {
+    file: String,
+    list: Vec<Problem>,
+}
+
+impl Problems {
+    fn new(file: String) -> Self {
+        Problems {
+            file,
+            list: Vec::new(),
+        }
+    }
+    fn add(&mut self, path: &str, message: impl Into<String>) {
+        self.list
+            .push(Problem::at(self.file.clone(), path, message));
+    }
+}
+
+fn kind(v: &Value) -> String {
+    match v {
+        Value::Null => "null".into(),
+        Value::Bool(_) => "a boolean".into(),
+        Value::Number(_) => "a number".into(),
+        Value::String(s) if s.starts_with(NONFINITE) => s[1..].to_string(),
+        Value::String(_) => "a string".into(),
+        Value::Array(_) => "an array".into(),
+        Value::Object(_) => "an object".into(),
+    }
+}
+
+fn join(path: &str, key: &str) -> String {
+    if path.is_empty() {
+        key.to_string()
+    } else {
+        format!("{path}.{key}")
+    }
+}
+
+/// A finite number, or a problem.
+fn number(v: &Value, path: &str, p: &mut Problems) -> Option<f64> {
+    match v {
+        Value::Number(n) => match n.as_f64() {
+            Some(x) if x.is_finite() => Some(x),
+            _ => {
+                p.add(path, format!("must be a finite number, got {n}"));
+                None
+            }
+        },
+        Value::String(s) if s.starts_with(NONFINITE) => {
+            p.add(path, format!("must be a finite number, got {}", &s[1..]));
+            None
+        }
+        other => {
+            p.add(path, format!("must be a number, got {}", kind(other)));
+            None
+        }
+    }
+}
+
+/// A non-negative integer (integral floats such as `12.0` are accepted, as numpy writes them).
+fn index(v: &Value, path: &str, p: &mut Problems) -> Option<u64> {
+    if let Some(u) = v.as_u64() {
+        return Some(u);
+    }
+    if let Some(f) = v.as_f64() {
+        if f.is_finite() && f >= 0.0 && f.fract() == 0.0 && f < 9.0e15 {
+            return Some(f as u64);
+        }
+    }
+    p.add(path, format!("must be an integer >= 0, got {}", show(v)));
+    None
+}
+
+fn show(v: &Value) -> String {
+    match v {
+        Value::Number(n) => n.to_string(),
+        Value::String(s) if s.starts_with(NONFINITE) => s[1..].to_string(),
+        Value::String(s) if s.chars().count() <= 40 => format!("{s:?}"),
+        other => kind(other),
+    }
+}
+
+/// A `[row, col]` pair.
+fn cell(v: &Value, path: &str, p: &mut Problems) -> Option<(usize, usize)> {
+    let Some(a) = v.as_array().filter(|a| a.len() == 2) else {
+        p.add(
+            path,
+            format!("must be a [row, col] pair of integers, got {}", show(v)),
+        );
+        return None;
+    };
+    let r = index(&a[0], &format!("{path}[0]"), p);
+    let c = index(&a[1], &format!("{path}[1]"), p);
+    Some((r? as usize, c? as usize))
+}
+
+fn string(v: &Value, path: &str, p: &mut Problems) -> Option<String> {
+    match v {
+        Value::String(s) if !s.starts_with(NONFINITE) => Some(s.clone()),
+        other => {
+            p.add(path, format!("must be a string, got {}", kind(other)));
+            None
+        }
+    }
+}
+
+fn optional_string(
+    obj: &Map<String, Value>,
+    key: &str,
+    path: &str,
+    p: &mut Problems,
+) -> Option<String> {
+    match obj.get(key) {
+        None | Some(Value::Null) => None,
+        Some(v) => string(v, &join(path, key), p),
+    }
+}
+
+fn required_string(
+    obj: &Map<String, Value>,
+    key: &str,
+    path: &str,
+    p: &mut Problems,
+) -> Option<String> {
+    match obj.get(key) {
+        None | Some(Value::Null) => {
+            p.add(&join(path, key), "is required");
+            None
+        }
+        Some(v) => {
+            let s = string(v, &join(path, key), p)?;
+            if s.trim().is_empty() {
+                p.add(&join(path, key), "must not be empty");
+                return None;
+            }
+            Some(s)
+        }
+    }
+}
+
+/// Checks that an image path is relative and stays inside the episode folder by its text
+/// (links are checked by the importer against the file system).
+pub(crate) fn check_relative(rel: &str) -> Result<(), String> {
+    if rel.is_empty() {
+        return Err("must not be empty".into());
+    }
+    let bytes = rel.as_bytes();
+    let drive = bytes.len() >= 2 && bytes[1] == b':' && bytes[0].is_ascii_alphabetic();
+    if rel.starts_with('/') || rel.starts_with('\\') || drive {
+        return Err(format!(
+            "{rel:?} is an absolute path; image paths must be relative to the episode folder"
+        ));
+    }
+    if rel.split(['/', '\\']).any(|c| c == "..") {
+        return Err(format!(
+            "{rel:?} contains '..'; image paths must stay inside the episode folder"
+        ));
+    }
+    Ok(())
+}
+
+fn image_ref(v: &Value, path: &str, p: &mut Problems) -> Option<ImageRef> {
+    let s = string(v, path, p)?;
+    match check_relative(&s) {
+        Ok(()) => Some(ImageRef {
+            rel: s,
+            json_path: path.to_string(),
+        }),
+        Err(m) => {
+            p.add(path, m);
+            None
+        }
+    }
+}
+
+fn parse_json(text: &str, p: &mut Problems) -> Option<Map<String, Value>> {
+    match json::parse(text) {
+        Ok(Value::Object(m)) => Some(m),
+        Ok(other) => {
+            p.add("", format!("must be a JSON object, got {}", kind(&other)));
+            None
+        }
+        Err(e) => {
+            p.add("", format!("invalid JSON: {e}"));
+            None
+        }
+    }
+}
+
+/// Validates `run.json`.
+///
+/// ```
+/// use ptp_calib::run_format::parse_run_json;
+/// let meta = parse_run_json(r#"{"format": "ptp-run", "version": 1, "source": "3d-mem"}"#).unwrap();
+/// assert_eq!(meta.source.as_deref(), Some("3d-mem"));
+/// let e = parse_run_json(r#"{"format": "ptp-run", "version": 2}"#).unwrap_err();
+/// assert_eq!(e[0].to_string(), "run.json: version: unsupported version 2 (this build reads version 1)");
+/// ```
+pub fn parse_run_json(text: &str) -> Result<RunMeta, Vec<Problem>> {
+    let mut p = Problems::new("run.json".into());
+    let Some(obj) = parse_json(text, &mut p) else {
+        return Err(p.list);
+    };
+    match obj.get("format") {
+        None => p.add("format", format!("is required (must be {FORMAT_TAG:?})")),
+        Some(Value::String(s)) if s == FORMAT_TAG => {}
+        Some(v) => p.add("format", format!("must be {FORMAT_TAG:?}, got {}", show(v))),
+    }
+    match obj.get("version") {
+        None => p.add("version", format!("is required (must be {FORMAT_VERSION})")),
+        Some(v) => match v.as_u64() {
+            Some(FORMAT_VERSION) => {}
+            Some(n) => p.add(
+                "version",
+                format!("unsupported version {n} (this build reads version {FORMAT_VERSION})"),
+            ),
+            None => p.add(
+                "version",
+                format!("must be the integer {FORMAT_VERSION}, got {}", show(v)),
+            ),
+        },
+    }
+    let meta = RunMeta {
+        source: optional_string(&obj, "source", "", &mut p),
+        dataset: optional_string(&obj, "dataset", "", &mut p),
+        notes: optional_string(&obj, "notes", "", &mut p),
+    };
+    if p.list.is_empty() {
+        Ok(meta)
+    } else {
+        Err(p.list)
+    }
+}
+
+/// Validates one `episode.json` found in `episodes/<folder>/`. Returns every problem found.
+pub fn parse_episode(folder: &str, text: &str) -> Result<Episode, Vec<Problem>> {
+    let file = format!("episodes/{folder}/episode.json");
+    let mut p = Problems::new(file.clone());
+    let Some(obj) = parse_json(text, &mut p) else {
+        return Err(p.list);
+    };
+    let episode_id = required_string(&obj, "episode_id", "", &mut p);
+    if let Some(id) = &episode_id {
+        if id != folder {
+            p.add(
+                "episode_id",
+                format!("{id:?} differs from its folder name {folder:?}"),
+            );
+        }
+    }
+    let question = required_string(&obj, "question", "", &mut p);
+    let scene_id = optional_string(&obj, "scene_id", "", &mut p);
+    let answer = optional_string(&obj, "answer", "", &mut p);
+    let category = optional_string(&obj, "category", "", &mut p);
+    let mut steps = Vec::new();
+    match obj.get("steps") {
+        None | Some(Value::Null) => p.add("steps", "is required"),
+        Some(Value::Array(a)) if a.is_empty() => p.add("steps", "must hold at least one step"),
+        Some(Value::Array(a)) => {
+            let mut seen: HashMap<u64, usize> = HashMap::new();
+            for (i, v) in a.iter().enumerate() {
+                let path = format!("steps[{i}]");
+                if let Some(s) = parse_step(v, &path, &mut p, &mut seen, i) {
+                    steps.push(s);
+                }
+            }
+        }
+        Some(v) => p.add("steps", format!("must be an array, got {}", kind(v))),
+    }
+    if !p.list.is_empty() {
+        return Err(p.list);
+    }
+    Ok(Episode {
+        file,
+        episode_id: episode_id.unwrap_or_default(),
+        scene_id,
+        question: question.unwrap_or_default(),
+        answer,
+        category,
+        steps,
+    })
+}
+
+fn parse_step(
+    v: &Value,
+    path: &str,
+    p: &mut Problems,
+    seen: &mut HashMap<u64, usize>,
+    i: usize,
+) -> Option<Step> {
+    let Some(obj) = v.as_object() else {
+        p.add(path, format!("must be an object, got {}", kind(v)));
+        return None;
+    };
+    let before = p.list.len();
+    let step = match obj.get("step") {
+        None | Some(Value::Null) => {
+            p.add(&join(path, "step"), "is required");
+            None
+        }
+        Some(v) => index(v, &join(path, "step"), p).and_then(|n| {
+            if n > u32::MAX as u64 {
+                p.add(&join(path, "step"), format!("{n} is too large"));
+                return None;
+            }
+            if let Some(first) = seen.get(&n) {
+                p.add(
+                    &join(path, "step"),
+                    format!("step {n} appears twice (also at steps[{first}])"),
+                );
+            } else {
+                seen.insert(n, i);
+            }
+            Some(n as u32)
+        }),
+    };
+    let agent = match obj.get("agent") {
+        None | Some(Value::Null) => None,
+        Some(v) => cell(v, &join(path, "agent"), p),
+    };
+    let mut trajectory = Vec::new();
+    match obj.get("trajectory") {
+        None | Some(Value::Null) => {}
+        Some(Value::Array(a)) => {
+            for (k, c) in a.iter().enumerate() {
+                if let Some(c) = cell(c, &format!("{path}.trajectory[{k}]"), p) {
+                    trajectory.push(c);
+                }
+            }
+        }
+        Some(v) => p.add(
+            &join(path, "trajectory"),
+            format!("must be an array of [row, col] pairs, got {}", kind(v)),
+        ),
+    }
+    let occupancy = match obj.get("occupancy") {
+        None | Some(Value::Null) => None,
+        Some(v) => parse_occupancy(v, &join(path, "occupancy"), p),
+    };
+    let map_image = match obj.get("map_image") {
+        None | Some(Value::Null) => None,
+        Some(v) => image_ref(v, &join(path, "map_image"), p),
+    };
+    let mut frontiers = Vec::new();
+    let fpath = join(path, "frontiers");
+    match obj.get("frontiers") {
+        None | Some(Value::Null) => p.add(&fpath, "is required"),
+        Some(Value::Array(a)) if a.is_empty() => p.add(&fpath, "must hold at least one frontier"),
+        Some(Value::Array(a)) => {
+            let mut ids: HashMap<String, usize> = HashMap::new();
+            let mut parsed: Vec<(Option<Frontier>, Option<f64>)> = Vec::new();
+            for (j, f) in a.iter().enumerate() {
+                parsed.push(parse_frontier(f, &format!("{fpath}[{j}]"), p, &mut ids, j));
+            }
+            if parsed.iter().all(|(f, _)| f.is_some()) {
+                let fs: Vec<(Frontier, Option<f64>)> =
+                    parsed.into_iter().map(|(f, s)| (f.unwrap(), s)).collect();
+                frontiers = score_step(fs, &fpath, path, p);
+            }
+        }
+        Some(v) => p.add(&fpath, format!("must be an array, got {}", kind(v))),
+    }
+    if p.list.len() > before {
+        return None;
+    }
+    Some(Step {
+        step: step?,
+        agent,
+        trajectory,
+        occupancy,
+        map_image,
+        frontiers,
+    })
+}
+
+fn parse_occupancy(v: &Value, path: &str, p: &mut Problems) -> Option<Occupancy> {
+    let Some(obj) = v.as_object() else {
+        p.add(path, format!("must be an object, got {}", kind(v)));
+        return None;
+    };
+    let resolution_m = match obj.get("resolution_m") {
+        None | Some(Value::Null) => {
+            p.add(&join(path, "resolution_m"), "is required");
+            None
+        }
+        Some(v) => number(v, &join(path, "resolution_m"), p).and_then(|r| {
+            if r > 0.0 {
+                Some(r)
+            } else {
+                p.add(
+                    &join(path, "resolution_m"),
+                    format!("must be > 0 metres per cell, got {r}"),
+                );
+                None
+            }
+        }),
+    };
+    let image = obj.get("image").filter(|v| !v.is_null());
+    let rows = obj.get("rows").filter(|v| !v.is_null());
+    match (image, rows) {
+        (Some(_), Some(_)) => {
+            p.add(path, "needs exactly one of image, rows (has both)");
+            None
+        }
+        (None, None) => {
+            p.add(path, "needs exactly one of image, rows (has neither)");
+            None
+        }
+        (Some(img), None) => {
+            let image = image_ref(img, &join(path, "image"), p)?;
+            Some(Occupancy::Image {
+                image,
+                resolution_m: resolution_m?,
+            })
+        }
+        (None, Some(rows)) => {
+            let Some(a) = rows.as_array() else {
+                p.add(
+                    &join(path, "rows"),
+                    format!("must be an array of strings, got {}", kind(rows)),
+                );
+                return None;
+            };
+            let mut lines = Vec::with_capacity(a.len());
+            for (k, r) in a.iter().enumerate() {
+                lines.push(string(r, &format!("{path}.rows[{k}]"), p)?);
+            }
+            let res = resolution_m?;
+            match Grid::from_rows(&lines, res) {
+                Ok(grid) => Some(Occupancy::Rows { grid }),
+                Err(e) => {
+                    // GridError's text starts with the field it is about (`rows[3]: ...`).
+                    let msg = e.to_string();
+                    match msg.split_once(": ") {
+                        Some((field, rest)) if field.starts_with("rows[") => {
+                            p.add(&join(path, field), rest)
+                        }
+                        _ => p.add(&join(path, "rows"), msg),
+                    }
+                    None
+                }
+            }
+        }
+    }
+}
+
+fn parse_frontier(
+    v: &Value,
+    path: &str,
+    p: &mut Problems,
+    ids: &mut HashMap<String, usize>,
+    j: usize,
+) -> (Option<Frontier>, Option<f64>) {
+    let Some(obj) = v.as_object() else {
+        p.add(path, format!("must be an object, got {}", kind(v)));
+        return (None, None);
+    };
+    let before = p.list.len();
+    let id = required_string(obj, "id", path, p);
+    if let Some(id) = &id {
+        if ids.contains_key(id) {
+            p.add(
+                &join(path, "id"),
+                format!("{id:?} is used twice in this step"),
+            );
+        } else {
+            ids.insert(id.clone(), j);
+        }
+    }
+    let image = match obj.get("image") {
+        None | Some(Value::Null) => {
+            p.add(&join(path, "image"), "is required");
+            None
+        }
+        Some(v) => image_ref(v, &join(path, "image"), p),
+    };
+    let logit = obj.get("logit").filter(|v| !v.is_null());
+    let confidence = obj.get("confidence").filter(|v| !v.is_null());
+    let signal = match (logit, confidence) {
+        (Some(_), Some(_)) => {
+            p.add(path, "needs exactly one of logit, confidence (has both)");
+            None
+        }
+        (None, None) => {
+            p.add(path, "needs exactly one of logit, confidence (has neither)");
+            None
+        }
+        (Some(z), None) => number(z, &join(path, "logit"), p).map(Signal::Logit),
+        (None, Some(c)) => number(c, &join(path, "confidence"), p).and_then(|c| {
+            if c > 0.0 && c <= 1.0 {
+                Some(Signal::Confidence(c))
+            } else {
+                p.add(
+                    &join(path, "confidence"),
+                    format!("must be in (0, 1], got {c}"),
+                );
+                None
+            }
+        }),
+    };
+    let cell_v = match obj.get("cell") {
+        None | Some(Value::Null) => None,
+        Some(v) => cell(v, &join(path, "cell"), p),
+    };
+    let distance_m = match obj.get("distance_m") {
+        None | Some(Value::Null) => None,
+        Some(v) => number(v, &join(path, "distance_m"), p).and_then(|d| {
+            if d >= 0.0 {
+                Some(d)
+            } else {
+                p.add(
+                    &join(path, "distance_m"),
+                    format!("must be >= 0 metres, got {d}"),
+                );
+                None
+            }
+        }),
+    };
+    let score = match obj.get("score") {
+        None | Some(Value::Null) => None,
+        Some(v) => number(v, &join(path, "score"), p),
+    };
+    if p.list.len() > before {
+        return (None, None);
+    }
+    (
+        Some(Frontier {
+            id: id.unwrap_or_default(),
+            image: image.expect("checked above"),
+            cell: cell_v,
+            signal: signal.expect("checked above"),
+            score: f64::NAN,
+            distance_m,
+        }),
+        score,
+    )
+}
+
+/// Recomputes the step scores and checks any logged `score` against them.
+fn score_step(
+    fs: Vec<(Frontier, Option<f64>)>,
+    fpath: &str,
+    step_path: &str,
+    p: &mut Problems,
+) -> Vec<Frontier> {
+    let logits: Vec<f64> = fs
+        .iter()
+        .filter_map(|(f, _)| match f.signal {
+            Signal::Logit(z) => Some(z),
+            Signal::Confidence(_) => None,
+        })
+        .collect();
+    let confs: Vec<f64> = fs
+        .iter()
+        .filter_map(|(f, _)| match f.signal {
+            Signal::Confidence(c) => Some(c),
+            Signal::Logit(_) => None,
+        })
+        .collect();
+    let signal = if confs.is_empty() {
+        score::Signal::Logits(&logits)
+    } else if logits.is_empty() {
+        score::Signal::Confidences(&confs)
+    } else {
+        p.add(
+            step_path,
+            "mixes logits and confidences; a step's frontiers must all give the same kind",
+        );
+        return Vec::new();
+    };
+    let scores = match score::step_scores(signal) {
+        Ok(s) => s,
+        Err(e) => {
+            p.add(fpath, e.to_string());
+            return Vec::new();
+        }
+    };
+    let mut out = Vec::with_capacity(fs.len());
+    for (j, ((mut f, logged), s)) in fs.into_iter().zip(scores).enumerate() {
+        if let Some(l) = logged {
+            if (l - s).abs() > SCORE_TOLERANCE {
+                p.add(
+                    &format!("{fpath}[{j}].score"),
+                    format!(
+                        "{l} does not match the recomputed step score {s:.9} (tolerance {SCORE_TOLERANCE:e})"
+                    ),
+                );
+            }
+        }
+        f.score = s;
+        out.push(f);
+    }
+    out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn errs(text: &str) -> Vec<String> {
+        parse_episode("e", text)
+            .unwrap_err()
+            .into_iter()
+            .map(|p| format!("{}: {}", p.path, p.message))
+            .collect()
+    }
+
+    fn ep(frontiers: &str) -> String {
+        format!(
+            r#"{{"episode_id": "e", "question": "q?", "steps": [{{"step": 0, "frontiers": {frontiers}}}]}}"#
+        )
+    }
+
+    #[test]
+    fn good_episode_scores_recomputed() {
+        let e = parse_episode(
+            "e",
+            &ep(r#"[{"id":"A","image":"a.png","logit":2.0,"score":1.0},
+                    {"id":"B","image":"b.png","logit":1.0,"distance_m":3.5,"cell":[1,2]}]"#),
+        )
+        .unwrap();
+        let f = &e.steps[0].frontiers;
+        assert_eq!(f[0].score, 1.0);
+        assert!((f[1].score - (-1.0f64).exp()).abs() < 1e-15);
+        assert_eq!(f[1].cell, Some((1, 2)));
+        assert_eq!(f[1].distance_m, Some(3.5));
+    }
+
+    #[test]
+    fn all_problems_are_reported_with_paths() {
+        let text = r#"{"episode_id": "x", "steps": [
+            {"step": 0, "frontiers": [{"id":"A","image":"/abs.png","logit":1}]},
+            {"step": 0, "frontiers": []},
+            {"step": -1, "frontiers": [{"id":"A","image":"../a.png","confidence":0},
+                                        {"id":"B","image":"b.png","confidence":1.5}]}
+        ]}"#;
+        assert_eq!(
+            errs(text),
+            [
+                "episode_id: \"x\" differs from its folder name \"e\"",
+                "question: is required",
+                "steps[0].frontiers[0].image: \"/abs.png\" is an absolute path; image paths must be relative to the episode folder",
+                "steps[1].step: step 0 appears twice (also at steps[0])",
+                "steps[1].frontiers: must hold at least one frontier",
+                "steps[2].step: must be an integer >= 0, got -1",
+                "steps[2].frontiers[0].image: \"../a.png\" contains '..'; image paths must stay inside the episode folder",
+                "steps[2].frontiers[0].confidence: must be in (0, 1], got 0",
+                "steps[2].frontiers[1].confidence: must be in (0, 1], got 1.5",
+            ]
+        );
+    }
+
+    #[test]
+    fn logged_score_must_match() {
+        let e = errs(&ep(r#"[{"id":"A","image":"a.png","logit":2.0},
+                            {"id":"B","image":"b.png","logit":1.0,"score":0.5}]"#));
+        assert_eq!(e.len(), 1);
+        assert!(
+            e[0].starts_with("steps[0].frontiers[1].score: 0.5 does not match the recomputed step score 0.367879441"),
+            "{e:?}"
+        );
+        // within tolerance passes
+        let s = (-1.0f64).exp() + 5e-7;
+        parse_episode(
+            "e",
+            &ep(&format!(
+                r#"[{{"id":"A","image":"a.png","logit":2.0}},{{"id":"B","image":"b.png","logit":1.0,"score":{s}}}]"#
+            )),
+        )
+        .unwrap();
+    }
+
+    #[test]
+    fn nonfinite_and_both_signals() {
+        assert_eq!(
+            errs(&ep(r#"[{"id":"A","image":"a.png","logit":Infinity},
+                        {"id":"B","image":"b.png","logit":1,"confidence":0.5},
+                        {"id":"C","image":"c.png","logit":-Infinity}]"#)),
+            [
+                "steps[0].frontiers[0].logit: must be a finite number, got Infinity",
+                "steps[0].frontiers[1]: needs exactly one of logit, confidence (has both)",
+                "steps[0].frontiers[2].logit: must be a finite number, got -Infinity",
+            ]
+        );
+    }
+
+    #[test]
+    fn occupancy_rows_checked() {
+        let text = r#"{"episode_id": "e", "question": "q", "steps": [{"step": 0,
+            "occupancy": {"rows": ["...", ".."], "resolution_m": 0.1},
+            "frontiers": [{"id":"A","image":"a.png","logit":1}]},
+            {"step": 1, "occupancy": {"rows": ["..x"], "resolution_m": 0},
+            "frontiers": [{"id":"A","image":"a.png","logit":1}]},
+            {"step": 2, "occupancy": {"resolution_m": 0.1},
+            "frontiers": [{"id":"A","image":"a.png","logit":1}]}]}"#;
+        assert_eq!(
+            errs(text),
+            [
+                "steps[0].occupancy.rows[1]: has 2 cells but rows[0] has 3 (rows must be of equal length)",
+                "steps[1].occupancy.resolution_m: must be > 0 metres per cell, got 0",
+                "steps[2].occupancy: needs exactly one of image, rows (has neither)",
+            ]
+        );
+    }
+
+    #[test]
+    fn mixed_signals_refused() {
+        assert_eq!(
+            errs(&ep(
+                r#"[{"id":"A","image":"a.png","logit":1},{"id":"B","image":"b.png","confidence":0.5}]"#
+            )),
+            [
+                "steps[0]: mixes logits and confidences; a step's frontiers must all give the same kind"
+            ]
+        );
+    }
+
+    #[test]
+    fn invalid_json_and_wrong_types() {
+        let e = errs("{\"episode_id\": ");
+        assert!(e[0].starts_with(": invalid JSON: EOF"), "{e:?}");
+        assert_eq!(errs("[1]"), [": must be a JSON object, got an array"]);
+        assert_eq!(
+            errs(r#"{"episode_id": "e", "question": 3, "steps": {}}"#),
+            [
+                "question: must be a string, got a number",
+                "steps: must be an array, got an object"
+            ]
+        );
+    }
+
+    #[test]
+    fn run_json_checks() {
+        let e = parse_run_json(r#"{"format": "other", "version": "1"}"#).unwrap_err();
+        let t: Vec<String> = e.iter().map(|p| p.to_string()).collect();
+        assert_eq!(
+            t,
+            [
+                "run.json: format: must be \"ptp-run\", got \"other\"",
+                "run.json: version: must be the integer 1, got \"1\"",
+            ]
+        );
+        assert!(
+            parse_run_json("{").unwrap_err()[0]
+                .to_string()
+                .starts_with("run.json: invalid JSON")
+        );
+    }
+
+    #[test]
+    fn relative_path_rules() {
+        assert!(check_relative("frontier/0_1.png").is_ok());
+        assert!(check_relative("./a.png").is_ok());
+        assert!(check_relative("a/../b.png").is_err());
+        assert!(check_relative("C:/x.png").is_err());
+        assert!(check_relative("").is_err());
+    }
+}
