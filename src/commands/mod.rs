@@ -1,11 +1,15 @@
 //! One module per subcommand; `run` dispatches the parsed command line.
 
-use crate::cli::{Cli, Command, EcdfCmd};
+use crate::cli::{BenchCmd, Cli, Command, EcdfCmd};
 use crate::store::DataDir;
 use std::fmt;
 
+pub mod bench_import;
+pub mod demo;
 pub mod ecdf;
+pub mod import;
 pub mod prune;
+pub mod status;
 
 /// What every command gets: where the data folder is.
 #[derive(Debug, Clone)]
@@ -48,9 +52,12 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
     }
 }
 
-async fn run_async(command: Command, _ctx: Ctx) -> anyhow::Result<()> {
-    #[allow(clippy::match_single_binding)]
+async fn run_async(command: Command, ctx: Ctx) -> anyhow::Result<()> {
     match command {
+        Command::Import(args) => import::run(&args, &ctx).await,
+        Command::Status(args) => status::run(&args, &ctx).await,
+        Command::Demo(args) => demo::run(&args),
+        Command::Bench(BenchCmd::Import { episodes }) => bench_import::run(episodes).await,
         other => anyhow::bail!("{other:?}: this subcommand is not implemented in this build yet"),
     }
 }

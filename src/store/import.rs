@@ -140,7 +140,7 @@ pub async fn import_run(
         }
     }
     if !problems.is_empty() {
-        return Err(RunErrors { problems }.into());
+        return Err(refuse(problems));
     }
     let mut summary = ImportSummary {
         run: prepared.run_name.clone(),
@@ -300,7 +300,9 @@ struct Prepared {
     staging: Staging,
 }
 
-fn refuse(problems: Vec<Problem>) -> anyhow::Error {
+/// The refusal: every problem, `run.json` first, then by file (stable within a file).
+fn refuse(mut problems: Vec<Problem>) -> anyhow::Error {
+    problems.sort_by(|a, b| (a.file != "run.json", &a.file).cmp(&(b.file != "run.json", &b.file)));
     RunErrors { problems }.into()
 }
 

@@ -1,0 +1,129 @@
+//! The demo dataset: deterministic, importable, and every rendered map marks every frontier.
+
+use crate::helpers::{bin, fresh_data};
+use ptp_calib::demo::write_demo;
+use ptp_calib::images::render::{MARKER_RING, count_blobs};
+use ptp_calib::store::import::import_run;
+use std::collections::BTreeMap;
+use std::path::Path;
+
+fn tree(root: &Path) -> BTreeMap<String, Vec<u8>> {
+    fn walk(root: &Path, dir: &Path, out: &mut BTreeMap<String, Vec<u8>>) {
+        for e in std::fs::read_dir(dir).unwrap() {
+            let p = e.unwrap().path();
+            if p.is_dir() {
+                walk(root, &p, out);
+            } else {
+                let rel = p.strip_prefix(root).unwrap().to_string_lossy().into_owned();
+                out.insert(rel, std::fs::read(&p).unwrap());
+            }
+        }
+    }
+    let mut out = BTreeMap::new();
+    walk(root, root, &mut out);
+    out
+}
+
+#[test]
+fn same_seed_writes_identical_files_and_another_seed_does_not() {
+    let tmp = tempfile::tempdir().unwrap();
+    let (a, b, c) = (
+        tmp.path().join("a"),
+        tmp.path().join("b"),
+        tmp.path().join("c"),
+    );
+    write_demo(&a, 3, 42).unwrap();
+    write_demo(&b, 3, 42).unwrap();
+    write_demo(&c, 3, 43).unwrap();
+    let (ta, tb, tc) = (tree(&a), tree(&b), tree(&c));
+    assert!(ta.len() > 10, "{} files", ta.len());
+    assert!(ta.contains_key("run.json"));
+    assert_eq!(ta.keys().collect::<Vec<_>>(), tb.keys().collect::<Vec<_>>());
+    for (k, v) in &ta {
+        assert!(
+            tb[k] == *v,
+            "{k} differs between two runs with the same seed"
+        );
+    }
+    assert_ne!(ta, tc);
+    // A non-empty output folder is refused and left alone.
+    let e = write_demo(&a, 1, 1).unwrap_err();
+    assert!(e.to_string().contains("exists and is not empty"), "{e}");
+    assert_eq!(tree(&a), ta);
+}
+
+#[tokio::test]
+async fn demo_imports_and_every_map_marks_every_frontier() {
+    let t = fresh_data().await;
+    let run = t.dir.path().join("demo");
+    write_demo(&run, 4, 7).unwrap();
+    let s = import_run(&t.pool, &t.data, &run, false).await.unwrap();
+    assert_eq!(s.episodes_new, 4);
+    assert!(s.steps >= 4 * 4, "{s:?}");
+    assert!(s.frontiers >= s.steps * 3, "{s:?}");
+    assert!(
+        s.images_deduplicated > 0,
+        "frontier snapshots are reused across steps"
+    );
+    assert_eq!(s.distances_logged, 0);
+    assert!(s.distances_computed > s.frontiers * 9 / 10, "{s:?}");
+
+    // Real OpenEQA questions and categories.
+    let cats: Vec<String> = sqlx::query_scalar("SELECT DISTINCT category FROM episodes")
+        .fetch_all(&t.pool)
+        .await
+        .unwrap();
+    let known = [
+        "object recognition",
+        "attribute recognition",
+        "object state recognition",
+        "object localization",
+        "spatial understanding",
+        "functional reasoning",
+        "world knowledge",
+    ];
+    assert!(cats.iter().all(|c| known.contains(&c.as_str())), "{cats:?}");
+
+    let maps: Vec<(String, i64)> = sqlx::query_as(
+        "SELECT s.map_sha256, COUNT(*) FROM steps s JOIN frontiers f ON f.step_id = s.id
+          GROUP BY s.id ORDER BY s.id",
+    )
+    .fetch_all(&t.pool)
+    .await
+    .unwrap();
+    assert_eq!(maps.len() as u64, s.steps);
+    for (sha, n) in maps {
+        let img = image::load_from_memory(&std::fs::read(t.data.image_path(&sha)).unwrap())
+            .unwrap()
+            .to_rgb8();
+        assert_eq!(count_blobs(&img, MARKER_RING, 20) as i64, n, "map {sha}");
+    }
+    // Snapshots are real pictures of some size, with thumbnails.
+    let (w, h): (i64, i64) = sqlx::query_as(
+        "SELECT i.width, i.height FROM frontiers f JOIN images i ON i.sha256 = f.image_sha256 LIMIT 1",
+    )
+    .fetch_one(&t.pool)
+    .await
+    .unwrap();
+    assert_eq!((w, h), (480, 360));
+}
+
+#[test]
+fn demo_command_writes_a_run_folder() {
+    let tmp = tempfile::tempdir().unwrap();
+    let out = tmp.path().join("run");
+    std::fs::create_dir(&out).unwrap(); // an empty folder is fine
+    let o = std::process::Command::new(bin())
+        .args(["demo", "--episodes", "2", "--seed", "5", "--out"])
+        .arg(&out)
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    assert_eq!(std::fs::read_dir(out.join("episodes")).unwrap().count(), 2);
+    let again = std::process::Command::new(bin())
+        .args(["demo", "--out"])
+        .arg(&out)
+        .output()
+        .unwrap();
+    assert!(!again.status.success());
+}
