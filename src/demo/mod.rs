@@ -543,6 +543,9 @@ fn write_episode(
         }
         look(&house, &mut known, agent, 16.0);
     }
+    if steps.is_empty() {
+        anyhow::bail!("the generated house had no frontier to explore");
+    }
     let scene = q
         .episode_history
         .rsplit('/')

@@ -74,6 +74,7 @@ pub async fn import_run(
     run: &Path,
     progress: bool,
 ) -> anyhow::Result<ImportSummary> {
+    let t0 = std::time::Instant::now();
     if !run.is_dir() {
         anyhow::bail!("{}: not a folder (expected a run folder)", run.display());
     }
@@ -90,6 +91,7 @@ pub async fn import_run(
             .await
             .context("import worker panicked")??;
 
+    tracing::debug!("import: read, validated and staged in {:?}", t0.elapsed());
     // Phase 3: compare with what is stored.
     let mut problems = Vec::new();
     let existing_run: Option<(i64, String)> =
@@ -157,13 +159,17 @@ pub async fn import_run(
     let staging = prepared.staging;
     let known3 = known.clone();
     let (new_eps, placed) = tokio::task::spawn_blocking(move || {
-        let r = place_files(&data2, new_eps, staged, &known3);
+        let r = place_files(&data2, &staging.dir, new_eps, staged, &known3);
         drop(staging);
         r
     })
     .await
     .context("import worker panicked")??;
 
+    tracing::debug!(
+        "import: maps rendered and files placed at {:?}",
+        t0.elapsed()
+    );
     let result = write_db(
         pool,
         &prepared.run_name,
@@ -181,6 +187,7 @@ pub async fn import_run(
         }
         return Err(e.context("the import transaction failed; nothing was imported"));
     }
+    tracing::debug!("import: committed at {:?}", t0.elapsed());
     Ok(summary)
 }
 
@@ -476,16 +483,18 @@ fn prepare(
     } else {
         indicatif::ProgressBar::hidden()
     };
+    let syncer = Syncer::new(8);
     let results: Vec<Result<ImgDone, String>> = jobs
         .par_iter()
         .enumerate()
         .map(|(i, job)| {
-            let r = process_image(i, job, known, &staging.dir);
+            let r = process_image(i, job, known, &staging.dir, &syncer);
             bar.inc(1);
             r
         })
         .collect();
     bar.finish_and_clear();
+    syncer.finish().context("cannot stage the images")?;
 
     // Report image problems at every JSON path that uses the image.
     for (ei, ep) in episodes.iter().enumerate() {
@@ -572,11 +581,66 @@ fn resolve_path(root: &Path, episode_dir: &Path, rel: &str) -> Result<PathBuf, S
     Ok(canon)
 }
 
-/// Writes `bytes` to `path` and syncs it to disk.
-fn write_synced(path: &Path, bytes: &[u8]) -> std::io::Result<()> {
+/// Writes `bytes` to `path` (not yet synced: see [`Syncer`]).
+fn write_file(path: &Path, bytes: &[u8]) -> std::io::Result<()> {
     let mut f = std::fs::File::create(path)?;
-    f.write_all(bytes)?;
-    f.sync_all()
+    f.write_all(bytes)
+}
+
+/// Syncs files (and folders) to disk on a few I/O threads.
+///
+/// Every file must be durable before the database refers to it, but an fsync inside a decode
+/// worker leaves a core idle while the disk works (it cost ~25 % of the import time). Handing
+/// the paths to I/O threads lets the disk and the cores work at the same time.
+struct Syncer {
+    tx: Option<std::sync::mpsc::Sender<PathBuf>>,
+    threads: Vec<std::thread::JoinHandle<Result<(), String>>>,
+}
+
+impl Syncer {
+    fn new(threads: usize) -> Self {
+        let (tx, rx) = std::sync::mpsc::channel::<PathBuf>();
+        let rx = Arc::new(std::sync::Mutex::new(rx));
+        let threads = (0..threads)
+            .map(|_| {
+                let rx = rx.clone();
+                std::thread::spawn(move || {
+                    let mut err = None;
+                    loop {
+                        let next = rx.lock().map_err(|_| "sync queue poisoned")?.recv();
+                        let Ok(p) = next else { break };
+                        if err.is_none() {
+                            if let Err(e) = std::fs::File::open(&p).and_then(|f| f.sync_all()) {
+                                err = Some(format!("cannot sync {}: {e}", p.display()));
+                            }
+                        }
+                    }
+                    err.map_or(Ok(()), Err)
+                })
+            })
+            .collect();
+        Syncer {
+            tx: Some(tx),
+            threads,
+        }
+    }
+
+    fn push(&self, path: PathBuf) {
+        if let Some(tx) = &self.tx {
+            let _ = tx.send(path);
+        }
+    }
+
+    /// Waits until everything pushed is on disk.
+    fn finish(mut self) -> anyhow::Result<()> {
+        drop(self.tx.take());
+        for t in self.threads.drain(..) {
+            t.join()
+                .map_err(|_| anyhow::anyhow!("a sync thread panicked"))?
+                .map_err(anyhow::Error::msg)?;
+        }
+        Ok(())
+    }
 }
 
 fn process_image(
@@ -584,6 +648,7 @@ fn process_image(
     job: &ImgJob,
     known: &HashSet<String>,
     staging: &Path,
+    syncer: &Syncer,
 ) -> Result<ImgDone, String> {
     let bytes = std::fs::read(&job.path).map_err(|e| format!("cannot be read: {e}"))?;
     let sha = sha256_hex(&bytes);
@@ -604,14 +669,16 @@ fn process_image(
     let thumb = if job.thumb {
         let t = images::thumbnail_jpeg(&img);
         let tp = staging.join(format!("{i}.thumb"));
-        write_synced(&tp, &t).map_err(|e| format!("cannot stage a thumbnail: {e}"))?;
+        write_file(&tp, &t).map_err(|e| format!("cannot stage a thumbnail: {e}"))?;
+        syncer.push(tp.clone());
         Some((sha256_hex(&t), tp))
     } else {
         None
     };
     drop(img);
     let original = staging.join(format!("{i}.img"));
-    write_synced(&original, &bytes).map_err(|e| format!("cannot stage the image: {e}"))?;
+    write_file(&original, &bytes).map_err(|e| format!("cannot stage the image: {e}"))?;
+    syncer.push(original.clone());
     Ok(ImgDone {
         sha,
         grid,
@@ -982,33 +1049,23 @@ struct Placed {
     refs: u64,
 }
 
-/// Moves or writes a file into the store unless it is there; true when it was created.
-fn place(dest: &Path, from: Result<&Path, &[u8]>) -> anyhow::Result<bool> {
+/// Moves a staged (already synced) file into the store unless it is there; true when it was
+/// created.
+fn place(dest: &Path, staged: &Path) -> anyhow::Result<bool> {
     if dest.exists() {
         return Ok(false);
     }
     let parent = dest.parent().expect("store paths have a parent");
     std::fs::create_dir_all(parent)
         .with_context(|| format!("cannot create {}", parent.display()))?;
-    match from {
-        Ok(staged) => std::fs::rename(staged, dest)
-            .with_context(|| format!("cannot move an image into {}", dest.display()))?,
-        Err(bytes) => {
-            let tmp = parent.join(format!(
-                ".{}.tmp-{}",
-                dest.file_name().unwrap_or_default().to_string_lossy(),
-                std::process::id()
-            ));
-            write_synced(&tmp, bytes).with_context(|| format!("cannot write {}", tmp.display()))?;
-            std::fs::rename(&tmp, dest)
-                .with_context(|| format!("cannot move into {}", dest.display()))?;
-        }
-    }
+    std::fs::rename(staged, dest)
+        .with_context(|| format!("cannot move an image into {}", dest.display()))?;
     Ok(true)
 }
 
 fn place_files(
     data: &DataDir,
+    staging: &Path,
     mut eps: Vec<ReadyEpisode>,
     staged: HashMap<String, StagedImage>,
     known: &HashSet<String>,
@@ -1100,14 +1157,14 @@ fn place_files(
             continue;
         }
         let dest = data.image_path(sha);
-        if place(&dest, Ok(&img.original))? {
+        if place(&dest, &img.original)? {
             placed.created.push(dest.clone());
         }
         shards.extend(dest.parent().map(Path::to_path_buf));
         let mut thumb_sha = None;
         if let Some((tsha, tpath)) = &img.thumb {
             let tdest = data.thumb_path(sha);
-            if place(&tdest, Ok(tpath))? {
+            if place(&tdest, tpath)? {
                 placed.created.push(tdest.clone());
             }
             shards.extend(tdest.parent().map(Path::to_path_buf));
@@ -1117,28 +1174,33 @@ fn place_files(
             .rows
             .push((sha.clone(), img.info, img.size, thumb_sha));
     }
-    let created: Vec<Result<Option<PathBuf>, anyhow::Error>> = mem
+    // Generated images: staged and synced like the others, then moved in.
+    let syncer = Syncer::new(8);
+    let staged_mem: Vec<anyhow::Result<PathBuf>> = mem
         .par_iter()
-        .map(|(sha, m)| {
-            let dest = data.image_path(sha);
-            Ok(place(&dest, Err(&m.bytes))?.then_some(dest))
+        .enumerate()
+        .map(|(k, (_, m))| {
+            let p = staging.join(format!("gen-{k}.img"));
+            write_file(&p, &m.bytes).with_context(|| format!("cannot write {}", p.display()))?;
+            syncer.push(p.clone());
+            Ok(p)
         })
         .collect();
-    for c in created {
-        if let Some(p) = c? {
-            shards.extend(p.parent().map(Path::to_path_buf));
-            placed.created.push(p);
+    syncer.finish()?;
+    for ((sha, m), p) in mem.into_iter().zip(staged_mem) {
+        let dest = data.image_path(&sha);
+        if place(&dest, &p?)? {
+            shards.extend(dest.parent().map(Path::to_path_buf));
+            placed.created.push(dest);
         }
-    }
-    for (sha, m) in mem {
         placed.rows.push((sha, m.info, m.bytes.len() as u64, None));
     }
     // Make the renames durable before the database points at the files.
+    let syncer = Syncer::new(8);
     for dir in shards {
-        if let Ok(d) = std::fs::File::open(&dir) {
-            let _ = d.sync_all();
-        }
+        syncer.push(dir);
     }
+    syncer.finish()?;
     placed.rows.sort_by(|a, b| a.0.cmp(&b.0));
     Ok((eps, placed))
 }
