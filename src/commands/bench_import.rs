@@ -97,7 +97,9 @@ async fn bench(tmp: &Path, episodes: u32) -> anyhow::Result<()> {
 
     let f3 = files.clone();
     let floor2 = tokio::task::spawn_blocking(move || floor(&f3)).await??;
-    let floor_t = floor1.min(floor2);
+    // The floor is measured just before and just after the import and averaged: on a shared
+    // machine the load drifts, and bracketing the import in time keeps the ratio fair.
+    let floor_t = (floor1 + floor2) / 2;
 
     // Label most of the store as two annotators would, so `status` has real work to do.
     let now = store::now_ms();
@@ -153,8 +155,10 @@ async fn bench(tmp: &Path, episodes: u32) -> anyhow::Result<()> {
         s.images_deduplicated
     );
     println!(
-        "  floor          {:.2} s: decode + {THUMB_MAX}px JPEG thumbnail of the same snapshots, image crate alone, {threads} threads ({:.0} images/s)",
+        "  floor          {:.2} s (before {:.2} s, after {:.2} s): decode + {THUMB_MAX}px JPEG thumbnail of the same snapshots, image crate alone, {threads} threads ({:.0} images/s)",
         floor_t.as_secs_f64(),
+        floor1.as_secs_f64(),
+        floor2.as_secs_f64(),
         files.len() as f64 / floor_t.as_secs_f64()
     );
     println!(

@@ -295,7 +295,7 @@ fn frontiers(house: &House, known: &[bool], reach: &[bool], k: usize) -> Vec<Vec
             }
         }
         cl.sort_unstable();
-        if cl.len() >= 3 {
+        if cl.len() >= 2 {
             clusters.push(cl);
         }
     }
@@ -309,7 +309,7 @@ fn frontiers(house: &House, known: &[bool], reach: &[bool], k: usize) -> Vec<Vec
             Some(x) => x,
             None => break,
         };
-        if clusters[li].len() < 8 {
+        if clusters[li].len() < 4 {
             break;
         }
         let cl = clusters.swap_remove(li);
