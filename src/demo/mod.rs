@@ -30,6 +30,9 @@ use std::path::Path;
 
 /// The OpenEQA A-EQA questions shipped with the demo.
 const QUESTIONS_JSON: &str = include_str!("openeqa/questions.json");
+/// Per episode, the simulation's ground truth: the question's room and, per step, the room
+/// beyond each frontier (in frontier order). Not part of the run format; `import` ignores it.
+pub const TRUTH_FILE: &str = "demo_truth.json";
 /// Metres per occupancy cell (3D-Mem's voxel size).
 pub const RESOLUTION_M: f64 = 0.1;
 
@@ -436,6 +439,7 @@ fn write_episode(
         })
         .collect();
     let mut steps = Vec::new();
+    let mut truth_steps = Vec::new();
     for t in 0..opts.steps {
         // Cells reachable by the agent over seen free cells.
         let mut reach = vec![false; known.len()];
@@ -505,6 +509,10 @@ fn write_episode(
                 score: None,
             });
         }
+        truth_steps.push(serde_json::json!({
+            "step": t,
+            "beyond": picks.iter().map(|p| p.beyond.name()).collect::<Vec<_>>(),
+        }));
         // The occupancy grid as seen now.
         let cells: Vec<Cell> = (0..known.len())
             .map(|i| match (known[i], house.free[i]) {
@@ -563,6 +571,11 @@ fn write_episode(
     let mut json = serde_json::to_vec_pretty(&ep)?;
     json.push(b'\n');
     std::fs::write(dir.join("episode.json"), json)?;
+    // Ground truth of the simulation, for tests and for judging labels; import ignores it.
+    let truth = serde_json::json!({"target_room": target.name(), "steps": truth_steps});
+    let mut json = serde_json::to_vec_pretty(&truth)?;
+    json.push(b'\n');
+    std::fs::write(dir.join(TRUTH_FILE), json)?;
     Ok(())
 }
 

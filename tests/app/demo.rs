@@ -127,3 +127,70 @@ fn demo_command_writes_a_run_folder() {
         .unwrap();
     assert!(!again.status.success());
 }
+
+#[test]
+fn simulated_vlm_favours_frontiers_towards_the_questions_room() {
+    let tmp = tempfile::tempdir().unwrap();
+    let run = tmp.path().join("demo");
+    write_demo(&run, 12, 7).unwrap();
+    let (mut hit, mut miss) = (Vec::new(), Vec::new());
+    let (mut argmax_hit, mut steps_with_hit) = (0, 0);
+    for e in std::fs::read_dir(run.join("episodes")).unwrap() {
+        let dir = e.unwrap().path();
+        let ep: serde_json::Value =
+            serde_json::from_slice(&std::fs::read(dir.join("episode.json")).unwrap()).unwrap();
+        let truth: serde_json::Value =
+            serde_json::from_slice(&std::fs::read(dir.join(ptp_calib::demo::TRUTH_FILE)).unwrap())
+                .unwrap();
+        let target = truth["target_room"].as_str().unwrap();
+        for (st, tr) in ep["steps"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .zip(truth["steps"].as_array().unwrap())
+        {
+            let logits: Vec<f64> = st["frontiers"]
+                .as_array()
+                .unwrap()
+                .iter()
+                .map(|f| f["logit"].as_f64().unwrap())
+                .collect();
+            let beyond: Vec<&str> = tr["beyond"]
+                .as_array()
+                .unwrap()
+                .iter()
+                .map(|b| b.as_str().unwrap())
+                .collect();
+            assert_eq!(logits.len(), beyond.len());
+            for (z, b) in logits.iter().zip(&beyond) {
+                if *b == target {
+                    hit.push(*z)
+                } else {
+                    miss.push(*z)
+                }
+            }
+            if beyond.contains(&target) && beyond.iter().any(|b| *b != target) {
+                steps_with_hit += 1;
+                let best = (0..logits.len())
+                    .max_by(|&a, &b| logits[a].total_cmp(&logits[b]))
+                    .unwrap();
+                argmax_hit += (beyond[best] == target) as usize;
+            }
+        }
+    }
+    let mean = |v: &[f64]| v.iter().sum::<f64>() / v.len() as f64;
+    assert!(
+        hit.len() >= 20 && miss.len() >= 100,
+        "{} / {}",
+        hit.len(),
+        miss.len()
+    );
+    let gap = mean(&hit) - mean(&miss);
+    // Favoured (+2.4 on average, less the distance term) but noisy: not every step is won.
+    assert!(gap > 1.5 && gap < 3.5, "gap {gap}");
+    assert!(
+        argmax_hit * 2 > steps_with_hit,
+        "{argmax_hit} of {steps_with_hit}"
+    );
+    assert!(argmax_hit < steps_with_hit, "no noise at all");
+}
