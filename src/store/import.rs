@@ -377,6 +377,17 @@ fn prepare(
                 if name.starts_with('.') || !entry.path().is_dir() {
                     continue;
                 }
+                let inside = std::fs::canonicalize(entry.path())
+                    .map(|c| c.starts_with(&root))
+                    .unwrap_or(false);
+                if !inside {
+                    problems.push(Problem::at(
+                        format!("episodes/{name}"),
+                        "",
+                        "leads outside the run folder through a link",
+                    ));
+                    continue;
+                }
                 folders.push(name.to_string());
             }
         }

@@ -433,6 +433,16 @@ fn corpus() -> Vec<(&'static str, Mutation, &'static str)> {
             "episodes/ep1/episode.json: steps[0].frontiers[1].image: \"frontier/link.png\" leads outside the run folder through a link",
         ),
         (
+            "episode folder linked from outside the run",
+            case(|d, _, _| {
+                let elsewhere = d.parent().unwrap().join("elsewhere-ep9");
+                std::fs::create_dir_all(&elsewhere).unwrap();
+                std::fs::write(elsewhere.join("episode.json"), episode("ep9").to_string()).unwrap();
+                std::os::unix::fs::symlink(&elsewhere, d.join("episodes/ep9")).unwrap();
+            }),
+            "episodes/ep9: leads outside the run folder through a link",
+        ),
+        (
             "occupancy pixel value 37",
             case(|d, _, _| {
                 let mut rows = ROWS;
