@@ -149,7 +149,8 @@ pub async fn import_run(
         episodes_unchanged: unchanged,
         ..Default::default()
     };
-    if new_eps.is_empty() && existing_run.is_some() {
+    if new_eps.is_empty() {
+        // Nothing new (also for a copy of an imported run under another folder name).
         return Ok(summary);
     }
 

@@ -580,6 +580,16 @@ async fn importing_twice_changes_nothing() {
     assert_eq!(status(&t.pool, 2).await.unwrap(), st1);
     assert_eq!(count_files(&t.data.root().join("images")), files1);
 
+    // A copy of the run under another name holds nothing new either.
+    let copy = write_run(
+        &t.dir.path().join("twice-copy"),
+        &run_json(),
+        &[("ep1", &a), ("ep2", &b)],
+    );
+    let again = import_run(&t.pool, &t.data, &copy, false).await.unwrap();
+    assert_eq!((again.episodes_new, again.episodes_unchanged), (0, 2));
+    assert_eq!(status(&t.pool, 2).await.unwrap(), st1);
+
     // Adding an episode to the run imports just that one.
     let c = episode("ep3");
     write_run(&run, &run_json(), &[("ep3", &c)]);
