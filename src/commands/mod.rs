@@ -10,15 +10,19 @@ pub mod agreement;
 pub mod annotators;
 pub mod bench_ablate;
 pub mod bench_export;
+pub mod bench_import;
 pub mod bench_prune;
 pub mod bench_serve;
+pub mod demo;
 pub mod ecdf;
 pub mod export;
+pub mod import;
 pub mod labels;
 pub mod maintenance;
 pub mod prune;
 pub mod replay;
 pub mod serve;
+pub mod status;
 pub mod sweep;
 
 /// What every command gets: where the data folder is.
@@ -94,6 +98,12 @@ async fn run_async(command: Command, ctx: Ctx) -> anyhow::Result<()> {
         Command::Bench(BenchCmd::Serve { clients, seconds }) => {
             bench_serve::run(clients, seconds).await
         }
-        other => anyhow::bail!("{other:?}: this subcommand is not implemented in this build yet"),
+        Command::Import(args) => import::run(&args, &ctx).await,
+        Command::Status(args) => status::run(&args, &ctx).await,
+        Command::Demo(args) => demo::run(&args),
+        Command::Bench(BenchCmd::Import { episodes }) => bench_import::run(episodes).await,
+        Command::Prune(_) | Command::Ecdf(_) | Command::Bench(BenchCmd::Prune { .. }) => {
+            unreachable!("pure commands run in `run`, without a runtime")
+        }
     }
 }

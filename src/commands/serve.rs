@@ -16,24 +16,29 @@ pub const DEMO_ACCOUNTS: [(&str, &str); 3] = [
 
 /// Runs the server until Ctrl-C.
 pub async fn run(args: &ServeArgs, ctx: &Ctx) -> anyhow::Result<()> {
-    let fresh = ctx.data.is_fresh();
     let pool = store::open(&ctx.data).await?;
+    // "Empty" means no run imported yet, so an interrupted first start is completed next time.
+    let fresh = sqlx::query_scalar::<_, i64>("SELECT COUNT(*) FROM runs")
+        .fetch_one(&pool)
+        .await?
+        == 0;
     let ecdf = args
         .ecdf
         .as_deref()
         .map(super::prune::load_ecdf)
         .transpose()?;
-    let base = base_url(args);
+    // Bind first, so printed links carry the real port (also with --addr 127.0.0.1:0).
+    let listener = tokio::net::TcpListener::bind(args.addr)
+        .await
+        .with_context(|| format!("cannot listen on {}", args.addr))?;
+    let addr = listener.local_addr()?;
+    let base = base_url(args, addr);
     if args.demo {
         if fresh {
             prepare_demo(&pool, &ctx.data).await?;
         }
         print_demo_logins(&pool, &base).await?;
     }
-    let listener = tokio::net::TcpListener::bind(args.addr)
-        .await
-        .with_context(|| format!("cannot listen on {}", args.addr))?;
-    let addr = listener.local_addr()?;
     // Announced on stdout so scripts (and the reliability suite) can find a port chosen with :0.
     println!("listening on http://{addr}");
     let closer = pool.clone();
@@ -57,19 +62,41 @@ pub async fn run(args: &ServeArgs, ctx: &Ctx) -> anyhow::Result<()> {
     Ok(())
 }
 
-/// The base of printed login links: `--base-url`, else `http://ADDR`.
-pub fn base_url(args: &ServeArgs) -> String {
+/// The base of printed login links: `--base-url`, else `http://ADDR` of the bound address.
+pub fn base_url(args: &ServeArgs, bound: std::net::SocketAddr) -> String {
     args.base_url
         .clone()
-        .unwrap_or_else(|| format!("http://{}", args.addr))
+        .unwrap_or_else(|| format!("http://{bound}"))
         .trim_end_matches('/')
         .to_string()
 }
 
-/// Prepares a fresh data folder for the demo: the demo accounts (two annotators and an admin).
+/// Episodes of the dataset `serve --demo` prepares.
+pub const DEMO_EPISODES: u32 = 12;
+/// Seed of the demo dataset (the same demo on every machine).
+pub const DEMO_SEED: u64 = 7;
+
+/// Prepares a fresh data folder for the demo: writes the demo run (OpenEQA questions in
+/// generated houses) inside the data folder, imports it, and creates the demo accounts (two
+/// annotators and an admin).
 pub async fn prepare_demo(pool: &SqlitePool, data: &DataDir) -> anyhow::Result<()> {
-    let _ = data;
-    // The demo run import goes here (demo::write_demo + store::import::import_run, at merge).
+    let run = data.root().join("demo-run");
+    if !run.exists() {
+        let out = run.clone();
+        tokio::task::spawn_blocking(move || {
+            crate::demo::write_demo(&out, DEMO_EPISODES, DEMO_SEED)
+        })
+        .await
+        .context("demo generator panicked")??;
+    }
+    let summary = crate::store::import::import_run(pool, data, &run, true).await?;
+    eprintln!(
+        "demo dataset: {} episodes, {} steps, {} frontiers imported from {}",
+        summary.episodes_new + summary.episodes_unchanged,
+        summary.steps,
+        summary.frontiers,
+        run.display()
+    );
     for (name, role) in DEMO_ACCOUNTS {
         match accounts::create(pool, name, role).await {
             Ok(_) | Err(accounts::AccountError::Exists(_)) => {}

@@ -3,10 +3,12 @@
 mod agreement;
 mod browser;
 mod concurrency;
+mod demo;
 mod eval;
 mod export;
 mod group_commit;
 mod helpers;
+mod import;
 mod labels_csv;
 mod maintenance;
 mod prune_cli;

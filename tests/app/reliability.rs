@@ -442,7 +442,6 @@ async fn sixty_four_clients_on_a_few_steps() {
     assert_eq!((lost, dup, over), (0, 0, 0));
 }
 
-#[cfg(any())] // enabled when the import lands
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn import_killed_half_way_leaves_all_or_nothing() {
     let dir = tempfile::tempdir().unwrap();
@@ -515,7 +514,6 @@ async fn import_killed_half_way_leaves_all_or_nothing() {
     ));
 }
 
-#[cfg(any())]
 fn status(data: &DataDir) -> serde_json::Value {
     if !data.db_path().exists() {
         return serde_json::json!({"episodes": 0, "steps": 0, "frontiers": 0});
