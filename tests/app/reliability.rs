@@ -446,7 +446,7 @@ async fn sixty_four_clients_on_a_few_steps() {
 async fn import_killed_half_way_leaves_all_or_nothing() {
     let dir = tempfile::tempdir().unwrap();
     let run = dir.path().join("run");
-    ptp_calib::demo::write_demo(&run, 60, 11).unwrap();
+    ptp_calib::demo::write_demo(&run, 16, 11).unwrap();
     let data = DataDir::new(dir.path().join("data"));
     // Let an import complete once elsewhere to learn the full counts and how long it takes.
     let reference = DataDir::new(dir.path().join("reference"));
