@@ -19,6 +19,7 @@ pub mod assets;
 pub mod auth;
 pub mod error;
 pub mod progress;
+pub mod review;
 
 pub use error::AppError;
 
@@ -81,6 +82,7 @@ pub fn router(state: AppState) -> Router {
         .merge(auth::router())
         .merge(annotate::router())
         .merge(progress::router())
+        .merge(review::router())
         .nest("/api", api::router())
         .merge(assets::router())
         .layer(DefaultBodyLimit::max(BODY_LIMIT))
