@@ -10,5 +10,6 @@ mod labels_csv;
 mod maintenance;
 mod prune_cli;
 mod python_agent;
+mod review;
 mod store_dataset;
 mod web;

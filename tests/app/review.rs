@@ -1,0 +1,654 @@
+//! The review pages driven with `oneshot`: the agreement page against the core's figures, the
+//! adjudication queue, step view and POST (decision, history, refusals, CSRF, escaping), and the
+//! admin calibration page (export folder, a second export refused, DKW figures).
+
+use crate::helpers::{TestData, fresh_data};
+use axum::body::Body;
+use axum::http::{HeaderMap, Request, StatusCode, header};
+use axum::{Extension, Router};
+use ptp_calib::calib::agreement::{AgreementOptions, agreement, disagreements};
+use ptp_calib::calib::ecdf::{dkw_epsilon, dkw_n_for};
+use ptp_calib::calib::policy::Policy;
+use ptp_calib::export::policy_precision;
+use ptp_calib::store::synth::{SynthSpec, generate};
+use ptp_calib::store::{accounts, dataset};
+use ptp_calib::web::review::ExportsDir;
+use ptp_calib::web::{self, AppState};
+use std::path::PathBuf;
+use tower::ServiceExt;
+
+const HOST: &str = "127.0.0.1:8080";
+const ORIGIN: &str = "http://127.0.0.1:8080";
+
+struct App {
+    t: TestData,
+    router: Router,
+    exports: PathBuf,
+}
+
+struct User {
+    id: i64,
+    cookie: String,
+}
+
+/// A store of `steps` synthetic steps (4 frontiers each), labelled by ana and ben who disagree
+/// on about a fifth of the frontiers (none when `labelled` is false); exports go to a folder of
+/// the test's own.
+async fn app(steps: u32, labelled: bool) -> App {
+    let t = fresh_data().await;
+    generate(
+        &t.pool,
+        &t.data,
+        &SynthSpec {
+            steps,
+            frontiers_per_step: 4,
+            annotators: if labelled {
+                vec!["ana".into(), "ben".into()]
+            } else {
+                vec![]
+            },
+            disagreement: 0.2,
+            seed: 11,
+        },
+    )
+    .await
+    .expect("synth");
+    let exports = t.dir.path().join("exports");
+    let router = web::router(AppState::new(t.pool.clone(), t.data.clone(), 2, None))
+        .layer(Extension(ExportsDir(exports.clone())));
+    App { t, router, exports }
+}
+
+impl App {
+    async fn user(&self, name: &str, role: &str) -> User {
+        let token = accounts::create(&self.t.pool, name, role).await.unwrap();
+        let id = accounts::by_token(&self.t.pool, &token)
+            .await
+            .unwrap()
+            .unwrap()
+            .id;
+        let sid = accounts::open_session(&self.t.pool, id).await.unwrap();
+        User {
+            id,
+            cookie: format!("{}={sid}", web::auth::COOKIE),
+        }
+    }
+
+    async fn send(&self, req: Request<Body>) -> (StatusCode, HeaderMap, String) {
+        let r = self.router.clone().oneshot(req).await.unwrap();
+        let status = r.status();
+        let headers = r.headers().clone();
+        let body = axum::body::to_bytes(r.into_body(), usize::MAX)
+            .await
+            .unwrap();
+        (status, headers, String::from_utf8_lossy(&body).into_owned())
+    }
+
+    async fn get(&self, path: &str, u: Option<&User>) -> (StatusCode, HeaderMap, String) {
+        let mut req = Request::get(path);
+        if let Some(u) = u {
+            req = req.header(header::COOKIE, &u.cookie);
+        }
+        self.send(req.body(Body::empty()).unwrap()).await
+    }
+
+    async fn page(&self, path: &str, u: &User) -> (StatusCode, String) {
+        let (s, _, b) = self.get(path, Some(u)).await;
+        (s, b)
+    }
+
+    async fn post(
+        &self,
+        path: &str,
+        u: Option<&User>,
+        body: &str,
+        origin: Option<&str>,
+    ) -> (StatusCode, HeaderMap, String) {
+        let mut req = Request::post(path)
+            .header(header::HOST, HOST)
+            .header(header::CONTENT_TYPE, "application/x-www-form-urlencoded");
+        if let Some(u) = u {
+            req = req.header(header::COOKIE, &u.cookie);
+        }
+        if let Some(o) = origin {
+            req = req.header(header::ORIGIN, o);
+        }
+        self.send(req.body(Body::from(body.to_string())).unwrap())
+            .await
+    }
+
+    async fn count(&self, sql: &'static str) -> i64 {
+        sqlx::query_scalar(sql)
+            .fetch_one(&self.t.pool)
+            .await
+            .unwrap()
+    }
+}
+
+/// `<tag id="ID" data-value="V"` → V.
+fn data_value(body: &str, id: &str) -> String {
+    let at = body
+        .find(&format!("id=\"{id}\""))
+        .unwrap_or_else(|| panic!("no #{id} in the page"));
+    let rest = &body[at..];
+    let v = rest.find("data-value=\"").expect("data-value") + "data-value=\"".len();
+    rest[v..v + rest[v..].find('"').unwrap()].to_string()
+}
+
+/// The text of the element with this id (up to the next tag).
+fn text_of(body: &str, id: &str) -> String {
+    let at = body
+        .find(&format!("id=\"{id}\""))
+        .unwrap_or_else(|| panic!("no #{id} in the page"));
+    let rest = &body[at..];
+    let start = rest.find('>').unwrap() + 1;
+    rest[start..start + rest[start..].find('<').unwrap()].to_string()
+}
+
+const GET_ROUTES: [&str; 6] = [
+    "/agreement",
+    "/adjudicate",
+    "/adjudicate?all=1",
+    "/adjudicate/steps/1",
+    "/calibration",
+    "/calibration/precision",
+];
+
+#[tokio::test]
+async fn review_routes_without_session_redirect_to_login() {
+    let app = app(8, true).await;
+    for path in GET_ROUTES {
+        let (s, h, _) = app.get(path, None).await;
+        assert!(s.is_redirection(), "{path}: {s}");
+        assert_eq!(h[header::LOCATION], "/login", "{path}");
+    }
+    for path in ["/adjudicate/steps/1", "/calibration/export"] {
+        let (s, h, _) = app.post(path, None, "name=x", Some(ORIGIN)).await;
+        assert!(s.is_redirection(), "{path}: {s}");
+        assert_eq!(h[header::LOCATION], "/login", "{path}");
+    }
+    let (s, h, b) = app.get("/static/review.css", None).await;
+    assert_eq!(s, StatusCode::OK);
+    assert!(
+        h[header::CONTENT_TYPE]
+            .to_str()
+            .unwrap()
+            .starts_with("text/css")
+    );
+    assert!(b.contains("matrix"));
+}
+
+#[tokio::test]
+async fn wrong_roles_get_403() {
+    let app = app(8, true).await;
+    let ana = app.user("ann", "annotator").await;
+    for path in GET_ROUTES {
+        assert_eq!(
+            app.page(path, &ana).await.0,
+            StatusCode::FORBIDDEN,
+            "{path}"
+        );
+    }
+    let (s, _, _) = app
+        .post(
+            "/adjudicate/steps/1",
+            Some(&ana),
+            "label-1=bad",
+            Some(ORIGIN),
+        )
+        .await;
+    assert_eq!(s, StatusCode::FORBIDDEN);
+    // Adjudicators review but do not export.
+    let judge = app.user("judge", "adjudicator").await;
+    for path in ["/agreement", "/adjudicate", "/adjudicate/steps/1"] {
+        assert_eq!(app.page(path, &judge).await.0, StatusCode::OK, "{path}");
+    }
+    for path in ["/calibration", "/calibration/precision"] {
+        assert_eq!(
+            app.page(path, &judge).await.0,
+            StatusCode::FORBIDDEN,
+            "{path}"
+        );
+    }
+    let (s, _, _) = app
+        .post("/calibration/export", Some(&judge), "name=x", Some(ORIGIN))
+        .await;
+    assert_eq!(s, StatusCode::FORBIDDEN);
+    assert!(!app.exports.join("x").exists());
+    // The nav shows the links to those who may follow them.
+    let (_, body) = app.page("/agreement", &judge).await;
+    assert!(body.contains("href=\"/adjudicate\""));
+    assert!(!body.contains("href=\"/calibration\""));
+    let admin = app.user("root", "admin").await;
+    let (_, body) = app.page("/agreement", &admin).await;
+    assert!(body.contains("href=\"/calibration\""));
+}
+
+#[tokio::test]
+async fn agreement_page_shows_the_cores_figures() {
+    let app = app(40, true).await;
+    // Flag one step: it leaves agreement and the disagreement list.
+    sqlx::query(
+        "INSERT INTO flags (step_id, annotator_id, reason, created_at_ms)
+         SELECT 2, id, 'broken images', 0 FROM annotators WHERE name = 'ana'",
+    )
+    .execute(&app.t.pool)
+    .await
+    .unwrap();
+    let steps = dataset::load(&app.t.pool).await.unwrap();
+    let report = agreement(&steps, &AgreementOptions::default());
+    let dis = disagreements(&steps);
+    assert!(
+        !dis.is_empty(),
+        "the synthetic store should have disagreements"
+    );
+    assert_eq!(report.flagged_steps, 1);
+    for role in ["adjudicator", "admin"] {
+        let u = app.user(&format!("u-{role}"), role).await;
+        let (s, body) = app.page("/agreement", &u).await;
+        assert_eq!(s, StatusCode::OK, "{role}");
+        assert_eq!(
+            data_value(&body, "kappa"),
+            report.cohen_kappa.unwrap().to_string()
+        );
+        assert_eq!(
+            text_of(&body, "kappa"),
+            format!("{:.3}", report.cohen_kappa.unwrap())
+        );
+        assert_eq!(
+            data_value(&body, "percent"),
+            report.percent_agreement.unwrap().to_string()
+        );
+        assert_eq!(
+            data_value(&body, "alpha"),
+            report.krippendorff_alpha.unwrap().to_string()
+        );
+        assert_eq!(
+            data_value(&body, "prevalence"),
+            report.prevalence_bad.unwrap().to_string()
+        );
+        let [lo, hi] = report.cohen_kappa_ci95.unwrap();
+        assert_eq!(
+            text_of(&body, "kappa-ci"),
+            format!("95 % interval [{lo:.3}, {hi:.3}]")
+        );
+        assert_eq!(text_of(&body, "items"), report.items.to_string());
+        assert_eq!(text_of(&body, "flagged"), "1");
+        assert_eq!(text_of(&body, "pair"), "ana – ben");
+        assert_eq!(
+            text_of(&body, "bad-bad"),
+            report.confusion.bad_bad.to_string()
+        );
+        assert_eq!(
+            text_of(&body, "bad-not-bad"),
+            report.confusion.bad_not_bad.to_string()
+        );
+        assert_eq!(
+            text_of(&body, "not-bad-bad"),
+            report.confusion.not_bad_bad.to_string()
+        );
+        assert_eq!(
+            text_of(&body, "not-bad-not-bad"),
+            report.confusion.not_bad_not_bad.to_string()
+        );
+        assert_eq!(text_of(&body, "disagreement-count"), dis.len().to_string());
+        for d in &dis {
+            assert!(body.contains(&format!("href=\"/adjudicate/steps/{}\"", d.step_id)));
+        }
+        assert!(
+            !body.contains("href=\"/adjudicate/steps/2\""),
+            "flagged step"
+        );
+        // Every category and the pair have a row with their κ.
+        for (name, c) in &report.by_category {
+            assert!(body.contains(&format!("<td>{name}</td>")), "{name}");
+            if let Some(k) = c.cohen_kappa {
+                assert!(body.contains(&format!("data-value=\"{k}\"")), "{name}");
+            }
+        }
+        assert!(body.contains(&format!(
+            "data-value=\"{}\"",
+            report.pairs[0].cohen_kappa.unwrap()
+        )));
+    }
+}
+
+#[tokio::test]
+async fn agreement_page_with_no_labels_says_undefined() {
+    let app = app(4, false).await;
+    let judge = app.user("judge", "adjudicator").await;
+    let (s, body) = app.page("/agreement", &judge).await;
+    assert_eq!(s, StatusCode::OK);
+    assert_eq!(text_of(&body, "kappa"), "undefined");
+    assert!(body.contains("fewer than two annotators have labels"));
+    assert!(body.contains("id=\"no-pair\""));
+}
+
+#[tokio::test]
+async fn adjudication_queue_view_and_decisions() {
+    let app = app(24, true).await;
+    let judge = app.user("judge", "adjudicator").await;
+    let steps = dataset::load(&app.t.pool).await.unwrap();
+    let dis = disagreements(&steps);
+    let d = &dis[0];
+    let step = steps.iter().find(|s| s.step_id == d.step_id).unwrap();
+    let agreed = step
+        .frontiers
+        .iter()
+        .find(|f| f.labels.iter().all(|(_, l)| *l == f.labels[0].1))
+        .map(|f| f.frontier_id);
+
+    // The queue lists the step; HTML in the question is text.
+    sqlx::query("UPDATE episodes SET question = '<script>alert(1)</script> where?'")
+        .execute(&app.t.pool)
+        .await
+        .unwrap();
+    let (s, body) = app.page("/adjudicate", &judge).await;
+    assert_eq!(s, StatusCode::OK);
+    assert!(body.contains(&format!("href=\"/adjudicate/steps/{}\"", d.step_id)));
+    assert!(!body.contains("<script>alert(1)"));
+    assert!(body.contains("&#60;script&#62;alert(1)&#60;/script&#62; where?"));
+
+    // The step view: both names and labels side by side, radio buttons for disputed frontiers.
+    let path = format!("/adjudicate/steps/{}", d.step_id);
+    let (s, body) = app.page(&path, &judge).await;
+    assert_eq!(s, StatusCode::OK);
+    assert!(body.contains("<th>ana</th>") && body.contains("<th>ben</th>"));
+    assert!(body.contains(&format!("name=\"label-{}\"", d.frontier_id)));
+    assert!(!body.contains("<script>alert(1)"));
+    if let Some(a) = agreed {
+        assert!(!body.contains(&format!("name=\"label-{a}\"")));
+    }
+
+    // A cross-origin POST is refused and writes nothing.
+    let form = format!(
+        "label-{id}=bad&note-{id}=%3Cscript%3Ealert(2)%3C%2Fscript%3E&then=stay",
+        id = d.frontier_id
+    );
+    for origin in [Some("http://evil.example"), None] {
+        let (s, _, _) = app.post(&path, Some(&judge), &form, origin).await;
+        assert_eq!(s, StatusCode::FORBIDDEN, "{origin:?}");
+    }
+    assert_eq!(app.count("SELECT COUNT(*) FROM adjudications").await, 0);
+
+    // The decision is written with its history.
+    let (s, h, _) = app.post(&path, Some(&judge), &form, Some(ORIGIN)).await;
+    assert_eq!(s, StatusCode::SEE_OTHER);
+    assert_eq!(h[header::LOCATION], format!("{path}?saved=1"));
+    let row: (String, i64, Option<String>) = sqlx::query_as(
+        "SELECT label, adjudicator_id, note FROM adjudications WHERE frontier_id = ?",
+    )
+    .bind(d.frontier_id)
+    .fetch_one(&app.t.pool)
+    .await
+    .unwrap();
+    assert_eq!(
+        row,
+        (
+            "bad".into(),
+            judge.id,
+            Some("<script>alert(2)</script>".into())
+        )
+    );
+    assert_eq!(
+        app.count("SELECT COUNT(*) FROM adjudication_history").await,
+        1
+    );
+    // The same again changes nothing; a new label appends history.
+    let (s, h, _) = app.post(&path, Some(&judge), &form, Some(ORIGIN)).await;
+    assert_eq!(s, StatusCode::SEE_OTHER);
+    assert_eq!(h[header::LOCATION], format!("{path}?saved=0"));
+    let relabel = form.replace("=bad", "=not_bad");
+    app.post(&path, Some(&judge), &relabel, Some(ORIGIN)).await;
+    assert_eq!(
+        app.count("SELECT COUNT(*) FROM adjudication_history").await,
+        2
+    );
+
+    // The note renders as text (askama escapes `<` as `&#60;`).
+    let (_, body) = app.page(&format!("{path}?saved=1"), &judge).await;
+    assert!(!body.contains("<script>alert(2)"));
+    assert!(body.contains("&#60;script&#62;alert(2)&#60;/script&#62;"));
+    assert!(body.contains("saved ✓"));
+    assert!(body.contains("decided by judge"));
+
+    // A frontier the annotators agree on: 409, nothing written.
+    if let Some(a) = agreed {
+        let (s, _, b) = app
+            .post(&path, Some(&judge), &format!("label-{a}=bad"), Some(ORIGIN))
+            .await;
+        assert_eq!(s, StatusCode::CONFLICT, "{b}");
+        assert!(b.contains("not disputed"));
+    }
+    // A frontier of another step: 422; an unknown step: 404; nothing chosen: 422.
+    let other = dis.iter().find(|o| o.step_id != d.step_id).unwrap();
+    let (s, _, _) = app
+        .post(
+            &path,
+            Some(&judge),
+            &format!("label-{}=bad", other.frontier_id),
+            Some(ORIGIN),
+        )
+        .await;
+    assert_eq!(s, StatusCode::UNPROCESSABLE_ENTITY);
+    let (s, _, _) = app
+        .post(&path, Some(&judge), "then=next", Some(ORIGIN))
+        .await;
+    assert_eq!(s, StatusCode::UNPROCESSABLE_ENTITY);
+    let (s, _, _) = app
+        .post(
+            "/adjudicate/steps/999999",
+            Some(&judge),
+            "label-1=bad",
+            Some(ORIGIN),
+        )
+        .await;
+    assert_eq!(s, StatusCode::NOT_FOUND);
+    assert_eq!(
+        app.page("/adjudicate/steps/999999", &judge).await.0,
+        StatusCode::NOT_FOUND
+    );
+    // A note over the limit: 422.
+    let long = "x".repeat(2001);
+    let (s, _, _) = app
+        .post(
+            &path,
+            Some(&judge),
+            &format!("label-{id}=bad&note-{id}={long}", id = d.frontier_id),
+            Some(ORIGIN),
+        )
+        .await;
+    assert_eq!(s, StatusCode::UNPROCESSABLE_ENTITY);
+    assert_eq!(
+        app.count("SELECT COUNT(*) FROM adjudication_history").await,
+        2
+    );
+
+    // Deciding every disputed frontier of the step takes it out of the queue; "save & next"
+    // goes on to another queued step; an admin may adjudicate too.
+    let admin = app.user("root", "admin").await;
+    let all: Vec<String> = dis
+        .iter()
+        .filter(|o| o.step_id == d.step_id)
+        .map(|o| format!("label-{}=bad", o.frontier_id))
+        .collect();
+    let (s, h, _) = app
+        .post(
+            &path,
+            Some(&admin),
+            &format!("{}&then=next", all.join("&")),
+            Some(ORIGIN),
+        )
+        .await;
+    assert_eq!(s, StatusCode::SEE_OTHER);
+    let to = h[header::LOCATION].to_str().unwrap();
+    assert!(to.starts_with("/adjudicate/steps/") && to != path, "{to}");
+    let (_, body) = app.page("/adjudicate", &judge).await;
+    assert!(!body.contains(&format!("href=\"{path}\"")));
+    let (_, body) = app.page("/adjudicate?all=1", &judge).await;
+    assert!(body.contains(&format!("href=\"{path}\"")));
+}
+
+#[tokio::test]
+async fn export_button_writes_the_folder_once() {
+    let app = app(40, true).await;
+    let admin = app.user("root", "admin").await;
+    let (s, _, body) = app
+        .post(
+            "/calibration/export",
+            Some(&admin),
+            "name=first&policy=both&by_category=1&target=0.02",
+            Some(ORIGIN),
+        )
+        .await;
+    assert_eq!(s, StatusCode::OK, "{body}");
+    let out = app.exports.join("first");
+    for f in [
+        "pool.csv",
+        "ecdf.json",
+        "excluded.csv",
+        "ecdf.svg",
+        "manifest.json",
+    ] {
+        assert!(out.join(f).is_file(), "{f}");
+    }
+    assert!(
+        std::fs::read_dir(&out).unwrap().any(|e| e
+            .unwrap()
+            .file_name()
+            .to_string_lossy()
+            .starts_with("ecdf-")),
+        "per-category ECDFs"
+    );
+    let manifest: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(out.join("manifest.json")).unwrap()).unwrap();
+    assert!(body.contains("id=\"export-done\""));
+    assert!(body.contains("&#34;ptp-export&#34;"), "manifest shown");
+    assert!(body.contains(&format!(
+        "&#34;labels_sha256&#34;: &#34;{}&#34;",
+        manifest["labels_sha256"].as_str().unwrap()
+    )));
+
+    // The same name again: a clear 409 message, the first folder untouched.
+    let (s, _, body) = app
+        .post(
+            "/calibration/export",
+            Some(&admin),
+            "name=first&policy=either",
+            Some(ORIGIN),
+        )
+        .await;
+    assert_eq!(s, StatusCode::CONFLICT);
+    assert!(body.contains("id=\"export-error\""));
+    assert!(body.contains("already exists; choose a new output folder"));
+    let again: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(out.join("manifest.json")).unwrap()).unwrap();
+    assert_eq!(again["policy"], "both");
+
+    // A name that is not one plain folder name: 422, nothing written outside.
+    for bad in ["..%2Fescape", ".hidden", "a%2Fb", ""] {
+        let (s, _, _) = app
+            .post(
+                "/calibration/export",
+                Some(&admin),
+                &format!("name={bad}&policy=both"),
+                Some(ORIGIN),
+            )
+            .await;
+        assert_eq!(s, StatusCode::UNPROCESSABLE_ENTITY, "{bad}");
+    }
+    assert!(!app.t.dir.path().join("escape").exists());
+    // Cross-origin: refused.
+    let (s, _, _) = app
+        .post(
+            "/calibration/export",
+            Some(&admin),
+            "name=second&policy=both",
+            Some("http://evil.example"),
+        )
+        .await;
+    assert_eq!(s, StatusCode::FORBIDDEN);
+    assert!(!app.exports.join("second").exists());
+}
+
+#[tokio::test]
+async fn export_of_an_empty_pool_is_422_and_leaves_nothing() {
+    let app = app(4, false).await;
+    let admin = app.user("root", "admin").await;
+    let (s, _, body) = app
+        .post(
+            "/calibration/export",
+            Some(&admin),
+            "name=empty&policy=both",
+            Some(ORIGIN),
+        )
+        .await;
+    assert_eq!(s, StatusCode::UNPROCESSABLE_ENTITY);
+    assert!(body.contains("is empty"), "{body}");
+    assert!(!app.exports.join("empty").exists());
+    let leftovers = std::fs::read_dir(&app.exports)
+        .map(|d| d.count())
+        .unwrap_or(0);
+    assert_eq!(leftovers, 0);
+}
+
+#[tokio::test]
+async fn calibration_figures_match_dkw() {
+    let app = app(40, true).await;
+    let admin = app.user("root", "admin").await;
+    let steps = dataset::load(&app.t.pool).await.unwrap();
+    for (policy, name, target) in [
+        (Policy::Both, "both", 0.02),
+        (Policy::Either, "either", 0.05),
+        (Policy::Adjudicated, "adjudicated", 0.1),
+    ] {
+        let want = policy_precision(&steps, policy, target).unwrap();
+        assert!(want.n > 0);
+        let (s, body) = app
+            .page(
+                &format!("/calibration?policy={name}&target={target}"),
+                &admin,
+            )
+            .await;
+        assert_eq!(s, StatusCode::OK);
+        assert_eq!(text_of(&body, "pool-n"), want.n.to_string());
+        assert_eq!(
+            data_value(&body, "epsilon"),
+            dkw_epsilon(want.n).to_string()
+        );
+        assert_eq!(
+            text_of(&body, "epsilon"),
+            format!("{:.3}", dkw_epsilon(want.n))
+        );
+        assert_eq!(text_of(&body, "n-needed"), dkw_n_for(target).to_string());
+        assert_eq!(
+            text_of(&body, "more-needed"),
+            dkw_n_for(target).saturating_sub(want.n).to_string()
+        );
+        assert!(body.contains(&format!("<option value=\"{name}\" selected>")));
+        // The live endpoint gives the same numbers.
+        let (s, _, json) = app
+            .get(
+                &format!("/calibration/precision?policy={name}&target={target}"),
+                Some(&admin),
+            )
+            .await;
+        assert_eq!(s, StatusCode::OK);
+        let v: serde_json::Value = serde_json::from_str(&json).unwrap();
+        assert_eq!(v["n"], want.n);
+        assert_eq!(v["epsilon"].as_f64(), Some(dkw_epsilon(want.n)));
+        assert_eq!(v["n_needed"], dkw_n_for(target));
+        assert_eq!(v["more_needed"], want.more_needed);
+    }
+    // The default target is 0.02.
+    let (_, body) = app.page("/calibration", &admin).await;
+    assert_eq!(text_of(&body, "n-needed"), dkw_n_for(0.02).to_string());
+    for bad in ["0", "-1", "2", "abc"] {
+        let (s, _) = app
+            .page(&format!("/calibration?target={bad}"), &admin)
+            .await;
+        assert_eq!(s, StatusCode::UNPROCESSABLE_ENTITY, "{bad}");
+    }
+    let (s, _) = app.page("/calibration?policy=most", &admin).await;
+    assert_eq!(s, StatusCode::UNPROCESSABLE_ENTITY);
+}
