@@ -31,9 +31,9 @@
         e.preventDefault();
         var next = document.getElementById("save-next");
         if (next) form.requestSubmit ? form.requestSubmit(next) : next.click();
-      } else if (k === "1" || k === "b" || k === "B") {
+      } else if (k === "1") {
         e.preventDefault(); choose("bad");
-      } else if (k === "2" || k === "n" || k === "N") {
+      } else if (k === "2") {
         e.preventDefault(); choose("not_bad");
       } else if (k.length === 1 && /[a-zA-Z]/.test(k)) {
         var letter = k.toUpperCase();
@@ -54,7 +54,8 @@
     var exportPolicy = document.getElementById("export-policy");
     var live = document.getElementById("precision-live");
     if (live) live.hidden = false;
-    function set(id, v) { var el = document.getElementById(id); if (el) el.textContent = v; }
+    function fmt(x) { return x.toFixed(4); }
+  function set(id, v) { var el = document.getElementById(id); if (el) el.textContent = v; }
     var pending = 0;
     function refresh() {
       var t = parseFloat(target.value);
@@ -70,7 +71,7 @@
           var eps = document.getElementById("epsilon");
           if (eps) {
             eps.dataset.value = p.epsilon === null ? "" : String(p.epsilon);
-            eps.textContent = p.epsilon === null ? "– (the pool is empty)" : p.epsilon.toFixed(3);
+            eps.textContent = p.epsilon === null ? "– (the pool is empty)" : fmt(p.epsilon);
           }
           set("target-shown", p.target);
           set("n-needed", p.n_needed);

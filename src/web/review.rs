@@ -665,7 +665,13 @@ impl CalibrationPage {
             policies: POLICIES,
             policy: policy_name(policy),
             target: target.to_string(),
-            epsilon: figure(precision.epsilon, Some("the pool is empty")),
+            epsilon: Figure {
+                text: precision
+                    .epsilon
+                    .map_or(String::new(), |e| format!("{e:.4}")),
+                exact: precision.epsilon.map_or(String::new(), |e| e.to_string()),
+                reason: precision.epsilon.is_none().then_some("the pool is empty"),
+            },
             precision: Some(precision),
             exports_dir: dir.display().to_string(),
             name: default_name(policy),

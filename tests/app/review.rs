@@ -618,7 +618,7 @@ async fn calibration_figures_match_dkw() {
         );
         assert_eq!(
             text_of(&body, "epsilon"),
-            format!("{:.3}", dkw_epsilon(want.n))
+            format!("{:.4}", dkw_epsilon(want.n))
         );
         assert_eq!(text_of(&body, "n-needed"), dkw_n_for(target).to_string());
         assert_eq!(
