@@ -652,3 +652,216 @@ async fn calibration_figures_match_dkw() {
     let (s, _) = app.page("/calibration?policy=most", &admin).await;
     assert_eq!(s, StatusCode::UNPROCESSABLE_ENTITY);
 }
+
+// ---------------------------------------------------------------------------------------------
+// Real browser (chromium + chromedriver, skipped with a notice when missing, like browser.rs):
+// keyboard adjudication and the live calibration figures.
+
+mod browser {
+    use super::*;
+    use fantoccini::actions::{InputSource, KeyAction, KeyActions};
+    use fantoccini::key::Key;
+    use fantoccini::{Client, ClientBuilder};
+    use serde_json::{Value, json};
+    use std::process::{Child, Command, Stdio};
+    use std::time::{Duration, Instant};
+
+    const TIMEOUT: Duration = Duration::from_secs(20);
+
+    fn find_exe(names: &[&str]) -> Option<PathBuf> {
+        let path = std::env::var_os("PATH")?;
+        std::env::split_paths(&path)
+            .flat_map(|d| names.iter().map(move |n| d.join(n)))
+            .find(|p| p.is_file())
+    }
+
+    struct Driver {
+        child: Child,
+        url: String,
+        profile: tempfile::TempDir,
+        chromium: PathBuf,
+    }
+
+    impl Drop for Driver {
+        fn drop(&mut self) {
+            let _ = self.child.kill();
+            let _ = self.child.wait();
+        }
+    }
+
+    fn driver() -> Option<Driver> {
+        let chromium = find_exe(&["chromium", "chromium-browser", "google-chrome"]);
+        let chromedriver = find_exe(&["chromedriver"]);
+        let (Some(chromium), Some(chromedriver)) = (chromium, chromedriver) else {
+            if std::env::var("PTP_BROWSER_TESTS").as_deref() == Ok("required") {
+                panic!("PTP_BROWSER_TESTS=required but chromium or chromedriver is missing");
+            }
+            eprintln!("NOTICE: review browser test skipped: chromium/chromedriver not found");
+            return None;
+        };
+        let port = std::net::TcpListener::bind("127.0.0.1:0")
+            .unwrap()
+            .local_addr()
+            .unwrap()
+            .port();
+        let child = Command::new(chromedriver)
+            .arg(format!("--port={port}"))
+            .stdout(Stdio::null())
+            .stderr(Stdio::null())
+            .spawn()
+            .expect("start chromedriver");
+        Some(Driver {
+            child,
+            url: format!("http://127.0.0.1:{port}"),
+            profile: tempfile::tempdir().unwrap(),
+            chromium,
+        })
+    }
+
+    impl Driver {
+        async fn session(&self) -> Client {
+            let mut caps = serde_json::Map::new();
+            caps.insert(
+                "goog:chromeOptions".into(),
+                json!({
+                    "binary": self.chromium,
+                    "args": [
+                        "--headless=new", "--no-sandbox", "--disable-dev-shm-usage", "--disable-gpu",
+                        "--no-first-run", "--disable-background-networking",
+                        "--disable-component-update", "--disable-sync",
+                        format!("--user-data-dir={}", self.profile.path().display()),
+                    ]
+                }),
+            );
+            let start = Instant::now();
+            loop {
+                let connector = hyper_util::client::legacy::connect::HttpConnector::new();
+                match ClientBuilder::new(connector)
+                    .capabilities(caps.clone())
+                    .connect(&self.url)
+                    .await
+                {
+                    Ok(c) => return c,
+                    Err(_) if start.elapsed() < TIMEOUT => {
+                        tokio::time::sleep(Duration::from_millis(100)).await;
+                    }
+                    Err(e) => panic!("cannot start a browser session: {e}"),
+                }
+            }
+        }
+    }
+
+    async fn state(c: &Client) -> Value {
+        c.execute(
+            "function t(id) { var e = document.getElementById(id); return e ? e.textContent : null; } \
+             var cur = document.querySelector('.adj-card.current'); \
+             return { path: location.pathname, ready: document.readyState, \
+               current: cur ? cur.dataset.letter : null, \
+               checked: Array.prototype.map.call(document.querySelectorAll('input[type=radio]:checked'), \
+                 function (e) { return e.name + '=' + e.value; }), \
+               n_needed: t('n-needed'), more_needed: t('more-needed'), pool_n: t('pool-n') };",
+            vec![],
+        )
+        .await
+        .unwrap_or(Value::Null)
+    }
+
+    async fn wait_for(c: &Client, what: &str, ok: impl Fn(&Value) -> bool) -> Value {
+        let start = Instant::now();
+        loop {
+            let s = state(c).await;
+            if s["ready"] == "complete" && ok(&s) {
+                return s;
+            }
+            if start.elapsed() > TIMEOUT {
+                panic!("timed out waiting for {what}; page state: {s}");
+            }
+            tokio::time::sleep(Duration::from_millis(50)).await;
+        }
+    }
+
+    async fn press(c: &Client, keys: &[char]) {
+        let mut a = KeyActions::new("keyboard".into());
+        for &k in keys {
+            a = a
+                .then(KeyAction::Down { value: k })
+                .then(KeyAction::Up { value: k });
+        }
+        c.perform_actions(a).await.unwrap();
+    }
+
+    #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+    async fn adjudicate_by_keyboard_and_live_calibration() {
+        let Some(driver) = driver() else { return };
+        let app = app(24, true).await;
+        let token = accounts::create(&app.t.pool, "root", "admin")
+            .await
+            .unwrap();
+        let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
+        let base = format!("http://{}", listener.local_addr().unwrap());
+        let router = app.router.clone();
+        let server = tokio::spawn(async move { axum::serve(listener, router).await });
+
+        let steps = dataset::load(&app.t.pool).await.unwrap();
+        let dis = disagreements(&steps);
+        let d = &dis[0];
+        let disputed: Vec<_> = dis.iter().filter(|o| o.step_id == d.step_id).collect();
+
+        let c = driver.session().await;
+        c.goto(&format!("{base}/login?token={token}"))
+            .await
+            .unwrap();
+        wait_for(&c, "the admin's landing page", |s| s["path"] == "/progress").await;
+        let path = format!("/adjudicate/steps/{}", d.step_id);
+        c.goto(&format!("{base}{path}")).await.unwrap();
+        let s = wait_for(&c, "the step with a current frontier", |s| {
+            s["current"].is_string()
+        })
+        .await;
+        assert_eq!(s["current"], disputed[0].frontier.as_str());
+        assert_eq!(s["checked"], json!([]));
+        // 2 = not bad on the current frontier, then the cursor moves on; Enter saves & next.
+        press(&c, &['2']).await;
+        let s = wait_for(&c, "one radio checked", |s| {
+            s["checked"].as_array().is_some_and(|a| a.len() == 1)
+        })
+        .await;
+        assert_eq!(
+            s["checked"],
+            json!([format!("label-{}=not_bad", disputed[0].frontier_id)])
+        );
+        press(&c, &[Key::Enter.into()]).await;
+        wait_for(&c, "the next page", |s| s["path"] != path.as_str()).await;
+        let label: String =
+            sqlx::query_scalar("SELECT label FROM adjudications WHERE frontier_id = ?")
+                .bind(disputed[0].frontier_id)
+                .fetch_one(&app.t.pool)
+                .await
+                .unwrap();
+        assert_eq!(label, "not_bad");
+
+        // The calibration figures follow the form without a reload.
+        c.goto(&format!("{base}/calibration")).await.unwrap();
+        let s = wait_for(&c, "calibration", |s| s["n_needed"].is_string()).await;
+        assert_eq!(s["n_needed"], dkw_n_for(0.02).to_string());
+        c.execute(
+            "var t = document.getElementById('target'); t.value = '0.05'; \
+             t.dispatchEvent(new Event('input')); \
+             var p = document.getElementById('policy'); p.value = 'either'; \
+             p.dispatchEvent(new Event('change'));",
+            vec![],
+        )
+        .await
+        .unwrap();
+        let steps = dataset::load(&app.t.pool).await.unwrap();
+        let want = policy_precision(&steps, Policy::Either, 0.05).unwrap();
+        let s = wait_for(&c, "live figures for either / 0.05", |s| {
+            s["n_needed"] == dkw_n_for(0.05).to_string() && s["pool_n"] == want.n.to_string()
+        })
+        .await;
+        assert_eq!(s["more_needed"], want.more_needed.to_string());
+        assert_eq!(s["path"], "/calibration", "no reload");
+        c.close().await.unwrap();
+        server.abort();
+    }
+}
