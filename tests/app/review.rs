@@ -856,7 +856,8 @@ mod browser {
         let steps = dataset::load(&app.t.pool).await.unwrap();
         let want = policy_precision(&steps, Policy::Either, 0.05).unwrap();
         let s = wait_for(&c, "live figures for either / 0.05", |s| {
-            s["n_needed"] == dkw_n_for(0.05).to_string() && s["pool_n"] == want.n.to_string()
+            s["n_needed"].as_str() == Some(dkw_n_for(0.05).to_string().as_str())
+                && s["pool_n"].as_str() == Some(want.n.to_string().as_str())
         })
         .await;
         assert_eq!(s["more_needed"], want.more_needed.to_string());
