@@ -673,7 +673,11 @@ impl CalibrationPage {
                 reason: precision.epsilon.is_none().then_some("the pool is empty"),
             },
             precision: Some(precision),
-            exports_dir: dir.display().to_string(),
+            // Shown absolute, so "exports" says which working directory it is under.
+            exports_dir: std::path::absolute(&dir)
+                .unwrap_or_else(|_| dir.clone())
+                .display()
+                .to_string(),
             name: default_name(policy),
             by_category: false,
             error: None,

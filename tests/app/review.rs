@@ -314,6 +314,39 @@ async fn agreement_page_shows_the_cores_figures() {
 }
 
 #[tokio::test]
+async fn agreement_page_with_three_annotators_lists_every_pair() {
+    let app = app(16, true).await;
+    for sql in [
+        "INSERT INTO annotators (name, role, token_sha256, created_at_ms) VALUES ('cy', 'annotator', 'not-a-token', 0)",
+        "INSERT INTO labels (frontier_id, annotator_id, label, updated_at_ms)
+         SELECT l.frontier_id, (SELECT id FROM annotators WHERE name = 'cy'),
+                CASE WHEN l.frontier_id % 3 = 0 THEN 'bad' ELSE l.label END, 0
+         FROM labels l JOIN annotators a ON a.id = l.annotator_id
+         WHERE a.name = 'ana' AND l.frontier_id IN (SELECT id FROM frontiers WHERE step_id <= 6)",
+    ] {
+        sqlx::query(sql).execute(&app.t.pool).await.unwrap();
+    }
+    let steps = dataset::load(&app.t.pool).await.unwrap();
+    let report = agreement(&steps, &AgreementOptions::default());
+    assert_eq!(report.pairs.len(), 3);
+    let judge = app.user("judge", "adjudicator").await;
+    let (s, body) = app.page("/agreement", &judge).await;
+    assert_eq!(s, StatusCode::OK);
+    assert_eq!(text_of(&body, "all-annotators"), "ana, ben, cy");
+    for p in &report.pairs {
+        assert!(body.contains(&format!("<td>{} – {}</td>", p.a, p.b)));
+    }
+    assert_eq!(
+        data_value(&body, "alpha"),
+        report.krippendorff_alpha.unwrap().to_string()
+    );
+    assert_eq!(
+        data_value(&body, "kappa"),
+        report.cohen_kappa.unwrap().to_string()
+    );
+}
+
+#[tokio::test]
 async fn agreement_page_with_no_labels_says_undefined() {
     let app = app(4, false).await;
     let judge = app.user("judge", "adjudicator").await;
