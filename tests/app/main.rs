@@ -14,5 +14,6 @@ mod maintenance;
 mod prune_cli;
 mod python_agent;
 mod reliability;
+mod review;
 mod store_dataset;
 mod web;
