@@ -5,7 +5,7 @@ use crate::calib::ecdf::{Ecdf, EcdfArtifact};
 use anyhow::Context;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
-use std::io::{BufRead, BufReader, Write};
+use std::io::{Read, Write};
 use std::process::{Command, Stdio};
 use std::time::Instant;
 
@@ -92,16 +92,18 @@ pub fn run(total: u64) -> anyhow::Result<()> {
         stdin.write_all(&input[..rest])?;
         Ok(())
     });
-    let mut reader = BufReader::with_capacity(1 << 16, child.stdout.take().expect("piped"));
-    let (mut answered, mut peak, mut buf) = (0u64, 0u64, Vec::new());
+    let mut reader = child.stdout.take().expect("piped");
+    let (mut answered, mut peak, mut buf) = (0u64, 0u64, vec![0u8; 1 << 20]);
+    let mut next_sample = 100_000;
     loop {
-        buf.clear();
-        if reader.read_until(b'\n', &mut buf)? == 0 {
+        let got = reader.read(&mut buf)?;
+        if got == 0 {
             break;
         }
-        answered += 1;
-        if answered % 100_000 == 0 {
+        answered += memchr::memchr_iter(b'\n', &buf[..got]).count() as u64;
+        if answered >= next_sample {
             peak = peak.max(rss_kib(pid).unwrap_or(0));
+            next_sample += 100_000;
         }
     }
     let status = child.wait()?;

@@ -6,7 +6,7 @@ use crate::calib::holm::{Alpha, OnEmpty};
 use crate::cli::PruneArgs;
 use crate::prune_line::{ImageAccess, Scratch, answer, parse_step};
 use anyhow::Context;
-use std::io::{BufRead, BufWriter, Write};
+use std::io::{BufWriter, Read, Write};
 use std::path::Path;
 
 /// Loads and validates an ECDF artifact file.
@@ -41,7 +41,9 @@ pub fn run(args: &PruneArgs) -> anyhow::Result<()> {
 ///
 /// Blank lines are skipped. A malformed line stops the stream with [`ExitCode`] 2, naming the
 /// line number (1-based) and the field; the lines before it have been answered and flushed.
-pub fn stream<R: BufRead, W: Write>(
+/// Input is read in large blocks and each line parsed where it lies (no per-line copy); memory
+/// stays bounded by the block size and the longest line.
+pub fn stream<R: Read, W: Write>(
     ecdf: &Ecdf,
     alpha: Alpha,
     on_empty: OnEmpty,
@@ -49,34 +51,68 @@ pub fn stream<R: BufRead, W: Write>(
     mut input: R,
     mut output: W,
 ) -> anyhow::Result<u64> {
-    let mut line = String::new();
+    const BLOCK: usize = 1 << 20;
+    let mut buf: Vec<u8> = Vec::with_capacity(BLOCK);
     let mut scratch = Scratch::default();
     let (mut n, mut answered) = (0u64, 0u64);
+    let mut start = 0usize;
+    let mut eof = false;
     loop {
-        line.clear();
-        let read = input
-            .read_line(&mut line)
-            .with_context(|| format!("line {}: cannot read stdin", n + 1))?;
-        if read == 0 {
-            break;
-        }
+        let line_end = memchr::memchr(b'\n', &buf[start..]).map(|p| start + p);
+        let (line, next) = match line_end {
+            Some(end) => (&buf[start..end], end + 1),
+            None if eof => {
+                if start >= buf.len() {
+                    break;
+                }
+                (&buf[start..], buf.len())
+            }
+            None => {
+                // Keep the partial line, read the next block after it.
+                buf.drain(..start);
+                start = 0;
+                let have = buf.len();
+                buf.resize(have + BLOCK, 0);
+                let got = loop {
+                    match input.read(&mut buf[have..]) {
+                        Ok(k) => break k,
+                        Err(e) if e.kind() == std::io::ErrorKind::Interrupted => continue,
+                        Err(e) => {
+                            return Err(anyhow::Error::new(e)
+                                .context(format!("line {}: cannot read stdin", n + 1)));
+                        }
+                    }
+                };
+                buf.truncate(have + got);
+                eof = got == 0;
+                continue;
+            }
+        };
         n += 1;
-        if line.trim().is_empty() {
-            continue;
-        }
-        let result = parse_step(&line).and_then(|step| {
-            answer(
-                ecdf,
-                alpha,
-                on_empty,
-                &step,
-                ImageAccess::Files(base),
-                &mut scratch,
-                |out| serde_json::to_writer(&mut output, out),
-            )
-        });
+        let result = std::str::from_utf8(line)
+            .map_err(|e| crate::prune_line::FieldError {
+                field: String::new(),
+                message: format!("invalid UTF-8 at byte {}", e.valid_up_to()),
+            })
+            .and_then(|text| {
+                if text.trim().is_empty() {
+                    return Ok(None);
+                }
+                let step = parse_step(text)?;
+                answer(
+                    ecdf,
+                    alpha,
+                    on_empty,
+                    &step,
+                    ImageAccess::Files(base),
+                    &mut scratch,
+                    |out| serde_json::to_writer(&mut output, out),
+                )
+                .map(Some)
+            });
         match result {
-            Ok(written) => {
+            Ok(None) => {}
+            Ok(Some(written)) => {
                 written.context("cannot write stdout")?;
                 output.write_all(b"\n").context("cannot write stdout")?;
                 answered += 1;
@@ -90,6 +126,7 @@ pub fn stream<R: BufRead, W: Write>(
                 .into());
             }
         }
+        start = next;
     }
     output.flush().context("cannot write stdout")?;
     Ok(answered)

@@ -320,3 +320,40 @@ fn ecdf_build_from_list_and_csv() {
         assert!(!dest.exists());
     }
 }
+
+#[test]
+fn line_endings_a_missing_final_newline_long_lines_and_bad_utf8() {
+    let dir = tempfile::tempdir().unwrap();
+    let ecdf = write_ecdf(dir.path(), &[0.5]);
+    let good = r#"{"frontiers": [{"id": "A", "logit": 1.0, "distance_m": 1.0}]}"#;
+    // CRLF endings and no newline after the last line.
+    let (code, out, err) = prune(&ecdf, "0.5", &[], &format!("{good}\r\n{good}\r\n{good}"));
+    assert_eq!(code, 0, "{err}");
+    assert_eq!(out.lines().count(), 3);
+    // A line longer than the 1 MiB read block (a long echoed step value).
+    let long = format!(
+        r#"{{"step": "{}", "frontiers": [{{"id": "A", "logit": 1.0, "distance_m": 1.0}}]}}"#,
+        "x".repeat(3 << 20)
+    );
+    let (code, out, err) = prune(&ecdf, "0.5", &[], &format!("{good}\n{long}\n{good}\n"));
+    assert_eq!(code, 0, "{err}");
+    let lines: Vec<&str> = out.lines().collect();
+    assert_eq!(lines.len(), 3);
+    assert!(lines[1].len() > 3 << 20);
+    // Invalid UTF-8 names its line.
+    let mut child = Command::new(bin())
+        .args(["prune", "--alpha", "0.5", "--ecdf"])
+        .arg(&ecdf)
+        .stdin(Stdio::piped())
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let mut bytes = format!("{good}\n").into_bytes();
+    bytes.extend_from_slice(b"{\"step\": \"\xff\"}\n");
+    child.stdin.take().unwrap().write_all(&bytes).unwrap();
+    let o = child.wait_with_output().unwrap();
+    assert_eq!(o.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&o.stderr).contains("line 2: invalid UTF-8"));
+    assert_eq!(String::from_utf8(o.stdout).unwrap().lines().count(), 1);
+}
