@@ -4,10 +4,11 @@ use super::ExitCode;
 use crate::calib::ecdf::Ecdf;
 use crate::calib::holm::{Alpha, OnEmpty};
 use crate::cli::PruneArgs;
-use crate::prune_line::{ImageAccess, Scratch, answer, parse_step};
+use crate::prune_line::{FieldError, ImageAccess, Scratch, answer, parse_step};
 use anyhow::Context;
 use std::io::{BufWriter, Read, Write};
-use std::path::Path;
+use std::path::{Path, PathBuf};
+use std::sync::{Arc, mpsc};
 
 /// Loads and validates an ECDF artifact file.
 pub fn load_ecdf(path: &Path) -> anyhow::Result<Ecdf> {
@@ -24,79 +25,61 @@ pub fn run(args: &PruneArgs) -> anyhow::Result<()> {
         code: 2,
         message: format!("{e:#}"),
     })?;
-    let stdin = std::io::stdin().lock();
     let stdout = BufWriter::with_capacity(1 << 16, std::io::stdout().lock());
+    let workers = std::thread::available_parallelism()
+        .map(|n| n.get())
+        .unwrap_or(1)
+        .min(4);
     stream(
-        &ecdf,
+        Arc::new(ecdf),
         args.alpha,
         args.on_empty,
-        Path::new("."),
-        stdin,
+        PathBuf::from("."),
+        std::io::stdin(),
         stdout,
+        workers,
     )?;
     Ok(())
 }
 
-/// Prunes every line of `input` into `output`; returns the number of steps answered.
-///
-/// Blank lines are skipped. A malformed line stops the stream with [`ExitCode`] 2, naming the
-/// line number (1-based) and the field; the lines before it have been answered and flushed.
-/// Input is read in large blocks and each line parsed where it lies (no per-line copy); memory
-/// stays bounded by the block size and the longest line.
-pub fn stream<R: Read, W: Write>(
+/// Lines read at once and handed to one worker.
+const BLOCK: usize = 1 << 20;
+
+/// A block of whole lines and the number of its first line.
+struct Block {
+    first_line: u64,
+    bytes: Vec<u8>,
+}
+
+/// A worker's answer for one block: the output lines, how many steps they answer, and the
+/// error that stopped the block (its output holds the answers of the lines before it).
+struct Answered {
+    out: Vec<u8>,
+    steps: u64,
+    error: Option<String>,
+}
+
+/// Answers every line of one block.
+fn answer_block(
     ecdf: &Ecdf,
     alpha: Alpha,
     on_empty: OnEmpty,
     base: &Path,
-    mut input: R,
-    mut output: W,
-) -> anyhow::Result<u64> {
-    const BLOCK: usize = 1 << 20;
-    let mut buf: Vec<u8> = Vec::with_capacity(BLOCK);
-    let mut scratch = Scratch::default();
-    let (mut n, mut answered) = (0u64, 0u64);
-    let mut start = 0usize;
-    let mut eof = false;
-    loop {
-        let line_end = memchr::memchr(b'\n', &buf[start..]).map(|p| start + p);
-        let (line, next) = match line_end {
-            Some(end) => (&buf[start..end], end + 1),
-            None if eof => {
-                if start >= buf.len() {
-                    break;
-                }
-                (&buf[start..], buf.len())
-            }
-            None => {
-                // Keep the partial line, read the next block after it.
-                buf.drain(..start);
-                start = 0;
-                let have = buf.len();
-                buf.resize(have + BLOCK, 0);
-                let got = loop {
-                    match input.read(&mut buf[have..]) {
-                        Ok(k) => break k,
-                        Err(e) if e.kind() == std::io::ErrorKind::Interrupted => continue,
-                        Err(e) => {
-                            return Err(anyhow::Error::new(e)
-                                .context(format!("line {}: cannot read stdin", n + 1)));
-                        }
-                    }
-                };
-                buf.truncate(have + got);
-                eof = got == 0;
-                continue;
-            }
-        };
-        n += 1;
+    block: &Block,
+    scratch: &mut Scratch,
+) -> Answered {
+    let mut out = Vec::with_capacity(block.bytes.len() * 2);
+    let mut steps = 0;
+    for (i, line) in block.bytes.split(|b| *b == b'\n').enumerate() {
+        let n = block.first_line + i as u64;
         let result = std::str::from_utf8(line)
-            .map_err(|e| crate::prune_line::FieldError {
+            .map_err(|e| FieldError {
                 field: String::new(),
                 message: format!("invalid UTF-8 at byte {}", e.valid_up_to()),
             })
             .and_then(|text| {
                 if text.trim().is_empty() {
-                    return Ok(None);
+                    return Ok(false);
                 }
                 let step = parse_step(text)?;
                 answer(
@@ -105,29 +88,135 @@ pub fn stream<R: Read, W: Write>(
                     on_empty,
                     &step,
                     ImageAccess::Files(base),
-                    &mut scratch,
-                    |out| serde_json::to_writer(&mut output, out),
-                )
-                .map(Some)
+                    scratch,
+                    |o| {
+                        serde_json::to_writer(&mut out, o)
+                            .expect("writing JSON to memory cannot fail")
+                    },
+                )?;
+                out.push(b'\n');
+                Ok(true)
             });
         match result {
-            Ok(None) => {}
-            Ok(Some(written)) => {
-                written.context("cannot write stdout")?;
-                output.write_all(b"\n").context("cannot write stdout")?;
-                answered += 1;
-            }
+            Ok(answered) => steps += answered as u64,
             Err(e) => {
-                output.flush().ok();
-                return Err(ExitCode {
-                    code: 2,
-                    message: format!("line {n}: {e}"),
-                }
-                .into());
+                return Answered {
+                    out,
+                    steps,
+                    error: Some(format!("line {n}: {e}")),
+                };
             }
         }
-        start = next;
+    }
+    Answered {
+        out,
+        steps,
+        error: None,
+    }
+}
+
+/// Prunes every line of `input` into `output`; returns the number of steps answered.
+///
+/// Blank lines are skipped. A malformed line stops the stream with [`ExitCode`] 2, naming the
+/// line number (1-based) and the field; the lines before it have been answered and flushed.
+///
+/// Input is read in 1 MiB blocks of whole lines; `workers` threads answer blocks in parallel
+/// (each parses its lines in place) and the answers are written in input order. Memory stays
+/// bounded: a few blocks in flight per worker, plus the longest line.
+pub fn stream<R: Read + Send + 'static, W: Write>(
+    ecdf: Arc<Ecdf>,
+    alpha: Alpha,
+    on_empty: OnEmpty,
+    base: PathBuf,
+    mut input: R,
+    mut output: W,
+    workers: usize,
+) -> anyhow::Result<u64> {
+    let workers = workers.max(1);
+    let mut to_workers = Vec::new();
+    let mut from_workers = Vec::new();
+    for _ in 0..workers {
+        let (btx, brx) = mpsc::sync_channel::<Block>(2);
+        let (atx, arx) = mpsc::sync_channel::<Answered>(2);
+        let (ecdf, base) = (ecdf.clone(), base.clone());
+        std::thread::spawn(move || {
+            let mut scratch = Scratch::default();
+            for block in brx {
+                let a = answer_block(&ecdf, alpha, on_empty, &base, &block, &mut scratch);
+                if atx.send(a).is_err() {
+                    break;
+                }
+            }
+        });
+        to_workers.push(btx);
+        from_workers.push(arx);
+    }
+    // The reader deals blocks round-robin; the writer collects answers in the same order.
+    // Not joined on purpose: after a malformed line the command returns at once, even while
+    // the reader still waits on a stdin that never ends.
+    let reader = std::thread::spawn(move || -> std::io::Result<()> {
+        let mut buf: Vec<u8> = Vec::with_capacity(BLOCK);
+        let (mut line, mut w, mut eof) = (1u64, 0usize, false);
+        while !eof {
+            let have = buf.len();
+            buf.resize(have + BLOCK, 0);
+            let got = loop {
+                match input.read(&mut buf[have..]) {
+                    Ok(k) => break k,
+                    Err(e) if e.kind() == std::io::ErrorKind::Interrupted => continue,
+                    Err(e) => return Err(e),
+                }
+            };
+            buf.truncate(have + got);
+            eof = got == 0;
+            // Hand over every whole line; keep a partial last line for the next read.
+            let cut = if eof {
+                buf.len()
+            } else {
+                match memchr::memrchr(b'\n', &buf[have..]) {
+                    Some(p) => have + p,
+                    None => continue,
+                }
+            };
+            if cut == 0 && eof {
+                break;
+            }
+            let rest = buf.split_off((cut + 1).min(buf.len()));
+            let mut bytes = std::mem::replace(&mut buf, rest);
+            if bytes.last() == Some(&b'\n') {
+                bytes.pop();
+            }
+            let lines = memchr::memchr_iter(b'\n', &bytes).count() as u64 + 1;
+            if to_workers[w]
+                .send(Block {
+                    first_line: line,
+                    bytes,
+                })
+                .is_err()
+            {
+                return Ok(());
+            }
+            line += lines;
+            w = (w + 1) % to_workers.len();
+        }
+        Ok(())
+    });
+    let mut answered = 0u64;
+    let mut w = 0usize;
+    loop {
+        let Ok(a) = from_workers[w].recv() else { break };
+        output.write_all(&a.out).context("cannot write stdout")?;
+        answered += a.steps;
+        if let Some(message) = a.error {
+            output.flush().ok();
+            return Err(ExitCode { code: 2, message }.into());
+        }
+        w = (w + 1) % from_workers.len();
     }
     output.flush().context("cannot write stdout")?;
-    Ok(answered)
+    match reader.join() {
+        Ok(Ok(())) => Ok(answered),
+        Ok(Err(e)) => Err(anyhow::Error::new(e).context("cannot read stdin")),
+        Err(_) => anyhow::bail!("the stdin reader panicked"),
+    }
 }

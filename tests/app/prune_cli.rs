@@ -23,13 +23,15 @@ fn prune(ecdf: &Path, alpha: &str, extra: &[&str], stdin: &str) -> (i32, String,
         .stderr(Stdio::piped())
         .spawn()
         .unwrap();
-    child
-        .stdin
-        .take()
-        .unwrap()
-        .write_all(stdin.as_bytes())
-        .unwrap();
+    // Feed stdin from another thread: with big inputs the child's answers fill the stdout pipe
+    // while we are still writing.
+    let mut pipe = child.stdin.take().unwrap();
+    let input = stdin.as_bytes().to_vec();
+    let feeder = std::thread::spawn(move || {
+        let _ = pipe.write_all(&input); // the child may stop reading at a malformed line
+    });
     let out = child.wait_with_output().unwrap();
+    feeder.join().unwrap();
     (
         out.status.code().unwrap_or(-1),
         String::from_utf8(out.stdout).unwrap(),
@@ -356,4 +358,46 @@ fn line_endings_a_missing_final_newline_long_lines_and_bad_utf8() {
     assert_eq!(o.status.code(), Some(2));
     assert!(String::from_utf8_lossy(&o.stderr).contains("line 2: invalid UTF-8"));
     assert_eq!(String::from_utf8(o.stdout).unwrap().lines().count(), 1);
+}
+
+#[test]
+fn many_blocks_keep_their_order_and_stop_at_the_first_bad_line() {
+    let dir = tempfile::tempdir().unwrap();
+    let ecdf = write_ecdf(dir.path(), &[0.2, 0.5]);
+    let mut input = String::new();
+    let n = 60_000; // several 1 MiB blocks, spread over the workers
+    for i in 0..n {
+        input.push_str(&format!(
+            "{{\"step\": {i}, \"frontiers\": [{{\"id\": \"A\", \"logit\": {}, \"distance_m\": 1.0}}, {{\"id\": \"B\", \"logit\": 0.5, \"distance_m\": 2.0}}]}}\n",
+            (i % 7) as f64 / 3.0
+        ));
+    }
+    let (code, out, err) = prune(&ecdf, "0.5", &[], &input);
+    assert_eq!(code, 0, "{err}");
+    let steps: Vec<i64> = out
+        .lines()
+        .map(|l| {
+            serde_json::from_str::<serde_json::Value>(l).unwrap()["step"]
+                .as_i64()
+                .unwrap()
+        })
+        .collect();
+    assert_eq!(steps, (0..n as i64).collect::<Vec<_>>());
+    // A bad line deep in the stream: everything before it answered, in order, nothing after.
+    let bad_at = 45_123;
+    let mut lines: Vec<&str> = input.lines().collect();
+    lines[bad_at] = r#"{"frontiers": [{"id": "A", "confidence": 2.0, "distance_m": 1.0}]}"#;
+    let (code, out, err) = prune(&ecdf, "0.5", &[], &(lines.join("\n") + "\n"));
+    assert_eq!(code, 2);
+    assert!(
+        err.contains(&format!("line {}: frontiers[0].confidence", bad_at + 1)),
+        "{err}"
+    );
+    assert_eq!(out.lines().count(), bad_at);
+    assert!(
+        out.lines()
+            .last()
+            .unwrap()
+            .contains(&format!("\"step\":{}", bad_at - 1))
+    );
 }
