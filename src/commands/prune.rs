@@ -203,8 +203,7 @@ pub fn stream<R: Read + Send + 'static, W: Write>(
     });
     let mut answered = 0u64;
     let mut w = 0usize;
-    loop {
-        let Ok(a) = from_workers[w].recv() else { break };
+    while let Ok(a) = from_workers[w].recv() {
         output.write_all(&a.out).context("cannot write stdout")?;
         answered += a.steps;
         if let Some(message) = a.error {
