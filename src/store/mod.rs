@@ -76,6 +76,9 @@ pub fn connect_options(db_path: &Path) -> anyhow::Result<SqliteConnectOptions> {
         .journal_mode(SqliteJournalMode::Wal)
         .synchronous(SqliteSynchronous::Full)
         .busy_timeout(Duration::from_secs(10))
+        // Read pages through a memory map: after another connection commits, a connection's
+        // page cache is stale, and re-reading through mmap costs no read() system calls.
+        .pragma("mmap_size", "268435456")
         .foreign_keys(true))
 }
 
