@@ -7,7 +7,6 @@
 use crate::calib::labelled::{FrontierRecord, StepRecord};
 use crate::calib::policy::Label;
 use sqlx::SqlitePool;
-use std::collections::HashMap;
 
 #[derive(sqlx::FromRow)]
 struct Row {
@@ -21,20 +20,21 @@ struct Row {
     score: f64,
     distance_m: Option<f64>,
     adjudication: Option<String>,
-}
-
-#[derive(sqlx::FromRow)]
-struct LabelRow {
-    frontier_id: i64,
-    name: String,
-    label: String,
+    /// `name US label` pairs separated by RS (ASCII 31 / 30), ordered by annotator name.
+    labels: Option<String>,
 }
 
 /// Loads every step, ordered by run, episode id and step number.
+///
+/// One row per frontier, its labels folded into one string by SQLite, so the row count (the
+/// cost that dominates here) is the number of frontiers, not of labels.
 pub async fn load(pool: &SqlitePool) -> anyhow::Result<Vec<StepRecord>> {
     let rows: Vec<Row> = sqlx::query_as(
         "SELECT s.id AS step_id, r.name AS run, e.episode_id, s.step, e.category,
-                f.id AS frontier_id, f.letter, f.score, f.distance_m, a.label AS adjudication
+                f.id AS frontier_id, f.letter, f.score, f.distance_m, a.label AS adjudication,
+                (SELECT group_concat(name || char(31) || label, char(30)) FROM
+                    (SELECT an.name, l.label FROM labels l JOIN annotators an ON an.id = l.annotator_id
+                     WHERE l.frontier_id = f.id ORDER BY an.name)) AS labels
          FROM steps s
          JOIN episodes e ON e.id = s.episode_id
          JOIN runs r ON r.id = e.run_id
@@ -44,32 +44,11 @@ pub async fn load(pool: &SqlitePool) -> anyhow::Result<Vec<StepRecord>> {
     )
     .fetch_all(pool)
     .await?;
-    let label_rows: Vec<LabelRow> = sqlx::query_as(
-        "SELECT l.frontier_id, an.name, l.label FROM labels l
-         JOIN annotators an ON an.id = l.annotator_id
-         ORDER BY l.frontier_id, an.name",
-    )
-    .fetch_all(pool)
-    .await?;
     let flagged: Vec<(i64,)> =
         sqlx::query_as("SELECT DISTINCT step_id FROM flags WHERE resolved_at_ms IS NULL")
             .fetch_all(pool)
             .await?;
     let flagged: std::collections::HashSet<i64> = flagged.into_iter().map(|(s,)| s).collect();
-    let mut labels: HashMap<i64, Vec<(String, Label)>> = HashMap::new();
-    for r in label_rows {
-        let label = Label::parse(&r.label).ok_or_else(|| {
-            anyhow::anyhow!(
-                "labels: frontier {} has invalid label {:?}",
-                r.frontier_id,
-                r.label
-            )
-        })?;
-        labels
-            .entry(r.frontier_id)
-            .or_default()
-            .push((r.name, label));
-    }
     let mut steps: Vec<StepRecord> = Vec::new();
     for r in rows {
         if steps.last().map(|s| s.step_id) != Some(r.step_id) {
@@ -101,9 +80,27 @@ pub async fn load(pool: &SqlitePool) -> anyhow::Result<Vec<StepRecord>> {
                 letter: r.letter,
                 score: r.score,
                 distance_m: r.distance_m,
-                labels: labels.remove(&r.frontier_id).unwrap_or_default(),
+                labels: parse_labels(r.frontier_id, r.labels.as_deref())?,
                 adjudication,
             });
     }
     Ok(steps)
+}
+
+fn parse_labels(frontier_id: i64, folded: Option<&str>) -> anyhow::Result<Vec<(String, Label)>> {
+    let Some(folded) = folded else {
+        return Ok(Vec::new());
+    };
+    folded
+        .split('\u{1e}')
+        .map(|pair| {
+            let (name, label) = pair.split_once('\u{1f}').ok_or_else(|| {
+                anyhow::anyhow!("labels: frontier {frontier_id}: malformed label list")
+            })?;
+            let label = Label::parse(label).ok_or_else(|| {
+                anyhow::anyhow!("labels: frontier {frontier_id} has invalid label {label:?}")
+            })?;
+            Ok((name.to_string(), label))
+        })
+        .collect()
 }

@@ -3,9 +3,6 @@
 //! The data folder (`--data`, default `./ptp-data`) holds `ptp.sqlite` and the content-addressed
 //! image store (`images/`, `thumbs/`).
 
-pub mod import;
-pub mod status;
-
 use anyhow::Context;
 use sqlx::SqlitePool;
 use sqlx::sqlite::{SqliteConnectOptions, SqliteJournalMode, SqlitePoolOptions, SqliteSynchronous};
@@ -18,8 +15,10 @@ pub mod adjudication;
 pub mod annotate;
 pub mod backup;
 pub mod dataset;
+pub mod import;
 pub mod labels_csv;
 pub mod queue;
+pub mod status;
 pub mod synth;
 
 /// The schema, embedded at compile time from `migrations/`.
@@ -76,9 +75,6 @@ pub fn connect_options(db_path: &Path) -> anyhow::Result<SqliteConnectOptions> {
         .journal_mode(SqliteJournalMode::Wal)
         .synchronous(SqliteSynchronous::Full)
         .busy_timeout(Duration::from_secs(10))
-        // Read pages through a memory map: after another connection commits, a connection's
-        // page cache is stale, and re-reading through mmap costs no read() system calls.
-        .pragma("mmap_size", "268435456")
         .foreign_keys(true))
 }
 
