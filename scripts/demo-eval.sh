@@ -16,6 +16,6 @@ python3 "$here/simulate_annotators.py" "$out/run" --seed 1 > "$out/labels.csv"
 "$bin" --data "$data" labels import "$out/labels.csv"
 "$bin" --data "$data" agreement
 "$bin" --data "$data" export --policy both --out "$out/export"
-"$bin" --data "$data" replay --alpha 0.5 --out "$out/replay"
-"$bin" --data "$data" sweep-alpha --alphas 0.05,0.1,0.2,0.3,0.4,0.5,0.6,0.7,0.8,0.9 --out "$out/sweep"
+"$bin" --data "$data" replay --alpha 0.5 --seed 1 --out "$out/replay"
+"$bin" --data "$data" sweep-alpha --alphas 0.05,0.1,0.2,0.3,0.4,0.5,0.6,0.7,0.8,0.9 --seed 1 --out "$out/sweep"
 "$bin" --data "$data" ablate-noise --levels 0,0.05,0.1,0.2 --reps 100 --seed 1 --alpha 0.5 --out "$out/ablate"
