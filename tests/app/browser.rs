@@ -17,7 +17,7 @@ use std::path::PathBuf;
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 
-const TIMEOUT: Duration = Duration::from_secs(20);
+pub(crate) const TIMEOUT: Duration = Duration::from_secs(20);
 
 fn find_exe(names: &[&str]) -> Option<PathBuf> {
     let path = std::env::var_os("PATH")?;
@@ -32,7 +32,7 @@ fn find_exe(names: &[&str]) -> Option<PathBuf> {
     None
 }
 
-struct Driver {
+pub(crate) struct Driver {
     child: Child,
     url: String,
     _profiles: tempfile::TempDir,
@@ -55,7 +55,7 @@ fn free_port() -> u16 {
 }
 
 /// Starts chromedriver, or explains why the test is skipped.
-fn driver() -> Option<Driver> {
+pub(crate) fn driver() -> Option<Driver> {
     let chromium = find_exe(&["chromium", "chromium-browser", "google-chrome"]);
     let chromedriver = find_exe(&["chromedriver"]);
     let (Some(chromium), Some(chromedriver)) = (chromium, chromedriver) else {
@@ -85,7 +85,7 @@ fn driver() -> Option<Driver> {
 
 impl Driver {
     /// A new browser session with its own profile folder.
-    async fn session(&self, name: &str) -> Client {
+    pub(crate) async fn session(&self, name: &str) -> Client {
         let profile = self._profiles.path().join(name);
         std::fs::create_dir_all(&profile).unwrap();
         let mut caps = serde_json::Map::new();
@@ -154,7 +154,7 @@ async fn wait_for(c: &Client, what: &str, ok: impl Fn(&Value) -> bool) -> Value 
     }
 }
 
-async fn press(c: &Client, keys: &[char]) {
+pub(crate) async fn press(c: &Client, keys: &[char]) {
     let mut a = KeyActions::new("keyboard".into());
     for &k in keys {
         a = a

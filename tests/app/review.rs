@@ -692,97 +692,12 @@ async fn calibration_figures_match_dkw() {
 
 mod browser {
     use super::*;
-    use fantoccini::actions::{InputSource, KeyAction, KeyActions};
+    use fantoccini::Client;
     use fantoccini::key::Key;
-    use fantoccini::{Client, ClientBuilder};
     use serde_json::{Value, json};
-    use std::process::{Child, Command, Stdio};
     use std::time::{Duration, Instant};
 
-    const TIMEOUT: Duration = Duration::from_secs(20);
-
-    fn find_exe(names: &[&str]) -> Option<PathBuf> {
-        let path = std::env::var_os("PATH")?;
-        std::env::split_paths(&path)
-            .flat_map(|d| names.iter().map(move |n| d.join(n)))
-            .find(|p| p.is_file())
-    }
-
-    struct Driver {
-        child: Child,
-        url: String,
-        profile: tempfile::TempDir,
-        chromium: PathBuf,
-    }
-
-    impl Drop for Driver {
-        fn drop(&mut self) {
-            let _ = self.child.kill();
-            let _ = self.child.wait();
-        }
-    }
-
-    fn driver() -> Option<Driver> {
-        let chromium = find_exe(&["chromium", "chromium-browser", "google-chrome"]);
-        let chromedriver = find_exe(&["chromedriver"]);
-        let (Some(chromium), Some(chromedriver)) = (chromium, chromedriver) else {
-            if std::env::var("PTP_BROWSER_TESTS").as_deref() == Ok("required") {
-                panic!("PTP_BROWSER_TESTS=required but chromium or chromedriver is missing");
-            }
-            eprintln!("NOTICE: review browser test skipped: chromium/chromedriver not found");
-            return None;
-        };
-        let port = std::net::TcpListener::bind("127.0.0.1:0")
-            .unwrap()
-            .local_addr()
-            .unwrap()
-            .port();
-        let child = Command::new(chromedriver)
-            .arg(format!("--port={port}"))
-            .stdout(Stdio::null())
-            .stderr(Stdio::null())
-            .spawn()
-            .expect("start chromedriver");
-        Some(Driver {
-            child,
-            url: format!("http://127.0.0.1:{port}"),
-            profile: tempfile::tempdir().unwrap(),
-            chromium,
-        })
-    }
-
-    impl Driver {
-        async fn session(&self) -> Client {
-            let mut caps = serde_json::Map::new();
-            caps.insert(
-                "goog:chromeOptions".into(),
-                json!({
-                    "binary": self.chromium,
-                    "args": [
-                        "--headless=new", "--no-sandbox", "--disable-dev-shm-usage", "--disable-gpu",
-                        "--no-first-run", "--disable-background-networking",
-                        "--disable-component-update", "--disable-sync",
-                        format!("--user-data-dir={}", self.profile.path().display()),
-                    ]
-                }),
-            );
-            let start = Instant::now();
-            loop {
-                let connector = hyper_util::client::legacy::connect::HttpConnector::new();
-                match ClientBuilder::new(connector)
-                    .capabilities(caps.clone())
-                    .connect(&self.url)
-                    .await
-                {
-                    Ok(c) => return c,
-                    Err(_) if start.elapsed() < TIMEOUT => {
-                        tokio::time::sleep(Duration::from_millis(100)).await;
-                    }
-                    Err(e) => panic!("cannot start a browser session: {e}"),
-                }
-            }
-        }
-    }
+    use crate::browser::{TIMEOUT, driver, press};
 
     async fn state(c: &Client) -> Value {
         c.execute(
@@ -813,16 +728,6 @@ mod browser {
         }
     }
 
-    async fn press(c: &Client, keys: &[char]) {
-        let mut a = KeyActions::new("keyboard".into());
-        for &k in keys {
-            a = a
-                .then(KeyAction::Down { value: k })
-                .then(KeyAction::Up { value: k });
-        }
-        c.perform_actions(a).await.unwrap();
-    }
-
     #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
     async fn adjudicate_by_keyboard_and_live_calibration() {
         let Some(driver) = driver() else { return };
@@ -840,7 +745,7 @@ mod browser {
         let d = &dis[0];
         let disputed: Vec<_> = dis.iter().filter(|o| o.step_id == d.step_id).collect();
 
-        let c = driver.session().await;
+        let c = driver.session("review").await;
         c.goto(&format!("{base}/login?token={token}"))
             .await
             .unwrap();
