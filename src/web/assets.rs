@@ -28,7 +28,8 @@ pub fn router() -> Router<AppState> {
         )
 }
 
-fn static_file(body: &'static str, mime: &'static str) -> Response {
+/// An embedded text asset (served from the binary; revalidated on every load).
+pub(crate) fn static_file(body: &'static str, mime: &'static str) -> Response {
     (
         [
             (header::CONTENT_TYPE, mime),

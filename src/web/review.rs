@@ -66,6 +66,7 @@ pub struct ExportsDir(pub PathBuf);
 
 /// Routes of this area.
 pub fn router() -> Router<AppState> {
+    use super::assets::static_file;
     Router::new()
         .route("/agreement", get(agreement_page))
         .route("/adjudicate", get(queue_page))
@@ -84,17 +85,6 @@ pub fn router() -> Router<AppState> {
             "/static/review.js",
             get(|| async { static_file(JS, "text/javascript; charset=utf-8") }),
         )
-}
-
-fn static_file(body: &'static str, mime: &'static str) -> Response {
-    (
-        [
-            (header::CONTENT_TYPE, mime),
-            (header::CACHE_CONTROL, "no-cache"),
-        ],
-        body,
-    )
-        .into_response()
 }
 
 /// Adjudicators and admins review; annotators never see anyone else's labels.
