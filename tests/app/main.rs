@@ -2,6 +2,7 @@
 
 mod agreement;
 mod browser;
+mod browser_offline;
 mod concurrency;
 mod demo;
 mod eval;

@@ -1,0 +1,181 @@
+//! Real-browser tests of issue 7: a save made while the server is down is kept in the page and
+//! sent when the server returns; HTML in a question and in a flag reason renders as text.
+
+use crate::browser::{TIMEOUT, driver, press};
+use crate::helpers::fresh_data;
+use fantoccini::Client;
+use fantoccini::key::Key;
+use ptp_calib::store::accounts;
+use ptp_calib::store::synth::{SynthSpec, generate};
+use ptp_calib::web::{self, AppState};
+use serde_json::Value;
+use std::net::SocketAddr;
+use std::time::{Duration, Instant};
+
+async fn page(c: &Client) -> Value {
+    c.execute(
+        "var s = document.getElementById('status'); var q = document.getElementById('question'); \
+         var f = document.getElementById('flags'); \
+         return { path: location.pathname, ready: document.readyState, title: document.title, \
+           status: s ? s.textContent : null, question: q ? q.textContent : null, \
+           flags: f ? f.textContent : null, injected: !!document.getElementById('pwn') };",
+        vec![],
+    )
+    .await
+    .unwrap_or(Value::Null)
+}
+
+async fn wait(c: &Client, what: &str, ok: impl Fn(&Value) -> bool) -> Value {
+    let start = Instant::now();
+    loop {
+        let s = page(c).await;
+        if s["ready"] == "complete" && ok(&s) {
+            return s;
+        }
+        assert!(
+            start.elapsed() < TIMEOUT,
+            "timed out waiting for {what}; page: {s}"
+        );
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+}
+
+/// Serves the app on `addr` until the returned sender fires (graceful: idle connections close).
+async fn serve(
+    state: AppState,
+    addr: SocketAddr,
+) -> (
+    tokio::sync::oneshot::Sender<()>,
+    tokio::task::JoinHandle<()>,
+) {
+    let listener = tokio::net::TcpListener::bind(addr).await.unwrap();
+    let (tx, rx) = tokio::sync::oneshot::channel::<()>();
+    let app = web::router(state);
+    let handle = tokio::spawn(async move {
+        axum::serve(listener, app)
+            .with_graceful_shutdown(async {
+                let _ = rx.await;
+            })
+            .await
+            .unwrap();
+    });
+    (tx, handle)
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_save_while_the_server_is_down_is_sent_when_it_returns_and_html_stays_text() {
+    let Some(driver) = driver() else { return };
+    let t = fresh_data().await;
+    let spec = SynthSpec {
+        steps: 3,
+        frontiers_per_step: 3,
+        annotators: vec![],
+        disagreement: 0.0,
+        seed: 3,
+    };
+    generate(&t.pool, &t.data, &spec).await.unwrap();
+    sqlx::query("UPDATE episodes SET question = '<b id=\"pwn\">Where</b><img src=x onerror=\"document.title=''pwned''\"> is it?'")
+        .execute(&t.pool)
+        .await
+        .unwrap();
+    let token = accounts::create(&t.pool, "ana", "annotator").await.unwrap();
+    let admin = accounts::create(&t.pool, "root", "admin").await.unwrap();
+    let addr: SocketAddr = {
+        let l = std::net::TcpListener::bind("127.0.0.1:0").unwrap();
+        l.local_addr().unwrap()
+    };
+    let base = format!("http://{addr}");
+    let state = AppState::new(t.pool.clone(), t.data.clone(), 2, None);
+    let (stop, handle) = serve(state.clone(), addr).await;
+
+    let c = driver.session("offline").await;
+    c.goto(&format!("{base}/login?token={token}"))
+        .await
+        .unwrap();
+    let s = wait(&c, "the first step", |s| {
+        s["path"].as_str().is_some_and(|p| p.starts_with("/steps/"))
+    })
+    .await;
+    let first = s["path"].as_str().unwrap().to_string();
+    // The question's markup is shown as text, not run.
+    assert_eq!(s["injected"], false, "question HTML was rendered: {s}");
+    assert_ne!(s["title"], "pwned");
+    assert!(
+        s["question"]
+            .as_str()
+            .unwrap()
+            .contains("<b id=\"pwn\">Where</b>"),
+        "{s}"
+    );
+
+    // The server goes away; the annotator labels and saves anyway.
+    stop.send(()).unwrap();
+    handle.await.unwrap();
+    press(&c, &['a', 'c']).await;
+    press(&c, &[Key::Enter.into()]).await;
+    wait(&c, "the retry notice", |s| {
+        s["status"]
+            .as_str()
+            .is_some_and(|t| t.contains("failed, retrying"))
+    })
+    .await;
+    let stored: i64 = sqlx::query_scalar("SELECT COUNT(*) FROM labels")
+        .fetch_one(&t.pool)
+        .await
+        .unwrap();
+    assert_eq!(stored, 0, "nothing can be stored while the server is down");
+
+    // The server comes back on the same address: the page sends the same save and moves on.
+    let (_stop2, _handle2) = serve(state, addr).await;
+    wait(&c, "the save to go through and the next step", |s| {
+        s["path"]
+            .as_str()
+            .is_some_and(|p| p.starts_with("/steps/") && p != first)
+    })
+    .await;
+    let bad: Vec<(String,)> = sqlx::query_as(
+        "SELECT f.letter FROM labels l JOIN frontiers f ON f.id = l.frontier_id WHERE l.label = 'bad' ORDER BY f.letter",
+    )
+    .fetch_all(&t.pool)
+    .await
+    .unwrap();
+    assert_eq!(bad, vec![("A".to_string(),), ("C".to_string(),)]);
+
+    // A flag reason with markup, seen by the admin on the progress page: text, not HTML.
+    let http = reqwest::Client::new();
+    let step_id: i64 = sqlx::query_scalar("SELECT id FROM steps ORDER BY id DESC LIMIT 1")
+        .fetch_one(&t.pool)
+        .await
+        .unwrap();
+    let r = http
+        .put(format!("{base}/api/steps/{step_id}/labels"))
+        .bearer_auth(&token)
+        .json(&serde_json::json!({"bad": [], "flag": "<b id=\"pwn\">broken</b> images"}))
+        .send()
+        .await
+        .unwrap();
+    assert!(r.status().is_success(), "{}", r.status());
+    let a = driver.session("admin").await;
+    a.goto(&format!("{base}/login?token={admin}"))
+        .await
+        .unwrap();
+    wait(&a, "the admin's landing page", |s| {
+        s["path"].as_str().is_some()
+    })
+    .await;
+    a.goto(&format!("{base}/progress")).await.unwrap();
+    let s = wait(&a, "the progress page with the flag", |s| {
+        s["flags"].as_str().is_some_and(|f| f.contains("broken"))
+    })
+    .await;
+    assert_eq!(s["injected"], false, "flag reason HTML was rendered: {s}");
+    assert!(
+        s["flags"]
+            .as_str()
+            .unwrap()
+            .contains("<b id=\"pwn\">broken</b> images"),
+        "{s}"
+    );
+    c.close().await.ok();
+    a.close().await.ok();
+}
