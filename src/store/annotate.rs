@@ -198,30 +198,78 @@ pub struct SaveRequest {
     pub source: Source,
 }
 
-/// Group commit: every save of the batch in its own savepoint inside ONE transaction, so the
-/// batch costs one WAL sync however many annotators saved at once. A save that fails is rolled
+/// One write for the group committer.
+#[derive(Debug, Clone)]
+pub enum Write {
+    /// Save an annotator's labels for a step.
+    Save(SaveRequest),
+    /// Hand the annotator their next step, leased to them.
+    Next {
+        /// The annotator.
+        annotator: i64,
+        /// Annotators each step needs.
+        per_step: u32,
+    },
+}
+
+/// What one [`Write`] did.
+#[derive(Debug)]
+pub enum Written {
+    /// The save's result.
+    Saved(Result<Saved, SaveError>),
+    /// The next step (`None`: nothing left), or why it failed.
+    Next(Result<Option<i64>, sqlx::Error>),
+}
+
+/// Group commit: every write of the batch in its own savepoint inside ONE transaction, so the
+/// batch costs one WAL sync however many annotators wrote at once. A write that fails is rolled
 /// back to its savepoint and answered with its error; the others still commit. The outer `Err`
-/// means the commit itself failed and no save of the batch is durable.
+/// means the commit itself failed and no write of the batch is durable.
+pub async fn write_batch(pool: &SqlitePool, writes: &[Write]) -> Result<Vec<Written>, sqlx::Error> {
+    let now = now_ms();
+    let mut tx = pool.begin_with("BEGIN IMMEDIATE").await?;
+    let mut out = Vec::with_capacity(writes.len());
+    for w in writes {
+        sqlx::query("SAVEPOINT one_write").execute(&mut *tx).await?;
+        let (failed, done) = match w {
+            Write::Save(req) => {
+                let r = save_in(&mut tx, req, now).await;
+                (r.is_err(), Written::Saved(r))
+            }
+            Write::Next {
+                annotator,
+                per_step,
+            } => {
+                let r = queue::next_in(&mut tx, *annotator, *per_step, now).await;
+                (r.is_err(), Written::Next(r))
+            }
+        };
+        if failed {
+            sqlx::query("ROLLBACK TO one_write")
+                .execute(&mut *tx)
+                .await?;
+        }
+        sqlx::query("RELEASE one_write").execute(&mut *tx).await?;
+        out.push(done);
+    }
+    tx.commit().await?;
+    Ok(out)
+}
+
+/// [`write_batch`] of saves only.
 pub async fn save_batch(
     pool: &SqlitePool,
     reqs: &[SaveRequest],
 ) -> Result<Vec<Result<Saved, SaveError>>, sqlx::Error> {
-    let now = now_ms();
-    let mut tx = pool.begin_with("BEGIN IMMEDIATE").await?;
-    let mut out = Vec::with_capacity(reqs.len());
-    for req in reqs {
-        sqlx::query("SAVEPOINT save_one").execute(&mut *tx).await?;
-        let r = save_in(&mut tx, req, now).await;
-        if r.is_err() {
-            sqlx::query("ROLLBACK TO save_one")
-                .execute(&mut *tx)
-                .await?;
-        }
-        sqlx::query("RELEASE save_one").execute(&mut *tx).await?;
-        out.push(r);
-    }
-    tx.commit().await?;
-    Ok(out)
+    let writes: Vec<Write> = reqs.iter().cloned().map(Write::Save).collect();
+    Ok(write_batch(pool, &writes)
+        .await?
+        .into_iter()
+        .map(|w| match w {
+            Written::Saved(r) => r,
+            Written::Next(_) => unreachable!("only saves were queued"),
+        })
+        .collect())
 }
 
 /// The body of a save, inside the caller's write transaction.

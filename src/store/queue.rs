@@ -115,18 +115,29 @@ pub async fn next_step(
     annotator: i64,
     per_step: u32,
 ) -> Result<Option<i64>, sqlx::Error> {
-    let now = now_ms();
     let mut tx = pool.begin_with("BEGIN IMMEDIATE").await?;
+    let found = next_in(&mut tx, annotator, per_step, now_ms()).await?;
+    tx.commit().await?;
+    Ok(found)
+}
+
+/// The body of [`next_step`], inside the caller's write transaction (the group committer runs
+/// it in a savepoint of a batch).
+pub async fn next_in(
+    conn: &mut SqliteConnection,
+    annotator: i64,
+    per_step: u32,
+    now: i64,
+) -> Result<Option<i64>, sqlx::Error> {
     // Expired leases free their slots (and keep the table small).
     sqlx::query("DELETE FROM step_leases WHERE expires_at_ms <= ?")
         .bind(now)
-        .execute(&mut *tx)
+        .execute(&mut *conn)
         .await?;
-    let found = pick(&mut tx, annotator, per_step, now, None).await?;
+    let found = pick(&mut *conn, annotator, per_step, now, None).await?;
     if let Some(step) = found {
-        take_lease(&mut tx, step, annotator, now).await?;
+        take_lease(&mut *conn, step, annotator, now).await?;
     }
-    tx.commit().await?;
     Ok(found)
 }
 

@@ -52,9 +52,7 @@ async fn home(
     if user.is_admin() {
         return Ok(Redirect::to("/progress").into_response());
     }
-    let lane = state.writer().lock().await;
-    let next = queue::next_step(state.lease_pool(), user.id, state.per_step()).await?;
-    drop(lane);
+    let next = state.next(user.id).await?;
     match next {
         Some(step) => Ok(Redirect::to(&format!("/steps/{step}")).into_response()),
         None => {

@@ -43,9 +43,7 @@ async fn next(
     ApiUser(user): ApiUser,
 ) -> Result<Json<Value>, AppError> {
     require_labeller(&user)?;
-    let lane = state.writer().lock().await;
-    let step = queue::next_step(state.lease_pool(), user.id, state.per_step()).await?;
-    drop(lane);
+    let step = state.next(user.id).await?;
     Ok(Json(json!({ "step_id": step })))
 }
 

@@ -42,46 +42,76 @@ struct Inner {
     ecdf: Option<Ecdf>,
     on_empty: OnEmpty,
     writer: Arc<tokio::sync::Mutex<()>>,
-    saves: tokio::sync::mpsc::Sender<SaveJob>,
+    saves: tokio::sync::mpsc::Sender<Job>,
 }
 
-/// A label save waiting for the group committer, with where to send its answer.
-type SaveJob = (
-    saving::SaveRequest,
-    tokio::sync::oneshot::Sender<Result<saving::Saved, saving::SaveError>>,
-);
+/// A write waiting for the group committer, with where to send its answer.
+enum Job {
+    Save(
+        saving::SaveRequest,
+        tokio::sync::oneshot::Sender<Result<saving::Saved, saving::SaveError>>,
+    ),
+    Next(
+        i64,
+        u32,
+        tokio::sync::oneshot::Sender<Result<Option<i64>, sqlx::Error>>,
+    ),
+}
 
-/// Most saves one group commit takes at once.
+/// Most writes one group commit takes at once.
 const MAX_BATCH: usize = 64;
 
-/// The group committer: takes every save waiting, commits them in one transaction (one WAL
-/// sync for the lot, in the write lane), then answers each. Under load the batch grows by
-/// itself, because saves queue up while the previous commit syncs; alone, a save commits at
-/// once. Every answer is sent only after its commit is durable.
+/// The group committer: takes every write waiting (label saves and `next` leases), commits them
+/// in one transaction (one WAL sync for the lot, in the write lane), then answers each. Under
+/// load the batch grows by itself, because writes queue up while the previous commit syncs;
+/// alone, a write commits at once. Every answer is sent only after its commit is durable.
 async fn group_commit(
     pool: SqlitePool,
     writer: Arc<tokio::sync::Mutex<()>>,
-    mut rx: tokio::sync::mpsc::Receiver<SaveJob>,
+    mut rx: tokio::sync::mpsc::Receiver<Job>,
 ) {
-    let mut jobs: Vec<SaveJob> = Vec::with_capacity(MAX_BATCH);
+    let mut jobs: Vec<Job> = Vec::with_capacity(MAX_BATCH);
     while rx.recv_many(&mut jobs, MAX_BATCH).await > 0 {
-        let reqs: Vec<saving::SaveRequest> = jobs.iter().map(|(r, _)| r.clone()).collect();
+        let writes: Vec<saving::Write> = jobs
+            .iter()
+            .map(|j| match j {
+                Job::Save(r, _) => saving::Write::Save(r.clone()),
+                Job::Next(annotator, per_step, _) => saving::Write::Next {
+                    annotator: *annotator,
+                    per_step: *per_step,
+                },
+            })
+            .collect();
         let result = {
             let _lane = writer.lock().await;
-            saving::save_batch(&pool, &reqs).await
+            saving::write_batch(&pool, &writes).await
         };
         match result {
             Ok(results) => {
-                for ((_, reply), r) in jobs.drain(..).zip(results) {
-                    let _ = reply.send(r);
+                for (job, r) in jobs.drain(..).zip(results) {
+                    match (job, r) {
+                        (Job::Save(_, reply), saving::Written::Saved(r)) => {
+                            let _ = reply.send(r);
+                        }
+                        (Job::Next(_, _, reply), saving::Written::Next(r)) => {
+                            let _ = reply.send(r);
+                        }
+                        _ => unreachable!("answers come back in the order of the writes"),
+                    }
                 }
             }
             Err(e) => {
-                tracing::error!("group commit of {} saves failed: {e}", jobs.len());
-                for (_, reply) in jobs.drain(..) {
-                    let _ = reply.send(Err(saving::SaveError::Db(sqlx::Error::Protocol(format!(
-                        "group commit failed: {e}"
-                    )))));
+                tracing::error!("group commit of {} writes failed: {e}", jobs.len());
+                let failed = || sqlx::Error::Protocol(format!("group commit failed: {e}"));
+                for job in jobs.drain(..) {
+                    match job {
+                        Job::Save(_, reply) => {
+                            let _ = reply.send(Err(saving::SaveError::Db(failed())));
+                        }
+                        Job::Next(_, _, reply) => {
+                            let _ = reply.send(Err(failed()));
+                        }
+                    }
                 }
             }
         }
@@ -102,7 +132,7 @@ impl AppState {
             .clone()
             .synchronous(sqlx::sqlite::SqliteSynchronous::Normal);
         let lease_pool = sqlx::sqlite::SqlitePoolOptions::new()
-            .max_connections(2)
+            .max_connections(8)
             .connect_lazy_with(lease_options);
         let (saves, rx) = tokio::sync::mpsc::channel(4 * MAX_BATCH);
         tokio::spawn(group_commit(pool.clone(), writer.clone(), rx));
@@ -124,7 +154,22 @@ impl AppState {
         let (tx, rx) = tokio::sync::oneshot::channel();
         let gone =
             || saving::SaveError::Db(sqlx::Error::Protocol("the group committer stopped".into()));
-        self.inner.saves.send((req, tx)).await.map_err(|_| gone())?;
+        self.inner
+            .saves
+            .send(Job::Save(req, tx))
+            .await
+            .map_err(|_| gone())?;
+        rx.await.map_err(|_| gone())?
+    }
+    /// The annotator's next step, leased to them, through the group committer.
+    pub async fn next(&self, annotator: i64) -> Result<Option<i64>, sqlx::Error> {
+        let (tx, rx) = tokio::sync::oneshot::channel();
+        let gone = || sqlx::Error::Protocol("the group committer stopped".into());
+        self.inner
+            .saves
+            .send(Job::Next(annotator, self.per_step(), tx))
+            .await
+            .map_err(|_| gone())?;
         rx.await.map_err(|_| gone())?
     }
     /// The database pool.
