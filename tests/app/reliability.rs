@@ -93,6 +93,23 @@ impl Drop for Server {
     }
 }
 
+/// Runs `ptp-calib --data DATA ARGS...` to completion and asserts it succeeded.
+fn ptp_ok(data: &Path, args: &[&std::ffi::OsStr]) -> std::process::Output {
+    let out = Command::new(bin())
+        .arg("--data")
+        .arg(data)
+        .args(args)
+        .output()
+        .expect("run ptp-calib");
+    assert!(
+        out.status.success(),
+        "ptp-calib {args:?} failed: {}{}",
+        String::from_utf8_lossy(&out.stdout),
+        String::from_utf8_lossy(&out.stderr)
+    );
+    out
+}
+
 /// Creates an account with the CLI and returns its token.
 pub fn add_account(data: &Path, name: &str, role: &str) -> String {
     let out = Command::new(bin())
@@ -234,18 +251,7 @@ async fn labels_in_db(data: &DataDir) -> HashMap<(i64, String), BTreeSet<String>
 }
 
 fn check_passes(data: &DataDir) {
-    let out = Command::new(bin())
-        .arg("--data")
-        .arg(data.root())
-        .arg("check")
-        .output()
-        .unwrap();
-    assert!(
-        out.status.success(),
-        "check failed: {}{}",
-        String::from_utf8_lossy(&out.stdout),
-        String::from_utf8_lossy(&out.stderr)
-    );
+    ptp_ok(data.root(), &["check".as_ref()]);
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 4)]
@@ -451,18 +457,7 @@ async fn import_killed_half_way_leaves_all_or_nothing() {
     // Let an import complete once elsewhere to learn the full counts and how long it takes.
     let reference = DataDir::new(dir.path().join("reference"));
     let t0 = Instant::now();
-    let out = Command::new(bin())
-        .arg("--data")
-        .arg(reference.root())
-        .arg("import")
-        .arg(&run)
-        .output()
-        .unwrap();
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
+    ptp_ok(reference.root(), &["import".as_ref(), run.as_os_str()]);
     let full_ms = t0.elapsed().as_millis() as u64;
     let full = status(&reference);
     let mut kills = 0;
@@ -494,18 +489,7 @@ async fn import_killed_half_way_leaves_all_or_nothing() {
         }
     }
     // A final import completes and equals the reference.
-    let out = Command::new(bin())
-        .arg("--data")
-        .arg(data.root())
-        .arg("import")
-        .arg(&run)
-        .output()
-        .unwrap();
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
+    ptp_ok(data.root(), &["import".as_ref(), run.as_os_str()]);
     assert_eq!(status(&data)["frontiers"], full["frontiers"]);
     check_passes(&data);
     record(&format!(
@@ -518,17 +502,7 @@ fn status(data: &DataDir) -> serde_json::Value {
     if !data.db_path().exists() {
         return serde_json::json!({"episodes": 0, "steps": 0, "frontiers": 0});
     }
-    let out = Command::new(bin())
-        .arg("--data")
-        .arg(data.root())
-        .args(["status", "--json"])
-        .output()
-        .unwrap();
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
+    let out = ptp_ok(data.root(), &["status".as_ref(), "--json".as_ref()]);
     serde_json::from_slice(&out.stdout).unwrap()
 }
 
