@@ -139,11 +139,16 @@ async fn state(c: &Client) -> Value {
     v.unwrap_or(Value::Null)
 }
 
-/// Polls the page until `ok` holds (explicit wait, no fixed sleeps).
-async fn wait_for(c: &Client, what: &str, ok: impl Fn(&Value) -> bool) -> Value {
+/// Polls `read` (a page-state reader) until the page has loaded and `ok` holds: an explicit
+/// wait with a deadline, no fixed sleeps. Shared by every browser test.
+pub(crate) async fn poll<F, Fut>(what: &str, read: F, ok: impl Fn(&Value) -> bool) -> Value
+where
+    F: Fn() -> Fut,
+    Fut: std::future::Future<Output = Value>,
+{
     let start = Instant::now();
     loop {
-        let s = state(c).await;
+        let s = read().await;
         if s["ready"] == "complete" && ok(&s) {
             return s;
         }
@@ -152,6 +157,11 @@ async fn wait_for(c: &Client, what: &str, ok: impl Fn(&Value) -> bool) -> Value 
         }
         tokio::time::sleep(Duration::from_millis(50)).await;
     }
+}
+
+/// Polls this test's page state until `ok` holds.
+async fn wait_for(c: &Client, what: &str, ok: impl Fn(&Value) -> bool) -> Value {
+    poll(what, || state(c), ok).await
 }
 
 pub(crate) async fn press(c: &Client, keys: &[char]) {

@@ -1,7 +1,7 @@
 //! Real-browser tests of issue 7: a save made while the server is down is kept in the page and
 //! sent when the server returns; HTML in a question and in a flag reason renders as text.
 
-use crate::browser::{TIMEOUT, driver, press};
+use crate::browser::{driver, poll, press};
 use crate::helpers::fresh_data;
 use fantoccini::Client;
 use fantoccini::key::Key;
@@ -10,7 +10,6 @@ use ptp_calib::store::synth::{SynthSpec, generate};
 use ptp_calib::web::{self, AppState};
 use serde_json::Value;
 use std::net::SocketAddr;
-use std::time::{Duration, Instant};
 
 async fn page(c: &Client) -> Value {
     c.execute(
@@ -26,18 +25,7 @@ async fn page(c: &Client) -> Value {
 }
 
 async fn wait(c: &Client, what: &str, ok: impl Fn(&Value) -> bool) -> Value {
-    let start = Instant::now();
-    loop {
-        let s = page(c).await;
-        if s["ready"] == "complete" && ok(&s) {
-            return s;
-        }
-        assert!(
-            start.elapsed() < TIMEOUT,
-            "timed out waiting for {what}; page: {s}"
-        );
-        tokio::time::sleep(Duration::from_millis(50)).await;
-    }
+    poll(what, || page(c), ok).await
 }
 
 /// Serves the app on `addr` until the returned sender fires (graceful: idle connections close).

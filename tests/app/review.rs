@@ -695,9 +695,8 @@ mod browser {
     use fantoccini::Client;
     use fantoccini::key::Key;
     use serde_json::{Value, json};
-    use std::time::{Duration, Instant};
 
-    use crate::browser::{TIMEOUT, driver, press};
+    use crate::browser::{driver, poll, press};
 
     async fn state(c: &Client) -> Value {
         c.execute(
@@ -715,17 +714,7 @@ mod browser {
     }
 
     async fn wait_for(c: &Client, what: &str, ok: impl Fn(&Value) -> bool) -> Value {
-        let start = Instant::now();
-        loop {
-            let s = state(c).await;
-            if s["ready"] == "complete" && ok(&s) {
-                return s;
-            }
-            if start.elapsed() > TIMEOUT {
-                panic!("timed out waiting for {what}; page state: {s}");
-            }
-            tokio::time::sleep(Duration::from_millis(50)).await;
-        }
+        poll(what, || state(c), ok).await
     }
 
     #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
