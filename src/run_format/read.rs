@@ -70,6 +70,23 @@ fn number(v: &Value, path: &str, p: &mut Problems) -> Option<f64> {
     }
 }
 
+/// A finite number that must also satisfy `ok`; `rule` completes "must be …, got x".
+fn number_in(
+    v: &Value,
+    path: &str,
+    p: &mut Problems,
+    ok: impl Fn(f64) -> bool,
+    rule: &str,
+) -> Option<f64> {
+    let x = number(v, path, p)?;
+    if ok(x) {
+        Some(x)
+    } else {
+        p.add(path, format!("must be {rule}, got {x}"));
+        None
+    }
+}
+
 /// A non-negative integer (integral floats such as `12.0` are accepted, as numpy writes them).
 fn index(v: &Value, path: &str, p: &mut Problems) -> Option<u64> {
     if let Some(u) = v.as_u64() {
@@ -396,17 +413,13 @@ fn parse_occupancy(v: &Value, path: &str, p: &mut Problems) -> Option<Occupancy>
             p.add(&join(path, "resolution_m"), "is required");
             None
         }
-        Some(v) => number(v, &join(path, "resolution_m"), p).and_then(|r| {
-            if r > 0.0 {
-                Some(r)
-            } else {
-                p.add(
-                    &join(path, "resolution_m"),
-                    format!("must be > 0 metres per cell, got {r}"),
-                );
-                None
-            }
-        }),
+        Some(v) => number_in(
+            v,
+            &join(path, "resolution_m"),
+            p,
+            |r| r > 0.0,
+            "> 0 metres per cell",
+        ),
     };
     let image = obj.get("image").filter(|v| !v.is_null());
     let rows = obj.get("rows").filter(|v| !v.is_null());
@@ -499,17 +512,14 @@ fn parse_frontier(
             None
         }
         (Some(z), None) => number(z, &join(path, "logit"), p).map(Signal::Logit),
-        (None, Some(c)) => number(c, &join(path, "confidence"), p).and_then(|c| {
-            if c > 0.0 && c <= 1.0 {
-                Some(Signal::Confidence(c))
-            } else {
-                p.add(
-                    &join(path, "confidence"),
-                    format!("must be in (0, 1], got {c}"),
-                );
-                None
-            }
-        }),
+        (None, Some(c)) => number_in(
+            c,
+            &join(path, "confidence"),
+            p,
+            |c| c > 0.0 && c <= 1.0,
+            "in (0, 1]",
+        )
+        .map(Signal::Confidence),
     };
     let cell_v = match obj.get("cell") {
         None | Some(Value::Null) => None,
@@ -517,17 +527,7 @@ fn parse_frontier(
     };
     let distance_m = match obj.get("distance_m") {
         None | Some(Value::Null) => None,
-        Some(v) => number(v, &join(path, "distance_m"), p).and_then(|d| {
-            if d >= 0.0 {
-                Some(d)
-            } else {
-                p.add(
-                    &join(path, "distance_m"),
-                    format!("must be >= 0 metres, got {d}"),
-                );
-                None
-            }
-        }),
+        Some(v) => number_in(v, &join(path, "distance_m"), p, |d| d >= 0.0, ">= 0 metres"),
     };
     let score = match obj.get("score") {
         None | Some(Value::Null) => None,
