@@ -68,26 +68,7 @@ pub async fn run(clients: u32, seconds: u64) -> anyhow::Result<()> {
     let _guard = TempDir(root.clone());
     let data = DataDir::new(&root);
     let pool = store::open(&data).await?;
-    // PTP_BENCH_SYNC=normal measures the same load with synchronous=NORMAL (WAL), to compare
-    // with the store's default FULL; the store itself is never changed by this.
-    let sync_normal = std::env::var("PTP_BENCH_SYNC").is_ok_and(|v| v == "normal");
-    let pool = if sync_normal {
-        pool.close().await;
-        sqlx::sqlite::SqlitePoolOptions::new()
-            .max_connections(8)
-            .connect_with(
-                store::connect_options(&data.db_path())?
-                    .synchronous(sqlx::sqlite::SqliteSynchronous::Normal),
-            )
-            .await?
-    } else {
-        pool
-    };
-    eprintln!(
-        "database: {} (synchronous={})",
-        data.db_path().display(),
-        if sync_normal { "NORMAL" } else { "FULL" }
-    );
+    eprintln!("database: {} (synchronous=FULL)", data.db_path().display());
     let t = Instant::now();
     synth::generate(
         &pool,
@@ -105,7 +86,8 @@ pub async fn run(clients: u32, seconds: u64) -> anyhow::Result<()> {
         "synthetic store: {STEPS} steps x {FRONTIERS} frontiers in {:.1}s",
         t.elapsed().as_secs_f64()
     );
-    let state = AppState::new(pool.clone(), data.clone(), PER_STEP, None);
+    let state = AppState::new(pool.clone(), data.clone(), PER_STEP, None)?;
+    let engine = state.engine().clone();
     let app = web::router(state);
 
     // 1. Step page server time on 10,000 steps.
@@ -197,6 +179,7 @@ pub async fn run(clients: u32, seconds: u64) -> anyhow::Result<()> {
     let http = reqwest::Client::builder()
         .pool_max_idle_per_host(clients as usize * 2)
         .build()?;
+    let batches_before = engine.batches();
     let start = Instant::now();
     let deadline = start + Duration::from_secs(seconds);
     let mut tasks = Vec::new();
@@ -241,6 +224,11 @@ pub async fn run(clients: u32, seconds: u64) -> anyhow::Result<()> {
         all.acks.len() as f64 / elapsed,
         all.acks.len(),
         all.errors
+    );
+    let batches = engine.batches() - batches_before;
+    println!(
+        "  group commits: {batches} ({:.1} writes each on average: nexts and label saves)",
+        (all.next.len() + all.put.len()) as f64 / batches.max(1) as f64
     );
 
     // 3. Nothing lost, nothing duplicated.

@@ -42,7 +42,8 @@ pub async fn run(args: &ServeArgs, ctx: &Ctx) -> anyhow::Result<()> {
     // Announced on stdout so scripts (and the reliability suite) can find a port chosen with :0.
     println!("listening on http://{addr}");
     let closer = pool.clone();
-    let state = AppState::new(pool, ctx.data.clone(), args.per_step, ecdf);
+    let state = AppState::new(pool, ctx.data.clone(), args.per_step, ecdf)
+        .context("cannot start the database engine")?;
     eprintln!(
         "ptp-calib serving {} on http://{addr} ({} annotators per step{})",
         ctx.data.root().display(),
@@ -57,7 +58,8 @@ pub async fn run(args: &ServeArgs, ctx: &Ctx) -> anyhow::Result<()> {
         .with_graceful_shutdown(shutdown_signal())
         .await
         .context("server failed")?;
-    // Checkpoint the WAL and close every connection before exiting.
+    // The router and its state are dropped by now: the engine's writer has committed what was
+    // queued and closed its connections. Checkpoint the WAL and close the rest before exiting.
     closer.close().await;
     Ok(())
 }

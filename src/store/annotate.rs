@@ -3,8 +3,9 @@
 //! and sets or clears the flag. Blind by construction: nothing here reads logits, scores,
 //! distances, the answer or another annotator's labels into a view.
 
-use crate::store::now_ms;
+use crate::store::engine::DbError;
 use crate::store::queue::{self, Access};
+use rusqlite::{Connection, OptionalExtension, params};
 use sqlx::SqlitePool;
 use std::collections::BTreeMap;
 
@@ -32,7 +33,7 @@ pub struct StepView {
 }
 
 /// One frontier card.
-#[derive(Debug, Clone, sqlx::FromRow)]
+#[derive(Debug, Clone)]
 pub struct FrontierView {
     /// `frontiers.id`.
     pub id: i64,
@@ -44,67 +45,64 @@ pub struct FrontierView {
     pub has_thumb: bool,
 }
 
-#[derive(sqlx::FromRow)]
-struct StepRow {
-    step_id: i64,
-    episode_id: String,
-    step: i64,
-    question: String,
-    category: Option<String>,
-    map_sha256: Option<String>,
-}
-
 /// Loads the blind view of a step for one annotator (no access check: see [`queue::open`]).
-pub async fn step_view(
-    pool: &SqlitePool,
+pub fn step_view(
+    c: &Connection,
     step_id: i64,
     annotator: i64,
-) -> Result<Option<StepView>, sqlx::Error> {
-    let mut conn = pool.acquire().await?;
-    let Some(row) = sqlx::query_as::<_, StepRow>(
-        "SELECT s.id AS step_id, e.episode_id, s.step, e.question, e.category, s.map_sha256 \
-         FROM steps s JOIN episodes e ON e.id = s.episode_id WHERE s.id = ?",
-    )
-    .bind(step_id)
-    .fetch_optional(&mut *conn)
-    .await?
+) -> rusqlite::Result<Option<StepView>> {
+    let Some(mut view) = c
+        .prepare_cached(
+            "SELECT s.id, e.episode_id, s.step, e.question, e.category, s.map_sha256 \
+             FROM steps s JOIN episodes e ON e.id = s.episode_id WHERE s.id = ?",
+        )?
+        .query_row([step_id], |r| {
+            Ok(StepView {
+                step_id: r.get(0)?,
+                episode_id: r.get(1)?,
+                step: r.get(2)?,
+                question: r.get(3)?,
+                category: r.get(4)?,
+                map_sha256: r.get(5)?,
+                frontiers: Vec::new(),
+                labels: BTreeMap::new(),
+                flag: None,
+            })
+        })
+        .optional()?
     else {
         return Ok(None);
     };
-    let frontiers = sqlx::query_as::<_, FrontierView>(
-        "SELECT f.id, f.letter, f.image_sha256, (i.thumb_sha256 IS NOT NULL) AS has_thumb \
-         FROM frontiers f LEFT JOIN images i ON i.sha256 = f.image_sha256 \
-         WHERE f.step_id = ? ORDER BY f.position",
-    )
-    .bind(step_id)
-    .fetch_all(&mut *conn)
-    .await?;
-    let labels: Vec<(String, String)> = sqlx::query_as(
-        "SELECT f.letter, l.label FROM labels l JOIN frontiers f ON f.id = l.frontier_id \
-         WHERE f.step_id = ? AND l.annotator_id = ?",
-    )
-    .bind(step_id)
-    .bind(annotator)
-    .fetch_all(&mut *conn)
-    .await?;
-    let flag: Option<String> = sqlx::query_scalar(
-        "SELECT reason FROM flags WHERE step_id = ? AND annotator_id = ? AND resolved_at_ms IS NULL",
-    )
-    .bind(step_id)
-    .bind(annotator)
-    .fetch_optional(&mut *conn)
-    .await?;
-    Ok(Some(StepView {
-        step_id: row.step_id,
-        episode_id: row.episode_id,
-        step: row.step,
-        question: row.question,
-        category: row.category,
-        map_sha256: row.map_sha256,
-        frontiers,
-        labels: labels.into_iter().collect(),
-        flag,
-    }))
+    view.frontiers = c
+        .prepare_cached(
+            "SELECT f.id, f.letter, f.image_sha256, (i.thumb_sha256 IS NOT NULL) AS has_thumb \
+             FROM frontiers f LEFT JOIN images i ON i.sha256 = f.image_sha256 \
+             WHERE f.step_id = ? ORDER BY f.position",
+        )?
+        .query_map([step_id], |r| {
+            Ok(FrontierView {
+                id: r.get(0)?,
+                letter: r.get(1)?,
+                image_sha256: r.get(2)?,
+                has_thumb: r.get(3)?,
+            })
+        })?
+        .collect::<rusqlite::Result<_>>()?;
+    view.labels = c
+        .prepare_cached(
+            "SELECT f.letter, l.label FROM labels l JOIN frontiers f ON f.id = l.frontier_id \
+             WHERE f.step_id = ? AND l.annotator_id = ?",
+        )?
+        .query_map([step_id, annotator], |r| Ok((r.get(0)?, r.get(1)?)))?
+        .collect::<rusqlite::Result<_>>()?;
+    view.flag = c
+        .prepare_cached(
+            "SELECT reason FROM flags WHERE step_id = ? AND annotator_id = ? \
+             AND resolved_at_ms IS NULL",
+        )?
+        .query_row([step_id, annotator], |r| r.get(0))
+        .optional()?;
+    Ok(Some(view))
 }
 
 /// Where a save came from (recorded in the label history).
@@ -114,6 +112,12 @@ pub enum Source {
     Web,
     /// The JSON API.
     Api,
+}
+
+impl From<rusqlite::Error> for SaveError {
+    fn from(e: rusqlite::Error) -> Self {
+        SaveError::Db(e.into())
+    }
 }
 
 impl Source {
@@ -142,7 +146,7 @@ pub enum SaveError {
     FlagTooLong,
     /// Database failure.
     #[error(transparent)]
-    Db(#[from] sqlx::Error),
+    Db(#[from] DbError),
 }
 
 /// The result of a save.
@@ -154,31 +158,6 @@ pub struct Saved {
     pub flag: Option<String>,
     /// How many labels changed (history rows appended).
     pub changed: usize,
-}
-
-/// Saves an annotator's labels for every frontier of a step (listed letters bad, the rest not
-/// bad) and sets (`Some`) or clears (`None`) their flag, in one transaction. Idempotent.
-pub async fn save_labels(
-    pool: &SqlitePool,
-    step_id: i64,
-    annotator: i64,
-    per_step: u32,
-    bad: &[String],
-    flag: Option<&str>,
-    source: Source,
-) -> Result<Saved, SaveError> {
-    let req = SaveRequest {
-        step_id,
-        annotator,
-        per_step,
-        bad: bad.to_vec(),
-        flag: flag.map(str::to_string),
-        source,
-    };
-    let mut tx = pool.begin_with("BEGIN IMMEDIATE").await?;
-    let saved = save_in(&mut tx, &req, now_ms()).await?;
-    tx.commit().await?;
-    Ok(saved)
 }
 
 /// One annotator's save of one step, as queued for a group commit.
@@ -198,86 +177,10 @@ pub struct SaveRequest {
     pub source: Source,
 }
 
-/// One write for the group committer.
-#[derive(Debug, Clone)]
-pub enum Write {
-    /// Save an annotator's labels for a step.
-    Save(SaveRequest),
-    /// Hand the annotator their next step, leased to them.
-    Next {
-        /// The annotator.
-        annotator: i64,
-        /// Annotators each step needs.
-        per_step: u32,
-    },
-}
-
-/// What one [`Write`] did.
-#[derive(Debug)]
-pub enum Written {
-    /// The save's result.
-    Saved(Result<Saved, SaveError>),
-    /// The next step (`None`: nothing left), or why it failed.
-    Next(Result<Option<i64>, sqlx::Error>),
-}
-
-/// Group commit: every write of the batch in its own savepoint inside ONE transaction, so the
-/// batch costs one WAL sync however many annotators wrote at once. A write that fails is rolled
-/// back to its savepoint and answered with its error; the others still commit. The outer `Err`
-/// means the commit itself failed and no write of the batch is durable.
-pub async fn write_batch(pool: &SqlitePool, writes: &[Write]) -> Result<Vec<Written>, sqlx::Error> {
-    let now = now_ms();
-    let mut tx = pool.begin_with("BEGIN IMMEDIATE").await?;
-    let mut out = Vec::with_capacity(writes.len());
-    for w in writes {
-        sqlx::query("SAVEPOINT one_write").execute(&mut *tx).await?;
-        let (failed, done) = match w {
-            Write::Save(req) => {
-                let r = save_in(&mut tx, req, now).await;
-                (r.is_err(), Written::Saved(r))
-            }
-            Write::Next {
-                annotator,
-                per_step,
-            } => {
-                let r = queue::next_in(&mut tx, *annotator, *per_step, now).await;
-                (r.is_err(), Written::Next(r))
-            }
-        };
-        if failed {
-            sqlx::query("ROLLBACK TO one_write")
-                .execute(&mut *tx)
-                .await?;
-        }
-        sqlx::query("RELEASE one_write").execute(&mut *tx).await?;
-        out.push(done);
-    }
-    tx.commit().await?;
-    Ok(out)
-}
-
-/// [`write_batch`] of saves only.
-pub async fn save_batch(
-    pool: &SqlitePool,
-    reqs: &[SaveRequest],
-) -> Result<Vec<Result<Saved, SaveError>>, sqlx::Error> {
-    let writes: Vec<Write> = reqs.iter().cloned().map(Write::Save).collect();
-    Ok(write_batch(pool, &writes)
-        .await?
-        .into_iter()
-        .map(|w| match w {
-            Written::Saved(r) => r,
-            Written::Next(_) => unreachable!("only saves were queued"),
-        })
-        .collect())
-}
-
-/// The body of a save, inside the caller's write transaction.
-async fn save_in(
-    tx: &mut sqlx::SqliteConnection,
-    req: &SaveRequest,
-    now: i64,
-) -> Result<Saved, SaveError> {
+/// Saves an annotator's labels for every frontier of a step (listed letters bad, the rest not
+/// bad) and sets (`Some`) or clears (`None`) their flag, inside the caller's write transaction
+/// (the engine runs it in a savepoint of a group commit). Idempotent.
+pub fn save_in(c: &Connection, req: &SaveRequest, now: i64) -> Result<Saved, SaveError> {
     let (step_id, annotator, per_step, bad, source) = (
         req.step_id,
         req.annotator,
@@ -289,20 +192,21 @@ async fn save_in(
     if flag.is_some_and(|f| f.chars().count() > 500) {
         return Err(SaveError::FlagTooLong);
     }
-    match queue::access(&mut *tx, step_id, annotator, per_step, now).await? {
+    match queue::access(c, step_id, annotator, per_step, now)? {
         Access::Missing => return Err(SaveError::Missing),
         Access::Full => return Err(SaveError::Full),
         Access::Mine | Access::Leased | Access::Free => {}
     }
-    let current: Vec<(i64, String, Option<String>)> = sqlx::query_as(
-        "SELECT f.id, f.letter, l.label FROM frontiers f \
-         LEFT JOIN labels l ON l.frontier_id = f.id AND l.annotator_id = ? \
-         WHERE f.step_id = ? ORDER BY f.position",
-    )
-    .bind(annotator)
-    .bind(step_id)
-    .fetch_all(&mut *tx)
-    .await?;
+    let current: Vec<(i64, String, Option<String>)> = c
+        .prepare_cached(
+            "SELECT f.id, f.letter, l.label FROM frontiers f \
+             LEFT JOIN labels l ON l.frontier_id = f.id AND l.annotator_id = ? \
+             WHERE f.step_id = ? ORDER BY f.position",
+        )?
+        .query_map([annotator, step_id], |r| {
+            Ok((r.get(0)?, r.get(1)?, r.get(2)?))
+        })?
+        .collect::<rusqlite::Result<_>>()?;
     if let Some(unknown) = bad
         .iter()
         .find(|b| !current.iter().any(|(_, l, _)| l == *b))
@@ -327,74 +231,50 @@ async fn save_in(
         // Two statements for the whole step, whatever its size: the changed labels and their
         // history rows, from one JSON array of {f: frontier, o: old, n: new}.
         let changes = serde_json::Value::Array(changes).to_string();
-        sqlx::query(
+        c.prepare_cached(
             "INSERT INTO labels (frontier_id, annotator_id, label, updated_at_ms) \
              SELECT json_extract(value, '$.f'), ?, json_extract(value, '$.n'), ? \
              FROM json_each(?) WHERE true \
              ON CONFLICT (frontier_id, annotator_id) DO UPDATE \
              SET label = excluded.label, updated_at_ms = excluded.updated_at_ms",
-        )
-        .bind(annotator)
-        .bind(now)
-        .bind(&changes)
-        .execute(&mut *tx)
-        .await?;
-        sqlx::query(
+        )?
+        .execute(params![annotator, now, &changes])?;
+        c.prepare_cached(
             "INSERT INTO label_history (frontier_id, annotator_id, old_label, new_label, source, changed_at_ms) \
              SELECT json_extract(value, '$.f'), ?, json_extract(value, '$.o'), json_extract(value, '$.n'), ?, ? \
              FROM json_each(?)",
-        )
-        .bind(annotator)
-        .bind(source.as_str())
-        .bind(now)
-        .bind(&changes)
-        .execute(&mut *tx)
-        .await?;
+        )?
+        .execute(params![annotator, source.as_str(), now, &changes])?;
     }
     // Work time: opened -> first save, the figure behind "median seconds per step".
-    sqlx::query(
+    c.prepare_cached(
         "INSERT INTO step_work (step_id, annotator_id, opened_at_ms, first_saved_at_ms, last_saved_at_ms, seconds_spent) \
          VALUES (?1, ?2, ?3, ?3, ?3, 0) \
          ON CONFLICT (step_id, annotator_id) DO UPDATE SET \
            first_saved_at_ms = COALESCE(first_saved_at_ms, excluded.last_saved_at_ms), \
            seconds_spent = COALESCE(seconds_spent, (excluded.last_saved_at_ms - opened_at_ms) / 1000.0), \
            last_saved_at_ms = excluded.last_saved_at_ms",
-    )
-    .bind(step_id)
-    .bind(annotator)
-    .bind(now)
-    .execute(&mut *tx)
-    .await?;
+    )?
+    .execute(params![step_id, annotator, now])?;
     match flag {
         Some(reason) => {
-            sqlx::query(
+            c.prepare_cached(
                 "INSERT INTO flags (step_id, annotator_id, reason, created_at_ms) VALUES (?, ?, ?, ?) \
                  ON CONFLICT (step_id, annotator_id) DO UPDATE SET reason = excluded.reason, \
                  created_at_ms = CASE WHEN flags.reason = excluded.reason AND flags.resolved_at_ms IS NULL \
                                       THEN flags.created_at_ms ELSE excluded.created_at_ms END, \
                  resolved_at_ms = NULL",
-            )
-            .bind(step_id)
-            .bind(annotator)
-            .bind(reason)
-            .bind(now)
-            .execute(&mut *tx)
-            .await?;
+            )?
+            .execute(params![step_id, annotator, reason, now])?;
         }
         None => {
-            sqlx::query("DELETE FROM flags WHERE step_id = ? AND annotator_id = ?")
-                .bind(step_id)
-                .bind(annotator)
-                .execute(&mut *tx)
-                .await?;
+            c.prepare_cached("DELETE FROM flags WHERE step_id = ? AND annotator_id = ?")?
+                .execute([step_id, annotator])?;
         }
     }
     // Finished: the lease has done its job; the slot is now held by the labels themselves.
-    sqlx::query("DELETE FROM step_leases WHERE step_id = ? AND annotator_id = ?")
-        .bind(step_id)
-        .bind(annotator)
-        .execute(&mut *tx)
-        .await?;
+    c.prepare_cached("DELETE FROM step_leases WHERE step_id = ? AND annotator_id = ?")?
+        .execute([step_id, annotator])?;
     Ok(Saved {
         labels,
         flag: flag.map(str::to_string),
@@ -440,26 +320,24 @@ pub async fn my_recent(
 
 /// The annotator's step saved just before `current` (or their latest one when `current` is not
 /// saved yet): where `Backspace` goes.
-pub async fn previous_step(
-    pool: &SqlitePool,
+pub fn previous_step(
+    c: &Connection,
     annotator: i64,
     current: i64,
-) -> Result<Option<i64>, sqlx::Error> {
-    sqlx::query_scalar(
+) -> rusqlite::Result<Option<i64>> {
+    c.prepare_cached(
         "SELECT w.step_id FROM step_work w \
          WHERE w.annotator_id = ?1 AND w.step_id <> ?2 AND w.last_saved_at_ms IS NOT NULL \
            AND w.last_saved_at_ms <= COALESCE((SELECT last_saved_at_ms FROM step_work \
                WHERE annotator_id = ?1 AND step_id = ?2), 9223372036854775807) \
          ORDER BY w.last_saved_at_ms DESC, w.step_id DESC LIMIT 1",
-    )
-    .bind(annotator)
-    .bind(current)
-    .fetch_optional(pool)
-    .await
+    )?
+    .query_row([annotator, current], |r| r.get(0))
+    .optional()
 }
 
 /// One row of an annotator's own label history.
-#[derive(Debug, Clone, sqlx::FromRow)]
+#[derive(Debug, Clone)]
 pub struct HistoryRow {
     /// Frontier letter.
     pub letter: String,
@@ -474,20 +352,26 @@ pub struct HistoryRow {
 }
 
 /// The annotator's own history on one step, newest first.
-pub async fn my_history(
-    pool: &SqlitePool,
+pub fn my_history(
+    c: &Connection,
     step_id: i64,
     annotator: i64,
-) -> Result<Vec<HistoryRow>, sqlx::Error> {
-    sqlx::query_as::<_, HistoryRow>(
+) -> rusqlite::Result<Vec<HistoryRow>> {
+    c.prepare_cached(
         "SELECT f.letter, h.old_label, h.new_label, h.source, h.changed_at_ms \
          FROM label_history h JOIN frontiers f ON f.id = h.frontier_id \
          WHERE f.step_id = ? AND h.annotator_id = ? ORDER BY h.id DESC",
-    )
-    .bind(step_id)
-    .bind(annotator)
-    .fetch_all(pool)
-    .await
+    )?
+    .query_map([step_id, annotator], |r| {
+        Ok(HistoryRow {
+            letter: r.get(0)?,
+            old_label: r.get(1)?,
+            new_label: r.get(2)?,
+            source: r.get(3)?,
+            changed_at_ms: r.get(4)?,
+        })
+    })?
+    .collect()
 }
 
 /// Counts behind the progress bar and `GET /api/progress`.
@@ -504,15 +388,16 @@ pub struct Counts {
 }
 
 /// Overall step counts.
-pub async fn counts(pool: &SqlitePool, per_step: u32) -> Result<Counts, sqlx::Error> {
-    let (steps, done, partial): (i64, i64, i64) = sqlx::query_as(
-        "SELECT (SELECT count(*) FROM steps), \
-                (SELECT count(*) FROM step_fill WHERE done >= ?1), \
-                (SELECT count(*) FROM step_fill WHERE done > 0 AND done < ?1)",
-    )
-    .bind(i64::from(per_step))
-    .fetch_one(pool)
-    .await?;
+pub fn counts(c: &Connection, per_step: u32) -> rusqlite::Result<Counts> {
+    let (steps, done, partial): (i64, i64, i64) = c
+        .prepare_cached(
+            "SELECT (SELECT count(*) FROM steps), \
+                    (SELECT count(*) FROM step_fill WHERE done >= ?1), \
+                    (SELECT count(*) FROM step_fill WHERE done > 0 AND done < ?1)",
+        )?
+        .query_row([i64::from(per_step)], |r| {
+            Ok((r.get(0)?, r.get(1)?, r.get(2)?))
+        })?;
     Ok(Counts {
         steps,
         steps_done: done,
@@ -522,13 +407,11 @@ pub async fn counts(pool: &SqlitePool, per_step: u32) -> Result<Counts, sqlx::Er
 }
 
 /// Steps this annotator has finished.
-pub async fn my_done(pool: &SqlitePool, annotator: i64) -> Result<i64, sqlx::Error> {
-    sqlx::query_scalar(
+pub fn my_done(c: &Connection, annotator: i64) -> rusqlite::Result<i64> {
+    c.prepare_cached(
         "SELECT count(*) FROM step_label_counts WHERE annotator_id = ? AND n >= needed",
-    )
-    .bind(annotator)
-    .fetch_one(pool)
-    .await
+    )?
+    .query_row([annotator], |r| r.get(0))
 }
 
 /// One annotator's row on the progress page.

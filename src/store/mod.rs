@@ -15,6 +15,7 @@ pub mod adjudication;
 pub mod annotate;
 pub mod backup;
 pub mod dataset;
+pub mod engine;
 pub mod import;
 pub mod labels_csv;
 pub mod queue;

@@ -7,8 +7,8 @@
 //! Never a step whose slots are all taken by others. Every decision runs in one `BEGIN IMMEDIATE`
 //! transaction, so two annotators can never both take the last slot.
 
-use crate::store::now_ms;
-use sqlx::{SqliteConnection, SqlitePool};
+use crate::store::engine::{DbError, Engine};
+use rusqlite::{Connection, OptionalExtension, params};
 
 /// How long a lease lasts; the step page renews it while it is open.
 pub const LEASE_MS: i64 = 10 * 60 * 1000;
@@ -28,32 +28,17 @@ pub enum Access {
     Missing,
 }
 
-/// Whether `annotator` has a label on every frontier of `step`.
-pub async fn done_by(
-    conn: &mut SqliteConnection,
-    step: i64,
-    annotator: i64,
-) -> Result<bool, sqlx::Error> {
-    let n: Option<i64> = sqlx::query_scalar(
-        "SELECT 1 FROM step_label_counts WHERE step_id = ? AND annotator_id = ? AND n >= needed",
-    )
-    .bind(step)
-    .bind(annotator)
-    .fetch_optional(&mut *conn)
-    .await?;
-    Ok(n.is_some())
-}
-
 /// Classifies the annotator's access to a step, inside the caller's transaction (one query).
-pub async fn access(
-    conn: &mut SqliteConnection,
+pub fn access(
+    conn: &Connection,
     step: i64,
     annotator: i64,
     per_step: u32,
     now: i64,
-) -> Result<Access, sqlx::Error> {
-    let row: Option<(bool, bool, i64)> = sqlx::query_as(
-        "SELECT \
+) -> rusqlite::Result<Access> {
+    let row: Option<(bool, bool, i64)> = conn
+        .prepare_cached(
+            "SELECT \
            EXISTS (SELECT 1 FROM step_label_counts c WHERE c.step_id = s.id \
                    AND c.annotator_id = ?2 AND c.n >= c.needed), \
            EXISTS (SELECT 1 FROM step_leases l WHERE l.step_id = s.id \
@@ -66,12 +51,11 @@ pub async fn access(
                                 WHERE c.step_id = l.step_id AND c.annotator_id = l.annotator_id \
                                   AND c.n >= c.needed)) \
          FROM steps s WHERE s.id = ?1",
-    )
-    .bind(step)
-    .bind(annotator)
-    .bind(now)
-    .fetch_optional(&mut *conn)
-    .await?;
+        )?
+        .query_row(params![step, annotator, now], |r| {
+            Ok((r.get(0)?, r.get(1)?, r.get(2)?))
+        })
+        .optional()?;
     Ok(match row {
         None => Access::Missing,
         Some((true, _, _)) => Access::Mine,
@@ -82,104 +66,89 @@ pub async fn access(
 }
 
 /// Takes or renews the annotator's lease on a step and records when they opened it.
-pub async fn take_lease(
-    conn: &mut SqliteConnection,
-    step: i64,
-    annotator: i64,
-    now: i64,
-) -> Result<(), sqlx::Error> {
-    sqlx::query(
+pub fn take_lease(conn: &Connection, step: i64, annotator: i64, now: i64) -> rusqlite::Result<()> {
+    conn.prepare_cached(
         "INSERT INTO step_leases (step_id, annotator_id, expires_at_ms) VALUES (?, ?, ?) \
          ON CONFLICT (step_id, annotator_id) DO UPDATE SET expires_at_ms = excluded.expires_at_ms",
-    )
-    .bind(step)
-    .bind(annotator)
-    .bind(now + LEASE_MS)
-    .execute(&mut *conn)
-    .await?;
-    sqlx::query(
+    )?
+    .execute(params![step, annotator, now + LEASE_MS])?;
+    conn.prepare_cached(
         "INSERT INTO step_work (step_id, annotator_id, opened_at_ms) VALUES (?, ?, ?) \
          ON CONFLICT (step_id, annotator_id) DO NOTHING",
-    )
-    .bind(step)
-    .bind(annotator)
-    .bind(now)
-    .execute(&mut *conn)
-    .await?;
+    )?
+    .execute(params![step, annotator, now])?;
     Ok(())
 }
 
-/// The next step for an annotator, leased to them; `None` when nothing is left for them.
-pub async fn next_step(
-    pool: &SqlitePool,
+/// The next step for an annotator, leased to them (`None`: nothing is left for them), in its own
+/// `BEGIN IMMEDIATE` transaction on `conn` (the web app queues [`next_in`] on its engine instead).
+pub fn next_step(
+    conn: &mut Connection,
     annotator: i64,
     per_step: u32,
-) -> Result<Option<i64>, sqlx::Error> {
-    let mut tx = pool.begin_with("BEGIN IMMEDIATE").await?;
-    let found = next_in(&mut tx, annotator, per_step, now_ms()).await?;
-    tx.commit().await?;
+) -> rusqlite::Result<Option<i64>> {
+    let tx = conn.transaction_with_behavior(rusqlite::TransactionBehavior::Immediate)?;
+    let found = next_in(&tx, annotator, per_step, crate::store::now_ms())?;
+    tx.commit()?;
     Ok(found)
 }
 
-/// The body of [`next_step`], inside the caller's write transaction (the group committer runs
-/// it in a savepoint of a batch).
-pub async fn next_in(
-    conn: &mut SqliteConnection,
+/// The body of [`next_step`], inside the caller's write transaction (the engine runs it in a
+/// savepoint of a group commit).
+pub fn next_in(
+    conn: &Connection,
     annotator: i64,
     per_step: u32,
     now: i64,
-) -> Result<Option<i64>, sqlx::Error> {
+) -> rusqlite::Result<Option<i64>> {
     // Expired leases free their slots (and keep the table small).
-    sqlx::query("DELETE FROM step_leases WHERE expires_at_ms <= ?")
-        .bind(now)
-        .execute(&mut *conn)
-        .await?;
-    let found = pick(&mut *conn, annotator, per_step, now, None).await?;
+    conn.prepare_cached("DELETE FROM step_leases WHERE expires_at_ms <= ?")?
+        .execute([now])?;
+    let found = pick(conn, annotator, per_step, now, None)?;
     if let Some(step) = found {
-        take_lease(&mut *conn, step, annotator, now).await?;
+        take_lease(conn, step, annotator, now)?;
     }
     Ok(found)
 }
 
-/// What `next_step` would hand out after `after`, without leasing it (for prefetching images).
-pub async fn peek_after(
-    pool: &SqlitePool,
+/// What `next` would hand out after `after`, without leasing it (for prefetching images).
+pub fn peek_after(
+    conn: &Connection,
     annotator: i64,
     per_step: u32,
     after: i64,
-) -> Result<Option<i64>, sqlx::Error> {
-    let mut conn = pool.acquire().await?;
-    pick(&mut conn, annotator, per_step, now_ms(), Some(after)).await
+    now: i64,
+) -> rusqlite::Result<Option<i64>> {
+    pick(conn, annotator, per_step, now, Some(after))
 }
 
-async fn pick(
-    conn: &mut SqliteConnection,
+fn pick(
+    conn: &Connection,
     annotator: i64,
     per_step: u32,
     now: i64,
     skip: Option<i64>,
-) -> Result<Option<i64>, sqlx::Error> {
+) -> rusqlite::Result<Option<i64>> {
     let skip = skip.unwrap_or(-1);
     // 1. A step this annotator already holds (page reloaded, or came back from an earlier step).
-    let held: Option<i64> = sqlx::query_scalar(
-        "SELECT l.step_id FROM step_leases l \
+    let held: Option<i64> = conn
+        .prepare_cached(
+            "SELECT l.step_id FROM step_leases l \
          WHERE l.annotator_id = ?1 AND l.expires_at_ms > ?2 AND l.step_id <> ?3 \
            AND NOT EXISTS (SELECT 1 FROM step_label_counts c WHERE c.step_id = l.step_id \
                            AND c.annotator_id = ?1 AND c.n >= c.needed) \
          ORDER BY l.step_id LIMIT 1",
-    )
-    .bind(annotator)
-    .bind(now)
-    .bind(skip)
-    .fetch_optional(&mut *conn)
-    .await?;
+        )?
+        .query_row(params![annotator, now, skip], |r| r.get(0))
+        .optional()?;
     if held.is_some() {
         return Ok(held);
     }
     // 2. Steps others have started (finished by fewer than per_step, or leased): most occupied
     //    first, then in import order.
-    let started: Option<i64> = sqlx::query_scalar(
-        "WITH cand(step_id) AS ( \
+    let started: Option<i64> = conn
+        .prepare_cached(
+"WITH cand(step_id) AS ( \
              SELECT step_id FROM step_fill WHERE done > 0 AND done < ?2 \
              UNION SELECT step_id FROM step_leases WHERE annotator_id <> ?1 AND expires_at_ms > ?3), \
          occ(step_id, taken) AS ( \
@@ -197,75 +166,65 @@ async fn pick(
                                AND c.annotator_id = ?1 AND c.n >= c.needed)) \
          SELECT step_id FROM occ WHERE taken < ?2 AND taken > 0 \
          ORDER BY taken DESC, step_id LIMIT 1",
-    )
-    .bind(annotator)
-    .bind(i64::from(per_step))
-    .bind(now)
-    .bind(skip)
-    .fetch_optional(&mut *conn)
-    .await?;
+        )?
+        .query_row(params![annotator, i64::from(per_step), now, skip], |r| r.get(0))
+        .optional()?;
     if started.is_some() {
         return Ok(started);
     }
     // 3. The first untouched step (nobody finished it, nobody holds it), by the index on
     //    step_fill(done, step_id).
-    sqlx::query_scalar(
-        "SELECT f.step_id FROM step_fill f \
+    conn.prepare_cached(
+"SELECT f.step_id FROM step_fill f \
          WHERE f.done = 0 AND f.step_id <> ?2 \
            AND NOT EXISTS (SELECT 1 FROM step_leases l WHERE l.step_id = f.step_id AND l.expires_at_ms > ?1) \
          ORDER BY f.step_id LIMIT 1",
-    )
-    .bind(now)
-    .bind(skip)
-    .fetch_optional(&mut *conn)
-    .await
+    )?
+    .query_row(params![now, skip], |r| r.get(0))
+    .optional()
 }
 
 /// Opens a step for an annotator (step page or `GET /api/steps/{id}`): takes a lease when the
-/// step has a free slot, renews one they hold. One `BEGIN IMMEDIATE` transaction, only when a
-/// write is needed, taken in the caller's write lane.
+/// step has a free slot, renews nothing otherwise. Read-only in the common case (their own step,
+/// or one `next` just leased them); a lease is taken through the engine's group commit.
 pub async fn open(
-    pool: &SqlitePool,
-    writer: &tokio::sync::Mutex<()>,
+    engine: &Engine,
     step: i64,
     annotator: i64,
     per_step: u32,
-) -> Result<Access, sqlx::Error> {
-    let now = now_ms();
-    {
-        // Fast path, read-only: the annotator's own step or their live lease (the common case:
-        // `next` just leased it).
-        let mut conn = pool.acquire().await?;
-        let a = access(&mut conn, step, annotator, per_step, now).await?;
-        if matches!(a, Access::Mine | Access::Leased | Access::Missing) {
-            return Ok(a);
-        }
+) -> Result<Access, DbError> {
+    let now = crate::store::now_ms();
+    let a = engine
+        .read(move |c| Ok::<_, DbError>(access(c, step, annotator, per_step, now)?))
+        .await?;
+    if a != Access::Free {
+        return Ok(a);
     }
-    let _lane = writer.lock().await;
-    let mut tx = pool.begin_with("BEGIN IMMEDIATE").await?;
-    let a = access(&mut tx, step, annotator, per_step, now).await?;
-    if a == Access::Free {
-        take_lease(&mut tx, step, annotator, now).await?;
-    }
-    tx.commit().await?;
-    Ok(a)
+    engine
+        .write(move |c, now| {
+            let a = access(c, step, annotator, per_step, now)?;
+            if a == Access::Free {
+                take_lease(c, step, annotator, now)?;
+            }
+            Ok::<_, DbError>(a)
+        })
+        .await
 }
 
-/// Renews the annotator's lease while their page is open (heartbeat). Returns false when the
-/// step cannot be held (full, missing, or already finished by them: nothing to reserve).
-pub async fn renew(
-    pool: &SqlitePool,
+/// Renews the annotator's lease while their page is open (heartbeat), inside the caller's write
+/// transaction. Returns false when the step cannot be held (full or missing); true, without a
+/// lease, when they already finished it (nothing to reserve).
+pub fn renew(
+    conn: &Connection,
     step: i64,
     annotator: i64,
     per_step: u32,
-) -> Result<bool, sqlx::Error> {
-    let now = now_ms();
-    let mut tx = pool.begin_with("BEGIN IMMEDIATE").await?;
-    let a = access(&mut tx, step, annotator, per_step, now).await?;
+    now: i64,
+) -> rusqlite::Result<bool> {
+    let a = access(conn, step, annotator, per_step, now)?;
     let ok = matches!(a, Access::Leased | Access::Free);
     if ok {
-        take_lease(&mut tx, step, annotator, now).await?;
+        take_lease(conn, step, annotator, now)?;
     }
-    tx.commit().await?;
     Ok(ok || a == Access::Mine)
 }

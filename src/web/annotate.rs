@@ -56,7 +56,11 @@ async fn home(
     match next {
         Some(step) => Ok(Redirect::to(&format!("/steps/{step}")).into_response()),
         None => {
-            let done = annotate::my_done(state.pool(), user.id).await?;
+            let uid = user.id;
+            let done = state
+                .engine()
+                .read(move |c| Ok::<_, AppError>(annotate::my_done(c, uid)?))
+                .await?;
             Ok(NothingLeft { user, done }.into_response())
         }
     }
@@ -117,15 +121,7 @@ impl StepPage {
 /// Opens a step for this annotator or explains why not.
 async fn open_step(state: &AppState, user: &Account, step_id: i64) -> Result<Access, AppError> {
     require_labeller(user)?;
-    match queue::open(
-        state.lease_pool(),
-        state.writer(),
-        step_id,
-        user.id,
-        state.per_step(),
-    )
-    .await?
-    {
+    match queue::open(state.engine(), step_id, user.id, state.per_step()).await? {
         Access::Missing => Err(AppError::NotFound),
         Access::Full => Err(AppError::Conflict(
             "this step already has all the annotators it needs".into(),
@@ -141,14 +137,20 @@ async fn step_page(
     Path(step_id): Path<i64>,
 ) -> Result<Response, PageError> {
     let access = open_step(&state, &user, step_id).await?;
-    let pool = state.pool();
-    let view = annotate::step_view(pool, step_id, user.id)
-        .await?
-        .ok_or(AppError::NotFound)?;
-    let prev = annotate::previous_step(pool, user.id, step_id).await?;
-    let history = annotate::my_history(pool, step_id, user.id).await?;
-    let my_done = annotate::my_done(pool, user.id).await?;
-    let counts = annotate::counts(pool, state.per_step()).await?;
+    let (uid, per_step) = (user.id, state.per_step());
+    let (view, prev, history, my_done, counts) = state
+        .engine()
+        .read(move |c| {
+            let view = annotate::step_view(c, step_id, uid)?.ok_or(AppError::NotFound)?;
+            Ok::<_, AppError>((
+                view,
+                annotate::previous_step(c, uid, step_id)?,
+                annotate::my_history(c, step_id, uid)?,
+                annotate::my_done(c, uid)?,
+                annotate::counts(c, per_step)?,
+            ))
+        })
+        .await?;
     let percent = (counts.steps_done * 100)
         .checked_div(counts.steps)
         .unwrap_or(100);
@@ -246,8 +248,11 @@ async fn heartbeat(
     Path(step_id): Path<i64>,
 ) -> Result<Json<serde_json::Value>, AppError> {
     require_labeller(&user)?;
-    let _lane = state.writer().lock().await;
-    let held = queue::renew(state.lease_pool(), step_id, user.id, state.per_step()).await?;
+    let (uid, per_step) = (user.id, state.per_step());
+    let held = state
+        .engine()
+        .write(move |c, now| Ok::<_, AppError>(queue::renew(c, step_id, uid, per_step, now)?))
+        .await?;
     if held {
         Ok(Json(json!({"held": true})))
     } else {
@@ -263,11 +268,18 @@ async fn prefetch(
     Path(step_id): Path<i64>,
 ) -> Result<Json<serde_json::Value>, AppError> {
     require_labeller(&user)?;
-    let next = queue::peek_after(state.lease_pool(), user.id, state.per_step(), step_id).await?;
+    let (uid, per_step) = (user.id, state.per_step());
+    let view = state
+        .engine()
+        .read(move |c| {
+            match queue::peek_after(c, uid, per_step, step_id, crate::store::now_ms())? {
+                Some(next) => Ok::<_, AppError>(annotate::step_view(c, next, uid)?),
+                None => Ok(None),
+            }
+        })
+        .await?;
     let mut urls = Vec::new();
-    if let Some(next) = next
-        && let Some(view) = annotate::step_view(state.pool(), next, user.id).await?
-    {
+    if let Some(view) = view {
         if let Some(m) = &view.map_sha256 {
             urls.push(format!("/images/{m}"));
         }

@@ -53,15 +53,7 @@ async fn step(
     Path(step_id): Path<i64>,
 ) -> Result<Json<Value>, AppError> {
     require_labeller(&user)?;
-    match queue::open(
-        state.lease_pool(),
-        state.writer(),
-        step_id,
-        user.id,
-        state.per_step(),
-    )
-    .await?
-    {
+    match queue::open(state.engine(), step_id, user.id, state.per_step()).await? {
         Access::Missing => return Err(AppError::NotFound),
         Access::Full => {
             return Err(AppError::Conflict(
@@ -70,7 +62,10 @@ async fn step(
         }
         _ => {}
     }
-    let view = annotate::step_view(state.pool(), step_id, user.id)
+    let uid = user.id;
+    let view = state
+        .engine()
+        .read(move |c| Ok::<_, AppError>(annotate::step_view(c, step_id, uid)?))
         .await?
         .ok_or(AppError::NotFound)?;
     let frontiers: Vec<Value> = cards(&view)
@@ -131,8 +126,13 @@ async fn progress(
     State(state): State<AppState>,
     ApiUser(user): ApiUser,
 ) -> Result<Json<Value>, AppError> {
-    let counts = annotate::counts(state.pool(), state.per_step()).await?;
-    let mine = annotate::my_done(state.pool(), user.id).await?;
+    let (uid, per_step) = (user.id, state.per_step());
+    let (counts, mine) = state
+        .engine()
+        .read(move |c| {
+            Ok::<_, AppError>((annotate::counts(c, per_step)?, annotate::my_done(c, uid)?))
+        })
+        .await?;
     Ok(Json(json!({
         "annotator": user.name,
         "mine": {"steps_done": mine},

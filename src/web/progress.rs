@@ -60,7 +60,11 @@ async fn progress(
         return Err(AppError::Forbidden("the progress page is for admin accounts").into());
     }
     let pool = state.pool();
-    let counts = annotate::counts(pool, state.per_step()).await?;
+    let per_step = state.per_step();
+    let counts = state
+        .engine()
+        .read(move |c| Ok::<_, AppError>(annotate::counts(c, per_step)?))
+        .await?;
     let mut rows = Vec::new();
     for s in annotate::annotator_stats(pool).await? {
         let median = annotate::median_seconds(pool, &s.name).await?;

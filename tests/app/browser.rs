@@ -198,7 +198,7 @@ async fn label_by_keyboard_blind_second_annotator_and_no_third() {
     )
     .await
     .unwrap();
-    let app = web::router(AppState::new(t.pool.clone(), t.data.clone(), 2, None));
+    let app = web::router(AppState::new(t.pool.clone(), t.data.clone(), 2, None).unwrap());
     let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
     let base = format!("http://{}", listener.local_addr().unwrap());
     let server = tokio::spawn(async move { axum::serve(listener, app).await });
@@ -310,7 +310,7 @@ async fn label_by_keyboard_blind_second_annotator_and_no_third() {
         .await
         .unwrap()
         .unwrap();
-    let carl_step = queue::next_step(&t.pool, carl.id, 2).await.unwrap();
+    let carl_step = queue::next_step(&mut t.conn(), carl.id, 2).unwrap();
     assert!(carl_step.is_some());
     assert_ne!(carl_step, Some(first));
 

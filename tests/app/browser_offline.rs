@@ -73,7 +73,7 @@ async fn a_save_while_the_server_is_down_is_sent_when_it_returns_and_html_stays_
         l.local_addr().unwrap()
     };
     let base = format!("http://{addr}");
-    let state = AppState::new(t.pool.clone(), t.data.clone(), 2, None);
+    let state = AppState::new(t.pool.clone(), t.data.clone(), 2, None).unwrap();
     let (stop, handle) = serve(state.clone(), addr).await;
 
     let c = driver.session("offline").await;

@@ -32,7 +32,7 @@ async fn sixteen_tasks_eight_annotators_nothing_lost_or_duplicated() {
     )
     .await
     .unwrap();
-    let app = web::router(AppState::new(t.pool.clone(), t.data.clone(), 2, None));
+    let app = web::router(AppState::new(t.pool.clone(), t.data.clone(), 2, None).unwrap());
     let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
     let base = format!("http://{}", listener.local_addr().unwrap());
     let server = tokio::spawn(async move { axum::serve(listener, app).await });

@@ -20,6 +20,13 @@ pub async fn fresh_data() -> TestData {
     TestData { dir, data, pool }
 }
 
+impl TestData {
+    /// A plain rusqlite connection to the test database (for the hot-path store functions).
+    pub fn conn(&self) -> rusqlite::Connection {
+        ptp_calib::store::engine::connect(&self.data.db_path()).expect("connect")
+    }
+}
+
 /// The `ptp-calib` binary built for this test run.
 pub fn bin() -> PathBuf {
     PathBuf::from(env!("CARGO_BIN_EXE_ptp-calib"))

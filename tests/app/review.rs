@@ -54,7 +54,7 @@ async fn app(steps: u32, labelled: bool) -> App {
     .await
     .expect("synth");
     let exports = t.dir.path().join("exports");
-    let router = web::router(AppState::new(t.pool.clone(), t.data.clone(), 2, None))
+    let router = web::router(AppState::new(t.pool.clone(), t.data.clone(), 2, None).unwrap())
         .layer(Extension(ExportsDir(exports.clone())));
     App { t, router, exports }
 }

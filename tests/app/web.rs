@@ -40,12 +40,8 @@ pub async fn app_with(steps: u32, per_step: u32, ecdf: Option<Ecdf>) -> App {
     )
     .await
     .expect("synth");
-    let router = web::router(AppState::new(
-        t.pool.clone(),
-        t.data.clone(),
-        per_step,
-        ecdf,
-    ));
+    let router =
+        web::router(AppState::new(t.pool.clone(), t.data.clone(), per_step, ecdf).expect("engine"));
     App { t, router }
 }
 
@@ -1156,14 +1152,12 @@ async fn queue_counts_labels_from_any_writer() {
     )
     .await
     .unwrap();
-    let counts = ptp_calib::store::annotate::counts(&t.pool, 2)
-        .await
-        .unwrap();
+    let counts = ptp_calib::store::annotate::counts(&t.conn(), 2).unwrap();
     assert_eq!(
         (counts.steps, counts.steps_done, counts.steps_partial),
         (10, 10, 0)
     );
-    let router = web::router(AppState::new(t.pool.clone(), t.data.clone(), 2, None));
+    let router = web::router(AppState::new(t.pool.clone(), t.data.clone(), 2, None).unwrap());
     let app = App { t, router };
     let carl = app.user("carl", "annotator").await;
     assert_eq!(
@@ -1177,9 +1171,7 @@ async fn queue_counts_labels_from_any_writer() {
         .await
         .unwrap();
     assert_eq!(r.rows_affected(), 1);
-    let counts = ptp_calib::store::annotate::counts(&app.t.pool, 2)
-        .await
-        .unwrap();
+    let counts = ptp_calib::store::annotate::counts(&app.t.conn(), 2).unwrap();
     assert_eq!((counts.steps_done, counts.steps_partial), (9, 1));
     assert_eq!(app.next(&carl).await, Some(1));
 }
@@ -1196,16 +1188,12 @@ async fn a_step_is_done_only_when_every_frontier_is_labelled() {
         .unwrap();
     assert_eq!(app.next(&ana).await, Some(1));
     assert_eq!(
-        ptp_calib::store::annotate::my_done(&app.t.pool, ana.id)
-            .await
-            .unwrap(),
+        ptp_calib::store::annotate::my_done(&app.t.conn(), ana.id).unwrap(),
         0
     );
     assert_eq!(app.put(&ana, 1, &["A"], None).await.0, StatusCode::OK);
     assert_eq!(
-        ptp_calib::store::annotate::my_done(&app.t.pool, ana.id)
-            .await
-            .unwrap(),
+        ptp_calib::store::annotate::my_done(&app.t.conn(), ana.id).unwrap(),
         1
     );
     assert_eq!(app.next(&ana).await, None);
