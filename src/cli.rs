@@ -391,6 +391,10 @@ pub enum BenchCmd {
         /// Seconds to run.
         #[arg(long, default_value_t = 30)]
         seconds: u64,
+        /// Steps in the synthetic store (each takes two label PUTs; the run fails rather than
+        /// run out of steps).
+        #[arg(long, default_value_t = 32_000)]
+        steps: u32,
     },
     /// Agreement and export on a generated store.
     Export {

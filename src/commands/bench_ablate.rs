@@ -27,7 +27,7 @@ async fn bench(reps: u32, root: &std::path::Path) -> anyhow::Result<()> {
         ..Default::default()
     };
     let t = Instant::now();
-    synth::generate(&pool, &data, &spec).await?;
+    synth::generate(&data, &spec).await?;
     let steps = dataset::load(&pool).await?;
     pool.close().await;
     let gen_s = t.elapsed().as_secs_f64();

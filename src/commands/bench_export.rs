@@ -41,7 +41,6 @@ async fn bench(root: &std::path::Path, steps: u32) -> anyhow::Result<()> {
     let pool = store::open(&data).await?;
     let t = Instant::now();
     synth::generate(
-        &pool,
         &data,
         &synth::SynthSpec {
             steps,

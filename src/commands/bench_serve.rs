@@ -1,7 +1,8 @@
 //! `ptp-calib bench serve`: simulated annotators against a live server on loopback.
 //!
 //! Starts the server in-process on `127.0.0.1:0` over a temporary data folder holding a
-//! synthetic store of 10,000 steps × 7 frontiers, then:
+//! synthetic store (`--steps`, default 32,000 steps × 7 frontiers: the demo dataset's 96 steps
+//! would be used up by 32 annotators in a tenth of a second), then:
 //! 1. measures the step page's server time (the router called directly, no network) on that
 //!    store;
 //! 2. runs `clients` annotators for `seconds`, each looping `GET /api/next` → `GET /steps/{id}`
@@ -21,7 +22,6 @@ use std::collections::BTreeSet;
 use std::time::{Duration, Instant};
 use tower::ServiceExt;
 
-const STEPS: u32 = 10_000;
 const FRONTIERS: u32 = 7;
 const PER_STEP: u32 = 2;
 
@@ -56,10 +56,11 @@ struct ClientStats {
     put: Vec<Duration>,
     acks: Vec<Ack>,
     errors: u64,
+    ran_out: bool,
 }
 
 /// Runs the benchmark and prints its figures.
-pub async fn run(clients: u32, seconds: u64) -> anyhow::Result<()> {
+pub async fn run(clients: u32, seconds: u64, steps: u32) -> anyhow::Result<()> {
     let root = std::env::temp_dir().join(format!(
         "ptp-bench-serve-{}-{}",
         std::process::id(),
@@ -71,10 +72,9 @@ pub async fn run(clients: u32, seconds: u64) -> anyhow::Result<()> {
     eprintln!("database: {} (synchronous=FULL)", data.db_path().display());
     let t = Instant::now();
     synth::generate(
-        &pool,
         &data,
         &SynthSpec {
-            steps: STEPS,
+            steps,
             frontiers_per_step: FRONTIERS,
             annotators: vec![],
             disagreement: 0.0,
@@ -83,7 +83,7 @@ pub async fn run(clients: u32, seconds: u64) -> anyhow::Result<()> {
     )
     .await?;
     eprintln!(
-        "synthetic store: {STEPS} steps x {FRONTIERS} frontiers in {:.1}s",
+        "synthetic store: {steps} steps x {FRONTIERS} frontiers in {:.1}s",
         t.elapsed().as_secs_f64()
     );
     let state = AppState::new(pool.clone(), data.clone(), PER_STEP, None)?;
@@ -124,7 +124,7 @@ pub async fn run(clients: u32, seconds: u64) -> anyhow::Result<()> {
     }
     page_times.sort();
     println!(
-        "step page server time, {STEPS} steps in store: median {:.2} ms, p99 {:.2} ms ({} requests, router called in-process)",
+        "step page server time, {steps} steps in store: median {:.2} ms, p99 {:.2} ms ({} requests, router called in-process)",
         percentile_ms(&page_times, 50.0),
         percentile_ms(&page_times, 99.0),
         page_times.len()
@@ -163,6 +163,7 @@ pub async fn run(clients: u32, seconds: u64) -> anyhow::Result<()> {
     // 2. The load.
     let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await?;
     let addr = listener.local_addr()?;
+    let app_after = app.clone();
     let server = tokio::spawn(async move { axum::serve(listener, app).await });
     let base = format!("http://{addr}");
     let mut accounts_ = Vec::new();
@@ -176,6 +177,7 @@ pub async fn run(clients: u32, seconds: u64) -> anyhow::Result<()> {
         let sid = accounts::open_session(&pool, id).await?;
         accounts_.push((id, token, format!("{}={sid}", web::auth::COOKIE)));
     }
+    let (first_id, first_cookie) = (accounts_[0].0, accounts_[0].2.clone());
     let http = reqwest::Client::builder()
         .pool_max_idle_per_host(clients as usize * 2)
         .build()?;
@@ -198,6 +200,7 @@ pub async fn run(clients: u32, seconds: u64) -> anyhow::Result<()> {
         all.put.extend(s.put);
         all.acks.extend(s.acks);
         all.errors += s.errors;
+        all.ran_out |= s.ran_out;
     }
     let elapsed = start.elapsed().as_secs_f64();
     server.abort();
@@ -231,6 +234,41 @@ pub async fn run(clients: u32, seconds: u64) -> anyhow::Result<()> {
         (all.next.len() + all.put.len()) as f64 / batches.max(1) as f64
     );
 
+    // The step page again, after the load: one annotator reopening their own labelled steps
+    // (their labels, history and "previous step" now come from a store with weeks' worth of
+    // writes in it).
+    let theirs: Vec<i64> = all
+        .acks
+        .iter()
+        .filter(|a| a.annotator == first_id)
+        .map(|a| a.step)
+        .take(500)
+        .collect();
+    let mut reopen = Vec::with_capacity(theirs.len());
+    for &id in &theirs {
+        let req = Request::get(format!("/steps/{id}"))
+            .header(header::COOKIE, &first_cookie)
+            .body(Body::empty())
+            .expect("request");
+        let t = Instant::now();
+        let r = app_after.clone().oneshot(req).await?;
+        let ok = r.status().is_success();
+        let _ = axum::body::to_bytes(r.into_body(), usize::MAX).await?;
+        reopen.push(t.elapsed());
+        if !ok {
+            bail!("reopening step {id} after the load failed");
+        }
+    }
+    reopen.sort();
+    println!(
+        "step page server time after the load, {} labels in store, an annotator reopening their own steps: median {:.2} ms, p99 {:.2} ms ({} requests, in-process)",
+        all.acks.len() * FRONTIERS as usize,
+        percentile_ms(&reopen, 50.0),
+        percentile_ms(&reopen, 99.0),
+        reopen.len()
+    );
+    drop(app_after);
+
     // 3. Nothing lost, nothing duplicated.
     let (lost, dup, over) = verify(&pool, &all.acks, probe_labels).await?;
     let integrity: String = sqlx::query_scalar("PRAGMA integrity_check")
@@ -240,6 +278,9 @@ pub async fn run(clients: u32, seconds: u64) -> anyhow::Result<()> {
         "  verification: {lost} lost or wrong, {dup} duplicated, {over} steps over {PER_STEP} annotators, integrity_check {integrity}"
     );
     pool.close().await;
+    if all.ran_out {
+        bail!("the store ran out of steps before the time was up: raise --steps");
+    }
     if lost + dup + over > 0 || integrity != "ok" || all.errors > 0 {
         bail!("verification failed");
     }
@@ -272,6 +313,7 @@ async fn client(
         let v: serde_json::Value = r.json().await?;
         s.next.push(t.elapsed());
         let Some(step) = v["step_id"].as_i64() else {
+            s.ran_out = true;
             break;
         };
         let t = Instant::now();

@@ -95,9 +95,11 @@ async fn run_async(command: Command, ctx: Ctx) -> anyhow::Result<()> {
         Command::Bench(BenchCmd::Export { steps }) => bench_export::run(steps).await,
         Command::Serve(args) => serve::run(&args, &ctx).await,
         Command::Annotators(cmd) => annotators::run(&cmd, &ctx).await,
-        Command::Bench(BenchCmd::Serve { clients, seconds }) => {
-            bench_serve::run(clients, seconds).await
-        }
+        Command::Bench(BenchCmd::Serve {
+            clients,
+            seconds,
+            steps,
+        }) => bench_serve::run(clients, seconds, steps).await,
         Command::Import(args) => import::run(&args, &ctx).await,
         Command::Status(args) => status::run(&args, &ctx).await,
         Command::Demo(args) => demo::run(&args),

@@ -90,8 +90,10 @@ pub fn step_view(
         .collect::<rusqlite::Result<_>>()?;
     view.labels = c
         .prepare_cached(
-            "SELECT f.letter, l.label FROM labels l JOIN frontiers f ON f.id = l.frontier_id \
-             WHERE f.step_id = ? AND l.annotator_id = ?",
+            // CROSS JOIN keeps the step's frontiers as the outer loop: the planner would otherwise
+            // walk every label of the annotator (O(their work) per page instead of O(frontiers)).
+            "SELECT f.letter, l.label FROM frontiers f CROSS JOIN labels l \
+             ON l.frontier_id = f.id WHERE f.step_id = ? AND l.annotator_id = ?",
         )?
         .query_map([step_id, annotator], |r| Ok((r.get(0)?, r.get(1)?)))?
         .collect::<rusqlite::Result<_>>()?;
@@ -358,8 +360,9 @@ pub fn my_history(
     annotator: i64,
 ) -> rusqlite::Result<Vec<HistoryRow>> {
     c.prepare_cached(
+        // Frontiers of the step first (CROSS JOIN fixes the order), as in `step_view`.
         "SELECT f.letter, h.old_label, h.new_label, h.source, h.changed_at_ms \
-         FROM label_history h JOIN frontiers f ON f.id = h.frontier_id \
+         FROM frontiers f CROSS JOIN label_history h ON h.frontier_id = f.id \
          WHERE f.step_id = ? AND h.annotator_id = ? ORDER BY h.id DESC",
     )?
     .query_map([step_id, annotator], |r| {
@@ -391,9 +394,11 @@ pub struct Counts {
 pub fn counts(c: &Connection, per_step: u32) -> rusqlite::Result<Counts> {
     let (steps, done, partial): (i64, i64, i64) = c
         .prepare_cached(
-            "SELECT (SELECT count(*) FROM steps), \
-                    (SELECT count(*) FROM step_fill WHERE done >= ?1), \
-                    (SELECT count(*) FROM step_fill WHERE done > 0 AND done < ?1)",
+            // The histogram of migration 0004: a few rows, whatever the store's size.
+            "SELECT COALESCE(sum(steps), 0), \
+                    COALESCE(sum(CASE WHEN done >= ?1 THEN steps END), 0), \
+                    COALESCE(sum(CASE WHEN done > 0 AND done < ?1 THEN steps END), 0) \
+             FROM fill_histogram",
         )?
         .query_row([i64::from(per_step)], |r| {
             Ok((r.get(0)?, r.get(1)?, r.get(2)?))

@@ -79,9 +79,6 @@ pub fn connect(db_path: &Path) -> rusqlite::Result<Connection> {
 fn connect_reader(db_path: &Path) -> rusqlite::Result<Connection> {
     let c = connect(db_path)?;
     c.pragma_update(None, "query_only", true)?;
-    // Every commit elsewhere resets a WAL reader's page cache; mapped pages make the re-reads
-    // of the database file cheap.
-    c.pragma_update(None, "mmap_size", 256i64 << 20)?;
     Ok(c)
 }
 

@@ -6,8 +6,8 @@ use crate::store::{DataDir, now_ms};
 use anyhow::Context;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
+use rusqlite::params;
 use sha2::{Digest, Sha256};
-use sqlx::SqlitePool;
 
 /// What to generate.
 #[derive(Debug, Clone)]
@@ -55,9 +55,18 @@ fn tiny_png() -> Vec<u8> {
     out.into_inner()
 }
 
-/// Writes a synthetic run into an empty store. Labels correlate with the VLM score (low scores
-/// are more often bad), like real ones; the result is the same for the same spec.
-pub async fn generate(pool: &SqlitePool, data: &DataDir, spec: &SynthSpec) -> anyhow::Result<()> {
+/// Writes a synthetic run into an empty store (the data folder's database, created and
+/// migrated by [`crate::store::open`]). Labels correlate with the VLM score (low scores are more
+/// often bad), like real ones; the result is the same for the same spec. One transaction, on a
+/// blocking thread.
+pub async fn generate(data: &DataDir, spec: &SynthSpec) -> anyhow::Result<()> {
+    let (data, spec) = (data.clone(), spec.clone());
+    tokio::task::spawn_blocking(move || generate_blocking(&data, &spec))
+        .await
+        .context("synthetic store generator")?
+}
+
+fn generate_blocking(data: &DataDir, spec: &SynthSpec) -> anyhow::Result<()> {
     let mut rng = ChaCha8Rng::seed_from_u64(spec.seed);
     let png = tiny_png();
     let sha = hex::encode(Sha256::digest(&png));
@@ -69,104 +78,94 @@ pub async fn generate(pool: &SqlitePool, data: &DataDir, spec: &SynthSpec) -> an
     std::fs::write(&thumb, &png).context("write synthetic thumbnail")?;
     let thumb_sha = hex::encode(Sha256::digest(&png));
 
-    let mut tx = pool.begin().await?;
+    let mut conn = crate::store::engine::connect(&data.db_path())?;
+    let tx = conn.transaction_with_behavior(rusqlite::TransactionBehavior::Immediate)?;
     let now = now_ms();
-    sqlx::query("INSERT OR IGNORE INTO images (sha256, mime, width, height, size_bytes, thumb_sha256) VALUES (?, 'image/png', 1, 1, ?, ?)")
-        .bind(&sha)
-        .bind(png.len() as i64)
-        .bind(&thumb_sha)
-        .execute(&mut *tx)
-        .await?;
-    let run_id: i64 = sqlx::query_scalar(
-        "INSERT INTO runs (name, source, dataset, notes, run_json_sha256, imported_at_ms) VALUES (?, 'synthetic', 'synthetic', NULL, '', ?) RETURNING id",
-    )
-    .bind(format!("synthetic-{}", spec.seed))
-    .bind(now)
-    .fetch_one(&mut *tx)
-    .await?;
+    tx.execute(
+        "INSERT OR IGNORE INTO images (sha256, mime, width, height, size_bytes, thumb_sha256) \
+         VALUES (?, 'image/png', 1, 1, ?, ?)",
+        params![&sha, png.len() as i64, &thumb_sha],
+    )?;
+    let run_id: i64 = tx.query_row(
+        "INSERT INTO runs (name, source, dataset, notes, run_json_sha256, imported_at_ms) \
+         VALUES (?, 'synthetic', 'synthetic', NULL, '', ?) RETURNING id",
+        params![format!("synthetic-{}", spec.seed), now],
+        |r| r.get(0),
+    )?;
     let mut annotator_ids = Vec::new();
     for name in &spec.annotators {
         let token: [u8; 16] = rng.random();
-        let id: i64 = sqlx::query_scalar(
-            "INSERT INTO annotators (name, role, token_sha256, created_at_ms) VALUES (?, 'annotator', ?, ?) RETURNING id",
-        )
-        .bind(name)
-        .bind(hex::encode(Sha256::digest(token)))
-        .bind(now)
-        .fetch_one(&mut *tx)
-        .await?;
+        let id: i64 = tx.query_row(
+            "INSERT INTO annotators (name, role, token_sha256, created_at_ms) \
+             VALUES (?, 'annotator', ?, ?) RETURNING id",
+            params![name, hex::encode(Sha256::digest(token)), now],
+            |r| r.get(0),
+        )?;
         annotator_ids.push(id);
     }
-    let episodes = spec.steps.div_ceil(8);
-    let mut made = 0;
-    for e in 0..episodes {
-        let category = CATEGORIES[e as usize % CATEGORIES.len()];
-        let episode_id: i64 = sqlx::query_scalar(
-            "INSERT INTO episodes (run_id, episode_id, scene_id, question, answer, category, content_sha256) VALUES (?, ?, 'synthetic', ?, NULL, ?, '') RETURNING id",
-        )
-        .bind(run_id)
-        .bind(format!("synth-{e:05}"))
-        .bind(format!("Synthetic question {e}?"))
-        .bind(category)
-        .fetch_one(&mut *tx)
-        .await?;
-        for t in 0..8 {
-            if made == spec.steps {
-                break;
-            }
-            made += 1;
-            let step_id: i64 = sqlx::query_scalar(
-                "INSERT INTO steps (episode_id, step) VALUES (?, ?) RETURNING id",
-            )
-            .bind(episode_id)
-            .bind(t)
-            .fetch_one(&mut *tx)
-            .await?;
-            let logits: Vec<f64> = (0..spec.frontiers_per_step)
-                .map(|_| rng.random_range(-4.0..4.0))
-                .collect();
-            let scores = step_scores(Signal::Logits(&logits)).expect("finite logits");
-            for (i, (z, s)) in logits.iter().zip(&scores).enumerate() {
-                let letter = ((b'A' + i as u8) as char).to_string();
-                let distance: f64 = rng.random_range(0.5..12.0);
-                let fid: i64 = sqlx::query_scalar(
-                    "INSERT INTO frontiers (step_id, position, letter, image_sha256, logit, score, distance_m, distance_source) VALUES (?, ?, ?, ?, ?, ?, ?, 'logged') RETURNING id",
-                )
-                .bind(step_id)
-                .bind(i as i64)
-                .bind(&letter)
-                .bind(&sha)
-                .bind(z)
-                .bind(s)
-                .bind(distance)
-                .fetch_one(&mut *tx)
-                .await?;
-                let first_bad = rng.random_bool((1.0 - s).clamp(0.05, 0.95));
-                for (k, aid) in annotator_ids.iter().enumerate() {
-                    let bad = if k > 0 && rng.random_bool(spec.disagreement) {
-                        !first_bad
-                    } else {
-                        first_bad
-                    };
-                    let label = if bad { "bad" } else { "not_bad" };
-                    sqlx::query("INSERT INTO labels (frontier_id, annotator_id, label, updated_at_ms) VALUES (?, ?, ?, ?)")
-                        .bind(fid)
-                        .bind(aid)
-                        .bind(label)
-                        .bind(now)
-                        .execute(&mut *tx)
-                        .await?;
-                    sqlx::query("INSERT INTO label_history (frontier_id, annotator_id, old_label, new_label, source, changed_at_ms) VALUES (?, ?, NULL, ?, 'import', ?)")
-                        .bind(fid)
-                        .bind(aid)
-                        .bind(label)
-                        .bind(now)
-                        .execute(&mut *tx)
-                        .await?;
+    {
+        let mut episode_insert = tx.prepare(
+            "INSERT INTO episodes (run_id, episode_id, scene_id, question, answer, category, content_sha256) \
+             VALUES (?, ?, 'synthetic', ?, NULL, ?, '') RETURNING id",
+        )?;
+        let mut step_insert =
+            tx.prepare("INSERT INTO steps (episode_id, step) VALUES (?, ?) RETURNING id")?;
+        let mut frontier_insert = tx.prepare(
+            "INSERT INTO frontiers (step_id, position, letter, image_sha256, logit, score, distance_m, distance_source) \
+             VALUES (?, ?, ?, ?, ?, ?, ?, 'logged') RETURNING id",
+        )?;
+        let mut label_insert = tx.prepare(
+            "INSERT INTO labels (frontier_id, annotator_id, label, updated_at_ms) VALUES (?, ?, ?, ?)",
+        )?;
+        let mut history_insert = tx.prepare(
+            "INSERT INTO label_history (frontier_id, annotator_id, old_label, new_label, source, changed_at_ms) \
+             VALUES (?, ?, NULL, ?, 'import', ?)",
+        )?;
+        let episodes = spec.steps.div_ceil(8);
+        let mut made = 0;
+        for e in 0..episodes {
+            let category = CATEGORIES[e as usize % CATEGORIES.len()];
+            let episode_id: i64 = episode_insert.query_row(
+                params![
+                    run_id,
+                    format!("synth-{e:05}"),
+                    format!("Synthetic question {e}?"),
+                    category
+                ],
+                |r| r.get(0),
+            )?;
+            for t in 0..8 {
+                if made == spec.steps {
+                    break;
+                }
+                made += 1;
+                let step_id: i64 = step_insert.query_row(params![episode_id, t], |r| r.get(0))?;
+                let logits: Vec<f64> = (0..spec.frontiers_per_step)
+                    .map(|_| rng.random_range(-4.0..4.0))
+                    .collect();
+                let scores = step_scores(Signal::Logits(&logits)).expect("finite logits");
+                for (i, (z, s)) in logits.iter().zip(&scores).enumerate() {
+                    let letter = ((b'A' + i as u8) as char).to_string();
+                    let distance: f64 = rng.random_range(0.5..12.0);
+                    let fid: i64 = frontier_insert.query_row(
+                        params![step_id, i as i64, &letter, &sha, z, s, distance],
+                        |r| r.get(0),
+                    )?;
+                    let first_bad = rng.random_bool((1.0 - s).clamp(0.05, 0.95));
+                    for (k, aid) in annotator_ids.iter().enumerate() {
+                        let bad = if k > 0 && rng.random_bool(spec.disagreement) {
+                            !first_bad
+                        } else {
+                            first_bad
+                        };
+                        let label = if bad { "bad" } else { "not_bad" };
+                        label_insert.execute(params![fid, aid, label, now])?;
+                        history_insert.execute(params![fid, aid, label, now])?;
+                    }
                 }
             }
         }
     }
-    tx.commit().await?;
+    tx.commit()?;
     Ok(())
 }

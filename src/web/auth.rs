@@ -170,7 +170,10 @@ async fn login_page(
     };
     match accounts::by_token(state.pool(), &token).await? {
         Some(account) => {
-            let sid = accounts::open_session(state.pool(), account.id).await?;
+            let sid = {
+                let _lane = state.writer().lock().await;
+                accounts::open_session(state.pool(), account.id).await?
+            };
             Ok((
                 [
                     (header::SET_COOKIE, session_cookie(&sid)),
@@ -209,7 +212,10 @@ async fn login_post(
         .unwrap_or(raw);
     match accounts::by_token(state.pool(), token).await? {
         Some(account) => {
-            let sid = accounts::open_session(state.pool(), account.id).await?;
+            let sid = {
+                let _lane = state.writer().lock().await;
+                accounts::open_session(state.pool(), account.id).await?
+            };
             Ok((
                 [(header::SET_COOKIE, session_cookie(&sid))],
                 Redirect::to("/"),
@@ -233,6 +239,7 @@ async fn logout(
     headers: HeaderMap,
 ) -> Result<Response, PageError> {
     if let Some(sid) = session_id(&headers) {
+        let _lane = state.writer().lock().await;
         accounts::close_session(state.pool(), &sid).await?;
     }
     Ok((

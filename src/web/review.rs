@@ -544,7 +544,10 @@ async fn adjudicate_post(
         }
         .into());
     }
-    let changed = adjudication::decide_all(state.pool(), user.id, &decisions).await?;
+    let changed = {
+        let _lane = state.writer().lock().await;
+        adjudication::decide_all(state.pool(), user.id, &decisions).await?
+    };
     let then_next = fields.iter().any(|(k, v)| k == "then" && v == "next");
     if then_next {
         let to = match next_in_queue(&state, step_id).await? {

@@ -84,7 +84,6 @@ async fn agreement_json_on_the_hand_built_store() {
 async fn agreement_on_a_synthetic_store() {
     let t = fresh_data().await;
     synth::generate(
-        &t.pool,
         &t.data,
         &synth::SynthSpec {
             steps: 400,

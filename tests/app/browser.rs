@@ -186,7 +186,6 @@ async fn label_by_keyboard_blind_second_annotator_and_no_third() {
     let Some(driver) = driver() else { return };
     let t = fresh_data().await;
     generate(
-        &t.pool,
         &t.data,
         &SynthSpec {
             steps: 4,

@@ -61,7 +61,7 @@ async fn a_save_while_the_server_is_down_is_sent_when_it_returns_and_html_stays_
         disagreement: 0.0,
         seed: 3,
     };
-    generate(&t.pool, &t.data, &spec).await.unwrap();
+    generate(&t.data, &spec).await.unwrap();
     sqlx::query("UPDATE episodes SET question = '<b id=\"pwn\">Where</b><img src=x onerror=\"document.title=''pwned''\"> is it?'")
         .execute(&t.pool)
         .await

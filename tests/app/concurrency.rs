@@ -20,7 +20,6 @@ struct Ack {
 async fn sixteen_tasks_eight_annotators_nothing_lost_or_duplicated() {
     let t = fresh_data().await;
     generate(
-        &t.pool,
         &t.data,
         &SynthSpec {
             steps: 120,

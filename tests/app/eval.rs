@@ -18,7 +18,7 @@ async fn store(steps: u32) -> (TestData, Vec<StepRecord>) {
         frontiers_per_step: 6,
         ..Default::default()
     };
-    synth::generate(&t.pool, &t.data, &spec).await.unwrap();
+    synth::generate(&t.data, &spec).await.unwrap();
     let records = dataset::load(&t.pool).await.unwrap();
     (t, records)
 }

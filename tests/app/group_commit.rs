@@ -20,7 +20,6 @@ fn req(step_id: i64, annotator: i64, bad: &[&str]) -> SaveRequest {
 async fn a_failing_save_does_not_take_the_batch_down_and_caps_hold_inside_a_batch() {
     let t = fresh_data().await;
     synth::generate(
-        &t.pool,
         &t.data,
         &synth::SynthSpec {
             steps: 2,

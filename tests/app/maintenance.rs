@@ -8,7 +8,6 @@ use std::process::Command;
 async fn backup_restore_round_trip_and_check() {
     let t = fresh_data().await;
     synth::generate(
-        &t.pool,
         &t.data,
         &synth::SynthSpec {
             steps: 24,
@@ -63,7 +62,6 @@ async fn backup_restore_round_trip_and_check() {
 async fn check_reports_damaged_and_missing_images() {
     let t = fresh_data().await;
     synth::generate(
-        &t.pool,
         &t.data,
         &synth::SynthSpec {
             steps: 8,

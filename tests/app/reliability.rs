@@ -136,7 +136,7 @@ async fn synthetic_store(steps: u32, frontiers: u32) -> (tempfile::TempDir, Data
         annotators: vec![],
         ..Default::default()
     };
-    synth::generate(&t.pool, &t.data, &spec)
+    synth::generate(&t.data, &spec)
         .await
         .expect("synthetic store");
     t.pool.close().await;

@@ -37,7 +37,6 @@ struct User {
 async fn app(steps: u32, labelled: bool) -> App {
     let t = fresh_data().await;
     generate(
-        &t.pool,
         &t.data,
         &SynthSpec {
             steps,

@@ -13,7 +13,7 @@ async fn synthetic_store_loads_back_whole() {
         frontiers_per_step: 5,
         ..Default::default()
     };
-    synth::generate(&t.pool, &t.data, &spec).await.unwrap();
+    synth::generate(&t.data, &spec).await.unwrap();
     let steps = dataset::load(&t.pool).await.unwrap();
     assert_eq!(steps.len(), 20);
     assert!(steps.iter().all(|s| s.frontiers.len() == 5));

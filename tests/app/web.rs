@@ -28,7 +28,6 @@ pub struct User {
 pub async fn app_with(steps: u32, per_step: u32, ecdf: Option<Ecdf>) -> App {
     let t = fresh_data().await;
     generate(
-        &t.pool,
         &t.data,
         &SynthSpec {
             steps,
@@ -1140,7 +1139,6 @@ async fn queue_counts_labels_from_any_writer() {
     // count for the queue and the progress figures, through the triggers of migration 0003.
     let t = fresh_data().await;
     generate(
-        &t.pool,
         &t.data,
         &SynthSpec {
             steps: 10,
@@ -1174,6 +1172,36 @@ async fn queue_counts_labels_from_any_writer() {
     let counts = ptp_calib::store::annotate::counts(&app.t.conn(), 2).unwrap();
     assert_eq!((counts.steps_done, counts.steps_partial), (9, 1));
     assert_eq!(app.next(&carl).await, Some(1));
+    assert_eq!(app.put(&carl, 1, &["A"], None).await.0, StatusCode::OK);
+    // The histogram behind the counts (migration 0004) agrees with counting the tables.
+    let direct = |c: &rusqlite::Connection| -> (i64, i64, i64) {
+        c.query_row(
+            "SELECT (SELECT count(*) FROM steps), \
+                    (SELECT count(*) FROM step_fill WHERE done >= 2), \
+                    (SELECT count(*) FROM step_fill WHERE done > 0 AND done < 2)",
+            [],
+            |r| Ok((r.get(0)?, r.get(1)?, r.get(2)?)),
+        )
+        .unwrap()
+    };
+    let c = app.t.conn();
+    let counts = ptp_calib::store::annotate::counts(&c, 2).unwrap();
+    assert_eq!(
+        (counts.steps, counts.steps_done, counts.steps_partial),
+        direct(&c)
+    );
+    assert_eq!((counts.steps_done, counts.steps_partial), (10, 0));
+    c.execute(
+        "DELETE FROM labels WHERE annotator_id = (SELECT id FROM annotators WHERE name = 'ana')",
+        [],
+    )
+    .unwrap();
+    let counts = ptp_calib::store::annotate::counts(&c, 2).unwrap();
+    assert_eq!(
+        (counts.steps, counts.steps_done, counts.steps_partial),
+        direct(&c)
+    );
+    assert_eq!((counts.steps_done, counts.steps_partial), (0, 10));
 }
 
 #[tokio::test]
