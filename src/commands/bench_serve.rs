@@ -284,6 +284,30 @@ pub async fn run(clients: u32, seconds: u64, steps: u32) -> anyhow::Result<()> {
     if lost + dup + over > 0 || integrity != "ok" || all.errors > 0 {
         bail!("verification failed");
     }
+    // The web app's targets (32 annotators for 30 s on this 2-core machine).
+    let rate = all.acks.len() as f64 / elapsed;
+    let targets = [
+        (
+            "step page server time median <= 5 ms",
+            percentile_ms(&page_times, 50.0) <= 5.0,
+        ),
+        (
+            "step page p99 < 50 ms under load",
+            percentile_ms(&all.page, 99.0) < 50.0,
+        ),
+        (
+            "label PUT p99 < 50 ms under load",
+            percentile_ms(&all.put, 99.0) < 50.0,
+        ),
+        (">= 500 label PUTs/s", rate >= 500.0),
+    ];
+    let missed: Vec<&str> = targets.iter().filter(|t| !t.1).map(|t| t.0).collect();
+    for (what, met) in &targets {
+        println!("  target {what}: {}", if *met { "met" } else { "MISSED" });
+    }
+    if !missed.is_empty() {
+        bail!("targets missed: {}", missed.join("; "));
+    }
     Ok(())
 }
 
