@@ -114,7 +114,8 @@ pub struct ServeArgs {
     /// Prepare the demo dataset (and demo accounts) first when the data folder is empty.
     #[arg(long)]
     pub demo: bool,
-    /// Base URL printed in login links (default: http://ADDR).
+    /// Base URL printed in login links (default: http://ADDR); an https:// URL (a TLS proxy in
+    /// front) also marks session cookies Secure.
     #[arg(long)]
     pub base_url: Option<String>,
 }

@@ -43,7 +43,10 @@ pub async fn run(args: &ServeArgs, ctx: &Ctx) -> anyhow::Result<()> {
     println!("listening on http://{addr}");
     let closer = pool.clone();
     let state = AppState::new(pool, ctx.data.clone(), args.per_step, ecdf)
-        .context("cannot start the database engine")?;
+        .context("cannot start the database engine")?
+        // Behind a TLS proxy (`--base-url https://…`) the session cookie must not travel in the
+        // clear.
+        .with_secure_cookies(base.starts_with("https://"));
     eprintln!(
         "ptp-calib serving {} on http://{addr} ({} annotators per step{})",
         ctx.data.root().display(),

@@ -133,10 +133,16 @@ impl<S: Send + Sync> FromRequestParts<S> for SameOrigin {
     }
 }
 
-fn session_cookie(sid: &str) -> String {
+/// The session cookie; `Secure` when the app is served over HTTPS (`serve --base-url https://…`).
+fn session_cookie(state: &AppState, sid: &str) -> String {
     format!(
-        "{COOKIE}={sid}; Path=/; HttpOnly; SameSite=Strict; Max-Age={}",
-        accounts::SESSION_MS / 1000
+        "{COOKIE}={sid}; Path=/; HttpOnly; SameSite=Strict; Max-Age={}{}",
+        accounts::SESSION_MS / 1000,
+        if state.secure_cookies() {
+            "; Secure"
+        } else {
+            ""
+        }
     )
 }
 
@@ -176,7 +182,7 @@ async fn login_page(
             };
             Ok((
                 [
-                    (header::SET_COOKIE, session_cookie(&sid)),
+                    (header::SET_COOKIE, session_cookie(&state, &sid)),
                     (header::CACHE_CONTROL, "no-store".to_string()),
                 ],
                 LoggedIn { name: account.name },
@@ -217,7 +223,7 @@ async fn login_post(
                 accounts::open_session(state.pool(), account.id).await?
             };
             Ok((
-                [(header::SET_COOKIE, session_cookie(&sid))],
+                [(header::SET_COOKIE, session_cookie(&state, &sid))],
                 Redirect::to("/"),
             )
                 .into_response())
@@ -245,7 +251,14 @@ async fn logout(
     Ok((
         [(
             header::SET_COOKIE,
-            format!("{COOKIE}=; Path=/; HttpOnly; SameSite=Strict; Max-Age=0"),
+            format!(
+                "{COOKIE}=; Path=/; HttpOnly; SameSite=Strict; Max-Age=0{}",
+                if state.secure_cookies() {
+                    "; Secure"
+                } else {
+                    ""
+                }
+            ),
         )],
         Redirect::to("/login"),
     )

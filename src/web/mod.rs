@@ -43,6 +43,7 @@ struct Inner {
     per_step: u32,
     ecdf: Option<Ecdf>,
     on_empty: OnEmpty,
+    secure_cookies: bool,
 }
 
 impl AppState {
@@ -63,8 +64,21 @@ impl AppState {
                 per_step: per_step.max(1),
                 ecdf,
                 on_empty: OnEmpty::KeepAll,
+                secure_cookies: false,
             }),
         })
+    }
+    /// Marks session cookies `Secure` (the app is reached over HTTPS, e.g. behind a TLS proxy).
+    /// Call right after [`AppState::new`], before the state is shared.
+    pub fn with_secure_cookies(mut self, on: bool) -> Self {
+        if let Some(inner) = Arc::get_mut(&mut self.inner) {
+            inner.secure_cookies = on;
+        }
+        self
+    }
+    /// Whether session cookies carry `Secure`.
+    pub fn secure_cookies(&self) -> bool {
+        self.inner.secure_cookies
     }
     /// Saves labels through the group commit; answers once the save is durable.
     pub async fn save(&self, req: saving::SaveRequest) -> Result<saving::Saved, saving::SaveError> {

@@ -266,6 +266,7 @@ async fn login_link_sets_a_strict_httponly_cookie_storing_only_a_hash() {
     let cookie = h[header::SET_COOKIE].to_str().unwrap().to_string();
     assert!(cookie.contains("HttpOnly"), "{cookie}");
     assert!(cookie.contains("SameSite=Strict"), "{cookie}");
+    assert!(!cookie.contains("Secure"), "plain HTTP: {cookie}");
     let pair = cookie.split(';').next().unwrap().to_string();
     let sid = pair.split_once('=').unwrap().1.to_string();
     let stored: Vec<String> = sqlx::query_scalar("SELECT id_sha256 FROM sessions")
@@ -1225,4 +1226,28 @@ async fn a_step_is_done_only_when_every_frontier_is_labelled() {
         1
     );
     assert_eq!(app.next(&ana).await, None);
+}
+
+#[tokio::test]
+async fn cookies_are_secure_when_served_over_https() {
+    let t = fresh_data().await;
+    let token = accounts::create(&t.pool, "ana", "annotator").await.unwrap();
+    let state = AppState::new(t.pool.clone(), t.data.clone(), 2, None)
+        .unwrap()
+        .with_secure_cookies(true);
+    let app = App {
+        t,
+        router: web::router(state),
+    };
+    let (s, h, _) = app
+        .send(
+            Request::get(format!("/login?token={token}"))
+                .body(Body::empty())
+                .unwrap(),
+        )
+        .await;
+    assert_eq!(s, StatusCode::OK);
+    let cookie = h[header::SET_COOKIE].to_str().unwrap();
+    assert!(cookie.contains("; Secure"), "{cookie}");
+    assert!(cookie.contains("HttpOnly") && cookie.contains("SameSite=Strict"));
 }
