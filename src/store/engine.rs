@@ -146,7 +146,8 @@ impl Engine {
     /// Queues a write for the next group commit (at once, in call order) and returns its answer,
     /// which arrives once the write is durable. `f` gets the connection, inside the batch's
     /// transaction and its own savepoint, and the batch's time (Unix ms); returning `Err` rolls
-    /// back its statements alone.
+    /// back its statements alone. `f` runs on the writer thread and must not own a clone of the
+    /// engine (dropping the last one there would make the thread wait for itself).
     pub fn write<T, E, F>(&self, f: F) -> impl Future<Output = Result<T, E>> + Send + 'static
     where
         T: Send + 'static,
