@@ -282,6 +282,18 @@ pub fn parse_episode(folder: &str, text: &str) -> Result<Episode, Vec<Problem>> 
     let scene_id = optional_string(&obj, "scene_id", "", &mut p);
     let answer = optional_string(&obj, "answer", "", &mut p);
     let category = optional_string(&obj, "category", "", &mut p);
+    // The overall row of the evaluation tables is named `all`: a category of that name would
+    // be indistinguishable from it.
+    if category.as_deref() == Some(crate::calib::eval::ALL) {
+        p.add(
+            "category",
+            format!(
+                "{:?} is reserved: it names the overall row of the evaluation \
+                 tables (SPEC section 9); use another name",
+                crate::calib::eval::ALL
+            ),
+        );
+    }
     let mut steps = Vec::new();
     match obj.get("steps") {
         None | Some(Value::Null) => p.add("steps", "is required"),
@@ -661,6 +673,20 @@ mod tests {
                 "steps[2].frontiers[1].confidence: must be in (0, 1], got 1.5",
             ]
         );
+    }
+
+    #[test]
+    fn the_overall_category_name_is_reserved() {
+        let text = r#"{"episode_id": "e", "question": "q?", "category": "all",
+            "steps": [{"step": 0, "frontiers": [{"id":"A","image":"a.png","logit":1}]}]}"#;
+        assert_eq!(
+            errs(text),
+            [
+                "category: \"all\" is reserved: it names the overall row of the evaluation tables (SPEC section 9); use another name"
+            ]
+        );
+        let ok = text.replace(r#""all""#, r#""All rooms""#);
+        assert!(parse_episode("e", &ok).is_ok());
     }
 
     #[test]
