@@ -396,6 +396,9 @@ pub enum BenchCmd {
         /// run out of steps).
         #[arg(long, default_value_t = 32_000)]
         steps: u32,
+        /// Report the targets without failing when one is missed (smoke runs, debug builds).
+        #[arg(long)]
+        ignore_targets: bool,
     },
     /// Agreement and export on a generated store.
     Export {

@@ -59,8 +59,11 @@ struct ClientStats {
     ran_out: bool,
 }
 
-/// Runs the benchmark and prints its figures.
-pub async fn run(clients: u32, seconds: u64, steps: u32) -> anyhow::Result<()> {
+/// Runs the benchmark and prints its figures; with `enforce`, fails when a target is missed.
+pub async fn run(clients: u32, seconds: u64, steps: u32, enforce: bool) -> anyhow::Result<()> {
+    if clients == 0 || steps == 0 {
+        bail!("--clients and --steps must be at least 1");
+    }
     let root = std::env::temp_dir().join(format!(
         "ptp-bench-serve-{}-{}",
         std::process::id(),
@@ -305,7 +308,7 @@ pub async fn run(clients: u32, seconds: u64, steps: u32) -> anyhow::Result<()> {
     for (what, met) in &targets {
         println!("  target {what}: {}", if *met { "met" } else { "MISSED" });
     }
-    if !missed.is_empty() {
+    if enforce && !missed.is_empty() {
         bail!("targets missed: {}", missed.join("; "));
     }
     Ok(())

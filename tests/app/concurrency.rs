@@ -180,3 +180,40 @@ async fn sixteen_tasks_eight_annotators_nothing_lost_or_duplicated() {
         .unwrap();
     assert_eq!(ok, "ok");
 }
+
+/// `bench serve` itself (the load command behind the README's web figures) keeps working: a
+/// short run with a few clients verifies its writes and prints every figure.
+#[test]
+fn bench_serve_runs_and_verifies_its_writes() {
+    let out = std::process::Command::new(crate::helpers::bin())
+        .args([
+            "bench",
+            "serve",
+            "--seconds",
+            "1",
+            "--clients",
+            "4",
+            "--steps",
+            "3000",
+        ])
+        .arg("--ignore-targets")
+        .output()
+        .unwrap();
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        out.status.success(),
+        "{stdout}\n{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    for want in [
+        "step page server time, 3000 steps in store: median",
+        "PUT /api/steps/{id}/labels",
+        "label PUTs/s:",
+        "group commits:",
+        "step page server time after the load",
+        "verification: 0 lost or wrong, 0 duplicated, 0 steps over 2 annotators, integrity_check ok",
+        "target >= 500 label PUTs/s:",
+    ] {
+        assert!(stdout.contains(want), "missing {want:?} in:\n{stdout}");
+    }
+}
