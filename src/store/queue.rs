@@ -148,7 +148,7 @@ fn pick(
     //    first, then in import order.
     let started: Option<i64> = conn
         .prepare_cached(
-"WITH cand(step_id) AS ( \
+            "WITH cand(step_id) AS ( \
              SELECT step_id FROM step_fill WHERE done > 0 AND done < ?2 \
              UNION SELECT step_id FROM step_leases WHERE annotator_id <> ?1 AND expires_at_ms > ?3), \
          occ(step_id, taken) AS ( \
@@ -175,7 +175,7 @@ fn pick(
     // 3. The first untouched step (nobody finished it, nobody holds it), by the index on
     //    step_fill(done, step_id).
     conn.prepare_cached(
-"SELECT f.step_id FROM step_fill f \
+        "SELECT f.step_id FROM step_fill f \
          WHERE f.done = 0 AND f.step_id <> ?2 \
            AND NOT EXISTS (SELECT 1 FROM step_leases l WHERE l.step_id = f.step_id AND l.expires_at_ms > ?1) \
          ORDER BY f.step_id LIMIT 1",
