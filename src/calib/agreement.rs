@@ -343,40 +343,47 @@ pub struct PairAgreement {
     pub a: String,
     /// Second annotator.
     pub b: String,
-    /// Frontiers labelled by both.
-    pub items: u64,
-    /// Share of items with the same label.
-    pub percent_agreement: Option<f64>,
-    /// Share of *bad* among both annotators' labels of the shared items.
-    pub prevalence_bad: Option<f64>,
-    /// Cohen's κ, null when undefined.
-    pub cohen_kappa: Option<f64>,
-    /// Why κ is null.
-    pub cohen_kappa_reason: Option<&'static str>,
-    /// The counts, a's label first.
-    pub confusion: Confusion,
+    /// Their figures over the frontiers both labelled (serialised inline).
+    #[serde(flatten)]
+    pub figures: Figures,
 }
 
-/// Agreement of the top pair within one category.
+/// The figures of one pair of annotators over the items they share: a pair's whole, or the top
+/// pair within one category.
 ///
 /// ```
 /// use ptp_calib::calib::agreement::{agreement, AgreementOptions};
 /// assert!(agreement(&[], &AgreementOptions::default()).by_category.is_empty());
 /// ```
 #[derive(Debug, Clone, PartialEq, Serialize)]
-pub struct CategoryAgreement {
-    /// Shared items in the category.
+pub struct Figures {
+    /// Shared items.
     pub items: u64,
     /// Share of items with the same label.
     pub percent_agreement: Option<f64>,
-    /// Share of *bad* among the pair's labels.
+    /// Share of *bad* among the pair's labels of the shared items.
     pub prevalence_bad: Option<f64>,
     /// Cohen's κ, null when undefined.
     pub cohen_kappa: Option<f64>,
     /// Why κ is null.
     pub cohen_kappa_reason: Option<&'static str>,
-    /// The counts.
+    /// The counts, the first annotator's label first.
     pub confusion: Confusion,
+}
+
+impl Figures {
+    /// The figures of a confusion matrix.
+    pub fn of(c: Confusion) -> Self {
+        let (cohen_kappa, cohen_kappa_reason) = kappa_parts(&c);
+        Figures {
+            items: c.items(),
+            percent_agreement: c.percent_agreement(),
+            prevalence_bad: c.prevalence_bad(),
+            cohen_kappa,
+            cohen_kappa_reason,
+            confusion: c,
+        }
+    }
 }
 
 /// The full agreement report, serialised as SPEC section 7's JSON (with extra fields).
@@ -429,7 +436,7 @@ pub struct Agreement {
     pub pairs: Vec<PairAgreement>,
     /// The top pair per category (frontiers of episodes without a category are counted only at
     /// the top level).
-    pub by_category: BTreeMap<String, CategoryAgreement>,
+    pub by_category: BTreeMap<String, Figures>,
 }
 
 fn kappa_parts(c: &Confusion) -> (Option<f64>, Option<&'static str>) {
@@ -571,16 +578,10 @@ pub fn agreement(steps: &[StepRecord], opts: &AgreementOptions) -> Agreement {
     for i in 0..k {
         for j in i + 1..k {
             let c = pair_conf[i * k + j];
-            let (cohen_kappa, cohen_kappa_reason) = kappa_parts(&c);
             pairs.push(PairAgreement {
                 a: names[i].to_string(),
                 b: names[j].to_string(),
-                items: c.items(),
-                percent_agreement: c.percent_agreement(),
-                prevalence_bad: c.prevalence_bad(),
-                cohen_kappa,
-                cohen_kappa_reason,
-                confusion: c,
+                figures: Figures::of(c),
             });
             if top.is_none_or(|(ti, tj)| c.items() > pair_conf[ti * k + tj].items()) {
                 top = Some((i, j));
@@ -649,20 +650,7 @@ pub fn agreement(steps: &[StepRecord], opts: &AgreementOptions) -> Agreement {
     };
     let by_category = cats
         .into_iter()
-        .map(|(cat, c)| {
-            let (cohen_kappa, cohen_kappa_reason) = kappa_parts(&c);
-            (
-                cat,
-                CategoryAgreement {
-                    items: c.items(),
-                    percent_agreement: c.percent_agreement(),
-                    prevalence_bad: c.prevalence_bad(),
-                    cohen_kappa,
-                    cohen_kappa_reason,
-                    confusion: c,
-                },
-            )
-        })
+        .map(|(cat, c)| (cat, Figures::of(c)))
         .collect();
     Agreement {
         annotators: vec![names[ta].to_string(), names[tb].to_string()],
@@ -925,7 +913,7 @@ mod tests {
             Some(Undefined::NoPairableValues.reason())
         );
         assert_eq!(r.pairs.len(), 1);
-        assert_eq!(r.pairs[0].items, 0);
+        assert_eq!(r.pairs[0].figures.items, 0);
     }
 
     #[test]
@@ -1010,9 +998,9 @@ mod tests {
             .map(|p| ((p.a.clone(), p.b.clone()), p))
             .collect();
         // ana–ben share frontiers 1A, 1B, 2B; ana–cy 1A, 2A, 2B; ben–cy 1A, 1C, 2B.
-        assert_eq!(by[&("ana".into(), "ben".into())].items, 3);
-        assert_eq!(by[&("ana".into(), "cy".into())].items, 3);
-        assert_eq!(by[&("ben".into(), "cy".into())].items, 3);
+        assert_eq!(by[&("ana".into(), "ben".into())].figures.items, 3);
+        assert_eq!(by[&("ana".into(), "cy".into())].figures.items, 3);
+        assert_eq!(by[&("ben".into(), "cy".into())].figures.items, 3);
         // A tie in shared items goes to the first pair by name.
         assert_eq!(r.annotators, vec!["ana", "ben"]);
         assert_eq!(
@@ -1025,8 +1013,8 @@ mod tests {
             }
         );
         let ac = by[&("ana".into(), "cy".into())];
-        assert_eq!(ac.confusion.not_bad_bad, 1);
-        assert_eq!(ac.percent_agreement, Some(2.0 / 3.0));
+        assert_eq!(ac.figures.confusion.not_bad_bad, 1);
+        assert_eq!(ac.figures.percent_agreement, Some(2.0 / 3.0));
         // α over every label, by hand. Pairable units (m ≥ 2) and their bad/not-bad counts:
         // 1A (3,0), 1B (1,1), 1C (0,2), 2A (1,1), 2B (0,3); 2C has one label and is dropped.
         // n = 3+2+2+2+3 = 12; off-diagonal coincidences: 1B 2/1 + 2A 2/1 = 4;

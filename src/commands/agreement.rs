@@ -99,9 +99,9 @@ pub fn table(r: &Agreement) -> String {
                 "  {} × {}: {} items, agreement {}, kappa {}",
                 p.a,
                 p.b,
-                p.items,
-                num(p.percent_agreement),
-                num(p.cohen_kappa)
+                p.figures.items,
+                num(p.figures.percent_agreement),
+                num(p.figures.cohen_kappa)
             );
         }
     }

@@ -31,7 +31,7 @@ use super::AppState;
 use super::auth::{PageUser, SameOrigin};
 use super::error::{AppError, PageError};
 use crate::calib::agreement::{
-    Agreement, AgreementOptions, Confusion, Disagreement, agreement, disagreements,
+    Agreement, AgreementOptions, Confusion, Disagreement, Figures, agreement, disagreements,
 };
 use crate::calib::policy::{Label, Policy};
 use crate::export::{self, DEFAULT_TARGET_EPSILON, ExportError, Manifest, Precision};
@@ -229,6 +229,18 @@ pub struct Row {
     pub kappa: Figure,
 }
 
+impl Row {
+    fn of(name: String, f: &Figures) -> Self {
+        Row {
+            name,
+            items: f.items,
+            percent: percent(f.percent_agreement),
+            prevalence: percent(f.prevalence_bad),
+            kappa: figure(f.cohen_kappa, f.cohen_kappa_reason),
+        }
+    }
+}
+
 // ---------------------------------------------------------------------------------------------
 // Agreement page.
 
@@ -280,24 +292,12 @@ async fn agreement_page(
     let pairs = report
         .pairs
         .iter()
-        .map(|p| Row {
-            name: format!("{} – {}", p.a, p.b),
-            items: p.items,
-            percent: percent(p.percent_agreement),
-            prevalence: percent(p.prevalence_bad),
-            kappa: figure(p.cohen_kappa, p.cohen_kappa_reason),
-        })
+        .map(|p| Row::of(format!("{} – {}", p.a, p.b), &p.figures))
         .collect();
     let categories = report
         .by_category
         .iter()
-        .map(|(name, c)| Row {
-            name: name.clone(),
-            items: c.items,
-            percent: percent(c.percent_agreement),
-            prevalence: percent(c.prevalence_bad),
-            kappa: figure(c.cohen_kappa, c.cohen_kappa_reason),
-        })
+        .map(|(name, c)| Row::of(name.clone(), c))
         .collect();
     let total_disagreements = disagreements.len();
     let undecided = disagreements

@@ -307,7 +307,7 @@ async fn agreement_page_shows_the_cores_figures() {
         }
         assert!(body.contains(&format!(
             "data-value=\"{}\"",
-            report.pairs[0].cohen_kappa.unwrap()
+            report.pairs[0].figures.cohen_kappa.unwrap()
         )));
     }
 }
