@@ -27,7 +27,8 @@ pub fn router() -> Router<AppState> {
         .route("/mine", get(mine))
 }
 
-fn require_labeller(a: &Account) -> Result<(), AppError> {
+/// 403 unless the account labels steps (annotators and adjudicators).
+pub(super) fn require_labeller(a: &Account) -> Result<(), AppError> {
     if a.labels() {
         Ok(())
     } else {
@@ -118,8 +119,9 @@ impl StepPage {
     }
 }
 
-/// Opens a step for this annotator or explains why not.
-async fn open_step(state: &AppState, user: &Account, step_id: i64) -> Result<Access, AppError> {
+/// Opens a step for this annotator (a labeller) or explains why not: 404 for no such step, 409
+/// when it has all the annotators it needs. The step page and `GET /api/steps/{id}` both use it.
+pub(super) async fn open_step(state: &AppState, user: &Account, step_id: i64) -> Result<Access, AppError> {
     require_labeller(user)?;
     match queue::open(state.engine(), step_id, user.id, state.per_step()).await? {
         Access::Missing => Err(AppError::NotFound),

@@ -2,14 +2,12 @@
 //! annotator is always the token's owner, so writing on someone else's behalf is impossible.
 
 use super::AppState;
-use super::annotate::cards;
+use super::annotate::{cards, open_step, require_labeller};
 use super::auth::ApiUser;
 use super::error::AppError;
 use crate::calib::holm::Alpha;
 use crate::prune_line::{ImageAccess, Scratch, answer, parse_step};
-use crate::store::accounts::Account;
 use crate::store::annotate::{self, Source};
-use crate::store::queue::{self, Access};
 use axum::extract::rejection::JsonRejection;
 use axum::extract::{Path, Query, State};
 use axum::routing::{get, post, put};
@@ -28,16 +26,6 @@ pub fn router() -> Router<AppState> {
         .fallback(|| async { AppError::NotFound })
 }
 
-fn require_labeller(a: &Account) -> Result<(), AppError> {
-    if a.labels() {
-        Ok(())
-    } else {
-        Err(AppError::Forbidden(
-            "only annotator and adjudicator accounts label steps",
-        ))
-    }
-}
-
 async fn next(
     State(state): State<AppState>,
     ApiUser(user): ApiUser,
@@ -52,16 +40,7 @@ async fn step(
     ApiUser(user): ApiUser,
     Path(step_id): Path<i64>,
 ) -> Result<Json<Value>, AppError> {
-    require_labeller(&user)?;
-    match queue::open(state.engine(), step_id, user.id, state.per_step()).await? {
-        Access::Missing => return Err(AppError::NotFound),
-        Access::Full => {
-            return Err(AppError::Conflict(
-                "this step already has all the annotators it needs".into(),
-            ));
-        }
-        _ => {}
-    }
+    open_step(&state, &user, step_id).await?;
     let uid = user.id;
     let view = state
         .engine()
