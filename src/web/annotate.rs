@@ -121,7 +121,11 @@ impl StepPage {
 
 /// Opens a step for this annotator (a labeller) or explains why not: 404 for no such step, 409
 /// when it has all the annotators it needs. The step page and `GET /api/steps/{id}` both use it.
-pub(super) async fn open_step(state: &AppState, user: &Account, step_id: i64) -> Result<Access, AppError> {
+pub(super) async fn open_step(
+    state: &AppState,
+    user: &Account,
+    step_id: i64,
+) -> Result<Access, AppError> {
     require_labeller(user)?;
     match queue::open(state.engine(), step_id, user.id, state.per_step()).await? {
         Access::Missing => Err(AppError::NotFound),

@@ -133,17 +133,45 @@ impl<S: Send + Sync> FromRequestParts<S> for SameOrigin {
     }
 }
 
-/// The session cookie; `Secure` when the app is served over HTTPS (`serve --base-url https://…`).
-fn session_cookie(state: &AppState, sid: &str) -> String {
+/// A `Set-Cookie` value for the session cookie (`Max-Age=0` clears it); `Secure` when the app is
+/// served over HTTPS (`serve --base-url https://…`).
+fn session_cookie(state: &AppState, value: &str, max_age_s: i64) -> String {
     format!(
-        "{COOKIE}={sid}; Path=/; HttpOnly; SameSite=Strict; Max-Age={}{}",
-        accounts::SESSION_MS / 1000,
+        "{COOKIE}={value}; Path=/; HttpOnly; SameSite=Strict; Max-Age={max_age_s}{}",
         if state.secure_cookies() {
             "; Secure"
         } else {
             ""
         }
     )
+}
+
+/// Opens a browser session for the token's live account: the account and its session cookie
+/// (`Set-Cookie` value), or `None` for an unknown or revoked token.
+async fn start_session(
+    state: &AppState,
+    token: &str,
+) -> Result<Option<(Account, String)>, AppError> {
+    let Some(account) = accounts::by_token(state.pool(), token).await? else {
+        return Ok(None);
+    };
+    let sid = {
+        let _lane = state.writer().lock().await;
+        accounts::open_session(state.pool(), account.id).await?
+    };
+    let cookie = session_cookie(state, &sid, accounts::SESSION_MS / 1000);
+    Ok(Some((account, cookie)))
+}
+
+/// 401 with the login page and why.
+fn bad_token() -> Response {
+    (
+        StatusCode::UNAUTHORIZED,
+        LoginPage {
+            error: Some("That token is not valid (or has been revoked)."),
+        },
+    )
+        .into_response()
 }
 
 #[derive(Template, WebTemplate)]
@@ -174,28 +202,16 @@ async fn login_page(
     let Some(token) = q.token.filter(|t| !t.trim().is_empty()) else {
         return Ok(LoginPage { error: None }.into_response());
     };
-    match accounts::by_token(state.pool(), &token).await? {
-        Some(account) => {
-            let sid = {
-                let _lane = state.writer().lock().await;
-                accounts::open_session(state.pool(), account.id).await?
-            };
-            Ok((
-                [
-                    (header::SET_COOKIE, session_cookie(&state, &sid)),
-                    (header::CACHE_CONTROL, "no-store".to_string()),
-                ],
-                LoggedIn { name: account.name },
-            )
-                .into_response())
-        }
-        None => Ok((
-            StatusCode::UNAUTHORIZED,
-            LoginPage {
-                error: Some("That token is not valid (or has been revoked)."),
-            },
+    match start_session(&state, &token).await? {
+        Some((account, cookie)) => Ok((
+            [
+                (header::SET_COOKIE, cookie),
+                (header::CACHE_CONTROL, "no-store".to_string()),
+            ],
+            LoggedIn { name: account.name },
         )
             .into_response()),
+        None => Ok(bad_token()),
     }
 }
 
@@ -216,25 +232,11 @@ async fn login_post(
         .split_once("token=")
         .map(|(_, t)| t.split('&').next().unwrap_or(t))
         .unwrap_or(raw);
-    match accounts::by_token(state.pool(), token).await? {
-        Some(account) => {
-            let sid = {
-                let _lane = state.writer().lock().await;
-                accounts::open_session(state.pool(), account.id).await?
-            };
-            Ok((
-                [(header::SET_COOKIE, session_cookie(&state, &sid))],
-                Redirect::to("/"),
-            )
-                .into_response())
+    match start_session(&state, token).await? {
+        Some((_, cookie)) => {
+            Ok(([(header::SET_COOKIE, cookie)], Redirect::to("/")).into_response())
         }
-        None => Ok((
-            StatusCode::UNAUTHORIZED,
-            LoginPage {
-                error: Some("That token is not valid (or has been revoked)."),
-            },
-        )
-            .into_response()),
+        None => Ok(bad_token()),
     }
 }
 
@@ -249,17 +251,7 @@ async fn logout(
         accounts::close_session(state.pool(), &sid).await?;
     }
     Ok((
-        [(
-            header::SET_COOKIE,
-            format!(
-                "{COOKIE}=; Path=/; HttpOnly; SameSite=Strict; Max-Age=0{}",
-                if state.secure_cookies() {
-                    "; Secure"
-                } else {
-                    ""
-                }
-            ),
-        )],
+        [(header::SET_COOKIE, session_cookie(&state, "", 0))],
         Redirect::to("/login"),
     )
         .into_response())
