@@ -191,6 +191,25 @@ const NEIGH8: [(i64, i64); 8] = [
     (1, 1),
 ];
 
+/// The in-bounds 8-neighbours of cell `i` (row-major, `cols` wide) with, for a diagonal step,
+/// the two side cells it passes between (for the no-corner-cutting rule).
+fn neighbours8(
+    rows: usize,
+    cols: usize,
+    i: usize,
+) -> impl Iterator<Item = (usize, Option<[usize; 2]>)> {
+    let (r, c) = ((i / cols) as i64, (i % cols) as i64);
+    NEIGH8.into_iter().filter_map(move |(dr, dc)| {
+        let (nr, nc) = (r + dr, c + dc);
+        if nr < 0 || nc < 0 || nr >= rows as i64 || nc >= cols as i64 {
+            return None;
+        }
+        let at = |r: i64, c: i64| r as usize * cols + c as usize;
+        let sides = (dr != 0 && dc != 0).then(|| [at(r, nc), at(nr, c)]);
+        Some((at(nr, nc), sides))
+    })
+}
+
 /// Shortest 8-connected path (no corner cutting) over seen free cells; `None` if unreachable.
 fn path_to(
     house: &House,
@@ -209,22 +228,12 @@ fn path_to(
         if i == goal {
             break;
         }
-        let (r, c) = ((i / house.cols) as i64, (i % house.cols) as i64);
-        for (dr, dc) in NEIGH8 {
-            let (nr, nc) = (r + dr, c + dc);
-            if nr < 0 || nc < 0 || nr >= house.rows as i64 || nc >= house.cols as i64 {
-                continue;
-            }
-            let j = nr as usize * house.cols + nc as usize;
+        for (j, sides) in neighbours8(house.rows, house.cols, i) {
             if prev[j] != usize::MAX || !walk(j) {
                 continue;
             }
-            if dr != 0 && dc != 0 {
-                let a = house.idx(r as usize, nc as usize);
-                let b = house.idx(nr as usize, c as usize);
-                if !walk(a) || !walk(b) {
-                    continue;
-                }
+            if sides.is_some_and(|[a, b]| !walk(a) || !walk(b)) {
+                continue;
             }
             prev[j] = i;
             queue.push_back(j);
@@ -284,13 +293,7 @@ fn frontiers(house: &House, known: &[bool], reach: &[bool], k: usize) -> Vec<Vec
         let mut cl = Vec::new();
         while let Some(i) = stack.pop() {
             cl.push(i);
-            let (r, c) = ((i / cols) as i64, (i % cols) as i64);
-            for (dr, dc) in NEIGH8 {
-                let (nr, nc) = (r + dr, c + dc);
-                if nr < 0 || nc < 0 || nr >= rows as i64 || nc >= cols as i64 {
-                    continue;
-                }
-                let j = nr as usize * cols + nc as usize;
+            for (j, _) in neighbours8(rows, cols, i) {
                 if !seen[j] && is_f(j) {
                     seen[j] = true;
                     stack.push(j);
@@ -448,13 +451,7 @@ fn write_episode(
             reach[s] = true;
             let mut stack = vec![s];
             while let Some(i) = stack.pop() {
-                let (r, c) = ((i / house.cols) as i64, (i % house.cols) as i64);
-                for (dr, dc) in NEIGH8 {
-                    let (nr, nc) = (r + dr, c + dc);
-                    if nr < 0 || nc < 0 || nr >= house.rows as i64 || nc >= house.cols as i64 {
-                        continue;
-                    }
-                    let j = nr as usize * house.cols + nc as usize;
+                for (j, _) in neighbours8(house.rows, house.cols, i) {
                     if !reach[j] && known[j] && house.free[j] {
                         reach[j] = true;
                         stack.push(j);
