@@ -4,13 +4,12 @@
 //! `PTP_BROWSER_TESTS=required` (then missing browsers fail the test).
 //! Install them with `apt-get install -y --no-install-recommends chromium chromium-driver`.
 
-use crate::helpers::fresh_data;
+use crate::helpers::{serve_loopback, unlabelled_store};
 use fantoccini::actions::{InputSource, KeyAction, KeyActions};
 use fantoccini::key::Key;
 use fantoccini::{Client, ClientBuilder};
 use ptp_calib::store::accounts;
 use ptp_calib::store::queue;
-use ptp_calib::store::synth::{SynthSpec, generate};
 use ptp_calib::web::{self, AppState};
 use serde_json::{Value, json};
 use std::path::PathBuf;
@@ -184,23 +183,9 @@ fn step_of(path: &Value) -> i64 {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn label_by_keyboard_blind_second_annotator_and_no_third() {
     let Some(driver) = driver() else { return };
-    let t = fresh_data().await;
-    generate(
-        &t.data,
-        &SynthSpec {
-            steps: 4,
-            frontiers_per_step: 3,
-            annotators: vec![],
-            disagreement: 0.0,
-            seed: 5,
-        },
-    )
-    .await
-    .unwrap();
+    let t = unlabelled_store(4, 3, 5).await;
     let app = web::router(AppState::new(t.pool.clone(), t.data.clone(), 2, None).unwrap());
-    let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
-    let base = format!("http://{}", listener.local_addr().unwrap());
-    let server = tokio::spawn(async move { axum::serve(listener, app).await });
+    let (base, server) = serve_loopback(app).await;
     let ana_token = accounts::create(&t.pool, "ana", "annotator").await.unwrap();
     let ben_token = accounts::create(&t.pool, "ben", "annotator").await.unwrap();
     let carl_token = accounts::create(&t.pool, "carl", "annotator")

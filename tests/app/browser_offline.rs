@@ -2,11 +2,10 @@
 //! sent when the server returns; HTML in a question and in a flag reason renders as text.
 
 use crate::browser::{driver, poll, press};
-use crate::helpers::fresh_data;
+use crate::helpers::unlabelled_store;
 use fantoccini::Client;
 use fantoccini::key::Key;
 use ptp_calib::store::accounts;
-use ptp_calib::store::synth::{SynthSpec, generate};
 use ptp_calib::web::{self, AppState};
 use serde_json::Value;
 use std::net::SocketAddr;
@@ -53,15 +52,7 @@ async fn serve(
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_save_while_the_server_is_down_is_sent_when_it_returns_and_html_stays_text() {
     let Some(driver) = driver() else { return };
-    let t = fresh_data().await;
-    let spec = SynthSpec {
-        steps: 3,
-        frontiers_per_step: 3,
-        annotators: vec![],
-        disagreement: 0.0,
-        seed: 3,
-    };
-    generate(&t.data, &spec).await.unwrap();
+    let t = unlabelled_store(3, 3, 3).await;
     sqlx::query("UPDATE episodes SET question = '<b id=\"pwn\">Where</b><img src=x onerror=\"document.title=''pwned''\"> is it?'")
         .execute(&t.pool)
         .await

@@ -2,9 +2,8 @@
 //! loopback: every acknowledged write is in the database exactly once, no step has more than
 //! two annotators, and the database passes `PRAGMA integrity_check`.
 
-use crate::helpers::fresh_data;
+use crate::helpers::{serve_loopback, unlabelled_store};
 use ptp_calib::store::accounts;
-use ptp_calib::store::synth::{SynthSpec, generate};
 use ptp_calib::web::{self, AppState};
 use serde_json::{Value, json};
 use std::collections::{BTreeMap, BTreeSet};
@@ -18,23 +17,9 @@ struct Ack {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 4)]
 async fn sixteen_tasks_eight_annotators_nothing_lost_or_duplicated() {
-    let t = fresh_data().await;
-    generate(
-        &t.data,
-        &SynthSpec {
-            steps: 120,
-            frontiers_per_step: 3,
-            annotators: vec![],
-            disagreement: 0.0,
-            seed: 11,
-        },
-    )
-    .await
-    .unwrap();
+    let t = unlabelled_store(120, 3, 11).await;
     let app = web::router(AppState::new(t.pool.clone(), t.data.clone(), 2, None).unwrap());
-    let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
-    let base = format!("http://{}", listener.local_addr().unwrap());
-    let server = tokio::spawn(async move { axum::serve(listener, app).await });
+    let (base, server) = serve_loopback(app).await;
 
     let mut users = Vec::new();
     for i in 0..8 {

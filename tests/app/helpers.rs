@@ -27,6 +27,43 @@ impl TestData {
     }
 }
 
+/// A fresh data folder holding `steps` unlabelled synthetic steps of `frontiers` frontiers each.
+pub async fn unlabelled_store(steps: u32, frontiers: u32, seed: u64) -> TestData {
+    let t = fresh_data().await;
+    let spec = ptp_calib::store::synth::SynthSpec {
+        steps,
+        frontiers_per_step: frontiers,
+        annotators: vec![],
+        disagreement: 0.0,
+        seed,
+    };
+    ptp_calib::store::synth::generate(&t.data, &spec)
+        .await
+        .expect("synthetic store");
+    t
+}
+
+/// Serves `router` on a free loopback port: its base URL and the server task.
+pub async fn serve_loopback(
+    router: axum::Router,
+) -> (String, tokio::task::JoinHandle<std::io::Result<()>>) {
+    let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
+    let base = format!("http://{}", listener.local_addr().unwrap());
+    (
+        base,
+        tokio::spawn(async move { axum::serve(listener, router).await }),
+    )
+}
+
+/// A new account with a browser session: its id, token and `Cookie` header value.
+pub async fn signed_in(pool: &SqlitePool, name: &str, role: &str) -> (i64, String, String) {
+    use ptp_calib::store::accounts;
+    let token = accounts::create(pool, name, role).await.unwrap();
+    let id = accounts::by_token(pool, &token).await.unwrap().unwrap().id;
+    let sid = accounts::open_session(pool, id).await.unwrap();
+    (id, token, format!("{}={sid}", ptp_calib::web::auth::COOKIE))
+}
+
 /// The `ptp-calib` binary built for this test run.
 pub fn bin() -> PathBuf {
     PathBuf::from(env!("CARGO_BIN_EXE_ptp-calib"))

@@ -2,7 +2,7 @@
 //! adjudication queue, step view and POST (decision, history, refusals, CSRF, escaping), and the
 //! admin calibration page (export folder, a second export refused, DKW figures).
 
-use crate::helpers::{TestData, fresh_data};
+use crate::helpers::{TestData, fresh_data, serve_loopback, signed_in};
 use axum::body::Body;
 use axum::http::{HeaderMap, Request, StatusCode, header};
 use axum::{Extension, Router};
@@ -60,17 +60,8 @@ async fn app(steps: u32, labelled: bool) -> App {
 
 impl App {
     async fn user(&self, name: &str, role: &str) -> User {
-        let token = accounts::create(&self.t.pool, name, role).await.unwrap();
-        let id = accounts::by_token(&self.t.pool, &token)
-            .await
-            .unwrap()
-            .unwrap()
-            .id;
-        let sid = accounts::open_session(&self.t.pool, id).await.unwrap();
-        User {
-            id,
-            cookie: format!("{}={sid}", web::auth::COOKIE),
-        }
+        let (id, _, cookie) = signed_in(&self.t.pool, name, role).await;
+        User { id, cookie }
     }
 
     async fn send(&self, req: Request<Body>) -> (StatusCode, HeaderMap, String) {
@@ -723,10 +714,7 @@ mod browser {
         let token = accounts::create(&app.t.pool, "root", "admin")
             .await
             .unwrap();
-        let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
-        let base = format!("http://{}", listener.local_addr().unwrap());
-        let router = app.router.clone();
-        let server = tokio::spawn(async move { axum::serve(listener, router).await });
+        let (base, server) = serve_loopback(app.router.clone()).await;
 
         let steps = dataset::load(&app.t.pool).await.unwrap();
         let dis = disagreements(&steps);

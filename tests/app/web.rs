@@ -1,7 +1,7 @@
 //! Handler tests driving `web::router` with `oneshot`: auth, roles, blindness, the queue, the
 //! label API, CSRF, images, limits and errors.
 
-use crate::helpers::{TestData, fresh_data};
+use crate::helpers::{TestData, fresh_data, signed_in, unlabelled_store};
 use axum::Router;
 use axum::body::Body;
 use axum::http::{Request, StatusCode, header};
@@ -26,19 +26,7 @@ pub struct User {
 
 /// A store of `steps` synthetic steps with 3 frontiers each and no labels.
 pub async fn app_with(steps: u32, per_step: u32, ecdf: Option<Ecdf>) -> App {
-    let t = fresh_data().await;
-    generate(
-        &t.data,
-        &SynthSpec {
-            steps,
-            frontiers_per_step: 3,
-            annotators: vec![],
-            disagreement: 0.0,
-            seed: 3,
-        },
-    )
-    .await
-    .expect("synth");
+    let t = unlabelled_store(steps, 3, 3).await;
     let router =
         web::router(AppState::new(t.pool.clone(), t.data.clone(), per_step, ecdf).expect("engine"));
     App { t, router }
@@ -46,18 +34,8 @@ pub async fn app_with(steps: u32, per_step: u32, ecdf: Option<Ecdf>) -> App {
 
 impl App {
     pub async fn user(&self, name: &str, role: &str) -> User {
-        let token = accounts::create(&self.t.pool, name, role).await.unwrap();
-        let id = accounts::by_token(&self.t.pool, &token)
-            .await
-            .unwrap()
-            .unwrap()
-            .id;
-        let sid = accounts::open_session(&self.t.pool, id).await.unwrap();
-        User {
-            id,
-            token,
-            cookie: format!("{}={sid}", web::auth::COOKIE),
-        }
+        let (id, token, cookie) = signed_in(&self.t.pool, name, role).await;
+        User { id, token, cookie }
     }
 
     pub async fn send(&self, req: Request<Body>) -> (StatusCode, axum::http::HeaderMap, String) {
