@@ -93,13 +93,8 @@ pub async fn run(clients: u32, seconds: u64, steps: u32, enforce: bool) -> anyho
     let engine = state.engine().clone();
     let app = web::router(state);
 
-    // 1. Step page server time on 10,000 steps.
-    let probe_token = accounts::create(&pool, "probe", "annotator").await?;
-    let probe = accounts::by_token(&pool, &probe_token)
-        .await?
-        .context("probe account")?;
-    let sid = accounts::open_session(&pool, probe.id).await?;
-    let cookie = format!("{}={sid}", web::auth::COOKIE);
+    // 1. Step page server time on the synthetic store.
+    let (probe_id, probe_token, cookie) = annotator(&pool, "probe").await?;
     let samples = 2000i64;
     let step_ids: Vec<i64> = sqlx::query_scalar("SELECT id FROM steps ORDER BY id DESC LIMIT ?")
         .bind(samples)
@@ -111,21 +106,9 @@ pub async fn run(clients: u32, seconds: u64, steps: u32, enforce: bool) -> anyho
             .body(Body::empty())
             .expect("request")
     };
-    for &id in &step_ids {
-        // First open takes the lease (a write); the timed loop measures the steady state.
-        let r = app.clone().oneshot(get_page(id)).await?;
-        if !r.status().is_success() {
-            bail!("step page {id}: {}", r.status());
-        }
-    }
-    let mut page_times = Vec::with_capacity(step_ids.len());
-    for &id in &step_ids {
-        let t = Instant::now();
-        let r = app.clone().oneshot(get_page(id)).await?;
-        let _ = axum::body::to_bytes(r.into_body(), usize::MAX).await?;
-        page_times.push(t.elapsed());
-    }
-    page_times.sort();
+    // First open takes the lease (a write); the timed pass measures the steady state.
+    time_in_process(&app, step_ids.iter().map(|&id| get_page(id))).await?;
+    let page_times = time_in_process(&app, step_ids.iter().map(|&id| get_page(id))).await?;
     println!(
         "step page server time, {steps} steps in store: median {:.2} ms, p99 {:.2} ms ({} requests, router called in-process)",
         percentile_ms(&page_times, 50.0),
@@ -134,19 +117,14 @@ pub async fn run(clients: u32, seconds: u64, steps: u32, enforce: bool) -> anyho
     );
     // The same for label PUTs, one at a time (server time of one write transaction).
     let auth = format!("Bearer {probe_token}");
-    let mut put_times = Vec::with_capacity(step_ids.len());
-    for &id in step_ids.iter().take(500) {
-        let req = Request::put(format!("/api/steps/{id}/labels"))
+    let puts = step_ids.iter().take(500).map(|id| {
+        Request::put(format!("/api/steps/{id}/labels"))
             .header(header::AUTHORIZATION, &auth)
             .header(header::CONTENT_TYPE, "application/json")
             .body(Body::from(r#"{"bad": ["B", "E"], "flag": null}"#))
-            .expect("request");
-        let t = Instant::now();
-        let r = app.clone().oneshot(req).await?;
-        let _ = axum::body::to_bytes(r.into_body(), usize::MAX).await?;
-        put_times.push(t.elapsed());
-    }
-    put_times.sort();
+            .expect("request")
+    });
+    let put_times = time_in_process(&app, puts).await?;
     println!(
         "label PUT server time, one at a time: median {:.2} ms, p99 {:.2} ms ({} requests)",
         percentile_ms(&put_times, 50.0),
@@ -155,11 +133,11 @@ pub async fn run(clients: u32, seconds: u64, steps: u32, enforce: bool) -> anyho
     );
     let probe_labels: i64 =
         sqlx::query_scalar("SELECT count(*) FROM labels WHERE annotator_id = ?")
-            .bind(probe.id)
+            .bind(probe_id)
             .fetch_one(&pool)
             .await?;
     sqlx::query("DELETE FROM step_leases WHERE annotator_id = ?")
-        .bind(probe.id)
+        .bind(probe_id)
         .execute(&pool)
         .await?;
 
@@ -171,14 +149,7 @@ pub async fn run(clients: u32, seconds: u64, steps: u32, enforce: bool) -> anyho
     let base = format!("http://{addr}");
     let mut accounts_ = Vec::new();
     for i in 0..clients {
-        let name = format!("bench-{i:02}");
-        let token = accounts::create(&pool, &name, "annotator").await?;
-        let id = accounts::by_token(&pool, &token)
-            .await?
-            .context("account")?
-            .id;
-        let sid = accounts::open_session(&pool, id).await?;
-        accounts_.push((id, token, format!("{}={sid}", web::auth::COOKIE)));
+        accounts_.push(annotator(&pool, &format!("bench-{i:02}")).await?);
     }
     let (first_id, first_cookie) = (accounts_[0].0, accounts_[0].2.clone());
     let http = reqwest::Client::builder()
@@ -247,22 +218,15 @@ pub async fn run(clients: u32, seconds: u64, steps: u32, enforce: bool) -> anyho
         .map(|a| a.step)
         .take(500)
         .collect();
-    let mut reopen = Vec::with_capacity(theirs.len());
-    for &id in &theirs {
-        let req = Request::get(format!("/steps/{id}"))
+    let reopens = theirs.iter().map(|id| {
+        Request::get(format!("/steps/{id}"))
             .header(header::COOKIE, &first_cookie)
             .body(Body::empty())
-            .expect("request");
-        let t = Instant::now();
-        let r = app_after.clone().oneshot(req).await?;
-        let ok = r.status().is_success();
-        let _ = axum::body::to_bytes(r.into_body(), usize::MAX).await?;
-        reopen.push(t.elapsed());
-        if !ok {
-            bail!("reopening step {id} after the load failed");
-        }
-    }
-    reopen.sort();
+            .expect("request")
+    });
+    let reopen = time_in_process(&app_after, reopens)
+        .await
+        .context("reopening steps after the load")?;
     println!(
         "step page server time after the load, {} labels in store, an annotator reopening their own steps: median {:.2} ms, p99 {:.2} ms ({} requests, in-process)",
         all.acks.len() * FRONTIERS as usize,
@@ -312,6 +276,39 @@ pub async fn run(clients: u32, seconds: u64, steps: u32, enforce: bool) -> anyho
         bail!("targets missed: {}", missed.join("; "));
     }
     Ok(())
+}
+
+/// A new annotator account with a browser session: its id, token and `Cookie` value.
+async fn annotator(pool: &sqlx::SqlitePool, name: &str) -> anyhow::Result<(i64, String, String)> {
+    let token = accounts::create(pool, name, "annotator").await?;
+    let id = accounts::by_token(pool, &token)
+        .await?
+        .with_context(|| format!("account {name}"))?
+        .id;
+    let sid = accounts::open_session(pool, id).await?;
+    Ok((id, token, format!("{}={sid}", web::auth::COOKIE)))
+}
+
+/// Sends the requests through the router in-process, one at a time, and returns their server
+/// times (handler and body), sorted; fails on an answer that is not a success.
+async fn time_in_process(
+    app: &axum::Router,
+    reqs: impl IntoIterator<Item = Request<Body>>,
+) -> anyhow::Result<Vec<Duration>> {
+    let mut times = Vec::new();
+    for req in reqs {
+        let what = format!("{} {}", req.method(), req.uri());
+        let t = Instant::now();
+        let r = app.clone().oneshot(req).await?;
+        let status = r.status();
+        let _ = axum::body::to_bytes(r.into_body(), usize::MAX).await?;
+        times.push(t.elapsed());
+        if !status.is_success() {
+            bail!("{what}: {status}");
+        }
+    }
+    times.sort();
+    Ok(times)
 }
 
 async fn client(
