@@ -80,21 +80,8 @@ pub fn take_lease(conn: &Connection, step: i64, annotator: i64, now: i64) -> rus
     Ok(())
 }
 
-/// The next step for an annotator, leased to them (`None`: nothing is left for them), in its own
-/// `BEGIN IMMEDIATE` transaction on `conn` (the web app queues [`next_in`] on its engine instead).
-pub fn next_step(
-    conn: &mut Connection,
-    annotator: i64,
-    per_step: u32,
-) -> rusqlite::Result<Option<i64>> {
-    let tx = conn.transaction_with_behavior(rusqlite::TransactionBehavior::Immediate)?;
-    let found = next_in(&tx, annotator, per_step, crate::store::now_ms())?;
-    tx.commit()?;
-    Ok(found)
-}
-
-/// The body of [`next_step`], inside the caller's write transaction (the engine runs it in a
-/// savepoint of a group commit).
+/// The next step for an annotator, leased to them (`None`: nothing is left for them), inside the
+/// caller's write transaction (the engine runs it in a savepoint of a group commit).
 pub fn next_in(
     conn: &Connection,
     annotator: i64,

@@ -9,7 +9,6 @@ use fantoccini::actions::{InputSource, KeyAction, KeyActions};
 use fantoccini::key::Key;
 use fantoccini::{Client, ClientBuilder};
 use ptp_calib::store::accounts;
-use ptp_calib::store::queue;
 use ptp_calib::web::{self, AppState};
 use serde_json::{Value, json};
 use std::path::PathBuf;
@@ -290,11 +289,16 @@ async fn label_by_keyboard_blind_second_annotator_and_no_third() {
     assert!(!html.contains("ana"), "ben's page never names ana");
 
     // Carl, a third annotator, is not given it (ana is done, ben holds the second slot).
-    let carl = accounts::by_token(&t.pool, &carl_token)
+    let next: Value = reqwest::Client::new()
+        .get(format!("{base}/api/next"))
+        .bearer_auth(&carl_token)
+        .send()
         .await
         .unwrap()
+        .json()
+        .await
         .unwrap();
-    let carl_step = queue::next_step(&mut t.conn(), carl.id, 2).unwrap();
+    let carl_step = next["step_id"].as_i64();
     assert!(carl_step.is_some());
     assert_ne!(carl_step, Some(first));
 
