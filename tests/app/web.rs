@@ -38,6 +38,19 @@ impl App {
         User { id, token, cookie }
     }
 
+    /// `GET /login?token=TOKEN`, as a login link opens it.
+    pub async fn open_login_link(
+        &self,
+        token: &str,
+    ) -> (StatusCode, axum::http::HeaderMap, String) {
+        self.send(
+            Request::get(format!("/login?token={token}"))
+                .body(Body::empty())
+                .unwrap(),
+        )
+        .await
+    }
+
     pub async fn send(&self, req: Request<Body>) -> (StatusCode, axum::http::HeaderMap, String) {
         let r = self.router.clone().oneshot(req).await.unwrap();
         let status = r.status();
@@ -232,13 +245,7 @@ async fn login_link_sets_a_strict_httponly_cookie_storing_only_a_hash() {
     let token = accounts::create(&app.t.pool, "ana", "annotator")
         .await
         .unwrap();
-    let (s, h, body) = app
-        .send(
-            Request::get(format!("/login?token={token}"))
-                .body(Body::empty())
-                .unwrap(),
-        )
-        .await;
+    let (s, h, body) = app.open_login_link(&token).await;
     assert_eq!(s, StatusCode::OK);
     assert!(body.contains("url=/"), "refreshes to /: {body}");
     let cookie = h[header::SET_COOKIE].to_str().unwrap().to_string();
@@ -1217,13 +1224,7 @@ async fn cookies_are_secure_when_served_over_https() {
         t,
         router: web::router(state),
     };
-    let (s, h, _) = app
-        .send(
-            Request::get(format!("/login?token={token}"))
-                .body(Body::empty())
-                .unwrap(),
-        )
-        .await;
+    let (s, h, _) = app.open_login_link(&token).await;
     assert_eq!(s, StatusCode::OK);
     let cookie = h[header::SET_COOKIE].to_str().unwrap();
     assert!(cookie.contains("; Secure"), "{cookie}");
