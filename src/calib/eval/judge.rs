@@ -1,0 +1,418 @@
+//! Judging each step at one α with its fold ECDF ([`Replay`]), the four planners' choices at
+//! every judged step, and the sweep over αs (SPEC sections 9 and 12).
+
+use super::figures::Figures;
+use super::folds::{FoldPools, PoolId, Prepared};
+use super::metrics::Summary;
+use super::stability::{self, Planner, PlannerStep};
+use super::{EcdfMode, EvalError, Settings};
+use crate::calib::holm::{Alpha, OnEmpty};
+use crate::calib::prune::{StepOutcome, prune_step_into};
+use crate::calib::score::Signal;
+use rayon::prelude::*;
+
+/// The VLM-argmax planner: among reachable frontiers the highest score; ties go to the smaller
+/// distance, then to the earlier position.
+///
+/// ```
+/// use ptp_calib::calib::eval::argmax_choice;
+/// assert_eq!(argmax_choice(&[1.0, 0.5, 1.0], &[Some(4.0), Some(1.0), Some(2.0)]), Some(2));
+/// assert_eq!(argmax_choice(&[1.0, 0.5], &[None, Some(1.0)]), Some(1));
+/// assert_eq!(argmax_choice(&[1.0], &[None]), None);
+/// ```
+pub fn argmax_choice(scores: &[f64], distances: &[Option<f64>]) -> Option<usize> {
+    let mut best: Option<(usize, f64)> = None;
+    for (i, d) in distances.iter().enumerate() {
+        let Some(d) = *d else { continue };
+        best = match best {
+            Some((j, bd)) if !(scores[i] > scores[j] || (scores[i] == scores[j] && d < bd)) => {
+                Some((j, bd))
+            }
+            _ => Some((i, d)),
+        };
+    }
+    best.map(|(i, _)| i)
+}
+
+/// The judgement of one step (see the module docs of [`super`] for each field's rule).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct StepJudgement {
+    /// Index of the step in the input slice.
+    pub step: usize,
+    /// Index of the step among the judged steps of [`Prepared`].
+    pub position: usize,
+    /// Episode index (into [`Prepared::episodes`]).
+    pub episode: usize,
+    /// Category index (into [`Prepared::categories`]).
+    pub category: usize,
+    /// The ECDF it was judged with.
+    pub pool: PoolId,
+    /// Frontiers in the step.
+    pub k: usize,
+    /// Frontiers kept.
+    pub kept: usize,
+    /// The step-down rejected nothing.
+    pub fallback: bool,
+    /// The chosen frontier (index in the step).
+    pub chosen: Option<usize>,
+    /// The closest-frontier-only planner's choice.
+    pub closest: Option<usize>,
+    /// The VLM-argmax planner's choice.
+    pub argmax: Option<usize>,
+    /// The logged choice: `None` when the run logs none, `Some(None)` when it logged null.
+    pub logged: Option<Option<usize>>,
+    /// The chosen frontier's clean label is bad.
+    pub chosen_bad: Option<bool>,
+    /// Share of labelled-bad, s < 1 frontiers pruned.
+    pub bad_pruned: Option<f64>,
+    /// Share of labelled not-bad frontiers kept.
+    pub good_kept: Option<f64>,
+    /// At least one labelled-bad frontier with s < 1 is kept.
+    pub false_keep: bool,
+    /// The step's largest confidence ([`super::validity::largest_confidence`]).
+    pub largest_confidence: f64,
+    /// Each planner's choice and stability, by [`Planner::index`].
+    pub planners: [PlannerStep; 4],
+    /// The logged path's turning angle at this step (degrees).
+    pub path_turn_deg: Option<f64>,
+}
+
+impl StepJudgement {
+    /// The choice equals the closest-frontier-only planner's.
+    pub fn same_as_closest(&self) -> bool {
+        self.chosen == self.closest
+    }
+    /// The choice equals the VLM-argmax planner's.
+    pub fn same_as_argmax(&self) -> bool {
+        self.chosen == self.argmax
+    }
+    /// What one planner did here.
+    pub fn planner(&self, p: Planner) -> &PlannerStep {
+        &self.planners[p.index()]
+    }
+}
+
+/// A step that could not be judged because its pool is empty.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Skipped {
+    /// Index of the step in the input slice.
+    pub step: usize,
+    /// The empty pool.
+    pub pool: PoolId,
+}
+
+/// A replay at one α: per-step records, skipped steps, summaries and the section 12 figures
+/// (index 0 is `all`, then one per category in [`Prepared::categories`] order).
+#[derive(Debug, Clone, PartialEq)]
+pub struct Replay {
+    /// The pruning settings.
+    pub settings: Settings,
+    /// Which ECDFs judged.
+    pub mode: EcdfMode,
+    /// The pool size over every episode behind each summary row (the whole pool, or with
+    /// [`EcdfMode::ByCategory`] the category's pool; `all` is their sum).
+    pub pool_n: Vec<usize>,
+    /// One record per judged step, in input order.
+    pub records: Vec<StepJudgement>,
+    /// Steps skipped because their pool was empty, in input order.
+    pub skipped: Vec<Skipped>,
+    /// `all`, then each category.
+    pub summaries: Vec<Summary>,
+    /// The stability, planner and validity figures: `all`, then each category.
+    pub figures: Vec<Figures>,
+}
+
+impl Prepared {
+    /// Judges every step with `pools` against the clean labels, calling `each` with the step's
+    /// position, its judgement (`Err` with the empty pool when skipped) and the pruning outcome.
+    pub(super) fn judge_each(
+        &self,
+        pools: &FoldPools,
+        settings: Settings,
+        out: &mut StepOutcome,
+        mut each: impl FnMut(usize, Result<StepJudgement, Skipped>, &StepOutcome),
+    ) -> Result<(), EvalError> {
+        for (pos, js) in self.steps.iter().enumerate() {
+            let pool = PoolId {
+                fold: js.fold,
+                category: (pools.mode == EcdfMode::ByCategory).then_some(js.category),
+            };
+            let Some(ecdf) = pools.ecdf(pool) else {
+                each(
+                    pos,
+                    Err(Skipped {
+                        step: js.source,
+                        pool,
+                    }),
+                    out,
+                );
+                continue;
+            };
+            let range = js.start..js.start + js.len;
+            let scores = &self.scores[range.clone()];
+            let dist = &self.dist[range.clone()];
+            prune_step_into(
+                ecdf,
+                Signal::Confidences(scores),
+                dist,
+                settings.alpha,
+                settings.on_empty,
+                out,
+            )?;
+            let clean = &self.clean[range];
+            let (mut bad_n, mut bad_pruned, mut good_n, mut good_kept) = (0usize, 0, 0usize, 0);
+            let mut kept = 0;
+            for i in 0..js.len {
+                let k = out.kept[i];
+                kept += k as usize;
+                match clean[i] {
+                    Some(true) if scores[i] < 1.0 => {
+                        bad_n += 1;
+                        bad_pruned += !k as usize;
+                    }
+                    Some(false) => {
+                        good_n += 1;
+                        good_kept += k as usize;
+                    }
+                    _ => {}
+                }
+            }
+            let share = |a: usize, n: usize| (n > 0).then(|| a as f64 / n as f64);
+            let planner = |choice: Option<usize>| PlannerStep {
+                choice,
+                chosen_bad: choice.and_then(|c| clean[c]),
+                distance_m: choice.and_then(|c| dist[c]),
+                ..Default::default()
+            };
+            let planners = [
+                planner(out.chosen),
+                planner(js.closest),
+                planner(js.argmax),
+                planner(js.logged.flatten()),
+            ];
+            each(
+                pos,
+                Ok(StepJudgement {
+                    step: js.source,
+                    position: pos,
+                    episode: js.episode,
+                    category: js.category,
+                    pool,
+                    k: js.len,
+                    kept,
+                    fallback: out.fallback,
+                    chosen: out.chosen,
+                    closest: js.closest,
+                    argmax: js.argmax,
+                    logged: js.logged,
+                    chosen_bad: out.chosen.and_then(|c| clean[c]),
+                    bad_pruned: share(bad_pruned, bad_n),
+                    good_kept: share(good_kept, good_n),
+                    false_keep: bad_pruned < bad_n,
+                    largest_confidence: js.largest_confidence,
+                    planners,
+                    path_turn_deg: None,
+                }),
+                out,
+            );
+        }
+        Ok(())
+    }
+
+    /// Judges every step with the given pools (clean labels), keeping per-step records, and
+    /// computes the section 12 figures.
+    pub fn judge(&self, pools: &FoldPools, settings: Settings) -> Result<Replay, EvalError> {
+        let rows = self.categories.len() + 1;
+        let mut summaries = vec![Summary::default(); rows];
+        let mut figures = vec![Figures::default(); rows];
+        let (mut records, mut skipped) = (Vec::new(), Vec::new());
+        let mut rec_of_pos = vec![None; self.steps.len()];
+        let mut out = StepOutcome::default();
+        self.judge_each(pools, settings, &mut out, |pos, r, out| {
+            let js = &self.steps[pos];
+            let cat = js.category + 1;
+            match r {
+                Ok(j) => {
+                    summaries[0].add(&j, None);
+                    summaries[cat].add(&j, None);
+                    for i in 0..js.len {
+                        let f = js.start + i;
+                        let (score, label) = (self.scores[f], self.clean[f]);
+                        for row in [0, cat] {
+                            figures[row].add_frontier(score, label, out.p_values[i]);
+                        }
+                    }
+                    rec_of_pos[pos] = Some(records.len());
+                    records.push(j);
+                }
+                Err(s) => {
+                    summaries[0].skipped += 1;
+                    summaries[cat].skipped += 1;
+                    skipped.push(s);
+                }
+            }
+        })?;
+        stability::fill(self, &mut records, &rec_of_pos);
+        for j in &records {
+            figures[0].add_step(j);
+            figures[j.category + 1].add_step(j);
+        }
+        for f in &mut figures {
+            f.finish(settings.alpha);
+        }
+        Ok(Replay {
+            settings,
+            mode: pools.mode,
+            pool_n: self.pool_sizes(pools.mode),
+            records,
+            skipped,
+            summaries,
+            figures,
+        })
+    }
+
+    /// The clean replay at one α with the given ECDF mode.
+    pub fn replay(&self, settings: Settings, mode: EcdfMode) -> Result<Replay, EvalError> {
+        self.judge(&self.fold_pools(None, mode), settings)
+    }
+
+    /// The pooled replay at each α (in parallel, results in `alphas` order); `progress` is
+    /// called once per α finished.
+    pub fn sweep(
+        &self,
+        alphas: &[Alpha],
+        on_empty: OnEmpty,
+        progress: &(dyn Fn() + Sync),
+    ) -> Result<Vec<Replay>, EvalError> {
+        let pools = self.fold_pools(None, EcdfMode::Pooled);
+        alphas
+            .par_iter()
+            .map(|&alpha| {
+                let r = self.judge(&pools, Settings { alpha, on_empty });
+                progress();
+                r
+            })
+            .collect()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::super::Metric;
+    use super::super::testing::{fr, settings, st};
+    use super::*;
+    use crate::calib::policy::Label::{Bad, NotBad};
+    use crate::calib::policy::Policy;
+
+    #[test]
+    fn hand_built_replay() {
+        // Three episodes, three folds (one episode each), α = 0.5, K = 3.
+        // Pool of fold(e1) = bad s<1 from e2, e3 = {0.1, 0.2}; etc.
+        let steps = vec![
+            st(
+                "e1",
+                0,
+                Some("c"),
+                vec![
+                    fr("A", 1.0, Some(5.0), Some(NotBad)),
+                    fr("B", 0.3, Some(1.0), Some(NotBad)),
+                    fr("C", 0.05, Some(0.5), Some(Bad)),
+                ],
+            ),
+            st(
+                "e2",
+                0,
+                Some("c"),
+                vec![
+                    fr("A", 1.0, Some(2.0), Some(Bad)),
+                    fr("B", 0.1, Some(1.0), Some(Bad)),
+                ],
+            ),
+            st(
+                "e3",
+                0,
+                Some("d"),
+                vec![
+                    fr("A", 1.0, Some(3.0), Some(NotBad)),
+                    fr("B", 0.2, None, Some(Bad)),
+                    fr("C", 0.9, Some(4.0), None),
+                ],
+            ),
+        ];
+        let p = Prepared::new(&steps, Policy::Both, 3, 0).unwrap();
+        assert_eq!(p.counts().labelled, 7);
+        assert_eq!(p.counts().bad, 4);
+        assert_eq!(p.counts().excluded_argmax, 1);
+        assert_eq!(p.counts().pool_n, 3);
+        let r = p.replay(settings(0.5), EcdfMode::Pooled).unwrap();
+        assert_eq!(r.records.len(), 3);
+        // e1: pool {0.1, 0.2}, N = 2. p(1.0) = 1/3, p(0.3) = 1/3, p(0.05) = 1.
+        // Holm α = 0.5: sorted 1/3 ≤ 0.5/3? no → m = 0 → fallback keep all → closest C (0.5 m).
+        let j = &r.records[0];
+        assert_eq!((j.k, j.kept, j.fallback), (3, 3, true));
+        assert_eq!(j.chosen, Some(2));
+        assert_eq!(j.chosen_bad, Some(true));
+        assert_eq!(j.bad_pruned, Some(0.0));
+        assert_eq!(j.good_kept, Some(1.0));
+        assert_eq!((j.closest, j.argmax), (Some(2), Some(0)));
+        // e2: pool {0.05, 0.2}. p(1) = 1/3, p(0.1) = 2/3. thresholds 0.25, 0.5 → 1/3 > 0.25:
+        // fallback, keep all, closest B (1 m), bad.
+        let j = &r.records[1];
+        assert_eq!((j.kept, j.fallback, j.chosen), (2, true, Some(1)));
+        assert_eq!(j.chosen_bad, Some(true));
+        assert_eq!(j.bad_pruned, Some(0.0));
+        assert_eq!(j.good_kept, None);
+        // e3: pool {0.05, 0.1}. p(1) = 1/3, p(0.2) = 1/3, p(0.9) = 1/3: all ≤ 0.5/3? no.
+        // fallback; reachable A (3) and C (4): closest A, not bad.
+        let j = &r.records[2];
+        assert_eq!((j.kept, j.chosen, j.chosen_bad), (3, Some(0), Some(false)));
+        assert_eq!(j.argmax, Some(0));
+        let all = &r.summaries[0];
+        assert_eq!(all.steps, 3);
+        let close = |m: Metric, want: f64| {
+            let got = all.mean(m).unwrap();
+            assert!((got - want).abs() < 1e-12, "{m:?}: {got} vs {want}");
+        };
+        close(Metric::KeptMean, 8.0 / 3.0);
+        close(Metric::ChosenBadRate, 2.0 / 3.0);
+        close(Metric::SameAsClosestRate, 1.0);
+        close(Metric::SameAsArgmaxRate, 1.0 / 3.0);
+        assert_eq!(all.stat(Metric::GoodKeptRate).n(), 2);
+        // Category rows: c = e1, e2; d = e3.
+        assert_eq!(p.categories(), &["c".to_string(), "d".to_string()]);
+        assert_eq!(r.summaries[1].steps, 2);
+        assert_eq!(r.summaries[2].mean(Metric::ChosenBadRate), Some(0.0));
+
+        // α = 1: e1 thresholds 1/3, 1/2, 1 → p sorted 1/3, 1/3, 1 → all kept, no fallback.
+        let r = p.replay(settings(1.0), EcdfMode::Pooled).unwrap();
+        assert!(!r.records[0].fallback);
+        // e3 with the pooled ECDF vs by category: d's pool from other folds is empty → skipped.
+        let rc = p.replay(settings(0.5), EcdfMode::ByCategory).unwrap();
+        assert_eq!(rc.skipped.len(), 1);
+        assert_eq!(rc.skipped[0].step, 2);
+        assert_eq!(rc.summaries[0].skipped, 1);
+        assert_eq!(rc.summaries[2].skipped, 1);
+        // e1 judged with category c's other-fold pool = {0.1} (e2 only).
+        assert_eq!(
+            rc.records[0].pool,
+            PoolId {
+                fold: p.fold_of_episode(0),
+                category: Some(0)
+            }
+        );
+        assert_eq!(rc.pool_n, vec![3, 2, 1]);
+    }
+
+    #[test]
+    fn argmax_and_closest_ties() {
+        // Two argmax ties: the closer wins; equal distance: the earlier.
+        assert_eq!(
+            argmax_choice(&[1.0, 1.0, 0.2], &[Some(3.0), Some(3.0), Some(1.0)]),
+            Some(0)
+        );
+        assert_eq!(
+            argmax_choice(&[0.4, 1.0, 1.0], &[Some(3.0), Some(5.0), Some(2.0)]),
+            Some(2)
+        );
+    }
+}
