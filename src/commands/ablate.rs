@@ -2,7 +2,7 @@
 //! clean labels (SPEC section 9).
 
 use super::Ctx;
-use super::replay::{default_out, finish, inputs, load, progress};
+use super::evaluation::{default_out, finish, inputs, load, progress};
 use crate::calib::eval::{NoiseSpec, Settings};
 use crate::cli::AblateArgs;
 use crate::eval_report;

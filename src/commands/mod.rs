@@ -15,6 +15,7 @@ pub mod bench_prune;
 pub mod bench_serve;
 pub mod demo;
 pub mod ecdf;
+pub mod evaluation;
 pub mod export;
 pub mod import;
 pub mod labels;

@@ -1,95 +1,11 @@
-//! `ptp-calib replay`: judge every labelled step at one α with fold ECDFs (SPEC section 9).
+//! `ptp-calib replay`: judge every labelled step at one α with fold ECDFs (SPEC sections 9
+//! and 12).
 
 use super::Ctx;
-use crate::calib::eval::{EcdfMode, Prepared, Settings, labels_sha256};
-use crate::calib::labelled::StepRecord;
-use crate::cli::{EvalArgs, ReplayArgs};
-use crate::eval_report::{self, Inputs, Output};
-use crate::store::{self, dataset};
-use anyhow::Context;
-use indicatif::{ProgressBar, ProgressStyle};
-use std::io::IsTerminal;
-use std::path::{Path, PathBuf};
-
-/// Loads the store's steps and lays them out for evaluation under the shared options.
-pub async fn load(ctx: &Ctx, eval: &EvalArgs) -> anyhow::Result<(Vec<StepRecord>, Prepared)> {
-    if ctx.data.is_fresh() {
-        anyhow::bail!(
-            "{}: no database here; import a run and label it first (or pass --data)",
-            ctx.data.root().display()
-        );
-    }
-    let pool = store::open(&ctx.data).await?;
-    let steps = dataset::load(&pool)
-        .await
-        .context("cannot load the labelled steps")?;
-    pool.close().await;
-    let prepared = Prepared::new(&steps, eval.policy.into(), eval.folds as usize, eval.seed)
-        .map_err(|e| anyhow::anyhow!("{e}"))?;
-    if prepared.counts().steps_judged == 0 {
-        anyhow::bail!(
-            "no step has a frontier labelled under policy {} ({} steps, {} flagged)",
-            crate::calib::policy::Policy::from(eval.policy).as_str(),
-            prepared.counts().steps_total,
-            prepared.counts().steps_flagged
-        );
-    }
-    Ok((steps, prepared))
-}
-
-/// The recorded inputs shared by the three commands.
-pub fn inputs(
-    command: &'static str,
-    eval: &EvalArgs,
-    steps: &[StepRecord],
-    alphas: Vec<f64>,
-) -> Inputs {
-    let policy = eval.policy.into();
-    Inputs {
-        command,
-        policy,
-        labels_sha256: labels_sha256(steps, policy),
-        seed: eval.seed,
-        folds: eval.folds as usize,
-        on_empty: eval.on_empty,
-        alphas,
-        by_category: false,
-        levels: Vec::new(),
-        reps: 0,
-    }
-}
-
-/// A progress bar on stderr when it is a terminal, hidden otherwise.
-pub fn progress(len: u64, what: &str) -> ProgressBar {
-    if !std::io::stderr().is_terminal() {
-        return ProgressBar::hidden();
-    }
-    let bar = ProgressBar::new(len);
-    bar.set_style(
-        ProgressStyle::with_template("{msg} [{bar:40}] {pos}/{len} {elapsed_precise}")
-            .expect("valid template")
-            .progress_chars("=> "),
-    );
-    bar.set_message(what.to_string());
-    bar
-}
-
-/// Writes the output folder and prints the table (or `summary.json` with `--json`).
-pub fn finish(output: &Output, out: &Path, json: bool) -> anyhow::Result<()> {
-    let dir = output.write(out)?;
-    if json {
-        println!("{}", serde_json::to_string_pretty(&output.summary)?);
-    } else {
-        print!("{}", output.table);
-    }
-    eprintln!("wrote {}", dir.display());
-    Ok(())
-}
-
-/// The default output folder under `exports/`.
-pub fn default_out(name: String) -> PathBuf {
-    Path::new("exports").join(name)
-}
+use super::evaluation::{default_out, finish, inputs, load, progress};
+use crate::calib::eval::{EcdfMode, Settings};
+use crate::cli::ReplayArgs;
+use crate::eval_report;
 
 /// Runs `replay`.
 pub async fn run(args: &ReplayArgs, ctx: &Ctx) -> anyhow::Result<()> {

@@ -1,7 +1,7 @@
 //! `ptp-calib sweep-alpha`: the replay at several αs, with the tuning plot (SPEC section 9).
 
 use super::Ctx;
-use super::replay::{default_out, finish, inputs, load, progress};
+use super::evaluation::{default_out, finish, inputs, load, progress};
 use crate::cli::SweepArgs;
 use crate::eval_report;
 

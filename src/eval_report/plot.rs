@@ -4,12 +4,16 @@
 //! legends appear as `<text>`).
 
 use super::{ABLATE_METRICS, TABLE_METRICS, metric_pos};
-use crate::calib::eval::{Ablation, Prepared, Replay};
+use crate::calib::eval::{Ablation, Figure, Planner, PlannerMetric, Prepared, Replay};
 use plotters::prelude::*;
 
 const W: u32 = 1200;
 const PANEL_H: u32 = 300;
 const FONT: &str = "sans-serif";
+/// Reference lines: the closest and argmax planners, and y = α.
+const REF_CLOSEST: RGBColor = RGBColor(120, 120, 120);
+const REF_ARGMAX: RGBColor = RGBColor(200, 30, 30);
+const REF_ALPHA: RGBColor = RGBColor(60, 60, 200);
 
 /// Colours of the series: black for `all`, then a ten-colour qualitative palette.
 const PALETTE: [RGBColor; 10] = [
@@ -43,6 +47,8 @@ struct Series {
     width: u32,
     points: Vec<Option<(f64, f64, f64)>>,
     band: bool,
+    /// A reference line: dashed, no markers.
+    dashed: bool,
 }
 
 struct Panel {
@@ -165,6 +171,17 @@ fn line_panels(
                         )))
                         .map_err(err)?;
                 }
+                if s.dashed {
+                    chart
+                        .draw_series(DashedLineSeries::new(
+                            pts.iter().map(|(x, p)| (*x, p.0)),
+                            6,
+                            5,
+                            s.color.stroke_width(s.width),
+                        ))
+                        .map_err(err)?;
+                    continue;
+                }
                 chart
                     .draw_series(LineSeries::new(
                         pts.iter().map(|(x, p)| (*x, p.0)),
@@ -201,15 +218,78 @@ pub fn sweep_svg(p: &Prepared, replays: &[Replay]) -> anyhow::Result<String> {
                         .map(|r| r.summaries[c].mean(*m).map(|v| (v, v, v)))
                         .collect(),
                     band: false,
+                    dashed: false,
                 })
                 .collect(),
         })
         .collect();
-    let legend: Vec<(String, RGBColor)> = names
+    let mut legend: Vec<(String, RGBColor)> = names
         .iter()
         .enumerate()
         .map(|(c, n)| (n.to_string(), color(c)))
         .collect();
+    // Section 12 against α: ptp's stability per category with the closest and argmax planners'
+    // overall levels (independent of α) as dashed references; the validity figures, with the
+    // line y = α that valid p-values follow.
+    let per_category = |f: Figure| -> Vec<Series> {
+        (0..names.len())
+            .map(|c| Series {
+                color: color(c),
+                width: if c == 0 { 3 } else { 1 },
+                points: replays
+                    .iter()
+                    .map(|r| r.figures[c].value(f).map(|v| (v, v, v)))
+                    .collect(),
+                band: false,
+                dashed: false,
+            })
+            .collect()
+    };
+    let reference = |c: RGBColor, v: Option<f64>| Series {
+        color: c,
+        width: 2,
+        points: xs.iter().map(|_| v.map(|v| (v, v, v))).collect(),
+        band: false,
+        dashed: true,
+    };
+    let mut panels = panels;
+    for m in [PlannerMetric::SwitchRate, PlannerMetric::OscillationRate] {
+        let mut series = per_category(Figure::Planner(Planner::Ptp, m));
+        for (pl, c) in [
+            (Planner::Closest, REF_CLOSEST),
+            (Planner::Argmax, REF_ARGMAX),
+        ] {
+            series.push(reference(
+                c,
+                replays[0].figures[0].value(Figure::Planner(pl, m)),
+            ));
+        }
+        panels.push(Panel {
+            title: format!("ptp {}", m.label()),
+            series,
+        });
+    }
+    let mut series = per_category(Figure::BadPLeAlpha);
+    series.push(Series {
+        color: REF_ALPHA,
+        width: 2,
+        points: xs.iter().map(|a| Some((*a, *a, *a))).collect(),
+        band: false,
+        dashed: true,
+    });
+    panels.push(Panel {
+        title: "bad p ≤ α (valid: on the line y = α)".into(),
+        series,
+    });
+    panels.push(Panel {
+        title: Figure::FalseKeepRate.label(),
+        series: per_category(Figure::FalseKeepRate),
+    });
+    legend.extend([
+        ("closest (all, dashed)".to_string(), REF_CLOSEST),
+        ("argmax (all, dashed)".to_string(), REF_ARGMAX),
+        ("y = α (dashed)".to_string(), REF_ALPHA),
+    ]);
     line_panels(
         "Replay metrics against α (offline tuning)",
         "α",
@@ -228,6 +308,7 @@ pub fn ablate_svg(a: &Ablation) -> anyhow::Result<String> {
         width: 2,
         points,
         band: true,
+        dashed: false,
     };
     let mut panels = vec![
         Panel {
@@ -270,18 +351,32 @@ pub fn ablate_svg(a: &Ablation) -> anyhow::Result<String> {
     )
 }
 
-/// Each metric per category: the mean with its 95 % interval, one marker per ECDF mode.
-pub fn replay_svg(p: &Prepared, replays: &[Replay]) -> anyhow::Result<String> {
-    let names = p.row_names();
+/// A value with its interval, if any.
+type Dot = (f64, Option<(f64, f64)>);
+
+/// One marker series of a dot panel: per summary row, the value and its interval.
+struct DotSeries {
+    color: RGBColor,
+    rows: Vec<Option<Dot>>,
+}
+
+struct DotPanel {
+    title: String,
+    series: Vec<DotSeries>,
+}
+
+/// Panels of markers, one row per category (`names`), one marker (with its interval) per
+/// series, side by side.
+fn dot_panels(
+    title: &str,
+    names: &[&str],
+    legend: &[(String, RGBColor)],
+    panels: &[DotPanel],
+) -> anyhow::Result<String> {
     let n = names.len();
     let cols = 2;
-    let rows = TABLE_METRICS.len().div_ceil(cols);
-    let legend: Vec<(String, RGBColor)> = replays
-        .iter()
-        .enumerate()
-        .map(|(i, r)| (format!("{} ECDF", r.mode.as_str()), PALETTE[i]))
-        .collect();
-    let head_h = legend_height(&legend);
+    let rows = panels.len().div_ceil(cols);
+    let head_h = legend_height(legend);
     let panel_h = (90 + 26 * n as u32).max(200);
     let h = head_h + rows as u32 * panel_h;
     let mut buf = String::new();
@@ -289,32 +384,36 @@ pub fn replay_svg(p: &Prepared, replays: &[Replay]) -> anyhow::Result<String> {
         let root = SVGBackend::with_string(&mut buf, (W, h)).into_drawing_area();
         root.fill(&WHITE).map_err(err)?;
         let (head, body) = root.split_vertically(head_h);
-        let title = format!(
-            "Replay at α = {} by category (mean and 95 % interval)",
-            replays[0].settings.alpha.get()
-        );
-        head.draw(&Text::new(title, (20, 10), (FONT, 20).into_font()))
-            .map_err(err)?;
-        let mut x = 20;
-        for (name, c) in &legend {
-            head.draw(&Circle::new((x + 10, 48), 4, c.filled()))
+        head.draw(&Text::new(
+            title.to_string(),
+            (20, 10),
+            (FONT, 20).into_font(),
+        ))
+        .map_err(err)?;
+        let (mut x, mut y) = (20, 48);
+        for (name, c) in legend {
+            let w = 50 + 8 * name.chars().count() as i32;
+            if x + w > W as i32 - 20 {
+                x = 20;
+                y += 22;
+            }
+            head.draw(&Circle::new((x + 10, y), 4, c.filled()))
                 .map_err(err)?;
             head.draw(&Text::new(
                 name.clone(),
-                (x + 24, 40),
+                (x + 24, y - 8),
                 (FONT, 14).into_font(),
             ))
             .map_err(err)?;
-            x += 60 + 8 * name.chars().count() as i32;
+            x += w;
         }
         let areas = body.split_evenly((rows, cols));
-        let offset = |i: usize| (i as f64 - (replays.len() as f64 - 1.0) / 2.0) * 0.25;
-        for (m, area) in TABLE_METRICS.iter().zip(areas.iter()) {
-            let (xlo, xhi) = range(replays.iter().flat_map(|r| {
-                r.summaries.iter().flat_map(|s| {
-                    let iv = s.interval95(*m);
-                    s.mean(*m)
-                        .into_iter()
+        for (panel, area) in panels.iter().zip(areas.iter()) {
+            let k = panel.series.len() as f64;
+            let offset = |i: usize| (i as f64 - (k - 1.0) / 2.0) * (0.6 / k.max(1.0));
+            let (xlo, xhi) = range(panel.series.iter().flat_map(|s| {
+                s.rows.iter().flatten().flat_map(|(v, iv)| {
+                    std::iter::once(*v)
                         .chain(iv.map(|x| x.0))
                         .chain(iv.map(|x| x.1))
                 })
@@ -328,7 +427,7 @@ pub fn replay_svg(p: &Prepared, replays: &[Replay]) -> anyhow::Result<String> {
                 }
             };
             let mut chart = ChartBuilder::on(area)
-                .caption(m.label(), (FONT, 16))
+                .caption(&panel.title, (FONT, 16))
                 .margin(12)
                 .x_label_area_size(30)
                 .y_label_area_size(180)
@@ -344,24 +443,252 @@ pub fn replay_svg(p: &Prepared, replays: &[Replay]) -> anyhow::Result<String> {
                 .label_style((FONT, 12))
                 .draw()
                 .map_err(err)?;
-            for (i, r) in replays.iter().enumerate() {
-                let c = PALETTE[i];
-                for (row, s) in r.summaries.iter().enumerate() {
+            for (i, s) in panel.series.iter().enumerate() {
+                for (row, v) in s.rows.iter().enumerate() {
                     let y = (n - 1 - row) as f64 + offset(i);
-                    let Some(mean) = s.mean(*m) else { continue };
-                    if let Some((lo, hi)) = s.interval95(*m) {
+                    let Some((mean, iv)) = *v else { continue };
+                    if let Some((lo, hi)) = iv {
                         chart
                             .draw_series(std::iter::once(PathElement::new(
                                 vec![(lo, y), (hi, y)],
-                                c.stroke_width(2),
+                                s.color.stroke_width(2),
                             )))
                             .map_err(err)?;
                     }
                     chart
-                        .draw_series(std::iter::once(Circle::new((mean, y), 4, c.filled())))
+                        .draw_series(std::iter::once(Circle::new((mean, y), 4, s.color.filled())))
                         .map_err(err)?;
                 }
             }
+        }
+        root.present().map_err(err)?;
+    }
+    Ok(buf)
+}
+
+/// Each metric per category: the mean with its 95 % interval, one marker per ECDF mode.
+pub fn replay_svg(p: &Prepared, replays: &[Replay]) -> anyhow::Result<String> {
+    let names = p.row_names();
+    let legend: Vec<(String, RGBColor)> = replays
+        .iter()
+        .enumerate()
+        .map(|(i, r)| (format!("{} ECDF", r.mode.as_str()), PALETTE[i]))
+        .collect();
+    let panels: Vec<DotPanel> = TABLE_METRICS
+        .iter()
+        .map(|m| DotPanel {
+            title: m.label().to_string(),
+            series: replays
+                .iter()
+                .enumerate()
+                .map(|(i, r)| DotSeries {
+                    color: PALETTE[i],
+                    rows: r
+                        .summaries
+                        .iter()
+                        .map(|s| s.mean(*m).map(|v| (v, s.interval95(*m))))
+                        .collect(),
+                })
+                .collect(),
+        })
+        .collect();
+    let title = format!(
+        "Replay at α = {} by category (mean and 95 % interval)",
+        replays[0].settings.alpha.get()
+    );
+    dot_panels(&title, &names, &legend, &panels)
+}
+
+/// The four planners side by side per metric and category (ptp once per ECDF mode), each with
+/// its 95 % interval.
+pub fn planners_svg(p: &Prepared, replays: &[Replay]) -> anyhow::Result<String> {
+    let names = p.row_names();
+    // (label, replay, planner)
+    let mut who: Vec<(String, usize, Planner)> = replays
+        .iter()
+        .enumerate()
+        .map(|(i, r)| (format!("ptp ({} ECDF)", r.mode.as_str()), i, Planner::Ptp))
+        .collect();
+    for pl in &Planner::ALL[1..] {
+        who.push((pl.name().to_string(), 0, *pl));
+    }
+    let colors = [PALETTE[0], PALETTE[9], REF_CLOSEST, REF_ARGMAX, PALETTE[2]];
+    let color_of = |i: usize, pl: Planner| match pl {
+        Planner::Ptp => colors[i.min(1)],
+        Planner::Closest => colors[2],
+        Planner::Argmax => colors[3],
+        Planner::Logged => colors[4],
+    };
+    let legend: Vec<(String, RGBColor)> = who
+        .iter()
+        .map(|(name, i, pl)| (name.clone(), color_of(*i, *pl)))
+        .collect();
+    let panels: Vec<DotPanel> = PlannerMetric::ALL
+        .iter()
+        .map(|m| DotPanel {
+            title: m.label().to_string(),
+            series: who
+                .iter()
+                .map(|(_, i, pl)| DotSeries {
+                    color: color_of(*i, *pl),
+                    rows: replays[*i]
+                        .figures
+                        .iter()
+                        .map(|f| {
+                            let e = f.get(Figure::Planner(*pl, *m));
+                            e.value.map(|v| (v, e.interval))
+                        })
+                        .collect(),
+                })
+                .collect(),
+        })
+        .collect();
+    let title = format!(
+        "Planners at α = {} by category, open loop (value and 95 % interval)",
+        replays[0].settings.alpha.get()
+    );
+    dot_panels(&title, &names, &legend, &panels)
+}
+
+/// The PP plot of the held-out bad p-values (all categories) against Uniform(0, 1): their
+/// ECDF, the diagonal with the 95 % DKW band of their count, and α marked (with the share at
+/// or below it). One panel per replay of `replay`; for a sweep (the p-values do not depend on
+/// α) one panel with every α marked.
+pub fn validity_svg(replays: &[Replay], sweep: bool) -> anyhow::Result<String> {
+    let shown: Vec<&Replay> = if sweep {
+        vec![&replays[0]]
+    } else {
+        replays.iter().collect()
+    };
+    let alphas: Vec<(f64, Option<f64>)> = if sweep {
+        replays
+            .iter()
+            .map(|r| {
+                (
+                    r.settings.alpha.get(),
+                    r.figures[0].value(Figure::BadPLeAlpha),
+                )
+            })
+            .collect()
+    } else {
+        Vec::new()
+    };
+    let side = 540u32;
+    let head_h = 70u32;
+    let w = (side * shown.len() as u32).max(W / 2) + 40;
+    let mut buf = String::new();
+    {
+        let root = SVGBackend::with_string(&mut buf, (w, head_h + side)).into_drawing_area();
+        root.fill(&WHITE).map_err(err)?;
+        let (head, body) = root.split_vertically(head_h);
+        head.draw(&Text::new(
+            "Validity: held-out bad p-values against Uniform(0, 1)".to_string(),
+            (20, 10),
+            (FONT, 20).into_font(),
+        ))
+        .map_err(err)?;
+        head.draw(&Text::new(
+            "ECDF of the p-values (black), diagonal with the 95 % DKW band (grey), α (blue)"
+                .to_string(),
+            (20, 40),
+            (FONT, 14).into_font(),
+        ))
+        .map_err(err)?;
+        let areas = body.split_evenly((1, shown.len()));
+        for (r, area) in shown.iter().zip(areas.iter()) {
+            let f = &r.figures[0];
+            let p = f.bad_p_values();
+            let caption = match (f.value(Figure::BadPKs), f.bad_p_dkw95()) {
+                (Some(ks), Some(e)) => format!(
+                    "{} ECDF: n = {}, KS = {ks:.3}, DKW ε = {e:.3}",
+                    r.mode.as_str(),
+                    p.len()
+                ),
+                _ => format!("{} ECDF: no bad p-values", r.mode.as_str()),
+            };
+            let mut chart = ChartBuilder::on(area)
+                .caption(caption, (FONT, 15))
+                .margin(16)
+                .x_label_area_size(40)
+                .y_label_area_size(50)
+                .build_cartesian_2d(0.0..1.0, 0.0..1.0)
+                .map_err(err)?;
+            chart
+                .configure_mesh()
+                .x_desc("p-value")
+                .y_desc("share of bad p-values ≤ p")
+                .x_labels(6)
+                .y_labels(6)
+                .light_line_style(RGBColor(235, 235, 235))
+                .label_style((FONT, 12))
+                .draw()
+                .map_err(err)?;
+            if let Some(e) = f.bad_p_dkw95() {
+                let upper = [(0.0, e.min(1.0)), ((1.0 - e).max(0.0), 1.0), (1.0, 1.0)];
+                let lower = [(1.0, 1.0 - e.min(1.0)), (e.min(1.0), 0.0), (0.0, 0.0)];
+                let poly: Vec<(f64, f64)> = upper.iter().chain(lower.iter()).copied().collect();
+                chart
+                    .draw_series(std::iter::once(Polygon::new(
+                        poly,
+                        RGBColor(150, 150, 150).mix(0.25).filled(),
+                    )))
+                    .map_err(err)?;
+            }
+            chart
+                .draw_series(LineSeries::new(
+                    [(0.0, 0.0), (1.0, 1.0)],
+                    RGBColor(120, 120, 120).stroke_width(1),
+                ))
+                .map_err(err)?;
+            let marks: Vec<(f64, Option<f64>)> = if sweep {
+                alphas.clone()
+            } else {
+                vec![(r.settings.alpha.get(), f.value(Figure::BadPLeAlpha))]
+            };
+            for (a, share) in marks {
+                chart
+                    .draw_series(DashedLineSeries::new(
+                        [(a, 0.0), (a, 1.0)],
+                        4,
+                        4,
+                        REF_ALPHA.stroke_width(1),
+                    ))
+                    .map_err(err)?;
+                if let Some(s) = share {
+                    chart
+                        .draw_series(std::iter::once(Circle::new((a, s), 4, REF_ALPHA.filled())))
+                        .map_err(err)?;
+                }
+            }
+            if !p.is_empty() {
+                // The ECDF as a step function, one rise per distinct p-value (the p-values take
+                // few distinct values: (1 + count) / (1 + N) per fold pool).
+                let n = p.len() as f64;
+                let mut pts = vec![(0.0, 0.0)];
+                let mut i = 0;
+                while i < p.len() {
+                    let j = p.partition_point(|x| *x <= p[i]);
+                    pts.push((p[i], i as f64 / n));
+                    pts.push((p[i], j as f64 / n));
+                    i = j;
+                }
+                pts.push((1.0, 1.0));
+                chart
+                    .draw_series(LineSeries::new(pts, BLACK.stroke_width(2)))
+                    .map_err(err)?;
+            }
+            let alpha_label = if sweep {
+                "α marked at each swept value".to_string()
+            } else {
+                format!("α = {}", r.settings.alpha.get())
+            };
+            chart
+                .draw_series(std::iter::once(Text::new(
+                    alpha_label,
+                    (0.55, 0.08),
+                    (FONT, 13).into_font().color(&REF_ALPHA),
+                )))
+                .map_err(err)?;
         }
         root.present().map_err(err)?;
     }

@@ -150,6 +150,16 @@ impl Figure {
         }
     }
 
+    /// How its interval is computed (see the table in the module docs).
+    pub fn interval_kind(self) -> IntervalKind {
+        match self {
+            Figure::BadPKs | Figure::Auroc => IntervalKind::None,
+            Figure::Planner(_, PlannerMetric::SwitchRate | PlannerMetric::OscillationRate)
+            | Figure::BadPLeAlpha => IntervalKind::Wilson,
+            _ => IntervalKind::Normal,
+        }
+    }
+
     /// A short human label.
     pub fn label(self) -> String {
         match self {
@@ -876,6 +886,11 @@ mod tests {
             "single_kept_rate_c80_100",
         ] {
             assert!(names.iter().any(|n| n == want), "{want}");
+        }
+        for f in Figure::all() {
+            let e = Figures::default().get(f);
+            assert_eq!(e.kind, f.interval_kind(), "{}", f.name());
+            assert_eq!((e.value, e.interval, e.n), (None, None, 0), "{}", f.name());
         }
         let mut sorted = names.clone();
         sorted.sort();
