@@ -406,6 +406,15 @@ pub enum BenchCmd {
         #[arg(long, default_value_t = 10_000)]
         steps: u32,
     },
+    /// `replay` (all of SPEC section 12) and `sweep-alpha` over 10 αs on a generated store.
+    Replay {
+        /// Steps in the generated store (6 frontiers each).
+        #[arg(long, default_value_t = 10_000)]
+        steps: u32,
+        /// Report the targets without failing when one is missed (smoke runs, debug builds).
+        #[arg(long)]
+        ignore_targets: bool,
+    },
     /// The noise ablation on generated labels.
     Ablate {
         /// Repetitions per level.

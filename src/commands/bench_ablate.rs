@@ -49,18 +49,17 @@ async fn bench(reps: u32, root: &std::path::Path) -> anyhow::Result<()> {
         .map_err(|e| anyhow::anyhow!("{e}"))?;
     let eval_s = t.elapsed().as_secs_f64();
     let t = Instant::now();
-    let inputs = Inputs {
-        command: "ablate-noise",
-        policy: Policy::Both,
-        labels_sha256: crate::calib::eval::labels_sha256(&steps, Policy::Both),
-        seed: 1,
-        folds: 5,
-        on_empty: OnEmpty::KeepAll,
-        alphas: vec![0.5],
-        by_category: false,
-        levels: levels.clone(),
-        reps,
-    };
+    let mut inputs = Inputs::new(
+        "ablate-noise",
+        Policy::Both,
+        &steps,
+        1,
+        5,
+        OnEmpty::KeepAll,
+        vec![0.5],
+    );
+    inputs.levels = levels.clone();
+    inputs.reps = reps;
     let output = eval_report::ablation_output(&prepared, &inputs, &ablation)?;
     output.write(&root.join("out"))?;
     let write_s = t.elapsed().as_secs_f64();

@@ -3,7 +3,7 @@
 //! folder and printing its table.
 
 use super::Ctx;
-use crate::calib::eval::{Prepared, labels_sha256};
+use crate::calib::eval::Prepared;
 use crate::calib::labelled::StepRecord;
 use crate::cli::EvalArgs;
 use crate::eval_report::{Inputs, Output};
@@ -53,19 +53,15 @@ pub fn inputs(
     steps: &[StepRecord],
     alphas: Vec<f64>,
 ) -> Inputs {
-    let policy = eval.policy.into();
-    Inputs {
+    Inputs::new(
         command,
-        policy,
-        labels_sha256: labels_sha256(steps, policy),
-        seed: eval.seed,
-        folds: eval.folds as usize,
-        on_empty: eval.on_empty,
+        eval.policy.into(),
+        steps,
+        eval.seed,
+        eval.folds as usize,
+        eval.on_empty,
         alphas,
-        by_category: false,
-        levels: Vec::new(),
-        reps: 0,
-    }
+    )
 }
 
 /// A progress bar on stderr when it is a terminal, hidden otherwise.

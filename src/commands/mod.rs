@@ -12,6 +12,7 @@ pub mod bench_ablate;
 pub mod bench_export;
 pub mod bench_import;
 pub mod bench_prune;
+pub mod bench_replay;
 pub mod bench_serve;
 pub mod demo;
 pub mod ecdf;
@@ -89,6 +90,10 @@ async fn run_async(command: Command, ctx: Ctx) -> anyhow::Result<()> {
         Command::SweepAlpha(args) => sweep::run(&args, &ctx).await,
         Command::AblateNoise(args) => ablate::run(&args, &ctx).await,
         Command::Bench(BenchCmd::Ablate { reps }) => bench_ablate::run(reps, &ctx).await,
+        Command::Bench(BenchCmd::Replay {
+            steps,
+            ignore_targets,
+        }) => bench_replay::run(steps, !ignore_targets).await,
         Command::Labels(cmd) => labels::run(cmd, &ctx).await,
         Command::Agreement(args) => agreement::run(&args, &ctx).await,
         Command::Adjudications(cmd) => adjudications::run(cmd, &ctx).await,

@@ -5,8 +5,9 @@
 //! draws.
 
 use crate::atomic::AtomicDir;
-use crate::calib::eval::{DataCounts, Estimate, Metric, Prepared, Summary};
+use crate::calib::eval::{DataCounts, Estimate, Metric, Prepared, Summary, labels_sha256};
 use crate::calib::holm::OnEmpty;
+use crate::calib::labelled::StepRecord;
 use crate::calib::policy::Policy;
 use anyhow::Context;
 use serde_json::{Value, json};
@@ -72,6 +73,33 @@ pub struct Inputs {
     pub levels: Vec<f64>,
     /// Repetitions (ablation only).
     pub reps: u32,
+}
+
+impl Inputs {
+    /// The inputs of `command` over `steps` (the labels hash is computed here), with no
+    /// `by_category`, levels or repetitions (set them after).
+    pub fn new(
+        command: &'static str,
+        policy: Policy,
+        steps: &[StepRecord],
+        seed: u64,
+        folds: usize,
+        on_empty: OnEmpty,
+        alphas: Vec<f64>,
+    ) -> Inputs {
+        Inputs {
+            command,
+            policy,
+            labels_sha256: labels_sha256(steps, policy),
+            seed,
+            folds,
+            on_empty,
+            alphas,
+            by_category: false,
+            levels: Vec::new(),
+            reps: 0,
+        }
+    }
 }
 
 /// The output folder's files, and the table printed on the terminal.
@@ -162,6 +190,7 @@ fn counts_json(c: &DataCounts) -> Value {
         "bad": c.bad,
         "excluded_argmax": c.excluded_argmax,
         "pool_n": c.pool_n,
+        "steps_logged": c.steps_logged,
     })
 }
 
@@ -227,11 +256,12 @@ pub(super) const TABLE_METRICS: [Metric; 6] = [
 
 pub(super) fn data_line(c: &DataCounts, folds: usize) -> String {
     format!(
-        "{} steps judged from {} episodes in {folds} folds ({} flagged and {} unlabelled steps left out); {} labelled frontiers, {} bad, pool N = {} ({} argmax excluded).",
+        "{} steps judged from {} episodes in {folds} folds ({} flagged and {} unlabelled steps left out; {} with a logged choice); {} labelled frontiers, {} bad, pool N = {} ({} argmax excluded).",
         c.steps_judged,
         c.episodes,
         c.steps_flagged,
         c.steps_unlabelled,
+        c.steps_logged,
         c.labelled,
         c.bad,
         c.pool_n,

@@ -12,7 +12,7 @@ const PANEL_H: u32 = 300;
 const FONT: &str = "sans-serif";
 /// Reference lines: the closest and argmax planners, and y = α.
 const REF_CLOSEST: RGBColor = RGBColor(120, 120, 120);
-const REF_ARGMAX: RGBColor = RGBColor(200, 30, 30);
+const REF_ARGMAX: RGBColor = RGBColor(170, 0, 90);
 const REF_ALPHA: RGBColor = RGBColor(60, 60, 200);
 
 /// Colours of the series: black for `all`, then a ten-colour qualitative palette.

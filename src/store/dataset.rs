@@ -10,9 +10,10 @@
 use crate::calib::eval::trace::{FrontierTrace, LoggedChoice, StepTrace};
 use crate::calib::labelled::{FrontierRecord, StepRecord};
 use crate::calib::policy::Label;
+use anyhow::Context;
 use sqlx::SqlitePool;
+use std::path::Path;
 
-#[derive(sqlx::FromRow)]
 struct Row {
     step_id: i64,
     run: String,
@@ -49,33 +50,76 @@ pub async fn load(pool: &SqlitePool) -> anyhow::Result<Vec<StepRecord>> {
 /// Loads every step as [`load`] does, with one [`StepTrace`] per step (same index, same
 /// frontier order).
 ///
+/// The rows are read with the engine's rusqlite (the same database file, one read transaction
+/// on a blocking thread): sqlx's driver hands every row over from its worker thread, which made
+/// this read of 60,000 frontiers 3–5 times slower (0.5–1 s against 0.12–0.2 s), and it is most of
+/// what `replay`, `agreement` and `export` spend.
+///
 /// One row per frontier, its labels folded into one string by SQLite, so the row count (the
-/// cost that dominates here) is the number of frontiers, not of labels.
+/// cost that dominates here) is the number of frontiers, not of labels. SQLite walks the
+/// frontiers in their `(step_id, position)` index order and folds the labels unsorted (no sort
+/// in the database); the steps and each frontier's labels are ordered here.
 pub async fn load_with_traces(
     pool: &SqlitePool,
 ) -> anyhow::Result<(Vec<StepRecord>, Vec<StepTrace>)> {
-    let rows: Vec<Row> = sqlx::query_as(
-        "SELECT s.id AS step_id, r.name AS run, e.episode_id, s.step, e.category,
-                f.id AS frontier_id, f.letter, f.score, f.distance_m, a.label AS adjudication,
-                s.agent_row, s.agent_col, s.chosen_logged, s.chosen,
-                f.cell_row, f.cell_col, f.image_sha256, f.key_json, f.confidence,
-                (SELECT group_concat(name || char(31) || label, char(30)) FROM
-                    (SELECT an.name, l.label FROM labels l JOIN annotators an ON an.id = l.annotator_id
-                     WHERE l.frontier_id = f.id ORDER BY an.name)) AS labels
-         FROM steps s
-         JOIN episodes e ON e.id = s.episode_id
-         JOIN runs r ON r.id = e.run_id
-         JOIN frontiers f ON f.step_id = s.id
-         LEFT JOIN adjudications a ON a.frontier_id = f.id
-         ORDER BY r.name, e.episode_id, s.step, f.position",
-    )
-    .fetch_all(pool)
-    .await?;
-    let flagged: Vec<(i64,)> =
-        sqlx::query_as("SELECT DISTINCT step_id FROM flags WHERE resolved_at_ms IS NULL")
-            .fetch_all(pool)
-            .await?;
-    let flagged: std::collections::HashSet<i64> = flagged.into_iter().map(|(s,)| s).collect();
+    let path = pool.connect_options().get_filename().to_path_buf();
+    tokio::task::spawn_blocking(move || read(&path))
+        .await
+        .context("the dataset reader stopped")?
+}
+
+const QUERY: &str = "SELECT s.id, r.name, e.episode_id, s.step, e.category,
+        f.id, f.letter, f.score, f.distance_m, a.label,
+        (SELECT group_concat(an.name || char(31) || l.label, char(30))
+         FROM labels l JOIN annotators an ON an.id = l.annotator_id
+         WHERE l.frontier_id = f.id),
+        s.agent_row, s.agent_col, s.chosen_logged, s.chosen,
+        f.cell_row, f.cell_col, f.image_sha256, f.key_json, f.confidence
+ FROM frontiers f
+ JOIN steps s ON s.id = f.step_id
+ JOIN episodes e ON e.id = s.episode_id
+ JOIN runs r ON r.id = e.run_id
+ LEFT JOIN adjudications a ON a.frontier_id = f.id
+ ORDER BY f.step_id, f.position";
+
+fn row(r: &rusqlite::Row<'_>) -> rusqlite::Result<Row> {
+    Ok(Row {
+        step_id: r.get(0)?,
+        run: r.get(1)?,
+        episode_id: r.get(2)?,
+        step: r.get(3)?,
+        category: r.get(4)?,
+        frontier_id: r.get(5)?,
+        letter: r.get(6)?,
+        score: r.get(7)?,
+        distance_m: r.get(8)?,
+        adjudication: r.get(9)?,
+        labels: r.get(10)?,
+        agent_row: r.get(11)?,
+        agent_col: r.get(12)?,
+        chosen_logged: r.get(13)?,
+        chosen: r.get(14)?,
+        cell_row: r.get(15)?,
+        cell_col: r.get(16)?,
+        image_sha256: r.get(17)?,
+        key_json: r.get(18)?,
+        confidence: r.get(19)?,
+    })
+}
+
+fn read(path: &Path) -> anyhow::Result<(Vec<StepRecord>, Vec<StepTrace>)> {
+    let conn = crate::store::engine::connect(path)?;
+    // One snapshot for the frontiers and the flags.
+    let tx = conn.unchecked_transaction()?;
+    let rows: Vec<Row> = tx
+        .prepare(QUERY)?
+        .query_map([], row)?
+        .collect::<rusqlite::Result<_>>()?;
+    let flagged: std::collections::HashSet<i64> = tx
+        .prepare("SELECT DISTINCT step_id FROM flags WHERE resolved_at_ms IS NULL")?
+        .query_map([], |r| r.get(0))?
+        .collect::<rusqlite::Result<_>>()?;
+    drop(tx);
     let mut steps: Vec<StepRecord> = Vec::new();
     let mut traces: Vec<StepTrace> = Vec::new();
     for r in rows {
@@ -131,14 +175,24 @@ pub async fn load_with_traces(
                 adjudication,
             });
     }
-    Ok((steps, traces))
+    // Run, episode id, step number: the order every caller relies on (stable; step ids are
+    // unique, so equal keys cannot occur within one store).
+    let mut both: Vec<(StepRecord, StepTrace)> = steps.into_iter().zip(traces).collect();
+    both.sort_by(|(a, _), (b, _)| {
+        (a.run.as_str(), a.episode_id.as_str(), a.step).cmp(&(
+            b.run.as_str(),
+            b.episode_id.as_str(),
+            b.step,
+        ))
+    });
+    Ok(both.into_iter().unzip())
 }
 
 fn parse_labels(frontier_id: i64, folded: Option<&str>) -> anyhow::Result<Vec<(String, Label)>> {
     let Some(folded) = folded else {
         return Ok(Vec::new());
     };
-    folded
+    let mut labels = folded
         .split('\u{1e}')
         .map(|pair| {
             let (name, label) = pair.split_once('\u{1f}').ok_or_else(|| {
@@ -149,5 +203,8 @@ fn parse_labels(frontier_id: i64, folded: Option<&str>) -> anyhow::Result<Vec<(S
             })?;
             Ok((name.to_string(), label))
         })
-        .collect()
+        .collect::<anyhow::Result<Vec<_>>>()?;
+    // Ordered by annotator name (byte-wise, as SQLite's BINARY collation).
+    labels.sort_by(|a, b| a.0.cmp(&b.0));
+    Ok(labels)
 }

@@ -59,6 +59,13 @@ fn tiny_png() -> Vec<u8> {
 /// migrated by [`crate::store::open`]). Labels correlate with the VLM score (low scores are more
 /// often bad), like real ones; the result is the same for the same spec. One transaction, on a
 /// blocking thread.
+///
+/// Each episode also gets a trace (SPEC section 2's optional fields, for the offline evaluation's
+/// stability figures): frontiers keep their `key` and cell from one step to the next with
+/// probability 0.7 (otherwise a new key at a new cell near the agent), the logged agent goes to
+/// the VLM's argmax (`chosen`; null one step in ten, a memory snapshot) and moves up to 8 cells
+/// towards it. These come from their own random stream, so the scores and labels are the same
+/// as without them.
 pub async fn generate(data: &DataDir, spec: &SynthSpec) -> anyhow::Result<()> {
     let (data, spec) = (data.clone(), spec.clone());
     tokio::task::spawn_blocking(move || generate_blocking(&data, &spec))
@@ -68,6 +75,7 @@ pub async fn generate(data: &DataDir, spec: &SynthSpec) -> anyhow::Result<()> {
 
 fn generate_blocking(data: &DataDir, spec: &SynthSpec) -> anyhow::Result<()> {
     let mut rng = ChaCha8Rng::seed_from_u64(spec.seed);
+    let mut trace_rng = ChaCha8Rng::seed_from_u64(spec.seed ^ 0x7472_6163_6573);
     let png = tiny_png();
     let sha = hex::encode(Sha256::digest(&png));
     let path = data.image_path(&sha);
@@ -108,11 +116,13 @@ fn generate_blocking(data: &DataDir, spec: &SynthSpec) -> anyhow::Result<()> {
             "INSERT INTO episodes (run_id, episode_id, scene_id, question, answer, category, content_sha256) \
              VALUES (?, ?, 'synthetic', ?, NULL, ?, '') RETURNING id",
         )?;
-        let mut step_insert =
-            tx.prepare("INSERT INTO steps (episode_id, step) VALUES (?, ?) RETURNING id")?;
+        let mut step_insert = tx.prepare(
+            "INSERT INTO steps (episode_id, step, agent_row, agent_col, chosen_logged, chosen) \
+             VALUES (?, ?, ?, ?, 1, ?) RETURNING id",
+        )?;
         let mut frontier_insert = tx.prepare(
-            "INSERT INTO frontiers (step_id, position, letter, image_sha256, logit, score, distance_m, distance_source) \
-             VALUES (?, ?, ?, ?, ?, ?, ?, 'logged') RETURNING id",
+            "INSERT INTO frontiers (step_id, position, letter, image_sha256, cell_row, cell_col, key_json, logit, score, distance_m, distance_source) \
+             VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, 'logged') RETURNING id",
         )?;
         let mut label_insert = tx.prepare(
             "INSERT INTO labels (frontier_id, annotator_id, label, updated_at_ms) VALUES (?, ?, ?, ?)",
@@ -134,21 +144,66 @@ fn generate_blocking(data: &DataDir, spec: &SynthSpec) -> anyhow::Result<()> {
                 ],
                 |r| r.get(0),
             )?;
+            let mut agent: [i64; 2] = [
+                trace_rng.random_range(20..80),
+                trace_rng.random_range(20..80),
+            ];
+            let mut slots: Vec<(u32, [i64; 2])> = Vec::new();
+            let mut next_key = 0u32;
             for t in 0..8 {
                 if made == spec.steps {
                     break;
                 }
                 made += 1;
-                let step_id: i64 = step_insert.query_row(params![episode_id, t], |r| r.get(0))?;
+                for k in 0..spec.frontiers_per_step as usize {
+                    if k >= slots.len() || !trace_rng.random_bool(0.7) {
+                        let cell = [
+                            agent[0] + trace_rng.random_range(-20..=20),
+                            agent[1] + trace_rng.random_range(-20..=20),
+                        ];
+                        let slot = (next_key, cell);
+                        next_key += 1;
+                        if k < slots.len() {
+                            slots[k] = slot;
+                        } else {
+                            slots.push(slot);
+                        }
+                    }
+                }
                 let logits: Vec<f64> = (0..spec.frontiers_per_step)
                     .map(|_| rng.random_range(-4.0..4.0))
                     .collect();
+                let best =
+                    (0..logits.len()).fold(0, |b, i| if logits[i] > logits[b] { i } else { b });
+                let chosen = (!trace_rng.random_bool(0.1)).then_some(best);
+                let step_id: i64 = step_insert.query_row(
+                    params![
+                        episode_id,
+                        t,
+                        agent[0],
+                        agent[1],
+                        chosen.map(|c| ((b'A' + c as u8) as char).to_string())
+                    ],
+                    |r| r.get(0),
+                )?;
                 let scores = step_scores(Signal::Logits(&logits)).expect("finite logits");
                 for (i, (z, s)) in logits.iter().zip(&scores).enumerate() {
                     let letter = ((b'A' + i as u8) as char).to_string();
                     let distance: f64 = rng.random_range(0.5..12.0);
+                    let (key, cell) = slots[i];
                     let fid: i64 = frontier_insert.query_row(
-                        params![step_id, i as i64, &letter, &sha, z, s, distance],
+                        params![
+                            step_id,
+                            i as i64,
+                            &letter,
+                            &sha,
+                            cell[0],
+                            cell[1],
+                            key.to_string(),
+                            z,
+                            s,
+                            distance
+                        ],
                         |r| r.get(0),
                     )?;
                     let first_bad = rng.random_bool((1.0 - s).clamp(0.05, 0.95));
@@ -161,6 +216,12 @@ fn generate_blocking(data: &DataDir, spec: &SynthSpec) -> anyhow::Result<()> {
                         let label = if bad { "bad" } else { "not_bad" };
                         label_insert.execute(params![fid, aid, label, now])?;
                         history_insert.execute(params![fid, aid, label, now])?;
+                    }
+                }
+                if let Some(c) = chosen {
+                    let goal = slots[c].1;
+                    for d in 0..2 {
+                        agent[d] += (goal[d] - agent[d]).clamp(-8, 8);
                     }
                 }
             }

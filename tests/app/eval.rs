@@ -386,3 +386,406 @@ async fn evaluation_refuses_an_empty_store() {
     assert!(String::from_utf8_lossy(&out.stderr).contains("no step has a frontier labelled"));
     assert!(!t.dir.path().join("x").exists());
 }
+
+/// Every section 12 figure name, as SPEC gives it.
+fn figure_names() -> Vec<String> {
+    ptp_calib::calib::eval::Figure::all()
+        .iter()
+        .map(|f| f.name())
+        .collect()
+}
+
+fn mean_of(rows: &[&HashMap<String, String>], col: &str) -> Option<f64> {
+    let v: Vec<f64> = rows
+        .iter()
+        .filter(|r| !r[col].is_empty())
+        .map(|r| r[col].parse::<f64>().unwrap())
+        .collect();
+    (!v.is_empty()).then(|| v.iter().sum::<f64>() / v.len() as f64)
+}
+
+fn close(a: &str, b: Option<f64>, what: &str) {
+    match b {
+        None => assert_eq!(a, "", "{what}"),
+        Some(b) => {
+            let a: f64 = a.parse().unwrap_or_else(|_| panic!("{what}: {a:?}"));
+            assert!((a - b).abs() < 1e-9, "{what}: {a} vs {b}");
+        }
+    }
+}
+
+#[tokio::test]
+async fn replay_writes_every_section_12_figure_and_steps_csv_audits_them() {
+    let (t, records) = store(160).await;
+    let out = t.dir.path().join("r12");
+    run(
+        &t,
+        &[
+            "replay",
+            "--alpha",
+            "0.4",
+            "--by-category",
+            "--out",
+            out.to_str().unwrap(),
+        ],
+        "2",
+    );
+    let names: Vec<String> = files(&out).into_iter().map(|(n, _)| n).collect();
+    assert_eq!(
+        names,
+        [
+            "planners.svg",
+            "replay.svg",
+            "report.md",
+            "results.csv",
+            "steps.csv",
+            "summary.json",
+            "validity.svg"
+        ]
+    );
+    let rows = read_csv(&out.join("results.csv"));
+    assert_eq!(rows.len(), 2 * 8, "(all + 7 categories) × 2 ECDF kinds");
+    for name in figure_names() {
+        assert!(rows[0].contains_key(&name), "results.csv lacks {name}");
+    }
+    for col in [
+        "ptp_switch_rate_lo",
+        "ptp_switch_rate_hi",
+        "ptp_switch_rate_n",
+        "bad_p_dkw95",
+    ] {
+        assert!(rows[0].contains_key(col), "{col}");
+    }
+    // The synthetic run logs keys, cells, agents and choices: every planner has figures.
+    let all = &rows[0];
+    assert_eq!(
+        (all["category"].as_str(), all["ecdf"].as_str()),
+        ("all", "pooled")
+    );
+    for name in figure_names() {
+        assert!(
+            !all[&name].is_empty(),
+            "{name} is empty on the synthetic store"
+        );
+    }
+    // ptp's chosen-bad rate is section 9's, row for row.
+    for r in &rows {
+        assert_eq!(r["ptp_chosen_bad_rate"], r["chosen_bad_rate"]);
+    }
+
+    // steps.csv: every figure of a row recomputed from the per-step columns.
+    let steps = read_csv(&out.join("steps.csv"));
+    let pooled = steps.iter().filter(|s| s["ecdf"] == "pooled").count();
+    assert_eq!(pooled, records.len());
+    let by_cat: u64 = rows
+        .iter()
+        .filter(|r| r["ecdf"] == "by-category" && r["category"] == "all")
+        .map(|r| r["steps"].parse::<u64>().unwrap())
+        .sum();
+    assert_eq!(steps.len() - pooled, by_cat as usize);
+    for col in [
+        "logged",
+        "chosen_logged",
+        "ptp_switch",
+        "closest_switch",
+        "argmax_switch",
+        "logged_switch",
+    ] {
+        assert!(steps[0].contains_key(col), "steps.csv lacks {col}");
+    }
+    for r in &rows {
+        let mine: Vec<&HashMap<String, String>> = steps
+            .iter()
+            .filter(|s| {
+                s["ecdf"] == r["ecdf"] && (r["category"] == "all" || s["category"] == r["category"])
+            })
+            .collect();
+        let what = |c: &str| format!("{} {} {c}", r["ecdf"], r["category"]);
+        for p in ["ptp", "closest", "argmax", "logged"] {
+            for (fig, col) in [
+                ("switch_rate", "switch"),
+                ("oscillation_rate", "oscillation"),
+                ("turn_deg_mean", "turn_deg"),
+            ] {
+                let name = format!("{p}_{fig}");
+                close(
+                    &r[&name],
+                    mean_of(&mine, &format!("{p}_{col}")),
+                    &what(&name),
+                );
+            }
+        }
+        close(
+            &r["false_keep_rate"],
+            mean_of(&mine, "false_keep"),
+            &what("false_keep"),
+        );
+        close(
+            &r["logged_path_turn_deg_mean"],
+            mean_of(&mine, "logged_path_turn_deg"),
+            &what("path turn"),
+        );
+        let single: Vec<&HashMap<String, String>> = mine.clone();
+        let kept_one = |rs: &[&HashMap<String, String>]| {
+            (!rs.is_empty())
+                .then(|| rs.iter().filter(|s| s["kept"] == "1").count() as f64 / rs.len() as f64)
+        };
+        close(&r["single_kept_rate"], kept_one(&single), &what("single"));
+        let bin = |lo: f64, hi: f64| -> Vec<&HashMap<String, String>> {
+            mine.iter()
+                .copied()
+                .filter(|s| {
+                    let c: f64 = s["largest_confidence"].parse().unwrap();
+                    c >= lo && (c < hi || hi > 1.0)
+                })
+                .collect()
+        };
+        close(
+            &r["single_kept_rate_c0_50"],
+            kept_one(&bin(0.0, 0.5)),
+            &what("c0_50"),
+        );
+        close(
+            &r["single_kept_rate_c50_80"],
+            kept_one(&bin(0.5, 0.8)),
+            &what("c50_80"),
+        );
+        close(
+            &r["single_kept_rate_c80_100"],
+            kept_one(&bin(0.8, 2.0)),
+            &what("c80_100"),
+        );
+        // The logged column is the run's chosen letter (the synthetic agent goes to the VLM's
+        // argmax, or logs null one step in ten).
+        assert!(mine.iter().all(|s| s["chosen_logged"] == "1"));
+    }
+    let logged: Vec<&String> = steps.iter().map(|s| &s["logged"]).collect();
+    assert!(logged.iter().any(|l| l.is_empty()) && logged.iter().any(|l| !l.is_empty()));
+    assert!(
+        steps
+            .iter()
+            .all(|s| s["logged"].is_empty() || s["logged"] == s["argmax"])
+    );
+
+    // summary.json: the same figures with their intervals.
+    let summary: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(out.join("summary.json")).unwrap()).unwrap();
+    assert_eq!(summary["data"]["steps_logged"], records.len());
+    let row = &summary["results"][0]["rows"][0];
+    for name in figure_names() {
+        let f = &row["figures"][&name];
+        assert!(f["value"].is_number(), "{name}: {f}");
+        assert!(f["interval"].is_string(), "{name}");
+    }
+    assert_eq!(row["figures"]["ptp_switch_rate"]["interval"], "wilson");
+    assert_eq!(row["figures"]["ptp_chosen_bad_rate"]["interval"], "normal");
+    assert_eq!(row["figures"]["bad_p_ks"]["interval"], "none");
+    assert_eq!(
+        row["figures"]["ptp_chosen_bad_rate"]["value"],
+        row["metrics"]["chosen_bad_rate"]["mean"]
+    );
+
+    // report.md: the planners table (rows ptp / closest / argmax / logged) and the validity
+    // table (with α beside bad p ≤ α), overall and per category, for both ECDF kinds.
+    let md = std::fs::read_to_string(out.join("report.md")).unwrap();
+    assert!(md.contains("| category | ECDF | planner | chosen bad | distance (m) | switch | oscillation | turn (°) |"));
+    for p in ["ptp", "closest", "argmax", "logged"] {
+        assert!(md.contains(&format!("| all | pooled | {p} |")), "{p}");
+        assert!(
+            md.contains(&format!("| world knowledge | by-category | {p} |")),
+            "{p}"
+        );
+    }
+    assert!(md.contains("| category | ECDF | bad p KS (n; DKW 95 %) | α | bad p ≤ α | false keep | AUROC | single kept |"));
+    assert!(md.contains("| all | pooled | ") && md.contains(" | 0.4 | "));
+    assert!(md.contains("Open loop"));
+    // Plots: the planners side by side per category, the PP plot with its band and α.
+    let svg = std::fs::read_to_string(out.join("planners.svg")).unwrap();
+    for s in [
+        "ptp (pooled ECDF)",
+        "ptp (by-category ECDF)",
+        "closest",
+        "argmax",
+        "logged",
+        "switch",
+        "oscillation",
+        "world knowledge",
+    ] {
+        assert!(svg.contains(s), "planners.svg lacks {s}");
+    }
+    let svg = std::fs::read_to_string(out.join("validity.svg")).unwrap();
+    assert!(svg.contains("<polygon"), "DKW band");
+    assert!(svg.contains("α = 0.4") && svg.contains("KS = ") && svg.contains("by-category ECDF"));
+}
+
+#[tokio::test]
+async fn sweep_reports_validity_next_to_each_alpha_and_stability_against_alpha() {
+    let (t, _) = store(120).await;
+    let out = t.dir.path().join("sweep12");
+    let alphas = ["0.05", "0.2", "0.5", "0.9"];
+    run(
+        &t,
+        &[
+            "sweep-alpha",
+            "--alphas",
+            &alphas.join(","),
+            "--out",
+            out.to_str().unwrap(),
+        ],
+        "2",
+    );
+    let rows = read_csv(&out.join("results.csv"));
+    for name in figure_names() {
+        assert!(rows[0].contains_key(&name), "{name}");
+    }
+    let all: Vec<&HashMap<String, String>> =
+        rows.iter().filter(|r| r["category"] == "all").collect();
+    assert_eq!(all.len(), alphas.len());
+    // The held-out p-values do not depend on α; their share ≤ α grows with α, as does the
+    // share of steps keeping a bad frontier.
+    assert!(all.iter().all(|r| r["bad_p_ks"] == all[0]["bad_p_ks"]));
+    assert!(
+        all.iter()
+            .all(|r| r["closest_switch_rate"] == all[0]["closest_switch_rate"])
+    );
+    let col = |c: &str| {
+        all.iter()
+            .map(|r| r[c].parse::<f64>().unwrap())
+            .collect::<Vec<f64>>()
+    };
+    assert!(col("bad_p_le_alpha").windows(2).all(|w| w[0] <= w[1]));
+    assert!(col("false_keep_rate").windows(2).all(|w| w[0] <= w[1]));
+    let md = std::fs::read_to_string(out.join("report.md")).unwrap();
+    assert!(md.contains("| α | bad p ≤ α | false keep | single kept | ptp chosen bad | ptp switch | ptp oscillation |"));
+    for (a, r) in alphas.iter().zip(&all) {
+        let v: f64 = r["bad_p_le_alpha"].parse().unwrap();
+        assert!(md.contains(&format!("| {a} | {v:.3} [")), "α = {a} row");
+    }
+    assert!(md.contains("## Reference planners") && md.contains("| closest |"));
+    let svg = std::fs::read_to_string(out.join("sweep.svg")).unwrap();
+    for s in [
+        "ptp switch",
+        "ptp oscillation",
+        "closest (all, dashed)",
+        "argmax (all, dashed)",
+        "bad p ≤ α",
+    ] {
+        assert!(svg.contains(s), "sweep.svg lacks {s}");
+    }
+    assert!(out.join("validity.svg").exists());
+}
+
+#[tokio::test]
+async fn replay_and_sweep_files_are_the_same_bytes_whatever_the_threads() {
+    let (t, _) = store(96).await;
+    let dir = t.dir.path();
+    for (i, threads) in ["1", "2"].iter().enumerate() {
+        let r = dir.join(format!("r{i}"));
+        let s = dir.join(format!("s{i}"));
+        run(
+            &t,
+            &[
+                "replay",
+                "--alpha",
+                "0.3",
+                "--by-category",
+                "--seed",
+                "4",
+                "--out",
+                r.to_str().unwrap(),
+            ],
+            threads,
+        );
+        run(
+            &t,
+            &[
+                "sweep-alpha",
+                "--alphas",
+                "0.1,0.3,0.7",
+                "--seed",
+                "4",
+                "--out",
+                s.to_str().unwrap(),
+            ],
+            threads,
+        );
+    }
+    assert_eq!(files(&dir.join("r0")), files(&dir.join("r1")));
+    assert_eq!(files(&dir.join("s0")), files(&dir.join("s1")));
+}
+
+#[tokio::test]
+async fn a_store_without_logged_choices_leaves_the_logged_columns_empty() {
+    let (t, _) = store(64).await;
+    sqlx::query("UPDATE steps SET chosen_logged = 0, chosen = NULL")
+        .execute(&t.pool)
+        .await
+        .unwrap();
+    let out = t.dir.path().join("nolog");
+    run(
+        &t,
+        &["replay", "--alpha", "0.5", "--out", out.to_str().unwrap()],
+        "2",
+    );
+    for r in read_csv(&out.join("results.csv")) {
+        for name in figure_names()
+            .iter()
+            .filter(|n| n.starts_with("logged_") && *n != "logged_path_turn_deg_mean")
+        {
+            assert_eq!(r[name], "", "{name}");
+        }
+        assert!(!r["ptp_switch_rate"].is_empty());
+    }
+    let steps = read_csv(&out.join("steps.csv"));
+    assert!(
+        steps
+            .iter()
+            .all(|s| s["chosen_logged"] == "0" && s["logged"].is_empty())
+    );
+    let md = std::fs::read_to_string(out.join("report.md")).unwrap();
+    assert!(md.contains("| all | pooled | logged | – | – | – | – | – |"));
+}
+
+#[tokio::test]
+async fn a_logged_choice_naming_no_frontier_is_refused_with_its_step() {
+    let (t, _) = store(16).await;
+    sqlx::query(
+        "UPDATE steps SET chosen_logged = 1, chosen = 'Z' WHERE id = (SELECT min(id) FROM steps)",
+    )
+    .execute(&t.pool)
+    .await
+    .unwrap();
+    let out = t.dir.path().join("bad");
+    let o = Command::new(bin())
+        .arg("--data")
+        .arg(t.data.root())
+        .args(["replay", "--alpha", "0.5", "--out", out.to_str().unwrap()])
+        .output()
+        .unwrap();
+    assert!(!o.status.success());
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        err.contains("episode synth-00000 step 0: chosen \"Z\" is not a frontier of it"),
+        "{err}"
+    );
+    assert!(!out.exists(), "nothing written");
+}
+
+#[tokio::test]
+async fn bench_replay_smoke_run() {
+    let t = fresh_data().await;
+    let o = Command::new(bin())
+        .args(["bench", "replay", "--steps", "240", "--ignore-targets"])
+        .current_dir(t.dir.path())
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let line = String::from_utf8_lossy(&o.stdout);
+    let v: serde_json::Value = serde_json::from_str(line.trim()).unwrap();
+    assert_eq!(v["steps"], 240);
+    assert_eq!(v["frontiers"], 240 * 6);
+    for k in ["replay_s", "replay_by_category_s", "sweep_s"] {
+        assert!(v[k].as_f64().unwrap() > 0.0, "{k}");
+    }
+    assert!(v["ptp_switch_rate"].is_number());
+}
