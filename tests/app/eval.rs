@@ -1,7 +1,9 @@
 //! Offline evaluation end to end: `replay`, `sweep-alpha`, `ablate-noise` on a synthetic store.
 
 use crate::helpers::{TestData, bin, fresh_data};
-use ptp_calib::calib::eval::{EcdfMode, Metric, NoiseSpec, Prepared, Settings, labels_sha256};
+use ptp_calib::calib::eval::{
+    EcdfMode, LoggedChoice, Metric, NoiseSpec, Prepared, Settings, labels_sha256,
+};
 use ptp_calib::calib::holm::{Alpha, OnEmpty};
 use ptp_calib::calib::labelled::StepRecord;
 use ptp_calib::calib::policy::Policy;
@@ -788,4 +790,83 @@ async fn bench_replay_smoke_run() {
         assert!(v[k].as_f64().unwrap() > 0.0, "{k}");
     }
     assert!(v["ptp_switch_rate"].is_number());
+}
+
+#[tokio::test]
+async fn the_store_hands_over_traces_and_labels_in_order() {
+    let t = fresh_data().await;
+    // Accounts created zed first: ids and names disagree on the order.
+    let spec = synth::SynthSpec {
+        steps: 40,
+        frontiers_per_step: 4,
+        annotators: vec!["zed".into(), "amy".into()],
+        disagreement: 0.3,
+        seed: 3,
+    };
+    synth::generate(&t.data, &spec).await.unwrap();
+    let (steps, traces) = dataset::load_with_traces(&t.pool).await.unwrap();
+    assert_eq!(dataset::load(&t.pool).await.unwrap(), steps);
+    assert_eq!(steps.len(), 40);
+    assert_eq!(traces.len(), 40);
+    // Ordered by run, episode, step; labels by annotator name.
+    let keys: Vec<(String, i64)> = steps
+        .iter()
+        .map(|s| (s.episode_id.clone(), s.step))
+        .collect();
+    let mut sorted = keys.clone();
+    sorted.sort();
+    assert_eq!(keys, sorted);
+    for s in &steps {
+        for f in &s.frontiers {
+            let names: Vec<&str> = f.labels.iter().map(|(n, _)| n.as_str()).collect();
+            assert_eq!(names, ["amy", "zed"]);
+        }
+    }
+    // Each trace is the database's, column for column.
+    type StepCols = (i64, Option<i64>, Option<i64>, i64, Option<String>);
+    type FrontierCols = (Option<i64>, Option<i64>, String, Option<String>);
+    for (s, tr) in steps.iter().zip(&traces) {
+        let (_, row, col, logged, chosen): StepCols = sqlx::query_as(
+            "SELECT id, agent_row, agent_col, chosen_logged, chosen FROM steps WHERE id = ?",
+        )
+        .bind(s.step_id)
+        .fetch_one(&t.pool)
+        .await
+        .unwrap();
+        assert_eq!(tr.agent, Some([row.unwrap(), col.unwrap()]));
+        let want = match (logged, chosen) {
+            (0, _) => LoggedChoice::NotLogged,
+            (_, None) => LoggedChoice::Nothing,
+            (_, Some(c)) => LoggedChoice::Frontier(c),
+        };
+        assert_eq!(tr.chosen, want);
+        assert_eq!(tr.frontiers.len(), s.frontiers.len());
+        for (f, ft) in s.frontiers.iter().zip(&tr.frontiers) {
+            let (r, c, img, key): FrontierCols = sqlx::query_as(
+                "SELECT cell_row, cell_col, image_sha256, key_json FROM frontiers WHERE id = ?",
+            )
+            .bind(f.frontier_id)
+            .fetch_one(&t.pool)
+            .await
+            .unwrap();
+            assert_eq!(ft.cell, Some([r.unwrap(), c.unwrap()]));
+            assert_eq!(ft.image_sha256.as_deref(), Some(img.as_str()));
+            assert_eq!(ft.key, key);
+            assert!(ft.key.is_some());
+            assert_eq!(ft.confidence, None, "synthetic frontiers log logits");
+        }
+    }
+    // Keys persist across steps (the synthetic frontiers stay with probability 0.7), so the
+    // stability figures have pairs to count.
+    let shared = traces
+        .windows(2)
+        .zip(steps.windows(2))
+        .filter(|(_, s)| s[0].episode_id == s[1].episode_id)
+        .filter(|(t, _)| {
+            t[0].frontiers
+                .iter()
+                .any(|a| t[1].frontiers.iter().any(|b| a.key == b.key))
+        })
+        .count();
+    assert!(shared > 20, "{shared}");
 }
