@@ -46,9 +46,7 @@ async fn bench(root: &Path, steps: u32, enforce: bool) -> anyhow::Result<()> {
         &synth::SynthSpec {
             steps,
             frontiers_per_step: FRONTIERS,
-            annotators: vec!["ana".into(), "ben".into()],
-            disagreement: 0.08,
-            seed: 1,
+            ..Default::default() // ana and ben, 8 % disagreement, seed 1
         },
     )
     .await?;

@@ -3,7 +3,7 @@
 use super::replay::{METRIC_NOTES, replay_json, replay_table};
 use super::{
     ABLATE_INTERVAL, ABLATE_METRICS, Inputs, Output, REPLAY_INTERVAL, data_line, header,
-    json_bytes, metric_pos, num, opt, plot,
+    json_bytes, md_head, metric_pos, num, opt, plot,
 };
 use crate::calib::eval::{Ablation, LevelSummary, Metric, Prepared, Spread};
 use serde_json::{Value, json};
@@ -100,15 +100,12 @@ pub fn ablation_output(p: &Prepared, inputs: &Inputs, a: &Ablation) -> anyhow::R
         Metric::GoodKeptRate,
         Metric::SameAsCleanRate,
     ];
-    let mut table = String::from("| noise | inverted | pool N | KS |");
-    for m in cols {
-        let _ = write!(table, " {} |", m.label());
-    }
-    table.push_str("\n|---:|---:|---|---|");
-    for _ in cols {
-        table.push_str("---|");
-    }
-    table.push('\n');
+    let mut table = md_head(
+        "| noise | inverted | pool N | KS |",
+        "|---:|---:|---|---|",
+        cols.iter().map(|m| m.label().to_string()),
+        "---|",
+    );
     for l in &a.levels {
         let _ = write!(
             table,
@@ -144,15 +141,13 @@ pub fn ablation_output(p: &Prepared, inputs: &Inputs, a: &Ablation) -> anyhow::R
         p.counts().labelled
     );
     md.push_str(&table);
-    md.push_str("\n## Chosen bad rate by category\n\n| category |");
-    for l in &a.levels {
-        let _ = write!(md, " noise {} |", num(l.level));
-    }
-    md.push_str("\n|---|");
-    for _ in &a.levels {
-        md.push_str("---|");
-    }
-    md.push('\n');
+    md.push_str("\n## Chosen bad rate by category\n\n");
+    md.push_str(&md_head(
+        "| category |",
+        "|---|",
+        a.levels.iter().map(|l| format!("noise {}", num(l.level))),
+        "---|",
+    ));
     for (c, name) in p.row_names().iter().enumerate() {
         let _ = write!(md, "| {name} |");
         for l in &a.levels {

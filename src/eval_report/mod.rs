@@ -290,3 +290,27 @@ pub(super) fn est_cell(e: &Estimate, digits: usize) -> String {
         (Some(v), Some((lo, hi))) => format!("{v:.digits$} [{lo:.digits$}, {hi:.digits$}]"),
     }
 }
+
+/// The head of a markdown table: the fixed columns `lead` (e.g. `| category | ECDF |`) with
+/// their separators `seps` (`|---|---|`), then one column per label, `align` its separator.
+pub(super) fn md_head(
+    lead: &str,
+    seps: &str,
+    labels: impl IntoIterator<Item = String>,
+    align: &str,
+) -> String {
+    let labels: Vec<String> = labels.into_iter().collect();
+    let mut t = String::from(lead);
+    for l in &labels {
+        t.push(' ');
+        t.push_str(l);
+        t.push_str(" |");
+    }
+    t.push('\n');
+    t.push_str(seps);
+    for _ in &labels {
+        t.push_str(align);
+    }
+    t.push('\n');
+    t
+}

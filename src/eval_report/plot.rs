@@ -83,6 +83,48 @@ fn legend_height(legend: &[(String, RGBColor)]) -> u32 {
     50 + 22 * rows
 }
 
+/// The title and the legend (wrapped to the width), each entry with a line or (`dots`) a dot
+/// of its colour.
+fn draw_head(
+    head: &DrawingArea<SVGBackend<'_>, plotters::coord::Shift>,
+    title: &str,
+    legend: &[(String, RGBColor)],
+    dots: bool,
+) -> anyhow::Result<()> {
+    head.draw(&Text::new(
+        title.to_string(),
+        (20, 10),
+        (FONT, 20).into_font(),
+    ))
+    .map_err(err)?;
+    let (mut x, mut y) = (20, 48);
+    for (name, c) in legend {
+        let w = 50 + 8 * name.chars().count() as i32;
+        if x + w > W as i32 - 20 {
+            x = 20;
+            y += 22;
+        }
+        if dots {
+            head.draw(&Circle::new((x + 10, y), 4, c.filled()))
+                .map_err(err)?;
+        } else {
+            head.draw(&PathElement::new(
+                vec![(x, y), (x + 24, y)],
+                c.stroke_width(3),
+            ))
+            .map_err(err)?;
+        }
+        head.draw(&Text::new(
+            name.clone(),
+            (x + 30, y - 8),
+            (FONT, 14).into_font(),
+        ))
+        .map_err(err)?;
+        x += w;
+    }
+    Ok(())
+}
+
 fn line_panels(
     title: &str,
     x_desc: &str,
@@ -105,32 +147,7 @@ fn line_panels(
         let root = SVGBackend::with_string(&mut buf, (W, h)).into_drawing_area();
         root.fill(&WHITE).map_err(err)?;
         let (head, body) = root.split_vertically(head_h);
-        head.draw(&Text::new(
-            title.to_string(),
-            (20, 10),
-            (FONT, 20).into_font(),
-        ))
-        .map_err(err)?;
-        let (mut x, mut y) = (20, 48);
-        for (name, c) in legend {
-            let w = 50 + 8 * name.chars().count() as i32;
-            if x + w > W as i32 - 20 {
-                x = 20;
-                y += 22;
-            }
-            head.draw(&PathElement::new(
-                vec![(x, y), (x + 24, y)],
-                c.stroke_width(3),
-            ))
-            .map_err(err)?;
-            head.draw(&Text::new(
-                name.clone(),
-                (x + 30, y - 8),
-                (FONT, 14).into_font(),
-            ))
-            .map_err(err)?;
-            x += w;
-        }
+        draw_head(&head, title, legend, false)?;
         let areas = body.split_evenly((rows, cols));
         for (panel, area) in panels.iter().zip(areas.iter()) {
             let (ylo, yhi) = range(panel.series.iter().flat_map(|s| {
@@ -384,29 +401,7 @@ fn dot_panels(
         let root = SVGBackend::with_string(&mut buf, (W, h)).into_drawing_area();
         root.fill(&WHITE).map_err(err)?;
         let (head, body) = root.split_vertically(head_h);
-        head.draw(&Text::new(
-            title.to_string(),
-            (20, 10),
-            (FONT, 20).into_font(),
-        ))
-        .map_err(err)?;
-        let (mut x, mut y) = (20, 48);
-        for (name, c) in legend {
-            let w = 50 + 8 * name.chars().count() as i32;
-            if x + w > W as i32 - 20 {
-                x = 20;
-                y += 22;
-            }
-            head.draw(&Circle::new((x + 10, y), 4, c.filled()))
-                .map_err(err)?;
-            head.draw(&Text::new(
-                name.clone(),
-                (x + 24, y - 8),
-                (FONT, 14).into_font(),
-            ))
-            .map_err(err)?;
-            x += w;
-        }
+        draw_head(&head, title, legend, true)?;
         let areas = body.split_evenly((rows, cols));
         for (panel, area) in panels.iter().zip(areas.iter()) {
             let k = panel.series.len() as f64;

@@ -4,7 +4,7 @@
 
 use super::{
     Inputs, Output, REPLAY_INTERVAL, REPLAY_METRICS, TABLE_METRICS, cell, data_line, est_cell,
-    est_json, f3, header, json_bytes, num, opt, plot,
+    est_json, f3, header, json_bytes, md_head, num, opt, plot,
 };
 use crate::calib::eval::figures::VALIDITY;
 use crate::calib::eval::{
@@ -196,24 +196,19 @@ fn steps_csv(p: &Prepared, steps: &[StepRecord], r: &Replay) -> anyhow::Result<V
 /// The section 9 metrics table (one row per replay × category, or with `with_alpha` one row
 /// per α for `all`).
 pub(super) fn replay_table(p: &Prepared, replays: &[Replay], with_alpha: bool) -> String {
-    let mut t = String::new();
-    let first = if with_alpha {
-        "| α | category "
+    let (lead, seps) = if with_alpha {
+        (
+            "| α | category | ECDF | steps | skipped |",
+            "|---:|---|---|---:|---:|",
+        )
     } else {
-        "| category "
+        (
+            "| category | ECDF | steps | skipped |",
+            "|---|---|---:|---:|",
+        )
     };
-    t.push_str(first);
-    t.push_str("| ECDF | steps | skipped |");
-    for m in TABLE_METRICS {
-        let _ = write!(t, " {} |", m.label());
-    }
-    t.push('\n');
-    t.push_str(if with_alpha { "|---:|---|" } else { "|---|" });
-    t.push_str("---|---:|---:|");
-    for _ in TABLE_METRICS {
-        t.push_str("---|");
-    }
-    t.push('\n');
+    let labels = TABLE_METRICS.iter().map(|m| m.label().to_string());
+    let mut t = md_head(lead, seps, labels, "---|");
     let names = p.row_names();
     for (ri, c) in row_order(replays.len(), names.len(), with_alpha) {
         let r = &replays[ri];
@@ -262,15 +257,13 @@ fn fig_cell(f: &Figures, fig: Figure) -> String {
 
 /// The planners table: per replay and category, the four planners' figures.
 fn planners_table(p: &Prepared, replays: &[Replay], only_all: bool) -> String {
-    let mut t = String::from("| category | ECDF | planner |");
-    for m in PlannerMetric::ALL {
-        let _ = write!(t, " {} |", m.label());
-    }
-    t.push_str("\n|---|---|---|");
-    for _ in PlannerMetric::ALL {
-        t.push_str("---|");
-    }
-    t.push('\n');
+    let labels = PlannerMetric::ALL.iter().map(|m| m.label().to_string());
+    let mut t = md_head(
+        "| category | ECDF | planner |",
+        "|---|---|---|",
+        labels,
+        "---|",
+    );
     let names = p.row_names();
     let rows = if only_all { 1 } else { names.len() };
     for (ri, c) in row_order(replays.len(), rows, false) {
@@ -289,15 +282,12 @@ fn planners_table(p: &Prepared, replays: &[Replay], only_all: bool) -> String {
 /// The validity table: per replay and category, the validity, separation and collapse figures,
 /// with α beside `bad p ≤ α`.
 fn validity_table(p: &Prepared, replays: &[Replay], only_all: bool) -> String {
-    let mut t = String::from("| category | ECDF | bad p KS (n; DKW 95 %) | α |");
-    for f in &VALIDITY[1..] {
-        let _ = write!(t, " {} |", f.label());
-    }
-    t.push_str("\n|---|---|---|---:|");
-    for _ in &VALIDITY[1..] {
-        t.push_str("---|");
-    }
-    t.push('\n');
+    let mut t = md_head(
+        "| category | ECDF | bad p KS (n; DKW 95 %) | α |",
+        "|---|---|---|---:|",
+        VALIDITY[1..].iter().map(|f| f.label()),
+        "---|",
+    );
     let names = p.row_names();
     let rows = if only_all { 1 } else { names.len() };
     for (ri, c) in row_order(replays.len(), rows, false) {
@@ -335,15 +325,7 @@ fn sweep_table(replays: &[Replay]) -> String {
         Figure::Planner(Planner::Ptp, PlannerMetric::TurnDegMean),
         Figure::Planner(Planner::Ptp, PlannerMetric::ChosenDistanceM),
     ];
-    let mut t = String::from("| α |");
-    for f in cols {
-        let _ = write!(t, " {} |", f.label());
-    }
-    t.push_str("\n|---:|");
-    for _ in cols {
-        t.push_str("---|");
-    }
-    t.push('\n');
+    let mut t = md_head("| α |", "|---:|", cols.iter().map(|f| f.label()), "---|");
     for r in replays {
         let _ = write!(t, "| {} |", num(r.settings.alpha.get()));
         for f in cols {
@@ -356,15 +338,8 @@ fn sweep_table(replays: &[Replay]) -> String {
 
 /// The reference planners of a sweep (they do not depend on α): closest, argmax, logged.
 fn reference_table(r: &Replay) -> String {
-    let mut t = String::from("| planner |");
-    for m in PlannerMetric::ALL {
-        let _ = write!(t, " {} |", m.label());
-    }
-    t.push_str("\n|---|");
-    for _ in PlannerMetric::ALL {
-        t.push_str("---|");
-    }
-    t.push('\n');
+    let labels = PlannerMetric::ALL.iter().map(|m| m.label().to_string());
+    let mut t = md_head("| planner |", "|---|", labels, "---|");
     for pl in &Planner::ALL[1..] {
         let _ = write!(t, "| {} |", pl.name());
         for m in PlannerMetric::ALL {
@@ -444,15 +419,15 @@ pub fn replay_output(
             "## Reference planners (independent of α, all categories)\n\n{}",
             reference_table(&replays[0])
         );
-        md.push_str("## Chosen bad rate by category\n\n| category |");
-        for r in replays {
-            let _ = write!(md, " α = {} |", num(r.settings.alpha.get()));
-        }
-        md.push_str("\n|---|");
-        for _ in replays {
-            md.push_str("---:|");
-        }
-        md.push('\n');
+        md.push_str("## Chosen bad rate by category\n\n");
+        md.push_str(&md_head(
+            "| category |",
+            "|---|",
+            replays
+                .iter()
+                .map(|r| format!("α = {}", num(r.settings.alpha.get()))),
+            "---:|",
+        ));
         for (c, name) in p.row_names().iter().enumerate() {
             let _ = write!(md, "| {name} |");
             for r in replays {

@@ -425,6 +425,19 @@ mod tests {
         (e.value, e.n)
     }
 
+    /// `n` steps of episode `s`, each with the same not-bad frontiers `(letter, score, metres)`.
+    fn same_steps(n: i64, frontiers: &[(&str, f64, f64)]) -> Vec<StepRecord> {
+        (0..n)
+            .map(|t| {
+                let f = frontiers
+                    .iter()
+                    .map(|(l, s, d)| fr(l, *s, Some(*d), Some(NotBad)))
+                    .collect();
+                st("s", t, None, f)
+            })
+            .collect()
+    }
+
     /// Subject episode `s`: two frontiers A (key a) and B (key b), both not bad, A the argmax;
     /// the closer one alternates A, B, A, B; the logged agent always goes to A.
     fn alternating(n: i64) -> (Vec<StepRecord>, Vec<StepTrace>) {
@@ -504,20 +517,7 @@ mod tests {
     #[test]
     fn an_alternation_that_does_not_come_back_is_not_an_oscillation() {
         // Three frontiers A, B, C; the logged agent goes A, B, C: two switches, no A → B → A.
-        let steps: Vec<StepRecord> = (0..3)
-            .map(|t| {
-                st(
-                    "s",
-                    t,
-                    None,
-                    vec![
-                        fr("A", 1.0, Some(1.0), Some(NotBad)),
-                        fr("B", 0.5, Some(2.0), Some(NotBad)),
-                        fr("C", 0.5, Some(3.0), Some(NotBad)),
-                    ],
-                )
-            })
-            .collect();
+        let steps = same_steps(3, &[("A", 1.0, 1.0), ("B", 0.5, 2.0), ("C", 0.5, 3.0)]);
         let keys = || {
             vec![
                 ft(Some("1"), None, None),
@@ -537,19 +537,7 @@ mod tests {
     /// Two steps whose frontiers swap keys, all showing the same image `x` unless `images` says
     /// otherwise; the logged agent goes to A, then B; the closest is A both times.
     fn swapped(keys1: [Option<&str>; 2], images0: [&str; 2], images1: [&str; 2]) -> Replay {
-        let steps: Vec<StepRecord> = (0..2)
-            .map(|t| {
-                st(
-                    "s",
-                    t,
-                    None,
-                    vec![
-                        fr("A", 1.0, Some(1.0), Some(NotBad)),
-                        fr("B", 0.5, Some(2.0), Some(NotBad)),
-                    ],
-                )
-            })
-            .collect();
+        let steps = same_steps(2, &[("A", 1.0, 1.0), ("B", 0.5, 2.0)]);
         let traces = vec![
             trace(
                 None,
@@ -640,21 +628,10 @@ mod tests {
 
     #[test]
     fn turns_of_exactly_90_and_180_degrees() {
-        let steps_of = |t: usize| {
-            st(
-                "s",
-                t as i64,
-                None,
-                vec![
-                    fr("A", 1.0, Some(2.0), Some(NotBad)),
-                    fr("B", 0.5, Some(1.0), Some(NotBad)),
-                ],
-            )
-        };
         // Agent (0,0) → (0,1) → (1,1) → (1,1). At step 1 the last move is (0,1); A lies at (1,1)
         // (a right angle), B at (0,0) (straight back). The logged agent goes to A, the closest
         // is B. Step 2 has no frontier cells; step 3 did not move.
-        let steps: Vec<StepRecord> = (0..4).map(steps_of).collect();
+        let steps = same_steps(4, &[("A", 1.0, 2.0), ("B", 0.5, 1.0)]);
         let cells = |a: Option<[i64; 2]>, b: Option<[i64; 2]>| {
             vec![ft(Some("a"), None, a), ft(Some("b"), None, b)]
         };
@@ -664,7 +641,7 @@ mod tests {
             trace(Some([1, 1]), Some("A"), cells(None, None)),
             trace(Some([1, 1]), Some("A"), cells(Some([3, 3]), Some([2, 1]))),
         ];
-        let r = replay(steps, traces, 1.0);
+        let r = replay(steps.clone(), traces, 1.0);
         assert_eq!(rate(&r, Logged, TurnDegMean), (Some(90.0), 1));
         assert_eq!(rate(&r, Closest, TurnDegMean), (Some(180.0), 1));
         let turns: Vec<Option<f64>> = r
@@ -677,7 +654,6 @@ mod tests {
         let e = get(&r, Figure::LoggedPathTurnDegMean);
         assert_eq!((e.value, e.n), (Some(90.0), 1));
         // A choice on the agent's own cell has no direction: no turn.
-        let steps: Vec<StepRecord> = r.records.iter().map(|j| steps_of(j.step)).collect();
         let traces = vec![
             trace(Some([0, 0]), Some("A"), cells(None, None)),
             trace(Some([0, 1]), Some("A"), cells(Some([0, 1]), Some([0, 0]))),
