@@ -1,7 +1,9 @@
 #!/usr/bin/env bash
 # The README's worked evaluation example on the demo dataset: a 40-episode demo run, two
 # simulated annotators (scripts/simulate_annotators.py), then agreement, export, replay,
-# sweep-alpha and ablate-noise. Everything goes under OUT (default ./demo-eval).
+# sweep-alpha and ablate-noise. Everything goes under OUT (default ./demo-eval). The replay prints
+# its metrics, planners and validity tables (SPEC sections 9 and 12); the sweep its metrics and
+# its validity and stability against α; each OUT/<command>/report.md has them all.
 set -euo pipefail
 out=${1:-demo-eval}
 bin=${PTP_BIN:-target/release/ptp-calib}

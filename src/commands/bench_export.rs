@@ -12,7 +12,7 @@ const FRONTIERS: u32 = 6;
 
 /// CPU seconds (user + system) used by this process so far, from `/proc/self/stat` (Linux;
 /// `None` elsewhere). Reported beside wall time because the bench machine may be shared.
-fn cpu_seconds() -> Option<f64> {
+pub(super) fn cpu_seconds() -> Option<f64> {
     let stat = std::fs::read_to_string("/proc/self/stat").ok()?;
     // Fields after the command name (which is in parentheses and may hold spaces).
     let rest = &stat[stat.rfind(')')? + 2..];

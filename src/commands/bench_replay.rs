@@ -6,6 +6,7 @@
 //! this project's 2-core machine): replay ≤ 1 s, sweep ≤ 3 s; a miss exits non-zero unless
 //! `--ignore-targets`.
 
+use super::bench_export::cpu_seconds;
 use crate::calib::eval::{EcdfMode, Figure, Planner, PlannerMetric, Prepared, Settings};
 use crate::calib::holm::{Alpha, OnEmpty};
 use crate::calib::policy::Policy;
@@ -37,6 +38,12 @@ fn inputs(
     Inputs::new(command, Policy::Both, steps, 1, 5, OnEmpty::KeepAll, alphas)
 }
 
+/// CPU seconds (user + system, all threads) as text, `?` where `/proc` is missing. Reported
+/// beside wall time because the bench machine may be shared.
+fn fmt_cpu(s: Option<f64>) -> String {
+    s.map(|x| format!("{x:.2} s")).unwrap_or_else(|| "?".into())
+}
+
 async fn bench(root: &Path, steps: u32, enforce: bool) -> anyhow::Result<()> {
     let data = DataDir::new(root.join("data"));
     let pool = store::open(&data).await?;
@@ -57,7 +64,9 @@ async fn bench(root: &Path, steps: u32, enforce: bool) -> anyhow::Result<()> {
     };
 
     // replay --alpha 0.5, then with --by-category.
+    let cpu = |since: Option<f64>| Some(cpu_seconds()? - since?);
     let mut replay_s = Vec::new();
+    let mut replay_cpu = Vec::new();
     let mut ptp_switch = None;
     for (name, modes) in [
         ("replay", &[EcdfMode::Pooled][..]),
@@ -67,6 +76,7 @@ async fn bench(root: &Path, steps: u32, enforce: bool) -> anyhow::Result<()> {
         ),
     ] {
         let t = Instant::now();
+        let c = cpu_seconds();
         let (records, traces) = dataset::load_with_traces(&pool).await?;
         let load_s = t.elapsed().as_secs_f64();
         let p = Prepared::with_traces(&records, &traces, Policy::Both, 5, 1)
@@ -81,10 +91,12 @@ async fn bench(root: &Path, steps: u32, enforce: bool) -> anyhow::Result<()> {
         let out = eval_report::replay_output(&p, &records, &inp, &replays)?;
         out.write(&root.join(name))?;
         let s = t.elapsed().as_secs_f64();
+        replay_cpu.push(cpu(c));
         ptp_switch =
             replays[0].figures[0].value(Figure::Planner(Planner::Ptp, PlannerMetric::SwitchRate));
         eprintln!(
-            "{name} --alpha 0.5: {s:.3} s (store read {load_s:.3} s) over {} judged steps, {} frontiers",
+            "{name} --alpha 0.5: {s:.3} s wall (store read {load_s:.3} s), {} CPU, over {} judged steps, {} frontiers",
+            fmt_cpu(replay_cpu[replay_cpu.len() - 1]),
             p.counts().steps_judged,
             records.iter().map(|r| r.frontiers.len()).sum::<usize>()
         );
@@ -93,6 +105,7 @@ async fn bench(root: &Path, steps: u32, enforce: bool) -> anyhow::Result<()> {
 
     // sweep-alpha over 10 αs.
     let t = Instant::now();
+    let c = cpu_seconds();
     let (records, traces) = dataset::load_with_traces(&pool).await?;
     let p = Prepared::with_traces(&records, &traces, Policy::Both, 5, 1)
         .map_err(|e| anyhow::anyhow!("{e}"))?;
@@ -106,10 +119,15 @@ async fn bench(root: &Path, steps: u32, enforce: bool) -> anyhow::Result<()> {
     let inp = inputs("sweep-alpha", &records, ALPHAS.to_vec());
     eval_report::replay_output(&p, &records, &inp, &replays)?.write(&root.join("sweep"))?;
     let sweep_s = t.elapsed().as_secs_f64();
+    let sweep_cpu = cpu(c);
     pool.close().await;
 
     let threads = rayon::current_num_threads();
-    eprintln!("sweep-alpha over {} αs: {sweep_s:.3} s", ALPHAS.len());
+    eprintln!(
+        "sweep-alpha over {} αs: {sweep_s:.3} s wall, {} CPU",
+        ALPHAS.len(),
+        fmt_cpu(sweep_cpu)
+    );
     eprintln!(
         "synthetic store: {steps} steps × {FRONTIERS} frontiers, 2 annotators ({generate_s:.1} s to generate, not counted); {threads} threads"
     );
@@ -128,6 +146,9 @@ async fn bench(root: &Path, steps: u32, enforce: bool) -> anyhow::Result<()> {
             "replay_s": replay_s[0],
             "replay_by_category_s": replay_s[1],
             "sweep_s": sweep_s,
+            "replay_cpu_s": replay_cpu[0],
+            "replay_by_category_cpu_s": replay_cpu[1],
+            "sweep_cpu_s": sweep_cpu,
             "alphas": ALPHAS.len(),
             "ptp_switch_rate": ptp_switch,
         })

@@ -786,7 +786,13 @@ async fn bench_replay_smoke_run() {
     let v: serde_json::Value = serde_json::from_str(line.trim()).unwrap();
     assert_eq!(v["steps"], 240);
     assert_eq!(v["frontiers"], 240 * 6);
-    for k in ["replay_s", "replay_by_category_s", "sweep_s"] {
+    for k in [
+        "replay_s",
+        "replay_by_category_s",
+        "sweep_s",
+        "replay_cpu_s",
+        "sweep_cpu_s",
+    ] {
         assert!(v[k].as_f64().unwrap() > 0.0, "{k}");
     }
     assert!(v["ptp_switch_rate"].is_number());
