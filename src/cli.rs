@@ -1,7 +1,9 @@
 //! The command line: one binary, `ptp-calib`, with a subcommand per task (SPEC section 10).
 
 use crate::calib::holm::{Alpha, OnEmpty};
-use clap::{Args, Parser, Subcommand, ValueEnum};
+use crate::calib::policy::Policy;
+use crate::store::Role;
+use clap::{Args, Parser, Subcommand};
 use std::net::SocketAddr;
 use std::path::PathBuf;
 
@@ -120,28 +122,6 @@ pub struct ServeArgs {
     pub base_url: Option<String>,
 }
 
-/// Account roles.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
-pub enum Role {
-    /// Labels steps.
-    Annotator,
-    /// Resolves disagreements.
-    Adjudicator,
-    /// Sees progress, exports.
-    Admin,
-}
-
-impl Role {
-    /// The role as stored in the database.
-    pub fn as_str(self) -> &'static str {
-        match self {
-            Role::Annotator => "annotator",
-            Role::Adjudicator => "adjudicator",
-            Role::Admin => "admin",
-        }
-    }
-}
-
 /// `annotators ...`.
 #[derive(Debug, Subcommand)]
 pub enum AnnotatorsCmd {
@@ -187,28 +167,6 @@ pub enum LabelsCmd {
     },
 }
 
-/// Merge policies (SPEC section 6).
-#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum, Default)]
-pub enum Policy {
-    /// At least two annotators, all saying bad.
-    #[default]
-    Both,
-    /// At least one annotator saying bad.
-    Either,
-    /// Adjudication where one exists, else a unanimous pair.
-    Adjudicated,
-}
-
-impl From<Policy> for crate::calib::policy::Policy {
-    fn from(p: Policy) -> Self {
-        match p {
-            Policy::Both => crate::calib::policy::Policy::Both,
-            Policy::Either => crate::calib::policy::Policy::Either,
-            Policy::Adjudicated => crate::calib::policy::Policy::Adjudicated,
-        }
-    }
-}
-
 /// `agreement`.
 #[derive(Debug, Args)]
 pub struct AgreementArgs {
@@ -236,8 +194,8 @@ pub enum AdjudicationsCmd {
 /// `export`.
 #[derive(Debug, Args)]
 pub struct ExportArgs {
-    /// Which frontiers count as bad.
-    #[arg(long, value_enum, default_value_t = Policy::Both)]
+    /// Which frontiers count as bad: both, either or adjudicated (SPEC section 6).
+    #[arg(long, default_value_t = Policy::Both)]
     pub policy: Policy,
     /// Output folder (must not exist).
     #[arg(long)]
@@ -281,8 +239,8 @@ pub struct PruneArgs {
 /// Options shared by the offline evaluations.
 #[derive(Debug, Args, Clone)]
 pub struct EvalArgs {
-    /// Which frontiers count as bad.
-    #[arg(long, value_enum, default_value_t = Policy::Both)]
+    /// Which frontiers count as bad: both, either or adjudicated (SPEC section 6).
+    #[arg(long, default_value_t = Policy::Both)]
     pub policy: Policy,
     /// Number of episode folds.
     #[arg(long, default_value_t = 5)]

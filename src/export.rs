@@ -14,9 +14,15 @@
 //! The folder is written under a temporary name and renamed into place ([`AtomicDir`]), so a
 //! failed export (empty pool, unwritable or existing folder, a write error) leaves nothing.
 //!
-//! ## `labels_sha256`
+//! [`export`] is the one export path, used by `ptp-calib export` and the admin calibration
+//! page alike: the store is read on the async side, then building the files and the atomic write
+//! (file syncs, a rename) run on the blocking pool, so a slow disk never stalls a server worker.
 //!
-//! The SHA-256 (lowercase hex) of a canonical serialisation of the labels the pool was built
+//! ## `labels_sha256`: the annotator-labels hash
+//!
+//! (Written under the SPEC's field name `labels_sha256`; computed by
+//! [`annotator_labels_sha256`]. Not the offline evaluation's final-labels hash, which hashes
+//! the labels after the merge policy.) The SHA-256 (lowercase hex) of a canonical serialisation of the labels the pool was built
 //! from: the labels CSV of SPEC section 5 (header `episode_id,step,frontier,annotator,label`,
 //! LF line endings, quoting as the `csv` crate writes it) holding every annotator label of every
 //! frontier that has a final label under the policy in a non-flagged step; under `adjudicated`
@@ -29,6 +35,7 @@ use crate::atomic::AtomicDir;
 use crate::calib::ecdf::{Ecdf, EcdfArtifact, dkw_epsilon, dkw_n_for};
 use crate::calib::labelled::{Pool, StepRecord, build_pool};
 use crate::calib::policy::Policy;
+use crate::store::Store;
 use serde::Serialize;
 use sha2::{Digest, Sha256};
 use std::collections::BTreeSet;
@@ -200,15 +207,15 @@ fn labels_canonical(
     w.into_inner().expect("flush to memory")
 }
 
-/// `labels_sha256` of the module docs over every step.
+/// The annotator-labels hash of the module docs (an export's `labels_sha256`) over every step.
 ///
 /// ```
 /// use ptp_calib::calib::policy::Policy;
-/// use ptp_calib::export::labels_sha256;
+/// use ptp_calib::export::annotator_labels_sha256;
 /// // No labels: the hash of the header line alone.
-/// assert_eq!(labels_sha256(&[], Policy::Both).len(), 64);
+/// assert_eq!(annotator_labels_sha256(&[], Policy::Both).len(), 64);
 /// ```
-pub fn labels_sha256(steps: &[StepRecord], policy: Policy) -> String {
+pub fn annotator_labels_sha256(steps: &[StepRecord], policy: Policy) -> String {
     hex::encode(Sha256::digest(labels_canonical(steps, policy, |_| true)))
 }
 
@@ -272,8 +279,9 @@ pub struct Manifest {
     pub tool: String,
     /// Runs contributing labelled frontiers, by name.
     pub runs: Vec<String>,
-    /// See the module docs.
-    pub labels_sha256: String,
+    /// The annotator-labels hash (see the module docs), written as `labels_sha256`.
+    #[serde(rename = "labels_sha256")]
+    pub annotator_labels_sha256: String,
     /// Steps in the store.
     pub steps: usize,
     /// Steps left out because an annotator flagged them (unresolved).
@@ -403,7 +411,7 @@ pub fn build(
         .collect::<BTreeSet<_>>()
         .into_iter()
         .collect();
-    let labels_sha = labels_sha256(steps, policy);
+    let labels_sha = annotator_labels_sha256(steps, policy);
     let artifact = EcdfArtifact::new(
         &ecdf,
         source_json(policy, &pool, None, &runs, &labels_sha, created_at, tool),
@@ -484,7 +492,7 @@ pub fn build(
         created_at: created_at.to_string(),
         tool: tool.to_string(),
         runs,
-        labels_sha256: labels_sha,
+        annotator_labels_sha256: labels_sha,
         steps: steps.len(),
         flagged_steps: pool.flagged_steps,
         labelled_steps: lsteps,
@@ -503,7 +511,8 @@ pub fn build(
     Ok(Export { manifest, files })
 }
 
-fn artifact_bytes(a: &EcdfArtifact) -> Vec<u8> {
+/// An ECDF artifact's bytes as this tool writes them: compact JSON and a trailing newline.
+pub fn artifact_bytes(a: &EcdfArtifact) -> Vec<u8> {
     let mut bytes = serde_json::to_vec(a).expect("serialise artifact");
     bytes.push(b'\n');
     bytes
@@ -530,9 +539,10 @@ pub fn write_files(files: &[(String, Vec<u8>)], out: &Path) -> Result<PathBuf, E
     dir.commit().map_err(ExportError::Write)
 }
 
-/// Loads the store, builds the export and writes it to `out` (see the module docs).
+/// Loads the store, builds the export and writes it to `out` (see the module docs): the one
+/// export path of the CLI and the web page.
 pub async fn export(
-    pool: &sqlx::SqlitePool,
+    store: &Store,
     policy: Policy,
     out: &Path,
     by_category: bool,
@@ -540,27 +550,30 @@ pub async fn export(
     if out.exists() {
         return Err(ExportError::Exists(out.to_path_buf()));
     }
-    let steps = crate::store::dataset::load(pool)
-        .await
-        .map_err(ExportError::Store)?;
-    let export = build(
-        &steps,
-        policy,
-        by_category,
-        &crate::commands::ecdf::now_rfc3339(),
-        &crate::commands::ecdf::tool_name(),
-    )?;
-    write_files(&export.files, out)?;
-    Ok(export.manifest)
+    let steps = store.load_dataset().await.map_err(ExportError::Store)?;
+    let out = out.to_path_buf();
+    tokio::task::spawn_blocking(move || {
+        let export = build(
+            &steps,
+            policy,
+            by_category,
+            &crate::commands::ecdf::now_rfc3339(),
+            &crate::commands::ecdf::tool_name(),
+        )?;
+        write_files(&export.files, &out)?;
+        Ok(export.manifest)
+    })
+    .await
+    .map_err(|e| ExportError::Write(anyhow::anyhow!("export task failed: {e}")))?
 }
 
 /// Loads the store and computes [`precision`] under `policy` (the admin page's live figures).
 pub async fn store_precision(
-    pool: &sqlx::SqlitePool,
+    store: &Store,
     policy: Policy,
     target: f64,
 ) -> anyhow::Result<Precision> {
-    let steps = crate::store::dataset::load(pool).await?;
+    let steps = store.load_dataset().await?;
     policy_precision(&steps, policy, target)
         .ok_or_else(|| anyhow::anyhow!("target ε must be in (0, 1], got {target}"))
 }

@@ -1,7 +1,11 @@
 //! Merge policies: which frontiers count as bad, from the annotators' labels (SPEC section 6).
 
-/// One annotator's (or an adjudicator's) judgement of a frontier.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord)]
+/// One annotator's (or an adjudicator's) judgement of a frontier. Spelt `bad` / `not_bad`
+/// everywhere: CSV, JSON (serde), the database (mapped once, in `store`), the pages.
+#[derive(
+    Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord, serde::Serialize, serde::Deserialize,
+)]
+#[serde(rename_all = "snake_case")]
 pub enum Label {
     /// Irrelevant to the question, or no new information.
     Bad,
@@ -63,7 +67,14 @@ impl Label {
     }
 }
 
-/// How annotators' labels merge into one final label per frontier.
+impl std::fmt::Display for Label {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.as_str())
+    }
+}
+
+/// How annotators' labels merge into one final label per frontier. Parsed from its name
+/// ([`std::str::FromStr`]), which is how the command line reads `--policy` too.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Hash)]
 pub enum Policy {
     /// Bad when at least two annotators labelled it and all said bad (the default).
@@ -76,6 +87,9 @@ pub enum Policy {
 }
 
 impl Policy {
+    /// Every policy, in the order they are offered.
+    pub const ALL: [Policy; 3] = [Policy::Both, Policy::Either, Policy::Adjudicated];
+
     /// The policy's name as written in artifacts and on the command line.
     ///
     /// ```
@@ -124,6 +138,12 @@ impl Policy {
                 (labels.len() >= 2 && labels.iter().all(|l| *l == labels[0])).then(|| labels[0])
             }),
         }
+    }
+}
+
+impl std::fmt::Display for Policy {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.as_str())
     }
 }
 

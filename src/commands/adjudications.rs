@@ -3,14 +3,13 @@
 use super::{Ctx, open_existing};
 use crate::atomic;
 use crate::cli::AdjudicationsCmd;
-use crate::store::adjudication;
 
 /// Runs `adjudications export`.
 pub async fn run(cmd: AdjudicationsCmd, ctx: &Ctx) -> anyhow::Result<()> {
-    let pool = open_existing(ctx).await?;
+    let store = open_existing(ctx).await?;
     match cmd {
         AdjudicationsCmd::Export { file } => {
-            let (bytes, rows) = adjudication::export_csv(&pool).await?;
+            let (bytes, rows) = store.adjudications_csv().await?;
             atomic::write_file(&file, &bytes)?;
             eprintln!("wrote {} ({rows} decisions)", file.display());
         }

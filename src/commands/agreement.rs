@@ -3,13 +3,12 @@
 use super::{Ctx, open_existing};
 use crate::calib::agreement::{Agreement, AgreementOptions, agreement};
 use crate::cli::AgreementArgs;
-use crate::store::dataset;
 use std::fmt::Write;
 
 /// Runs the command: JSON on stdout with `--json`, else a table.
 pub async fn run(args: &AgreementArgs, ctx: &Ctx) -> anyhow::Result<()> {
-    let pool = open_existing(ctx).await?;
-    let steps = dataset::load(&pool).await?;
+    let store = open_existing(ctx).await?;
+    let steps = store.load_dataset().await?;
     let report = agreement(
         &steps,
         &AgreementOptions {

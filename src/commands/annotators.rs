@@ -2,11 +2,11 @@
 
 use super::Ctx;
 use crate::cli::AnnotatorsCmd;
-use crate::store::{self, accounts};
+use crate::store::Store;
 
 /// Runs an `annotators` subcommand.
 pub async fn run(cmd: &AnnotatorsCmd, ctx: &Ctx) -> anyhow::Result<()> {
-    let pool = store::open(&ctx.data).await?;
+    let store = Store::open(&ctx.data).await?;
     match cmd {
         AnnotatorsCmd::Add {
             name,
@@ -14,7 +14,7 @@ pub async fn run(cmd: &AnnotatorsCmd, ctx: &Ctx) -> anyhow::Result<()> {
             json,
             base_url,
         } => {
-            let token = accounts::create(&pool, name, role.as_str()).await?;
+            let token = store.create_account(name, *role).await?;
             let login_url = format!("{}/login?token={token}", base_url.trim_end_matches('/'));
             if *json {
                 println!(
@@ -28,7 +28,7 @@ pub async fn run(cmd: &AnnotatorsCmd, ctx: &Ctx) -> anyhow::Result<()> {
             }
         }
         AnnotatorsCmd::List { json } => {
-            let rows = accounts::list(&pool).await?;
+            let rows = store.accounts().await?;
             if *json {
                 println!("{}", serde_json::to_string(&rows)?);
             } else if rows.is_empty() {
@@ -51,7 +51,7 @@ pub async fn run(cmd: &AnnotatorsCmd, ctx: &Ctx) -> anyhow::Result<()> {
             }
         }
         AnnotatorsCmd::Revoke { name } => {
-            accounts::revoke(&pool, name).await?;
+            store.revoke_account(name).await?;
             println!("Revoked {name:?}: its token and sessions no longer work.");
         }
     }

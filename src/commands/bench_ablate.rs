@@ -6,7 +6,7 @@ use crate::calib::eval::{NoiseSpec, Prepared, Settings};
 use crate::calib::holm::{Alpha, OnEmpty};
 use crate::calib::policy::Policy;
 use crate::eval_report::{self, Inputs};
-use crate::store::{self, DataDir, dataset, synth};
+use crate::store::{DataDir, Store, synth};
 use std::time::Instant;
 
 /// Runs the benchmark and prints its figures.
@@ -20,7 +20,7 @@ pub async fn run(reps: u32, _ctx: &Ctx) -> anyhow::Result<()> {
 
 async fn bench(reps: u32, root: &std::path::Path) -> anyhow::Result<()> {
     let data = DataDir::new(root.join("data"));
-    let pool = store::open(&data).await?;
+    let store = Store::open(&data).await?;
     let spec = synth::SynthSpec {
         steps: 800,
         frontiers_per_step: 7,
@@ -28,8 +28,8 @@ async fn bench(reps: u32, root: &std::path::Path) -> anyhow::Result<()> {
     };
     let t = Instant::now();
     synth::generate(&data, &spec).await?;
-    let steps = dataset::load(&pool).await?;
-    pool.close().await;
+    let steps = store.load_dataset().await?;
+    store.close().await;
     let gen_s = t.elapsed().as_secs_f64();
 
     let levels = vec![0.0, 0.05, 0.1, 0.2];

@@ -4,7 +4,7 @@
 
 use crate::calib::agreement::{AgreementOptions, agreement};
 use crate::calib::policy::Policy;
-use crate::store::{self, DataDir, dataset, synth};
+use crate::store::{DataDir, Store, synth};
 use std::time::Instant;
 
 /// Frontiers per synthetic step.
@@ -38,7 +38,7 @@ pub async fn run(steps: u32) -> anyhow::Result<()> {
 
 async fn bench(root: &std::path::Path, steps: u32) -> anyhow::Result<()> {
     let data = DataDir::new(root.join("data"));
-    let pool = store::open(&data).await?;
+    let store = Store::open(&data).await?;
     let t = Instant::now();
     synth::generate(
         &data,
@@ -56,7 +56,7 @@ async fn bench(root: &std::path::Path, steps: u32) -> anyhow::Result<()> {
     // agreement, as the command runs it: load the store, compute with 1000 resamples.
     let t = Instant::now();
     let c = cpu_seconds();
-    let loaded = dataset::load(&pool).await?;
+    let loaded = store.load_dataset().await?;
     let load_s = t.elapsed().as_secs_f64();
     let report = agreement(&loaded, &AgreementOptions::default());
     let agreement_s = t.elapsed().as_secs_f64();
@@ -66,15 +66,15 @@ async fn bench(root: &std::path::Path, steps: u32) -> anyhow::Result<()> {
     // export, as the command runs it: load, build every file, write the folder atomically.
     let t = Instant::now();
     let c = cpu_seconds();
-    let manifest = crate::export::export(&pool, Policy::Both, &root.join("out"), false).await?;
+    let manifest = crate::export::export(&store, Policy::Both, &root.join("out"), false).await?;
     let export_s = t.elapsed().as_secs_f64();
     let export_cpu = cpu_since(c);
     let t = Instant::now();
     let c = cpu_seconds();
-    let by_cat = crate::export::export(&pool, Policy::Both, &root.join("out-cat"), true).await?;
+    let by_cat = crate::export::export(&store, Policy::Both, &root.join("out-cat"), true).await?;
     let export_cat_s = t.elapsed().as_secs_f64();
     let export_cat_cpu = cpu_since(c);
-    pool.close().await;
+    store.close().await;
 
     let cpu = |v: Option<f64>| v.map(|x| format!("{x:.2} s")).unwrap_or_else(|| "?".into());
     let frontiers = steps as u64 * FRONTIERS as u64;

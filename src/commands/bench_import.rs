@@ -6,7 +6,7 @@
 
 use crate::demo::{DemoOptions, write_demo_with};
 use crate::images::{THUMB_MAX, THUMB_QUALITY};
-use crate::store::{self, DataDir, import, status};
+use crate::store::{DataDir, Store, synth};
 use anyhow::Context;
 use image::ImageEncoder;
 use rayon::prelude::*;
@@ -90,9 +90,9 @@ async fn bench(tmp: &Path, episodes: u32) -> anyhow::Result<()> {
 
     eprintln!("importing ...");
     let data = DataDir::new(tmp.join("data"));
-    let pool = store::open(&data).await?;
+    let store = Store::open(&data).await?;
     let t = Instant::now();
-    let s = import::import_run(&pool, &data, &run, false).await?;
+    let s = store.import_run(&run, false).await?;
     let import_t = t.elapsed();
 
     let f3 = files.clone();
@@ -102,38 +102,17 @@ async fn bench(tmp: &Path, episodes: u32) -> anyhow::Result<()> {
     let floor_t = (floor1 + floor2) / 2;
 
     // Label most of the store as two annotators would, so `status` has real work to do.
-    let now = store::now_ms();
-    let mut tx = pool.begin().await?;
-    for (name, hash) in [("bench-ana", "a"), ("bench-ben", "b")] {
-        sqlx::query(
-            "INSERT INTO annotators (name, role, token_sha256, created_at_ms) VALUES (?, 'annotator', ?, ?)",
-        )
-        .bind(name)
-        .bind(hash)
-        .bind(now)
-        .execute(&mut *tx)
-        .await?;
-    }
-    sqlx::query(
-        "INSERT INTO labels (frontier_id, annotator_id, label, updated_at_ms)
-         SELECT f.id, a.id, CASE WHEN f.score < 0.3 THEN 'bad' ELSE 'not_bad' END, ?
-           FROM frontiers f JOIN steps s ON s.id = f.step_id CROSS JOIN annotators a
-          WHERE s.id % 10 <> 0 AND (a.name = 'bench-ana' OR s.id % 10 <> 1)",
-    )
-    .bind(now)
-    .execute(&mut *tx)
-    .await?;
-    tx.commit().await?;
+    synth::label_most(&store).await?;
     let mut lat = Vec::new();
     let mut last = None;
     for _ in 0..21 {
         let t = Instant::now();
-        last = Some(status::status(&pool, 2).await?);
+        last = Some(store.status(2).await?);
         lat.push(t.elapsed().as_secs_f64() * 1000.0);
     }
     lat.sort_by(f64::total_cmp);
     let st = last.expect("ran");
-    pool.close().await;
+    store.close().await;
 
     let secs = import_t.as_secs_f64();
     let ratio = secs / floor_t.as_secs_f64();

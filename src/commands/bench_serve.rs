@@ -10,15 +10,15 @@
 //! 3. checks every acknowledged PUT is in the database exactly as acknowledged, that no step has
 //!    more annotators than it needs, and `PRAGMA integrity_check`.
 
+use crate::store::audit::{Acked, Audit};
 use crate::store::synth::{self, SynthSpec};
-use crate::store::{self, DataDir, accounts};
+use crate::store::{self, DataDir, Role, Store};
 use crate::web::{self, AppState};
 use anyhow::{Context, bail};
 use axum::body::Body;
 use axum::http::{Request, header};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
-use std::collections::BTreeSet;
 use std::time::{Duration, Instant};
 use tower::ServiceExt;
 
@@ -42,19 +42,12 @@ pub fn percentile_ms(sorted: &[Duration], p: f64) -> f64 {
     sorted[rank.clamp(1, sorted.len()) - 1].as_secs_f64() * 1000.0
 }
 
-/// One acknowledged write.
-struct Ack {
-    step: i64,
-    annotator: i64,
-    bad: Vec<String>,
-}
-
 #[derive(Default)]
 struct ClientStats {
     next: Vec<Duration>,
     page: Vec<Duration>,
     put: Vec<Duration>,
-    acks: Vec<Ack>,
+    acks: Vec<Acked>,
     errors: u64,
     ran_out: bool,
 }
@@ -71,7 +64,7 @@ pub async fn run(clients: u32, seconds: u64, steps: u32, enforce: bool) -> anyho
     ));
     let _guard = TempDir(root.clone());
     let data = DataDir::new(&root);
-    let pool = store::open(&data).await?;
+    let store = Store::open(&data).await?;
     eprintln!("database: {} (synchronous=FULL)", data.db_path().display());
     let t = Instant::now();
     synth::generate(
@@ -89,17 +82,13 @@ pub async fn run(clients: u32, seconds: u64, steps: u32, enforce: bool) -> anyho
         "synthetic store: {steps} steps x {FRONTIERS} frontiers in {:.1}s",
         t.elapsed().as_secs_f64()
     );
-    let state = AppState::new(pool.clone(), data.clone(), PER_STEP, None)?;
-    let engine = state.engine().clone();
+    let state = AppState::new(store.clone(), PER_STEP, None);
     let app = web::router(state);
 
     // 1. Step page server time on the synthetic store.
-    let (probe_id, probe_token, cookie) = annotator(&pool, "probe").await?;
+    let (probe_id, probe_token, cookie) = annotator(&store, "probe").await?;
     let samples = 2000i64;
-    let step_ids: Vec<i64> = sqlx::query_scalar("SELECT id FROM steps ORDER BY id DESC LIMIT ?")
-        .bind(samples)
-        .fetch_all(&pool)
-        .await?;
+    let step_ids = store.newest_steps(samples).await?;
     let get_page = |id: i64| {
         Request::get(format!("/steps/{id}"))
             .header(header::COOKIE, &cookie)
@@ -131,15 +120,8 @@ pub async fn run(clients: u32, seconds: u64, steps: u32, enforce: bool) -> anyho
         percentile_ms(&put_times, 99.0),
         put_times.len()
     );
-    let probe_labels: i64 =
-        sqlx::query_scalar("SELECT count(*) FROM labels WHERE annotator_id = ?")
-            .bind(probe_id)
-            .fetch_one(&pool)
-            .await?;
-    sqlx::query("DELETE FROM step_leases WHERE annotator_id = ?")
-        .bind(probe_id)
-        .execute(&pool)
-        .await?;
+    let probe_labels = store.label_count(probe_id).await?;
+    store.release_leases(probe_id).await?;
 
     // 2. The load.
     let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await?;
@@ -149,13 +131,13 @@ pub async fn run(clients: u32, seconds: u64, steps: u32, enforce: bool) -> anyho
     let base = format!("http://{addr}");
     let mut accounts_ = Vec::new();
     for i in 0..clients {
-        accounts_.push(annotator(&pool, &format!("bench-{i:02}")).await?);
+        accounts_.push(annotator(&store, &format!("bench-{i:02}")).await?);
     }
     let (first_id, first_cookie) = (accounts_[0].0, accounts_[0].2.clone());
     let http = reqwest::Client::builder()
         .pool_max_idle_per_host(clients as usize * 2)
         .build()?;
-    let batches_before = engine.batches();
+    let batches_before = store.group_commits();
     let start = Instant::now();
     let deadline = start + Duration::from_secs(seconds);
     let mut tasks = Vec::new();
@@ -202,7 +184,7 @@ pub async fn run(clients: u32, seconds: u64, steps: u32, enforce: bool) -> anyho
         all.acks.len(),
         all.errors
     );
-    let batches = engine.batches() - batches_before;
+    let batches = store.group_commits() - batches_before;
     println!(
         "  group commits: {batches} ({:.1} writes each on average: nexts and label saves)",
         (all.next.len() + all.put.len()) as f64 / batches.max(1) as f64
@@ -237,14 +219,16 @@ pub async fn run(clients: u32, seconds: u64, steps: u32, enforce: bool) -> anyho
     drop(app_after);
 
     // 3. Nothing lost, nothing duplicated.
-    let (lost, dup, over) = verify(&pool, &all.acks, probe_labels).await?;
-    let integrity: String = sqlx::query_scalar("PRAGMA integrity_check")
-        .fetch_one(&pool)
-        .await?;
+    let Audit {
+        lost,
+        duplicated: dup,
+        over,
+        integrity,
+    } = store.audit_saves(&all.acks, probe_labels, PER_STEP).await?;
     println!(
         "  verification: {lost} lost or wrong, {dup} duplicated, {over} steps over {PER_STEP} annotators, integrity_check {integrity}"
     );
-    pool.close().await;
+    store.close().await;
     if all.ran_out {
         bail!("the store ran out of steps before the time was up: raise --steps");
     }
@@ -279,14 +263,13 @@ pub async fn run(clients: u32, seconds: u64, steps: u32, enforce: bool) -> anyho
 }
 
 /// A new annotator account with a browser session: its id, token and `Cookie` value.
-async fn annotator(pool: &sqlx::SqlitePool, name: &str) -> anyhow::Result<(i64, String, String)> {
-    let token = accounts::create(pool, name, "annotator").await?;
-    let id = accounts::by_token(pool, &token)
+async fn annotator(store: &Store, name: &str) -> anyhow::Result<(i64, String, String)> {
+    let token = store.create_account(name, Role::Annotator).await?;
+    let (account, sid) = store
+        .open_session(&token)
         .await?
-        .with_context(|| format!("account {name}"))?
-        .id;
-    let sid = accounts::open_session(pool, id).await?;
-    Ok((id, token, format!("{}={sid}", web::auth::COOKIE)))
+        .with_context(|| format!("account {name}"))?;
+    Ok((account.id, token, format!("{}={sid}", web::auth::COOKIE)))
 }
 
 /// Sends the requests through the router in-process, one at a time, and returns their server
@@ -368,7 +351,7 @@ async fn client(
         let _ = r.bytes().await?;
         if ok {
             s.put.push(t.elapsed());
-            s.acks.push(Ack {
+            s.acks.push(Acked {
                 step,
                 annotator,
                 bad,
@@ -378,55 +361,6 @@ async fn client(
         }
     }
     Ok(s)
-}
-
-/// Checks acknowledged writes against the database: (lost or different, duplicated rows,
-/// steps with more than `PER_STEP` annotators). `other_labels` were written before the load.
-async fn verify(
-    pool: &sqlx::SqlitePool,
-    acks: &[Ack],
-    other_labels: i64,
-) -> anyhow::Result<(u64, u64, u64)> {
-    let mut lost = 0;
-    for a in acks {
-        let rows: Vec<(String, String)> = sqlx::query_as(
-            "SELECT f.letter, l.label FROM frontiers f LEFT JOIN labels l \
-             ON l.frontier_id = f.id AND l.annotator_id = ? WHERE f.step_id = ?",
-        )
-        .bind(a.annotator)
-        .bind(a.step)
-        .fetch_all(pool)
-        .await?;
-        let want: BTreeSet<&str> = a.bad.iter().map(String::as_str).collect();
-        let ok = rows.len() == FRONTIERS as usize
-            && rows.iter().all(|(letter, label)| {
-                label
-                    == if want.contains(letter.as_str()) {
-                        "bad"
-                    } else {
-                        "not_bad"
-                    }
-            });
-        if !ok {
-            lost += 1;
-        }
-    }
-    let (total, distinct): (i64, i64) = sqlx::query_as(
-        "SELECT count(*), count(DISTINCT frontier_id || ':' || annotator_id) FROM labels",
-    )
-    .fetch_one(pool)
-    .await?;
-    let acked: BTreeSet<(i64, i64)> = acks.iter().map(|a| (a.step, a.annotator)).collect();
-    let expected = acked.len() as i64 * i64::from(FRONTIERS) + other_labels;
-    let dup = (total - distinct) + (total - expected).max(0);
-    let over: i64 = sqlx::query_scalar(
-        "SELECT count(*) FROM (SELECT f.step_id FROM labels l JOIN frontiers f ON f.id = l.frontier_id \
-         GROUP BY f.step_id HAVING count(DISTINCT l.annotator_id) > ?)",
-    )
-    .bind(i64::from(PER_STEP))
-    .fetch_one(pool)
-    .await?;
-    Ok((lost, dup as u64, over as u64))
 }
 
 #[cfg(test)]

@@ -72,13 +72,6 @@ pub fn now_rfc3339() -> String {
     humantime::format_rfc3339_seconds(std::time::SystemTime::now()).to_string()
 }
 
-/// Serialises an artifact as pretty JSON with a trailing newline.
-pub fn artifact_json(artifact: &EcdfArtifact) -> anyhow::Result<Vec<u8>> {
-    let mut bytes = serde_json::to_vec(artifact)?;
-    bytes.push(b'\n');
-    Ok(bytes)
-}
-
 /// Runs `ecdf build --scores FILE --out ECDF.json`.
 pub fn build(scores_path: &Path, out: &Path) -> anyhow::Result<()> {
     let scores = read_scores(scores_path)?;
@@ -92,7 +85,7 @@ pub fn build(scores_path: &Path, out: &Path) -> anyhow::Result<()> {
             "tool": tool_name(),
         }),
     );
-    atomic::write_file(out, &artifact_json(&artifact)?)?;
+    atomic::write_file(out, &crate::export::artifact_bytes(&artifact))?;
     eprintln!("wrote {} (n = {})", out.display(), ecdf.n());
     Ok(())
 }

@@ -12,8 +12,8 @@ pub async fn run(args: &ExportArgs, ctx: &Ctx) -> anyhow::Result<()> {
             args.out.display()
         );
     }
-    let pool = open_existing(ctx).await?;
-    let manifest = export::export(&pool, args.policy.into(), &args.out, args.by_category).await?;
+    let store = open_existing(ctx).await?;
+    let manifest = export::export(&store, args.policy, &args.out, args.by_category).await?;
     if args.json {
         println!("{}", serde_json::to_string_pretty(&manifest)?);
     } else {

@@ -2,15 +2,15 @@
 
 use super::Ctx;
 use crate::cli::ImportArgs;
-use crate::store::{self, import};
+use crate::store::Store;
 use std::io::IsTerminal;
 
 /// Runs `import`.
 pub async fn run(args: &ImportArgs, ctx: &Ctx) -> anyhow::Result<()> {
-    let pool = store::open(&ctx.data).await?;
+    let store = Store::open(&ctx.data).await?;
     let progress = std::io::stderr().is_terminal();
     let started = std::time::Instant::now();
-    let s = import::import_run(&pool, &ctx.data, &args.run, progress).await?;
+    let s = store.import_run(&args.run, progress).await?;
     if args.json {
         println!("{}", serde_json::to_string_pretty(&s)?);
     } else {
@@ -32,6 +32,6 @@ pub async fn run(args: &ImportArgs, ctx: &Ctx) -> anyhow::Result<()> {
             s.distances_unreachable
         );
     }
-    pool.close().await;
+    store.close().await;
     Ok(())
 }

@@ -2,16 +2,16 @@
 
 use super::Ctx;
 use crate::cli::{BackupArgs, CheckArgs, RestoreArgs};
-use crate::store::{self, backup};
+use crate::store::Store;
 
 /// `ptp-calib backup OUT`.
 pub async fn backup(args: &BackupArgs, ctx: &Ctx) -> anyhow::Result<()> {
     if ctx.data.is_fresh() {
         anyhow::bail!("{}: no database to back up", ctx.data.root().display());
     }
-    let pool = store::open(&ctx.data).await?;
-    let m = backup::backup(&pool, &ctx.data, &args.out).await?;
-    pool.close().await;
+    let store = Store::open(&ctx.data).await?;
+    let m = store.backup(&args.out).await?;
+    store.close().await;
     println!(
         "backup written to {} ({} files, manifest.json lists their SHA-256)",
         args.out.display(),
@@ -22,7 +22,7 @@ pub async fn backup(args: &BackupArgs, ctx: &Ctx) -> anyhow::Result<()> {
 
 /// `ptp-calib restore BACKUP`.
 pub async fn restore(args: &RestoreArgs, ctx: &Ctx) -> anyhow::Result<()> {
-    let n = backup::restore(&args.backup, &ctx.data).await?;
+    let n = Store::restore(&args.backup, &ctx.data).await?;
     println!("restored {n} files into {}", ctx.data.root().display());
     Ok(())
 }
@@ -32,9 +32,9 @@ pub async fn check(args: &CheckArgs, ctx: &Ctx) -> anyhow::Result<()> {
     if ctx.data.is_fresh() {
         anyhow::bail!("{}: no database to check", ctx.data.root().display());
     }
-    let pool = store::open(&ctx.data).await?;
-    let problems = backup::check(&pool, &ctx.data).await?;
-    pool.close().await;
+    let store = Store::open(&ctx.data).await?;
+    let problems = store.check().await?;
+    store.close().await;
     if args.json {
         println!(
             "{}",

@@ -67,16 +67,10 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
     }
 }
 
-/// Opens the data folder's database, refusing a folder that has none (a typo in `--data` should
+/// Opens the data folder's store, refusing a folder that has none (a typo in `--data` should
 /// not silently create an empty store).
-pub async fn open_existing(ctx: &Ctx) -> anyhow::Result<sqlx::SqlitePool> {
-    if ctx.data.is_fresh() {
-        anyhow::bail!(
-            "{}: no ptp-calib database here (import a run first, or pass --data)",
-            ctx.data.root().display()
-        );
-    }
-    crate::store::open(&ctx.data).await
+pub async fn open_existing(ctx: &Ctx) -> anyhow::Result<crate::store::Store> {
+    crate::store::Store::open_existing(&ctx.data).await
 }
 
 async fn run_async(command: Command, ctx: Ctx) -> anyhow::Result<()> {

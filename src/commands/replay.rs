@@ -5,7 +5,7 @@ use crate::calib::eval::{EcdfMode, Prepared, Settings, labels_sha256};
 use crate::calib::labelled::StepRecord;
 use crate::cli::{EvalArgs, ReplayArgs};
 use crate::eval_report::{self, Inputs, Output};
-use crate::store::{self, dataset};
+use crate::store::Store;
 use anyhow::Context;
 use indicatif::{ProgressBar, ProgressStyle};
 use std::io::IsTerminal;
@@ -19,17 +19,18 @@ pub async fn load(ctx: &Ctx, eval: &EvalArgs) -> anyhow::Result<(Vec<StepRecord>
             ctx.data.root().display()
         );
     }
-    let pool = store::open(&ctx.data).await?;
-    let steps = dataset::load(&pool)
+    let store = Store::open(&ctx.data).await?;
+    let steps = store
+        .load_dataset()
         .await
         .context("cannot load the labelled steps")?;
-    pool.close().await;
-    let prepared = Prepared::new(&steps, eval.policy.into(), eval.folds as usize, eval.seed)
+    store.close().await;
+    let prepared = Prepared::new(&steps, eval.policy, eval.folds as usize, eval.seed)
         .map_err(|e| anyhow::anyhow!("{e}"))?;
     if prepared.counts().steps_judged == 0 {
         anyhow::bail!(
             "no step has a frontier labelled under policy {} ({} steps, {} flagged)",
-            crate::calib::policy::Policy::from(eval.policy).as_str(),
+            eval.policy.as_str(),
             prepared.counts().steps_total,
             prepared.counts().steps_flagged
         );
@@ -44,7 +45,7 @@ pub fn inputs(
     steps: &[StepRecord],
     alphas: Vec<f64>,
 ) -> Inputs {
-    let policy = eval.policy.into();
+    let policy = eval.policy;
     Inputs {
         command,
         policy,

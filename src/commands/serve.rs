@@ -2,26 +2,23 @@
 
 use super::Ctx;
 use crate::cli::ServeArgs;
-use crate::store::{self, DataDir, accounts};
+use crate::store::accounts::AccountError;
+use crate::store::{Role, Store};
 use crate::web::{self, AppState};
 use anyhow::Context;
-use sqlx::SqlitePool;
 
 /// The demo accounts `serve --demo` creates and prints login links for.
-pub const DEMO_ACCOUNTS: [(&str, &str); 3] = [
-    ("ana", "annotator"),
-    ("ben", "annotator"),
-    ("admin", "admin"),
+pub const DEMO_ACCOUNTS: [(&str, Role); 3] = [
+    ("ana", Role::Annotator),
+    ("ben", Role::Annotator),
+    ("admin", Role::Admin),
 ];
 
 /// Runs the server until Ctrl-C.
 pub async fn run(args: &ServeArgs, ctx: &Ctx) -> anyhow::Result<()> {
-    let pool = store::open(&ctx.data).await?;
+    let store = Store::open(&ctx.data).await?;
     // "Empty" means no run imported yet, so an interrupted first start is completed next time.
-    let fresh = sqlx::query_scalar::<_, i64>("SELECT COUNT(*) FROM runs")
-        .fetch_one(&pool)
-        .await?
-        == 0;
+    let fresh = store.has_no_runs().await?;
     let ecdf = args
         .ecdf
         .as_deref()
@@ -35,15 +32,14 @@ pub async fn run(args: &ServeArgs, ctx: &Ctx) -> anyhow::Result<()> {
     let base = base_url(args, addr);
     if args.demo {
         if fresh {
-            prepare_demo(&pool, &ctx.data).await?;
+            prepare_demo(&store).await?;
         }
-        print_demo_logins(&pool, &base).await?;
+        print_demo_logins(&store, &base).await?;
     }
     // Announced on stdout so scripts (and the reliability suite) can find a port chosen with :0.
     println!("listening on http://{addr}");
-    let closer = pool.clone();
-    let state = AppState::new(pool, ctx.data.clone(), args.per_step, ecdf)
-        .context("cannot start the database engine")?
+    let closer = store.clone();
+    let state = AppState::new(store, args.per_step, ecdf)
         // Behind a TLS proxy (`--base-url https://…`) the session cookie must not travel in the
         // clear.
         .with_secure_cookies(base.starts_with("https://"));
@@ -61,9 +57,10 @@ pub async fn run(args: &ServeArgs, ctx: &Ctx) -> anyhow::Result<()> {
         .with_graceful_shutdown(shutdown_signal())
         .await
         .context("server failed")?;
-    // The router and its state are dropped by now: the engine's writer has committed what was
-    // queued and closed its connections. Checkpoint the WAL and close the rest before exiting.
+    // The router and its state are dropped by now; closing the pool checkpoints the WAL, and
+    // dropping the last store stops the engine once its queued writes are committed.
     closer.close().await;
+    drop(closer);
     Ok(())
 }
 
@@ -84,8 +81,8 @@ pub const DEMO_SEED: u64 = 7;
 /// Prepares a fresh data folder for the demo: writes the demo run (OpenEQA questions in
 /// generated houses) inside the data folder, imports it, and creates the demo accounts (two
 /// annotators and an admin).
-pub async fn prepare_demo(pool: &SqlitePool, data: &DataDir) -> anyhow::Result<()> {
-    let run = data.root().join("demo-run");
+pub async fn prepare_demo(store: &Store) -> anyhow::Result<()> {
+    let run = store.data().root().join("demo-run");
     if !run.exists() {
         let out = run.clone();
         tokio::task::spawn_blocking(move || {
@@ -94,7 +91,7 @@ pub async fn prepare_demo(pool: &SqlitePool, data: &DataDir) -> anyhow::Result<(
         .await
         .context("demo generator panicked")??;
     }
-    let summary = crate::store::import::import_run(pool, data, &run, true).await?;
+    let summary = store.import_run(&run, true).await?;
     eprintln!(
         "demo dataset: {} episodes, {} steps, {} frontiers imported from {}",
         summary.episodes_new + summary.episodes_unchanged,
@@ -103,8 +100,8 @@ pub async fn prepare_demo(pool: &SqlitePool, data: &DataDir) -> anyhow::Result<(
         run.display()
     );
     for (name, role) in DEMO_ACCOUNTS {
-        match accounts::create(pool, name, role).await {
-            Ok(_) | Err(accounts::AccountError::Exists(_)) => {}
+        match store.create_account(name, role).await {
+            Ok(_) | Err(AccountError::Exists(_)) => {}
             Err(e) => return Err(e.into()),
         }
     }
@@ -113,15 +110,18 @@ pub async fn prepare_demo(pool: &SqlitePool, data: &DataDir) -> anyhow::Result<(
 
 /// Mints fresh tokens for the demo accounts (so the printed links always work; only hashes are
 /// stored) and prints their login links.
-pub async fn print_demo_logins(pool: &SqlitePool, base: &str) -> anyhow::Result<()> {
+pub async fn print_demo_logins(store: &Store, base: &str) -> anyhow::Result<()> {
     println!("Demo accounts (fresh tokens each start; old demo links stop working):");
     for (name, role) in DEMO_ACCOUNTS {
-        let token = match accounts::rotate_token(pool, name).await {
+        let token = match store.rotate_token(name).await {
             Ok(t) => t,
-            Err(accounts::AccountError::Unknown(_)) => accounts::create(pool, name, role).await?,
+            Err(AccountError::Unknown(_)) => store.create_account(name, role).await?,
             Err(e) => return Err(e.into()),
         };
-        println!("  {name:<6} ({role:<9})  {base}/login?token={token}");
+        println!(
+            "  {name:<6} ({:<9})  {base}/login?token={token}",
+            role.as_str()
+        );
     }
     Ok(())
 }

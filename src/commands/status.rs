@@ -2,17 +2,17 @@
 
 use super::Ctx;
 use crate::cli::StatusArgs;
-use crate::store;
+use crate::store::Store;
 
 /// Runs `status`.
 pub async fn run(args: &StatusArgs, ctx: &Ctx) -> anyhow::Result<()> {
-    let pool = store::open(&ctx.data).await?;
-    let s = store::status::status(&pool, args.per_step).await?;
+    let store = Store::open(&ctx.data).await?;
+    let s = store.status(args.per_step).await?;
     if args.json {
         println!("{}", serde_json::to_string(&s)?);
     } else {
         print!("{}", s.table());
     }
-    pool.close().await;
+    store.close().await;
     Ok(())
 }

@@ -1,33 +1,94 @@
 //! Accounts, tokens and browser sessions. Tokens and session ids are random, shown once, and
 //! stored only as SHA-256 hashes; every lookup checks `revoked_at_ms`, so revoking works at once.
 
-use crate::store::now_ms;
+use super::{Store, StoreError, now_ms};
 use rand::Rng;
+use rusqlite::{Connection, OptionalExtension};
 use sha2::{Digest, Sha256};
-use sqlx::SqlitePool;
 
 /// How long a browser session lasts.
 pub const SESSION_MS: i64 = 30 * 24 * 3600 * 1000;
 
+/// What an account may do. Stored as its lowercase name (`annotator`, `adjudicator`, `admin`);
+/// the same spelling on the command line (`--role`), in JSON and on the pages.
+#[derive(
+    Debug, Clone, Copy, PartialEq, Eq, Hash, clap::ValueEnum, serde::Serialize, serde::Deserialize,
+)]
+#[serde(rename_all = "lowercase")]
+pub enum Role {
+    /// Labels steps.
+    Annotator,
+    /// Labels steps, sees agreement and resolves disagreements.
+    Adjudicator,
+    /// Sees progress and agreement, adjudicates, exports.
+    Admin,
+}
+
+impl Role {
+    /// The role's name, as stored and shown.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Role::Annotator => "annotator",
+            Role::Adjudicator => "adjudicator",
+            Role::Admin => "admin",
+        }
+    }
+
+    /// Parses the stored spelling.
+    pub fn parse(s: &str) -> Option<Role> {
+        match s {
+            "annotator" => Some(Role::Annotator),
+            "adjudicator" => Some(Role::Adjudicator),
+            "admin" => Some(Role::Admin),
+            _ => None,
+        }
+    }
+
+    /// Annotators and adjudicators label steps.
+    pub fn labels(self) -> bool {
+        matches!(self, Role::Annotator | Role::Adjudicator)
+    }
+
+    /// Adjudicators and admins see agreement and decide disagreements.
+    pub fn reviews(self) -> bool {
+        matches!(self, Role::Adjudicator | Role::Admin)
+    }
+
+    /// Admins see progress and calibration.
+    pub fn is_admin(self) -> bool {
+        self == Role::Admin
+    }
+}
+
+impl std::fmt::Display for Role {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.as_str())
+    }
+}
+
 /// An authenticated account.
-#[derive(Debug, Clone, PartialEq, Eq, sqlx::FromRow)]
+#[derive(Debug, Clone, PartialEq, Eq)]
 pub struct Account {
     /// Row id (`annotators.id`).
     pub id: i64,
     /// Account name.
     pub name: String,
-    /// `annotator`, `adjudicator` or `admin`.
-    pub role: String,
+    /// What it may do.
+    pub role: Role,
 }
 
 impl Account {
     /// Admins see the progress page.
     pub fn is_admin(&self) -> bool {
-        self.role == "admin"
+        self.role.is_admin()
     }
     /// Annotators and adjudicators label steps.
     pub fn labels(&self) -> bool {
-        self.role == "annotator" || self.role == "adjudicator"
+        self.role.labels()
+    }
+    /// Adjudicators and admins review.
+    pub fn reviews(&self) -> bool {
+        self.role.reviews()
     }
 }
 
@@ -37,7 +98,7 @@ pub struct AccountRow {
     /// Account name.
     pub name: String,
     /// Role.
-    pub role: String,
+    pub role: Role,
     /// Creation time (Unix ms).
     pub created_at_ms: i64,
     /// Revocation time (Unix ms), if revoked.
@@ -58,7 +119,13 @@ pub enum AccountError {
     BadName(String),
     /// Database failure.
     #[error(transparent)]
-    Db(#[from] sqlx::Error),
+    Db(#[from] StoreError),
+}
+
+impl From<sqlx::Error> for AccountError {
+    fn from(e: sqlx::Error) -> Self {
+        AccountError::Db(e.into())
+    }
 }
 
 /// SHA-256 of a secret, hex.
@@ -80,128 +147,167 @@ fn valid_name(name: &str) -> bool {
             .all(|c| c.is_ascii_alphanumeric() || matches!(c, '.' | '_' | '-'))
 }
 
-/// Creates an account; returns its token (the only time it exists in clear).
-pub async fn create(pool: &SqlitePool, name: &str, role: &str) -> Result<String, AccountError> {
-    if !valid_name(name) {
-        return Err(AccountError::BadName(name.to_string()));
-    }
-    let token = new_secret();
-    let res = sqlx::query(
-        "INSERT INTO annotators (name, role, token_sha256, created_at_ms) VALUES (?, ?, ?, ?)",
-    )
-    .bind(name)
-    .bind(role)
-    .bind(hash_secret(&token))
-    .bind(now_ms())
-    .execute(pool)
-    .await;
-    match res {
-        Ok(_) => Ok(token),
-        Err(sqlx::Error::Database(e)) if e.is_unique_violation() => {
-            Err(AccountError::Exists(name.to_string()))
-        }
-        Err(e) => Err(e.into()),
-    }
+fn account_row(r: &rusqlite::Row<'_>) -> rusqlite::Result<Account> {
+    Ok(Account {
+        id: r.get(0)?,
+        name: r.get(1)?,
+        role: r.get(2)?,
+    })
 }
 
-/// Replaces an account's token with a fresh one (and un-revokes it); the old token and every
-/// session stop working. Returns the new token.
-pub async fn rotate_token(pool: &SqlitePool, name: &str) -> Result<String, AccountError> {
-    let token = new_secret();
-    let mut tx = pool.begin().await?;
-    let id: Option<i64> = sqlx::query_scalar(
-        "UPDATE annotators SET token_sha256 = ?, revoked_at_ms = NULL WHERE name = ? RETURNING id",
-    )
-    .bind(hash_secret(&token))
-    .bind(name)
-    .fetch_optional(&mut *tx)
-    .await?;
-    let id = id.ok_or_else(|| AccountError::Unknown(name.to_string()))?;
-    sqlx::query("DELETE FROM sessions WHERE annotator_id = ?")
-        .bind(id)
-        .execute(&mut *tx)
-        .await?;
-    tx.commit().await?;
-    Ok(token)
-}
-
-/// Revokes an account: its token and sessions stop working at once.
-pub async fn revoke(pool: &SqlitePool, name: &str) -> Result<(), AccountError> {
-    let mut tx = pool.begin().await?;
-    let id: Option<i64> = sqlx::query_scalar(
-        "UPDATE annotators SET revoked_at_ms = COALESCE(revoked_at_ms, ?) WHERE name = ? RETURNING id",
-    )
-    .bind(now_ms())
-    .bind(name)
-    .fetch_optional(&mut *tx)
-    .await?;
-    let id = id.ok_or_else(|| AccountError::Unknown(name.to_string()))?;
-    sqlx::query("DELETE FROM sessions WHERE annotator_id = ?")
-        .bind(id)
-        .execute(&mut *tx)
-        .await?;
-    sqlx::query("DELETE FROM step_leases WHERE annotator_id = ?")
-        .bind(id)
-        .execute(&mut *tx)
-        .await?;
-    tx.commit().await?;
-    Ok(())
-}
-
-/// Every account, by name.
-pub async fn list(pool: &SqlitePool) -> Result<Vec<AccountRow>, sqlx::Error> {
-    sqlx::query_as::<_, AccountRow>(
-        "SELECT name, role, created_at_ms, revoked_at_ms FROM annotators ORDER BY name",
-    )
-    .fetch_all(pool)
-    .await
-}
-
-/// The live (not revoked) account owning this token.
-pub async fn by_token(pool: &SqlitePool, token: &str) -> Result<Option<Account>, sqlx::Error> {
-    sqlx::query_as::<_, Account>(
+/// The live account owning this token (inside a read or write transaction).
+fn by_token_in(c: &Connection, token: &str) -> rusqlite::Result<Option<Account>> {
+    c.prepare_cached(
         "SELECT id, name, role FROM annotators WHERE token_sha256 = ? AND revoked_at_ms IS NULL",
-    )
-    .bind(hash_secret(token.trim()))
-    .fetch_optional(pool)
-    .await
+    )?
+    .query_row([hash_secret(token.trim())], account_row)
+    .optional()
 }
 
-/// Opens a browser session for an account; returns the session id for the cookie.
-pub async fn open_session(pool: &SqlitePool, account_id: i64) -> Result<String, sqlx::Error> {
-    let sid = new_secret();
-    let now = now_ms();
-    sqlx::query(
-        "INSERT INTO sessions (id_sha256, annotator_id, created_at_ms, expires_at_ms) VALUES (?, ?, ?, ?)",
-    )
-    .bind(hash_secret(&sid))
-    .bind(account_id)
-    .bind(now)
-    .bind(now + SESSION_MS)
-    .execute(pool)
-    .await?;
-    Ok(sid)
-}
+/// Account management (CLI, sqlx) and authentication (the web, on the engine).
+impl Store {
+    /// Creates an account; returns its token (the only time it exists in clear).
+    pub async fn create_account(&self, name: &str, role: Role) -> Result<String, AccountError> {
+        if !valid_name(name) {
+            return Err(AccountError::BadName(name.to_string()));
+        }
+        let token = new_secret();
+        let _lane = self.lane().await;
+        let res = sqlx::query(
+            "INSERT INTO annotators (name, role, token_sha256, created_at_ms) VALUES (?, ?, ?, ?)",
+        )
+        .bind(name)
+        .bind(role)
+        .bind(hash_secret(&token))
+        .bind(now_ms())
+        .execute(self.pool())
+        .await
+        .map_err(StoreError::from);
+        match res {
+            Ok(_) => Ok(token),
+            Err(e) if e.is_unique_violation() => Err(AccountError::Exists(name.to_string())),
+            Err(e) => Err(e.into()),
+        }
+    }
 
-/// The live account of a session id (not expired, account not revoked).
-pub async fn by_session(pool: &SqlitePool, sid: &str) -> Result<Option<Account>, sqlx::Error> {
-    sqlx::query_as::<_, Account>(
-        "SELECT a.id, a.name, a.role FROM sessions s JOIN annotators a ON a.id = s.annotator_id \
-         WHERE s.id_sha256 = ? AND s.expires_at_ms > ? AND a.revoked_at_ms IS NULL",
-    )
-    .bind(hash_secret(sid))
-    .bind(now_ms())
-    .fetch_optional(pool)
-    .await
-}
-
-/// Ends a session (logout).
-pub async fn close_session(pool: &SqlitePool, sid: &str) -> Result<(), sqlx::Error> {
-    sqlx::query("DELETE FROM sessions WHERE id_sha256 = ?")
-        .bind(hash_secret(sid))
-        .execute(pool)
+    /// Replaces an account's token with a fresh one (and un-revokes it); the old token and every
+    /// session stop working. Returns the new token.
+    pub async fn rotate_token(&self, name: &str) -> Result<String, AccountError> {
+        let token = new_secret();
+        let _lane = self.lane().await;
+        let mut tx = self.pool().begin().await?;
+        let id: Option<i64> = sqlx::query_scalar(
+            "UPDATE annotators SET token_sha256 = ?, revoked_at_ms = NULL WHERE name = ? RETURNING id",
+        )
+        .bind(hash_secret(&token))
+        .bind(name)
+        .fetch_optional(&mut *tx)
         .await?;
-    Ok(())
+        let id = id.ok_or_else(|| AccountError::Unknown(name.to_string()))?;
+        sqlx::query("DELETE FROM sessions WHERE annotator_id = ?")
+            .bind(id)
+            .execute(&mut *tx)
+            .await?;
+        tx.commit().await?;
+        Ok(token)
+    }
+
+    /// Revokes an account: its token and sessions stop working at once.
+    pub async fn revoke_account(&self, name: &str) -> Result<(), AccountError> {
+        let _lane = self.lane().await;
+        let mut tx = self.pool().begin().await?;
+        let id: Option<i64> = sqlx::query_scalar(
+            "UPDATE annotators SET revoked_at_ms = COALESCE(revoked_at_ms, ?) WHERE name = ? RETURNING id",
+        )
+        .bind(now_ms())
+        .bind(name)
+        .fetch_optional(&mut *tx)
+        .await?;
+        let id = id.ok_or_else(|| AccountError::Unknown(name.to_string()))?;
+        sqlx::query("DELETE FROM sessions WHERE annotator_id = ?")
+            .bind(id)
+            .execute(&mut *tx)
+            .await?;
+        sqlx::query("DELETE FROM step_leases WHERE annotator_id = ?")
+            .bind(id)
+            .execute(&mut *tx)
+            .await?;
+        tx.commit().await?;
+        Ok(())
+    }
+
+    /// Every account, by name.
+    pub async fn accounts(&self) -> Result<Vec<AccountRow>, StoreError> {
+        Ok(sqlx::query_as::<_, AccountRow>(
+            "SELECT name, role, created_at_ms, revoked_at_ms FROM annotators ORDER BY name",
+        )
+        .fetch_all(self.pool())
+        .await?)
+    }
+
+    /// The live (not revoked) account owning this token.
+    pub async fn account_by_token(&self, token: &str) -> Result<Option<Account>, StoreError> {
+        let token = token.to_string();
+        self.engine()
+            .read(move |c| Ok::<_, StoreError>(by_token_in(c, &token)?))
+            .await
+    }
+
+    /// The live account of a session id (not expired, account not revoked).
+    pub async fn account_by_session(&self, sid: &str) -> Result<Option<Account>, StoreError> {
+        let hash = hash_secret(sid);
+        self.engine()
+            .read(move |c| {
+                Ok::<_, StoreError>(
+                    c.prepare_cached(
+                        "SELECT a.id, a.name, a.role FROM sessions s \
+                         JOIN annotators a ON a.id = s.annotator_id \
+                         WHERE s.id_sha256 = ? AND s.expires_at_ms > ? AND a.revoked_at_ms IS NULL",
+                    )?
+                    .query_row(rusqlite::params![hash, now_ms()], account_row)
+                    .optional()?,
+                )
+            })
+            .await
+    }
+
+    /// Opens a browser session for the live account owning `token`: the account and the session
+    /// id for the cookie, or `None` for an unknown or revoked token. One write: the token is
+    /// checked in the same transaction that stores the session.
+    pub async fn open_session(&self, token: &str) -> Result<Option<(Account, String)>, StoreError> {
+        let token = token.to_string();
+        self.engine()
+            .write(move |c, now| {
+                let Some(account) = by_token_in(c, &token)? else {
+                    return Ok(None);
+                };
+                let sid = new_secret();
+                c.prepare_cached(
+                    "INSERT INTO sessions (id_sha256, annotator_id, created_at_ms, expires_at_ms) \
+                     VALUES (?, ?, ?, ?)",
+                )?
+                .execute(rusqlite::params![
+                    hash_secret(&sid),
+                    account.id,
+                    now,
+                    now + SESSION_MS
+                ])?;
+                Ok::<_, StoreError>(Some((account, sid)))
+            })
+            .await
+    }
+
+    /// Ends a session (logout).
+    pub async fn close_session(&self, sid: &str) -> Result<(), StoreError> {
+        let hash = hash_secret(sid);
+        self.engine()
+            .write(move |c, _| {
+                c.prepare_cached("DELETE FROM sessions WHERE id_sha256 = ?")?
+                    .execute([hash])?;
+                Ok::<_, StoreError>(())
+            })
+            .await
+    }
 }
 
 #[cfg(test)]

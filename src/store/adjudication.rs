@@ -6,16 +6,17 @@
 //! the same. A step is in the queue while it is not flagged and some disputed frontier of it has
 //! no decision yet.
 
+use super::{Store, StoreError};
 use crate::calib::policy::Label;
-use crate::store::now_ms;
-use sqlx::SqlitePool;
+use crate::store::Role;
+use rusqlite::{Connection, OptionalExtension, params};
 use std::collections::HashMap;
 
 /// Longest note accepted, in characters.
 pub const MAX_NOTE_CHARS: usize = 2000;
 
 /// A step in the adjudication queue.
-#[derive(Debug, Clone, PartialEq, Eq, sqlx::FromRow, serde::Serialize)]
+#[derive(Debug, Clone, PartialEq, Eq, serde::Serialize)]
 pub struct QueueItem {
     /// Database id of the step.
     pub step_id: i64,
@@ -36,8 +37,8 @@ pub struct QueueItem {
 /// Steps with disputed frontiers, by episode id and step number; with `include_decided` false
 /// (the queue proper) only those where some disputed frontier still lacks a decision. Flagged
 /// steps are left out: they are out of agreement and export anyway.
-pub async fn queue(pool: &SqlitePool, include_decided: bool) -> sqlx::Result<Vec<QueueItem>> {
-    sqlx::query_as(
+fn queue(c: &Connection, include_decided: bool) -> rusqlite::Result<Vec<QueueItem>> {
+    c.prepare_cached(
         "WITH disputed AS (
              SELECT frontier_id FROM labels GROUP BY frontier_id HAVING COUNT(DISTINCT label) > 1
          )
@@ -52,17 +53,25 @@ pub async fn queue(pool: &SqlitePool, include_decided: bool) -> sqlx::Result<Vec
          GROUP BY s.id
          HAVING ? OR COUNT(a.frontier_id) < COUNT(*)
          ORDER BY e.episode_id, s.step",
-    )
-    .bind(include_decided)
-    .fetch_all(pool)
-    .await
+    )?
+    .query_map([include_decided], |r| {
+        Ok(QueueItem {
+            step_id: r.get(0)?,
+            episode_id: r.get(1)?,
+            step: r.get(2)?,
+            category: r.get(3)?,
+            question: r.get(4)?,
+            disputed: r.get(5)?,
+            decided: r.get(6)?,
+        })
+    })?
+    .collect()
 }
 
 /// A decision as shown to the adjudicator.
 #[derive(Debug, Clone, PartialEq, Eq, serde::Serialize)]
 pub struct DecisionView {
     /// The decided label.
-    #[serde(serialize_with = "ser_label")]
     pub label: Label,
     /// Who decided.
     pub adjudicator: String,
@@ -82,7 +91,6 @@ pub struct FrontierView {
     /// SHA-256 of the frontier's image in the image store.
     pub image_sha256: String,
     /// Each annotator's label, aligned with [`StepView::annotators`] (`None`: not labelled).
-    #[serde(serialize_with = "ser_labels")]
     pub labels: Vec<Option<Label>>,
     /// True when the annotators disagree on this frontier.
     pub disputed: bool,
@@ -114,81 +122,72 @@ pub struct StepView {
     pub frontiers: Vec<FrontierView>,
 }
 
-fn ser_label<S: serde::Serializer>(l: &Label, s: S) -> Result<S::Ok, S::Error> {
-    s.serialize_str(l.as_str())
-}
-
-fn ser_labels<S: serde::Serializer>(labels: &[Option<Label>], s: S) -> Result<S::Ok, S::Error> {
-    s.collect_seq(labels.iter().map(|l| l.map(Label::as_str)))
-}
-
-fn parse_label(s: &str) -> sqlx::Result<Label> {
-    Label::parse(s).ok_or_else(|| sqlx::Error::Decode(format!("invalid label {s:?}").into()))
-}
-
-#[derive(sqlx::FromRow)]
-struct StepRow {
-    step_id: i64,
-    episode_id: String,
-    step: i64,
-    question: String,
-    category: Option<String>,
-    map_sha256: Option<String>,
-    flagged: bool,
-}
-
-#[derive(sqlx::FromRow)]
 struct FrontierRow {
     frontier_id: i64,
     letter: String,
     image_sha256: String,
-    label: Option<String>,
+    label: Option<Label>,
     note: Option<String>,
     decided_at_ms: Option<i64>,
     adjudicator: Option<String>,
 }
 
-#[derive(sqlx::FromRow)]
-struct LabelRow {
-    frontier_id: i64,
-    name: String,
-    label: String,
-}
-
 /// The adjudicator's view of a step, `None` when there is no such step.
-pub async fn step_view(pool: &SqlitePool, step_id: i64) -> sqlx::Result<Option<StepView>> {
-    let Some(step): Option<StepRow> = sqlx::query_as(
-        "SELECT s.id AS step_id, e.episode_id, s.step, e.question, e.category, s.map_sha256,
+fn step_view(c: &Connection, step_id: i64) -> rusqlite::Result<Option<StepView>> {
+    let Some(mut view) = c
+        .prepare_cached(
+            "SELECT s.id AS step_id, e.episode_id, s.step, e.question, e.category, s.map_sha256,
                 EXISTS (SELECT 1 FROM flags fl WHERE fl.step_id = s.id AND fl.resolved_at_ms IS NULL) AS flagged
          FROM steps s JOIN episodes e ON e.id = s.episode_id WHERE s.id = ?",
-    )
-    .bind(step_id)
-    .fetch_optional(pool)
-    .await?
+        )?
+        .query_row([step_id], |r| {
+            Ok(StepView {
+                step_id: r.get(0)?,
+                episode_id: r.get(1)?,
+                step: r.get(2)?,
+                question: r.get(3)?,
+                category: r.get(4)?,
+                map_sha256: r.get(5)?,
+                flagged: r.get(6)?,
+                annotators: Vec::new(),
+                frontiers: Vec::new(),
+            })
+        })
+        .optional()?
     else {
         return Ok(None);
     };
-    let frontiers: Vec<FrontierRow> = sqlx::query_as(
-        "SELECT f.id AS frontier_id, f.letter, f.image_sha256, a.label, a.note, a.decided_at_ms,
+    let frontiers: Vec<FrontierRow> = c
+        .prepare_cached(
+            "SELECT f.id AS frontier_id, f.letter, f.image_sha256, a.label, a.note, a.decided_at_ms,
                 adj.name AS adjudicator
          FROM frontiers f
          LEFT JOIN adjudications a ON a.frontier_id = f.id
          LEFT JOIN annotators adj ON adj.id = a.adjudicator_id
          WHERE f.step_id = ? ORDER BY f.position",
-    )
-    .bind(step_id)
-    .fetch_all(pool)
-    .await?;
-    let labels: Vec<LabelRow> = sqlx::query_as(
-        "SELECT l.frontier_id, an.name, l.label FROM labels l
+        )?
+        .query_map([step_id], |r| {
+            Ok(FrontierRow {
+                frontier_id: r.get(0)?,
+                letter: r.get(1)?,
+                image_sha256: r.get(2)?,
+                label: r.get(3)?,
+                note: r.get(4)?,
+                decided_at_ms: r.get(5)?,
+                adjudicator: r.get(6)?,
+            })
+        })?
+        .collect::<rusqlite::Result<_>>()?;
+    let labels: Vec<(i64, String, Label)> = c
+        .prepare_cached(
+            "SELECT l.frontier_id, an.name, l.label FROM labels l
          JOIN annotators an ON an.id = l.annotator_id
          JOIN frontiers f ON f.id = l.frontier_id
          WHERE f.step_id = ? ORDER BY an.name",
-    )
-    .bind(step_id)
-    .fetch_all(pool)
-    .await?;
-    let mut annotators: Vec<String> = labels.iter().map(|l| l.name.clone()).collect();
+        )?
+        .query_map([step_id], |r| Ok((r.get(0)?, r.get(1)?, r.get(2)?)))?
+        .collect::<rusqlite::Result<_>>()?;
+    let mut annotators: Vec<String> = labels.iter().map(|l| l.1.clone()).collect();
     annotators.dedup(); // sorted by name already
     let column: HashMap<&str, usize> = annotators
         .iter()
@@ -196,13 +195,11 @@ pub async fn step_view(pool: &SqlitePool, step_id: i64) -> sqlx::Result<Option<S
         .map(|(i, n)| (n.as_str(), i))
         .collect();
     let mut by_frontier: HashMap<i64, Vec<Option<Label>>> = HashMap::new();
-    for l in &labels {
+    for (frontier, name, label) in &labels {
         by_frontier
-            .entry(l.frontier_id)
-            .or_insert_with(|| vec![None; annotators.len()])[column[l.name.as_str()]] =
-            Some(parse_label(&l.label)?);
+            .entry(*frontier)
+            .or_insert_with(|| vec![None; annotators.len()])[column[name.as_str()]] = Some(*label);
     }
-    let mut out = Vec::with_capacity(frontiers.len());
     for f in frontiers {
         let labels = by_frontier
             .remove(&f.frontier_id)
@@ -211,14 +208,14 @@ pub async fn step_view(pool: &SqlitePool, step_id: i64) -> sqlx::Result<Option<S
         let disputed = given.iter().any(|l| *l != given[0]);
         let decision = match (f.label, f.decided_at_ms) {
             (Some(label), Some(at)) => Some(DecisionView {
-                label: parse_label(&label)?,
+                label,
                 adjudicator: f.adjudicator.unwrap_or_default(),
                 note: f.note,
                 decided_at_ms: at,
             }),
             _ => None,
         };
-        out.push(FrontierView {
+        view.frontiers.push(FrontierView {
             frontier_id: f.frontier_id,
             letter: f.letter,
             image_sha256: f.image_sha256,
@@ -227,17 +224,8 @@ pub async fn step_view(pool: &SqlitePool, step_id: i64) -> sqlx::Result<Option<S
             decision,
         });
     }
-    Ok(Some(StepView {
-        step_id: step.step_id,
-        episode_id: step.episode_id,
-        step: step.step,
-        question: step.question,
-        category: step.category,
-        map_sha256: step.map_sha256,
-        flagged: step.flagged,
-        annotators,
-        frontiers: out,
-    }))
+    view.annotators = annotators;
+    Ok(Some(view))
 }
 
 /// Why a decision was refused (nothing was written).
@@ -257,7 +245,13 @@ pub enum AdjudicationError {
     NoteTooLong,
     /// The database failed (500).
     #[error("database error: {0}")]
-    Db(#[from] sqlx::Error),
+    Db(#[from] StoreError),
+}
+
+impl From<rusqlite::Error> for AdjudicationError {
+    fn from(e: rusqlite::Error) -> Self {
+        AdjudicationError::Db(e.into())
+    }
 }
 
 /// One decision to record.
@@ -271,46 +265,21 @@ pub struct Decision {
     pub note: Option<String>,
 }
 
-/// Records one decision; see [`decide_all`]. Returns whether anything changed.
-pub async fn decide(
-    pool: &SqlitePool,
-    adjudicator_id: i64,
-    frontier_id: i64,
-    label: Label,
-    note: Option<&str>,
-) -> Result<bool, AdjudicationError> {
-    let changed = decide_all(
-        pool,
-        adjudicator_id,
-        &[Decision {
-            frontier_id,
-            label,
-            note: note.map(str::to_string),
-        }],
-    )
-    .await?;
-    Ok(changed > 0)
-}
-
-/// Records decisions in one transaction, all or none. A decision equal to the current one
-/// (same label, same note) changes nothing; any other replaces it and appends an
-/// `adjudication_history` row. Returns how many decisions changed.
-pub async fn decide_all(
-    pool: &SqlitePool,
+/// Records decisions inside the caller's write transaction (see [`Store::decide_all`]).
+fn decide_in(
+    c: &Connection,
     adjudicator_id: i64,
     decisions: &[Decision],
+    now: i64,
 ) -> Result<usize, AdjudicationError> {
-    let mut tx = pool.begin_with("BEGIN IMMEDIATE").await?;
-    let allowed: Option<(String, Option<i64>)> =
-        sqlx::query_as("SELECT role, revoked_at_ms FROM annotators WHERE id = ?")
-            .bind(adjudicator_id)
-            .fetch_optional(&mut *tx)
-            .await?;
+    let allowed: Option<(Role, Option<i64>)> = c
+        .prepare_cached("SELECT role, revoked_at_ms FROM annotators WHERE id = ?")?
+        .query_row([adjudicator_id], |r| Ok((r.get(0)?, r.get(1)?)))
+        .optional()?;
     match allowed {
-        Some((role, None)) if role == "adjudicator" || role == "admin" => {}
+        Some((role, None)) if role.reviews() => {}
         _ => return Err(AdjudicationError::NotAllowed(adjudicator_id)),
     }
-    let now = now_ms();
     let mut changed = 0;
     for d in decisions {
         let note = d
@@ -325,60 +294,104 @@ pub async fn decide_all(
         {
             return Err(AdjudicationError::NoteTooLong);
         }
-        let exists: Option<i64> = sqlx::query_scalar("SELECT id FROM frontiers WHERE id = ?")
-            .bind(d.frontier_id)
-            .fetch_optional(&mut *tx)
-            .await?;
+        let exists: Option<i64> = c
+            .prepare_cached("SELECT id FROM frontiers WHERE id = ?")?
+            .query_row([d.frontier_id], |r| r.get(0))
+            .optional()?;
         if exists.is_none() {
             return Err(AdjudicationError::FrontierNotFound(d.frontier_id));
         }
-        let distinct: i64 =
-            sqlx::query_scalar("SELECT COUNT(DISTINCT label) FROM labels WHERE frontier_id = ?")
-                .bind(d.frontier_id)
-                .fetch_one(&mut *tx)
-                .await?;
+        let distinct: i64 = c
+            .prepare_cached("SELECT COUNT(DISTINCT label) FROM labels WHERE frontier_id = ?")?
+            .query_row([d.frontier_id], |r| r.get(0))?;
         if distinct < 2 {
             return Err(AdjudicationError::NotDisputed(d.frontier_id));
         }
-        let old: Option<(String, Option<String>)> =
-            sqlx::query_as("SELECT label, note FROM adjudications WHERE frontier_id = ?")
-                .bind(d.frontier_id)
-                .fetch_optional(&mut *tx)
-                .await?;
+        let old: Option<(Label, Option<String>)> = c
+            .prepare_cached("SELECT label, note FROM adjudications WHERE frontier_id = ?")?
+            .query_row([d.frontier_id], |r| Ok((r.get(0)?, r.get(1)?)))
+            .optional()?;
         if let Some((l, n)) = &old {
-            if l == d.label.as_str() && *n == note {
+            if *l == d.label && *n == note {
                 continue;
             }
         }
-        sqlx::query(
+        c.prepare_cached(
             "INSERT INTO adjudications (frontier_id, adjudicator_id, label, note, decided_at_ms)
              VALUES (?, ?, ?, ?, ?)
              ON CONFLICT (frontier_id) DO UPDATE SET adjudicator_id = excluded.adjudicator_id,
                  label = excluded.label, note = excluded.note, decided_at_ms = excluded.decided_at_ms",
-        )
-        .bind(d.frontier_id)
-        .bind(adjudicator_id)
-        .bind(d.label.as_str())
-        .bind(&note)
-        .bind(now)
-        .execute(&mut *tx)
-        .await?;
-        sqlx::query(
+        )?
+        .execute(params![d.frontier_id, adjudicator_id, d.label, note, now])?;
+        c.prepare_cached(
             "INSERT INTO adjudication_history (frontier_id, adjudicator_id, old_label, new_label, note, changed_at_ms)
              VALUES (?, ?, ?, ?, ?, ?)",
-        )
-        .bind(d.frontier_id)
-        .bind(adjudicator_id)
-        .bind(old.map(|(l, _)| l))
-        .bind(d.label.as_str())
-        .bind(&note)
-        .bind(now)
-        .execute(&mut *tx)
-        .await?;
+        )?
+        .execute(params![
+            d.frontier_id,
+            adjudicator_id,
+            old.map(|(l, _)| l),
+            d.label,
+            note,
+            now
+        ])?;
         changed += 1;
     }
-    tx.commit().await?;
     Ok(changed)
+}
+
+/// Adjudication on the engine (the review pages); the CSV export on sqlx (the CLI).
+impl Store {
+    /// The adjudication queue (see the module docs); with `include_decided`, decided steps too.
+    pub async fn adjudication_queue(
+        &self,
+        include_decided: bool,
+    ) -> Result<Vec<QueueItem>, StoreError> {
+        self.engine()
+            .read(move |c| Ok::<_, StoreError>(queue(c, include_decided)?))
+            .await
+    }
+
+    /// The adjudicator's view of a step, `None` when there is no such step.
+    pub async fn adjudication_view(&self, step_id: i64) -> Result<Option<StepView>, StoreError> {
+        self.engine()
+            .read(move |c| Ok::<_, StoreError>(step_view(c, step_id)?))
+            .await
+    }
+
+    /// Records one decision; see [`Store::decide_all`]. Returns whether anything changed.
+    pub async fn decide(
+        &self,
+        adjudicator_id: i64,
+        frontier_id: i64,
+        label: Label,
+        note: Option<&str>,
+    ) -> Result<bool, AdjudicationError> {
+        let changed = self
+            .decide_all(
+                adjudicator_id,
+                vec![Decision {
+                    frontier_id,
+                    label,
+                    note: note.map(str::to_string),
+                }],
+            )
+            .await?;
+        Ok(changed > 0)
+    }
+
+    /// Records decisions in one transaction, all or none. A decision equal to the current one
+    /// (same label, same note) changes nothing; any other replaces it and appends an
+    /// `adjudication_history` row. Returns how many decisions changed.
+    pub async fn decide_all(
+        &self,
+        adjudicator_id: i64,
+        decisions: Vec<Decision>,
+    ) -> Result<usize, AdjudicationError> {
+        self.engine()
+            .write(move |c, now| decide_in(c, adjudicator_id, &decisions, now))
+            .await
+    }
 }
 
 /// The header of the adjudications CSV.
@@ -394,12 +407,19 @@ pub const CSV_HEADER: [&str; 8] = [
 ];
 
 #[derive(sqlx::FromRow)]
+struct LabelRow {
+    frontier_id: i64,
+    name: String,
+    label: Label,
+}
+
+#[derive(sqlx::FromRow)]
 struct ExportRow {
     frontier_id: i64,
     episode_id: String,
     step: i64,
     frontier: String,
-    label: String,
+    label: Label,
     adjudicator: String,
     note: Option<String>,
     decided_at_ms: i64,
@@ -414,7 +434,7 @@ pub fn rfc3339_ms(ms: i64) -> String {
 /// Every current decision as CSV (header [`CSV_HEADER`], LF line endings), sorted by episode id,
 /// step number and frontier position; `annotator_labels` lists the annotators' labels as
 /// `name=label` joined by `;`, by name. Returns the bytes and the number of rows.
-pub async fn export_csv(pool: &SqlitePool) -> sqlx::Result<(Vec<u8>, usize)> {
+async fn export_csv(pool: &sqlx::SqlitePool) -> Result<(Vec<u8>, usize), StoreError> {
     let rows: Vec<ExportRow> = sqlx::query_as(
         "SELECT a.frontier_id, e.episode_id, s.step, f.letter AS frontier, a.label,
                 adj.name AS adjudicator, a.note, a.decided_at_ms
@@ -437,10 +457,11 @@ pub async fn export_csv(pool: &SqlitePool) -> sqlx::Result<(Vec<u8>, usize)> {
     .await?;
     let mut by_frontier: HashMap<i64, Vec<String>> = HashMap::new();
     for l in labels {
-        by_frontier
-            .entry(l.frontier_id)
-            .or_default()
-            .push(format!("{}={}", l.name, l.label));
+        by_frontier.entry(l.frontier_id).or_default().push(format!(
+            "{}={}",
+            l.name,
+            l.label.as_str()
+        ));
     }
     let mut w = csv::WriterBuilder::new()
         .terminator(csv::Terminator::Any(b'\n'))
@@ -466,4 +487,11 @@ pub async fn export_csv(pool: &SqlitePool) -> sqlx::Result<(Vec<u8>, usize)> {
         .expect("write to memory");
     }
     Ok((w.into_inner().expect("flush to memory"), rows.len()))
+}
+
+impl Store {
+    /// Every current decision as CSV (see `export_csv`): the bytes and the number of rows.
+    pub async fn adjudications_csv(&self) -> Result<(Vec<u8>, usize), StoreError> {
+        export_csv(self.pool()).await
+    }
 }

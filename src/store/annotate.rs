@@ -3,10 +3,11 @@
 //! and sets or clears the flag. Blind by construction: nothing here reads logits, scores,
 //! distances, the answer or another annotator's labels into a view.
 
-use crate::store::engine::DbError;
-use crate::store::queue::{self, Access};
+use super::queue::{self, Access};
+use super::{Store, StoreError};
+use crate::calib::policy::Label;
+use crate::store::Role;
 use rusqlite::{Connection, OptionalExtension, params};
-use sqlx::SqlitePool;
 use std::collections::BTreeMap;
 
 /// A step as its annotator may see it.
@@ -27,7 +28,7 @@ pub struct StepView {
     /// Frontiers in position (letter) order.
     pub frontiers: Vec<FrontierView>,
     /// This annotator's own labels, by letter.
-    pub labels: BTreeMap<String, String>,
+    pub labels: BTreeMap<String, Label>,
     /// This annotator's flag reason, if flagged.
     pub flag: Option<String>,
 }
@@ -45,12 +46,9 @@ pub struct FrontierView {
     pub has_thumb: bool,
 }
 
-/// Loads the blind view of a step for one annotator (no access check: see [`queue::open`]).
-pub fn step_view(
-    c: &Connection,
-    step_id: i64,
-    annotator: i64,
-) -> rusqlite::Result<Option<StepView>> {
+/// Loads the blind view of a step for one annotator (no access check: see
+/// [`Store::open_step`]).
+fn step_view(c: &Connection, step_id: i64, annotator: i64) -> rusqlite::Result<Option<StepView>> {
     let Some(mut view) = c
         .prepare_cached(
             "SELECT s.id, e.episode_id, s.step, e.question, e.category, s.map_sha256 \
@@ -116,12 +114,6 @@ pub enum Source {
     Api,
 }
 
-impl From<rusqlite::Error> for SaveError {
-    fn from(e: rusqlite::Error) -> Self {
-        SaveError::Db(e.into())
-    }
-}
-
 impl Source {
     fn as_str(self) -> &'static str {
         match self {
@@ -148,14 +140,20 @@ pub enum SaveError {
     FlagTooLong,
     /// Database failure.
     #[error(transparent)]
-    Db(#[from] DbError),
+    Db(#[from] StoreError),
+}
+
+impl From<rusqlite::Error> for SaveError {
+    fn from(e: rusqlite::Error) -> Self {
+        SaveError::Db(e.into())
+    }
 }
 
 /// The result of a save.
 #[derive(Debug, Clone)]
 pub struct Saved {
     /// Labels now stored, by letter.
-    pub labels: BTreeMap<String, String>,
+    pub labels: BTreeMap<String, Label>,
     /// The flag now stored.
     pub flag: Option<String>,
     /// How many labels changed (history rows appended).
@@ -182,7 +180,7 @@ pub struct SaveRequest {
 /// Saves an annotator's labels for every frontier of a step (listed letters bad, the rest not
 /// bad) and sets (`Some`) or clears (`None`) their flag, inside the caller's write transaction
 /// (the engine runs it in a savepoint of a group commit). Idempotent.
-pub fn save_in(c: &Connection, req: &SaveRequest, now: i64) -> Result<Saved, SaveError> {
+pub(super) fn save_in(c: &Connection, req: &SaveRequest, now: i64) -> Result<Saved, SaveError> {
     let (step_id, annotator, per_step, bad, source) = (
         req.step_id,
         req.annotator,
@@ -199,7 +197,7 @@ pub fn save_in(c: &Connection, req: &SaveRequest, now: i64) -> Result<Saved, Sav
         Access::Full => return Err(SaveError::Full),
         Access::Mine | Access::Leased | Access::Free => {}
     }
-    let current: Vec<(i64, String, Option<String>)> = c
+    let current: Vec<(i64, String, Option<Label>)> = c
         .prepare_cached(
             "SELECT f.id, f.letter, l.label FROM frontiers f \
              LEFT JOIN labels l ON l.frontier_id = f.id AND l.annotator_id = ? \
@@ -219,14 +217,16 @@ pub fn save_in(c: &Connection, req: &SaveRequest, now: i64) -> Result<Saved, Sav
     let mut changes = Vec::new();
     for (fid, letter, old) in &current {
         let new = if bad.contains(letter) {
-            "bad"
+            Label::Bad
         } else {
-            "not_bad"
+            Label::NotBad
         };
-        if old.as_deref() != Some(new) {
-            changes.push(serde_json::json!({"f": fid, "o": old, "n": new}));
+        if *old != Some(new) {
+            changes.push(
+                serde_json::json!({"f": fid, "o": old.map(Label::as_str), "n": new.as_str()}),
+            );
         }
-        labels.insert(letter.clone(), new.to_string());
+        labels.insert(letter.clone(), new);
     }
     let changed = changes.len();
     if changed > 0 {
@@ -285,7 +285,7 @@ pub fn save_in(c: &Connection, req: &SaveRequest, now: i64) -> Result<Saved, Sav
 }
 
 /// One of an annotator's own saved steps.
-#[derive(Debug, Clone, sqlx::FromRow)]
+#[derive(Debug, Clone)]
 pub struct MyStep {
     /// `steps.id`.
     pub step_id: i64,
@@ -300,12 +300,8 @@ pub struct MyStep {
 }
 
 /// The annotator's most recently saved steps, newest first.
-pub async fn my_recent(
-    pool: &SqlitePool,
-    annotator: i64,
-    limit: i64,
-) -> Result<Vec<MyStep>, sqlx::Error> {
-    sqlx::query_as::<_, MyStep>(
+fn my_recent(c: &Connection, annotator: i64, limit: i64) -> rusqlite::Result<Vec<MyStep>> {
+    c.prepare_cached(
         "SELECT w.step_id, e.episode_id, s.step, w.last_saved_at_ms, \
            COALESCE((SELECT group_concat(letter, ', ') FROM (SELECT f.letter FROM frontiers f \
               JOIN labels l ON l.frontier_id = f.id AND l.annotator_id = w.annotator_id \
@@ -313,20 +309,22 @@ pub async fn my_recent(
          FROM step_work w JOIN steps s ON s.id = w.step_id JOIN episodes e ON e.id = s.episode_id \
          WHERE w.annotator_id = ? AND w.last_saved_at_ms IS NOT NULL \
          ORDER BY w.last_saved_at_ms DESC, w.step_id DESC LIMIT ?",
-    )
-    .bind(annotator)
-    .bind(limit)
-    .fetch_all(pool)
-    .await
+    )?
+    .query_map([annotator, limit], |r| {
+        Ok(MyStep {
+            step_id: r.get(0)?,
+            episode_id: r.get(1)?,
+            step: r.get(2)?,
+            last_saved_at_ms: r.get(3)?,
+            bad: r.get(4)?,
+        })
+    })?
+    .collect()
 }
 
 /// The annotator's step saved just before `current` (or their latest one when `current` is not
 /// saved yet): where `Backspace` goes.
-pub fn previous_step(
-    c: &Connection,
-    annotator: i64,
-    current: i64,
-) -> rusqlite::Result<Option<i64>> {
+fn previous_step(c: &Connection, annotator: i64, current: i64) -> rusqlite::Result<Option<i64>> {
     c.prepare_cached(
         "SELECT w.step_id FROM step_work w \
          WHERE w.annotator_id = ?1 AND w.step_id <> ?2 AND w.last_saved_at_ms IS NOT NULL \
@@ -344,9 +342,9 @@ pub struct HistoryRow {
     /// Frontier letter.
     pub letter: String,
     /// Previous label (none for the first).
-    pub old_label: Option<String>,
+    pub old_label: Option<Label>,
     /// New label.
-    pub new_label: String,
+    pub new_label: Label,
     /// `web`, `api` or `import`.
     pub source: String,
     /// When (Unix ms).
@@ -354,11 +352,7 @@ pub struct HistoryRow {
 }
 
 /// The annotator's own history on one step, newest first.
-pub fn my_history(
-    c: &Connection,
-    step_id: i64,
-    annotator: i64,
-) -> rusqlite::Result<Vec<HistoryRow>> {
+fn my_history(c: &Connection, step_id: i64, annotator: i64) -> rusqlite::Result<Vec<HistoryRow>> {
     c.prepare_cached(
         // Frontiers of the step first (CROSS JOIN fixes the order), as in `step_view`.
         "SELECT f.letter, h.old_label, h.new_label, h.source, h.changed_at_ms \
@@ -391,7 +385,7 @@ pub struct Counts {
 }
 
 /// Overall step counts.
-pub fn counts(c: &Connection, per_step: u32) -> rusqlite::Result<Counts> {
+fn counts(c: &Connection, per_step: u32) -> rusqlite::Result<Counts> {
     let (steps, done, partial): (i64, i64, i64) = c
         .prepare_cached(
             // The histogram of migration 0004: a few rows, whatever the store's size.
@@ -412,7 +406,7 @@ pub fn counts(c: &Connection, per_step: u32) -> rusqlite::Result<Counts> {
 }
 
 /// Steps this annotator has finished.
-pub fn my_done(c: &Connection, annotator: i64) -> rusqlite::Result<i64> {
+fn my_done(c: &Connection, annotator: i64) -> rusqlite::Result<i64> {
     c.prepare_cached(
         "SELECT count(*) FROM step_label_counts WHERE annotator_id = ? AND n >= needed",
     )?
@@ -420,46 +414,61 @@ pub fn my_done(c: &Connection, annotator: i64) -> rusqlite::Result<i64> {
 }
 
 /// One annotator's row on the progress page.
-#[derive(Debug, Clone, sqlx::FromRow)]
+#[derive(Debug, Clone)]
 pub struct AnnotatorStats {
     /// Account name.
     pub name: String,
     /// Role.
-    pub role: String,
+    pub role: Role,
     /// Steps finished.
     pub steps_done: i64,
     /// Frontier labels held.
     pub labels: i64,
     /// Seconds from opening to first save, summed.
     pub seconds_total: f64,
+    /// Median seconds per step (opening to first save), if any step was saved.
+    pub median_seconds: Option<f64>,
     /// Revoked?
     pub revoked: bool,
 }
 
 /// Per-annotator figures for the progress page.
-pub async fn annotator_stats(pool: &SqlitePool) -> Result<Vec<AnnotatorStats>, sqlx::Error> {
-    sqlx::query_as::<_, AnnotatorStats>(
-        "SELECT a.name, a.role, \
-           (SELECT count(*) FROM step_label_counts c WHERE c.annotator_id = a.id AND c.n >= c.needed) AS steps_done, \
-           (SELECT count(*) FROM labels l WHERE l.annotator_id = a.id) AS labels, \
-           COALESCE((SELECT sum(seconds_spent) FROM step_work w WHERE w.annotator_id = a.id), 0.0) AS seconds_total, \
-           (a.revoked_at_ms IS NOT NULL) AS revoked \
-         FROM annotators a WHERE a.role <> 'admin' ORDER BY a.name",
-    )
-    .fetch_all(pool)
-    .await
-}
-
-/// Median seconds per step (opening to first save) of one annotator.
-pub async fn median_seconds(pool: &SqlitePool, name: &str) -> Result<Option<f64>, sqlx::Error> {
-    let secs: Vec<f64> = sqlx::query_scalar(
-        "SELECT w.seconds_spent FROM step_work w JOIN annotators a ON a.id = w.annotator_id \
-         WHERE a.name = ? AND w.seconds_spent IS NOT NULL ORDER BY w.seconds_spent",
-    )
-    .bind(name)
-    .fetch_all(pool)
-    .await?;
-    Ok(median_sorted(&secs))
+fn annotator_stats(c: &Connection) -> rusqlite::Result<Vec<AnnotatorStats>> {
+    let mut rows: Vec<(i64, AnnotatorStats)> = c
+        .prepare_cached(
+            "SELECT a.id, a.name, a.role, \
+               (SELECT count(*) FROM step_label_counts c WHERE c.annotator_id = a.id AND c.n >= c.needed) AS steps_done, \
+               (SELECT count(*) FROM labels l WHERE l.annotator_id = a.id) AS labels, \
+               COALESCE((SELECT sum(seconds_spent) FROM step_work w WHERE w.annotator_id = a.id), 0.0) AS seconds_total, \
+               (a.revoked_at_ms IS NOT NULL) AS revoked \
+             FROM annotators a WHERE a.role <> 'admin' ORDER BY a.name",
+        )?
+        .query_map([], |r| {
+            Ok((
+                r.get(0)?,
+                AnnotatorStats {
+                    name: r.get(1)?,
+                    role: r.get(2)?,
+                    steps_done: r.get(3)?,
+                    labels: r.get(4)?,
+                    seconds_total: r.get(5)?,
+                    median_seconds: None,
+                    revoked: r.get(6)?,
+                },
+            ))
+        })?
+        .collect::<rusqlite::Result<_>>()?;
+    let mut secs = c.prepare_cached(
+        "SELECT seconds_spent FROM step_work WHERE annotator_id = ? AND seconds_spent IS NOT NULL \
+         ORDER BY seconds_spent",
+    )?;
+    for (id, row) in &mut rows {
+        let v: Vec<f64> = secs
+            .query_map([*id], |r| r.get(0))?
+            .collect::<rusqlite::Result<_>>()?;
+        row.median_seconds = median_sorted(&v);
+    }
+    Ok(rows.into_iter().map(|(_, r)| r).collect())
 }
 
 /// Median of a sorted slice.
@@ -472,7 +481,7 @@ pub fn median_sorted(v: &[f64]) -> Option<f64> {
 }
 
 /// An open flag for the progress page.
-#[derive(Debug, Clone, sqlx::FromRow)]
+#[derive(Debug, Clone)]
 pub struct FlagRow {
     /// `steps.id`.
     pub step_id: i64,
@@ -489,15 +498,191 @@ pub struct FlagRow {
 }
 
 /// Unresolved flags, newest first.
-pub async fn open_flags(pool: &SqlitePool) -> Result<Vec<FlagRow>, sqlx::Error> {
-    sqlx::query_as::<_, FlagRow>(
+fn open_flags(c: &Connection) -> rusqlite::Result<Vec<FlagRow>> {
+    c.prepare_cached(
         "SELECT fl.step_id, e.episode_id, s.step, a.name AS annotator, fl.reason, fl.created_at_ms \
          FROM flags fl JOIN steps s ON s.id = fl.step_id JOIN episodes e ON e.id = s.episode_id \
          JOIN annotators a ON a.id = fl.annotator_id \
          WHERE fl.resolved_at_ms IS NULL ORDER BY fl.created_at_ms DESC LIMIT 500",
-    )
-    .fetch_all(pool)
-    .await
+    )?
+    .query_map([], |r| {
+        Ok(FlagRow {
+            step_id: r.get(0)?,
+            episode_id: r.get(1)?,
+            step: r.get(2)?,
+            annotator: r.get(3)?,
+            reason: r.get(4)?,
+            created_at_ms: r.get(5)?,
+        })
+    })?
+    .collect()
+}
+
+/// Everything the step page shows, read in one snapshot.
+#[derive(Debug, Clone)]
+pub struct StepPage {
+    /// The blind view of the step.
+    pub view: StepView,
+    /// Where `Backspace` goes: the annotator's step saved before this one.
+    pub previous: Option<i64>,
+    /// The annotator's own history on the step, newest first.
+    pub history: Vec<HistoryRow>,
+    /// Steps the annotator has finished.
+    pub my_done: i64,
+    /// Overall counts.
+    pub counts: Counts,
+}
+
+/// Everything the admin progress page shows, read in one snapshot.
+#[derive(Debug, Clone)]
+pub struct ProgressReport {
+    /// Overall counts.
+    pub counts: Counts,
+    /// One row per annotator and adjudicator, by name.
+    pub annotators: Vec<AnnotatorStats>,
+    /// Unresolved flags, newest first (at most 500).
+    pub flags: Vec<FlagRow>,
+}
+
+/// The labelling pages and the JSON API (all on the engine).
+impl Store {
+    /// Saves an annotator's labels through the group commit (see [`save_in`]); answers once the
+    /// save is durable.
+    pub async fn save_labels(&self, req: SaveRequest) -> Result<Saved, SaveError> {
+        self.engine()
+            .write(move |c, now| save_in(c, &req, now))
+            .await
+    }
+
+    /// The blind view of a step for one annotator (no access check: see [`Store::open_step`]).
+    pub async fn step_view(
+        &self,
+        step_id: i64,
+        annotator: i64,
+    ) -> Result<Option<StepView>, StoreError> {
+        self.engine()
+            .read(move |c| Ok::<_, StoreError>(step_view(c, step_id, annotator)?))
+            .await
+    }
+
+    /// Everything the step page shows, `None` when there is no such step.
+    pub async fn step_page(
+        &self,
+        step_id: i64,
+        annotator: i64,
+        per_step: u32,
+    ) -> Result<Option<StepPage>, StoreError> {
+        self.engine()
+            .read(move |c| {
+                let Some(view) = step_view(c, step_id, annotator)? else {
+                    return Ok(None);
+                };
+                Ok::<_, StoreError>(Some(StepPage {
+                    view,
+                    previous: previous_step(c, annotator, step_id)?,
+                    history: my_history(c, step_id, annotator)?,
+                    my_done: my_done(c, annotator)?,
+                    counts: counts(c, per_step)?,
+                }))
+            })
+            .await
+    }
+
+    /// The view of the step `next` would most likely hand out after `after` (not leased): what
+    /// the page prefetches.
+    pub async fn peek_next_view(
+        &self,
+        annotator: i64,
+        per_step: u32,
+        after: i64,
+    ) -> Result<Option<StepView>, StoreError> {
+        self.engine()
+            .read(move |c| {
+                let now = super::now_ms();
+                match queue::peek_after(c, annotator, per_step, after, now)? {
+                    Some(next) => Ok::<_, StoreError>(step_view(c, next, annotator)?),
+                    None => Ok(None),
+                }
+            })
+            .await
+    }
+
+    /// Steps this annotator has finished.
+    pub async fn steps_done_by(&self, annotator: i64) -> Result<i64, StoreError> {
+        self.engine()
+            .read(move |c| Ok::<_, StoreError>(my_done(c, annotator)?))
+            .await
+    }
+
+    /// Overall step counts.
+    pub async fn counts(&self, per_step: u32) -> Result<Counts, StoreError> {
+        self.engine()
+            .read(move |c| Ok::<_, StoreError>(counts(c, per_step)?))
+            .await
+    }
+
+    /// Overall step counts and this annotator's finished steps, in one snapshot.
+    pub async fn counts_with_mine(
+        &self,
+        annotator: i64,
+        per_step: u32,
+    ) -> Result<(Counts, i64), StoreError> {
+        self.engine()
+            .read(move |c| Ok::<_, StoreError>((counts(c, per_step)?, my_done(c, annotator)?)))
+            .await
+    }
+
+    /// The annotator's most recently saved steps, newest first, at most `limit`.
+    pub async fn recent_steps(
+        &self,
+        annotator: i64,
+        limit: i64,
+    ) -> Result<Vec<MyStep>, StoreError> {
+        self.engine()
+            .read(move |c| Ok::<_, StoreError>(my_recent(c, annotator, limit)?))
+            .await
+    }
+
+    /// The MIME type of a stored image, `None` when no image has this hash.
+    pub async fn image_mime(&self, sha256: &str) -> Result<Option<String>, StoreError> {
+        let sha = sha256.to_string();
+        self.engine()
+            .read(move |c| {
+                Ok::<_, StoreError>(
+                    c.prepare_cached("SELECT mime FROM images WHERE sha256 = ?")?
+                        .query_row([sha], |r| r.get(0))
+                        .optional()?,
+                )
+            })
+            .await
+    }
+
+    /// Whether the image with this hash has a stored thumbnail.
+    pub async fn has_thumb(&self, sha256: &str) -> Result<bool, StoreError> {
+        let sha = sha256.to_string();
+        self.engine()
+            .read(move |c| {
+                let t: Option<Option<String>> = c
+                    .prepare_cached("SELECT thumb_sha256 FROM images WHERE sha256 = ?")?
+                    .query_row([sha], |r| r.get(0))
+                    .optional()?;
+                Ok::<_, StoreError>(matches!(t, Some(Some(_))))
+            })
+            .await
+    }
+
+    /// Everything the admin progress page shows.
+    pub async fn progress_report(&self, per_step: u32) -> Result<ProgressReport, StoreError> {
+        self.engine()
+            .read(move |c| {
+                Ok::<_, StoreError>(ProgressReport {
+                    counts: counts(c, per_step)?,
+                    annotators: annotator_stats(c)?,
+                    flags: open_flags(c)?,
+                })
+            })
+            .await
+    }
 }
 
 #[cfg(test)]

@@ -7,7 +7,7 @@
 //! so copying the files after the snapshot always covers every image the snapshot references.
 
 use crate::atomic::AtomicDir;
-use crate::store::{self, DB_FILE, DataDir};
+use crate::store::{DB_FILE, DataDir, Store};
 use anyhow::{Context, bail};
 use serde::{Deserialize, Serialize};
 use sha2::{Digest, Sha256};
@@ -59,8 +59,26 @@ fn files_under(root: &Path, sub: &str) -> anyhow::Result<Vec<PathBuf>> {
     Ok(out)
 }
 
+/// Backups, restores and checks (sqlx: batch paths of the CLI).
+impl Store {
+    /// Writes a backup of the open store into `out` (which must not exist), atomically.
+    pub async fn backup(&self, out: &Path) -> anyhow::Result<Manifest> {
+        backup(self.pool(), self.data(), out).await
+    }
+
+    /// Restores a backup into `data` (absent or empty); see [`restore`].
+    pub async fn restore(backup: &Path, data: &DataDir) -> anyhow::Result<usize> {
+        restore(backup, data).await
+    }
+
+    /// Checks the database and every stored image; see [`check`].
+    pub async fn check(&self) -> anyhow::Result<Vec<Problem>> {
+        check(self.pool(), self.data()).await
+    }
+}
+
 /// Writes a backup of the open store into `out` (which must not exist), atomically.
-pub async fn backup(pool: &SqlitePool, data: &DataDir, out: &Path) -> anyhow::Result<Manifest> {
+async fn backup(pool: &SqlitePool, data: &DataDir, out: &Path) -> anyhow::Result<Manifest> {
     let dir = AtomicDir::create(out)?;
     let db = dir.join(DB_FILE);
     let db_str = db
@@ -104,7 +122,7 @@ pub async fn backup(pool: &SqlitePool, data: &DataDir, out: &Path) -> anyhow::Re
 
 /// Restores a backup into `data`, which must be absent or an empty folder. Every file is
 /// checked against the manifest first; nothing is written unless all match.
-pub async fn restore(backup: &Path, data: &DataDir) -> anyhow::Result<usize> {
+async fn restore(backup: &Path, data: &DataDir) -> anyhow::Result<usize> {
     let text = std::fs::read_to_string(backup.join("manifest.json")).with_context(|| {
         format!(
             "{}: no manifest.json (not a ptp-calib backup?)",
@@ -158,8 +176,8 @@ pub async fn restore(backup: &Path, data: &DataDir) -> anyhow::Result<usize> {
     }
     dir.commit()?;
     // Open once so the schema is brought up to date and WAL mode is set.
-    let pool = store::open(data).await?;
-    pool.close().await;
+    let store = Store::open(data).await?;
+    store.close().await;
     Ok(manifest.files.len())
 }
 
@@ -174,7 +192,7 @@ pub struct Problem {
 
 /// Checks the database (`integrity_check`, `foreign_key_check`) and every stored image and
 /// thumbnail against its hash. An empty list means all is well.
-pub async fn check(pool: &SqlitePool, data: &DataDir) -> anyhow::Result<Vec<Problem>> {
+async fn check(pool: &SqlitePool, data: &DataDir) -> anyhow::Result<Vec<Problem>> {
     let mut problems = Vec::new();
     let rows: Vec<(String,)> = sqlx::query_as("PRAGMA integrity_check")
         .fetch_all(pool)

@@ -1,14 +1,15 @@
-//! The web app's database engine for its hot path (the queue, the step page, label saves):
-//! one writer thread that owns the only write connection and group-commits, and a few read
-//! connections used from Tokio's blocking pool.
+//! The web server's database engine for its whole request path (authentication, the queue, the
+//! step page, label saves, adjudication, progress, images): one writer thread that owns the only
+//! write connection and group-commits, and a few read connections used from Tokio's blocking
+//! pool. Private to the store: the rest of the crate calls [`super::Store`] methods.
 //!
 //! Why not sqlx here: sqlx's SQLite driver runs every connection on its own worker thread and
 //! sends it each statement over a channel, so a save of ~10 statements costs ~20 thread
 //! hand-offs, and the single writer spends most of its time waiting for wake-ups (measured with
 //! `bench serve`: ~390 label PUTs/s with the server on about one core). Here a whole batch of
 //! writes, or a whole page's reads, runs on one thread with rusqlite (the same bundled SQLite),
-//! with one hand-off per request. Everything else (import, export, accounts, adjudication, the
-//! CLI) stays on sqlx.
+//! with one hand-off per request. The batch paths (migrations, import, export, labels CSV,
+//! backups, the CLI) stay on sqlx.
 //!
 //! **Writes** go through [`Engine::write`]: the writer thread takes every write waiting (up to
 //! [`MAX_BATCH`]), runs each in its own savepoint inside ONE `BEGIN IMMEDIATE` transaction and
@@ -22,16 +23,15 @@
 //! consistent snapshot) on a pooled `query_only` connection.
 //!
 //! The in-process **write lane** ([`Engine::lane`]) is held by the writer thread for each batch
-//! and by the app's other (sqlx) writers, so they queue in FIFO order here instead of sleeping in
-//! SQLite's busy handler.
+//! and by the store's sqlx writers, so that in one process they queue in FIFO order here instead
+//! of sleeping in SQLite's busy handler.
 
-use crate::store::now_ms;
-use rusqlite::{Connection, OpenFlags};
+use super::{Kind, StoreError, connection, now_ms};
+use rusqlite::Connection;
 use std::panic::{AssertUnwindSafe, catch_unwind};
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::{Arc, Mutex};
-use std::time::Duration;
 use tokio::sync::{Semaphore, mpsc, oneshot};
 
 /// Most writes one group commit takes at once.
@@ -40,44 +40,8 @@ pub const MAX_BATCH: usize = 64;
 /// Read connections kept, and reads run at once.
 const READERS: usize = 4;
 
-/// A database failure on the hot path.
-#[derive(Debug, thiserror::Error)]
-pub enum DbError {
-    /// SQLite said no.
-    #[error(transparent)]
-    Sqlite(#[from] rusqlite::Error),
-    /// The batch's commit failed: nothing of it is durable.
-    #[error("group commit failed: {0}")]
-    Commit(String),
-    /// The write was dropped before it was committed (its batch failed to start, or the engine
-    /// is shutting down).
-    #[error("the write was not committed")]
-    Abandoned,
-    /// A read task failed.
-    #[error("the read task failed")]
-    ReadFailed,
-    /// The engine has stopped.
-    #[error("the database engine has stopped")]
-    Stopped,
-}
-
-/// Opens a connection to the store's database (which [`crate::store::open`] created and
-/// migrated): WAL, `busy_timeout` 10 s, foreign keys, `synchronous = FULL`.
-pub fn connect(db_path: &Path) -> rusqlite::Result<Connection> {
-    let c = Connection::open_with_flags(
-        db_path,
-        OpenFlags::SQLITE_OPEN_READ_WRITE | OpenFlags::SQLITE_OPEN_NO_MUTEX,
-    )?;
-    c.busy_timeout(Duration::from_secs(10))?;
-    c.pragma_update(None, "journal_mode", "WAL")?;
-    c.pragma_update(None, "synchronous", "FULL")?;
-    c.pragma_update(None, "foreign_keys", true)?;
-    c.set_prepared_statement_cache_capacity(64);
-    Ok(c)
-}
-
 fn connect_reader(db_path: &Path) -> rusqlite::Result<Connection> {
-    let c = connect(db_path)?;
+    let c = connection::rusqlite(db_path)?;
     c.pragma_update(None, "query_only", true)?;
     Ok(c)
 }
@@ -88,7 +52,7 @@ type Done = Box<dyn FnOnce(Result<(), &str>) + Send>;
 /// whether it succeeded (else it is rolled back to its savepoint).
 type Task = Box<dyn FnOnce(&Connection, i64) -> (bool, Done) + Send>;
 
-struct Inner {
+struct EngineInner {
     db_path: PathBuf,
     jobs: Option<mpsc::UnboundedSender<Task>>,
     thread: Option<std::thread::JoinHandle<()>>,
@@ -98,7 +62,7 @@ struct Inner {
     batches: Arc<AtomicU64>,
 }
 
-impl Drop for Inner {
+impl Drop for EngineInner {
     fn drop(&mut self) {
         // Closing the queue lets the writer thread finish what is queued and close its
         // connection; wait for that so the database is closed cleanly.
@@ -109,16 +73,15 @@ impl Drop for Inner {
     }
 }
 
-/// The engine: cheap to clone, stops (after the queued writes) when the last clone is dropped.
-#[derive(Clone)]
-pub struct Engine {
-    inner: Arc<Inner>,
+/// The engine: stops (after the queued writes) when it is dropped.
+pub(super) struct Engine {
+    inner: Arc<EngineInner>,
 }
 
 impl Engine {
     /// Starts the writer thread on the database at `db_path` (already created and migrated).
-    pub fn start(db_path: &Path) -> Result<Engine, DbError> {
-        let conn = connect(db_path)?;
+    pub(super) fn start(db_path: &Path) -> Result<Engine, StoreError> {
+        let conn = connection::rusqlite(db_path)?;
         let lane = Arc::new(tokio::sync::Mutex::new(()));
         let batches = Arc::new(AtomicU64::new(0));
         let (tx, rx) = mpsc::unbounded_channel();
@@ -128,10 +91,12 @@ impl Engine {
             std::thread::Builder::new()
                 .name("ptp-writer".into())
                 .spawn(move || writer(conn, lane, rx, batches))
-                .map_err(|e| DbError::Commit(format!("cannot start the writer thread: {e}")))?
+                .map_err(|e| {
+                    StoreError(Kind::Commit(format!("cannot start the writer thread: {e}")))
+                })?
         };
         Ok(Engine {
-            inner: Arc::new(Inner {
+            inner: Arc::new(EngineInner {
                 db_path: db_path.to_path_buf(),
                 jobs: Some(tx),
                 thread: Some(thread),
@@ -147,11 +112,12 @@ impl Engine {
     /// which arrives once the write is durable. `f` gets the connection, inside the batch's
     /// transaction and its own savepoint, and the batch's time (Unix ms); returning `Err` rolls
     /// back its statements alone. `f` runs on the writer thread and must not own a clone of the
-    /// engine (dropping the last one there would make the thread wait for itself).
-    pub fn write<T, E, F>(&self, f: F) -> impl Future<Output = Result<T, E>> + Send + 'static
+    /// engine or of the [`super::Store`] (dropping the last one there would make the thread wait
+    /// for itself).
+    pub(super) fn write<T, E, F>(&self, f: F) -> impl Future<Output = Result<T, E>> + Send + 'static
     where
         T: Send + 'static,
-        E: From<DbError> + Send + 'static,
+        E: From<StoreError> + Send + 'static,
         F: FnOnce(&Connection, i64) -> Result<T, E> + Send + 'static,
     {
         let (tx, rx) = oneshot::channel::<Result<T, E>>();
@@ -161,7 +127,7 @@ impl Engine {
             let done: Done = Box::new(move |commit| {
                 let _ = tx.send(match commit {
                     Ok(()) => r,
-                    Err(e) => Err(E::from(DbError::Commit(e.to_string()))),
+                    Err(e) => Err(E::from(StoreError(Kind::Commit(e.to_string())))),
                 });
             });
             (ok, done)
@@ -172,18 +138,18 @@ impl Engine {
         };
         async move {
             if !queued {
-                return Err(E::from(DbError::Stopped));
+                return Err(E::from(StoreError(Kind::Stopped)));
             }
             rx.await
-                .unwrap_or_else(|_| Err(E::from(DbError::Abandoned)))
+                .unwrap_or_else(|_| Err(E::from(StoreError(Kind::Abandoned))))
         }
     }
 
     /// Runs `f` on a read connection, in one read transaction, on the blocking pool.
-    pub async fn read<T, E, F>(&self, f: F) -> Result<T, E>
+    pub(super) async fn read<T, E, F>(&self, f: F) -> Result<T, E>
     where
         T: Send + 'static,
-        E: From<DbError> + Send + 'static,
+        E: From<StoreError> + Send + 'static,
         F: FnOnce(&Connection) -> Result<T, E> + Send + 'static,
     {
         let _slot = self
@@ -191,15 +157,15 @@ impl Engine {
             .read_slots
             .acquire()
             .await
-            .map_err(|_| E::from(DbError::Stopped))?;
+            .map_err(|_| E::from(StoreError(Kind::Stopped)))?;
         let inner = self.inner.clone();
         tokio::task::spawn_blocking(move || {
             let pooled = inner.readers.lock().map(|mut r| r.pop()).unwrap_or(None);
             let conn = match pooled {
                 Some(c) => c,
-                None => connect_reader(&inner.db_path).map_err(DbError::from)?,
+                None => connect_reader(&inner.db_path).map_err(StoreError::from)?,
             };
-            conn.execute_batch("BEGIN").map_err(DbError::from)?;
+            conn.execute_batch("BEGIN").map_err(StoreError::from)?;
             let r = f(&conn);
             // A read transaction has nothing to lose: end it either way.
             if conn.execute_batch("COMMIT").is_ok()
@@ -210,16 +176,16 @@ impl Engine {
             r
         })
         .await
-        .unwrap_or_else(|_| Err(E::from(DbError::ReadFailed)))
+        .unwrap_or_else(|_| Err(E::from(StoreError(Kind::ReadFailed))))
     }
 
     /// The in-process write lane (see the module docs).
-    pub fn lane(&self) -> &tokio::sync::Mutex<()> {
+    pub(super) fn lane(&self) -> &tokio::sync::Mutex<()> {
         &self.inner.lane
     }
 
     /// Group commits run so far (for benchmarks and tests).
-    pub fn batches(&self) -> u64 {
+    pub(super) fn batches(&self) -> u64 {
         self.inner.batches.load(Ordering::Relaxed)
     }
 }
@@ -301,5 +267,196 @@ fn commit_batch(conn: &Connection, tasks: impl Iterator<Item = Task>) {
             tracing::error!("group commit of {} writes failed: {msg}", dones.len());
             dones.into_iter().for_each(|d| d(Err(&msg)));
         }
+    }
+}
+
+// Moved from the integration tests with the engine (now private to the store): group commit,
+// many saves in one transaction, each in its own savepoint.
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::store::annotate::{SaveError, SaveRequest, Source, save_in};
+    use crate::store::{DataDir, Role, Store, synth};
+
+    fn req(step_id: i64, annotator: i64, bad: &[&str]) -> SaveRequest {
+        SaveRequest {
+            step_id,
+            annotator,
+            per_step: 2,
+            bad: bad.iter().map(|s| s.to_string()).collect(),
+            flag: None,
+            source: Source::Api,
+        }
+    }
+
+    async fn fresh() -> (tempfile::TempDir, Store) {
+        let dir = tempfile::tempdir().expect("tempdir");
+        let store = Store::open(&DataDir::new(dir.path().join("ptp-data")))
+            .await
+            .expect("open store");
+        (dir, store)
+    }
+
+    fn is(e: &StoreError, want: fn(&Kind) -> bool) -> bool {
+        want(&e.0)
+    }
+
+    #[tokio::test]
+    async fn a_failing_save_does_not_take_the_batch_down_and_caps_hold_inside_a_batch() {
+        let (_dir, t) = fresh().await;
+        synth::generate(
+            t.data(),
+            &synth::SynthSpec {
+                steps: 2,
+                frontiers_per_step: 3,
+                annotators: vec![],
+                ..Default::default()
+            },
+        )
+        .await
+        .unwrap();
+        let mut ids = Vec::new();
+        for name in ["a1", "a2", "a3"] {
+            let token = t.create_account(name, Role::Annotator).await.unwrap();
+            ids.push(t.account_by_token(&token).await.unwrap().unwrap().id);
+        }
+        let engine = Engine::start(&t.data().db_path()).unwrap();
+        let reqs = [
+            req(1, ids[0], &["A"]),
+            req(1, ids[1], &["Z"]), // unknown frontier: rolled back alone
+            req(1, ids[1], &["B"]),
+            req(1, ids[2], &["C"]), // third annotator on a full step (within the same batch)
+            req(99, ids[0], &[]),   // no such step
+            req(2, ids[2], &[]),
+        ];
+        // Hold the write lane while queueing, so the writer thread takes all six in one batch.
+        let lane = engine.lane().lock().await;
+        let before = engine.batches();
+        let pending: Vec<_> = reqs
+            .into_iter()
+            .map(|r| engine.write(move |c, now| save_in(c, &r, now)))
+            .collect();
+        tokio::time::sleep(std::time::Duration::from_millis(50)).await;
+        drop(lane);
+        let mut results = Vec::new();
+        for p in pending {
+            results.push(p.await);
+        }
+        assert_eq!(engine.batches() - before, 1, "one group commit for the six");
+        assert!(results[0].is_ok());
+        assert!(matches!(results[1], Err(SaveError::UnknownFrontier(_))));
+        assert!(results[2].is_ok());
+        assert!(matches!(results[3], Err(SaveError::Full)));
+        assert!(matches!(results[4], Err(SaveError::Missing)));
+        assert!(results[5].is_ok());
+        let rows: Vec<(i64, i64, String, String)> = t
+            .raw_rows(
+                "SELECT f.step_id, l.annotator_id, f.letter, l.label FROM labels l JOIN frontiers f ON f.id = l.frontier_id ORDER BY 1, 2, 3",
+                (),
+            )
+            .await
+            .unwrap();
+        let bad: Vec<(i64, i64, String)> = rows
+            .iter()
+            .filter(|r| r.3 == "bad")
+            .map(|r| (r.0, r.1, r.2.clone()))
+            .collect();
+        assert_eq!(bad, vec![(1, ids[0], "A".into()), (1, ids[1], "B".into())]);
+        assert_eq!(
+            rows.len(),
+            9,
+            "3 frontiers × (a1, a2 on step 1; a3 on step 2)"
+        );
+        let history: i64 = t
+            .raw_scalar("SELECT COUNT(*) FROM label_history", ())
+            .await
+            .unwrap();
+        assert_eq!(history, 9);
+    }
+
+    #[tokio::test]
+    async fn a_panicking_write_is_rolled_back_alone_and_the_engine_goes_on() {
+        let (_dir, t) = fresh().await;
+        kv_table(&t).await;
+        let engine = Engine::start(&t.data().db_path()).unwrap();
+        let lane = engine.lane().lock().await;
+        let a = engine.write(|c, _| {
+            c.execute("INSERT INTO kv (key, value) VALUES ('a', '1')", [])?;
+            Ok::<_, StoreError>(())
+        });
+        let boom = engine.write(|c, _| -> Result<(), StoreError> {
+            c.execute("INSERT INTO kv (key, value) VALUES ('boom', '1')", [])?;
+            panic!("a bug in one write");
+        });
+        let failing = engine.write(|c, _| {
+            c.execute("INSERT INTO kv (key, value) VALUES ('f', '1')", [])?;
+            c.execute("INSERT INTO no_such_table VALUES (1)", [])?;
+            Ok::<_, StoreError>(())
+        });
+        let b = engine.write(|c, _| {
+            c.execute("INSERT INTO kv (key, value) VALUES ('b', '1')", [])?;
+            Ok::<_, StoreError>(())
+        });
+        tokio::time::sleep(std::time::Duration::from_millis(50)).await;
+        drop(lane);
+        assert!(a.await.is_ok());
+        assert!(is(&boom.await.unwrap_err(), |k| matches!(
+            k,
+            Kind::Abandoned
+        )));
+        assert!(is(&failing.await.unwrap_err(), |k| matches!(
+            k,
+            Kind::Sqlite(_)
+        )));
+        assert!(b.await.is_ok());
+        let keys: Vec<String> = t
+            .raw_column(
+                "SELECT key FROM kv WHERE key IN ('a', 'b', 'boom', 'f') ORDER BY key",
+                (),
+            )
+            .await
+            .unwrap();
+        assert_eq!(keys, ["a", "b"]);
+        // The writer thread survived the panic.
+        let after = engine.write(|c, now| {
+            c.execute("INSERT INTO kv (key, value) VALUES ('c', ?)", [now])?;
+            Ok::<_, StoreError>(())
+        });
+        assert!(after.await.is_ok());
+    }
+
+    #[tokio::test]
+    async fn reads_see_committed_writes_and_cannot_write() {
+        let (_dir, t) = fresh().await;
+        kv_table(&t).await;
+        let engine = Engine::start(&t.data().db_path()).unwrap();
+        engine
+            .write(|c, _| {
+                c.execute("INSERT INTO kv (key, value) VALUES ('seen', 'yes')", [])?;
+                Ok::<_, StoreError>(())
+            })
+            .await
+            .unwrap();
+        let v: String = engine
+            .read(|c| {
+                Ok::<_, StoreError>(c.query_row(
+                    "SELECT value FROM kv WHERE key = 'seen'",
+                    [],
+                    |r| r.get(0),
+                )?)
+            })
+            .await
+            .unwrap();
+        assert_eq!(v, "yes");
+        let w = engine
+            .read(|c| Ok::<_, StoreError>(c.execute("DELETE FROM kv", [])?))
+            .await;
+        assert!(w.is_err(), "read connections are query_only");
+    }
+
+    async fn kv_table(t: &Store) {
+        t.raw_execute("CREATE TABLE kv (key TEXT PRIMARY KEY, value TEXT)", ())
+            .await
+            .unwrap();
     }
 }

@@ -11,8 +11,9 @@
 //! and blank lines are counted). Export writes every current label, sorted by episode id, step number, frontier
 //! position and annotator name, so `export` → `import` on the same store is a no-op.
 
+use super::{Store, StoreError};
 use crate::calib::policy::Label;
-use crate::store::now_ms;
+use crate::store::{Role, now_ms};
 use sqlx::SqlitePool;
 use std::collections::{HashMap, HashSet};
 use std::fmt;
@@ -40,7 +41,13 @@ pub enum ImportError {
     Invalid(Vec<Problem>),
     /// The database failed.
     #[error("database error: {0}")]
-    Db(#[from] sqlx::Error),
+    Db(#[from] StoreError),
+}
+
+impl From<sqlx::Error> for ImportError {
+    fn from(e: sqlx::Error) -> Self {
+        ImportError::Db(e.into())
+    }
 }
 
 fn format_problems(problems: &[Problem]) -> String {
@@ -95,14 +102,14 @@ struct FrontierKey {
 struct AnnotatorRow {
     id: i64,
     name: String,
-    role: String,
+    role: Role,
 }
 
 #[derive(sqlx::FromRow)]
 struct CurrentLabel {
     frontier_id: i64,
     annotator_id: i64,
-    label: String,
+    label: Label,
 }
 
 /// Checks every row against the store's episodes, steps, frontiers and annotators.
@@ -238,7 +245,7 @@ fn validate(
                 ));
                 None
             }
-            Some(a) if a.role != "annotator" => {
+            Some(a) if a.role != Role::Annotator => {
                 problem(format!(
                     "{who:?} is an {} account, not an annotator; only annotators' labels are imported",
                     a.role
@@ -303,7 +310,7 @@ fn validate(
 ///
 /// Runs in one `BEGIN IMMEDIATE` transaction, so the checks and the writes see the same store
 /// even while the web app is saving labels.
-pub async fn import(pool: &SqlitePool, bytes: &[u8]) -> Result<ImportSummary, ImportError> {
+async fn import(pool: &SqlitePool, bytes: &[u8]) -> Result<ImportSummary, ImportError> {
     let mut tx = pool.begin_with("BEGIN IMMEDIATE").await?;
     let frontiers: Vec<FrontierKey> = sqlx::query_as(
         "SELECT e.episode_id, s.step, f.letter, f.id AS frontier_id, s.id AS step_id
@@ -322,7 +329,7 @@ pub async fn import(pool: &SqlitePool, bytes: &[u8]) -> Result<ImportSummary, Im
             .await?;
     let mut current: HashMap<(i64, i64), Option<Label>> = current
         .into_iter()
-        .map(|c| ((c.frontier_id, c.annotator_id), Label::parse(&c.label)))
+        .map(|c| ((c.frontier_id, c.annotator_id), Some(c.label)))
         .collect();
     let now = now_ms();
     let mut summary = ImportSummary {
@@ -345,7 +352,7 @@ pub async fn import(pool: &SqlitePool, bytes: &[u8]) -> Result<ImportSummary, Im
                 )
                 .bind(r.frontier_id)
                 .bind(r.annotator_id)
-                .bind(r.label.as_str())
+                .bind(r.label)
                 .bind(now)
                 .execute(&mut *tx)
                 .await?;
@@ -355,7 +362,7 @@ pub async fn import(pool: &SqlitePool, bytes: &[u8]) -> Result<ImportSummary, Im
                 sqlx::query(
                     "UPDATE labels SET label = ?, updated_at_ms = ? WHERE frontier_id = ? AND annotator_id = ?",
                 )
-                .bind(r.label.as_str())
+                .bind(r.label)
                 .bind(now)
                 .bind(r.frontier_id)
                 .bind(r.annotator_id)
@@ -370,8 +377,8 @@ pub async fn import(pool: &SqlitePool, bytes: &[u8]) -> Result<ImportSummary, Im
         )
         .bind(r.frontier_id)
         .bind(r.annotator_id)
-        .bind(old.flatten().map(Label::as_str))
-        .bind(r.label.as_str())
+        .bind(old.flatten())
+        .bind(r.label)
         .bind(now)
         .execute(&mut *tx)
         .await?;
@@ -406,14 +413,14 @@ pub struct LabelRow {
     pub frontier: String,
     /// The annotator's name.
     pub annotator: String,
-    /// `bad` or `not_bad`.
-    pub label: String,
+    /// The label.
+    pub label: Label,
 }
 
 /// Every current label, sorted by episode id (bytes), step number, frontier position and
 /// annotator name.
-pub async fn current_labels(pool: &SqlitePool) -> sqlx::Result<Vec<LabelRow>> {
-    sqlx::query_as(
+async fn current_labels(pool: &SqlitePool) -> Result<Vec<LabelRow>, StoreError> {
+    Ok(sqlx::query_as(
         "SELECT e.episode_id, s.step, f.letter AS frontier, an.name AS annotator, l.label
          FROM labels l
          JOIN frontiers f ON f.id = l.frontier_id
@@ -423,7 +430,7 @@ pub async fn current_labels(pool: &SqlitePool) -> sqlx::Result<Vec<LabelRow>> {
          ORDER BY e.episode_id, s.step, f.position, an.name",
     )
     .fetch_all(pool)
-    .await
+    .await?)
 }
 
 /// Serialises rows as the labels CSV (header first, LF line endings).
@@ -446,11 +453,20 @@ pub fn to_csv(rows: &[LabelRow]) -> Vec<u8> {
     w.into_inner().expect("flush to memory")
 }
 
-/// The labels CSV of every current label (for `labels export` and a download link), with the
-/// number of rows.
-pub async fn export_csv(pool: &SqlitePool) -> sqlx::Result<(Vec<u8>, usize)> {
-    let rows = current_labels(pool).await?;
-    Ok((to_csv(&rows), rows.len()))
+/// Labels as CSV (sqlx: a batch path of the CLI).
+impl Store {
+    /// Imports a labels CSV (its bytes), all or nothing; see the module docs.
+    pub async fn import_labels(&self, bytes: &[u8]) -> Result<ImportSummary, ImportError> {
+        let _lane = self.lane().await;
+        import(self.pool(), bytes).await
+    }
+
+    /// The labels CSV of every current label (for `labels export` and a download link), with
+    /// the number of rows.
+    pub async fn labels_csv(&self) -> Result<(Vec<u8>, usize), StoreError> {
+        let rows = current_labels(self.pool()).await?;
+        Ok((to_csv(&rows), rows.len()))
+    }
 }
 
 impl fmt::Display for ImportSummary {
@@ -495,12 +511,12 @@ mod fuzz {
             AnnotatorRow {
                 id: 1,
                 name: "ana".into(),
-                role: "annotator".into(),
+                role: Role::Annotator,
             },
             AnnotatorRow {
                 id: 2,
                 name: "boss".into(),
-                role: "admin".into(),
+                role: Role::Admin,
             },
         ];
         (frontiers, annotators)

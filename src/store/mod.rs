@@ -1,26 +1,42 @@
-//! The SQLite store: pool setup (WAL, busy_timeout, foreign keys) and the embedded migrations.
+//! The store: the only place with SQL. One [`Store`] owns both connection kinds and every
+//! statement; the rest of the crate sees domain types and one error type, [`StoreError`].
+//!
+//! - **sqlx** (an async pool) keeps the schema and the batch paths: migrations, import, export,
+//!   labels CSV, backups, the CLI's account management.
+//! - **the engine** (`engine.rs`, rusqlite on its own threads) owns the web server's whole
+//!   request path, authentication included: reads on pooled `query_only` connections, writes
+//!   group-committed by one writer thread. How writes queue (the in-process write lane) is the
+//!   store's private business.
+//!
+//! Both open their connections through [`connection`], the one place that sets the pragmas.
 //!
 //! The data folder (`--data`, default `./ptp-data`) holds `ptp.sqlite` and the content-addressed
 //! image store (`images/`, `thumbs/`).
 
 use anyhow::Context;
 use sqlx::SqlitePool;
-use sqlx::sqlite::{SqliteConnectOptions, SqliteJournalMode, SqlitePoolOptions, SqliteSynchronous};
+use sqlx::sqlite::SqlitePoolOptions;
 use std::path::{Path, PathBuf};
-use std::str::FromStr;
-use std::time::Duration;
+use std::sync::Arc;
 
 pub mod accounts;
 pub mod adjudication;
 pub mod annotate;
+pub mod audit;
 pub mod backup;
 pub mod dataset;
-pub mod engine;
+mod engine;
 pub mod import;
 pub mod labels_csv;
 pub mod queue;
+#[doc(hidden)]
+pub mod raw;
+mod sql_types;
 pub mod status;
 pub mod synth;
+
+pub use accounts::{Account, Role};
+pub use engine::MAX_BATCH;
 
 /// The schema, embedded at compile time from `migrations/`.
 pub static MIGRATOR: sqlx::migrate::Migrator = sqlx::migrate!("./migrations");
@@ -35,7 +51,7 @@ pub struct DataDir {
 }
 
 impl DataDir {
-    /// Wraps a data folder path (not created until [`open`]).
+    /// Wraps a data folder path (not created until [`Store::open`]).
     pub fn new(root: impl Into<PathBuf>) -> Self {
         DataDir { root: root.into() }
     }
@@ -64,35 +80,220 @@ impl DataDir {
     }
 }
 
-/// Connection options for the database file: WAL, `busy_timeout`, foreign keys, full sync.
-///
-/// `synchronous = FULL` makes every acknowledged commit durable even across power loss, not just
-/// process crashes; the WAL keeps readers from blocking the writer.
-pub fn connect_options(db_path: &Path) -> anyhow::Result<SqliteConnectOptions> {
-    let url = format!("sqlite://{}", db_path.display());
-    Ok(SqliteConnectOptions::from_str(&url)
-        .with_context(|| format!("bad database path {}", db_path.display()))?
-        .create_if_missing(true)
-        .journal_mode(SqliteJournalMode::Wal)
-        .synchronous(SqliteSynchronous::Full)
-        .busy_timeout(Duration::from_secs(10))
-        .foreign_keys(true))
+/// Connection settings, for both libraries: written once here.
+pub(crate) mod connection {
+    use std::path::Path;
+    use std::str::FromStr;
+    use std::time::Duration;
+
+    /// How long a connection waits for another's write lock before giving up.
+    pub const BUSY_TIMEOUT: Duration = Duration::from_secs(10);
+
+    /// Every connection's pragmas. WAL keeps readers from blocking the writer;
+    /// `synchronous = FULL` makes every acknowledged commit durable even across power loss, not
+    /// just process crashes; SQLite leaves foreign keys off unless asked.
+    pub const PRAGMAS: [(&str, &str); 3] = [
+        ("journal_mode", "WAL"),
+        ("synchronous", "FULL"),
+        ("foreign_keys", "ON"),
+    ];
+
+    /// sqlx options for the database file (created if missing).
+    pub fn sqlx_options(db_path: &Path) -> anyhow::Result<sqlx::sqlite::SqliteConnectOptions> {
+        let url = format!("sqlite://{}", db_path.display());
+        let mut o = sqlx::sqlite::SqliteConnectOptions::from_str(&url)
+            .map_err(|e| anyhow::anyhow!("bad database path {}: {e}", db_path.display()))?
+            .create_if_missing(true)
+            .busy_timeout(BUSY_TIMEOUT);
+        for (k, v) in PRAGMAS {
+            o = o.pragma(k, v);
+        }
+        Ok(o)
+    }
+
+    /// A rusqlite connection to the (existing) database file, for the engine.
+    pub fn rusqlite(db_path: &Path) -> rusqlite::Result<rusqlite::Connection> {
+        use rusqlite::OpenFlags;
+        let c = rusqlite::Connection::open_with_flags(
+            db_path,
+            OpenFlags::SQLITE_OPEN_READ_WRITE | OpenFlags::SQLITE_OPEN_NO_MUTEX,
+        )?;
+        c.busy_timeout(BUSY_TIMEOUT)?;
+        for (k, v) in PRAGMAS {
+            c.pragma_update(None, k, v)?;
+        }
+        c.set_prepared_statement_cache_capacity(64);
+        Ok(c)
+    }
 }
 
-/// Opens (creating if needed) the data folder's database and brings its schema up to date.
-pub async fn open(data: &DataDir) -> anyhow::Result<SqlitePool> {
-    std::fs::create_dir_all(data.root())
-        .with_context(|| format!("cannot create data folder {}", data.root().display()))?;
-    let pool = SqlitePoolOptions::new()
-        .max_connections(8)
-        .connect_with(connect_options(&data.db_path())?)
-        .await
-        .with_context(|| format!("cannot open database {}", data.db_path().display()))?;
-    MIGRATOR
-        .run(&pool)
-        .await
-        .with_context(|| format!("cannot migrate database {}", data.db_path().display()))?;
-    Ok(pool)
+/// A database failure: opaque to the rest of the crate (which answers it with a 500 or an error
+/// message), with its cause in the message and the source chain.
+#[derive(Debug, thiserror::Error)]
+#[error(transparent)]
+pub struct StoreError(#[from] Kind);
+
+#[derive(Debug, thiserror::Error)]
+enum Kind {
+    /// sqlx said no.
+    #[error(transparent)]
+    Sqlx(#[from] sqlx::Error),
+    /// rusqlite (the engine) said no.
+    #[error(transparent)]
+    Sqlite(#[from] rusqlite::Error),
+    /// A group commit failed: nothing of its batch is durable.
+    #[error("group commit failed: {0}")]
+    Commit(String),
+    /// The write was dropped before it was committed (its batch failed to start, it panicked,
+    /// or the engine is shutting down).
+    #[error("the write was not committed")]
+    Abandoned,
+    /// A read task failed.
+    #[error("the read task failed")]
+    ReadFailed,
+    /// The engine has stopped.
+    #[error("the database engine has stopped")]
+    Stopped,
+    /// A stored value is not what the schema promises.
+    #[error("corrupt row: {0}")]
+    Corrupt(String),
+}
+
+impl From<sqlx::Error> for StoreError {
+    fn from(e: sqlx::Error) -> Self {
+        StoreError(Kind::Sqlx(e))
+    }
+}
+
+impl From<rusqlite::Error> for StoreError {
+    fn from(e: rusqlite::Error) -> Self {
+        StoreError(Kind::Sqlite(e))
+    }
+}
+
+impl StoreError {
+    fn corrupt(what: impl Into<String>) -> Self {
+        StoreError(Kind::Corrupt(what.into()))
+    }
+    /// True when a unique constraint refused the write.
+    fn is_unique_violation(&self) -> bool {
+        match &self.0 {
+            Kind::Sqlx(sqlx::Error::Database(e)) => e.is_unique_violation(),
+            Kind::Sqlite(rusqlite::Error::SqliteFailure(e, _)) => {
+                e.extended_code == rusqlite::ffi::SQLITE_CONSTRAINT_UNIQUE
+                    || e.extended_code == rusqlite::ffi::SQLITE_CONSTRAINT_PRIMARYKEY
+            }
+            _ => false,
+        }
+    }
+}
+
+/// The open store of a data folder: cheap to clone (one pool, one engine, shared).
+#[derive(Clone)]
+pub struct Store {
+    inner: Arc<Inner>,
+}
+
+struct Inner {
+    data: DataDir,
+    pool: SqlitePool,
+    engine: engine::Engine,
+}
+
+impl Store {
+    /// Opens (creating if needed) the data folder's database, brings its schema up to date and
+    /// starts the engine (its writer thread; read connections open on first use).
+    pub async fn open(data: &DataDir) -> anyhow::Result<Store> {
+        std::fs::create_dir_all(data.root())
+            .with_context(|| format!("cannot create data folder {}", data.root().display()))?;
+        let pool = SqlitePoolOptions::new()
+            .max_connections(8)
+            .connect_with(connection::sqlx_options(&data.db_path())?)
+            .await
+            .with_context(|| format!("cannot open database {}", data.db_path().display()))?;
+        MIGRATOR
+            .run(&pool)
+            .await
+            .with_context(|| format!("cannot migrate database {}", data.db_path().display()))?;
+        let engine = engine::Engine::start(&data.db_path())
+            .with_context(|| format!("cannot start the engine on {}", data.db_path().display()))?;
+        Ok(Store {
+            inner: Arc::new(Inner {
+                data: data.clone(),
+                pool,
+                engine,
+            }),
+        })
+    }
+
+    /// Opens the data folder's database, refusing a folder that has none (a typo in `--data`
+    /// should not silently create an empty store).
+    pub async fn open_existing(data: &DataDir) -> anyhow::Result<Store> {
+        if data.is_fresh() {
+            anyhow::bail!(
+                "{}: no ptp-calib database here (import a run first, or pass --data)",
+                data.root().display()
+            );
+        }
+        Store::open(data).await
+    }
+
+    /// The data folder.
+    pub fn data(&self) -> &DataDir {
+        &self.inner.data
+    }
+
+    /// Closes the sqlx pool (checkpointing the WAL when it was the last connection). The
+    /// engine stops when the last clone of the store is dropped, after its queued writes.
+    pub async fn close(&self) {
+        self.inner.pool.close().await;
+    }
+
+    /// Group commits the engine has run so far (for benchmarks and tests).
+    pub fn group_commits(&self) -> u64 {
+        self.inner.engine.batches()
+    }
+
+    /// True when no run has been imported yet.
+    pub async fn has_no_runs(&self) -> Result<bool, StoreError> {
+        let n: i64 = sqlx::query_scalar("SELECT COUNT(*) FROM runs")
+            .fetch_one(self.pool())
+            .await?;
+        Ok(n == 0)
+    }
+
+    /// Imports a run folder (see [`import::import_run`]).
+    pub async fn import_run(
+        &self,
+        run: &Path,
+        progress: bool,
+    ) -> anyhow::Result<import::ImportSummary> {
+        import::import_run(self.pool(), self.data(), run, progress).await
+    }
+
+    /// Every step with its frontiers, labels and adjudications (see [`dataset::load`]).
+    pub async fn load_dataset(&self) -> anyhow::Result<Vec<crate::calib::labelled::StepRecord>> {
+        dataset::load(self.pool()).await
+    }
+
+    /// The store's counts (see [`status::status`]).
+    pub async fn status(&self, per_step: u32) -> anyhow::Result<status::Status> {
+        status::status(self.pool(), per_step).await
+    }
+
+    fn pool(&self) -> &SqlitePool {
+        &self.inner.pool
+    }
+
+    fn engine(&self) -> &engine::Engine {
+        &self.inner.engine
+    }
+
+    /// Runs an sqlx write in the write lane, so the app's writers queue in FIFO order here
+    /// instead of sleeping in SQLite's busy handler while the engine commits.
+    async fn lane(&self) -> tokio::sync::MutexGuard<'_, ()> {
+        self.inner.engine.lane().lock().await
+    }
 }
 
 /// Current time as Unix milliseconds, the unit of every `*_ms` column.

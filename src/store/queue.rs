@@ -7,7 +7,7 @@
 //! Never a step whose slots are all taken by others. Every decision runs in one `BEGIN IMMEDIATE`
 //! transaction, so two annotators can never both take the last slot.
 
-use crate::store::engine::{DbError, Engine};
+use super::{Store, StoreError};
 use rusqlite::{Connection, OptionalExtension, params};
 
 /// How long a lease lasts; the step page renews it while it is open.
@@ -29,7 +29,7 @@ pub enum Access {
 }
 
 /// Classifies the annotator's access to a step, inside the caller's transaction (one query).
-pub fn access(
+pub(super) fn access(
     conn: &Connection,
     step: i64,
     annotator: i64,
@@ -66,7 +66,12 @@ pub fn access(
 }
 
 /// Takes or renews the annotator's lease on a step and records when they opened it.
-pub fn take_lease(conn: &Connection, step: i64, annotator: i64, now: i64) -> rusqlite::Result<()> {
+pub(super) fn take_lease(
+    conn: &Connection,
+    step: i64,
+    annotator: i64,
+    now: i64,
+) -> rusqlite::Result<()> {
     conn.prepare_cached(
         "INSERT INTO step_leases (step_id, annotator_id, expires_at_ms) VALUES (?, ?, ?) \
          ON CONFLICT (step_id, annotator_id) DO UPDATE SET expires_at_ms = excluded.expires_at_ms",
@@ -82,7 +87,7 @@ pub fn take_lease(conn: &Connection, step: i64, annotator: i64, now: i64) -> rus
 
 /// The next step for an annotator, leased to them (`None`: nothing is left for them), inside the
 /// caller's write transaction (the engine runs it in a savepoint of a group commit).
-pub fn next_in(
+pub(super) fn next_in(
     conn: &Connection,
     annotator: i64,
     per_step: u32,
@@ -99,7 +104,7 @@ pub fn next_in(
 }
 
 /// What `next` would hand out after `after`, without leasing it (for prefetching images).
-pub fn peek_after(
+pub(super) fn peek_after(
     conn: &Connection,
     annotator: i64,
     per_step: u32,
@@ -171,37 +176,64 @@ fn pick(
     .optional()
 }
 
-/// Opens a step for an annotator (step page or `GET /api/steps/{id}`): takes a lease when the
-/// step has a free slot, renews nothing otherwise. Read-only in the common case (their own step,
-/// or one `next` just leased them); a lease is taken through the engine's group commit.
-pub async fn open(
-    engine: &Engine,
-    step: i64,
-    annotator: i64,
-    per_step: u32,
-) -> Result<Access, DbError> {
-    let now = crate::store::now_ms();
-    let a = engine
-        .read(move |c| Ok::<_, DbError>(access(c, step, annotator, per_step, now)?))
-        .await?;
-    if a != Access::Free {
-        return Ok(a);
+impl Store {
+    /// Opens a step for an annotator (step page or `GET /api/steps/{id}`): takes a lease when
+    /// the step has a free slot, renews nothing otherwise. Read-only in the common case (their
+    /// own step, or one `next` just leased them); a lease is taken through the group commit.
+    pub async fn open_step(
+        &self,
+        step: i64,
+        annotator: i64,
+        per_step: u32,
+    ) -> Result<Access, StoreError> {
+        let now = crate::store::now_ms();
+        let a = self
+            .engine()
+            .read(move |c| Ok::<_, StoreError>(access(c, step, annotator, per_step, now)?))
+            .await?;
+        if a != Access::Free {
+            return Ok(a);
+        }
+        self.engine()
+            .write(move |c, now| {
+                let a = access(c, step, annotator, per_step, now)?;
+                if a == Access::Free {
+                    take_lease(c, step, annotator, now)?;
+                }
+                Ok::<_, StoreError>(a)
+            })
+            .await
     }
-    engine
-        .write(move |c, now| {
-            let a = access(c, step, annotator, per_step, now)?;
-            if a == Access::Free {
-                take_lease(c, step, annotator, now)?;
-            }
-            Ok::<_, DbError>(a)
-        })
-        .await
+
+    /// The annotator's next step, leased to them (`None`: nothing is left for them), through
+    /// the group commit.
+    pub async fn next_step(
+        &self,
+        annotator: i64,
+        per_step: u32,
+    ) -> Result<Option<i64>, StoreError> {
+        self.engine()
+            .write(move |c, now| Ok::<_, StoreError>(next_in(c, annotator, per_step, now)?))
+            .await
+    }
+
+    /// Renews the annotator's lease while their page is open (the heartbeat); see [`renew`].
+    pub async fn renew_lease(
+        &self,
+        step: i64,
+        annotator: i64,
+        per_step: u32,
+    ) -> Result<bool, StoreError> {
+        self.engine()
+            .write(move |c, now| Ok::<_, StoreError>(renew(c, step, annotator, per_step, now)?))
+            .await
+    }
 }
 
 /// Renews the annotator's lease while their page is open (heartbeat), inside the caller's write
 /// transaction. Returns false when the step cannot be held (full or missing); true, without a
 /// lease, when they already finished it (nothing to reserve).
-pub fn renew(
+pub(super) fn renew(
     conn: &Connection,
     step: i64,
     annotator: i64,

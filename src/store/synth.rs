@@ -2,7 +2,7 @@
 //! into the database, without image decoding, so a bench can measure the path under test alone.
 
 use crate::calib::score::{Signal, step_scores};
-use crate::store::{DataDir, now_ms};
+use crate::store::{DataDir, Store, now_ms};
 use anyhow::Context;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -56,7 +56,7 @@ fn tiny_png() -> Vec<u8> {
 }
 
 /// Writes a synthetic run into an empty store (the data folder's database, created and
-/// migrated by [`crate::store::open`]). Labels correlate with the VLM score (low scores are more
+/// migrated by [`Store::open`]). Labels correlate with the VLM score (low scores are more
 /// often bad), like real ones; the result is the same for the same spec. One transaction, on a
 /// blocking thread.
 pub async fn generate(data: &DataDir, spec: &SynthSpec) -> anyhow::Result<()> {
@@ -78,7 +78,7 @@ fn generate_blocking(data: &DataDir, spec: &SynthSpec) -> anyhow::Result<()> {
     std::fs::write(&thumb, &png).context("write synthetic thumbnail")?;
     let thumb_sha = hex::encode(Sha256::digest(&png));
 
-    let mut conn = crate::store::engine::connect(&data.db_path())?;
+    let mut conn = super::connection::rusqlite(&data.db_path())?;
     let tx = conn.transaction_with_behavior(rusqlite::TransactionBehavior::Immediate)?;
     let now = now_ms();
     tx.execute(
@@ -167,5 +167,34 @@ fn generate_blocking(data: &DataDir, spec: &SynthSpec) -> anyhow::Result<()> {
         }
     }
     tx.commit()?;
+    Ok(())
+}
+
+/// Labels most of an imported store as two annotators would (`bench import` times `status` on
+/// it): accounts `bench-ana` and `bench-ben`; every step but one in ten labelled by both, one in
+/// ten more by `bench-ana` alone; a frontier is bad when its score is below 0.3.
+pub async fn label_most(store: &Store) -> anyhow::Result<()> {
+    let now = now_ms();
+    let mut tx = store.pool().begin().await?;
+    for (name, hash) in [("bench-ana", "a"), ("bench-ben", "b")] {
+        sqlx::query(
+            "INSERT INTO annotators (name, role, token_sha256, created_at_ms) VALUES (?, 'annotator', ?, ?)",
+        )
+        .bind(name)
+        .bind(hash)
+        .bind(now)
+        .execute(&mut *tx)
+        .await?;
+    }
+    sqlx::query(
+        "INSERT INTO labels (frontier_id, annotator_id, label, updated_at_ms)
+         SELECT f.id, a.id, CASE WHEN f.score < 0.3 THEN 'bad' ELSE 'not_bad' END, ?
+           FROM frontiers f JOIN steps s ON s.id = f.step_id CROSS JOIN annotators a
+          WHERE s.id % 10 <> 0 AND (a.name = 'bench-ana' OR s.id % 10 <> 1)",
+    )
+    .bind(now)
+    .execute(&mut *tx)
+    .await?;
+    tx.commit().await?;
     Ok(())
 }

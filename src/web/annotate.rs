@@ -3,19 +3,19 @@
 //! script in `static/app.js` adds keys, save status, retries and prefetching.
 
 use super::AppState;
-use super::auth::{PageUser, SameOrigin};
-use super::error::{AppError, PageError};
-use crate::store::accounts::Account;
-use crate::store::annotate::{self, HistoryRow, MyStep, Source, StepView};
-use crate::store::queue::{self, Access};
+use super::auth::{Annotator, Form, Page, SameOrigin, Script, SignedIn, wants_json};
+use super::error::{AppError, AppJson, PageError};
+use crate::store::Account;
+use crate::store::annotate::{HistoryRow, MyStep, SaveRequest, Source, StepView};
+use crate::store::queue::Access;
 use askama::Template;
 use askama_web::WebTemplate;
+use axum::Router;
 use axum::extract::{Path, State};
 use axum::http::{HeaderMap, header};
 use axum::response::{IntoResponse, Redirect, Response};
 use axum::routing::{get, post};
-use axum::{Form, Json, Router};
-use serde_json::json;
+use serde::Serialize;
 
 /// Routes of this area.
 pub fn router() -> Router<AppState> {
@@ -27,17 +27,6 @@ pub fn router() -> Router<AppState> {
         .route("/mine", get(mine))
 }
 
-/// 403 unless the account labels steps (annotators and adjudicators).
-pub(super) fn require_labeller(a: &Account) -> Result<(), AppError> {
-    if a.labels() {
-        Ok(())
-    } else {
-        Err(AppError::Forbidden(
-            "only annotator and adjudicator accounts label steps",
-        ))
-    }
-}
-
 #[derive(Template, WebTemplate)]
 #[template(path = "pages/nothing_left.html")]
 struct NothingLeft {
@@ -46,22 +35,16 @@ struct NothingLeft {
 }
 
 /// `/`: an annotator goes to their next step (or learns nothing is left); an admin to progress.
-async fn home(
-    State(state): State<AppState>,
-    PageUser(user): PageUser,
-) -> Result<Response, PageError> {
+async fn home(State(state): State<AppState>, user: SignedIn) -> Result<Response, PageError> {
+    let user = user.into_account();
     if user.is_admin() {
         return Ok(Redirect::to("/progress").into_response());
     }
-    let next = state.next(user.id).await?;
+    let next = state.store().next_step(user.id, state.per_step()).await?;
     match next {
         Some(step) => Ok(Redirect::to(&format!("/steps/{step}")).into_response()),
         None => {
-            let uid = user.id;
-            let done = state
-                .engine()
-                .read(move |c| Ok::<_, AppError>(annotate::my_done(c, uid)?))
-                .await?;
+            let done = state.store().steps_done_by(user.id).await?;
             Ok(NothingLeft { user, done }.into_response())
         }
     }
@@ -91,7 +74,7 @@ pub fn cards(view: &StepView) -> Vec<Card> {
                 format!("/images/{}", f.image_sha256)
             },
             image_url: format!("/images/{}", f.image_sha256),
-            bad: view.labels.get(&f.letter).is_some_and(|l| l == "bad"),
+            bad: view.labels.get(&f.letter).is_some_and(|l| l.is_bad()),
         })
         .collect()
 }
@@ -119,15 +102,19 @@ impl StepPage {
     }
 }
 
-/// Opens a step for this annotator (a labeller) or explains why not: 404 for no such step, 409
-/// when it has all the annotators it needs. The step page and `GET /api/steps/{id}` both use it.
+/// Opens a step for this annotator (a labeller, as [`Annotator`] ensures) or explains why not:
+/// 404 for no such step, 409 when it has all the annotators it needs. The step page and
+/// `GET /api/steps/{id}` both use it.
 pub(super) async fn open_step(
     state: &AppState,
     user: &Account,
     step_id: i64,
 ) -> Result<Access, AppError> {
-    require_labeller(user)?;
-    match queue::open(state.engine(), step_id, user.id, state.per_step()).await? {
+    match state
+        .store()
+        .open_step(step_id, user.id, state.per_step())
+        .await?
+    {
         Access::Missing => Err(AppError::NotFound),
         Access::Full => Err(AppError::Conflict(
             "this step already has all the annotators it needs".into(),
@@ -139,24 +126,23 @@ pub(super) async fn open_step(
 /// `GET /steps/{step_id}`: the step page.
 async fn step_page(
     State(state): State<AppState>,
-    PageUser(user): PageUser,
+    user: Annotator<Page>,
     Path(step_id): Path<i64>,
 ) -> Result<Response, PageError> {
+    let user = user.into_account();
     let access = open_step(&state, &user, step_id).await?;
-    let (uid, per_step) = (user.id, state.per_step());
-    let (view, prev, history, my_done, counts) = state
-        .engine()
-        .read(move |c| {
-            let view = annotate::step_view(c, step_id, uid)?.ok_or(AppError::NotFound)?;
-            Ok::<_, AppError>((
-                view,
-                annotate::previous_step(c, uid, step_id)?,
-                annotate::my_history(c, step_id, uid)?,
-                annotate::my_done(c, uid)?,
-                annotate::counts(c, per_step)?,
-            ))
-        })
-        .await?;
+    let page = state
+        .store()
+        .step_page(step_id, user.id, state.per_step())
+        .await?
+        .ok_or(AppError::NotFound)?;
+    let (view, prev, history, my_done, counts) = (
+        page.view,
+        page.previous,
+        page.history,
+        page.my_done,
+        page.counts,
+    );
     let percent = (counts.steps_done * 100)
         .checked_div(counts.steps)
         .unwrap_or(100);
@@ -186,11 +172,14 @@ async fn step_page(
     Ok(([(header::CACHE_CONTROL, "no-store")], page).into_response())
 }
 
-fn wants_json(headers: &HeaderMap) -> bool {
-    headers
-        .get(header::ACCEPT)
-        .and_then(|v| v.to_str().ok())
-        .is_some_and(|v| v.contains("application/json"))
+/// What the step form's script gets back from a save.
+#[derive(Serialize)]
+struct SavedJson {
+    saved: bool,
+    labels: std::collections::BTreeMap<String, crate::calib::policy::Label>,
+    flag: Option<String>,
+    changed: usize,
+    next: String,
 }
 
 /// `POST /steps/{step_id}`: the step form. Fields: `bad` (repeated letters), `flag` (reason,
@@ -199,14 +188,14 @@ fn wants_json(headers: &HeaderMap) -> bool {
 async fn save(
     _: SameOrigin,
     State(state): State<AppState>,
-    PageUser(user): PageUser,
+    user: Annotator<Form>,
     Path(step_id): Path<i64>,
     headers: HeaderMap,
-    Form(fields): Form<Vec<(String, String)>>,
+    axum::Form(fields): axum::Form<Vec<(String, String)>>,
 ) -> Response {
+    let user = user.into_account();
     let json = wants_json(&headers);
     let result = async {
-        require_labeller(&user)?;
         let bad: Vec<String> = fields
             .iter()
             .filter(|(k, _)| k == "bad")
@@ -217,7 +206,8 @@ async fn save(
             .find(|(k, _)| k == "flag")
             .map(|(_, v)| v.as_str());
         let saved = state
-            .save(annotate::SaveRequest {
+            .store()
+            .save_labels(SaveRequest {
                 step_id,
                 annotator: user.id,
                 per_step: state.per_step(),
@@ -231,13 +221,17 @@ async fn save(
     .await;
     let go_next = fields.iter().any(|(k, v)| k == "then" && v == "next");
     match (result, json) {
-        (Ok(saved), true) => Json(json!({
-            "saved": true,
-            "labels": saved.labels,
-            "flag": saved.flag,
-            "changed": saved.changed,
-            "next": if go_next { "/".to_string() } else { format!("/steps/{step_id}") },
-        }))
+        (Ok(saved), true) => AppJson(SavedJson {
+            saved: true,
+            labels: saved.labels,
+            flag: saved.flag,
+            changed: saved.changed,
+            next: if go_next {
+                "/".to_string()
+            } else {
+                format!("/steps/{step_id}")
+            },
+        })
         .into_response(),
         (Ok(_), false) if go_next => Redirect::to("/").into_response(),
         (Ok(_), false) => Redirect::to(&format!("/steps/{step_id}")).into_response(),
@@ -247,20 +241,23 @@ async fn save(
 }
 
 /// `POST /steps/{step_id}/lease`: the page's heartbeat renews the lease while it is open.
+#[derive(Serialize)]
+struct Held {
+    held: bool,
+}
+
 async fn heartbeat(
     _: SameOrigin,
     State(state): State<AppState>,
-    PageUser(user): PageUser,
+    user: Annotator<Script>,
     Path(step_id): Path<i64>,
-) -> Result<Json<serde_json::Value>, AppError> {
-    require_labeller(&user)?;
-    let (uid, per_step) = (user.id, state.per_step());
+) -> Result<AppJson<Held>, AppError> {
     let held = state
-        .engine()
-        .write(move |c, now| Ok::<_, AppError>(queue::renew(c, step_id, uid, per_step, now)?))
+        .store()
+        .renew_lease(step_id, user.account().id, state.per_step())
         .await?;
     if held {
-        Ok(Json(json!({"held": true})))
+        Ok(AppJson(Held { held: true }))
     } else {
         Err(AppError::Conflict("this step cannot be held".into()))
     }
@@ -268,21 +265,19 @@ async fn heartbeat(
 
 /// `GET /steps/{step_id}/prefetch`: image URLs of the step `next` would most likely give after
 /// this one (not leased), so the script can warm the browser cache.
+#[derive(Serialize)]
+struct Prefetch {
+    urls: Vec<String>,
+}
+
 async fn prefetch(
     State(state): State<AppState>,
-    PageUser(user): PageUser,
+    user: Annotator<Script>,
     Path(step_id): Path<i64>,
-) -> Result<Json<serde_json::Value>, AppError> {
-    require_labeller(&user)?;
-    let (uid, per_step) = (user.id, state.per_step());
+) -> Result<AppJson<Prefetch>, AppError> {
     let view = state
-        .engine()
-        .read(move |c| {
-            match queue::peek_after(c, uid, per_step, step_id, crate::store::now_ms())? {
-                Some(next) => Ok::<_, AppError>(annotate::step_view(c, next, uid)?),
-                None => Ok(None),
-            }
-        })
+        .store()
+        .peek_next_view(user.account().id, state.per_step(), step_id)
         .await?;
     let mut urls = Vec::new();
     if let Some(view) = view {
@@ -291,7 +286,7 @@ async fn prefetch(
         }
         urls.extend(cards(&view).into_iter().map(|c| c.thumb_url));
     }
-    Ok(Json(json!({ "urls": urls })))
+    Ok(AppJson(Prefetch { urls }))
 }
 
 #[derive(Template, WebTemplate)]
@@ -308,12 +303,9 @@ impl MinePage {
 }
 
 /// `GET /mine`: my recent steps, to reopen and change.
-async fn mine(
-    State(state): State<AppState>,
-    PageUser(user): PageUser,
-) -> Result<Response, PageError> {
-    require_labeller(&user)?;
-    let steps = annotate::my_recent(state.pool(), user.id, 200).await?;
+async fn mine(State(state): State<AppState>, user: Annotator<Page>) -> Result<Response, PageError> {
+    let user = user.into_account();
+    let steps = state.store().recent_steps(user.id, 200).await?;
     Ok(MinePage { user, steps }.into_response())
 }
 

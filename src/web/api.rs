@@ -2,18 +2,19 @@
 //! annotator is always the token's owner, so writing on someone else's behalf is impossible.
 
 use super::AppState;
-use super::annotate::{cards, open_step, require_labeller};
-use super::auth::ApiUser;
-use super::error::AppError;
+use super::annotate::{cards, open_step};
+use super::auth::{Annotator, Api, SignedIn};
+use super::error::{AppError, AppJson};
 use crate::calib::holm::Alpha;
+use crate::calib::policy::Label;
 use crate::prune_line::{ImageAccess, Scratch, answer, parse_step};
-use crate::store::annotate::{self, Source};
-use axum::extract::rejection::JsonRejection;
+use crate::store::annotate::{Counts, SaveRequest, Source};
+use axum::Router;
 use axum::extract::{Path, Query, State};
 use axum::routing::{get, post, put};
-use axum::{Json, Router};
-use serde::Deserialize;
-use serde_json::{Value, json};
+use serde::{Deserialize, Serialize};
+use serde_json::Value;
+use std::collections::BTreeMap;
 
 /// Routes of this area (nested under `/api`).
 pub fn router() -> Router<AppState> {
@@ -26,42 +27,75 @@ pub fn router() -> Router<AppState> {
         .fallback(|| async { AppError::NotFound })
 }
 
+#[derive(Serialize)]
+struct Next {
+    step_id: Option<i64>,
+}
+
 async fn next(
     State(state): State<AppState>,
-    ApiUser(user): ApiUser,
-) -> Result<Json<Value>, AppError> {
-    require_labeller(&user)?;
-    let step = state.next(user.id).await?;
-    Ok(Json(json!({ "step_id": step })))
+    user: Annotator<Api>,
+) -> Result<AppJson<Next>, AppError> {
+    let step_id = state
+        .store()
+        .next_step(user.account().id, state.per_step())
+        .await?;
+    Ok(AppJson(Next { step_id }))
+}
+
+/// A frontier of `GET /api/steps/{id}`.
+#[derive(Serialize)]
+struct ApiFrontier {
+    id: String,
+    image_url: String,
+    thumb_url: String,
+}
+
+/// `GET /api/steps/{id}` (SPEC section 11): only what the annotator may see.
+#[derive(Serialize)]
+struct ApiStep {
+    step_id: i64,
+    episode_id: String,
+    step: i64,
+    question: String,
+    category: Option<String>,
+    map_url: Option<String>,
+    frontiers: Vec<ApiFrontier>,
+    labels: BTreeMap<String, Label>,
+    flag: Option<String>,
 }
 
 async fn step(
     State(state): State<AppState>,
-    ApiUser(user): ApiUser,
+    user: Annotator<Api>,
     Path(step_id): Path<i64>,
-) -> Result<Json<Value>, AppError> {
+) -> Result<AppJson<ApiStep>, AppError> {
+    let user = user.into_account();
     open_step(&state, &user, step_id).await?;
-    let uid = user.id;
     let view = state
-        .engine()
-        .read(move |c| Ok::<_, AppError>(annotate::step_view(c, step_id, uid)?))
+        .store()
+        .step_view(step_id, user.id)
         .await?
         .ok_or(AppError::NotFound)?;
-    let frontiers: Vec<Value> = cards(&view)
+    let frontiers = cards(&view)
         .into_iter()
-        .map(|c| json!({"id": c.letter, "image_url": c.image_url, "thumb_url": c.thumb_url}))
+        .map(|c| ApiFrontier {
+            id: c.letter,
+            image_url: c.image_url,
+            thumb_url: c.thumb_url,
+        })
         .collect();
-    Ok(Json(json!({
-        "step_id": view.step_id,
-        "episode_id": view.episode_id,
-        "step": view.step,
-        "question": view.question,
-        "category": view.category,
-        "map_url": view.map_sha256.as_ref().map(|s| format!("/images/{s}")),
-        "frontiers": frontiers,
-        "labels": view.labels,
-        "flag": view.flag,
-    })))
+    Ok(AppJson(ApiStep {
+        step_id: view.step_id,
+        map_url: view.map_sha256.as_ref().map(|s| format!("/images/{s}")),
+        episode_id: view.episode_id,
+        step: view.step,
+        question: view.question,
+        category: view.category,
+        frontiers,
+        labels: view.labels,
+        flag: view.flag,
+    }))
 }
 
 #[derive(Deserialize)]
@@ -72,52 +106,67 @@ struct LabelsBody {
     flag: Option<String>,
 }
 
+#[derive(Serialize)]
+struct PutAnswer {
+    step_id: i64,
+    labels: BTreeMap<String, Label>,
+    flag: Option<String>,
+    changed: usize,
+}
+
 async fn put_labels(
     State(state): State<AppState>,
-    ApiUser(user): ApiUser,
+    user: Annotator<Api>,
     Path(step_id): Path<i64>,
-    body: Result<Json<LabelsBody>, JsonRejection>,
-) -> Result<Json<Value>, AppError> {
-    require_labeller(&user)?;
-    let Json(body) = body.map_err(|e| AppError::Unprocessable {
-        field: "body".into(),
-        message: e.body_text(),
-    })?;
+    AppJson(body): AppJson<LabelsBody>,
+) -> Result<AppJson<PutAnswer>, AppError> {
     let saved = state
-        .save(annotate::SaveRequest {
+        .store()
+        .save_labels(SaveRequest {
             step_id,
-            annotator: user.id,
+            annotator: user.account().id,
             per_step: state.per_step(),
             bad: body.bad,
             flag: body.flag,
             source: Source::Api,
         })
         .await?;
-    Ok(Json(json!({
-        "step_id": step_id,
-        "labels": saved.labels,
-        "flag": saved.flag,
-        "changed": saved.changed,
-    })))
+    Ok(AppJson(PutAnswer {
+        step_id,
+        labels: saved.labels,
+        flag: saved.flag,
+        changed: saved.changed,
+    }))
+}
+
+#[derive(Serialize)]
+struct Mine {
+    steps_done: i64,
+}
+
+#[derive(Serialize)]
+struct Progress {
+    annotator: String,
+    mine: Mine,
+    overall: Counts,
+    per_step: u32,
 }
 
 async fn progress(
     State(state): State<AppState>,
-    ApiUser(user): ApiUser,
-) -> Result<Json<Value>, AppError> {
-    let (uid, per_step) = (user.id, state.per_step());
-    let (counts, mine) = state
-        .engine()
-        .read(move |c| {
-            Ok::<_, AppError>((annotate::counts(c, per_step)?, annotate::my_done(c, uid)?))
-        })
+    user: SignedIn<Api>,
+) -> Result<AppJson<Progress>, AppError> {
+    let user = user.into_account();
+    let (overall, mine) = state
+        .store()
+        .counts_with_mine(user.id, state.per_step())
         .await?;
-    Ok(Json(json!({
-        "annotator": user.name,
-        "mine": {"steps_done": mine},
-        "overall": counts,
-        "per_step": state.per_step(),
-    })))
+    Ok(AppJson(Progress {
+        annotator: user.name,
+        mine: Mine { steps_done: mine },
+        overall,
+        per_step: state.per_step(),
+    }))
 }
 
 #[derive(Deserialize)]
@@ -127,10 +176,10 @@ struct AlphaQuery {
 
 async fn prune(
     State(state): State<AppState>,
-    ApiUser(_): ApiUser,
+    _: SignedIn<Api>,
     Query(q): Query<AlphaQuery>,
     body: String,
-) -> Result<Json<Value>, AppError> {
+) -> Result<AppJson<Value>, AppError> {
     let raw = q
         .alpha
         .ok_or_else(|| AppError::BadRequest("missing query parameter alpha".into()))?;
@@ -160,5 +209,5 @@ async fn prune(
         field: e.field.clone(),
         message: e.message.clone(),
     })?;
-    Ok(Json(out.map_err(anyhow::Error::from)?))
+    Ok(AppJson(out.map_err(anyhow::Error::from)?))
 }

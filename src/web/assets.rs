@@ -12,6 +12,8 @@ use axum::routing::get;
 
 const CSS: &str = include_str!("../../static/app.css");
 const JS: &str = include_str!("../../static/app.js");
+const REVIEW_CSS: &str = include_str!("../../static/review.css");
+const REVIEW_JS: &str = include_str!("../../static/review.js");
 
 /// Routes of this area.
 pub fn router() -> Router<AppState> {
@@ -26,10 +28,18 @@ pub fn router() -> Router<AppState> {
             "/static/app.js",
             get(|| async { static_file(JS, "text/javascript; charset=utf-8") }),
         )
+        .route(
+            "/static/review.css",
+            get(|| async { static_file(REVIEW_CSS, "text/css; charset=utf-8") }),
+        )
+        .route(
+            "/static/review.js",
+            get(|| async { static_file(REVIEW_JS, "text/javascript; charset=utf-8") }),
+        )
 }
 
 /// An embedded text asset (served from the binary; revalidated on every load).
-pub(crate) fn static_file(body: &'static str, mime: &'static str) -> Response {
+fn static_file(body: &'static str, mime: &'static str) -> Response {
     (
         [
             (header::CONTENT_TYPE, mime),
@@ -56,11 +66,11 @@ async fn image(
     if !valid_sha(&sha) {
         return Err(AppError::NotFound);
     }
-    let mime: Option<String> = sqlx::query_scalar("SELECT mime FROM images WHERE sha256 = ?")
-        .bind(&sha)
-        .fetch_optional(state.pool())
-        .await?;
-    let mime = mime.ok_or(AppError::NotFound)?;
+    let mime = state
+        .store()
+        .image_mime(&sha)
+        .await?
+        .ok_or(AppError::NotFound)?;
     serve(state.data().image_path(&sha), mime).await
 }
 
@@ -72,12 +82,7 @@ async fn thumb(
     if !valid_sha(&sha) {
         return Err(AppError::NotFound);
     }
-    let known: Option<Option<String>> =
-        sqlx::query_scalar("SELECT thumb_sha256 FROM images WHERE sha256 = ?")
-            .bind(&sha)
-            .fetch_optional(state.pool())
-            .await?;
-    if !matches!(known, Some(Some(_))) {
+    if !state.store().has_thumb(&sha).await? {
         return Err(AppError::NotFound);
     }
     let path = state.data().thumb_path(&sha);

@@ -1,9 +1,17 @@
 //! Accounts on the web: login by link or pasted token, session cookies, logout, and the
-//! extractors every other handler uses (`PageUser` for pages, `ApiUser` for `/api/*`,
-//! `AnyUser` for images) plus the CSRF check (`SameOrigin`) on every state-changing form POST.
+//! extractors every other handler uses: [`SignedIn`] (any account), the role-typed
+//! [`Annotator`], [`Reviewer`] and [`Admin`] (403 for any other role), [`AnyUser`] for images,
+//! and the CSRF check ([`SameOrigin`]) on every state-changing form POST.
+//!
+//! Each extractor takes the account from a session cookie or a bearer token and answers a
+//! refusal in the route's own format; both are chosen by its type parameter, a [`Via`]:
+//! [`Page`] (cookie; no session: redirect to `/login`; refused: an HTML error page), [`Script`]
+//! (cookie; refused: JSON, for the page script's fetches), [`Form`] (cookie; refused: JSON when
+//! the script asked for it, else HTML) and [`Api`] (bearer token; 401 or refused: JSON).
 
 use super::AppState;
 use super::error::{AppError, PageError};
+use crate::store::Role;
 use crate::store::accounts::{self, Account};
 use askama::Template;
 use askama_web::WebTemplate;
@@ -12,8 +20,9 @@ use axum::http::request::Parts;
 use axum::http::{HeaderMap, StatusCode, header};
 use axum::response::{IntoResponse, Redirect, Response};
 use axum::routing::{get, post};
-use axum::{Form, Router};
+use axum::{Form as FormBody, Router};
 use serde::Deserialize;
+use std::marker::PhantomData;
 
 /// Name of the session cookie.
 pub const COOKIE: &str = "ptp_session";
@@ -46,36 +55,166 @@ fn bearer(headers: &HeaderMap) -> Option<&str> {
         .filter(|t| !t.is_empty())
 }
 
-/// A signed-in browser user (session cookie). Without one, pages redirect to `/login`.
-pub struct PageUser(pub Account);
+/// Where a request's account comes from and how a refusal is answered (see the module docs).
+pub trait Via: Send + Sync + 'static {
+    /// The account of the request, `Ok(None)` when it carries no valid credential.
+    fn account(
+        parts: &Parts,
+        state: &AppState,
+    ) -> impl Future<Output = Result<Option<Account>, AppError>> + Send;
+    /// The answer to a request without a valid credential.
+    fn unauthenticated(parts: &Parts) -> Response;
+    /// The answer to a refused request (wrong role, or the store failed).
+    fn refused(parts: &Parts, e: AppError) -> Response;
+}
 
-impl FromRequestParts<AppState> for PageUser {
-    type Rejection = Response;
-    async fn from_request_parts(parts: &mut Parts, state: &AppState) -> Result<Self, Response> {
-        if let Some(sid) = session_id(&parts.headers) {
-            match accounts::by_session(state.pool(), &sid).await {
-                Ok(Some(a)) => return Ok(PageUser(a)),
-                Ok(None) => {}
-                Err(e) => return Err(PageError(e.into()).into_response()),
+async fn by_cookie(parts: &Parts, state: &AppState) -> Result<Option<Account>, AppError> {
+    match session_id(&parts.headers) {
+        Some(sid) => Ok(state.store().account_by_session(&sid).await?),
+        None => Ok(None),
+    }
+}
+
+/// Browser pages: the session cookie; HTML answers.
+pub struct Page;
+/// The page script's fetches: the session cookie; JSON refusals.
+pub struct Script;
+/// The step form, posted plainly or by the script: the session cookie; JSON refusals when the
+/// request accepts JSON, HTML otherwise.
+pub struct Form;
+/// The JSON API: `Authorization: Bearer TOKEN`; JSON answers, 401 without a valid token.
+pub struct Api;
+
+impl Via for Page {
+    async fn account(parts: &Parts, state: &AppState) -> Result<Option<Account>, AppError> {
+        by_cookie(parts, state).await
+    }
+    fn unauthenticated(_: &Parts) -> Response {
+        Redirect::to("/login").into_response()
+    }
+    fn refused(_: &Parts, e: AppError) -> Response {
+        PageError(e).into_response()
+    }
+}
+
+impl Via for Script {
+    async fn account(parts: &Parts, state: &AppState) -> Result<Option<Account>, AppError> {
+        by_cookie(parts, state).await
+    }
+    fn unauthenticated(_: &Parts) -> Response {
+        Redirect::to("/login").into_response()
+    }
+    fn refused(_: &Parts, e: AppError) -> Response {
+        e.into_response()
+    }
+}
+
+/// Whether the request asks for JSON (`Accept: application/json`).
+pub fn wants_json(headers: &HeaderMap) -> bool {
+    headers
+        .get(header::ACCEPT)
+        .and_then(|v| v.to_str().ok())
+        .is_some_and(|v| v.contains("application/json"))
+}
+
+impl Via for Form {
+    async fn account(parts: &Parts, state: &AppState) -> Result<Option<Account>, AppError> {
+        by_cookie(parts, state).await
+    }
+    fn unauthenticated(_: &Parts) -> Response {
+        Redirect::to("/login").into_response()
+    }
+    fn refused(parts: &Parts, e: AppError) -> Response {
+        if wants_json(&parts.headers) {
+            e.into_response()
+        } else {
+            PageError(e).into_response()
+        }
+    }
+}
+
+impl Via for Api {
+    async fn account(parts: &Parts, state: &AppState) -> Result<Option<Account>, AppError> {
+        match bearer(&parts.headers) {
+            Some(token) => Ok(state.store().account_by_token(token).await?),
+            None => Ok(None),
+        }
+    }
+    fn unauthenticated(_: &Parts) -> Response {
+        AppError::Unauthorized.into_response()
+    }
+    fn refused(_: &Parts, e: AppError) -> Response {
+        e.into_response()
+    }
+}
+
+async fn extract<V: Via>(
+    parts: &Parts,
+    state: &AppState,
+    allowed: fn(Role) -> bool,
+    refusal: &'static str,
+) -> Result<Account, Response> {
+    match V::account(parts, state).await {
+        Ok(Some(a)) if allowed(a.role) => Ok(a),
+        Ok(Some(_)) => Err(V::refused(parts, AppError::Forbidden(refusal))),
+        Ok(None) => Err(V::unauthenticated(parts)),
+        Err(e) => Err(V::refused(parts, e)),
+    }
+}
+
+macro_rules! role_extractor {
+    ($(#[$doc:meta])* $name:ident, $allowed:expr, $refusal:literal) => {
+        $(#[$doc])*
+        pub struct $name<V = Page>(pub Account, PhantomData<V>);
+
+        impl<V> $name<V> {
+            /// The account.
+            pub fn account(&self) -> &Account {
+                &self.0
+            }
+            /// The account, owned.
+            pub fn into_account(self) -> Account {
+                self.0
             }
         }
-        Err(Redirect::to("/login").into_response())
-    }
+
+        impl<V: Via> FromRequestParts<AppState> for $name<V> {
+            type Rejection = Response;
+            async fn from_request_parts(
+                parts: &mut Parts,
+                state: &AppState,
+            ) -> Result<Self, Response> {
+                let a = extract::<V>(parts, state, $allowed, $refusal).await?;
+                Ok($name(a, PhantomData))
+            }
+        }
+    };
 }
 
-/// The owner of the request's `Authorization: Bearer TOKEN`; 401 (JSON) otherwise.
-pub struct ApiUser(pub Account);
-
-impl FromRequestParts<AppState> for ApiUser {
-    type Rejection = AppError;
-    async fn from_request_parts(parts: &mut Parts, state: &AppState) -> Result<Self, AppError> {
-        let token = bearer(&parts.headers).ok_or(AppError::Unauthorized)?;
-        accounts::by_token(state.pool(), token)
-            .await?
-            .map(ApiUser)
-            .ok_or(AppError::Unauthorized)
-    }
-}
+role_extractor!(
+    /// Any signed-in account.
+    SignedIn,
+    |_| true,
+    "refused"
+);
+role_extractor!(
+    /// An account that labels steps (annotators and adjudicators).
+    Annotator,
+    Role::labels,
+    "only annotator and adjudicator accounts label steps"
+);
+role_extractor!(
+    /// An account that reviews (adjudicators and admins): agreement and adjudication.
+    Reviewer,
+    Role::reviews,
+    "agreement and adjudication are for adjudicator and admin accounts"
+);
+role_extractor!(
+    /// An admin account: progress and calibration.
+    Admin,
+    Role::is_admin,
+    "this page is for admin accounts"
+);
 
 /// A session or a bearer token (images are fetched by pages and API clients alike).
 pub struct AnyUser(pub Account);
@@ -83,16 +222,12 @@ pub struct AnyUser(pub Account);
 impl FromRequestParts<AppState> for AnyUser {
     type Rejection = AppError;
     async fn from_request_parts(parts: &mut Parts, state: &AppState) -> Result<Self, AppError> {
-        if let Some(token) = bearer(&parts.headers) {
-            if let Some(a) = accounts::by_token(state.pool(), token).await? {
-                return Ok(AnyUser(a));
-            }
-        } else if let Some(sid) = session_id(&parts.headers) {
-            if let Some(a) = accounts::by_session(state.pool(), &sid).await? {
-                return Ok(AnyUser(a));
-            }
-        }
-        Err(AppError::Unauthorized)
+        let found = if bearer(&parts.headers).is_some() {
+            Api::account(parts, state).await?
+        } else {
+            Page::account(parts, state).await?
+        };
+        found.map(AnyUser).ok_or(AppError::Unauthorized)
     }
 }
 
@@ -152,15 +287,14 @@ async fn start_session(
     state: &AppState,
     token: &str,
 ) -> Result<Option<(Account, String)>, AppError> {
-    let Some(account) = accounts::by_token(state.pool(), token).await? else {
-        return Ok(None);
-    };
-    let sid = {
-        let _lane = state.writer().lock().await;
-        accounts::open_session(state.pool(), account.id).await?
-    };
-    let cookie = session_cookie(state, &sid, accounts::SESSION_MS / 1000);
-    Ok(Some((account, cookie)))
+    Ok(state
+        .store()
+        .open_session(token)
+        .await?
+        .map(|(account, sid)| {
+            let cookie = session_cookie(state, &sid, accounts::SESSION_MS / 1000);
+            (account, cookie)
+        }))
 }
 
 /// 401 with the login page and why.
@@ -224,7 +358,7 @@ struct TokenForm {
 async fn login_post(
     _: SameOrigin,
     State(state): State<AppState>,
-    Form(f): Form<TokenForm>,
+    FormBody(f): FormBody<TokenForm>,
 ) -> Result<Response, PageError> {
     // A pasted login link works as well as a bare token.
     let raw = f.token.trim();
@@ -247,8 +381,7 @@ async fn logout(
     headers: HeaderMap,
 ) -> Result<Response, PageError> {
     if let Some(sid) = session_id(&headers) {
-        let _lane = state.writer().lock().await;
-        accounts::close_session(state.pool(), &sid).await?;
+        state.store().close_session(&sid).await?;
     }
     Ok((
         [(header::SET_COOKIE, session_cookie(&state, "", 0))],

@@ -1,13 +1,17 @@
 //! One error type for every handler: each variant maps to one status; 5xx are logged with
-//! `tracing::error!` and answered with a generic message, never the internal error text.
+//! `tracing::error!` and answered with a generic message, never the internal error text. Every
+//! JSON error has one typed body, [`ErrorBody`]; the [`AppJson`] extractor turns a rejected
+//! body into the same error (the shape of axum's `error-handling` example).
 
+use crate::store::StoreError;
 use crate::store::accounts::AccountError;
+use crate::store::adjudication::AdjudicationError;
 use crate::store::annotate::SaveError;
-use crate::store::engine::DbError;
-use axum::Json;
+use axum::extract::rejection::JsonRejection;
+use axum::extract::{FromRequest, Request};
 use axum::http::StatusCode;
 use axum::response::{Html, IntoResponse, Response};
-use serde_json::json;
+use serde::Serialize;
 
 /// A handler failure.
 #[derive(Debug, thiserror::Error)]
@@ -43,20 +47,8 @@ pub enum AppError {
     Internal(#[from] anyhow::Error),
 }
 
-impl From<sqlx::Error> for AppError {
-    fn from(e: sqlx::Error) -> Self {
-        AppError::Internal(e.into())
-    }
-}
-
-impl From<DbError> for AppError {
-    fn from(e: DbError) -> Self {
-        AppError::Internal(e.into())
-    }
-}
-
-impl From<rusqlite::Error> for AppError {
-    fn from(e: rusqlite::Error) -> Self {
+impl From<StoreError> for AppError {
+    fn from(e: StoreError) -> Self {
         AppError::Internal(e.into())
     }
 }
@@ -94,6 +86,68 @@ impl From<AccountError> for AppError {
     }
 }
 
+impl From<AdjudicationError> for AppError {
+    fn from(e: AdjudicationError) -> Self {
+        match e {
+            AdjudicationError::FrontierNotFound(_) => AppError::NotFound,
+            AdjudicationError::NotAllowed(_) => AppError::Forbidden(
+                "this account may not adjudicate (it must be an active adjudicator or admin)",
+            ),
+            AdjudicationError::NotDisputed(_) => AppError::Conflict(e.to_string()),
+            AdjudicationError::NoteTooLong => AppError::Unprocessable {
+                field: "note".into(),
+                message: e.to_string(),
+            },
+            AdjudicationError::Db(e) => e.into(),
+        }
+    }
+}
+
+impl From<JsonRejection> for AppError {
+    /// A body that is not the JSON the route takes: 422 naming the body.
+    fn from(e: JsonRejection) -> Self {
+        AppError::Unprocessable {
+            field: "body".into(),
+            message: e.body_text(),
+        }
+    }
+}
+
+/// The JSON body of every error answer: `{"error": "...", "field": "..."}`, `field` (the JSON
+/// path or form field at fault) only on 422.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize)]
+pub struct ErrorBody {
+    /// What went wrong, as the client may see it.
+    pub error: String,
+    /// The offending field, for 422.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub field: Option<String>,
+}
+
+/// `axum::Json` whose rejection is an [`AppError`] (so a malformed body gets the app's error
+/// body, not axum's plain text); as a response, plain JSON.
+#[derive(Debug, Clone, Copy, Default)]
+pub struct AppJson<T>(pub T);
+
+impl<S, T> FromRequest<S> for AppJson<T>
+where
+    axum::Json<T>: FromRequest<S, Rejection = JsonRejection>,
+    S: Send + Sync,
+{
+    type Rejection = AppError;
+
+    async fn from_request(req: Request, state: &S) -> Result<Self, AppError> {
+        let axum::Json(v) = axum::Json::<T>::from_request(req, state).await?;
+        Ok(AppJson(v))
+    }
+}
+
+impl<T: Serialize> IntoResponse for AppJson<T> {
+    fn into_response(self) -> Response {
+        axum::Json(self.0).into_response()
+    }
+}
+
 impl AppError {
     /// The HTTP status of this error.
     pub fn status(&self) -> StatusCode {
@@ -109,7 +163,7 @@ impl AppError {
         }
     }
 
-    /// The message a client may see.
+    /// The message a client may see (a 5xx is logged here, with its cause).
     fn public_message(&self) -> String {
         match self {
             AppError::Internal(e) => {
@@ -119,22 +173,23 @@ impl AppError {
             other => other.to_string(),
         }
     }
+
+    /// The typed JSON body of this error.
+    pub fn body(&self) -> ErrorBody {
+        ErrorBody {
+            error: self.public_message(),
+            field: match self {
+                AppError::Unprocessable { field, .. } => Some(field.clone()),
+                _ => None,
+            },
+        }
+    }
 }
 
-/// JSON body: `{"error": "...", "field": "..."}`.
+/// Answered as [`ErrorBody`] JSON.
 impl IntoResponse for AppError {
     fn into_response(self) -> Response {
-        let status = self.status();
-        let field = match &self {
-            AppError::Unprocessable { field, .. } => Some(field.clone()),
-            _ => None,
-        };
-        let message = self.public_message();
-        let body = match field {
-            Some(f) => json!({"error": message, "field": f}),
-            None => json!({"error": message}),
-        };
-        (status, Json(body)).into_response()
+        (self.status(), AppJson(self.body())).into_response()
     }
 }
 
@@ -188,6 +243,18 @@ mod tests {
         let e = AppError::Internal(anyhow::anyhow!("secret path /etc/db"));
         assert_eq!(e.status(), StatusCode::INTERNAL_SERVER_ERROR);
         assert_eq!(e.public_message(), "internal error");
+    }
+
+    #[test]
+    fn error_body_names_the_field_only_on_422() {
+        let v = serde_json::to_value(AppError::NotFound.body()).unwrap();
+        assert_eq!(v, serde_json::json!({"error": "not found"}));
+        let e = AppError::Unprocessable {
+            field: "bad".into(),
+            message: "no".into(),
+        };
+        let v = serde_json::to_value(e.body()).unwrap();
+        assert_eq!(v, serde_json::json!({"error": "bad: no", "field": "bad"}));
     }
 
     #[test]

@@ -1,30 +1,35 @@
 //! The annotation web app and the JSON API on one router (SPEC section 11).
 //!
-//! One file per area: [`auth`] (accounts, sessions, CSRF), [`annotate`] (the step page and the
-//! queue), [`progress`] (admin), [`api`] (JSON), [`assets`] (images by hash, css, js).
+//! One file per area: [`auth`] (accounts, sessions, CSRF, the role extractors), [`annotate`]
+//! (the step page and the queue), [`progress`] (admin), [`agreement`], [`adjudication`] and
+//! [`calibration`] (the review pages), [`api`] (JSON), [`assets`] (images by hash, css, js);
+//! [`error`] holds the one error type, its typed JSON body and the [`AppJson`] extractor. Every
+//! handler reaches the database through [`Store`] methods, so one request is one hop to the
+//! store's engine.
 
 use crate::calib::ecdf::Ecdf;
 use crate::calib::holm::OnEmpty;
-use crate::store::DataDir;
-use crate::store::annotate as saving;
-use crate::store::engine::{DbError, Engine};
-use crate::store::queue;
+use crate::store::{DataDir, Store};
 use axum::Router;
-use axum::extract::DefaultBodyLimit;
+use axum::extract::{DefaultBodyLimit, MatchedPath, Request};
 use axum::http::{HeaderName, HeaderValue, header};
-use sqlx::SqlitePool;
+use axum::response::Response;
 use std::sync::Arc;
+use std::time::Duration;
 use tower_http::set_header::SetResponseHeaderLayer;
+use tower_http::trace::TraceLayer;
 
+pub mod adjudication;
+pub mod agreement;
 pub mod annotate;
 pub mod api;
 pub mod assets;
 pub mod auth;
+pub mod calibration;
 pub mod error;
 pub mod progress;
-pub mod review;
 
-pub use error::AppError;
+pub use error::{AppError, AppJson};
 
 /// Largest accepted request body: a step of labels is a few hundred bytes, a prune step with a
 /// text occupancy grid a few hundred KiB at most.
@@ -37,9 +42,7 @@ pub struct AppState {
 }
 
 struct Inner {
-    pool: SqlitePool,
-    engine: Engine,
-    data: DataDir,
+    store: Store,
     per_step: u32,
     ecdf: Option<Ecdf>,
     on_empty: OnEmpty,
@@ -48,25 +51,16 @@ struct Inner {
 
 impl AppState {
     /// State over an open store; `per_step` annotators per step; the ECDF for `POST /api/prune`.
-    /// Starts the hot-path [`Engine`] (its writer thread) on the store's database.
-    pub fn new(
-        pool: SqlitePool,
-        data: DataDir,
-        per_step: u32,
-        ecdf: Option<Ecdf>,
-    ) -> Result<Self, DbError> {
-        let engine = Engine::start(&data.db_path())?;
-        Ok(AppState {
+    pub fn new(store: Store, per_step: u32, ecdf: Option<Ecdf>) -> Self {
+        AppState {
             inner: Arc::new(Inner {
-                pool,
-                engine,
-                data,
+                store,
                 per_step: per_step.max(1),
                 ecdf,
                 on_empty: OnEmpty::KeepAll,
                 secure_cookies: false,
             }),
-        })
+        }
     }
     /// Marks session cookies `Secure` (the app is reached over HTTPS, e.g. behind a TLS proxy).
     /// Call right after [`AppState::new`], before the state is shared.
@@ -80,32 +74,13 @@ impl AppState {
     pub fn secure_cookies(&self) -> bool {
         self.inner.secure_cookies
     }
-    /// Saves labels through the group commit; answers once the save is durable.
-    pub async fn save(&self, req: saving::SaveRequest) -> Result<saving::Saved, saving::SaveError> {
-        self.inner
-            .engine
-            .write(move |c, now| saving::save_in(c, &req, now))
-            .await
-    }
-    /// The annotator's next step, leased to them, through the group commit.
-    pub async fn next(&self, annotator: i64) -> Result<Option<i64>, DbError> {
-        let per_step = self.per_step();
-        self.inner
-            .engine
-            .write(move |c, now| Ok(queue::next_in(c, annotator, per_step, now)?))
-            .await
-    }
-    /// The database pool (sqlx: everything but the hot path).
-    pub fn pool(&self) -> &SqlitePool {
-        &self.inner.pool
-    }
-    /// The hot path's engine: the queue, the step page, label saves.
-    pub fn engine(&self) -> &Engine {
-        &self.inner.engine
+    /// The store.
+    pub fn store(&self) -> &Store {
+        &self.inner.store
     }
     /// The data folder.
     pub fn data(&self) -> &DataDir {
-        &self.inner.data
+        self.inner.store.data()
     }
     /// Annotators each step needs.
     pub fn per_step(&self) -> u32 {
@@ -115,17 +90,39 @@ impl AppState {
     pub fn ecdf(&self) -> Option<&Ecdf> {
         self.inner.ecdf.as_ref()
     }
-    /// The in-process write lane, shared with the engine's writer thread. SQLite has one writer
-    /// at a time anyway; queueing the app's other writers here (FIFO, without holding a pool
-    /// connection) instead of in SQLite's busy handler (which sleeps with backoff while holding
-    /// a connection) keeps write latency flat under load.
-    pub fn writer(&self) -> &tokio::sync::Mutex<()> {
-        self.inner.engine.lane()
-    }
     /// The empty-set policy of `POST /api/prune`.
     pub fn on_empty(&self) -> OnEmpty {
         self.inner.on_empty
     }
+}
+
+/// A checkbox or query flag: `1`, `true`, `on` or `yes`.
+pub(crate) fn truthy(v: &Option<String>) -> bool {
+    matches!(v.as_deref(), Some("1" | "true" | "on" | "yes"))
+}
+
+/// The span every request runs in: method and matched route at once, status and latency
+/// recorded when the response is ready (a `debug` event then reports them). Errors logged by a
+/// handler carry the span, so a 500 in the log names its route.
+fn request_span(req: &Request) -> tracing::Span {
+    let path = req
+        .extensions()
+        .get::<MatchedPath>()
+        .map(MatchedPath::as_str);
+    tracing::info_span!(
+        "request",
+        method = %req.method(),
+        path,
+        status = tracing::field::Empty,
+        latency_ms = tracing::field::Empty,
+    )
+}
+
+fn on_response(res: &Response, latency: Duration, span: &tracing::Span) {
+    let ms = latency.as_secs_f64() * 1000.0;
+    span.record("status", res.status().as_u16());
+    span.record("latency_ms", ms);
+    tracing::debug!(status = res.status().as_u16(), latency_ms = ms, "answered");
 }
 
 /// The whole app: pages, API, assets, with the body limit and security headers.
@@ -134,7 +131,9 @@ pub fn router(state: AppState) -> Router {
         .merge(auth::router())
         .merge(annotate::router())
         .merge(progress::router())
-        .merge(review::router())
+        .merge(agreement::router())
+        .merge(adjudication::router())
+        .merge(calibration::router())
         .nest("/api", api::router())
         .merge(assets::router())
         .layer(DefaultBodyLimit::max(BODY_LIMIT))
@@ -160,5 +159,13 @@ pub fn router(state: AppState) -> Router {
                  frame-ancestors 'none'; form-action 'self'; base-uri 'none'",
             ),
         ))
+        .layer(
+            TraceLayer::new_for_http()
+                .make_span_with(request_span)
+                .on_request(())
+                .on_response(on_response)
+                // 5xx are logged by `AppError` with their cause; no second line.
+                .on_failure(()),
+        )
         .with_state(state)
 }

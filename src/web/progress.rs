@@ -2,10 +2,10 @@
 //! steps done / partial / untouched; open flags.
 
 use super::AppState;
-use super::auth::PageUser;
-use super::error::{AppError, PageError};
-use crate::store::accounts::Account;
-use crate::store::annotate::{self, Counts, FlagRow};
+use super::auth::Admin;
+use super::error::PageError;
+use crate::store::annotate::{Counts, FlagRow};
+use crate::store::{Account, Role};
 use askama::Template;
 use askama_web::WebTemplate;
 use axum::Router;
@@ -23,7 +23,7 @@ pub struct Row {
     /// Name.
     pub name: String,
     /// Role.
-    pub role: String,
+    pub role: Role,
     /// Steps finished.
     pub steps_done: i64,
     /// Labels held.
@@ -52,40 +52,31 @@ impl ProgressPage {
     }
 }
 
-async fn progress(
-    State(state): State<AppState>,
-    PageUser(user): PageUser,
-) -> Result<Response, PageError> {
-    if !user.is_admin() {
-        return Err(AppError::Forbidden("the progress page is for admin accounts").into());
-    }
-    let pool = state.pool();
-    let per_step = state.per_step();
-    let counts = state
-        .engine()
-        .read(move |c| Ok::<_, AppError>(annotate::counts(c, per_step)?))
-        .await?;
-    let mut rows = Vec::new();
-    for s in annotate::annotator_stats(pool).await? {
-        let median = annotate::median_seconds(pool, &s.name).await?;
-        let per_hour = (s.seconds_total > 0.0).then(|| s.labels as f64 * 3600.0 / s.seconds_total);
-        rows.push(Row {
-            labels_per_hour: per_hour.map_or("–".into(), |v| format!("{v:.0}")),
-            median_seconds: median.map_or("–".into(), |v| format!("{v:.1}")),
-            name: s.name,
-            role: s.role,
-            steps_done: s.steps_done,
-            labels: s.labels,
-            revoked: s.revoked,
-        });
-    }
-    let flags = annotate::open_flags(pool).await?;
+async fn progress(State(state): State<AppState>, user: Admin) -> Result<Response, PageError> {
+    let report = state.store().progress_report(state.per_step()).await?;
+    let rows = report
+        .annotators
+        .into_iter()
+        .map(|s| {
+            let per_hour =
+                (s.seconds_total > 0.0).then(|| s.labels as f64 * 3600.0 / s.seconds_total);
+            Row {
+                labels_per_hour: per_hour.map_or("–".into(), |v| format!("{v:.0}")),
+                median_seconds: s.median_seconds.map_or("–".into(), |v| format!("{v:.1}")),
+                name: s.name,
+                role: s.role,
+                steps_done: s.steps_done,
+                labels: s.labels,
+                revoked: s.revoked,
+            }
+        })
+        .collect();
     Ok(ProgressPage {
-        user,
+        user: user.into_account(),
         per_step: state.per_step(),
-        counts,
+        counts: report.counts,
         rows,
-        flags,
+        flags: report.flags,
     }
     .into_response())
 }

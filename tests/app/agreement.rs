@@ -6,7 +6,7 @@ use crate::helpers::{bin, fresh_data};
 use ptp_calib::calib::agreement::{AgreementOptions, agreement};
 use ptp_calib::calib::policy::Label;
 use ptp_calib::store::adjudication::{self, AdjudicationError, Decision};
-use ptp_calib::store::{dataset, synth};
+use ptp_calib::store::synth;
 use serde_json::json;
 use std::process::Command;
 
@@ -94,7 +94,7 @@ async fn agreement_on_a_synthetic_store() {
     )
     .await
     .unwrap();
-    let steps = dataset::load(&t.pool).await.unwrap();
+    let steps = t.store.load_dataset().await.unwrap();
     let r = agreement(&steps, &AgreementOptions::default());
     assert_eq!(r.items, 2400);
     assert_eq!(r.steps, 400);
@@ -113,11 +113,11 @@ async fn agreement_on_a_synthetic_store() {
 #[tokio::test]
 async fn adjudication_queue_view_and_decisions() {
     let fx = policy_store().await;
-    let pool = &fx.t.pool;
+    let pool = &fx.t.store;
     let judy = fx.people["judy"];
     // policy_store decided every dispute of ep-a/0; ep-b/0 has none; ep-b/1 is flagged.
-    assert!(adjudication::queue(pool, false).await.unwrap().is_empty());
-    let all = adjudication::queue(pool, true).await.unwrap();
+    assert!(pool.adjudication_queue(false).await.unwrap().is_empty());
+    let all = pool.adjudication_queue(true).await.unwrap();
     assert_eq!(all.len(), 1);
     assert_eq!(
         (
@@ -131,24 +131,18 @@ async fn adjudication_queue_view_and_decisions() {
 
     // New disputes: one in ep-b/0, one in the flagged step (which stays out of the queue).
     for (step, letter) in [(0, "C"), (1, "B")] {
-        sqlx::query("UPDATE labels SET label = CASE label WHEN 'bad' THEN 'not_bad' ELSE 'bad' END WHERE frontier_id = ? AND annotator_id = ?")
-            .bind(fx.fid("ep-b", step, letter))
-            .bind(fx.people["ben"])
-            .execute(pool)
+        pool.raw_execute("UPDATE labels SET label = CASE label WHEN 'bad' THEN 'not_bad' ELSE 'bad' END WHERE frontier_id = ? AND annotator_id = ?", (fx.fid("ep-b", step, letter), fx.people["ben"]))
             .await
             .unwrap();
     }
-    let q = adjudication::queue(pool, false).await.unwrap();
+    let q = pool.adjudication_queue(false).await.unwrap();
     assert_eq!(q.len(), 1);
     assert_eq!((q[0].episode_id.as_str(), q[0].step), ("ep-b", 0));
     assert_eq!((q[0].disputed, q[0].decided), (1, 0));
     assert_eq!(q[0].question, "Where is the sink?");
 
     // The view: names side by side, labels aligned with them, no scores.
-    let v = adjudication::step_view(pool, q[0].step_id)
-        .await
-        .unwrap()
-        .unwrap();
+    let v = pool.adjudication_view(q[0].step_id).await.unwrap().unwrap();
     assert_eq!(v.annotators, vec!["ana", "ben"]);
     let letters: Vec<&str> = v.frontiers.iter().map(|f| f.letter.as_str()).collect();
     assert_eq!(letters, ["A", "B", "C"]);
@@ -164,8 +158,9 @@ async fn adjudication_queue_view_and_decisions() {
         !json.to_string().contains("score"),
         "no scores for the adjudicator"
     );
-    assert!(adjudication::step_view(pool, 9999).await.unwrap().is_none());
-    let a = adjudication::step_view(pool, fx.steps[&("ep-a".into(), 0)])
+    assert!(pool.adjudication_view(9999).await.unwrap().is_none());
+    let a = pool
+        .adjudication_view(fx.steps[&("ep-a".into(), 0)])
         .await
         .unwrap()
         .unwrap();
@@ -179,21 +174,23 @@ async fn adjudication_queue_view_and_decisions() {
     // Refusals, each writing nothing.
     let c = fx.fid("ep-b", 0, "C");
     let history = || async {
-        sqlx::query_scalar::<_, i64>("SELECT COUNT(*) FROM adjudication_history")
-            .fetch_one(pool)
+        pool.raw_scalar::<i64>("SELECT COUNT(*) FROM adjudication_history", ())
             .await
             .unwrap()
     };
     let before = history().await;
-    let e = adjudication::decide(pool, fx.people["ana"], c, Label::Bad, None)
+    let e = pool
+        .decide(fx.people["ana"], c, Label::Bad, None)
         .await
         .unwrap_err();
     assert!(matches!(e, AdjudicationError::NotAllowed(_)), "{e}");
-    let e = adjudication::decide(pool, judy, fx.fid("ep-b", 0, "B"), Label::Bad, None)
+    let e = pool
+        .decide(judy, fx.fid("ep-b", 0, "B"), Label::Bad, None)
         .await
         .unwrap_err();
     assert!(matches!(e, AdjudicationError::NotDisputed(_)), "{e}");
-    let e = adjudication::decide(pool, judy, 123_456, Label::Bad, None)
+    let e = pool
+        .decide(judy, 123_456, Label::Bad, None)
         .await
         .unwrap_err();
     assert!(
@@ -201,71 +198,65 @@ async fn adjudication_queue_view_and_decisions() {
         "{e}"
     );
     let long = "x".repeat(adjudication::MAX_NOTE_CHARS + 1);
-    let e = adjudication::decide(pool, judy, c, Label::Bad, Some(&long))
+    let e = pool
+        .decide(judy, c, Label::Bad, Some(&long))
         .await
         .unwrap_err();
     assert!(matches!(e, AdjudicationError::NoteTooLong), "{e}");
     // A batch with one bad decision writes none of them.
-    let e = adjudication::decide_all(
-        pool,
-        judy,
-        &[
-            Decision {
-                frontier_id: c,
-                label: Label::Bad,
-                note: None,
-            },
-            Decision {
-                frontier_id: fx.fid("ep-b", 0, "A"),
-                label: Label::Bad,
-                note: None,
-            },
-        ],
-    )
-    .await
-    .unwrap_err();
-    assert!(matches!(e, AdjudicationError::NotDisputed(_)), "{e}");
-    assert_eq!(history().await, before);
-    assert_eq!(adjudication::queue(pool, false).await.unwrap().len(), 1);
-    sqlx::query("UPDATE annotators SET revoked_at_ms = 1 WHERE id = ?")
-        .bind(judy)
-        .execute(pool)
-        .await
-        .unwrap();
-    let e = adjudication::decide(pool, judy, c, Label::Bad, None)
+    let e = pool
+        .decide_all(
+            judy,
+            vec![
+                Decision {
+                    frontier_id: c,
+                    label: Label::Bad,
+                    note: None,
+                },
+                Decision {
+                    frontier_id: fx.fid("ep-b", 0, "A"),
+                    label: Label::Bad,
+                    note: None,
+                },
+            ],
+        )
         .await
         .unwrap_err();
+    assert!(matches!(e, AdjudicationError::NotDisputed(_)), "{e}");
+    assert_eq!(history().await, before);
+    assert_eq!(pool.adjudication_queue(false).await.unwrap().len(), 1);
+    pool.raw_execute(
+        "UPDATE annotators SET revoked_at_ms = 1 WHERE id = ?",
+        (judy,),
+    )
+    .await
+    .unwrap();
+    let e = pool.decide(judy, c, Label::Bad, None).await.unwrap_err();
     assert!(matches!(e, AdjudicationError::NotAllowed(_)), "{e}");
-    sqlx::query("UPDATE annotators SET revoked_at_ms = NULL WHERE id = ?")
-        .bind(judy)
-        .execute(pool)
-        .await
-        .unwrap();
+    pool.raw_execute(
+        "UPDATE annotators SET revoked_at_ms = NULL WHERE id = ?",
+        (judy,),
+    )
+    .await
+    .unwrap();
 
     // Decide: the queue empties; the same decision again changes nothing; a new one is
     // history with the old label.
     assert!(
-        adjudication::decide(pool, judy, c, Label::Bad, Some("  the bin is visible  "))
+        pool.decide(judy, c, Label::Bad, Some("  the bin is visible  "))
             .await
             .unwrap()
     );
-    assert!(adjudication::queue(pool, false).await.unwrap().is_empty());
+    assert!(pool.adjudication_queue(false).await.unwrap().is_empty());
     assert!(
-        !adjudication::decide(pool, judy, c, Label::Bad, Some("the bin is visible"))
+        !pool
+            .decide(judy, c, Label::Bad, Some("the bin is visible"))
             .await
             .unwrap()
     );
     assert_eq!(history().await, before + 1);
-    assert!(
-        adjudication::decide(pool, judy, c, Label::NotBad, None)
-            .await
-            .unwrap()
-    );
-    let trail: Vec<(Option<String>, String, Option<String>)> = sqlx::query_as(
-        "SELECT old_label, new_label, note FROM adjudication_history WHERE frontier_id = ? ORDER BY id",
-    )
-    .bind(c)
-    .fetch_all(pool)
+    assert!(pool.decide(judy, c, Label::NotBad, None).await.unwrap());
+    let trail: Vec<(Option<String>, String, Option<String>)> = pool.raw_rows("SELECT old_label, new_label, note FROM adjudication_history WHERE frontier_id = ? ORDER BY id", (c,))
     .await
     .unwrap();
     assert_eq!(

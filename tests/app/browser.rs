@@ -8,7 +8,7 @@ use crate::helpers::{serve_loopback, unlabelled_store};
 use fantoccini::actions::{InputSource, KeyAction, KeyActions};
 use fantoccini::key::Key;
 use fantoccini::{Client, ClientBuilder};
-use ptp_calib::store::accounts;
+use ptp_calib::store::Role;
 use ptp_calib::web::{self, AppState};
 use serde_json::{Value, json};
 use std::path::PathBuf;
@@ -183,11 +183,21 @@ fn step_of(path: &Value) -> i64 {
 async fn label_by_keyboard_blind_second_annotator_and_no_third() {
     let Some(driver) = driver() else { return };
     let t = unlabelled_store(4, 3, 5).await;
-    let app = web::router(AppState::new(t.pool.clone(), t.data.clone(), 2, None).unwrap());
+    let app = web::router(AppState::new(t.store.clone(), 2, None));
     let (base, server) = serve_loopback(app).await;
-    let ana_token = accounts::create(&t.pool, "ana", "annotator").await.unwrap();
-    let ben_token = accounts::create(&t.pool, "ben", "annotator").await.unwrap();
-    let carl_token = accounts::create(&t.pool, "carl", "annotator")
+    let ana_token = t
+        .store
+        .create_account("ana", Role::Annotator)
+        .await
+        .unwrap();
+    let ben_token = t
+        .store
+        .create_account("ben", Role::Annotator)
+        .await
+        .unwrap();
+    let carl_token = t
+        .store
+        .create_account("carl", Role::Annotator)
         .await
         .unwrap();
 
@@ -258,12 +268,8 @@ async fn label_by_keyboard_blind_second_annotator_and_no_third() {
         newest.contains("B") && newest.contains("not_bad → bad"),
         "{newest}"
     );
-    let labels: Vec<(String, String)> = sqlx::query_as(
-        "SELECT f.letter, l.label FROM labels l JOIN frontiers f ON f.id = l.frontier_id \
-         JOIN annotators a ON a.id = l.annotator_id WHERE a.name = 'ana' AND f.step_id = ? ORDER BY f.position",
-    )
-    .bind(first)
-    .fetch_all(&t.pool)
+    let labels: Vec<(String, String)> = t.store.raw_rows("SELECT f.letter, l.label FROM labels l JOIN frontiers f ON f.id = l.frontier_id \
+         JOIN annotators a ON a.id = l.annotator_id WHERE a.name = 'ana' AND f.step_id = ? ORDER BY f.position", (first,))
     .await
     .unwrap();
     assert_eq!(
@@ -322,19 +328,11 @@ async fn label_by_keyboard_blind_second_annotator_and_no_third() {
         s["path"] != format!("/steps/{ben_second}")
     })
     .await;
-    let reason: String = sqlx::query_scalar(
-        "SELECT reason FROM flags fl JOIN annotators a ON a.id = fl.annotator_id WHERE a.name = 'ben' AND fl.step_id = ?",
-    )
-    .bind(ben_second)
-    .fetch_one(&t.pool)
+    let reason: String = t.store.raw_scalar("SELECT reason FROM flags fl JOIN annotators a ON a.id = fl.annotator_id WHERE a.name = 'ben' AND fl.step_id = ?", (ben_second,))
     .await
     .unwrap();
     assert_eq!(reason, "unclear question");
-    let n: i64 = sqlx::query_scalar(
-        "SELECT count(DISTINCT l.annotator_id) FROM labels l JOIN frontiers f ON f.id = l.frontier_id WHERE f.step_id = ?",
-    )
-    .bind(first)
-    .fetch_one(&t.pool)
+    let n: i64 = t.store.raw_scalar("SELECT count(DISTINCT l.annotator_id) FROM labels l JOIN frontiers f ON f.id = l.frontier_id WHERE f.step_id = ?", (first,))
     .await
     .unwrap();
     assert_eq!(n, 2);

@@ -5,7 +5,7 @@ use crate::browser::{driver, poll, press};
 use crate::helpers::unlabelled_store;
 use fantoccini::Client;
 use fantoccini::key::Key;
-use ptp_calib::store::accounts;
+use ptp_calib::store::Role;
 use ptp_calib::web::{self, AppState};
 use serde_json::Value;
 use std::net::SocketAddr;
@@ -53,18 +53,21 @@ async fn serve(
 async fn a_save_while_the_server_is_down_is_sent_when_it_returns_and_html_stays_text() {
     let Some(driver) = driver() else { return };
     let t = unlabelled_store(3, 3, 3).await;
-    sqlx::query("UPDATE episodes SET question = '<b id=\"pwn\">Where</b><img src=x onerror=\"document.title=''pwned''\"> is it?'")
-        .execute(&t.pool)
+    t.store.raw_execute("UPDATE episodes SET question = '<b id=\"pwn\">Where</b><img src=x onerror=\"document.title=''pwned''\"> is it?'", ())
         .await
         .unwrap();
-    let token = accounts::create(&t.pool, "ana", "annotator").await.unwrap();
-    let admin = accounts::create(&t.pool, "root", "admin").await.unwrap();
+    let token = t
+        .store
+        .create_account("ana", Role::Annotator)
+        .await
+        .unwrap();
+    let admin = t.store.create_account("root", Role::Admin).await.unwrap();
     let addr: SocketAddr = {
         let l = std::net::TcpListener::bind("127.0.0.1:0").unwrap();
         l.local_addr().unwrap()
     };
     let base = format!("http://{addr}");
-    let state = AppState::new(t.pool.clone(), t.data.clone(), 2, None).unwrap();
+    let state = AppState::new(t.store.clone(), 2, None);
     let (stop, handle) = serve(state.clone(), addr).await;
 
     let c = driver.session("offline").await;
@@ -98,8 +101,9 @@ async fn a_save_while_the_server_is_down_is_sent_when_it_returns_and_html_stays_
             .is_some_and(|t| t.contains("failed, retrying"))
     })
     .await;
-    let stored: i64 = sqlx::query_scalar("SELECT COUNT(*) FROM labels")
-        .fetch_one(&t.pool)
+    let stored: i64 = t
+        .store
+        .raw_scalar("SELECT COUNT(*) FROM labels", ())
         .await
         .unwrap();
     assert_eq!(stored, 0, "nothing can be stored while the server is down");
@@ -112,18 +116,16 @@ async fn a_save_while_the_server_is_down_is_sent_when_it_returns_and_html_stays_
             .is_some_and(|p| p.starts_with("/steps/") && p != first)
     })
     .await;
-    let bad: Vec<(String,)> = sqlx::query_as(
-        "SELECT f.letter FROM labels l JOIN frontiers f ON f.id = l.frontier_id WHERE l.label = 'bad' ORDER BY f.letter",
-    )
-    .fetch_all(&t.pool)
+    let bad: Vec<(String,)> = t.store.raw_rows("SELECT f.letter FROM labels l JOIN frontiers f ON f.id = l.frontier_id WHERE l.label = 'bad' ORDER BY f.letter", ())
     .await
     .unwrap();
     assert_eq!(bad, vec![("A".to_string(),), ("C".to_string(),)]);
 
     // A flag reason with markup, seen by the admin on the progress page: text, not HTML.
     let http = reqwest::Client::new();
-    let step_id: i64 = sqlx::query_scalar("SELECT id FROM steps ORDER BY id DESC LIMIT 1")
-        .fetch_one(&t.pool)
+    let step_id: i64 = t
+        .store
+        .raw_scalar("SELECT id FROM steps ORDER BY id DESC LIMIT 1", ())
         .await
         .unwrap();
     let r = http

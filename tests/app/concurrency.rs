@@ -3,7 +3,7 @@
 //! two annotators, and the database passes `PRAGMA integrity_check`.
 
 use crate::helpers::{serve_loopback, unlabelled_store};
-use ptp_calib::store::accounts;
+use ptp_calib::store::Role;
 use ptp_calib::web::{self, AppState};
 use serde_json::{Value, json};
 use std::collections::{BTreeMap, BTreeSet};
@@ -18,19 +18,17 @@ struct Ack {
 #[tokio::test(flavor = "multi_thread", worker_threads = 4)]
 async fn sixteen_tasks_eight_annotators_nothing_lost_or_duplicated() {
     let t = unlabelled_store(120, 3, 11).await;
-    let app = web::router(AppState::new(t.pool.clone(), t.data.clone(), 2, None).unwrap());
+    let app = web::router(AppState::new(t.store.clone(), 2, None));
     let (base, server) = serve_loopback(app).await;
 
     let mut users = Vec::new();
     for i in 0..8 {
-        let token = accounts::create(&t.pool, &format!("a{i}"), "annotator")
+        let token = t
+            .store
+            .create_account(&format!("a{i}"), Role::Annotator)
             .await
             .unwrap();
-        let id = accounts::by_token(&t.pool, &token)
-            .await
-            .unwrap()
-            .unwrap()
-            .id;
+        let id = t.store.account_by_token(&token).await.unwrap().unwrap().id;
         users.push((id, token));
     }
     let http = reqwest::Client::new();
@@ -110,15 +108,15 @@ async fn sixteen_tasks_eight_annotators_nothing_lost_or_duplicated() {
             .push(&a.bad);
     }
     for ((step, annotator), sets) in &by_pair {
-        let rows: Vec<(String, String)> = sqlx::query_as(
-            "SELECT f.letter, l.label FROM frontiers f JOIN labels l ON l.frontier_id = f.id \
+        let rows: Vec<(String, String)> = t
+            .store
+            .raw_rows(
+                "SELECT f.letter, l.label FROM frontiers f JOIN labels l ON l.frontier_id = f.id \
              WHERE f.step_id = ? AND l.annotator_id = ? ORDER BY f.position",
-        )
-        .bind(step)
-        .bind(annotator)
-        .fetch_all(&t.pool)
-        .await
-        .unwrap();
+                (step, annotator),
+            )
+            .await
+            .unwrap();
         assert_eq!(rows.len(), 3, "step {step} annotator {annotator}");
         let stored: BTreeSet<String> = rows
             .iter()
@@ -130,12 +128,14 @@ async fn sixteen_tasks_eight_annotators_nothing_lost_or_duplicated() {
             "step {step}: stored {stored:?} not among {sets:?}"
         );
     }
-    let (total, distinct): (i64, i64) = sqlx::query_as(
-        "SELECT count(*), count(DISTINCT frontier_id || ':' || annotator_id) FROM labels",
-    )
-    .fetch_one(&t.pool)
-    .await
-    .unwrap();
+    let (total, distinct): (i64, i64) = t
+        .store
+        .raw_row(
+            "SELECT count(*), count(DISTINCT frontier_id || ':' || annotator_id) FROM labels",
+            (),
+        )
+        .await
+        .unwrap();
     assert_eq!(total, distinct);
     assert_eq!(
         total,
@@ -143,24 +143,19 @@ async fn sixteen_tasks_eight_annotators_nothing_lost_or_duplicated() {
         "no label without an acknowledged write"
     );
     // The history ends in the current label for every (frontier, annotator).
-    let mismatched: i64 = sqlx::query_scalar(
-        "SELECT count(*) FROM labels l WHERE l.label <> (SELECT h.new_label FROM label_history h \
-         WHERE h.frontier_id = l.frontier_id AND h.annotator_id = l.annotator_id ORDER BY h.id DESC LIMIT 1)",
-    )
-    .fetch_one(&t.pool)
+    let mismatched: i64 = t.store.raw_scalar("SELECT count(*) FROM labels l WHERE l.label <> (SELECT h.new_label FROM label_history h \
+         WHERE h.frontier_id = l.frontier_id AND h.annotator_id = l.annotator_id ORDER BY h.id DESC LIMIT 1)", ())
     .await
     .unwrap();
     assert_eq!(mismatched, 0);
-    let over: i64 = sqlx::query_scalar(
-        "SELECT count(*) FROM (SELECT f.step_id FROM labels l JOIN frontiers f ON f.id = l.frontier_id \
-         GROUP BY f.step_id HAVING count(DISTINCT l.annotator_id) > 2)",
-    )
-    .fetch_one(&t.pool)
+    let over: i64 = t.store.raw_scalar("SELECT count(*) FROM (SELECT f.step_id FROM labels l JOIN frontiers f ON f.id = l.frontier_id \
+         GROUP BY f.step_id HAVING count(DISTINCT l.annotator_id) > 2)", ())
     .await
     .unwrap();
     assert_eq!(over, 0, "no step has more than two annotators");
-    let ok: String = sqlx::query_scalar("PRAGMA integrity_check")
-        .fetch_one(&t.pool)
+    let ok: String = t
+        .store
+        .raw_scalar("PRAGMA integrity_check", ())
         .await
         .unwrap();
     assert_eq!(ok, "ok");

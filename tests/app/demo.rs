@@ -3,7 +3,6 @@
 use crate::helpers::{bin, fresh_data};
 use ptp_calib::demo::write_demo;
 use ptp_calib::images::render::{MARKER_RING, count_blobs};
-use ptp_calib::store::import::import_run;
 use std::collections::BTreeMap;
 use std::path::Path;
 
@@ -57,7 +56,7 @@ async fn demo_imports_and_every_map_marks_every_frontier() {
     let t = fresh_data().await;
     let run = t.dir.path().join("demo");
     write_demo(&run, 4, 7).unwrap();
-    let s = import_run(&t.pool, &t.data, &run, false).await.unwrap();
+    let s = t.store.import_run(&run, false).await.unwrap();
     assert_eq!(s.episodes_new, 4);
     assert!(s.steps >= 4 * 4, "{s:?}");
     assert!(s.frontiers >= s.steps * 3, "{s:?}");
@@ -69,8 +68,9 @@ async fn demo_imports_and_every_map_marks_every_frontier() {
     assert!(s.distances_computed > s.frontiers * 9 / 10, "{s:?}");
 
     // Real OpenEQA questions and categories.
-    let cats: Vec<String> = sqlx::query_scalar("SELECT DISTINCT category FROM episodes")
-        .fetch_all(&t.pool)
+    let cats: Vec<String> = t
+        .store
+        .raw_column("SELECT DISTINCT category FROM episodes", ())
         .await
         .unwrap();
     let known = [
@@ -84,13 +84,15 @@ async fn demo_imports_and_every_map_marks_every_frontier() {
     ];
     assert!(cats.iter().all(|c| known.contains(&c.as_str())), "{cats:?}");
 
-    let maps: Vec<(String, i64)> = sqlx::query_as(
-        "SELECT s.map_sha256, COUNT(*) FROM steps s JOIN frontiers f ON f.step_id = s.id
+    let maps: Vec<(String, i64)> = t
+        .store
+        .raw_rows(
+            "SELECT s.map_sha256, COUNT(*) FROM steps s JOIN frontiers f ON f.step_id = s.id
           GROUP BY s.id ORDER BY s.id",
-    )
-    .fetch_all(&t.pool)
-    .await
-    .unwrap();
+            (),
+        )
+        .await
+        .unwrap();
     assert_eq!(maps.len() as u64, s.steps);
     for (sha, n) in maps {
         let img = image::load_from_memory(&std::fs::read(t.data.image_path(&sha)).unwrap())
@@ -99,10 +101,7 @@ async fn demo_imports_and_every_map_marks_every_frontier() {
         assert_eq!(count_blobs(&img, MARKER_RING, 20) as i64, n, "map {sha}");
     }
     // Snapshots are real pictures of some size, with thumbnails.
-    let (w, h): (i64, i64) = sqlx::query_as(
-        "SELECT i.width, i.height FROM frontiers f JOIN images i ON i.sha256 = f.image_sha256 LIMIT 1",
-    )
-    .fetch_one(&t.pool)
+    let (w, h): (i64, i64) = t.store.raw_row("SELECT i.width, i.height FROM frontiers f JOIN images i ON i.sha256 = f.image_sha256 LIMIT 1", ())
     .await
     .unwrap();
     assert_eq!((w, h), (480, 360));

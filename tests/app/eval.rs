@@ -6,7 +6,7 @@ use ptp_calib::calib::holm::{Alpha, OnEmpty};
 use ptp_calib::calib::labelled::StepRecord;
 use ptp_calib::calib::policy::Policy;
 use ptp_calib::eval_report::{self, Inputs};
-use ptp_calib::store::{dataset, synth};
+use ptp_calib::store::synth;
 use std::collections::HashMap;
 use std::path::Path;
 use std::process::Command;
@@ -19,7 +19,7 @@ async fn store(steps: u32) -> (TestData, Vec<StepRecord>) {
         ..Default::default()
     };
     synth::generate(&t.data, &spec).await.unwrap();
-    let records = dataset::load(&t.pool).await.unwrap();
+    let records = t.store.load_dataset().await.unwrap();
     (t, records)
 }
 

@@ -7,7 +7,6 @@ use crate::helpers::{TestData, bin, fresh_data};
 use ptp_calib::calib::ecdf::Ecdf;
 use ptp_calib::calib::policy::{Label, Policy};
 use ptp_calib::export::{self, ExportError};
-use ptp_calib::store::{adjudication, dataset};
 use std::collections::HashMap;
 use std::io::Write;
 use std::path::Path;
@@ -28,13 +27,11 @@ pub type EpisodeSpec<'a> = (&'a str, Option<&'a str>, Vec<Vec<f64>>);
 
 pub async fn build_store(episodes: &[EpisodeSpec<'_>], people: &[(&str, &str)]) -> Fx {
     let t = fresh_data().await;
-    let pool = &t.pool;
-    sqlx::query("INSERT INTO images (sha256, mime, width, height, size_bytes) VALUES ('00aa', 'image/png', 1, 1, 1)")
-        .execute(pool)
+    let pool = &t.store;
+    pool.raw_execute("INSERT INTO images (sha256, mime, width, height, size_bytes) VALUES ('00aa', 'image/png', 1, 1, 1)", ())
         .await
         .unwrap();
-    let run: i64 = sqlx::query_scalar("INSERT INTO runs (name, run_json_sha256, imported_at_ms) VALUES ('run-1', '', 0) RETURNING id")
-        .fetch_one(pool)
+    let run: i64 = pool.raw_scalar("INSERT INTO runs (name, run_json_sha256, imported_at_ms) VALUES ('run-1', '', 0) RETURNING id", ())
         .await
         .unwrap();
     let mut fx = Fx {
@@ -44,42 +41,28 @@ pub async fn build_store(episodes: &[EpisodeSpec<'_>], people: &[(&str, &str)]) 
         t,
     };
     for (name, role) in people {
-        let id: i64 = sqlx::query_scalar("INSERT INTO annotators (name, role, token_sha256, created_at_ms) VALUES (?, ?, ?, 0) RETURNING id")
-            .bind(name)
-            .bind(role)
-            .bind(format!("tok-{name}"))
-            .fetch_one(&fx.t.pool)
+        let id: i64 = fx.t.store.raw_scalar("INSERT INTO annotators (name, role, token_sha256, created_at_ms) VALUES (?, ?, ?, 0) RETURNING id", (name, role, format!("tok-{name}")))
             .await
             .unwrap();
         fx.people.insert(name.to_string(), id);
     }
     for (ep, category, steps) in episodes {
-        let eid: i64 = sqlx::query_scalar("INSERT INTO episodes (run_id, episode_id, question, category, content_sha256) VALUES (?, ?, 'Where is the sink?', ?, '') RETURNING id")
-            .bind(run)
-            .bind(ep)
-            .bind(category)
-            .fetch_one(&fx.t.pool)
+        let eid: i64 = fx.t.store.raw_scalar("INSERT INTO episodes (run_id, episode_id, question, category, content_sha256) VALUES (?, ?, 'Where is the sink?', ?, '') RETURNING id", (run, ep, category))
             .await
             .unwrap();
         for (k, scores) in steps.iter().enumerate() {
-            let sid: i64 = sqlx::query_scalar(
-                "INSERT INTO steps (episode_id, step) VALUES (?, ?) RETURNING id",
-            )
-            .bind(eid)
-            .bind(k as i64)
-            .fetch_one(&fx.t.pool)
-            .await
-            .unwrap();
+            let sid: i64 =
+                fx.t.store
+                    .raw_scalar(
+                        "INSERT INTO steps (episode_id, step) VALUES (?, ?) RETURNING id",
+                        (eid, k as i64),
+                    )
+                    .await
+                    .unwrap();
             fx.steps.insert((ep.to_string(), k as i64), sid);
             for (i, s) in scores.iter().enumerate() {
                 let letter = ((b'A' + i as u8) as char).to_string();
-                let fid: i64 = sqlx::query_scalar("INSERT INTO frontiers (step_id, position, letter, image_sha256, confidence, score) VALUES (?, ?, ?, '00aa', ?, ?) RETURNING id")
-                    .bind(sid)
-                    .bind(i as i64)
-                    .bind(&letter)
-                    .bind(s)
-                    .bind(s)
-                    .fetch_one(&fx.t.pool)
+                let fid: i64 = fx.t.store.raw_scalar("INSERT INTO frontiers (step_id, position, letter, image_sha256, confidence, score) VALUES (?, ?, ?, '00aa', ?, ?) RETURNING id", (sid, i as i64, &letter, s, s))
                     .await
                     .unwrap();
                 fx.frontiers.insert((ep.to_string(), k as i64, letter), fid);
@@ -95,20 +78,13 @@ impl Fx {
     }
 
     pub async fn label(&self, ep: &str, step: i64, letter: &str, who: &str, label: &str) {
-        sqlx::query("INSERT INTO labels (frontier_id, annotator_id, label, updated_at_ms) VALUES (?, ?, ?, 0)")
-            .bind(self.fid(ep, step, letter))
-            .bind(self.people[who])
-            .bind(label)
-            .execute(&self.t.pool)
+        self.t.store.raw_execute("INSERT INTO labels (frontier_id, annotator_id, label, updated_at_ms) VALUES (?, ?, ?, 0)", (self.fid(ep, step, letter), self.people[who], label))
             .await
             .unwrap();
     }
 
     pub async fn flag(&self, ep: &str, step: i64, who: &str) {
-        sqlx::query("INSERT INTO flags (step_id, annotator_id, reason, created_at_ms) VALUES (?, ?, 'blurry', 0)")
-            .bind(self.steps[&(ep.to_string(), step)])
-            .bind(self.people[who])
-            .execute(&self.t.pool)
+        self.t.store.raw_execute("INSERT INTO flags (step_id, annotator_id, reason, created_at_ms) VALUES (?, ?, 'blurry', 0)", (self.steps[&(ep.to_string(), step)], self.people[who]))
             .await
             .unwrap();
     }
@@ -178,15 +154,10 @@ pub async fn policy_store() -> Fx {
     let judy = fx.people["judy"];
     for (l, v) in [("B", Label::Bad), ("D", Label::NotBad), ("E", Label::Bad)] {
         assert!(
-            adjudication::decide(
-                &fx.t.pool,
-                judy,
-                fx.fid("ep-a", 0, l),
-                v,
-                Some("looked twice")
-            )
-            .await
-            .unwrap()
+            fx.t.store
+                .decide(judy, fx.fid("ep-a", 0, l), v, Some("looked twice"))
+                .await
+                .unwrap()
         );
     }
     fx
@@ -239,7 +210,7 @@ async fn policies_give_different_pools_row_by_row() {
     ];
     for (policy, pool_rows, excluded_rows, (labelled, bad)) in cases {
         let out = base.path().join(policy.as_str());
-        let m = export::export(&fx.t.pool, policy, &out, false)
+        let m = export::export(&fx.t.store, policy, &out, false)
             .await
             .unwrap();
         assert_eq!(
@@ -311,41 +282,47 @@ async fn policies_give_different_pools_row_by_row() {
 #[tokio::test]
 async fn labels_sha256_covers_exactly_the_labels_used() {
     let fx = policy_store().await;
-    let steps = dataset::load(&fx.t.pool).await.unwrap();
-    let both = export::labels_sha256(&steps, Policy::Both);
-    let adj = export::labels_sha256(&steps, Policy::Adjudicated);
+    let steps = fx.t.store.load_dataset().await.unwrap();
+    let both = export::annotator_labels_sha256(&steps, Policy::Both);
+    let adj = export::annotator_labels_sha256(&steps, Policy::Adjudicated);
     assert_ne!(
         both, adj,
         "adjudications are part of the adjudicated labels"
     );
     // The flagged step's labels are not used: changing one leaves the hash alone.
-    sqlx::query("UPDATE labels SET label = 'not_bad' WHERE frontier_id = ?")
-        .bind(fx.fid("ep-b", 1, "B"))
-        .execute(&fx.t.pool)
+    fx.t.store
+        .raw_execute(
+            "UPDATE labels SET label = 'not_bad' WHERE frontier_id = ?",
+            (fx.fid("ep-b", 1, "B"),),
+        )
         .await
         .unwrap();
-    let again = dataset::load(&fx.t.pool).await.unwrap();
-    assert_eq!(export::labels_sha256(&again, Policy::Both), both);
+    let again = fx.t.store.load_dataset().await.unwrap();
+    assert_eq!(export::annotator_labels_sha256(&again, Policy::Both), both);
     // Under `both`, F (one label only) is not labelled: not part of the hash. Under `either` it is.
-    sqlx::query("UPDATE labels SET label = 'not_bad' WHERE frontier_id = ?")
-        .bind(fx.fid("ep-a", 0, "F"))
-        .execute(&fx.t.pool)
+    fx.t.store
+        .raw_execute(
+            "UPDATE labels SET label = 'not_bad' WHERE frontier_id = ?",
+            (fx.fid("ep-a", 0, "F"),),
+        )
         .await
         .unwrap();
-    let again2 = dataset::load(&fx.t.pool).await.unwrap();
-    assert_eq!(export::labels_sha256(&again2, Policy::Both), both);
+    let again2 = fx.t.store.load_dataset().await.unwrap();
+    assert_eq!(export::annotator_labels_sha256(&again2, Policy::Both), both);
     assert_ne!(
-        export::labels_sha256(&again2, Policy::Either),
-        export::labels_sha256(&steps, Policy::Either)
+        export::annotator_labels_sha256(&again2, Policy::Either),
+        export::annotator_labels_sha256(&steps, Policy::Either)
     );
     // A used label changes it.
-    sqlx::query("UPDATE labels SET label = 'not_bad' WHERE frontier_id = ?")
-        .bind(fx.fid("ep-a", 0, "C"))
-        .execute(&fx.t.pool)
+    fx.t.store
+        .raw_execute(
+            "UPDATE labels SET label = 'not_bad' WHERE frontier_id = ?",
+            (fx.fid("ep-a", 0, "C"),),
+        )
         .await
         .unwrap();
-    let again3 = dataset::load(&fx.t.pool).await.unwrap();
-    assert_ne!(export::labels_sha256(&again3, Policy::Both), both);
+    let again3 = fx.t.store.load_dataset().await.unwrap();
+    assert_ne!(export::annotator_labels_sha256(&again3, Policy::Both), both);
 
     // The documented serialisation, by hand, for `both`: every label of every frontier with
     // two or more labels in an unflagged step, sorted; F and the flagged step are left out.
@@ -367,7 +344,7 @@ async fn by_category_writes_one_artifact_per_category_with_scores() {
     let fx = policy_store().await;
     let base = tempfile::tempdir().unwrap();
     let out = base.path().join("cat");
-    let m = export::export(&fx.t.pool, Policy::Either, &out, true)
+    let m = export::export(&fx.t.store, Policy::Either, &out, true)
         .await
         .unwrap();
     let files: Vec<(&str, &str, usize)> = m
@@ -397,7 +374,7 @@ async fn svg_has_title_with_n_and_policy_and_the_dkw_band() {
     let fx = policy_store().await;
     let base = tempfile::tempdir().unwrap();
     let out = base.path().join("svg");
-    export::export(&fx.t.pool, Policy::Either, &out, false)
+    export::export(&fx.t.store, Policy::Either, &out, false)
         .await
         .unwrap();
     let svg = read(&out.join("ecdf.svg"));
@@ -500,7 +477,7 @@ async fn failed_exports_leave_no_folder() {
         empty.label("ep", 0, l, "ben", "not_bad").await;
     }
     let out = base.path().join("empty");
-    let err = export::export(&empty.t.pool, Policy::Both, &out, false)
+    let err = export::export(&empty.t.store, Policy::Both, &out, false)
         .await
         .unwrap_err();
     assert!(
@@ -538,7 +515,7 @@ async fn failed_exports_leave_no_folder() {
         only_top.label("ep", 0, l, "ana", v).await;
         only_top.label("ep", 0, l, "ben", v).await;
     }
-    let err = export::export(&only_top.t.pool, Policy::Both, &out, false)
+    let err = export::export(&only_top.t.store, Policy::Both, &out, false)
         .await
         .unwrap_err();
     assert!(
@@ -558,7 +535,7 @@ async fn failed_exports_leave_no_folder() {
     let file = base.path().join("not-a-folder");
     std::fs::write(&file, "x").unwrap();
     let out = file.join("exp");
-    let err = export::export(&fx.t.pool, Policy::Both, &out, false)
+    let err = export::export(&fx.t.store, Policy::Both, &out, false)
         .await
         .unwrap_err();
     assert!(matches!(err, ExportError::Write(_)), "{err}");
@@ -568,7 +545,7 @@ async fn failed_exports_leave_no_folder() {
     let existing = base.path().join("existing");
     std::fs::create_dir(&existing).unwrap();
     std::fs::write(existing.join("keep.txt"), "mine").unwrap();
-    let err = export::export(&fx.t.pool, Policy::Both, &existing, false)
+    let err = export::export(&fx.t.store, Policy::Both, &existing, false)
         .await
         .unwrap_err();
     assert!(matches!(err, ExportError::Exists(_)), "{err}");
@@ -576,7 +553,7 @@ async fn failed_exports_leave_no_folder() {
     assert_eq!(std::fs::read_dir(&existing).unwrap().count(), 1);
 
     // A write that fails half-way (the second file cannot be created) removes what was written.
-    let steps = dataset::load(&fx.t.pool).await.unwrap();
+    let steps = fx.t.store.load_dataset().await.unwrap();
     let mut built =
         export::build(&steps, Policy::Both, false, "2026-01-01T00:00:00Z", "t").unwrap();
     built
@@ -602,7 +579,7 @@ async fn failed_exports_leave_no_folder() {
 #[tokio::test]
 async fn build_is_deterministic_for_the_same_inputs() {
     let fx = policy_store().await;
-    let steps = dataset::load(&fx.t.pool).await.unwrap();
+    let steps = fx.t.store.load_dataset().await.unwrap();
     let a = export::build(
         &steps,
         Policy::Adjudicated,
@@ -630,7 +607,7 @@ async fn build_is_deterministic_for_the_same_inputs() {
 #[tokio::test]
 async fn precision_under_a_policy() {
     let fx = policy_store().await;
-    let p = export::store_precision(&fx.t.pool, Policy::Either, 0.02)
+    let p = export::store_precision(&fx.t.store, Policy::Either, 0.02)
         .await
         .unwrap();
     assert_eq!(p.n, 5);
@@ -642,7 +619,7 @@ async fn precision_under_a_policy() {
     assert_eq!(p.pool_per_step, Some(2.5));
     assert_eq!(p.more_steps, Some(1843));
     assert!(
-        export::store_precision(&fx.t.pool, Policy::Either, 0.0)
+        export::store_precision(&fx.t.store, Policy::Either, 0.0)
             .await
             .is_err()
     );

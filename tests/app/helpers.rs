@@ -2,29 +2,21 @@
 
 #![allow(dead_code)]
 
-use ptp_calib::store::{self, DataDir};
-use sqlx::SqlitePool;
+use ptp_calib::store::{DataDir, Role, Store};
 use std::path::PathBuf;
 
 /// A fresh data folder with a migrated database; the folder is removed when the guard drops.
 pub struct TestData {
     pub dir: tempfile::TempDir,
     pub data: DataDir,
-    pub pool: SqlitePool,
+    pub store: Store,
 }
 
 pub async fn fresh_data() -> TestData {
     let dir = tempfile::tempdir().expect("tempdir");
     let data = DataDir::new(dir.path().join("ptp-data"));
-    let pool = store::open(&data).await.expect("open store");
-    TestData { dir, data, pool }
-}
-
-impl TestData {
-    /// A plain rusqlite connection to the test database (for the hot-path store functions).
-    pub fn conn(&self) -> rusqlite::Connection {
-        ptp_calib::store::engine::connect(&self.data.db_path()).expect("connect")
-    }
+    let store = Store::open(&data).await.expect("open store");
+    TestData { dir, data, store }
 }
 
 /// A fresh data folder holding `steps` unlabelled synthetic steps of `frontiers` frontiers each.
@@ -56,12 +48,14 @@ pub async fn serve_loopback(
 }
 
 /// A new account with a browser session: its id, token and `Cookie` header value.
-pub async fn signed_in(pool: &SqlitePool, name: &str, role: &str) -> (i64, String, String) {
-    use ptp_calib::store::accounts;
-    let token = accounts::create(pool, name, role).await.unwrap();
-    let id = accounts::by_token(pool, &token).await.unwrap().unwrap().id;
-    let sid = accounts::open_session(pool, id).await.unwrap();
-    (id, token, format!("{}={sid}", ptp_calib::web::auth::COOKIE))
+pub async fn signed_in(store: &Store, name: &str, role: Role) -> (i64, String, String) {
+    let token = store.create_account(name, role).await.unwrap();
+    let (account, sid) = store.open_session(&token).await.unwrap().unwrap();
+    (
+        account.id,
+        token,
+        format!("{}={sid}", ptp_calib::web::auth::COOKIE),
+    )
 }
 
 /// The `ptp-calib` binary built for this test run.

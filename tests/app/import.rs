@@ -4,8 +4,7 @@
 use crate::helpers::{TestData, bin, fresh_data};
 use ptp_calib::images::render::{MARKER_RING, count_blobs};
 use ptp_calib::run_format::RunErrors;
-use ptp_calib::store::import::import_run;
-use ptp_calib::store::status::{Status, status};
+use ptp_calib::store::status::Status;
 use serde_json::{Value, json};
 use std::path::{Path, PathBuf};
 
@@ -151,7 +150,9 @@ fn count_files(dir: &Path) -> usize {
 }
 
 async fn problems(t: &TestData, run: &Path) -> Vec<String> {
-    let err = import_run(&t.pool, &t.data, run, false)
+    let err = t
+        .store
+        .import_run(run, false)
         .await
         .expect_err("the run must be refused");
     let errs = err
@@ -165,7 +166,7 @@ async fn good_run_is_imported_with_scores_distances_and_maps() {
     let t = fresh_data().await;
     let ep = episode("ep1");
     let run = write_run(&t.dir.path().join("run-a"), &run_json(), &[("ep1", &ep)]);
-    let s = import_run(&t.pool, &t.data, &run, false).await.unwrap();
+    let s = t.store.import_run(&run, false).await.unwrap();
     assert_eq!(
         (s.episodes_new, s.episodes_unchanged, s.steps, s.frontiers),
         (1, 0, 2, 5)
@@ -181,18 +182,15 @@ async fn good_run_is_imported_with_scores_distances_and_maps() {
     assert_eq!(s.images_deduplicated, 10 - s.images_stored);
     assert_eq!((s.distances_logged, s.distances_computed), (1, 3));
 
-    let st = status(&t.pool, 2).await.unwrap();
+    let st = t.store.status(2).await.unwrap();
     assert_eq!(
         (st.runs, st.episodes, st.steps, st.frontiers, st.images),
         (1, 1, 2, 5, s.images_stored as i64)
     );
     assert_eq!(st.steps_untouched, 2);
 
-    let rows: Vec<FrontierDb> = sqlx::query_as(
-        "SELECT s.step, f.letter, f.logit, f.confidence, f.score, f.distance_m, f.distance_source
-               FROM frontiers f JOIN steps s ON s.id = f.step_id ORDER BY s.step, f.position",
-    )
-    .fetch_all(&t.pool)
+    let rows: Vec<FrontierDb> = t.store.raw_rows("SELECT s.step, f.letter, f.logit, f.confidence, f.score, f.distance_m, f.distance_source
+               FROM frontiers f JOIN steps s ON s.id = f.step_id ORDER BY s.step, f.position", ())
     .await
     .unwrap();
     assert_eq!(rows.len(), 5);
@@ -217,11 +215,11 @@ async fn good_run_is_imported_with_scores_distances_and_maps() {
 
     // Images are content-addressed files with thumbnails; each rendered map shows one marker
     // per frontier with a cell.
-    let imgs: Vec<(String, Option<String>)> =
-        sqlx::query_as("SELECT sha256, thumb_sha256 FROM images")
-            .fetch_all(&t.pool)
-            .await
-            .unwrap();
+    let imgs: Vec<(String, Option<String>)> = t
+        .store
+        .raw_rows("SELECT sha256, thumb_sha256 FROM images", ())
+        .await
+        .unwrap();
     for (sha, thumb) in &imgs {
         let bytes = std::fs::read(t.data.image_path(sha)).unwrap();
         assert_eq!(&ptp_calib::store::import::sha256_hex(&bytes), sha);
@@ -234,11 +232,8 @@ async fn good_run_is_imported_with_scores_distances_and_maps() {
     }
     let thumbs = imgs.iter().filter(|i| i.1.is_some()).count();
     assert_eq!(thumbs, 3);
-    let maps: Vec<(String, i64)> = sqlx::query_as(
-        "SELECT s.map_sha256, COUNT(f.cell_row) FROM steps s JOIN frontiers f ON f.step_id = s.id
-          GROUP BY s.id ORDER BY s.step",
-    )
-    .fetch_all(&t.pool)
+    let maps: Vec<(String, i64)> = t.store.raw_rows("SELECT s.map_sha256, COUNT(f.cell_row) FROM steps s JOIN frontiers f ON f.step_id = s.id
+          GROUP BY s.id ORDER BY s.step", ())
     .await
     .unwrap();
     assert_eq!(maps.iter().map(|m| m.1).collect::<Vec<_>>(), [2, 2]);
@@ -248,11 +243,11 @@ async fn good_run_is_imported_with_scores_distances_and_maps() {
             .to_rgb8();
         assert_eq!(count_blobs(&img, MARKER_RING, 20) as i64, n);
     }
-    let logged: Option<String> =
-        sqlx::query_scalar("SELECT logged_map_sha256 FROM steps WHERE step = 0")
-            .fetch_one(&t.pool)
-            .await
-            .unwrap();
+    let logged: Option<String> = t
+        .store
+        .raw_scalar("SELECT logged_map_sha256 FROM steps WHERE step = 0", ())
+        .await
+        .unwrap();
     assert!(logged.is_some());
     // No staging left behind.
     assert_eq!(count_files(&t.data.root().join("staging")), 0);
@@ -484,8 +479,8 @@ async fn broken_runs_are_refused_with_their_error_and_nothing_written() {
         &run_json(),
         &[("other-ep", &other)],
     );
-    import_run(&t.pool, &t.data, &seed, false).await.unwrap();
-    let before: Status = status(&t.pool, 2).await.unwrap();
+    t.store.import_run(&seed, false).await.unwrap();
+    let before: Status = t.store.status(2).await.unwrap();
     let images_before = count_files(&t.data.root().join("images"));
     let thumbs_before = count_files(&t.data.root().join("thumbs"));
     assert!(before.frontiers > 0);
@@ -498,7 +493,7 @@ async fn broken_runs_are_refused_with_their_error_and_nothing_written() {
             "{name}: expected {expected:?} among {found:#?}"
         );
         assert_eq!(
-            status(&t.pool, 2).await.unwrap(),
+            t.store.status(2).await.unwrap(),
             before,
             "{name}: status changed"
         );
@@ -547,7 +542,7 @@ async fn every_problem_of_a_run_is_reported_not_just_the_first() {
             "episodes/ep3/episode.json: question: must not be empty",
         ]
     );
-    assert_eq!(status(&t.pool, 2).await.unwrap(), Status::default());
+    assert_eq!(t.store.status(2).await.unwrap(), Status::default());
 }
 
 #[tokio::test]
@@ -559,15 +554,15 @@ async fn importing_twice_changes_nothing() {
         &run_json(),
         &[("ep1", &a), ("ep2", &b)],
     );
-    let first = import_run(&t.pool, &t.data, &run, false).await.unwrap();
+    let first = t.store.import_run(&run, false).await.unwrap();
     assert_eq!(first.episodes_new, 2);
-    let st1 = status(&t.pool, 2).await.unwrap();
+    let st1 = t.store.status(2).await.unwrap();
     let files1 = count_files(&t.data.root().join("images"));
     // Reformatting the JSON is not a change of content.
     let pretty = std::fs::read_to_string(run.join("episodes/ep1/episode.json")).unwrap();
     let v: Value = serde_json::from_str(&pretty).unwrap();
     std::fs::write(run.join("episodes/ep1/episode.json"), v.to_string()).unwrap();
-    let second = import_run(&t.pool, &t.data, &run, false).await.unwrap();
+    let second = t.store.import_run(&run, false).await.unwrap();
     assert_eq!(
         (
             second.episodes_new,
@@ -577,7 +572,7 @@ async fn importing_twice_changes_nothing() {
         ),
         (0, 2, 0, 0)
     );
-    assert_eq!(status(&t.pool, 2).await.unwrap(), st1);
+    assert_eq!(t.store.status(2).await.unwrap(), st1);
     assert_eq!(count_files(&t.data.root().join("images")), files1);
 
     // A copy of the run under another name holds nothing new either.
@@ -586,16 +581,16 @@ async fn importing_twice_changes_nothing() {
         &run_json(),
         &[("ep1", &a), ("ep2", &b)],
     );
-    let again = import_run(&t.pool, &t.data, &copy, false).await.unwrap();
+    let again = t.store.import_run(&copy, false).await.unwrap();
     assert_eq!((again.episodes_new, again.episodes_unchanged), (0, 2));
-    assert_eq!(status(&t.pool, 2).await.unwrap(), st1);
+    assert_eq!(t.store.status(2).await.unwrap(), st1);
 
     // Adding an episode to the run imports just that one.
     let c = episode("ep3");
     write_run(&run, &run_json(), &[("ep3", &c)]);
-    let third = import_run(&t.pool, &t.data, &run, false).await.unwrap();
+    let third = t.store.import_run(&run, false).await.unwrap();
     assert_eq!((third.episodes_new, third.episodes_unchanged), (1, 2));
-    let st3 = status(&t.pool, 2).await.unwrap();
+    let st3 = t.store.status(2).await.unwrap();
     assert_eq!((st3.runs, st3.episodes, st3.steps), (1, 3, 6));
 }
 
@@ -604,8 +599,8 @@ async fn a_changed_episode_is_refused_with_what_differs() {
     let t = fresh_data().await;
     let a = episode("ep1");
     let run = write_run(&t.dir.path().join("changed"), &run_json(), &[("ep1", &a)]);
-    import_run(&t.pool, &t.data, &run, false).await.unwrap();
-    let before = status(&t.pool, 2).await.unwrap();
+    t.store.import_run(&run, false).await.unwrap();
+    let before = t.store.status(2).await.unwrap();
     let images_before = count_files(&t.data.root().join("images"));
 
     let mut changed = episode("ep1");
@@ -634,13 +629,14 @@ async fn a_changed_episode_is_refused_with_what_differs() {
         "{p}"
     );
     assert!(p.contains("step 1 frontier B image: was "), "{p}");
-    assert_eq!(status(&t.pool, 2).await.unwrap(), before);
+    assert_eq!(t.store.status(2).await.unwrap(), before);
     assert_eq!(count_files(&t.data.root().join("images")), images_before);
-    let ep4: Option<i64> = sqlx::query_scalar("SELECT id FROM episodes WHERE episode_id = 'ep4'")
-        .fetch_optional(&t.pool)
+    let ep4: Vec<i64> = t
+        .store
+        .raw_column("SELECT id FROM episodes WHERE episode_id = 'ep4'", ())
         .await
         .unwrap();
-    assert_eq!(ep4, None);
+    assert_eq!(ep4.first(), None);
 }
 
 fn cli(data: &Path, args: &[&str]) -> (i32, String, String) {
@@ -734,39 +730,34 @@ async fn status_counts_done_partial_and_untouched_steps() {
     let t = fresh_data().await;
     let a = episode("ep1");
     let run = write_run(&t.dir.path().join("st"), &run_json(), &[("ep1", &a)]);
-    import_run(&t.pool, &t.data, &run, false).await.unwrap();
+    t.store.import_run(&run, false).await.unwrap();
     for (name, role) in [
         ("ana", "annotator"),
         ("ben", "annotator"),
         ("root", "admin"),
     ] {
-        sqlx::query(
-            "INSERT INTO annotators (name, role, token_sha256, created_at_ms) VALUES (?, ?, ?, 0)",
-        )
-        .bind(name)
-        .bind(role)
-        .bind(format!("hash-{name}"))
-        .execute(&t.pool)
+        t.store.raw_execute("INSERT INTO annotators (name, role, token_sha256, created_at_ms) VALUES (?, ?, ?, 0)", (name, role, format!("hash-{name}")))
         .await
         .unwrap();
     }
     // ana labels every frontier of both steps; ben all of step 0 and one frontier of step 1.
-    sqlx::query(
-        "INSERT INTO labels (frontier_id, annotator_id, label, updated_at_ms)
+    t.store
+        .raw_execute(
+            "INSERT INTO labels (frontier_id, annotator_id, label, updated_at_ms)
          SELECT f.id, a.id, 'bad', 0 FROM frontiers f JOIN steps s ON s.id = f.step_id, annotators a
           WHERE a.name = 'ana' OR (a.name = 'ben' AND (s.step = 0 OR f.position = 0))",
-    )
-    .execute(&t.pool)
-    .await
-    .unwrap();
-    let st = status(&t.pool, 2).await.unwrap();
+            (),
+        )
+        .await
+        .unwrap();
+    let st = t.store.status(2).await.unwrap();
     assert_eq!(st.annotators, 2);
     assert_eq!(st.labels, 5 + 3);
     assert_eq!(
         (st.steps_done, st.steps_partial, st.steps_untouched),
         (1, 1, 0)
     );
-    let st1 = status(&t.pool, 1).await.unwrap();
+    let st1 = t.store.status(1).await.unwrap();
     assert_eq!(
         (st1.steps_done, st1.steps_partial, st1.steps_untouched),
         (2, 0, 0)

@@ -2,7 +2,7 @@
 
 use crate::export::{Fx, build_store, policy_store};
 use crate::helpers::bin;
-use ptp_calib::store::labels_csv::{self, ImportError};
+use ptp_calib::store::labels_csv::ImportError;
 use std::process::Command;
 
 const HEADER: &str = "episode_id,step,frontier,annotator,label\n";
@@ -32,21 +32,23 @@ async fn blank_store() -> Fx {
 }
 
 async fn counts(fx: &Fx) -> (i64, i64) {
-    let labels: i64 = sqlx::query_scalar("SELECT COUNT(*) FROM labels")
-        .fetch_one(&fx.t.pool)
-        .await
-        .unwrap();
-    let history: i64 = sqlx::query_scalar("SELECT COUNT(*) FROM label_history")
-        .fetch_one(&fx.t.pool)
-        .await
-        .unwrap();
+    let labels: i64 =
+        fx.t.store
+            .raw_scalar("SELECT COUNT(*) FROM labels", ())
+            .await
+            .unwrap();
+    let history: i64 =
+        fx.t.store
+            .raw_scalar("SELECT COUNT(*) FROM label_history", ())
+            .await
+            .unwrap();
     (labels, history)
 }
 
 #[tokio::test]
 async fn export_import_round_trip_and_history() {
     let src = policy_store().await;
-    let (csv, rows) = labels_csv::export_csv(&src.t.pool).await.unwrap();
+    let (csv, rows) = src.t.store.labels_csv().await.unwrap();
     assert_eq!(rows, 21);
     let text = String::from_utf8(csv.clone()).unwrap();
     // Sorted by episode, step, frontier position, annotator.
@@ -60,17 +62,21 @@ async fn export_import_round_trip_and_history() {
     assert_eq!(lines.len(), 22);
 
     let dst = blank_store().await;
-    let s = labels_csv::import(&dst.t.pool, &csv).await.unwrap();
+    let s = dst.t.store.import_labels(&csv).await.unwrap();
     assert_eq!((s.rows, s.inserted, s.changed, s.unchanged), (21, 21, 0, 0));
     // ben has no label for ep-a/0/F: that step stays partial for ben.
     assert_eq!(s.partial_steps, 1);
-    let (again, _) = labels_csv::export_csv(&dst.t.pool).await.unwrap();
+    let (again, _) = dst.t.store.labels_csv().await.unwrap();
     assert_eq!(again, csv, "export → import → export is the identity");
-    let sources: Vec<(String, Option<String>, String)> =
-        sqlx::query_as("SELECT source, old_label, new_label FROM label_history ORDER BY id")
-            .fetch_all(&dst.t.pool)
-            .await
-            .unwrap();
+    let sources: Vec<(String, Option<String>, String)> = dst
+        .t
+        .store
+        .raw_rows(
+            "SELECT source, old_label, new_label FROM label_history ORDER BY id",
+            (),
+        )
+        .await
+        .unwrap();
     assert_eq!(sources.len(), 21);
     assert!(
         sources
@@ -79,23 +85,24 @@ async fn export_import_round_trip_and_history() {
     );
 
     // Importing the same file again changes nothing and writes no history.
-    let s = labels_csv::import(&dst.t.pool, &csv).await.unwrap();
+    let s = dst.t.store.import_labels(&csv).await.unwrap();
     assert_eq!((s.inserted, s.changed, s.unchanged), (0, 0, 21));
     assert_eq!(counts(&dst).await, (21, 21));
 
     // One changed label: one update, one history row with old and new.
     let changed = text.replace("ep-a,0,C,ben,bad", "ep-a,0,C,ben,not_bad");
-    let s = labels_csv::import(&dst.t.pool, changed.as_bytes())
-        .await
-        .unwrap();
+    let s = dst.t.store.import_labels(changed.as_bytes()).await.unwrap();
     assert_eq!((s.inserted, s.changed, s.unchanged), (0, 1, 20));
     assert_eq!(counts(&dst).await, (21, 22));
-    let last: (String, Option<String>, String) = sqlx::query_as(
-        "SELECT source, old_label, new_label FROM label_history ORDER BY id DESC LIMIT 1",
-    )
-    .fetch_one(&dst.t.pool)
-    .await
-    .unwrap();
+    let last: (String, Option<String>, String) = dst
+        .t
+        .store
+        .raw_row(
+            "SELECT source, old_label, new_label FROM label_history ORDER BY id DESC LIMIT 1",
+            (),
+        )
+        .await
+        .unwrap();
     assert_eq!(
         last,
         ("import".into(), Some("bad".into()), "not_bad".into())
@@ -106,11 +113,9 @@ async fn export_import_round_trip_and_history() {
 async fn columns_in_any_order_bom_crlf_and_spaces_are_accepted() {
     let fx = blank_store().await;
     let text = "\u{feff}label,annotator,frontier,step,episode_id\r\nbad , ana,A,0,ep-a\r\nnot_bad,ben,A,0,ep-a\r\n";
-    let s = labels_csv::import(&fx.t.pool, text.as_bytes())
-        .await
-        .unwrap();
+    let s = fx.t.store.import_labels(text.as_bytes()).await.unwrap();
     assert_eq!(s.inserted, 2);
-    let (csv, _) = labels_csv::export_csv(&fx.t.pool).await.unwrap();
+    let (csv, _) = fx.t.store.labels_csv().await.unwrap();
     assert_eq!(
         String::from_utf8(csv).unwrap(),
         format!("{HEADER}ep-a,0,A,ana,bad\nep-a,0,A,ben,not_bad\n")
@@ -122,9 +127,7 @@ async fn columns_in_any_order_bom_crlf_and_spaces_are_accepted() {
 async fn refused(fx: &Fx, body: &str, line: u64, needle: &str) {
     let text = format!("{HEADER}ep-a,0,A,ana,bad\n{body}");
     let before = counts(fx).await;
-    let err = labels_csv::import(&fx.t.pool, text.as_bytes())
-        .await
-        .unwrap_err();
+    let err = fx.t.store.import_labels(text.as_bytes()).await.unwrap_err();
     let ImportError::Invalid(problems) = &err else {
         panic!("{body:?}: expected a validation error, got {err}");
     };
@@ -232,9 +235,7 @@ async fn bad_headers_and_empty_files_are_refused() {
         ),
     ];
     for (text, needle) in cases {
-        let err = labels_csv::import(&fx.t.pool, text.as_bytes())
-            .await
-            .unwrap_err();
+        let err = fx.t.store.import_labels(text.as_bytes()).await.unwrap_err();
         let msg = err.to_string();
         assert!(
             msg.contains("line 1: ") && msg.contains(needle),
@@ -242,9 +243,7 @@ async fn bad_headers_and_empty_files_are_refused() {
         );
     }
     // A header alone is a valid, empty import.
-    let s = labels_csv::import(&fx.t.pool, HEADER.as_bytes())
-        .await
-        .unwrap();
+    let s = fx.t.store.import_labels(HEADER.as_bytes()).await.unwrap();
     assert_eq!(s.rows, 0);
 }
 
@@ -252,9 +251,7 @@ async fn bad_headers_and_empty_files_are_refused() {
 async fn every_problem_is_listed_in_line_order() {
     let fx = blank_store().await;
     let text = format!("{HEADER}ep-a,0,A,ana,maybe\nep-q,0,A,ana,bad\nep-a,0,A,nobody,bad\n");
-    let err = labels_csv::import(&fx.t.pool, text.as_bytes())
-        .await
-        .unwrap_err();
+    let err = fx.t.store.import_labels(text.as_bytes()).await.unwrap_err();
     let ImportError::Invalid(p) = err else {
         panic!("expected Invalid")
     };

@@ -7,7 +7,6 @@ mod concurrency;
 mod demo;
 mod eval;
 mod export;
-mod group_commit;
 mod helpers;
 mod import;
 mod labels_csv;

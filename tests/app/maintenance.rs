@@ -1,7 +1,7 @@
 //! `backup`, `restore` and `check` (issue 7).
 
 use crate::helpers::{bin, fresh_data};
-use ptp_calib::store::{self, DataDir, backup, dataset, synth};
+use ptp_calib::store::{DataDir, Store, synth};
 use std::process::Command;
 
 #[tokio::test]
@@ -17,24 +17,24 @@ async fn backup_restore_round_trip_and_check() {
     )
     .await
     .unwrap();
-    assert!(backup::check(&t.pool, &t.data).await.unwrap().is_empty());
+    assert!(t.store.check().await.unwrap().is_empty());
     let out = t.dir.path().join("backup-1");
-    let m = backup::backup(&t.pool, &t.data, &out).await.unwrap();
+    let m = t.store.backup(&out).await.unwrap();
     assert!(m.files.contains_key("ptp.sqlite"));
     assert!(m.files.keys().any(|k| k.starts_with("images/")));
     // A second backup into the same folder is refused.
-    assert!(backup::backup(&t.pool, &t.data, &out).await.is_err());
+    assert!(t.store.backup(&out).await.is_err());
 
     let restored = DataDir::new(t.dir.path().join("restored"));
-    backup::restore(&out, &restored).await.unwrap();
-    let pool2 = store::open(&restored).await.unwrap();
+    Store::restore(&out, &restored).await.unwrap();
+    let pool2 = Store::open(&restored).await.unwrap();
     assert_eq!(
-        dataset::load(&t.pool).await.unwrap(),
-        dataset::load(&pool2).await.unwrap()
+        t.store.load_dataset().await.unwrap(),
+        pool2.load_dataset().await.unwrap()
     );
-    assert!(backup::check(&pool2, &restored).await.unwrap().is_empty());
+    assert!(pool2.check().await.unwrap().is_empty());
     // Restoring over a non-empty folder is refused.
-    let err = backup::restore(&out, &restored)
+    let err = Store::restore(&out, &restored)
         .await
         .unwrap_err()
         .to_string();
@@ -50,10 +50,7 @@ async fn backup_restore_round_trip_and_check() {
         .clone();
     std::fs::write(out.join(&img), b"garbage").unwrap();
     let target = DataDir::new(t.dir.path().join("from-damaged"));
-    let err = backup::restore(&out, &target)
-        .await
-        .unwrap_err()
-        .to_string();
+    let err = Store::restore(&out, &target).await.unwrap_err().to_string();
     assert!(err.contains("does not match the manifest"), "{err}");
     assert!(!target.root().exists());
 }
@@ -71,16 +68,17 @@ async fn check_reports_damaged_and_missing_images() {
     )
     .await
     .unwrap();
-    let (sha,): (String,) = sqlx::query_as("SELECT sha256 FROM images LIMIT 1")
-        .fetch_one(&t.pool)
+    let (sha,): (String,) = t
+        .store
+        .raw_row("SELECT sha256 FROM images LIMIT 1", ())
         .await
         .unwrap();
     std::fs::write(t.data.image_path(&sha), b"not the image").unwrap();
     std::fs::remove_file(t.data.thumb_path(&sha)).unwrap();
-    let problems = backup::check(&t.pool, &t.data).await.unwrap();
+    let problems = t.store.check().await.unwrap();
     let kinds: Vec<&str> = problems.iter().map(|p| p.kind.as_str()).collect();
     assert_eq!(kinds, vec!["image_hash", "thumb_missing"]);
-    t.pool.close().await;
+    t.store.close().await;
     let out = Command::new(bin())
         .arg("--data")
         .arg(t.data.root())

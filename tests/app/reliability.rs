@@ -5,7 +5,7 @@
 //! prints after the tests.
 
 use crate::helpers::{bin, fresh_data};
-use ptp_calib::store::{self, DataDir, synth};
+use ptp_calib::store::{DataDir, Store, synth};
 use std::collections::{BTreeSet, HashMap};
 use std::io::{BufRead, BufReader};
 use std::path::Path;
@@ -139,7 +139,7 @@ async fn synthetic_store(steps: u32, frontiers: u32) -> (tempfile::TempDir, Data
     synth::generate(&t.data, &spec)
         .await
         .expect("synthetic store");
-    t.pool.close().await;
+    t.store.close().await;
     (t.dir, t.data)
 }
 
@@ -232,11 +232,8 @@ async fn annotate_loop(
 
 /// Reads the database directly: (step id, annotator name) → frontier letters labelled bad.
 async fn labels_in_db(data: &DataDir) -> HashMap<(i64, String), BTreeSet<String>> {
-    let pool = store::open(data).await.unwrap();
-    let rows: Vec<(i64, String, String, String)> = sqlx::query_as(
-        "SELECT f.step_id, a.name, f.letter, l.label FROM labels l JOIN frontiers f ON f.id = l.frontier_id JOIN annotators a ON a.id = l.annotator_id",
-    )
-    .fetch_all(&pool)
+    let pool = Store::open(data).await.unwrap();
+    let rows: Vec<(i64, String, String, String)> = pool.raw_rows("SELECT f.step_id, a.name, f.letter, l.label FROM labels l JOIN frontiers f ON f.id = l.frontier_id JOIN annotators a ON a.id = l.annotator_id", ())
     .await
     .unwrap();
     pool.close().await;
@@ -335,9 +332,9 @@ async fn sixty_four_clients_on_a_few_steps() {
     let put_acks = Arc::new(std::sync::atomic::AtomicU64::new(0));
     let acked: Arc<Mutex<Acked>> = Arc::new(Mutex::new(HashMap::new()));
     let step_ids: Vec<i64> = {
-        let pool = store::open(&data).await.unwrap();
-        let ids: Vec<(i64,)> = sqlx::query_as("SELECT id FROM steps ORDER BY id")
-            .fetch_all(&pool)
+        let pool = Store::open(&data).await.unwrap();
+        let ids: Vec<(i64,)> = pool
+            .raw_rows("SELECT id FROM steps ORDER BY id", ())
             .await
             .unwrap();
         pool.close().await;
@@ -430,9 +427,8 @@ async fn sixty_four_clients_on_a_few_steps() {
         *per_step.entry(*step).or_default() += 1;
     }
     let over = per_step.values().filter(|n| **n > 2).count();
-    let pool = store::open(&data).await.unwrap();
-    let dup: i64 = sqlx::query_scalar("SELECT COUNT(*) FROM (SELECT frontier_id, annotator_id FROM labels GROUP BY 1, 2 HAVING COUNT(*) > 1)")
-        .fetch_one(&pool)
+    let pool = Store::open(&data).await.unwrap();
+    let dup: i64 = pool.raw_scalar("SELECT COUNT(*) FROM (SELECT frontier_id, annotator_id FROM labels GROUP BY 1, 2 HAVING COUNT(*) > 1)", ())
         .await
         .unwrap();
     pool.close().await;
@@ -510,9 +506,8 @@ fn status(data: &DataDir) -> serde_json::Value {
 async fn abuse_over_loopback() {
     let (_dir, data) = synthetic_store(4, 3).await;
     {
-        let pool = store::open(&data).await.unwrap();
-        sqlx::query("UPDATE episodes SET question = '<script>alert(1)</script><img src=x onerror=alert(2)> where?'")
-            .execute(&pool)
+        let pool = Store::open(&data).await.unwrap();
+        pool.raw_execute("UPDATE episodes SET question = '<script>alert(1)</script><img src=x onerror=alert(2)> where?'", ())
             .await
             .unwrap();
         pool.close().await;

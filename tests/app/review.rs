@@ -10,9 +10,9 @@ use ptp_calib::calib::agreement::{AgreementOptions, agreement, disagreements};
 use ptp_calib::calib::ecdf::{dkw_epsilon, dkw_n_for};
 use ptp_calib::calib::policy::Policy;
 use ptp_calib::export::policy_precision;
+use ptp_calib::store::Role;
 use ptp_calib::store::synth::{SynthSpec, generate};
-use ptp_calib::store::{accounts, dataset};
-use ptp_calib::web::review::ExportsDir;
+use ptp_calib::web::calibration::ExportsDir;
 use ptp_calib::web::{self, AppState};
 use std::path::PathBuf;
 use tower::ServiceExt;
@@ -53,14 +53,14 @@ async fn app(steps: u32, labelled: bool) -> App {
     .await
     .expect("synth");
     let exports = t.dir.path().join("exports");
-    let router = web::router(AppState::new(t.pool.clone(), t.data.clone(), 2, None).unwrap())
+    let router = web::router(AppState::new(t.store.clone(), 2, None))
         .layer(Extension(ExportsDir(exports.clone())));
     App { t, router, exports }
 }
 
 impl App {
-    async fn user(&self, name: &str, role: &str) -> User {
-        let (id, _, cookie) = signed_in(&self.t.pool, name, role).await;
+    async fn user(&self, name: &str, role: Role) -> User {
+        let (id, _, cookie) = signed_in(&self.t.store, name, role).await;
         User { id, cookie }
     }
 
@@ -108,10 +108,7 @@ impl App {
     }
 
     async fn count(&self, sql: &'static str) -> i64 {
-        sqlx::query_scalar(sql)
-            .fetch_one(&self.t.pool)
-            .await
-            .unwrap()
+        self.t.store.raw_scalar(sql, ()).await.unwrap()
     }
 }
 
@@ -171,7 +168,7 @@ async fn review_routes_without_session_redirect_to_login() {
 #[tokio::test]
 async fn wrong_roles_get_403() {
     let app = app(8, true).await;
-    let ana = app.user("ann", "annotator").await;
+    let ana = app.user("ann", Role::Annotator).await;
     for path in GET_ROUTES {
         assert_eq!(
             app.page(path, &ana).await.0,
@@ -189,7 +186,7 @@ async fn wrong_roles_get_403() {
         .await;
     assert_eq!(s, StatusCode::FORBIDDEN);
     // Adjudicators review but do not export.
-    let judge = app.user("judge", "adjudicator").await;
+    let judge = app.user("judge", Role::Adjudicator).await;
     for path in ["/agreement", "/adjudicate", "/adjudicate/steps/1"] {
         assert_eq!(app.page(path, &judge).await.0, StatusCode::OK, "{path}");
     }
@@ -209,7 +206,7 @@ async fn wrong_roles_get_403() {
     let (_, body) = app.page("/agreement", &judge).await;
     assert!(body.contains("href=\"/adjudicate\""));
     assert!(!body.contains("href=\"/calibration\""));
-    let admin = app.user("root", "admin").await;
+    let admin = app.user("root", Role::Admin).await;
     let (_, body) = app.page("/agreement", &admin).await;
     assert!(body.contains("href=\"/calibration\""));
 }
@@ -218,14 +215,16 @@ async fn wrong_roles_get_403() {
 async fn agreement_page_shows_the_cores_figures() {
     let app = app(40, true).await;
     // Flag one step: it leaves agreement and the disagreement list.
-    sqlx::query(
-        "INSERT INTO flags (step_id, annotator_id, reason, created_at_ms)
+    app.t
+        .store
+        .raw_execute(
+            "INSERT INTO flags (step_id, annotator_id, reason, created_at_ms)
          SELECT 2, id, 'broken images', 0 FROM annotators WHERE name = 'ana'",
-    )
-    .execute(&app.t.pool)
-    .await
-    .unwrap();
-    let steps = dataset::load(&app.t.pool).await.unwrap();
+            (),
+        )
+        .await
+        .unwrap();
+    let steps = app.t.store.load_dataset().await.unwrap();
     let report = agreement(&steps, &AgreementOptions::default());
     let dis = disagreements(&steps);
     assert!(
@@ -233,7 +232,7 @@ async fn agreement_page_shows_the_cores_figures() {
         "the synthetic store should have disagreements"
     );
     assert_eq!(report.flagged_steps, 1);
-    for role in ["adjudicator", "admin"] {
+    for role in [Role::Adjudicator, Role::Admin] {
         let u = app.user(&format!("u-{role}"), role).await;
         let (s, body) = app.page("/agreement", &u).await;
         assert_eq!(s, StatusCode::OK, "{role}");
@@ -314,12 +313,12 @@ async fn agreement_page_with_three_annotators_lists_every_pair() {
          FROM labels l JOIN annotators a ON a.id = l.annotator_id
          WHERE a.name = 'ana' AND l.frontier_id IN (SELECT id FROM frontiers WHERE step_id <= 6)",
     ] {
-        sqlx::query(sql).execute(&app.t.pool).await.unwrap();
+        app.t.store.raw_execute(sql, ()).await.unwrap();
     }
-    let steps = dataset::load(&app.t.pool).await.unwrap();
+    let steps = app.t.store.load_dataset().await.unwrap();
     let report = agreement(&steps, &AgreementOptions::default());
     assert_eq!(report.pairs.len(), 3);
-    let judge = app.user("judge", "adjudicator").await;
+    let judge = app.user("judge", Role::Adjudicator).await;
     let (s, body) = app.page("/agreement", &judge).await;
     assert_eq!(s, StatusCode::OK);
     assert_eq!(text_of(&body, "all-annotators"), "ana, ben, cy");
@@ -339,7 +338,7 @@ async fn agreement_page_with_three_annotators_lists_every_pair() {
 #[tokio::test]
 async fn agreement_page_with_no_labels_says_undefined() {
     let app = app(4, false).await;
-    let judge = app.user("judge", "adjudicator").await;
+    let judge = app.user("judge", Role::Adjudicator).await;
     let (s, body) = app.page("/agreement", &judge).await;
     assert_eq!(s, StatusCode::OK);
     assert_eq!(text_of(&body, "kappa"), "undefined");
@@ -350,8 +349,8 @@ async fn agreement_page_with_no_labels_says_undefined() {
 #[tokio::test]
 async fn adjudication_queue_view_and_decisions() {
     let app = app(24, true).await;
-    let judge = app.user("judge", "adjudicator").await;
-    let steps = dataset::load(&app.t.pool).await.unwrap();
+    let judge = app.user("judge", Role::Adjudicator).await;
+    let steps = app.t.store.load_dataset().await.unwrap();
     let dis = disagreements(&steps);
     let d = &dis[0];
     let step = steps.iter().find(|s| s.step_id == d.step_id).unwrap();
@@ -362,8 +361,12 @@ async fn adjudication_queue_view_and_decisions() {
         .map(|f| f.frontier_id);
 
     // The queue lists the step; HTML in the question is text.
-    sqlx::query("UPDATE episodes SET question = '<script>alert(1)</script> where?'")
-        .execute(&app.t.pool)
+    app.t
+        .store
+        .raw_execute(
+            "UPDATE episodes SET question = '<script>alert(1)</script> where?'",
+            (),
+        )
         .await
         .unwrap();
     let (s, body) = app.page("/adjudicate", &judge).await;
@@ -398,13 +401,15 @@ async fn adjudication_queue_view_and_decisions() {
     let (s, h, _) = app.post(&path, Some(&judge), &form, Some(ORIGIN)).await;
     assert_eq!(s, StatusCode::SEE_OTHER);
     assert_eq!(h[header::LOCATION], format!("{path}?saved=1"));
-    let row: (String, i64, Option<String>) = sqlx::query_as(
-        "SELECT label, adjudicator_id, note FROM adjudications WHERE frontier_id = ?",
-    )
-    .bind(d.frontier_id)
-    .fetch_one(&app.t.pool)
-    .await
-    .unwrap();
+    let row: (String, i64, Option<String>) = app
+        .t
+        .store
+        .raw_row(
+            "SELECT label, adjudicator_id, note FROM adjudications WHERE frontier_id = ?",
+            (d.frontier_id,),
+        )
+        .await
+        .unwrap();
     assert_eq!(
         row,
         (
@@ -489,7 +494,7 @@ async fn adjudication_queue_view_and_decisions() {
 
     // Deciding every disputed frontier of the step takes it out of the queue; "save & next"
     // goes on to another queued step; an admin may adjudicate too.
-    let admin = app.user("root", "admin").await;
+    let admin = app.user("root", Role::Admin).await;
     let all: Vec<String> = dis
         .iter()
         .filter(|o| o.step_id == d.step_id)
@@ -515,7 +520,7 @@ async fn adjudication_queue_view_and_decisions() {
 #[tokio::test]
 async fn export_button_writes_the_folder_once() {
     let app = app(40, true).await;
-    let admin = app.user("root", "admin").await;
+    let admin = app.user("root", Role::Admin).await;
     let (s, _, body) = app
         .post(
             "/calibration/export",
@@ -597,7 +602,7 @@ async fn export_button_writes_the_folder_once() {
 #[tokio::test]
 async fn export_of_an_empty_pool_is_422_and_leaves_nothing() {
     let app = app(4, false).await;
-    let admin = app.user("root", "admin").await;
+    let admin = app.user("root", Role::Admin).await;
     let (s, _, body) = app
         .post(
             "/calibration/export",
@@ -618,8 +623,8 @@ async fn export_of_an_empty_pool_is_422_and_leaves_nothing() {
 #[tokio::test]
 async fn calibration_figures_match_dkw() {
     let app = app(40, true).await;
-    let admin = app.user("root", "admin").await;
-    let steps = dataset::load(&app.t.pool).await.unwrap();
+    let admin = app.user("root", Role::Admin).await;
+    let steps = app.t.store.load_dataset().await.unwrap();
     for (policy, name, target) in [
         (Policy::Both, "both", 0.02),
         (Policy::Either, "either", 0.05),
@@ -711,12 +716,15 @@ mod browser {
     async fn adjudicate_by_keyboard_and_live_calibration() {
         let Some(driver) = driver() else { return };
         let app = app(24, true).await;
-        let token = accounts::create(&app.t.pool, "root", "admin")
+        let token = app
+            .t
+            .store
+            .create_account("root", Role::Admin)
             .await
             .unwrap();
         let (base, server) = serve_loopback(app.router.clone()).await;
 
-        let steps = dataset::load(&app.t.pool).await.unwrap();
+        let steps = app.t.store.load_dataset().await.unwrap();
         let dis = disagreements(&steps);
         let d = &dis[0];
         let disputed: Vec<_> = dis.iter().filter(|o| o.step_id == d.step_id).collect();
@@ -746,12 +754,15 @@ mod browser {
         );
         press(&c, &[Key::Enter.into()]).await;
         wait_for(&c, "the next page", |s| s["path"] != path.as_str()).await;
-        let label: String =
-            sqlx::query_scalar("SELECT label FROM adjudications WHERE frontier_id = ?")
-                .bind(disputed[0].frontier_id)
-                .fetch_one(&app.t.pool)
-                .await
-                .unwrap();
+        let label: String = app
+            .t
+            .store
+            .raw_scalar(
+                "SELECT label FROM adjudications WHERE frontier_id = ?",
+                (disputed[0].frontier_id,),
+            )
+            .await
+            .unwrap();
         assert_eq!(label, "not_bad");
 
         // The calibration figures follow the form without a reload.
@@ -767,7 +778,7 @@ mod browser {
         )
         .await
         .unwrap();
-        let steps = dataset::load(&app.t.pool).await.unwrap();
+        let steps = app.t.store.load_dataset().await.unwrap();
         let want = policy_precision(&steps, Policy::Either, 0.05).unwrap();
         let s = wait_for(&c, "live figures for either / 0.05", |s| {
             s["n_needed"].as_str() == Some(dkw_n_for(0.05).to_string().as_str())

@@ -3,7 +3,7 @@
 use crate::helpers::fresh_data;
 use ptp_calib::calib::labelled::policy_pool;
 use ptp_calib::calib::policy::{Label, Policy};
-use ptp_calib::store::{dataset, synth};
+use ptp_calib::store::synth;
 
 #[tokio::test]
 async fn synthetic_store_loads_back_whole() {
@@ -14,7 +14,7 @@ async fn synthetic_store_loads_back_whole() {
         ..Default::default()
     };
     synth::generate(&t.data, &spec).await.unwrap();
-    let steps = dataset::load(&t.pool).await.unwrap();
+    let steps = t.store.load_dataset().await.unwrap();
     assert_eq!(steps.len(), 20);
     assert!(steps.iter().all(|s| s.frontiers.len() == 5));
     for s in &steps {
@@ -30,25 +30,20 @@ async fn synthetic_store_loads_back_whole() {
     }
     // Flag one step: the loader marks it.
     let sid = steps[3].step_id;
-    let aid: i64 = sqlx::query_scalar("SELECT id FROM annotators WHERE name = 'ana'")
-        .fetch_one(&t.pool)
+    let aid: i64 = t
+        .store
+        .raw_scalar("SELECT id FROM annotators WHERE name = 'ana'", ())
         .await
         .unwrap();
-    sqlx::query("INSERT INTO flags (step_id, annotator_id, reason, created_at_ms) VALUES (?, ?, 'broken', 0)")
-        .bind(sid)
-        .bind(aid)
-        .execute(&t.pool)
+    t.store.raw_execute("INSERT INTO flags (step_id, annotator_id, reason, created_at_ms) VALUES (?, ?, 'broken', 0)", (sid, aid))
         .await
         .unwrap();
     let fid = steps[0].frontiers[0].frontier_id;
-    sqlx::query("INSERT INTO adjudications (frontier_id, adjudicator_id, label, decided_at_ms) VALUES (?, ?, 'bad', 0)")
-        .bind(fid)
-        .bind(aid)
-        .execute(&t.pool)
+    t.store.raw_execute("INSERT INTO adjudications (frontier_id, adjudicator_id, label, decided_at_ms) VALUES (?, ?, 'bad', 0)", (fid, aid))
         .await
         .unwrap();
     let before = policy_pool(&steps, Policy::Both);
-    let again = dataset::load(&t.pool).await.unwrap();
+    let again = t.store.load_dataset().await.unwrap();
     let after = policy_pool(&again, Policy::Both);
     assert_eq!(after.flagged_steps, 1);
     assert_eq!(after.labelled, before.labelled - 5);

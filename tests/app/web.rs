@@ -6,7 +6,7 @@ use axum::Router;
 use axum::body::Body;
 use axum::http::{Request, StatusCode, header};
 use ptp_calib::calib::ecdf::Ecdf;
-use ptp_calib::store::accounts;
+use ptp_calib::store::Role;
 use ptp_calib::store::synth::{SynthSpec, generate};
 use ptp_calib::web::{self, AppState};
 use serde_json::{Value, json};
@@ -27,14 +27,13 @@ pub struct User {
 /// A store of `steps` synthetic steps with 3 frontiers each and no labels.
 pub async fn app_with(steps: u32, per_step: u32, ecdf: Option<Ecdf>) -> App {
     let t = unlabelled_store(steps, 3, 3).await;
-    let router =
-        web::router(AppState::new(t.pool.clone(), t.data.clone(), per_step, ecdf).expect("engine"));
+    let router = web::router(AppState::new(t.store.clone(), per_step, ecdf));
     App { t, router }
 }
 
 impl App {
-    pub async fn user(&self, name: &str, role: &str) -> User {
-        let (id, token, cookie) = signed_in(&self.t.pool, name, role).await;
+    pub async fn user(&self, name: &str, role: Role) -> User {
+        let (id, token, cookie) = signed_in(&self.t.store, name, role).await;
         User { id, token, cookie }
     }
 
@@ -142,10 +141,7 @@ impl App {
     }
 
     pub async fn count(&self, sql: &'static str) -> i64 {
-        sqlx::query_scalar(sql)
-            .fetch_one(&self.t.pool)
-            .await
-            .unwrap()
+        self.t.store.raw_scalar(sql, ()).await.unwrap()
     }
 }
 
@@ -212,8 +208,8 @@ async fn api_without_valid_token_is_401_json() {
 #[tokio::test]
 async fn wrong_role_is_403() {
     let app = app_with(2, 2, None).await;
-    let ana = app.user("ana", "annotator").await;
-    let admin = app.user("root", "admin").await;
+    let ana = app.user("ana", Role::Annotator).await;
+    let admin = app.user("root", Role::Admin).await;
     assert_eq!(app.page("/progress", &ana).await.0, StatusCode::FORBIDDEN);
     assert_eq!(app.page("/progress", &admin).await.0, StatusCode::OK);
     assert_eq!(app.page("/steps/1", &admin).await.0, StatusCode::FORBIDDEN);
@@ -235,14 +231,17 @@ async fn wrong_role_is_403() {
         StatusCode::OK
     );
     // An adjudicator labels like an annotator.
-    let adj = app.user("judge", "adjudicator").await;
+    let adj = app.user("judge", Role::Adjudicator).await;
     assert!(app.next(&adj).await.is_some());
 }
 
 #[tokio::test]
 async fn login_link_sets_a_strict_httponly_cookie_storing_only_a_hash() {
     let app = app_with(2, 2, None).await;
-    let token = accounts::create(&app.t.pool, "ana", "annotator")
+    let token = app
+        .t
+        .store
+        .create_account("ana", Role::Annotator)
         .await
         .unwrap();
     let (s, h, body) = app.open_login_link(&token).await;
@@ -254,13 +253,17 @@ async fn login_link_sets_a_strict_httponly_cookie_storing_only_a_hash() {
     assert!(!cookie.contains("Secure"), "plain HTTP: {cookie}");
     let pair = cookie.split(';').next().unwrap().to_string();
     let sid = pair.split_once('=').unwrap().1.to_string();
-    let stored: Vec<String> = sqlx::query_scalar("SELECT id_sha256 FROM sessions")
-        .fetch_all(&app.t.pool)
+    let stored: Vec<String> = app
+        .t
+        .store
+        .raw_column("SELECT id_sha256 FROM sessions", ())
         .await
         .unwrap();
     assert_eq!(stored, vec![hex::encode(Sha256::digest(sid.as_bytes()))]);
-    let tokens: Vec<String> = sqlx::query_scalar("SELECT token_sha256 FROM annotators")
-        .fetch_all(&app.t.pool)
+    let tokens: Vec<String> = app
+        .t
+        .store
+        .raw_column("SELECT token_sha256 FROM annotators", ())
         .await
         .unwrap();
     assert!(!tokens.contains(&token));
@@ -290,7 +293,10 @@ async fn login_link_sets_a_strict_httponly_cookie_storing_only_a_hash() {
 #[tokio::test]
 async fn pasted_token_login_needs_same_origin_and_logout_ends_the_session() {
     let app = app_with(2, 2, None).await;
-    let token = accounts::create(&app.t.pool, "ana", "annotator")
+    let token = app
+        .t
+        .store
+        .create_account("ana", Role::Annotator)
         .await
         .unwrap();
     let post = |origin: Option<&'static str>, body: String| {
@@ -350,10 +356,10 @@ async fn pasted_token_login_needs_same_origin_and_logout_ends_the_session() {
 #[tokio::test]
 async fn revoked_token_and_sessions_stop_at_once() {
     let app = app_with(2, 2, None).await;
-    let ana = app.user("ana", "annotator").await;
+    let ana = app.user("ana", Role::Annotator).await;
     assert!(app.next(&ana).await.is_some());
     assert_eq!(app.page("/mine", &ana).await.0, StatusCode::OK);
-    accounts::revoke(&app.t.pool, "ana").await.unwrap();
+    app.t.store.revoke_account("ana").await.unwrap();
     assert_eq!(
         app.api("GET", "/api/next", &ana, None).await.0,
         StatusCode::UNAUTHORIZED
@@ -375,21 +381,28 @@ fn spellings(x: f64) -> Vec<String> {
 #[tokio::test]
 async fn step_page_and_api_are_blind() {
     let app = app_with(3, 2, None).await;
-    let ana = app.user("ana", "annotator").await;
-    let ben = app.user("ben", "annotator").await;
+    let ana = app.user("ana", Role::Annotator).await;
+    let ben = app.user("ben", Role::Annotator).await;
     // Distinctive values that must never reach an annotator.
-    sqlx::query(
-        "UPDATE frontiers SET logit = 7.654321 + position, distance_m = 4.321987 + position",
-    )
-    .execute(&app.t.pool)
-    .await
-    .unwrap();
-    sqlx::query("UPDATE frontiers SET score = 0.4567891 + position * 0.1")
-        .execute(&app.t.pool)
+    app.t
+        .store
+        .raw_execute(
+            "UPDATE frontiers SET logit = 7.654321 + position, distance_m = 4.321987 + position",
+            (),
+        )
         .await
         .unwrap();
-    sqlx::query("UPDATE episodes SET answer = 'ANSWER-zebra-cupboard'")
-        .execute(&app.t.pool)
+    app.t
+        .store
+        .raw_execute(
+            "UPDATE frontiers SET score = 0.4567891 + position * 0.1",
+            (),
+        )
+        .await
+        .unwrap();
+    app.t
+        .store
+        .raw_execute("UPDATE episodes SET answer = 'ANSWER-zebra-cupboard'", ())
         .await
         .unwrap();
     let step = app.next(&ben).await.unwrap();
@@ -410,12 +423,15 @@ async fn step_page_and_api_are_blind() {
         .await;
     assert_eq!(s, StatusCode::OK);
     let api_text = api.to_string();
-    let frontiers: Vec<(f64, f64, f64)> =
-        sqlx::query_as("SELECT logit, score, distance_m FROM frontiers WHERE step_id = ?")
-            .bind(step)
-            .fetch_all(&app.t.pool)
-            .await
-            .unwrap();
+    let frontiers: Vec<(f64, f64, f64)> = app
+        .t
+        .store
+        .raw_rows(
+            "SELECT logit, score, distance_m FROM frontiers WHERE step_id = ?",
+            (step,),
+        )
+        .await
+        .unwrap();
     for text in [&html, &api_text] {
         for (z, sc, d) in &frontiers {
             for x in [*z, *sc, *d] {
@@ -498,13 +514,10 @@ async fn step_page_and_api_are_blind() {
 #[tokio::test]
 async fn question_with_script_renders_as_text() {
     let app = app_with(1, 2, None).await;
-    sqlx::query(
-        "UPDATE episodes SET question = '<script>alert(1)</script> where?', category = '<b>x</b>'",
-    )
-    .execute(&app.t.pool)
+    app.t.store.raw_execute("UPDATE episodes SET question = '<script>alert(1)</script> where?', category = '<b>x</b>'", ())
     .await
     .unwrap();
-    let ana = app.user("ana", "annotator").await;
+    let ana = app.user("ana", Role::Annotator).await;
     let (s, html) = app.page("/steps/1", &ana).await;
     assert_eq!(s, StatusCode::OK);
     assert!(!html.contains("<script>alert(1)"));
@@ -519,9 +532,9 @@ async fn question_with_script_renders_as_text() {
 #[tokio::test]
 async fn queue_fills_started_steps_first_and_never_over_per_step() {
     let app = app_with(4, 2, None).await;
-    let ana = app.user("ana", "annotator").await;
-    let ben = app.user("ben", "annotator").await;
-    let carl = app.user("carl", "annotator").await;
+    let ana = app.user("ana", Role::Annotator).await;
+    let ben = app.user("ben", Role::Annotator).await;
+    let carl = app.user("carl", Role::Annotator).await;
     let s1 = app.next(&ana).await.unwrap();
     assert_eq!(app.next(&ana).await, Some(s1), "same lease again on reload");
     assert_eq!(
@@ -555,22 +568,26 @@ async fn queue_fills_started_steps_first_and_never_over_per_step() {
     assert_eq!(app.next(&ana).await, Some(s2));
     // Half-labelled beats untouched: Carl finished s2 alone, Ben gets s2 after ana releases it.
     assert_eq!(app.put(&carl, s2, &["B"], None).await.0, StatusCode::OK);
-    sqlx::query("DELETE FROM step_leases")
-        .execute(&app.t.pool)
+    app.t
+        .store
+        .raw_execute("DELETE FROM step_leases", ())
         .await
         .unwrap();
     assert_eq!(app.next(&ben).await, Some(s2));
     // An expired lease frees its slot.
     let s3 = app.next(&carl).await.unwrap();
     assert!(s3 != s1 && s3 != s2);
-    sqlx::query("UPDATE step_leases SET expires_at_ms = 0 WHERE annotator_id = ?")
-        .bind(carl.id)
-        .execute(&app.t.pool)
+    app.t
+        .store
+        .raw_execute(
+            "UPDATE step_leases SET expires_at_ms = 0 WHERE annotator_id = ?",
+            (carl.id,),
+        )
         .await
         .unwrap();
     assert_eq!(app.put(&ben, s2, &[], None).await.0, StatusCode::OK);
-    let dave = app.user("dave", "annotator").await;
-    let erin = app.user("erin", "annotator").await;
+    let dave = app.user("dave", Role::Annotator).await;
+    let erin = app.user("erin", Role::Annotator).await;
     assert_eq!(app.next(&dave).await, Some(s3));
     assert_eq!(
         app.next(&erin).await,
@@ -603,7 +620,7 @@ async fn queue_fills_started_steps_first_and_never_over_per_step() {
 #[tokio::test]
 async fn put_labels_is_idempotent_and_records_history_of_changes_only() {
     let app = app_with(2, 2, None).await;
-    let ana = app.user("ana", "annotator").await;
+    let ana = app.user("ana", Role::Annotator).await;
     let s = app.next(&ana).await.unwrap();
     let (st, v) = app.put(&ana, s, &["B"], None).await;
     assert_eq!(st, StatusCode::OK);
@@ -623,12 +640,15 @@ async fn put_labels_is_idempotent_and_records_history_of_changes_only() {
     );
     let (_, v) = app.put(&ana, s, &["B", "C"], Some("broken images")).await;
     assert_eq!(v["changed"], 1);
-    let rows: Vec<(Option<String>, String, String)> = sqlx::query_as(
-        "SELECT old_label, new_label, source FROM label_history ORDER BY id DESC LIMIT 1",
-    )
-    .fetch_all(&app.t.pool)
-    .await
-    .unwrap();
+    let rows: Vec<(Option<String>, String, String)> = app
+        .t
+        .store
+        .raw_rows(
+            "SELECT old_label, new_label, source FROM label_history ORDER BY id DESC LIMIT 1",
+            (),
+        )
+        .await
+        .unwrap();
     assert_eq!(
         rows,
         vec![(Some("not_bad".into()), "bad".into(), "api".into())]
@@ -681,7 +701,7 @@ async fn put_labels_is_idempotent_and_records_history_of_changes_only() {
 #[tokio::test]
 async fn request_body_limit() {
     let app = app_with(1, 2, None).await;
-    let ana = app.user("ana", "annotator").await;
+    let ana = app.user("ana", Role::Annotator).await;
     let big = format!("{{\"bad\": [], \"flag\": \"{}\"}}", "x".repeat(2 << 20));
     let (s, _, _) = app
         .send(
@@ -711,7 +731,7 @@ async fn request_body_limit() {
 #[tokio::test]
 async fn step_form_needs_same_origin_and_works_without_js() {
     let app = app_with(2, 2, None).await;
-    let ana = app.user("ana", "annotator").await;
+    let ana = app.user("ana", Role::Annotator).await;
     let s = app.next(&ana).await.unwrap();
     let path = format!("/steps/{s}");
     let (st, _, _) = app.form(&path, &ana, "bad=A&then=next", None).await;
@@ -732,8 +752,10 @@ async fn step_form_needs_same_origin_and_works_without_js() {
     assert_eq!(h[header::LOCATION], "/");
     let (_, v) = app.api("GET", &format!("/api/steps/{s}"), &ana, None).await;
     assert_eq!(v["labels"], json!({"A": "bad", "B": "not_bad", "C": "bad"}));
-    let history: Vec<String> = sqlx::query_scalar("SELECT DISTINCT source FROM label_history")
-        .fetch_all(&app.t.pool)
+    let history: Vec<String> = app
+        .t
+        .store
+        .raw_column("SELECT DISTINCT source FROM label_history", ())
         .await
         .unwrap();
     assert_eq!(history, vec!["web".to_string()]);
@@ -771,8 +793,9 @@ async fn step_form_needs_same_origin_and_works_without_js() {
             .0,
         StatusCode::FORBIDDEN
     );
-    sqlx::query("UPDATE step_leases SET expires_at_ms = 1")
-        .execute(&app.t.pool)
+    app.t
+        .store
+        .raw_execute("UPDATE step_leases SET expires_at_ms = 1", ())
         .await
         .unwrap();
     assert_eq!(
@@ -803,7 +826,7 @@ async fn step_form_needs_same_origin_and_works_without_js() {
 #[tokio::test]
 async fn my_recent_steps_and_history() {
     let app = app_with(3, 2, None).await;
-    let ana = app.user("ana", "annotator").await;
+    let ana = app.user("ana", Role::Annotator).await;
     let s1 = app.next(&ana).await.unwrap();
     app.put(&ana, s1, &["A"], None).await;
     let s2 = app.next(&ana).await.unwrap();
@@ -828,9 +851,9 @@ async fn my_recent_steps_and_history() {
 #[tokio::test]
 async fn progress_page_for_admin() {
     let app = app_with(3, 2, None).await;
-    let ana = app.user("ana", "annotator").await;
-    let ben = app.user("ben", "annotator").await;
-    let admin = app.user("root", "admin").await;
+    let ana = app.user("ana", Role::Annotator).await;
+    let ben = app.user("ben", Role::Annotator).await;
+    let admin = app.user("root", Role::Admin).await;
     let s = app.next(&ana).await.unwrap();
     app.put(&ana, s, &["A"], Some("unclear <question>")).await;
     assert_eq!(app.next(&ben).await, Some(s));
@@ -857,9 +880,11 @@ async fn progress_page_for_admin() {
 #[tokio::test]
 async fn images_by_hash_only() {
     let app = app_with(1, 2, None).await;
-    let ana = app.user("ana", "annotator").await;
-    let sha: String = sqlx::query_scalar("SELECT sha256 FROM images LIMIT 1")
-        .fetch_one(&app.t.pool)
+    let ana = app.user("ana", Role::Annotator).await;
+    let sha: String = app
+        .t
+        .store
+        .raw_scalar("SELECT sha256 FROM images LIMIT 1", ())
         .await
         .unwrap();
     let (st, body) = app.page(&format!("/images/{sha}"), &ana).await;
@@ -898,7 +923,7 @@ async fn images_by_hash_only() {
 #[tokio::test]
 async fn prune_endpoint() {
     let app = app_with(1, 2, None).await;
-    let ana = app.user("ana", "annotator").await;
+    let ana = app.user("ana", Role::Annotator).await;
     let step = json!({"step": 1, "frontiers": [{"id": "A", "logit": 2.0, "distance_m": 1.0}, {"id": "B", "logit": -3.0, "distance_m": 2.0}]});
     let (st, v) = app
         .api("POST", "/api/prune?alpha=0.5", &ana, Some(step.clone()))
@@ -908,7 +933,7 @@ async fn prune_endpoint() {
 
     let ecdf = Ecdf::from_scores((1..=50).map(|i| i as f64 / 1000.0).collect()).unwrap();
     let app = app_with(1, 2, Some(ecdf)).await;
-    let ana = app.user("ana", "annotator").await;
+    let ana = app.user("ana", Role::Annotator).await;
     let (st, v) = app
         .api("POST", "/api/prune?alpha=0.5", &ana, Some(step.clone()))
         .await;
@@ -957,9 +982,10 @@ async fn prune_endpoint() {
 #[tokio::test]
 async fn server_errors_do_not_leak_internals() {
     let app = app_with(1, 2, None).await;
-    let ana = app.user("ana", "annotator").await;
-    sqlx::query("DROP TABLE step_fill")
-        .execute(&app.t.pool)
+    let ana = app.user("ana", Role::Annotator).await;
+    app.t
+        .store
+        .raw_execute("DROP TABLE step_fill", ())
         .await
         .unwrap();
     let (st, v) = app.api("GET", "/api/next", &ana, None).await;
@@ -973,7 +999,7 @@ async fn server_errors_do_not_leak_internals() {
 #[tokio::test]
 async fn unknown_api_route_is_json_404_and_security_headers_are_set() {
     let app = app_with(1, 2, None).await;
-    let ana = app.user("ana", "annotator").await;
+    let ana = app.user("ana", Role::Annotator).await;
     let (st, v) = app.api("GET", "/api/nope", &ana, None).await;
     assert_eq!(st, StatusCode::NOT_FOUND);
     assert_eq!(v["error"], "not found");
@@ -1092,29 +1118,21 @@ fn serve_demo_prints_working_links_with_fresh_tokens_each_start() {
         .build()
         .unwrap();
     rt.block_on(async {
-        let pool = ptp_calib::store::open(&ptp_calib::store::DataDir::new(&data))
+        let pool = ptp_calib::store::Store::open(&ptp_calib::store::DataDir::new(&data))
             .await
             .unwrap();
-        let names: Vec<String> =
-            sqlx::query_scalar("SELECT name || ':' || role FROM annotators ORDER BY name")
-                .fetch_all(&pool)
-                .await
-                .unwrap();
+        let names: Vec<String> = pool
+            .raw_column(
+                "SELECT name || ':' || role FROM annotators ORDER BY name",
+                (),
+            )
+            .await
+            .unwrap();
         assert_eq!(names, ["admin:admin", "ana:annotator", "ben:annotator"]);
         for (old, new) in first.iter().zip(&second) {
             let tok = |l: &str| l.split("token=").nth(1).unwrap().to_string();
-            assert!(
-                accounts::by_token(&pool, &tok(old))
-                    .await
-                    .unwrap()
-                    .is_none()
-            );
-            assert!(
-                accounts::by_token(&pool, &tok(new))
-                    .await
-                    .unwrap()
-                    .is_some()
-            );
+            assert!(pool.account_by_token(&tok(old)).await.unwrap().is_none());
+            assert!(pool.account_by_token(&tok(new)).await.unwrap().is_some());
         }
     });
 }
@@ -1136,56 +1154,58 @@ async fn queue_counts_labels_from_any_writer() {
     )
     .await
     .unwrap();
-    let counts = ptp_calib::store::annotate::counts(&t.conn(), 2).unwrap();
+    let counts = t.store.counts(2).await.unwrap();
     assert_eq!(
         (counts.steps, counts.steps_done, counts.steps_partial),
         (10, 10, 0)
     );
-    let router = web::router(AppState::new(t.pool.clone(), t.data.clone(), 2, None).unwrap());
+    let router = web::router(AppState::new(t.store.clone(), 2, None));
     let app = App { t, router };
-    let carl = app.user("carl", "annotator").await;
+    let carl = app.user("carl", Role::Annotator).await;
     assert_eq!(
         app.next(&carl).await,
         None,
         "every step already has two annotators"
     );
     // Removing one of ben's labels makes that step partial again, and carl may take it.
-    let r = sqlx::query("DELETE FROM labels WHERE id = (SELECT l.id FROM labels l JOIN annotators a ON a.id = l.annotator_id WHERE a.name = 'ben' ORDER BY l.id LIMIT 1)")
-        .execute(&app.t.pool)
+    let r = app.t.store.raw_execute("DELETE FROM labels WHERE id = (SELECT l.id FROM labels l JOIN annotators a ON a.id = l.annotator_id WHERE a.name = 'ben' ORDER BY l.id LIMIT 1)", ())
         .await
         .unwrap();
-    assert_eq!(r.rows_affected(), 1);
-    let counts = ptp_calib::store::annotate::counts(&app.t.conn(), 2).unwrap();
+    assert_eq!(r, 1);
+    let counts = app.t.store.counts(2).await.unwrap();
     assert_eq!((counts.steps_done, counts.steps_partial), (9, 1));
     assert_eq!(app.next(&carl).await, Some(1));
     assert_eq!(app.put(&carl, 1, &["A"], None).await.0, StatusCode::OK);
     // The histogram behind the counts (migration 0004) agrees with counting the tables.
-    let direct = |c: &rusqlite::Connection| -> (i64, i64, i64) {
-        c.query_row(
-            "SELECT (SELECT count(*) FROM steps), \
-                    (SELECT count(*) FROM step_fill WHERE done >= 2), \
-                    (SELECT count(*) FROM step_fill WHERE done > 0 AND done < 2)",
-            [],
-            |r| Ok((r.get(0)?, r.get(1)?, r.get(2)?)),
-        )
-        .unwrap()
+    let store = &app.t.store;
+    let direct = || async {
+        store
+            .raw_row::<(i64, i64, i64)>(
+                "SELECT (SELECT count(*) FROM steps), \
+                        (SELECT count(*) FROM step_fill WHERE done >= 2), \
+                        (SELECT count(*) FROM step_fill WHERE done > 0 AND done < 2)",
+                (),
+            )
+            .await
+            .unwrap()
     };
-    let c = app.t.conn();
-    let counts = ptp_calib::store::annotate::counts(&c, 2).unwrap();
+    let counts = store.counts(2).await.unwrap();
     assert_eq!(
         (counts.steps, counts.steps_done, counts.steps_partial),
-        direct(&c)
+        direct().await
     );
     assert_eq!((counts.steps_done, counts.steps_partial), (10, 0));
-    c.execute(
-        "DELETE FROM labels WHERE annotator_id = (SELECT id FROM annotators WHERE name = 'ana')",
-        [],
-    )
-    .unwrap();
-    let counts = ptp_calib::store::annotate::counts(&c, 2).unwrap();
+    store
+        .raw_execute(
+            "DELETE FROM labels WHERE annotator_id = (SELECT id FROM annotators WHERE name = 'ana')",
+            (),
+        )
+        .await
+        .unwrap();
+    let counts = store.counts(2).await.unwrap();
     assert_eq!(
         (counts.steps, counts.steps_done, counts.steps_partial),
-        direct(&c)
+        direct().await
     );
     assert_eq!((counts.steps_done, counts.steps_partial), (0, 10));
 }
@@ -1193,33 +1213,27 @@ async fn queue_counts_labels_from_any_writer() {
 #[tokio::test]
 async fn a_step_is_done_only_when_every_frontier_is_labelled() {
     let app = app_with(1, 1, None).await;
-    let ana = app.user("ana", "annotator").await;
+    let ana = app.user("ana", Role::Annotator).await;
     // Two of the three frontiers labelled directly: not done, ana still gets the step.
-    sqlx::query("INSERT INTO labels (frontier_id, annotator_id, label, updated_at_ms) SELECT id, ?, 'bad', 0 FROM frontiers WHERE position < 2")
-        .bind(ana.id)
-        .execute(&app.t.pool)
+    app.t.store.raw_execute("INSERT INTO labels (frontier_id, annotator_id, label, updated_at_ms) SELECT id, ?, 'bad', 0 FROM frontiers WHERE position < 2", (ana.id,))
         .await
         .unwrap();
     assert_eq!(app.next(&ana).await, Some(1));
-    assert_eq!(
-        ptp_calib::store::annotate::my_done(&app.t.conn(), ana.id).unwrap(),
-        0
-    );
+    assert_eq!(app.t.store.steps_done_by(ana.id).await.unwrap(), 0);
     assert_eq!(app.put(&ana, 1, &["A"], None).await.0, StatusCode::OK);
-    assert_eq!(
-        ptp_calib::store::annotate::my_done(&app.t.conn(), ana.id).unwrap(),
-        1
-    );
+    assert_eq!(app.t.store.steps_done_by(ana.id).await.unwrap(), 1);
     assert_eq!(app.next(&ana).await, None);
 }
 
 #[tokio::test]
 async fn cookies_are_secure_when_served_over_https() {
     let t = fresh_data().await;
-    let token = accounts::create(&t.pool, "ana", "annotator").await.unwrap();
-    let state = AppState::new(t.pool.clone(), t.data.clone(), 2, None)
-        .unwrap()
-        .with_secure_cookies(true);
+    let token = t
+        .store
+        .create_account("ana", Role::Annotator)
+        .await
+        .unwrap();
+    let state = AppState::new(t.store.clone(), 2, None).with_secure_cookies(true);
     let app = App {
         t,
         router: web::router(state),

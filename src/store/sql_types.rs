@@ -1,0 +1,78 @@
+//! The domain enums as SQL values, mapped once for each library: [`Label`] and [`Role`] are
+//! stored as their `as_str` spelling (`TEXT`), and a stored value that does not parse is a
+//! decoding error (never silently another value).
+
+use crate::calib::policy::Label;
+use crate::store::Role;
+use rusqlite::types::{FromSql, FromSqlError, FromSqlResult, ToSql, ToSqlOutput, ValueRef};
+use sqlx::encode::IsNull;
+use sqlx::error::BoxDynError;
+use sqlx::sqlite::{Sqlite, SqliteTypeInfo, SqliteValueRef};
+
+macro_rules! text_enum {
+    ($t:ty, $what:literal) => {
+        impl ToSql for $t {
+            fn to_sql(&self) -> rusqlite::Result<ToSqlOutput<'_>> {
+                Ok(ToSqlOutput::from(self.as_str()))
+            }
+        }
+
+        impl FromSql for $t {
+            fn column_result(value: ValueRef<'_>) -> FromSqlResult<Self> {
+                let s = value.as_str()?;
+                <$t>::parse(s)
+                    .ok_or_else(|| FromSqlError::Other(format!("invalid {} {s:?}", $what).into()))
+            }
+        }
+
+        impl sqlx::Type<Sqlite> for $t {
+            fn type_info() -> SqliteTypeInfo {
+                <&str as sqlx::Type<Sqlite>>::type_info()
+            }
+            fn compatible(ty: &SqliteTypeInfo) -> bool {
+                <&str as sqlx::Type<Sqlite>>::compatible(ty)
+            }
+        }
+
+        impl sqlx::Encode<'_, Sqlite> for $t {
+            fn encode_by_ref(
+                &self,
+                buf: &mut <Sqlite as sqlx::Database>::ArgumentBuffer,
+            ) -> Result<IsNull, BoxDynError> {
+                <&str as sqlx::Encode<Sqlite>>::encode_by_ref(&self.as_str(), buf)
+            }
+        }
+
+        impl<'r> sqlx::Decode<'r, Sqlite> for $t {
+            fn decode(value: SqliteValueRef<'r>) -> Result<Self, BoxDynError> {
+                let s = <&str as sqlx::Decode<Sqlite>>::decode(value)?;
+                <$t>::parse(s).ok_or_else(|| format!("invalid {} {s:?}", $what).into())
+            }
+        }
+    };
+}
+
+text_enum!(Label, "label");
+text_enum!(Role, "role");
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn round_trips_and_refuses_unknown_spellings() {
+        let c = rusqlite::Connection::open_in_memory().unwrap();
+        for l in [Label::Bad, Label::NotBad] {
+            let back: Label = c.query_row("SELECT ?", [l], |r| r.get(0)).unwrap();
+            assert_eq!(back, l);
+        }
+        for r in [Role::Annotator, Role::Adjudicator, Role::Admin] {
+            let back: Role = c.query_row("SELECT ?", [r], |row| row.get(0)).unwrap();
+            assert_eq!(back, r);
+        }
+        let bad: rusqlite::Result<Label> = c.query_row("SELECT 'maybe'", [], |r| r.get(0));
+        assert!(bad.is_err());
+        let bad: rusqlite::Result<Role> = c.query_row("SELECT 'Admin'", [], |r| r.get(0));
+        assert!(bad.is_err());
+    }
+}

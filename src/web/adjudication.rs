@@ -1,0 +1,292 @@
+//! Adjudication (adjudicators and admins): the queue of steps with undecided disputed
+//! frontiers, and the step view with every annotator's label and the decision form.
+//!
+//! - `GET /adjudicate[?all=1]` — steps with undecided disputed frontiers (`all`: decided too).
+//! - `GET /adjudicate/steps/{step_id}` — question, map, snapshots and every annotator's label
+//!   with their name (the only page that shows one person's labels to another), with a form.
+//! - `POST /adjudicate/steps/{step_id}` — `label-<frontier_id>=bad|not_bad` and
+//!   `note-<frontier_id>=...` for each decided frontier, saved in one transaction with history.
+
+use super::auth::{Reviewer, SameOrigin};
+use super::error::{AppError, PageError};
+use super::{AppState, truthy};
+use crate::calib::policy::Label;
+use crate::store::Account;
+use crate::store::adjudication::{self, Decision, MAX_NOTE_CHARS, QueueItem, StepView};
+use askama::Template;
+use askama_web::WebTemplate;
+use axum::extract::{Path, Query, State};
+use axum::http::header;
+use axum::response::{IntoResponse, Redirect, Response};
+use axum::routing::get;
+use axum::{Form, Router};
+use serde::Deserialize;
+use std::collections::{HashMap, HashSet};
+
+/// Routes of this area.
+pub fn router() -> Router<AppState> {
+    Router::new().route("/adjudicate", get(queue_page)).route(
+        "/adjudicate/steps/{step_id}",
+        get(adjudicate_page).post(adjudicate_post),
+    )
+}
+
+#[derive(Template, WebTemplate)]
+#[template(path = "pages/adjudicate.html")]
+struct QueuePage {
+    user: Account,
+    items: Vec<QueueItem>,
+    all: bool,
+}
+
+#[derive(Deserialize)]
+struct QueueQuery {
+    all: Option<String>,
+}
+
+async fn queue_page(
+    State(state): State<AppState>,
+    user: Reviewer,
+    Query(q): Query<QueueQuery>,
+) -> Result<Response, PageError> {
+    let user = user.into_account();
+    let all = truthy(&q.all);
+    let items = state.store().adjudication_queue(all).await?;
+    Ok(QueuePage { user, items, all }.into_response())
+}
+
+/// One frontier of the adjudication form.
+pub struct FrontierCard {
+    /// Database id (the form's field suffix).
+    pub id: i64,
+    /// Letter.
+    pub letter: String,
+    /// Full image URL.
+    pub image_url: String,
+    /// Each annotator's label, aligned with the step's annotators: `bad`, `not bad` or `–`.
+    pub labels: Vec<(String, &'static str)>,
+    /// Annotators disagree.
+    pub disputed: bool,
+    /// Current decision (`bad` / `not_bad`).
+    pub decision: Option<&'static str>,
+    /// Who decided, when, with what note.
+    pub decided_by: Option<String>,
+    /// The decision's note (the form's default).
+    pub note: String,
+}
+
+#[derive(Template, WebTemplate)]
+#[template(path = "pages/adjudicate_step.html")]
+struct StepPage {
+    user: Account,
+    view: StepView,
+    map_url: Option<String>,
+    cards: Vec<FrontierCard>,
+    disputed: usize,
+    decided: usize,
+    next: Option<i64>,
+    saved: Option<usize>,
+    max_note: usize,
+}
+
+fn label_text(l: Option<Label>) -> &'static str {
+    match l {
+        Some(Label::Bad) => "bad",
+        Some(Label::NotBad) => "not bad",
+        None => "–",
+    }
+}
+
+#[derive(Deserialize)]
+struct SavedQuery {
+    saved: Option<usize>,
+}
+
+/// The next step of the queue after `current` (wrapping to the first), if any other is left.
+async fn next_in_queue(state: &AppState, current: i64) -> Result<Option<i64>, AppError> {
+    let q = state.store().adjudication_queue(false).await?;
+    let pos = q.iter().position(|i| i.step_id == current);
+    let after = pos.map_or(0, |p| p + 1);
+    Ok(q[after.min(q.len())..]
+        .iter()
+        .chain(q.iter())
+        .map(|i| i.step_id)
+        .find(|s| *s != current))
+}
+
+async fn adjudicate_page(
+    State(state): State<AppState>,
+    user: Reviewer,
+    Path(step_id): Path<i64>,
+    Query(q): Query<SavedQuery>,
+) -> Result<Response, PageError> {
+    let user = user.into_account();
+    let view = state
+        .store()
+        .adjudication_view(step_id)
+        .await?
+        .ok_or(AppError::NotFound)?;
+    let cards: Vec<FrontierCard> = view
+        .frontiers
+        .iter()
+        .map(|f| FrontierCard {
+            id: f.frontier_id,
+            letter: f.letter.clone(),
+            image_url: format!("/images/{}", f.image_sha256),
+            labels: view
+                .annotators
+                .iter()
+                .zip(&f.labels)
+                .map(|(n, l)| (n.clone(), label_text(*l)))
+                .collect(),
+            disputed: f.disputed,
+            decision: f.decision.as_ref().map(|d| d.label.as_str()),
+            decided_by: f.decision.as_ref().map(|d| {
+                format!(
+                    "{} at {}",
+                    d.adjudicator,
+                    adjudication::rfc3339_ms(d.decided_at_ms)
+                )
+            }),
+            note: f
+                .decision
+                .as_ref()
+                .and_then(|d| d.note.clone())
+                .unwrap_or_default(),
+        })
+        .collect();
+    let disputed = cards.iter().filter(|c| c.disputed).count();
+    let decided = cards
+        .iter()
+        .filter(|c| c.disputed && c.decision.is_some())
+        .count();
+    let next = next_in_queue(&state, step_id).await?;
+    Ok((
+        [(header::CACHE_CONTROL, "no-store")],
+        StepPage {
+            user,
+            map_url: view.map_sha256.as_ref().map(|s| format!("/images/{s}")),
+            view,
+            cards,
+            disputed,
+            decided,
+            next,
+            saved: q.saved,
+            max_note: MAX_NOTE_CHARS,
+        },
+    )
+        .into_response())
+}
+
+/// Parses the adjudication form into decisions for frontiers of `step` (`frontiers`).
+fn parse_decisions(
+    fields: &[(String, String)],
+    frontiers: &HashSet<i64>,
+) -> Result<Vec<Decision>, AppError> {
+    let bad_field = |field: &str, message: String| AppError::Unprocessable {
+        field: field.to_string(),
+        message,
+    };
+    let mut notes: HashMap<i64, String> = HashMap::new();
+    let mut labels: Vec<(i64, Label)> = Vec::new();
+    for (k, v) in fields {
+        let (kind, id) = match k.split_once('-') {
+            Some((kind @ ("label" | "note"), id)) => (kind, id),
+            _ => continue, // buttons and anything else
+        };
+        let id: i64 = id
+            .parse()
+            .map_err(|_| bad_field(k, format!("{id:?} is not a frontier id")))?;
+        if !frontiers.contains(&id) {
+            return Err(bad_field(
+                k,
+                format!("frontier {id} is not a frontier of this step"),
+            ));
+        }
+        if kind == "note" {
+            notes.insert(id, v.clone());
+        } else if !v.is_empty() {
+            let label = Label::parse(v)
+                .ok_or_else(|| bad_field(k, format!("label must be bad or not_bad, got {v:?}")))?;
+            if labels.iter().any(|(f, _)| *f == id) {
+                return Err(bad_field(k, "given twice".into()));
+            }
+            labels.push((id, label));
+        }
+    }
+    Ok(labels
+        .into_iter()
+        .map(|(frontier_id, label)| Decision {
+            frontier_id,
+            label,
+            note: notes.remove(&frontier_id),
+        })
+        .collect())
+}
+
+async fn adjudicate_post(
+    _: SameOrigin,
+    State(state): State<AppState>,
+    user: Reviewer,
+    Path(step_id): Path<i64>,
+    Form(fields): Form<Vec<(String, String)>>,
+) -> Result<Response, PageError> {
+    let user = user.into_account();
+    let view = state
+        .store()
+        .adjudication_view(step_id)
+        .await?
+        .ok_or(AppError::NotFound)?;
+    let ids: HashSet<i64> = view.frontiers.iter().map(|f| f.frontier_id).collect();
+    let decisions = parse_decisions(&fields, &ids)?;
+    if decisions.is_empty() {
+        return Err(AppError::Unprocessable {
+            field: "label".into(),
+            message: "nothing to save: choose bad or not bad for a disputed frontier".into(),
+        }
+        .into());
+    }
+    let changed = state.store().decide_all(user.id, decisions).await?;
+    let then_next = fields.iter().any(|(k, v)| k == "then" && v == "next");
+    if then_next {
+        let to = match next_in_queue(&state, step_id).await? {
+            Some(s) => format!("/adjudicate/steps/{s}"),
+            None => "/adjudicate".to_string(),
+        };
+        return Ok(Redirect::to(&to).into_response());
+    }
+    Ok(Redirect::to(&format!("/adjudicate/steps/{step_id}?saved={changed}")).into_response())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn decisions_parse_and_stay_in_the_step() {
+        let ids: HashSet<i64> = [1, 2, 3].into();
+        let f = |v: &[(&str, &str)]| {
+            v.iter()
+                .map(|(k, v)| (k.to_string(), v.to_string()))
+                .collect::<Vec<_>>()
+        };
+        let d = parse_decisions(
+            &f(&[
+                ("label-1", "bad"),
+                ("note-1", "roof"),
+                ("label-2", ""),
+                ("label-3", "not_bad"),
+                ("then", "next"),
+            ]),
+            &ids,
+        )
+        .unwrap();
+        assert_eq!(d.len(), 2);
+        assert_eq!((d[0].frontier_id, d[0].label), (1, Label::Bad));
+        assert_eq!(d[0].note.as_deref(), Some("roof"));
+        assert_eq!((d[1].frontier_id, d[1].note.clone()), (3, None));
+        assert!(parse_decisions(&f(&[("label-9", "bad")]), &ids).is_err());
+        assert!(parse_decisions(&f(&[("label-1", "maybe")]), &ids).is_err());
+        assert!(parse_decisions(&f(&[("label-x", "bad")]), &ids).is_err());
+    }
+}

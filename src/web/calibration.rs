@@ -1,0 +1,268 @@
+//! The admin calibration page: pool size N, ε = √(ln(2/0.05)/2N) and the bad labels still
+//! needed to reach a target ε, with one-click export.
+//!
+//! - `GET /calibration[?policy=P&target=E]` — the page; `GET /calibration/precision` the same
+//!   figures as JSON (the page refreshes them live).
+//! - `POST /calibration/export` — writes `<exports>/<name>` through [`export::export`], the same
+//!   path as `ptp-calib export`.
+//!
+//! **Exports** go to `<exports>/<name>`, where `<exports>` is, in order: an [`ExportsDir`]
+//! request extension (embedding, tests), the `PTP_EXPORTS` environment variable, or `exports`
+//! under the server's working directory.
+
+use super::agreement::Figure;
+use super::auth::{Admin, Page, SameOrigin, Script};
+use super::error::{AppError, AppJson, PageError};
+use super::{AppState, truthy};
+use crate::calib::policy::Policy;
+use crate::export::{self, DEFAULT_TARGET_EPSILON, ExportError, Precision};
+use crate::store::Account;
+use askama::Template;
+use askama_web::WebTemplate;
+use axum::extract::{Query, State};
+use axum::http::{StatusCode, header};
+use axum::response::{IntoResponse, Response};
+use axum::routing::{get, post};
+use axum::{Extension, Form, Router};
+use serde::Deserialize;
+use std::path::PathBuf;
+
+/// Longest export name accepted.
+pub const MAX_EXPORT_NAME: usize = 100;
+
+/// The folder exports are written into, when set as a request extension (see the module docs).
+#[derive(Debug, Clone)]
+pub struct ExportsDir(pub PathBuf);
+
+/// Routes of this area.
+pub fn router() -> Router<AppState> {
+    Router::new()
+        .route("/calibration", get(calibration_page))
+        .route("/calibration/precision", get(precision_json))
+        .route("/calibration/export", post(export_post))
+}
+
+impl From<ExportError> for AppError {
+    fn from(e: ExportError) -> Self {
+        match e {
+            ExportError::EmptyPool { .. } => AppError::Unprocessable {
+                field: "policy".into(),
+                message: e.to_string(),
+            },
+            ExportError::Exists(_) => AppError::Conflict(e.to_string()),
+            ExportError::Store(e) | ExportError::Write(e) => AppError::Internal(e),
+        }
+    }
+}
+
+#[derive(Template, WebTemplate)]
+#[template(path = "pages/calibration.html")]
+struct CalibrationPage {
+    user: Account,
+    policies: [Policy; 3],
+    policy: Policy,
+    target: String,
+    precision: Option<Precision>,
+    epsilon: Figure,
+    exports_dir: String,
+    name: String,
+    by_category: bool,
+    error: Option<String>,
+    manifest: Option<(String, String)>,
+}
+
+#[derive(Deserialize)]
+struct PrecisionQuery {
+    policy: Option<String>,
+    target: Option<String>,
+}
+
+fn parse_policy(s: Option<&str>) -> Result<Policy, AppError> {
+    match s.filter(|s| !s.is_empty()) {
+        None => Ok(Policy::default()),
+        Some(s) => s.parse().map_err(|m: String| AppError::Unprocessable {
+            field: "policy".into(),
+            message: m,
+        }),
+    }
+}
+
+fn parse_target(s: Option<&str>) -> Result<f64, AppError> {
+    match s.map(str::trim).filter(|s| !s.is_empty()) {
+        None => Ok(DEFAULT_TARGET_EPSILON),
+        Some(s) => match s.parse::<f64>() {
+            Ok(t) if t > 0.0 && t <= 1.0 => Ok(t),
+            _ => Err(AppError::Unprocessable {
+                field: "target".into(),
+                message: format!("target ε must be a number in (0, 1], got {s:?}"),
+            }),
+        },
+    }
+}
+
+/// Where exports go (see the module docs).
+fn exports_dir(ext: Option<Extension<ExportsDir>>) -> PathBuf {
+    if let Some(Extension(ExportsDir(d))) = ext {
+        return d;
+    }
+    match std::env::var_os("PTP_EXPORTS") {
+        Some(d) if !d.is_empty() => PathBuf::from(d),
+        _ => PathBuf::from("exports"),
+    }
+}
+
+/// An export name is one plain path component: letters, digits, `.`, `_`, `-`, not starting
+/// with `.`, at most [`MAX_EXPORT_NAME`] characters.
+pub fn valid_export_name(name: &str) -> bool {
+    !name.is_empty()
+        && name.len() <= MAX_EXPORT_NAME
+        && !name.starts_with('.')
+        && name
+            .chars()
+            .all(|c| c.is_ascii_alphanumeric() || matches!(c, '.' | '_' | '-'))
+}
+
+fn default_name(policy: Policy) -> String {
+    let t = humantime::format_rfc3339_seconds(std::time::SystemTime::now()).to_string();
+    let stamp: String = t
+        .chars()
+        .filter(|c| c.is_ascii_digit() || *c == 'T')
+        .collect();
+    format!("{}-{stamp}", policy.as_str())
+}
+
+impl CalibrationPage {
+    async fn new(
+        state: &AppState,
+        user: Account,
+        policy: Policy,
+        target: f64,
+        dir: PathBuf,
+    ) -> Result<Self, AppError> {
+        let precision = export::store_precision(state.store(), policy, target).await?;
+        Ok(CalibrationPage {
+            user,
+            policies: Policy::ALL,
+            policy,
+            target: target.to_string(),
+            epsilon: Figure {
+                text: precision
+                    .epsilon
+                    .map_or(String::new(), |e| format!("{e:.4}")),
+                exact: precision.epsilon.map_or(String::new(), |e| e.to_string()),
+                reason: precision.epsilon.is_none().then_some("the pool is empty"),
+            },
+            precision: Some(precision),
+            // Shown absolute, so "exports" says which working directory it is under.
+            exports_dir: std::path::absolute(&dir)
+                .unwrap_or_else(|_| dir.clone())
+                .display()
+                .to_string(),
+            name: default_name(policy),
+            by_category: false,
+            error: None,
+            manifest: None,
+        })
+    }
+}
+
+async fn calibration_page(
+    State(state): State<AppState>,
+    user: Admin<Page>,
+    ext: Option<Extension<ExportsDir>>,
+    Query(q): Query<PrecisionQuery>,
+) -> Result<Response, PageError> {
+    let user = user.into_account();
+    let policy = parse_policy(q.policy.as_deref())?;
+    let target = parse_target(q.target.as_deref())?;
+    let page = CalibrationPage::new(&state, user, policy, target, exports_dir(ext)).await?;
+    Ok(page.into_response())
+}
+
+/// `GET /calibration/precision?policy=P&target=E`: [`Precision`] as JSON, for the live figures.
+async fn precision_json(
+    State(state): State<AppState>,
+    _: Admin<Script>,
+    Query(q): Query<PrecisionQuery>,
+) -> Result<Response, AppError> {
+    let policy = parse_policy(q.policy.as_deref())?;
+    let target = parse_target(q.target.as_deref())?;
+    let p = export::store_precision(state.store(), policy, target).await?;
+    Ok(([(header::CACHE_CONTROL, "no-store")], AppJson(p)).into_response())
+}
+
+#[derive(Deserialize)]
+struct ExportForm {
+    name: String,
+    policy: Option<String>,
+    by_category: Option<String>,
+    target: Option<String>,
+}
+
+async fn export_post(
+    _: SameOrigin,
+    State(state): State<AppState>,
+    user: Admin<Page>,
+    ext: Option<Extension<ExportsDir>>,
+    Form(f): Form<ExportForm>,
+) -> Result<Response, PageError> {
+    let user = user.into_account();
+    let policy = parse_policy(f.policy.as_deref())?;
+    let target = parse_target(f.target.as_deref()).unwrap_or(DEFAULT_TARGET_EPSILON);
+    let by_category = truthy(&f.by_category);
+    let dir = exports_dir(ext);
+    let name = f.name.trim().to_string();
+    let result = if valid_export_name(&name) {
+        export::export(state.store(), policy, &dir.join(&name), by_category)
+            .await
+            .map_err(AppError::from)
+    } else {
+        Err(AppError::Unprocessable {
+            field: "name".into(),
+            message: format!(
+                "export name {name:?}: use 1-{MAX_EXPORT_NAME} letters, digits, '.', '_' or '-' \
+                 (not starting with '.')"
+            ),
+        })
+    };
+    let mut page = CalibrationPage::new(&state, user, policy, target, dir.clone()).await?;
+    page.by_category = by_category;
+    let status = match result {
+        Ok(manifest) => {
+            let json = serde_json::to_string_pretty(&manifest)
+                .map_err(|e| AppError::Internal(e.into()))?;
+            page.manifest = Some((dir.join(&name).display().to_string(), json));
+            StatusCode::OK
+        }
+        Err(e) => {
+            let status = e.status();
+            page.error = Some(match &e {
+                AppError::Internal(err) => {
+                    tracing::error!(error = ?err, "export failed");
+                    "the export could not be written; the server log has the details (nothing \
+                     was left behind)"
+                        .to_string()
+                }
+                other => other.to_string(),
+            });
+            page.name = name;
+            status
+        }
+    };
+    Ok((status, page).into_response())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn export_names() {
+        assert!(valid_export_name("both-2026"));
+        assert!(valid_export_name("a.b_c"));
+        for bad in ["", ".", "..", ".hidden", "a/b", "../x", "a b", "é"] {
+            assert!(!valid_export_name(bad), "{bad:?}");
+        }
+        assert!(!valid_export_name(&"x".repeat(MAX_EXPORT_NAME + 1)));
+    }
+}
