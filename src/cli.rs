@@ -2,10 +2,19 @@
 
 use crate::calib::holm::{Alpha, OnEmpty};
 use crate::calib::policy::Policy;
-use crate::store::Role;
 use clap::{Args, Parser, Subcommand};
-use std::net::SocketAddr;
 use std::path::PathBuf;
+
+// Argument structs that live beside their command (STYLE), re-exported so the command line reads
+// as one list here.
+pub use crate::commands::adjudications::AdjudicationsCmd;
+pub use crate::commands::agreement::AgreementArgs;
+pub use crate::commands::annotators::AnnotatorsCmd;
+pub use crate::commands::export::ExportArgs;
+pub use crate::commands::labels::LabelsCmd;
+pub use crate::commands::maintenance::{BackupArgs, CheckArgs, RestoreArgs};
+pub use crate::commands::serve::ServeArgs;
+pub use crate::commands::status::StatusArgs;
 
 /// Human calibration for Prune-Then-Plan exploration.
 #[derive(Debug, Parser)]
@@ -76,17 +85,6 @@ pub struct ImportArgs {
     pub json: bool,
 }
 
-/// `status`.
-#[derive(Debug, Args)]
-pub struct StatusArgs {
-    /// Print JSON instead of a table.
-    #[arg(long)]
-    pub json: bool,
-    /// Annotators a step needs to count as done.
-    #[arg(long, default_value_t = 2)]
-    pub per_step: u32,
-}
-
 /// `demo --out RUN`.
 #[derive(Debug, Args)]
 pub struct DemoArgs {
@@ -99,113 +97,6 @@ pub struct DemoArgs {
     /// Seed of the generator: the same seed writes the same files.
     #[arg(long, default_value_t = 7)]
     pub seed: u64,
-}
-
-/// `serve`.
-#[derive(Debug, Args)]
-pub struct ServeArgs {
-    /// Address to listen on.
-    #[arg(long, default_value = "127.0.0.1:8080")]
-    pub addr: SocketAddr,
-    /// Annotators each step needs.
-    #[arg(long, default_value_t = 2)]
-    pub per_step: u32,
-    /// ECDF artifact used by `POST /api/prune`.
-    #[arg(long)]
-    pub ecdf: Option<PathBuf>,
-    /// Prepare the demo dataset (and demo accounts) first when the data folder is empty.
-    #[arg(long)]
-    pub demo: bool,
-    /// Base URL printed in login links (default: http://ADDR); an https:// URL (a TLS proxy in
-    /// front) also marks session cookies Secure.
-    #[arg(long)]
-    pub base_url: Option<String>,
-}
-
-/// `annotators ...`.
-#[derive(Debug, Subcommand)]
-pub enum AnnotatorsCmd {
-    /// Create an account and print its token and login link, once.
-    Add {
-        /// Account name.
-        name: String,
-        /// Role of the account.
-        #[arg(long, value_enum, default_value_t = Role::Annotator)]
-        role: Role,
-        /// Print JSON.
-        #[arg(long)]
-        json: bool,
-        /// Base of the login link.
-        #[arg(long, default_value = "http://127.0.0.1:8080")]
-        base_url: String,
-    },
-    /// List accounts.
-    List {
-        /// Print JSON.
-        #[arg(long)]
-        json: bool,
-    },
-    /// Revoke an account's token; its sessions stop working at once.
-    Revoke {
-        /// Account name.
-        name: String,
-    },
-}
-
-/// `labels ...`.
-#[derive(Debug, Subcommand)]
-pub enum LabelsCmd {
-    /// Import labels from CSV (episode_id,step,frontier,annotator,label), all or nothing.
-    Import {
-        /// The CSV file.
-        file: PathBuf,
-    },
-    /// Export every current label as CSV.
-    Export {
-        /// The CSV file to write.
-        file: PathBuf,
-    },
-}
-
-/// `agreement`.
-#[derive(Debug, Args)]
-pub struct AgreementArgs {
-    /// Print JSON (SPEC section 7).
-    #[arg(long)]
-    pub json: bool,
-    /// Seed of the bootstrap.
-    #[arg(long, default_value_t = 0)]
-    pub seed: u64,
-    /// Bootstrap resamples.
-    #[arg(long, default_value_t = 1000)]
-    pub bootstrap: u32,
-}
-
-/// `adjudications ...`.
-#[derive(Debug, Subcommand)]
-pub enum AdjudicationsCmd {
-    /// Export decisions as CSV.
-    Export {
-        /// The CSV file to write.
-        file: PathBuf,
-    },
-}
-
-/// `export`.
-#[derive(Debug, Args)]
-pub struct ExportArgs {
-    /// Which frontiers count as bad: both, either or adjudicated (SPEC section 6).
-    #[arg(long, default_value_t = Policy::Both)]
-    pub policy: Policy,
-    /// Output folder (must not exist).
-    #[arg(long)]
-    pub out: PathBuf,
-    /// Also write one ECDF per category.
-    #[arg(long)]
-    pub by_category: bool,
-    /// Print the manifest as JSON.
-    #[arg(long)]
-    pub json: bool,
 }
 
 /// `ecdf ...`.
@@ -303,28 +194,6 @@ pub struct AblateArgs {
     /// Shared options.
     #[command(flatten)]
     pub eval: EvalArgs,
-}
-
-/// `backup OUT`.
-#[derive(Debug, Args)]
-pub struct BackupArgs {
-    /// Folder to write (must not exist).
-    pub out: PathBuf,
-}
-
-/// `restore BACKUP`.
-#[derive(Debug, Args)]
-pub struct RestoreArgs {
-    /// A folder written by `backup`.
-    pub backup: PathBuf,
-}
-
-/// `check`.
-#[derive(Debug, Args)]
-pub struct CheckArgs {
-    /// Print JSON.
-    #[arg(long)]
-    pub json: bool,
 }
 
 /// `bench ...`: reproducible measurements whose figures the README quotes.

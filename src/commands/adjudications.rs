@@ -2,7 +2,18 @@
 
 use super::{Ctx, open_existing};
 use crate::atomic;
-use crate::cli::AdjudicationsCmd;
+use clap::Subcommand;
+use std::path::PathBuf;
+
+/// `adjudications ...`.
+#[derive(Debug, Subcommand)]
+pub enum AdjudicationsCmd {
+    /// Export decisions as CSV.
+    Export {
+        /// The CSV file to write.
+        file: PathBuf,
+    },
+}
 
 /// Runs `adjudications export`.
 pub async fn run(cmd: AdjudicationsCmd, ctx: &Ctx) -> anyhow::Result<()> {

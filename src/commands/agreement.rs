@@ -2,8 +2,22 @@
 
 use super::{Ctx, open_existing};
 use crate::calib::agreement::{Agreement, AgreementOptions, agreement};
-use crate::cli::AgreementArgs;
+use clap::Args;
 use std::fmt::Write;
+
+/// `agreement`.
+#[derive(Debug, Args)]
+pub struct AgreementArgs {
+    /// Print JSON (SPEC section 7).
+    #[arg(long)]
+    pub json: bool,
+    /// Seed of the bootstrap.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Bootstrap resamples.
+    #[arg(long, default_value_t = 1000)]
+    pub bootstrap: u32,
+}
 
 /// Runs the command: JSON on stdout with `--json`, else a table.
 pub async fn run(args: &AgreementArgs, ctx: &Ctx) -> anyhow::Result<()> {

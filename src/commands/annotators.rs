@@ -1,8 +1,38 @@
 //! `ptp-calib annotators add|list|revoke`.
 
 use super::Ctx;
-use crate::cli::AnnotatorsCmd;
-use crate::store::Store;
+use crate::store::{Role, Store};
+use clap::Subcommand;
+
+/// `annotators ...`.
+#[derive(Debug, Subcommand)]
+pub enum AnnotatorsCmd {
+    /// Create an account and print its token and login link, once.
+    Add {
+        /// Account name.
+        name: String,
+        /// Role of the account.
+        #[arg(long, value_enum, default_value_t = Role::Annotator)]
+        role: Role,
+        /// Print JSON.
+        #[arg(long)]
+        json: bool,
+        /// Base of the login link.
+        #[arg(long, default_value = "http://127.0.0.1:8080")]
+        base_url: String,
+    },
+    /// List accounts.
+    List {
+        /// Print JSON.
+        #[arg(long)]
+        json: bool,
+    },
+    /// Revoke an account's token; its sessions stop working at once.
+    Revoke {
+        /// Account name.
+        name: String,
+    },
+}
 
 /// Runs an `annotators` subcommand.
 pub async fn run(cmd: &AnnotatorsCmd, ctx: &Ctx) -> anyhow::Result<()> {

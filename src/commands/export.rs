@@ -1,8 +1,27 @@
 //! `ptp-calib export --policy P --out exports/NAME [--by-category]` (SPEC section 8).
 
 use super::{Ctx, open_existing};
-use crate::cli::ExportArgs;
+use crate::calib::policy::Policy;
 use crate::export;
+use clap::Args;
+use std::path::PathBuf;
+
+/// `export`.
+#[derive(Debug, Args)]
+pub struct ExportArgs {
+    /// Which frontiers count as bad: both, either or adjudicated (SPEC section 6).
+    #[arg(long, default_value_t = Policy::Both)]
+    pub policy: Policy,
+    /// Output folder (must not exist).
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Also write one ECDF per category.
+    #[arg(long)]
+    pub by_category: bool,
+    /// Print the manifest as JSON.
+    #[arg(long)]
+    pub json: bool,
+}
 
 /// Runs the command: a summary on stderr, the manifest on stdout with `--json`.
 pub async fn run(args: &ExportArgs, ctx: &Ctx) -> anyhow::Result<()> {

@@ -2,8 +2,24 @@
 
 use super::{Ctx, open_existing};
 use crate::atomic;
-use crate::cli::LabelsCmd;
 use anyhow::Context;
+use clap::Subcommand;
+use std::path::PathBuf;
+
+/// `labels ...`.
+#[derive(Debug, Subcommand)]
+pub enum LabelsCmd {
+    /// Import labels from CSV (episode_id,step,frontier,annotator,label), all or nothing.
+    Import {
+        /// The CSV file.
+        file: PathBuf,
+    },
+    /// Export every current label as CSV.
+    Export {
+        /// The CSV file to write.
+        file: PathBuf,
+    },
+}
 
 /// Runs `labels import` or `labels export`.
 pub async fn run(cmd: LabelsCmd, ctx: &Ctx) -> anyhow::Result<()> {

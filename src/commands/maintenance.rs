@@ -1,8 +1,31 @@
 //! `backup`, `restore` and `check`.
 
 use super::Ctx;
-use crate::cli::{BackupArgs, CheckArgs, RestoreArgs};
 use crate::store::Store;
+use clap::Args;
+use std::path::PathBuf;
+
+/// `backup OUT`.
+#[derive(Debug, Args)]
+pub struct BackupArgs {
+    /// Folder to write (must not exist).
+    pub out: PathBuf,
+}
+
+/// `restore BACKUP`.
+#[derive(Debug, Args)]
+pub struct RestoreArgs {
+    /// A folder written by `backup`.
+    pub backup: PathBuf,
+}
+
+/// `check`.
+#[derive(Debug, Args)]
+pub struct CheckArgs {
+    /// Print JSON.
+    #[arg(long)]
+    pub json: bool,
+}
 
 /// `ptp-calib backup OUT`.
 pub async fn backup(args: &BackupArgs, ctx: &Ctx) -> anyhow::Result<()> {

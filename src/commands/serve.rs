@@ -1,11 +1,34 @@
 //! `ptp-calib serve`: the annotation web app and the JSON API on one address.
 
 use super::Ctx;
-use crate::cli::ServeArgs;
 use crate::store::accounts::AccountError;
 use crate::store::{Role, Store};
 use crate::web::{self, AppState};
 use anyhow::Context;
+use clap::Args;
+use std::net::SocketAddr;
+use std::path::PathBuf;
+
+/// `serve`.
+#[derive(Debug, Args)]
+pub struct ServeArgs {
+    /// Address to listen on.
+    #[arg(long, default_value = "127.0.0.1:8080")]
+    pub addr: SocketAddr,
+    /// Annotators each step needs.
+    #[arg(long, default_value_t = 2)]
+    pub per_step: u32,
+    /// ECDF artifact used by `POST /api/prune`.
+    #[arg(long)]
+    pub ecdf: Option<PathBuf>,
+    /// Prepare the demo dataset (and demo accounts) first when the data folder is empty.
+    #[arg(long)]
+    pub demo: bool,
+    /// Base URL printed in login links (default: http://ADDR); an https:// URL (a TLS proxy in
+    /// front) also marks session cookies Secure.
+    #[arg(long)]
+    pub base_url: Option<String>,
+}
 
 /// The demo accounts `serve --demo` creates and prints login links for.
 pub const DEMO_ACCOUNTS: [(&str, Role); 3] = [

@@ -247,28 +247,21 @@ impl Store {
 
     /// The live (not revoked) account owning this token.
     pub async fn account_by_token(&self, token: &str) -> Result<Option<Account>, StoreError> {
-        let token = token.to_string();
-        self.engine()
-            .read(move |c| Ok::<_, StoreError>(by_token_in(c, &token)?))
-            .await
+        self.read_inline(|c| by_token_in(c, token))
     }
 
     /// The live account of a session id (not expired, account not revoked).
     pub async fn account_by_session(&self, sid: &str) -> Result<Option<Account>, StoreError> {
         let hash = hash_secret(sid);
-        self.engine()
-            .read(move |c| {
-                Ok::<_, StoreError>(
-                    c.prepare_cached(
-                        "SELECT a.id, a.name, a.role FROM sessions s \
-                         JOIN annotators a ON a.id = s.annotator_id \
-                         WHERE s.id_sha256 = ? AND s.expires_at_ms > ? AND a.revoked_at_ms IS NULL",
-                    )?
-                    .query_row(rusqlite::params![hash, now_ms()], account_row)
-                    .optional()?,
-                )
-            })
-            .await
+        self.read_inline(|c| {
+            c.prepare_cached(
+                "SELECT a.id, a.name, a.role FROM sessions s \
+                 JOIN annotators a ON a.id = s.annotator_id \
+                 WHERE s.id_sha256 = ? AND s.expires_at_ms > ? AND a.revoked_at_ms IS NULL",
+            )?
+            .query_row(rusqlite::params![hash, now_ms()], account_row)
+            .optional()
+        })
     }
 
     /// Opens a browser session for the live account owning `token`: the account and the session
@@ -276,37 +269,35 @@ impl Store {
     /// checked in the same transaction that stores the session.
     pub async fn open_session(&self, token: &str) -> Result<Option<(Account, String)>, StoreError> {
         let token = token.to_string();
-        self.engine()
-            .write(move |c, now| {
-                let Some(account) = by_token_in(c, &token)? else {
-                    return Ok(None);
-                };
-                let sid = new_secret();
-                c.prepare_cached(
-                    "INSERT INTO sessions (id_sha256, annotator_id, created_at_ms, expires_at_ms) \
+        self.write(move |c, now| {
+            let Some(account) = by_token_in(c, &token)? else {
+                return Ok(None);
+            };
+            let sid = new_secret();
+            c.prepare_cached(
+                "INSERT INTO sessions (id_sha256, annotator_id, created_at_ms, expires_at_ms) \
                      VALUES (?, ?, ?, ?)",
-                )?
-                .execute(rusqlite::params![
-                    hash_secret(&sid),
-                    account.id,
-                    now,
-                    now + SESSION_MS
-                ])?;
-                Ok::<_, StoreError>(Some((account, sid)))
-            })
-            .await
+            )?
+            .execute(rusqlite::params![
+                hash_secret(&sid),
+                account.id,
+                now,
+                now + SESSION_MS
+            ])?;
+            Ok(Some((account, sid)))
+        })
+        .await
     }
 
     /// Ends a session (logout).
     pub async fn close_session(&self, sid: &str) -> Result<(), StoreError> {
         let hash = hash_secret(sid);
-        self.engine()
-            .write(move |c, _| {
-                c.prepare_cached("DELETE FROM sessions WHERE id_sha256 = ?")?
-                    .execute([hash])?;
-                Ok::<_, StoreError>(())
-            })
-            .await
+        self.write(move |c, _| {
+            c.prepare_cached("DELETE FROM sessions WHERE id_sha256 = ?")?
+                .execute([hash])?;
+            Ok(())
+        })
+        .await
     }
 }
 

@@ -347,16 +347,12 @@ impl Store {
         &self,
         include_decided: bool,
     ) -> Result<Vec<QueueItem>, StoreError> {
-        self.engine()
-            .read(move |c| Ok::<_, StoreError>(queue(c, include_decided)?))
-            .await
+        self.read(move |c| queue(c, include_decided)).await
     }
 
     /// The adjudicator's view of a step, `None` when there is no such step.
     pub async fn adjudication_view(&self, step_id: i64) -> Result<Option<StepView>, StoreError> {
-        self.engine()
-            .read(move |c| Ok::<_, StoreError>(step_view(c, step_id)?))
-            .await
+        self.read(move |c| step_view(c, step_id)).await
     }
 
     /// Records one decision; see [`Store::decide_all`]. Returns whether anything changed.

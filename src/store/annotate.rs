@@ -554,38 +554,73 @@ impl Store {
             .await
     }
 
-    /// The blind view of a step for one annotator (no access check: see [`Store::open_step`]).
-    pub async fn step_view(
-        &self,
-        step_id: i64,
-        annotator: i64,
-    ) -> Result<Option<StepView>, StoreError> {
-        self.engine()
-            .read(move |c| Ok::<_, StoreError>(step_view(c, step_id, annotator)?))
-            .await
-    }
-
-    /// Everything the step page shows, `None` when there is no such step.
-    pub async fn step_page(
+    /// Opens a step for an annotator (see [`Store::open_step`]) and, when they may work on it,
+    /// loads what `load` reads of it. In the common case (their own step, or one `next` leased
+    /// them) the check and the load are one read, one snapshot; a step with a free slot is
+    /// leased through the group commit first.
+    async fn open_and_load<T: Send + 'static>(
         &self,
         step_id: i64,
         annotator: i64,
         per_step: u32,
-    ) -> Result<Option<StepPage>, StoreError> {
-        self.engine()
-            .read(move |c| {
-                let Some(view) = step_view(c, step_id, annotator)? else {
-                    return Ok(None);
-                };
-                Ok::<_, StoreError>(Some(StepPage {
-                    view,
-                    previous: previous_step(c, annotator, step_id)?,
-                    history: my_history(c, step_id, annotator)?,
-                    my_done: my_done(c, annotator)?,
-                    counts: counts(c, per_step)?,
-                }))
-            })
-            .await
+        load: impl Fn(&Connection) -> rusqlite::Result<Option<T>> + Send + Clone + 'static,
+    ) -> Result<(Access, Option<T>), StoreError> {
+        let now = super::now_ms();
+        let first = load.clone();
+        let (a, loaded) = self.read_inline(move |c| {
+            let a = queue::access(c, step_id, annotator, per_step, now)?;
+            let loaded = match a {
+                Access::Mine | Access::Leased => first(c)?,
+                Access::Free | Access::Full | Access::Missing => None,
+            };
+            Ok((a, loaded))
+        })?;
+        if a != Access::Free {
+            return Ok((a, loaded));
+        }
+        let a = self.open_step(step_id, annotator, per_step).await?;
+        let loaded = match a {
+            Access::Full | Access::Missing => None,
+            Access::Mine | Access::Leased | Access::Free => self.read(load).await?,
+        };
+        Ok((a, loaded))
+    }
+
+    /// Opens a step for an annotator ([`Store::open_step`]) and loads everything the step page
+    /// shows when they may work on it (`None` otherwise, or when the step has vanished).
+    pub async fn open_step_page(
+        &self,
+        step_id: i64,
+        annotator: i64,
+        per_step: u32,
+    ) -> Result<(Access, Option<StepPage>), StoreError> {
+        self.open_and_load(step_id, annotator, per_step, move |c| {
+            let Some(view) = step_view(c, step_id, annotator)? else {
+                return Ok(None);
+            };
+            Ok(Some(StepPage {
+                view,
+                previous: previous_step(c, annotator, step_id)?,
+                history: my_history(c, step_id, annotator)?,
+                my_done: my_done(c, annotator)?,
+                counts: counts(c, per_step)?,
+            }))
+        })
+        .await
+    }
+
+    /// Opens a step for an annotator ([`Store::open_step`]) and loads its blind view when they
+    /// may work on it (`GET /api/steps/{id}`).
+    pub async fn open_step_view(
+        &self,
+        step_id: i64,
+        annotator: i64,
+        per_step: u32,
+    ) -> Result<(Access, Option<StepView>), StoreError> {
+        self.open_and_load(step_id, annotator, per_step, move |c| {
+            step_view(c, step_id, annotator)
+        })
+        .await
     }
 
     /// The view of the step `next` would most likely hand out after `after` (not leased): what
@@ -596,29 +631,24 @@ impl Store {
         per_step: u32,
         after: i64,
     ) -> Result<Option<StepView>, StoreError> {
-        self.engine()
-            .read(move |c| {
-                let now = super::now_ms();
-                match queue::peek_after(c, annotator, per_step, after, now)? {
-                    Some(next) => Ok::<_, StoreError>(step_view(c, next, annotator)?),
-                    None => Ok(None),
-                }
-            })
-            .await
+        self.read(move |c| {
+            let now = super::now_ms();
+            match queue::peek_after(c, annotator, per_step, after, now)? {
+                Some(next) => step_view(c, next, annotator),
+                None => Ok(None),
+            }
+        })
+        .await
     }
 
     /// Steps this annotator has finished.
     pub async fn steps_done_by(&self, annotator: i64) -> Result<i64, StoreError> {
-        self.engine()
-            .read(move |c| Ok::<_, StoreError>(my_done(c, annotator)?))
-            .await
+        self.read(move |c| my_done(c, annotator)).await
     }
 
     /// Overall step counts.
     pub async fn counts(&self, per_step: u32) -> Result<Counts, StoreError> {
-        self.engine()
-            .read(move |c| Ok::<_, StoreError>(counts(c, per_step)?))
-            .await
+        self.read(move |c| counts(c, per_step)).await
     }
 
     /// Overall step counts and this annotator's finished steps, in one snapshot.
@@ -627,8 +657,7 @@ impl Store {
         annotator: i64,
         per_step: u32,
     ) -> Result<(Counts, i64), StoreError> {
-        self.engine()
-            .read(move |c| Ok::<_, StoreError>((counts(c, per_step)?, my_done(c, annotator)?)))
+        self.read(move |c| Ok((counts(c, per_step)?, my_done(c, annotator)?)))
             .await
     }
 
@@ -638,50 +667,39 @@ impl Store {
         annotator: i64,
         limit: i64,
     ) -> Result<Vec<MyStep>, StoreError> {
-        self.engine()
-            .read(move |c| Ok::<_, StoreError>(my_recent(c, annotator, limit)?))
-            .await
+        self.read(move |c| my_recent(c, annotator, limit)).await
     }
 
     /// The MIME type of a stored image, `None` when no image has this hash.
     pub async fn image_mime(&self, sha256: &str) -> Result<Option<String>, StoreError> {
-        let sha = sha256.to_string();
-        self.engine()
-            .read(move |c| {
-                Ok::<_, StoreError>(
-                    c.prepare_cached("SELECT mime FROM images WHERE sha256 = ?")?
-                        .query_row([sha], |r| r.get(0))
-                        .optional()?,
-                )
-            })
-            .await
+        self.read_inline(|c| {
+            c.prepare_cached("SELECT mime FROM images WHERE sha256 = ?")?
+                .query_row([sha256], |r| r.get(0))
+                .optional()
+        })
     }
 
     /// Whether the image with this hash has a stored thumbnail.
     pub async fn has_thumb(&self, sha256: &str) -> Result<bool, StoreError> {
-        let sha = sha256.to_string();
-        self.engine()
-            .read(move |c| {
-                let t: Option<Option<String>> = c
-                    .prepare_cached("SELECT thumb_sha256 FROM images WHERE sha256 = ?")?
-                    .query_row([sha], |r| r.get(0))
-                    .optional()?;
-                Ok::<_, StoreError>(matches!(t, Some(Some(_))))
-            })
-            .await
+        self.read_inline(|c| {
+            let t: Option<Option<String>> = c
+                .prepare_cached("SELECT thumb_sha256 FROM images WHERE sha256 = ?")?
+                .query_row([sha256], |r| r.get(0))
+                .optional()?;
+            Ok(matches!(t, Some(Some(_))))
+        })
     }
 
     /// Everything the admin progress page shows.
     pub async fn progress_report(&self, per_step: u32) -> Result<ProgressReport, StoreError> {
-        self.engine()
-            .read(move |c| {
-                Ok::<_, StoreError>(ProgressReport {
-                    counts: counts(c, per_step)?,
-                    annotators: annotator_stats(c)?,
-                    flags: open_flags(c)?,
-                })
+        self.read(move |c| {
+            Ok(ProgressReport {
+                counts: counts(c, per_step)?,
+                annotators: annotator_stats(c)?,
+                flags: open_flags(c)?,
             })
-            .await
+        })
+        .await
     }
 }
 

@@ -20,7 +20,10 @@
 //! after its commit is durable.
 //!
 //! **Reads** go through [`Engine::read`]: the closure runs in one read transaction (one
-//! consistent snapshot) on a pooled `query_only` connection.
+//! consistent snapshot) on a pooled `query_only` connection, on the blocking pool; the request
+//! path's point reads (authentication, the step page, image lookups) run the same way on the
+//! calling thread ([`Engine::read_inline`]), so such a request makes no thread hand-off at all
+//! and a write makes one.
 //!
 //! The in-process **write lane** ([`Engine::lane`]) is held by the writer thread for each batch
 //! and by the store's sqlx writers, so that in one process they queue in FIFO order here instead
@@ -60,6 +63,30 @@ struct EngineInner {
     readers: Mutex<Vec<Connection>>,
     read_slots: Semaphore,
     batches: Arc<AtomicU64>,
+}
+
+impl EngineInner {
+    /// One read transaction on a pooled read connection (opened when the pool is empty).
+    fn read_now<T, E, F>(&self, f: F) -> Result<T, E>
+    where
+        E: From<StoreError>,
+        F: FnOnce(&Connection) -> Result<T, E>,
+    {
+        let pooled = self.readers.lock().map(|mut r| r.pop()).unwrap_or(None);
+        let conn = match pooled {
+            Some(c) => c,
+            None => connect_reader(&self.db_path).map_err(StoreError::from)?,
+        };
+        exec(&conn, "BEGIN").map_err(StoreError::from)?;
+        let r = f(&conn);
+        // A read transaction has nothing to lose: end it either way.
+        if exec(&conn, "COMMIT").is_ok()
+            && let Ok(mut pool) = self.readers.lock()
+        {
+            pool.push(conn);
+        }
+        r
+    }
 }
 
 impl Drop for EngineInner {
@@ -159,24 +186,21 @@ impl Engine {
             .await
             .map_err(|_| E::from(StoreError(Kind::Stopped)))?;
         let inner = self.inner.clone();
-        tokio::task::spawn_blocking(move || {
-            let pooled = inner.readers.lock().map(|mut r| r.pop()).unwrap_or(None);
-            let conn = match pooled {
-                Some(c) => c,
-                None => connect_reader(&inner.db_path).map_err(StoreError::from)?,
-            };
-            conn.execute_batch("BEGIN").map_err(StoreError::from)?;
-            let r = f(&conn);
-            // A read transaction has nothing to lose: end it either way.
-            if conn.execute_batch("COMMIT").is_ok()
-                && let Ok(mut pool) = inner.readers.lock()
-            {
-                pool.push(conn);
-            }
-            r
-        })
-        .await
-        .unwrap_or_else(|_| Err(E::from(StoreError(Kind::ReadFailed))))
+        tokio::task::spawn_blocking(move || inner.read_now(f))
+            .await
+            .unwrap_or_else(|_| Err(E::from(StoreError(Kind::ReadFailed))))
+    }
+
+    /// Runs `f` on a read connection, in one read transaction, on the calling thread: for the
+    /// point reads of the request path (a token or session lookup, the step page: tens of
+    /// microseconds, and a WAL reader never waits for the writer), where a hand-off to another
+    /// thread would cost more than the read. Anything that scans goes through [`Engine::read`].
+    pub(super) fn read_inline<T, E, F>(&self, f: F) -> Result<T, E>
+    where
+        E: From<StoreError>,
+        F: FnOnce(&Connection) -> Result<T, E>,
+    {
+        self.inner.read_now(f)
     }
 
     /// The in-process write lane (see the module docs).

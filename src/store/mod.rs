@@ -289,6 +289,36 @@ impl Store {
         &self.inner.engine
     }
 
+    /// Runs `f` on one of the engine's read connections, in one read transaction.
+    async fn read<T: Send + 'static>(
+        &self,
+        f: impl FnOnce(&rusqlite::Connection) -> rusqlite::Result<T> + Send + 'static,
+    ) -> Result<T, StoreError> {
+        self.engine()
+            .read(move |c| f(c).map_err(StoreError::from))
+            .await
+    }
+
+    /// Runs `f` on one of the engine's read connections on this thread (a point read of the
+    /// request path; see `engine.rs`).
+    fn read_inline<T>(
+        &self,
+        f: impl FnOnce(&rusqlite::Connection) -> rusqlite::Result<T>,
+    ) -> Result<T, StoreError> {
+        self.engine()
+            .read_inline(move |c| f(c).map_err(StoreError::from))
+    }
+
+    /// Runs `f` in the engine's next group commit (see `engine.rs`), at the batch's time.
+    async fn write<T: Send + 'static>(
+        &self,
+        f: impl FnOnce(&rusqlite::Connection, i64) -> rusqlite::Result<T> + Send + 'static,
+    ) -> Result<T, StoreError> {
+        self.engine()
+            .write(move |c, now| f(c, now).map_err(StoreError::from))
+            .await
+    }
+
     /// Runs an sqlx write in the write lane, so the app's writers queue in FIFO order here
     /// instead of sleeping in SQLite's busy handler while the engine commits.
     async fn lane(&self) -> tokio::sync::MutexGuard<'_, ()> {

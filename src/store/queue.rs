@@ -188,21 +188,19 @@ impl Store {
     ) -> Result<Access, StoreError> {
         let now = crate::store::now_ms();
         let a = self
-            .engine()
-            .read(move |c| Ok::<_, StoreError>(access(c, step, annotator, per_step, now)?))
+            .read(move |c| access(c, step, annotator, per_step, now))
             .await?;
         if a != Access::Free {
             return Ok(a);
         }
-        self.engine()
-            .write(move |c, now| {
-                let a = access(c, step, annotator, per_step, now)?;
-                if a == Access::Free {
-                    take_lease(c, step, annotator, now)?;
-                }
-                Ok::<_, StoreError>(a)
-            })
-            .await
+        self.write(move |c, now| {
+            let a = access(c, step, annotator, per_step, now)?;
+            if a == Access::Free {
+                take_lease(c, step, annotator, now)?;
+            }
+            Ok(a)
+        })
+        .await
     }
 
     /// The annotator's next step, leased to them (`None`: nothing is left for them), through
@@ -212,8 +210,7 @@ impl Store {
         annotator: i64,
         per_step: u32,
     ) -> Result<Option<i64>, StoreError> {
-        self.engine()
-            .write(move |c, now| Ok::<_, StoreError>(next_in(c, annotator, per_step, now)?))
+        self.write(move |c, now| next_in(c, annotator, per_step, now))
             .await
     }
 
@@ -224,8 +221,7 @@ impl Store {
         annotator: i64,
         per_step: u32,
     ) -> Result<bool, StoreError> {
-        self.engine()
-            .write(move |c, now| Ok::<_, StoreError>(renew(c, step, annotator, per_step, now)?))
+        self.write(move |c, now| renew(c, step, annotator, per_step, now))
             .await
     }
 }

@@ -102,6 +102,15 @@ struct SavedQuery {
     saved: Option<usize>,
 }
 
+/// The adjudicator's view of a step; 404 when there is none.
+async fn view_of(state: &AppState, step_id: i64) -> Result<StepView, AppError> {
+    state
+        .store()
+        .adjudication_view(step_id)
+        .await?
+        .ok_or(AppError::NotFound)
+}
+
 /// The next step of the queue after `current` (wrapping to the first), if any other is left.
 async fn next_in_queue(state: &AppState, current: i64) -> Result<Option<i64>, AppError> {
     let q = state.store().adjudication_queue(false).await?;
@@ -121,11 +130,7 @@ async fn adjudicate_page(
     Query(q): Query<SavedQuery>,
 ) -> Result<Response, PageError> {
     let user = user.into_account();
-    let view = state
-        .store()
-        .adjudication_view(step_id)
-        .await?
-        .ok_or(AppError::NotFound)?;
+    let view = view_of(&state, step_id).await?;
     let cards: Vec<FrontierCard> = view
         .frontiers
         .iter()
@@ -232,11 +237,7 @@ async fn adjudicate_post(
     Form(fields): Form<Vec<(String, String)>>,
 ) -> Result<Response, PageError> {
     let user = user.into_account();
-    let view = state
-        .store()
-        .adjudication_view(step_id)
-        .await?
-        .ok_or(AppError::NotFound)?;
+    let view = view_of(&state, step_id).await?;
     let ids: HashSet<i64> = view.frontiers.iter().map(|f| f.frontier_id).collect();
     let decisions = parse_decisions(&fields, &ids)?;
     if decisions.is_empty() {

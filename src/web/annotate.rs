@@ -102,24 +102,15 @@ impl StepPage {
     }
 }
 
-/// Opens a step for this annotator (a labeller, as [`Annotator`] ensures) or explains why not:
-/// 404 for no such step, 409 when it has all the annotators it needs. The step page and
-/// `GET /api/steps/{id}` both use it.
-pub(super) async fn open_step(
-    state: &AppState,
-    user: &Account,
-    step_id: i64,
-) -> Result<Access, AppError> {
-    match state
-        .store()
-        .open_step(step_id, user.id, state.per_step())
-        .await?
-    {
+/// 404 for no such step, 409 when it has all the annotators it needs: why an annotator may not
+/// open a step (the step page and `GET /api/steps/{id}` both answer so).
+pub(super) fn refuse(access: Access) -> Result<(), AppError> {
+    match access {
         Access::Missing => Err(AppError::NotFound),
         Access::Full => Err(AppError::Conflict(
             "this step already has all the annotators it needs".into(),
         )),
-        a => Ok(a),
+        Access::Mine | Access::Leased | Access::Free => Ok(()),
     }
 }
 
@@ -130,12 +121,12 @@ async fn step_page(
     Path(step_id): Path<i64>,
 ) -> Result<Response, PageError> {
     let user = user.into_account();
-    let access = open_step(&state, &user, step_id).await?;
-    let page = state
+    let (access, page) = state
         .store()
-        .step_page(step_id, user.id, state.per_step())
-        .await?
-        .ok_or(AppError::NotFound)?;
+        .open_step_page(step_id, user.id, state.per_step())
+        .await?;
+    refuse(access)?;
+    let page = page.ok_or(AppError::NotFound)?;
     let (view, prev, history, my_done, counts) = (
         page.view,
         page.previous,

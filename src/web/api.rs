@@ -2,7 +2,7 @@
 //! annotator is always the token's owner, so writing on someone else's behalf is impossible.
 
 use super::AppState;
-use super::annotate::{cards, open_step};
+use super::annotate::{cards, refuse};
 use super::auth::{Annotator, Api, SignedIn};
 use super::error::{AppError, AppJson};
 use crate::calib::holm::Alpha;
@@ -70,13 +70,12 @@ async fn step(
     user: Annotator<Api>,
     Path(step_id): Path<i64>,
 ) -> Result<AppJson<ApiStep>, AppError> {
-    let user = user.into_account();
-    open_step(&state, &user, step_id).await?;
-    let view = state
+    let (access, view) = state
         .store()
-        .step_view(step_id, user.id)
-        .await?
-        .ok_or(AppError::NotFound)?;
+        .open_step_view(step_id, user.account().id, state.per_step())
+        .await?;
+    refuse(access)?;
+    let view = view.ok_or(AppError::NotFound)?;
     let frontiers = cards(&view)
         .into_iter()
         .map(|c| ApiFrontier {

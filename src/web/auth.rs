@@ -56,23 +56,26 @@ fn bearer(headers: &HeaderMap) -> Option<&str> {
 }
 
 /// Where a request's account comes from and how a refusal is answered (see the module docs).
+/// By default: the session cookie, and a redirect to `/login` without one.
 pub trait Via: Send + Sync + 'static {
     /// The account of the request, `Ok(None)` when it carries no valid credential.
     fn account(
         parts: &Parts,
         state: &AppState,
-    ) -> impl Future<Output = Result<Option<Account>, AppError>> + Send;
+    ) -> impl Future<Output = Result<Option<Account>, AppError>> + Send {
+        async move {
+            match session_id(&parts.headers) {
+                Some(sid) => Ok(state.store().account_by_session(&sid).await?),
+                None => Ok(None),
+            }
+        }
+    }
     /// The answer to a request without a valid credential.
-    fn unauthenticated(parts: &Parts) -> Response;
+    fn unauthenticated(_: &Parts) -> Response {
+        Redirect::to("/login").into_response()
+    }
     /// The answer to a refused request (wrong role, or the store failed).
     fn refused(parts: &Parts, e: AppError) -> Response;
-}
-
-async fn by_cookie(parts: &Parts, state: &AppState) -> Result<Option<Account>, AppError> {
-    match session_id(&parts.headers) {
-        Some(sid) => Ok(state.store().account_by_session(&sid).await?),
-        None => Ok(None),
-    }
 }
 
 /// Browser pages: the session cookie; HTML answers.
@@ -86,24 +89,12 @@ pub struct Form;
 pub struct Api;
 
 impl Via for Page {
-    async fn account(parts: &Parts, state: &AppState) -> Result<Option<Account>, AppError> {
-        by_cookie(parts, state).await
-    }
-    fn unauthenticated(_: &Parts) -> Response {
-        Redirect::to("/login").into_response()
-    }
     fn refused(_: &Parts, e: AppError) -> Response {
         PageError(e).into_response()
     }
 }
 
 impl Via for Script {
-    async fn account(parts: &Parts, state: &AppState) -> Result<Option<Account>, AppError> {
-        by_cookie(parts, state).await
-    }
-    fn unauthenticated(_: &Parts) -> Response {
-        Redirect::to("/login").into_response()
-    }
     fn refused(_: &Parts, e: AppError) -> Response {
         e.into_response()
     }
@@ -118,12 +109,6 @@ pub fn wants_json(headers: &HeaderMap) -> bool {
 }
 
 impl Via for Form {
-    async fn account(parts: &Parts, state: &AppState) -> Result<Option<Account>, AppError> {
-        by_cookie(parts, state).await
-    }
-    fn unauthenticated(_: &Parts) -> Response {
-        Redirect::to("/login").into_response()
-    }
     fn refused(parts: &Parts, e: AppError) -> Response {
         if wants_json(&parts.headers) {
             e.into_response()

@@ -10,6 +10,7 @@ mod export;
 mod helpers;
 mod import;
 mod labels_csv;
+mod layout;
 mod maintenance;
 mod prune_cli;
 mod python_agent;

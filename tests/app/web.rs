@@ -1244,3 +1244,74 @@ async fn cookies_are_secure_when_served_over_https() {
     assert!(cookie.contains("; Secure"), "{cookie}");
     assert!(cookie.contains("HttpOnly") && cookie.contains("SameSite=Strict"));
 }
+
+/// Log lines captured from the `tracing` subscriber installed for one test.
+#[derive(Clone, Default)]
+struct LogBuf(std::sync::Arc<std::sync::Mutex<Vec<u8>>>);
+
+impl std::io::Write for LogBuf {
+    fn write(&mut self, b: &[u8]) -> std::io::Result<usize> {
+        self.0.lock().unwrap().extend_from_slice(b);
+        Ok(b.len())
+    }
+    fn flush(&mut self) -> std::io::Result<()> {
+        Ok(())
+    }
+}
+
+impl<'a> tracing_subscriber::fmt::MakeWriter<'a> for LogBuf {
+    type Writer = LogBuf;
+    fn make_writer(&'a self) -> LogBuf {
+        self.clone()
+    }
+}
+
+#[tokio::test]
+async fn every_request_runs_in_a_span_with_method_route_status_and_latency() {
+    let app = app_with(1, 2, None).await;
+    let ana = app.user("ana", Role::Annotator).await;
+    let logs = LogBuf::default();
+    let subscriber = tracing_subscriber::fmt()
+        .with_writer(logs.clone())
+        .with_max_level(tracing::Level::DEBUG)
+        .with_ansi(false)
+        .finish();
+    let _guard = tracing::subscriber::set_default(subscriber);
+    assert_eq!(app.put(&ana, 1, &["A"], None).await.0, StatusCode::OK);
+    // A 500: its error line carries the span, so the log names the route that failed.
+    break_the_progress_counts(&app).await;
+    let (st, _) = app.api("GET", "/api/progress", &ana, None).await;
+    assert_eq!(st, StatusCode::INTERNAL_SERVER_ERROR);
+    let text = String::from_utf8(logs.0.lock().unwrap().clone()).unwrap();
+    let put = text
+        .lines()
+        .find(|l| l.contains("answered"))
+        .unwrap_or_else(|| panic!("no response event in:\n{text}"));
+    assert!(
+        put.contains(r#"request{method=PUT path="/api/steps/{step_id}/labels""#),
+        "{put}"
+    );
+    assert!(put.contains("status=200"), "{put}");
+    assert!(put.contains("latency_ms="), "{put}");
+    let error = text
+        .lines()
+        .find(|l| l.contains("ERROR"))
+        .unwrap_or_else(|| panic!("no error line in:\n{text}"));
+    assert!(
+        error.contains(r#"request{method=GET path="/api/progress""#),
+        "{error}"
+    );
+    assert!(
+        text.lines()
+            .any(|l| l.contains(r#"path="/api/progress""#) && l.contains("status=500")),
+        "{text}"
+    );
+}
+
+async fn break_the_progress_counts(app: &App) {
+    app.t
+        .store
+        .raw_execute("DROP TABLE fill_histogram", ())
+        .await
+        .unwrap();
+}
