@@ -38,7 +38,7 @@ use std::sync::{Arc, Mutex};
 use tokio::sync::{Semaphore, mpsc, oneshot};
 
 /// Most writes one group commit takes at once.
-pub const MAX_BATCH: usize = 64;
+pub(super) const MAX_BATCH: usize = 64;
 
 /// Read connections kept, and reads run at once.
 const READERS: usize = 4;

@@ -36,7 +36,6 @@ pub mod status;
 pub mod synth;
 
 pub use accounts::{Account, Role};
-pub use engine::MAX_BATCH;
 
 /// The schema, embedded at compile time from `migrations/`.
 pub static MIGRATOR: sqlx::migrate::Migrator = sqlx::migrate!("./migrations");

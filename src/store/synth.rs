@@ -1,6 +1,7 @@
 //! Synthetic stores for benchmarks and tests: many steps, frontiers and labels written straight
 //! into the database, without image decoding, so a bench can measure the path under test alone.
 
+use crate::calib::policy::Label;
 use crate::calib::score::{Signal, step_scores};
 use crate::store::{DataDir, Store, now_ms};
 use anyhow::Context;
@@ -158,7 +159,7 @@ fn generate_blocking(data: &DataDir, spec: &SynthSpec) -> anyhow::Result<()> {
                         } else {
                             first_bad
                         };
-                        let label = if bad { "bad" } else { "not_bad" };
+                        let label = if bad { Label::Bad } else { Label::NotBad };
                         label_insert.execute(params![fid, aid, label, now])?;
                         history_insert.execute(params![fid, aid, label, now])?;
                     }

@@ -1315,3 +1315,64 @@ async fn break_the_progress_counts(app: &App) {
         .await
         .unwrap();
 }
+
+#[tokio::test]
+async fn refusals_answer_in_the_route_s_format_and_bad_bodies_get_the_error_body() {
+    let app = app_with(2, 2, None).await;
+    let ana = app.user("ana", Role::Annotator).await;
+    let admin = app.user("root", Role::Admin).await;
+    // A page: an HTML error page. The page script's heartbeat: JSON. The JSON API: JSON.
+    let (s, body) = app.page("/steps/1", &admin).await;
+    assert_eq!(s, StatusCode::FORBIDDEN);
+    assert!(body.starts_with("<!doctype html>"), "{body}");
+    let (s, _, body) = app
+        .form("/steps/1/lease", &admin, "", Some("http://127.0.0.1:8080"))
+        .await;
+    assert_eq!(s, StatusCode::FORBIDDEN);
+    let v: Value = serde_json::from_str(&body).unwrap();
+    assert!(v["error"].as_str().unwrap().contains("label steps"), "{v}");
+    let (s, v) = app.api("GET", "/api/next", &admin, None).await;
+    assert_eq!(s, StatusCode::FORBIDDEN);
+    assert!(v["error"].as_str().unwrap().contains("label steps"), "{v}");
+    // The step form answers JSON to the script, HTML to a plain post.
+    let (s, _, body) = app
+        .send(
+            Request::post("/steps/1")
+                .header(header::HOST, "127.0.0.1:8080")
+                .header(header::ORIGIN, "http://127.0.0.1:8080")
+                .header(header::COOKIE, &admin.cookie)
+                .header(header::ACCEPT, "application/json")
+                .header(header::CONTENT_TYPE, "application/x-www-form-urlencoded")
+                .body(Body::from("bad=A"))
+                .unwrap(),
+        )
+        .await;
+    assert_eq!(s, StatusCode::FORBIDDEN);
+    assert!(serde_json::from_str::<Value>(&body).unwrap()["error"].is_string());
+    let (s, _, body) = app
+        .form("/steps/1", &admin, "bad=A", Some("http://127.0.0.1:8080"))
+        .await;
+    assert_eq!(s, StatusCode::FORBIDDEN);
+    assert!(body.starts_with("<!doctype html>"), "{body}");
+    // A body that is not the route's JSON: 422 with the app's error body naming the body.
+    for (content_type, body) in [
+        ("application/json", "{not json"),
+        ("application/json", r#"{"bad": ["A"], "annotator": "ben"}"#),
+        ("text/plain", r#"{"bad": []}"#),
+    ] {
+        let (s, _, text) = app
+            .send(
+                Request::put("/api/steps/1/labels")
+                    .header(header::AUTHORIZATION, format!("Bearer {}", ana.token))
+                    .header(header::CONTENT_TYPE, content_type)
+                    .body(Body::from(body))
+                    .unwrap(),
+            )
+            .await;
+        assert_eq!(s, StatusCode::UNPROCESSABLE_ENTITY, "{body}: {text}");
+        let v: Value = serde_json::from_str(&text).unwrap();
+        assert_eq!(v["field"], "body", "{text}");
+        assert!(v["error"].as_str().unwrap().starts_with("body: "), "{text}");
+        assert_eq!(v.as_object().unwrap().len(), 2, "{text}");
+    }
+}
