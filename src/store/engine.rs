@@ -25,6 +25,12 @@
 //! calling thread ([`Engine::read_inline`]), so such a request makes no thread hand-off at all
 //! and a write makes one.
 //!
+//! **Soft writes** ([`Engine::write_as`] with [`Durability::Soft`]): leases and the time a step
+//! was opened are reservations that expire by themselves; they commit in a transaction of their
+//! own, just before the batch's synced one, with `synchronous = NORMAL` (committed and visible,
+//! surviving a crash of the process, not waited for on disk), so a `next` is not held up behind
+//! the labels' sync. Everything else is synced.
+//!
 //! The in-process **write lane** ([`Engine::lane`]) is held by the writer thread for each batch
 //! and by the store's sqlx writers, so that in one process they queue in FIFO order here instead
 //! of sleeping in SQLite's busy handler.
@@ -55,9 +61,25 @@ type Done = Box<dyn FnOnce(Result<(), &str>) + Send>;
 /// whether it succeeded (else it is rolled back to its savepoint).
 type Task = Box<dyn FnOnce(&Connection, i64) -> (bool, Done) + Send>;
 
+/// How durable a write must be before it is answered.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub(super) enum Durability {
+    /// Synced to disk (`synchronous = FULL`): labels, decisions, sessions, everything by
+    /// default.
+    Synced,
+    /// Committed and visible, not waited for on disk (`synchronous = NORMAL`): reservations
+    /// that expire by themselves (leases) and the time a step was opened. It survives a crash
+    /// of the process; only a power loss before the next synced commit can drop it, and a
+    /// dropped lease is simply taken again.
+    Soft,
+}
+
+/// A queued write and how durable it must be.
+type Job = (Durability, Task);
+
 struct EngineInner {
     db_path: PathBuf,
-    jobs: Option<mpsc::UnboundedSender<Task>>,
+    jobs: Option<mpsc::UnboundedSender<Job>>,
     thread: Option<std::thread::JoinHandle<()>>,
     lane: Arc<tokio::sync::Mutex<()>>,
     readers: Mutex<Vec<Connection>>,
@@ -147,6 +169,22 @@ impl Engine {
         E: From<StoreError> + Send + 'static,
         F: FnOnce(&Connection, i64) -> Result<T, E> + Send + 'static,
     {
+        self.write_as(Durability::Synced, f)
+    }
+
+    /// [`Engine::write`] with the given durability: a [`Durability::Soft`] write is answered
+    /// once committed, without waiting for the disk, in a transaction of its own kind run just
+    /// before the batch's synced one.
+    pub(super) fn write_as<T, E, F>(
+        &self,
+        durability: Durability,
+        f: F,
+    ) -> impl Future<Output = Result<T, E>> + Send + 'static
+    where
+        T: Send + 'static,
+        E: From<StoreError> + Send + 'static,
+        F: FnOnce(&Connection, i64) -> Result<T, E> + Send + 'static,
+    {
         let (tx, rx) = oneshot::channel::<Result<T, E>>();
         let task: Task = Box::new(move |conn, now| {
             let r = f(conn, now);
@@ -160,7 +198,7 @@ impl Engine {
             (ok, done)
         });
         let queued = match &self.inner.jobs {
-            Some(jobs) => jobs.send(task).is_ok(),
+            Some(jobs) => jobs.send((durability, task)).is_ok(),
             None => false,
         };
         async move {
@@ -217,22 +255,50 @@ impl Engine {
 fn writer(
     conn: Connection,
     lane: Arc<tokio::sync::Mutex<()>>,
-    mut rx: mpsc::UnboundedReceiver<Task>,
+    mut rx: mpsc::UnboundedReceiver<Job>,
     batches: Arc<AtomicU64>,
 ) {
-    let mut batch: Vec<Task> = Vec::with_capacity(MAX_BATCH);
+    let mut soft: Vec<Task> = Vec::with_capacity(MAX_BATCH);
+    let mut synced: Vec<Task> = Vec::with_capacity(MAX_BATCH);
+    let take = |(d, t): Job, soft: &mut Vec<Task>, synced: &mut Vec<Task>| match d {
+        Durability::Soft => soft.push(t),
+        Durability::Synced => synced.push(t),
+    };
     while let Some(first) = rx.blocking_recv() {
-        batch.push(first);
+        take(first, &mut soft, &mut synced);
         let _lane = lane.blocking_lock();
         // Whatever queued up while the lane was busy joins this batch.
-        while batch.len() < MAX_BATCH {
+        while soft.len() + synced.len() < MAX_BATCH {
             match rx.try_recv() {
-                Ok(t) => batch.push(t),
+                Ok(job) => take(job, &mut soft, &mut synced),
                 Err(_) => break,
             }
         }
-        commit_batch(&conn, batch.drain(..));
-        batches.fetch_add(1, Ordering::Relaxed);
+        // Soft writes first, in a commit that does not wait for the disk, so a lease is never
+        // held up behind the labels' sync.
+        if !soft.is_empty() {
+            match exec(&conn, "PRAGMA synchronous = NORMAL") {
+                Ok(()) => {
+                    batches.fetch_add(1, Ordering::Relaxed);
+                    commit_batch(&conn, soft.drain(..))
+                }
+                Err(e) => {
+                    tracing::error!("cannot relax synchronous for soft writes: {e}");
+                    synced.append(&mut soft);
+                }
+            }
+            if let Err(e) = exec(&conn, "PRAGMA synchronous = FULL") {
+                // Never leave the connection relaxed: stop writing rather than commit labels
+                // without a sync.
+                tracing::error!("cannot restore synchronous = FULL, stopping the writer: {e}");
+                return;
+            }
+        }
+        if !synced.is_empty() {
+            // Counted before the answers go out, so a caller sees its own batch counted.
+            batches.fetch_add(1, Ordering::Relaxed);
+            commit_batch(&conn, synced.drain(..));
+        }
     }
 }
 
@@ -476,6 +542,42 @@ mod tests {
             .read(|c| Ok::<_, StoreError>(c.execute("DELETE FROM kv", [])?))
             .await;
         assert!(w.is_err(), "read connections are query_only");
+    }
+
+    #[tokio::test]
+    async fn soft_writes_commit_apart_and_never_leave_labels_unsynced() {
+        let (_dir, t) = fresh().await;
+        let engine = Engine::start(&t.data().db_path()).unwrap();
+        let level = |c: &Connection| c.query_row("PRAGMA synchronous", [], |r| r.get::<_, i64>(0));
+        let lane = engine.lane().lock().await;
+        let before = engine.batches();
+        let synced_first = engine.write(move |c, _| level(c).map_err(StoreError::from));
+        let soft = engine.write_as(Durability::Soft, move |c, _| {
+            level(c).map_err(StoreError::from)
+        });
+        let synced_after = engine.write(move |c, _| level(c).map_err(StoreError::from));
+        tokio::time::sleep(std::time::Duration::from_millis(50)).await;
+        drop(lane);
+        // synchronous: 1 = NORMAL, 2 = FULL.
+        assert_eq!(
+            soft.await.unwrap(),
+            1,
+            "a soft write commits without the sync"
+        );
+        assert_eq!(synced_first.await.unwrap(), 2);
+        assert_eq!(synced_after.await.unwrap(), 2);
+        assert_eq!(
+            engine.batches() - before,
+            2,
+            "one soft and one synced commit"
+        );
+        // Alone, a synced write after a soft one is synced too.
+        let soft = engine.write_as(Durability::Soft, move |c, _| {
+            level(c).map_err(StoreError::from)
+        });
+        assert_eq!(soft.await.unwrap(), 1);
+        let synced = engine.write(move |c, _| level(c).map_err(StoreError::from));
+        assert_eq!(synced.await.unwrap(), 2);
     }
 
     async fn kv_table(t: &Store) {

@@ -318,6 +318,19 @@ impl Store {
             .await
     }
 
+    /// [`Store::write`] for a reservation that need not wait for the disk (see `engine.rs`,
+    /// soft writes).
+    async fn write_soft<T: Send + 'static>(
+        &self,
+        f: impl FnOnce(&rusqlite::Connection, i64) -> rusqlite::Result<T> + Send + 'static,
+    ) -> Result<T, StoreError> {
+        self.engine()
+            .write_as(engine::Durability::Soft, move |c, now| {
+                f(c, now).map_err(StoreError::from)
+            })
+            .await
+    }
+
     /// Runs an sqlx write in the write lane, so the app's writers queue in FIFO order here
     /// instead of sleeping in SQLite's busy handler while the engine commits.
     async fn lane(&self) -> tokio::sync::MutexGuard<'_, ()> {

@@ -193,7 +193,7 @@ impl Store {
         if a != Access::Free {
             return Ok(a);
         }
-        self.write(move |c, now| {
+        self.write_soft(move |c, now| {
             let a = access(c, step, annotator, per_step, now)?;
             if a == Access::Free {
                 take_lease(c, step, annotator, now)?;
@@ -210,7 +210,7 @@ impl Store {
         annotator: i64,
         per_step: u32,
     ) -> Result<Option<i64>, StoreError> {
-        self.write(move |c, now| next_in(c, annotator, per_step, now))
+        self.write_soft(move |c, now| next_in(c, annotator, per_step, now))
             .await
     }
 
@@ -221,7 +221,7 @@ impl Store {
         annotator: i64,
         per_step: u32,
     ) -> Result<bool, StoreError> {
-        self.write(move |c, now| renew(c, step, annotator, per_step, now))
+        self.write_soft(move |c, now| renew(c, step, annotator, per_step, now))
             .await
     }
 }
