@@ -1,6 +1,7 @@
 //! Accounts, tokens and browser sessions. Tokens and session ids are random, shown once, and
 //! stored only as SHA-256 hashes; every lookup checks `revoked_at_ms`, so revoking works at once.
 
+use super::sql_types::columns;
 use super::{Store, StoreError, now_ms};
 use rand::Rng;
 use rusqlite::{Connection, OptionalExtension};
@@ -147,20 +148,15 @@ fn valid_name(name: &str) -> bool {
             .all(|c| c.is_ascii_alphanumeric() || matches!(c, '.' | '_' | '-'))
 }
 
-fn account_row(r: &rusqlite::Row<'_>) -> rusqlite::Result<Account> {
-    Ok(Account {
-        id: r.get(0)?,
-        name: r.get(1)?,
-        role: r.get(2)?,
-    })
-}
-
 /// The live account owning this token (inside a read or write transaction).
 fn by_token_in(c: &Connection, token: &str) -> rusqlite::Result<Option<Account>> {
     c.prepare_cached(
         "SELECT id, name, role FROM annotators WHERE token_sha256 = ? AND revoked_at_ms IS NULL",
     )?
-    .query_row([hash_secret(token.trim())], account_row)
+    .query_row(
+        [hash_secret(token.trim())],
+        columns!(Account { id, name, role }),
+    )
     .optional()
 }
 
@@ -259,7 +255,10 @@ impl Store {
                  JOIN annotators a ON a.id = s.annotator_id \
                  WHERE s.id_sha256 = ? AND s.expires_at_ms > ? AND a.revoked_at_ms IS NULL",
             )?
-            .query_row(rusqlite::params![hash, now_ms()], account_row)
+            .query_row(
+                rusqlite::params![hash, now_ms()],
+                columns!(Account { id, name, role }),
+            )
             .optional()
         })
     }

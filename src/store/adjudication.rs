@@ -6,6 +6,7 @@
 //! the same. A step is in the queue while it is not flagged and some disputed frontier of it has
 //! no decision yet.
 
+use super::sql_types::columns;
 use super::{Store, StoreError};
 use crate::calib::policy::Label;
 use crate::store::Role;
@@ -54,17 +55,7 @@ fn queue(c: &Connection, include_decided: bool) -> rusqlite::Result<Vec<QueueIte
          HAVING ? OR COUNT(a.frontier_id) < COUNT(*)
          ORDER BY e.episode_id, s.step",
     )?
-    .query_map([include_decided], |r| {
-        Ok(QueueItem {
-            step_id: r.get(0)?,
-            episode_id: r.get(1)?,
-            step: r.get(2)?,
-            category: r.get(3)?,
-            question: r.get(4)?,
-            disputed: r.get(5)?,
-            decided: r.get(6)?,
-        })
-    })?
+    .query_map([include_decided], columns!(QueueItem { step_id, episode_id, step, category, question, disputed, decided }))?
     .collect()
 }
 
@@ -140,19 +131,7 @@ fn step_view(c: &Connection, step_id: i64) -> rusqlite::Result<Option<StepView>>
                 EXISTS (SELECT 1 FROM flags fl WHERE fl.step_id = s.id AND fl.resolved_at_ms IS NULL) AS flagged
          FROM steps s JOIN episodes e ON e.id = s.episode_id WHERE s.id = ?",
         )?
-        .query_row([step_id], |r| {
-            Ok(StepView {
-                step_id: r.get(0)?,
-                episode_id: r.get(1)?,
-                step: r.get(2)?,
-                question: r.get(3)?,
-                category: r.get(4)?,
-                map_sha256: r.get(5)?,
-                flagged: r.get(6)?,
-                annotators: Vec::new(),
-                frontiers: Vec::new(),
-            })
-        })
+        .query_row([step_id], columns!(StepView { step_id, episode_id, step, question, category, map_sha256, flagged; annotators: Vec::new(), frontiers: Vec::new() }))
         .optional()?
     else {
         return Ok(None);
@@ -166,17 +145,7 @@ fn step_view(c: &Connection, step_id: i64) -> rusqlite::Result<Option<StepView>>
          LEFT JOIN annotators adj ON adj.id = a.adjudicator_id
          WHERE f.step_id = ? ORDER BY f.position",
         )?
-        .query_map([step_id], |r| {
-            Ok(FrontierRow {
-                frontier_id: r.get(0)?,
-                letter: r.get(1)?,
-                image_sha256: r.get(2)?,
-                label: r.get(3)?,
-                note: r.get(4)?,
-                decided_at_ms: r.get(5)?,
-                adjudicator: r.get(6)?,
-            })
-        })?
+        .query_map([step_id], columns!(FrontierRow { frontier_id, letter, image_sha256, label, note, decided_at_ms, adjudicator }))?
         .collect::<rusqlite::Result<_>>()?;
     let labels: Vec<(i64, String, Label)> = c
         .prepare_cached(

@@ -4,6 +4,7 @@
 //! distances, the answer or another annotator's labels into a view.
 
 use super::queue::{self, Access};
+use super::sql_types::columns;
 use super::{Store, StoreError};
 use crate::calib::policy::Label;
 use crate::store::Role;
@@ -54,19 +55,7 @@ fn step_view(c: &Connection, step_id: i64, annotator: i64) -> rusqlite::Result<O
             "SELECT s.id, e.episode_id, s.step, e.question, e.category, s.map_sha256 \
              FROM steps s JOIN episodes e ON e.id = s.episode_id WHERE s.id = ?",
         )?
-        .query_row([step_id], |r| {
-            Ok(StepView {
-                step_id: r.get(0)?,
-                episode_id: r.get(1)?,
-                step: r.get(2)?,
-                question: r.get(3)?,
-                category: r.get(4)?,
-                map_sha256: r.get(5)?,
-                frontiers: Vec::new(),
-                labels: BTreeMap::new(),
-                flag: None,
-            })
-        })
+        .query_row([step_id], columns!(StepView { step_id, episode_id, step, question, category, map_sha256; frontiers: Vec::new(), labels: BTreeMap::new(), flag: None }))
         .optional()?
     else {
         return Ok(None);
@@ -77,14 +66,15 @@ fn step_view(c: &Connection, step_id: i64, annotator: i64) -> rusqlite::Result<O
              FROM frontiers f LEFT JOIN images i ON i.sha256 = f.image_sha256 \
              WHERE f.step_id = ? ORDER BY f.position",
         )?
-        .query_map([step_id], |r| {
-            Ok(FrontierView {
-                id: r.get(0)?,
-                letter: r.get(1)?,
-                image_sha256: r.get(2)?,
-                has_thumb: r.get(3)?,
-            })
-        })?
+        .query_map(
+            [step_id],
+            columns!(FrontierView {
+                id,
+                letter,
+                image_sha256,
+                has_thumb
+            }),
+        )?
         .collect::<rusqlite::Result<_>>()?;
     view.labels = c
         .prepare_cached(
@@ -310,15 +300,16 @@ fn my_recent(c: &Connection, annotator: i64, limit: i64) -> rusqlite::Result<Vec
          WHERE w.annotator_id = ? AND w.last_saved_at_ms IS NOT NULL \
          ORDER BY w.last_saved_at_ms DESC, w.step_id DESC LIMIT ?",
     )?
-    .query_map([annotator, limit], |r| {
-        Ok(MyStep {
-            step_id: r.get(0)?,
-            episode_id: r.get(1)?,
-            step: r.get(2)?,
-            last_saved_at_ms: r.get(3)?,
-            bad: r.get(4)?,
-        })
-    })?
+    .query_map(
+        [annotator, limit],
+        columns!(MyStep {
+            step_id,
+            episode_id,
+            step,
+            last_saved_at_ms,
+            bad
+        }),
+    )?
     .collect()
 }
 
@@ -359,15 +350,16 @@ fn my_history(c: &Connection, step_id: i64, annotator: i64) -> rusqlite::Result<
          FROM frontiers f CROSS JOIN label_history h ON h.frontier_id = f.id \
          WHERE f.step_id = ? AND h.annotator_id = ? ORDER BY h.id DESC",
     )?
-    .query_map([step_id, annotator], |r| {
-        Ok(HistoryRow {
-            letter: r.get(0)?,
-            old_label: r.get(1)?,
-            new_label: r.get(2)?,
-            source: r.get(3)?,
-            changed_at_ms: r.get(4)?,
-        })
-    })?
+    .query_map(
+        [step_id, annotator],
+        columns!(HistoryRow {
+            letter,
+            old_label,
+            new_label,
+            source,
+            changed_at_ms
+        }),
+    )?
     .collect()
 }
 
@@ -505,16 +497,17 @@ fn open_flags(c: &Connection) -> rusqlite::Result<Vec<FlagRow>> {
          JOIN annotators a ON a.id = fl.annotator_id \
          WHERE fl.resolved_at_ms IS NULL ORDER BY fl.created_at_ms DESC LIMIT 500",
     )?
-    .query_map([], |r| {
-        Ok(FlagRow {
-            step_id: r.get(0)?,
-            episode_id: r.get(1)?,
-            step: r.get(2)?,
-            annotator: r.get(3)?,
-            reason: r.get(4)?,
-            created_at_ms: r.get(5)?,
-        })
-    })?
+    .query_map(
+        [],
+        columns!(FlagRow {
+            step_id,
+            episode_id,
+            step,
+            annotator,
+            reason,
+            created_at_ms
+        }),
+    )?
     .collect()
 }
 

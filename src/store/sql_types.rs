@@ -55,6 +55,22 @@ macro_rules! text_enum {
 text_enum!(Label, "label");
 text_enum!(Role, "role");
 
+/// A rusqlite row mapper: `columns!(T { a, b, c })` reads column 0 into `a`, 1 into `b`, and so
+/// on (the fields in the order the query selects them); `columns!(T { a, b; c: expr })` sets
+/// the fields after `;` to values instead.
+macro_rules! columns {
+    ($t:ident { $($f:ident),+ $(; $($k:ident : $v:expr),+)? }) => {
+        |r: &rusqlite::Row<'_>| {
+            let mut col = 0usize..;
+            Ok($t {
+                $($f: r.get(col.next().expect("an unbounded range"))?,)+
+                $($($k: $v,)+)?
+            })
+        }
+    };
+}
+pub(super) use columns;
+
 #[cfg(test)]
 mod tests {
     use super::*;
