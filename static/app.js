@@ -9,8 +9,13 @@
   var flag = document.getElementById("flag");
   var url = form.getAttribute("action");
   var prev = main.getAttribute("data-prev");
-  var dirty = false;
+  // `version` counts changes; `savedVersion` is the version the server is known to hold.
+  // A save sends the state at the moment it is sent (rebuilt on every retry), so a change made
+  // while a save is under way is never dropped: it leaves the page dirty and is saved next.
+  var version = 0;
+  var savedVersion = 0;
   var busy = false;
+  function dirty() { return version !== savedVersion; }
 
   function boxes() { return Array.prototype.slice.call(form.querySelectorAll("input[name=bad]")); }
   function box(letter) {
@@ -20,32 +25,42 @@
   function sync() {
     boxes().forEach(function (b) { b.closest(".card").classList.toggle("bad", b.checked); });
   }
-  function changed() { dirty = true; sync(); setStatus("dirty", "unsaved changes"); }
+  function changed() { version++; sync(); if (!busy) setStatus("dirty", "unsaved changes"); }
 
   form.addEventListener("change", function (e) { if (e.target.name === "bad") changed(); });
-  flag.addEventListener("input", function () { dirty = true; setStatus("dirty", "unsaved changes"); });
+  flag.addEventListener("input", function () { version++; if (!busy) setStatus("dirty", "unsaved changes"); });
 
   function sleep(ms) { return new Promise(function (r) { setTimeout(r, ms); }); }
 
-  // Saves the current labels; retries network failures and 5xx until they succeed.
+  // The form's state now, as the body of one save.
+  function body(then) {
+    var b = new URLSearchParams();
+    boxes().forEach(function (x) { if (x.checked) b.append("bad", x.value); });
+    b.append("flag", flag.value);
+    b.append("then", then);
+    return b;
+  }
+
+  // Saves until the server holds the page's latest state: each attempt sends the state at that
+  // moment; network failures, 5xx, 408 and 429 are retried with backoff; a change made while a
+  // request is in flight is sent by the next round. Returns the last answer, or null when the
+  // server refused the save (the status line says why).
   async function save(then) {
-    var body = new URLSearchParams();
-    boxes().forEach(function (b) { if (b.checked) body.append("bad", b.value); });
-    body.append("flag", flag.value);
-    body.append("then", then);
     var delay = 400;
+    var answer = null;
     setStatus("saving", "saving…");
-    for (;;) {
+    while (answer === null || dirty()) {
+      var sending = version;
       try {
         var r = await fetch(url, {
-          method: "POST", body: body, credentials: "same-origin",
+          method: "POST", body: body(then), credentials: "same-origin",
           headers: { "Accept": "application/json" }
         });
         if (r.ok) {
-          var j = await r.json();
-          dirty = false;
-          setStatus("saved", "saved ✓");
-          return j;
+          answer = await r.json();
+          savedVersion = sending;
+          delay = 400;
+          continue;
         }
         if (r.status === 401) { location.href = "/login"; return null; }
         if (r.status < 500 && r.status !== 408 && r.status !== 429) {
@@ -58,6 +73,8 @@
       await sleep(delay);
       delay = Math.min(delay * 2, 10000);
     }
+    setStatus("saved", "saved ✓");
+    return answer;
   }
 
   async function saveThen(then, go) {
@@ -76,7 +93,7 @@
 
   async function back() {
     if (!prev) return;
-    if (dirty) await saveThen("stay", prev); else location.href = prev;
+    if (dirty()) await saveThen("stay", prev); else location.href = prev;
   }
 
   var hasF = !!box("F");
@@ -97,7 +114,7 @@
       flag.focus();
       if (!flag.value) flag.value = "unclear question";
       flag.select();
-      dirty = true; setStatus("dirty", "unsaved changes (flag)");
+      version++; if (!busy) setStatus("dirty", "unsaved changes (flag)");
       return;
     }
     if (k.length === 1 && !e.shiftKey) {
@@ -107,7 +124,7 @@
   });
 
   window.addEventListener("beforeunload", function (e) {
-    if (dirty) { e.preventDefault(); e.returnValue = ""; }
+    if (dirty() || busy) { e.preventDefault(); e.returnValue = ""; }
   });
 
   // Keep the lease while the page is open.

@@ -158,3 +158,65 @@ async fn a_save_while_the_server_is_down_is_sent_when_it_returns_and_html_stays_
     c.close().await.ok();
     a.close().await.ok();
 }
+
+/// Issue 16's lost change: a label toggled while a save is retrying must be saved too, and the
+/// page must not move on (or say "saved ✓") before the server holds it.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_change_made_while_a_save_is_retrying_is_saved_too() {
+    let Some(driver) = driver() else { return };
+    let t = unlabelled_store(3, 3, 4).await;
+    let token = accounts::create(&t.pool, "ana", "annotator").await.unwrap();
+    let addr: SocketAddr = {
+        let l = std::net::TcpListener::bind("127.0.0.1:0").unwrap();
+        l.local_addr().unwrap()
+    };
+    let state = AppState::new(t.pool.clone(), t.data.clone(), 2, None).unwrap();
+    let (stop, handle) = serve(state.clone(), addr).await;
+
+    let c = driver.session("lost-change").await;
+    c.goto(&format!("http://{addr}/login?token={token}"))
+        .await
+        .unwrap();
+    let s = wait(&c, "the first step", |s| {
+        s["path"].as_str().is_some_and(|p| p.starts_with("/steps/"))
+    })
+    .await;
+    let first = s["path"].as_str().unwrap().to_string();
+    let first_id: i64 = first.trim_start_matches("/steps/").parse().unwrap();
+
+    // Offline: mark A, Enter (the save starts retrying), then mark C while it retries.
+    stop.send(()).unwrap();
+    handle.await.unwrap();
+    press(&c, &['a']).await;
+    press(&c, &[Key::Enter.into()]).await;
+    wait(&c, "the retry notice", |s| {
+        s["status"]
+            .as_str()
+            .is_some_and(|t| t.contains("failed, retrying"))
+    })
+    .await;
+    press(&c, &['c']).await;
+
+    // Back online: the page saves A and C, and only then moves on.
+    let (_stop2, _handle2) = serve(state, addr).await;
+    wait(&c, "the save to go through and the next step", |s| {
+        s["path"]
+            .as_str()
+            .is_some_and(|p| p.starts_with("/steps/") && p != first)
+    })
+    .await;
+    let bad: Vec<(String,)> = sqlx::query_as(
+        "SELECT f.letter FROM labels l JOIN frontiers f ON f.id = l.frontier_id \
+         WHERE l.label = 'bad' AND f.step_id = ? ORDER BY f.letter",
+    )
+    .bind(first_id)
+    .fetch_all(&t.pool)
+    .await
+    .unwrap();
+    assert_eq!(
+        bad,
+        vec![("A".to_string(),), ("C".to_string(),)],
+        "the change made during the retrying save was lost"
+    );
+    c.close().await.ok();
+}
