@@ -179,6 +179,10 @@ fn step_of(path: &Value) -> i64 {
         .unwrap_or_else(|| panic!("not a step page: {path}"))
 }
 
+#[cfg_attr(
+    ptp_no_browser,
+    ignore = "needs chromium and chromedriver (apt-get install chromium chromium-driver)"
+)]
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn label_by_keyboard_blind_second_annotator_and_no_third() {
     let Some(driver) = driver() else { return };

@@ -49,6 +49,10 @@ async fn serve(
     (tx, handle)
 }
 
+#[cfg_attr(
+    ptp_no_browser,
+    ignore = "needs chromium and chromedriver (apt-get install chromium chromium-driver)"
+)]
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_save_while_the_server_is_down_is_sent_when_it_returns_and_html_stays_text() {
     let Some(driver) = driver() else { return };
@@ -161,6 +165,10 @@ async fn a_save_while_the_server_is_down_is_sent_when_it_returns_and_html_stays_
 
 /// Issue 16's lost change: a label toggled while a save is retrying must be saved too, and the
 /// page must not move on (or say "saved ✓") before the server holds it.
+#[cfg_attr(
+    ptp_no_browser,
+    ignore = "needs chromium and chromedriver (apt-get install chromium chromium-driver)"
+)]
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_change_made_while_a_save_is_retrying_is_saved_too() {
     let Some(driver) = driver() else { return };

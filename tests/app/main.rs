@@ -17,4 +17,5 @@ mod python_agent;
 mod reliability;
 mod review;
 mod store_dataset;
+mod suite;
 mod web;

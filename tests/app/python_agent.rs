@@ -35,6 +35,7 @@ fn snippet() -> String {
 }
 
 #[test]
+#[cfg_attr(ptp_no_python, ignore = "needs python3 with numpy (pip install numpy)")]
 fn python_agent_matches() {
     let has_numpy = Command::new("python3")
         .args(["-c", "import numpy"])

@@ -707,6 +707,10 @@ mod browser {
         poll(what, || state(c), ok).await
     }
 
+    #[cfg_attr(
+        ptp_no_browser,
+        ignore = "needs chromium and chromedriver (apt-get install chromium chromium-driver)"
+    )]
     #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
     async fn adjudicate_by_keyboard_and_live_calibration() {
         let Some(driver) = driver() else { return };
