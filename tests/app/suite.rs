@@ -149,7 +149,7 @@ fn landed_migrations_are_never_edited() {
     }
     let number = |n: &str| n.split('_').next().unwrap().parse::<u32>().unwrap();
     let last_landed = landed.keys().map(|n| number(n)).max().unwrap_or(0);
-    for (name, hash) in present.iter().filter(|(n, _)| !landed.contains_key(*n)) {
+    if let Some((name, hash)) = present.iter().find(|(n, _)| !landed.contains_key(*n)) {
         assert!(
             number(name) > last_landed,
             "new migration {name} is numbered before a landed one ({last_landed})"
