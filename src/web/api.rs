@@ -79,9 +79,17 @@ async fn put_labels(
     body: Result<Json<LabelsBody>, JsonRejection>,
 ) -> Result<Json<Value>, AppError> {
     require_labeller(&user)?;
-    let Json(body) = body.map_err(|e| AppError::Unprocessable {
-        field: "body".into(),
-        message: e.body_text(),
+    let Json(body) = body.map_err(|e| {
+        if e.status() == axum::http::StatusCode::PAYLOAD_TOO_LARGE {
+            AppError::TooLarge {
+                limit: super::BODY_LIMIT,
+            }
+        } else {
+            AppError::Unprocessable {
+                field: "body".into(),
+                message: e.body_text(),
+            }
+        }
     })?;
     let saved = state
         .save(annotate::SaveRequest {

@@ -680,22 +680,29 @@ async fn abuse_over_loopback() {
         );
     }
 
-    // A 50 MB body is refused early, without the server reading it all.
+    // A body announced as 50 MB is refused with 413 before any of it is read: the headers
+    // alone get the answer (the body is never sent).
     tried += 1;
-    let big = vec![b' '; 50 * 1024 * 1024];
-    let t0 = Instant::now();
-    let r = http
-        .put(format!("{base}/api/steps/1/labels"))
-        .bearer_auth(&ana)
-        .header("content-type", "application/json")
-        .body(big)
-        .send()
-        .await;
-    match r {
-        Ok(r) => assert_eq!(r.status(), 413),
-        Err(e) => assert!(e.is_request() || e.is_body(), "{e}"), // connection closed early is fine too
+    {
+        use std::io::{Read, Write};
+        let addr = base.trim_start_matches("http://").to_string();
+        let mut sock = std::net::TcpStream::connect(&addr).unwrap();
+        sock.set_read_timeout(Some(Duration::from_secs(10)))
+            .unwrap();
+        write!(
+            sock,
+            "PUT /api/steps/1/labels HTTP/1.1\r\nHost: {addr}\r\nAuthorization: Bearer {ana}\r\n\
+             Content-Type: application/json\r\nContent-Length: {}\r\n\r\n",
+            50 * 1024 * 1024
+        )
+        .unwrap();
+        let t0 = Instant::now();
+        let mut head = [0u8; 12];
+        sock.read_exact(&mut head)
+            .expect("an answer before the body is sent");
+        assert_eq!(&head, b"HTTP/1.1 413", "{}", String::from_utf8_lossy(&head));
+        assert!(t0.elapsed() < Duration::from_secs(5));
     }
-    assert!(t0.elapsed() < Duration::from_secs(10));
 
     // HTML in the question and in a flag reason renders as text.
     tried += 1;

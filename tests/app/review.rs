@@ -692,7 +692,8 @@ mod browser {
         c.execute(
             "function t(id) { var e = document.getElementById(id); return e ? e.textContent : null; } \
              var cur = document.querySelector('.adj-card.current'); \
-             return { path: location.pathname, ready: document.readyState, \
+             return { path: location.pathname, search: location.search, \
+               marker: window.ptpNoReload || null, ready: document.readyState, \
                current: cur ? cur.dataset.letter : null, \
                checked: Array.prototype.map.call(document.querySelectorAll('input[type=radio]:checked'), \
                  function (e) { return e.name + '=' + e.value; }), \
@@ -763,7 +764,8 @@ mod browser {
         let s = wait_for(&c, "calibration", |s| s["n_needed"].is_string()).await;
         assert_eq!(s["n_needed"], dkw_n_for(0.02).to_string());
         c.execute(
-            "var t = document.getElementById('target'); t.value = '0.05'; \
+            "window.ptpNoReload = 'kept'; \
+             var t = document.getElementById('target'); t.value = '0.05'; \
              t.dispatchEvent(new Event('input')); \
              var p = document.getElementById('policy'); p.value = 'either'; \
              p.dispatchEvent(new Event('change'));",
@@ -779,7 +781,10 @@ mod browser {
         })
         .await;
         assert_eq!(s["more_needed"], want.more_needed.to_string());
+        // A reload (or a GET form submit) would drop the page's window state and query.
         assert_eq!(s["path"], "/calibration", "no reload");
+        assert_eq!(s["search"], "", "no GET submit");
+        assert_eq!(s["marker"], "kept", "no reload");
         c.close().await.unwrap();
         server.abort();
     }

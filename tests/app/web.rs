@@ -692,10 +692,7 @@ async fn request_body_limit() {
                 .unwrap(),
         )
         .await;
-    assert!(
-        s == StatusCode::PAYLOAD_TOO_LARGE || s == StatusCode::UNPROCESSABLE_ENTITY,
-        "{s}"
-    );
+    assert_eq!(s, StatusCode::PAYLOAD_TOO_LARGE);
     assert_eq!(app.count("SELECT count(*) FROM labels").await, 0);
     let (s, _, _) = app
         .send(
@@ -786,18 +783,43 @@ async fn step_form_needs_same_origin_and_works_without_js() {
             .await,
         1
     );
-    // Prefetch names image URLs only.
-    let (st, body) = app.page(&format!("/steps/{s2}/prefetch"), &ana).await;
+}
+
+/// The step page's prefetch names exactly the map and thumbnail URLs of the step `next` gives
+/// after this one, and nothing else (the old check ran `.all()` over an empty list).
+#[tokio::test]
+async fn prefetch_names_the_next_steps_images() {
+    let app = app_with(3, 2, None).await;
+    let ana = app.user("ana", "annotator").await;
+    let s1 = app.next(&ana).await.unwrap();
+    let (st, body) = app.page(&format!("/steps/{s1}/prefetch"), &ana).await;
     assert_eq!(st, StatusCode::OK);
-    let v: Value = serde_json::from_str(&body).unwrap();
-    assert!(
-        v["urls"]
+    let urls: Vec<String> = serde_json::from_str::<Value>(&body).unwrap()["urls"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|u| u.as_str().unwrap().to_string())
+        .collect();
+    assert_eq!(app.put(&ana, s1, &[], None).await.0, StatusCode::OK);
+    let s2 = app.next(&ana).await.unwrap();
+    assert_ne!(s2, s1);
+    let (_, v) = app
+        .api("GET", &format!("/api/steps/{s2}"), &ana, None)
+        .await;
+    let mut want: Vec<String> = v["map_url"]
+        .as_str()
+        .map(str::to_string)
+        .into_iter()
+        .collect();
+    want.extend(
+        v["frontiers"]
             .as_array()
             .unwrap()
             .iter()
-            .all(|u| u.as_str().unwrap().starts_with("/thumbs/")
-                || u.as_str().unwrap().starts_with("/images/"))
+            .map(|f| f["thumb_url"].as_str().unwrap().to_string()),
     );
+    assert_eq!(want.len(), 3 + usize::from(v["map_url"].is_string()));
+    assert_eq!(urls, want, "prefetch names the next step's images");
 }
 
 #[tokio::test]
