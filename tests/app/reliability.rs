@@ -753,6 +753,7 @@ async fn abuse_over_loopback() {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn sigterm_shuts_down_cleanly() {
+    use std::io::{Read, Write};
     let (_dir, data) = synthetic_store(4, 3).await;
     let ana = add_account(data.root(), "ana", "annotator");
     let mut server = Server::start(data.root(), &[]);
@@ -764,6 +765,23 @@ async fn sigterm_shuts_down_cleanly() {
         .await
         .unwrap();
     assert!(r.status().is_success());
+    // A second save is in flight when the signal arrives: its headers and half its body are
+    // sent, the rest only once the server has stopped accepting connections.
+    let addr = server.base.trim_start_matches("http://").to_string();
+    let body = br#"{"bad": ["B", "C"], "flag": null}"#;
+    let mut sock = std::net::TcpStream::connect(&addr).unwrap();
+    sock.set_read_timeout(Some(Duration::from_secs(20)))
+        .unwrap();
+    write!(
+        sock,
+        "PUT /api/steps/2/labels HTTP/1.1\r\nHost: {addr}\r\nAuthorization: Bearer {ana}\r\n\
+         Content-Type: application/json\r\nContent-Length: {}\r\nConnection: close\r\n\r\n",
+        body.len()
+    )
+    .unwrap();
+    sock.write_all(&body[..10]).unwrap();
+    sock.flush().unwrap();
+    tokio::time::sleep(Duration::from_millis(200)).await;
     let pid = server.child.id().to_string();
     assert!(
         Command::new("kill")
@@ -771,6 +789,25 @@ async fn sigterm_shuts_down_cleanly() {
             .status()
             .unwrap()
             .success()
+    );
+    let refusing = Instant::now() + Duration::from_secs(10);
+    while std::net::TcpStream::connect(&addr).is_ok() {
+        assert!(
+            Instant::now() < refusing,
+            "server still accepts connections after SIGTERM"
+        );
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
+    assert!(
+        server.child.try_wait().unwrap().is_none(),
+        "server exited with a request in flight"
+    );
+    sock.write_all(&body[10..]).unwrap();
+    let mut answer = String::new();
+    sock.read_to_string(&mut answer).unwrap();
+    assert!(
+        answer.starts_with("HTTP/1.1 200"),
+        "the in-flight save was not answered: {answer:?}"
     );
     let deadline = Instant::now() + Duration::from_secs(20);
     let status = loop {
@@ -790,10 +827,19 @@ async fn sigterm_shuts_down_cleanly() {
         !wal.exists() || std::fs::metadata(&wal).unwrap().len() == 0,
         "WAL left behind"
     );
+    let labels = labels_in_db(&data).await;
     assert_eq!(
-        labels_in_db(&data).await[&(1, "ana".to_string())],
+        labels[&(1, "ana".to_string())],
         BTreeSet::from(["A".to_string()])
     );
+    assert_eq!(
+        labels[&(2, "ana".to_string())],
+        BTreeSet::from(["B".to_string(), "C".to_string()]),
+        "the save in flight at SIGTERM is stored"
+    );
     check_passes(&data);
-    record("reliability: SIGTERM: in-flight work finished, exit 0, WAL checkpointed, check ok");
+    record(
+        "reliability: SIGTERM: a save in flight when the signal arrived finished (200, stored), \
+         exit 0, WAL checkpointed, check ok",
+    );
 }
