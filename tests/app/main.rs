@@ -16,6 +16,7 @@ mod prune_cli;
 mod python_agent;
 mod reliability;
 mod review;
+mod run_format_props;
 mod store_dataset;
 mod suite;
 mod web;

@@ -1,0 +1,236 @@
+//! Property tests of the run-format reader (`parse_episode`, `parse_run_json`), the parser that
+//! takes a lab's files: arbitrary text and JSON-shaped documents never panic, every refusal
+//! names its file and a JSON path that exists in the document (all but its last segment, which
+//! may be the missing field), and a single bad value planted in a valid episode is refused at
+//! exactly its path.
+
+use proptest::prelude::*;
+use ptp_calib::run_format::{Problem, parse_episode, parse_run_json};
+use serde_json::{Value, json};
+
+const FILE: &str = "episodes/e1/episode.json";
+
+/// `steps[3].frontiers[1].logit` → ["steps", 3, "frontiers", 1, "logit"].
+fn segments(path: &str) -> Vec<Result<String, usize>> {
+    let mut out = Vec::new();
+    for part in path.split('.') {
+        let (name, rest) = part.split_once('[').unwrap_or((part, ""));
+        if !name.is_empty() {
+            out.push(Ok(name.to_string()));
+        }
+        for idx in rest.split('[').filter(|s| !s.is_empty()) {
+            let n = idx.trim_end_matches(']').parse().expect("index in a path");
+            out.push(Err(n));
+        }
+    }
+    out
+}
+
+/// Whether every segment of `path` but the last exists in `doc` (the last may be a missing
+/// required field, or an index whose element is the problem).
+fn path_resolves(doc: &Value, path: &str) -> bool {
+    let segs = segments(path);
+    let mut here = doc;
+    for (i, s) in segs.iter().enumerate() {
+        let next = match s {
+            Ok(k) => here.get(k),
+            Err(n) => here.get(n),
+        };
+        match next {
+            Some(v) => here = v,
+            None => return i + 1 == segs.len(),
+        }
+    }
+    true
+}
+
+fn check_refusal(
+    doc: Option<&Value>,
+    problems: &[Problem],
+    file: &str,
+) -> Result<(), TestCaseError> {
+    prop_assert!(!problems.is_empty(), "a refusal lists its problems");
+    for p in problems {
+        prop_assert_eq!(&p.file, file);
+        prop_assert!(!p.message.is_empty());
+        match doc {
+            // Not a JSON object: the problem is the file itself.
+            None => prop_assert_eq!(&p.path, ""),
+            Some(d) => {
+                if d.is_object() {
+                    prop_assert!(!p.path.is_empty(), "problem without a path: {}", p);
+                }
+                prop_assert!(
+                    path_resolves(d, &p.path),
+                    "path {:?} not in the document: {}",
+                    p.path,
+                    p
+                );
+            }
+        }
+    }
+    Ok(())
+}
+
+fn json_value() -> impl Strategy<Value = Value> {
+    let leaf = prop_oneof![
+        Just(Value::Null),
+        any::<bool>().prop_map(Value::from),
+        (-1e6f64..1e6).prop_map(Value::from),
+        prop::sample::select(vec![0.0, 1.0, -1.0, 1e308, 0.5, 2.0, 3.0]).prop_map(Value::from),
+        (0u64..4).prop_map(Value::from),
+        "[A-C.#?a-z/]{0,6}".prop_map(Value::from),
+        Just(Value::from("e1")),
+        Just(Value::from("a.png")),
+    ];
+    leaf.prop_recursive(4, 40, 5, |inner| {
+        prop_oneof![
+            prop::collection::vec(inner.clone(), 0..4).prop_map(Value::from),
+            prop::collection::btree_map(
+                prop::sample::select(vec![
+                    "episode_id",
+                    "question",
+                    "steps",
+                    "step",
+                    "frontiers",
+                    "id",
+                    "image",
+                    "logit",
+                    "confidence",
+                    "score",
+                    "distance_m",
+                    "cell",
+                    "agent",
+                    "trajectory",
+                    "occupancy",
+                    "rows",
+                    "resolution_m",
+                    "map_image",
+                    "category",
+                    "answer",
+                    "scene_id",
+                    "key",
+                    "chosen",
+                    "format",
+                    "version",
+                    "source",
+                ])
+                .prop_map(String::from),
+                inner,
+                0..7
+            )
+            .prop_map(|m| Value::Object(m.into_iter().collect())),
+        ]
+    })
+}
+
+/// A valid episode with `steps` steps of `k` frontiers each.
+fn valid_episode(steps: usize, k: usize) -> Value {
+    let steps: Vec<Value> = (0..steps)
+        .map(|t| {
+            let frontiers: Vec<Value> = (0..k)
+                .map(|i| {
+                    json!({"id": ((b'A' + i as u8) as char).to_string(),
+                           "image": format!("f/{t}_{i}.png"), "logit": i as f64 * 0.5})
+                })
+                .collect();
+            json!({"step": t, "frontiers": frontiers})
+        })
+        .collect();
+    json!({"episode_id": "e1", "question": "Where is the sink?", "steps": steps})
+}
+
+/// One bad value and the path at which it must be refused.
+fn planted() -> impl Strategy<Value = (Value, String)> {
+    (1usize..4, 1usize..5)
+        .prop_flat_map(|(n, k)| (Just(n), Just(k), 0..n, 0..k, 0usize..9))
+        .prop_map(|(n, k, t, i, what)| {
+            let mut doc = valid_episode(n, k);
+            let f = &mut doc["steps"][t]["frontiers"][i];
+            let field = match what {
+                0 => {
+                    f["logit"] = json!("high");
+                    "logit"
+                }
+                1 => {
+                    f.as_object_mut().unwrap().remove("logit");
+                    f["confidence"] = json!(1.5);
+                    "confidence"
+                }
+                2 => {
+                    f["distance_m"] = json!(-1.0);
+                    "distance_m"
+                }
+                3 => {
+                    f["image"] = json!("../outside.png");
+                    "image"
+                }
+                4 => {
+                    f["image"] = json!(7);
+                    "image"
+                }
+                5 => {
+                    f["cell"] = json!([1]);
+                    "cell"
+                }
+                6 => {
+                    f["id"] = json!("");
+                    "id"
+                }
+                7 => {
+                    f["score"] = json!(2.0);
+                    "score"
+                }
+                _ => {
+                    doc["steps"][t]["step"] = json!(-3);
+                    return (doc, format!("steps[{t}].step"));
+                }
+            };
+            (doc, format!("steps[{t}].frontiers[{i}].{field}"))
+        })
+}
+
+proptest! {
+    #![proptest_config(ProptestConfig { cases: 2000, ..ProptestConfig::default() })]
+
+    #[test]
+    fn arbitrary_text_never_panics_and_names_the_file(s in "\\PC{0,300}") {
+        if let Err(problems) = parse_episode("e1", &s) {
+            let doc: Option<Value> = serde_json::from_str(&s).ok();
+            check_refusal(doc.as_ref().filter(|d| d.is_object()), &problems, FILE)?;
+        }
+        if let Err(problems) = parse_run_json(&s) {
+            let doc: Option<Value> = serde_json::from_str(&s).ok();
+            check_refusal(doc.as_ref().filter(|d| d.is_object()), &problems, "run.json")?;
+        }
+    }
+
+    #[test]
+    fn json_shaped_documents_never_panic_and_refusals_name_real_paths(v in json_value()) {
+        let text = v.to_string();
+        if let Err(problems) = parse_episode("e1", &text) {
+            check_refusal(Some(&v).filter(|d| d.is_object()), &problems, FILE)?;
+        }
+        if let Err(problems) = parse_run_json(&text) {
+            check_refusal(Some(&v).filter(|d| d.is_object()), &problems, "run.json")?;
+        }
+    }
+
+    #[test]
+    fn a_planted_bad_value_is_refused_at_its_path((doc, path) in planted()) {
+        let problems = parse_episode("e1", &doc.to_string()).expect_err("planted value refused");
+        check_refusal(Some(&doc), &problems, FILE)?;
+        prop_assert!(
+            problems.iter().any(|p| p.path == path),
+            "expected a problem at {}, got {:?}", path,
+            problems.iter().map(|p| p.to_string()).collect::<Vec<_>>()
+        );
+    }
+}
+
+#[test]
+fn the_valid_episode_is_valid() {
+    for (n, k) in [(1, 1), (3, 4)] {
+        parse_episode("e1", &valid_episode(n, k).to_string()).expect("valid");
+    }
+}
