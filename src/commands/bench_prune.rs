@@ -36,14 +36,19 @@ fn lines(seed: u64) -> Vec<u8> {
     out
 }
 
-fn rss_kib(pid: u32) -> Option<u64> {
-    let s = std::fs::read_to_string(format!("/proc/{pid}/status")).ok()?;
-    s.lines()
-        .find(|l| l.starts_with("VmRSS:"))?
-        .split_whitespace()
-        .nth(1)?
-        .parse()
-        .ok()
+/// The largest resident set (KiB) of any child process this process has waited for, from
+/// `getrusage(RUSAGE_CHILDREN)`: the kernel's own high-water mark, not a sample. The bench waits
+/// for exactly one child, so this is its true peak.
+pub fn children_peak_rss_kib() -> Option<u64> {
+    let mut usage = std::mem::MaybeUninit::<libc::rusage>::zeroed();
+    // SAFETY: getrusage writes a `struct rusage` into the pointer it is given and nothing else.
+    let rc = unsafe { libc::getrusage(libc::RUSAGE_CHILDREN, usage.as_mut_ptr()) };
+    if rc != 0 {
+        return None;
+    }
+    // SAFETY: getrusage returned 0, so it filled the struct.
+    let usage = unsafe { usage.assume_init() };
+    u64::try_from(usage.ru_maxrss).ok() // Linux: KiB
 }
 
 /// Runs the bench and prints one line of figures.
@@ -72,7 +77,6 @@ pub fn run(total: u64) -> anyhow::Result<()> {
         .stderr(Stdio::inherit())
         .spawn()
         .context("cannot start `ptp-calib prune`")?;
-    let pid = child.id();
     let mut stdin = child.stdin.take().expect("piped");
     let writer = std::thread::spawn(move || -> std::io::Result<()> {
         let per_cycle = DISTINCT as u64;
@@ -93,20 +97,16 @@ pub fn run(total: u64) -> anyhow::Result<()> {
         Ok(())
     });
     let mut reader = child.stdout.take().expect("piped");
-    let (mut answered, mut peak, mut buf) = (0u64, 0u64, vec![0u8; 1 << 20]);
-    let mut next_sample = 100_000;
+    let (mut answered, mut buf) = (0u64, vec![0u8; 1 << 20]);
     loop {
         let got = reader.read(&mut buf)?;
         if got == 0 {
             break;
         }
         answered += memchr::memchr_iter(b'\n', &buf[..got]).count() as u64;
-        if answered >= next_sample {
-            peak = peak.max(rss_kib(pid).unwrap_or(0));
-            next_sample += 100_000;
-        }
     }
     let status = child.wait()?;
+    let peak = children_peak_rss_kib().context("getrusage failed")?;
     writer.join().expect("writer thread")?;
     let secs = start.elapsed().as_secs_f64();
     anyhow::ensure!(status.success(), "prune exited with {status}");
