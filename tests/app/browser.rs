@@ -84,6 +84,11 @@ pub(crate) fn driver() -> Option<Driver> {
 impl Driver {
     /// A new browser session with its own profile folder.
     pub(crate) async fn session(&self, name: &str) -> Client {
+        self.session_with(name, true).await
+    }
+
+    /// A new browser session; `javascript: false` turns page scripts off (content setting).
+    pub(crate) async fn session_with(&self, name: &str, javascript: bool) -> Client {
         let profile = self._profiles.path().join(name);
         std::fs::create_dir_all(&profile).unwrap();
         let mut caps = serde_json::Map::new();
@@ -96,7 +101,11 @@ impl Driver {
                     "--no-first-run", "--disable-background-networking",
                     "--disable-component-update", "--disable-sync",
                     format!("--user-data-dir={}", profile.display()),
-                ]
+                ],
+                "prefs": {
+                    "profile.managed_default_content_settings.javascript":
+                        if javascript { 1 } else { 2 }
+                }
             }),
         );
         let start = Instant::now();
@@ -345,5 +354,98 @@ async fn label_by_keyboard_blind_second_annotator_and_no_third() {
 
     ana.close().await.unwrap();
     ben.close().await.unwrap();
+    server.abort();
+}
+
+/// Without JavaScript the step page still labels a step: clicking a card checks it and shows it
+/// bad (CSS only), keys do nothing, and "Save & next" is a plain form post.
+#[cfg_attr(
+    ptp_no_browser,
+    ignore = "needs chromium and chromedriver (apt-get install chromium chromium-driver)"
+)]
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_step_page_labels_without_javascript() {
+    let Some(driver) = driver() else { return };
+    let t = unlabelled_store(3, 3, 8).await;
+    let app = web::router(AppState::new(t.pool.clone(), t.data.clone(), 2, None).unwrap());
+    let (base, server) = serve_loopback(app).await;
+    let token = accounts::create(&t.pool, "ana", "annotator").await.unwrap();
+    let c = driver.session_with("nojs", false).await;
+    c.goto(&format!("{base}/login?token={token}"))
+        .await
+        .unwrap();
+    // The logged-in page refreshes to / by a meta refresh, / redirects to the first step.
+    let start = Instant::now();
+    let first = loop {
+        let url = c.current_url().await.unwrap();
+        if let Some(id) = url.path().strip_prefix("/steps/") {
+            break id.parse::<i64>().unwrap();
+        }
+        assert!(
+            start.elapsed() < TIMEOUT,
+            "no step page without JavaScript: {url}"
+        );
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    };
+    let border = |letter: &'static str| {
+        let c = c.clone();
+        async move {
+            c.find(fantoccini::Locator::Id(&format!("card-{letter}")))
+                .await
+                .unwrap()
+                .css_value("border-top-color")
+                .await
+                .unwrap()
+        }
+    };
+    let plain = border("A").await;
+    // Keys belong to the script: with scripts off, B stays unchecked.
+    press(&c, &['b']).await;
+    c.find(fantoccini::Locator::Id("card-A"))
+        .await
+        .unwrap()
+        .click()
+        .await
+        .unwrap();
+    let bad = border("A").await;
+    assert_ne!(bad, plain, "a checked card looks bad without JavaScript");
+    assert_eq!(bad, "rgba(192, 57, 43, 1)", "the bad colour");
+    assert_eq!(
+        border("B").await,
+        plain,
+        "keys do nothing without JavaScript"
+    );
+    c.find(fantoccini::Locator::Id("save-next"))
+        .await
+        .unwrap()
+        .click()
+        .await
+        .unwrap();
+    let start = Instant::now();
+    loop {
+        let url = c.current_url().await.unwrap();
+        if url.path().starts_with("/steps/") && url.path() != format!("/steps/{first}") {
+            break;
+        }
+        assert!(
+            start.elapsed() < TIMEOUT,
+            "the form post did not move on: {url}"
+        );
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+    let labels: Vec<(String, String)> = sqlx::query_as(
+        "SELECT f.letter, l.label FROM labels l JOIN frontiers f ON f.id = l.frontier_id \
+         WHERE f.step_id = ? ORDER BY f.position",
+    )
+    .bind(first)
+    .fetch_all(&t.pool)
+    .await
+    .unwrap();
+    assert_eq!(
+        labels,
+        [("A", "bad"), ("B", "not_bad"), ("C", "not_bad")]
+            .map(|(a, b)| (a.to_string(), b.to_string()))
+    );
+    c.close().await.ok();
     server.abort();
 }
