@@ -547,8 +547,8 @@ pub async fn export(
         &steps,
         policy,
         by_category,
-        &crate::commands::ecdf::now_rfc3339(),
-        &crate::commands::ecdf::tool_name(),
+        &crate::provenance::now_rfc3339(),
+        &crate::provenance::tool_name(),
     )?;
     write_files(&export.files, out)?;
     Ok(export.manifest)

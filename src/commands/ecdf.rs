@@ -2,6 +2,7 @@
 
 use crate::atomic;
 use crate::calib::ecdf::{Ecdf, EcdfArtifact};
+use crate::provenance::{now_rfc3339, tool_name};
 use anyhow::{Context, bail};
 use std::path::Path;
 
@@ -60,16 +61,6 @@ pub fn read_scores(path: &Path) -> anyhow::Result<Vec<f64>> {
         bail!("{}: no scores", path.display());
     }
     Ok(scores)
-}
-
-/// Provenance common to every artifact this tool writes.
-pub fn tool_name() -> String {
-    format!("ptp-calib {}", env!("CARGO_PKG_VERSION"))
-}
-
-/// RFC 3339 time of now, seconds precision, UTC.
-pub fn now_rfc3339() -> String {
-    humantime::format_rfc3339_seconds(std::time::SystemTime::now()).to_string()
 }
 
 /// Serialises an artifact as pretty JSON with a trailing newline.

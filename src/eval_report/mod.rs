@@ -182,7 +182,7 @@ fn header(command: &str, inputs: &Inputs, p: &Prepared) -> serde_json::Map<Strin
     m.insert("format".into(), json!("ptp-eval"));
     m.insert("version".into(), json!(1));
     m.insert("command".into(), json!(command));
-    m.insert("tool".into(), json!(crate::commands::ecdf::tool_name()));
+    m.insert("tool".into(), json!(crate::provenance::tool_name()));
     m.insert("inputs".into(), inputs_json(inputs));
     m.insert("data".into(), counts_json(p.counts()));
     m.insert("folds".into(), folds_json(p));

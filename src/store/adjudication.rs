@@ -406,10 +406,7 @@ struct ExportRow {
 }
 
 /// RFC 3339 UTC time with milliseconds of a Unix-ms timestamp.
-pub fn rfc3339_ms(ms: i64) -> String {
-    let t = std::time::UNIX_EPOCH + std::time::Duration::from_millis(ms.max(0) as u64);
-    humantime::format_rfc3339_millis(t).to_string()
-}
+pub use crate::provenance::rfc3339_millis as rfc3339_ms;
 
 /// Every current decision as CSV (header [`CSV_HEADER`], LF line endings), sorted by episode id,
 /// step number and frontier position; `annotator_labels` lists the annotators' labels as

@@ -90,8 +90,8 @@ pub async fn backup(pool: &SqlitePool, data: &DataDir, out: &Path) -> anyhow::Re
     let manifest = Manifest {
         format: "ptp-backup".into(),
         version: 1,
-        tool: crate::commands::ecdf::tool_name(),
-        created_at: crate::commands::ecdf::now_rfc3339(),
+        tool: crate::provenance::tool_name(),
+        created_at: crate::provenance::now_rfc3339(),
         files,
     };
     std::fs::write(

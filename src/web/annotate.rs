@@ -319,7 +319,5 @@ async fn mine(
 
 /// Formats Unix milliseconds as `YYYY-MM-DD HH:MM:SS UTC` for templates.
 pub fn fmt_ms(ms: &i64) -> String {
-    let t = std::time::UNIX_EPOCH + std::time::Duration::from_millis((*ms).max(0) as u64);
-    let s = humantime::format_rfc3339_seconds(t).to_string();
-    s.replace('T', " ").replace('Z', " UTC")
+    crate::provenance::utc_display(*ms)
 }

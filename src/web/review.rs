@@ -632,11 +632,7 @@ pub fn valid_export_name(name: &str) -> bool {
 }
 
 fn default_name(policy: Policy) -> String {
-    let t = humantime::format_rfc3339_seconds(std::time::SystemTime::now()).to_string();
-    let stamp: String = t
-        .chars()
-        .filter(|c| c.is_ascii_digit() || *c == 'T')
-        .collect();
+    let stamp = crate::provenance::compact_utc(crate::provenance::now_ms());
     format!("{}-{stamp}", policy.as_str())
 }
 
@@ -735,8 +731,8 @@ async fn run_export(
             &steps,
             policy,
             by_category,
-            &crate::commands::ecdf::now_rfc3339(),
-            &crate::commands::ecdf::tool_name(),
+            &crate::provenance::now_rfc3339(),
+            &crate::provenance::tool_name(),
         )?;
         export::write_files(&built.files, &out)?;
         Ok(built.manifest)
