@@ -11,6 +11,7 @@ pub mod demo;
 pub mod eval_report;
 pub mod export;
 pub mod images;
+pub mod ingest;
 pub mod provenance;
 pub mod prune_line;
 pub mod run_format;

@@ -6,7 +6,8 @@
 
 use crate::demo::{DemoOptions, write_demo_with};
 use crate::images::{THUMB_MAX, THUMB_QUALITY};
-use crate::store::{self, DataDir, import, status};
+use crate::ingest;
+use crate::store::{self, DataDir, status};
 use anyhow::Context;
 use image::ImageEncoder;
 use rayon::prelude::*;
@@ -92,7 +93,7 @@ async fn bench(tmp: &Path, episodes: u32) -> anyhow::Result<()> {
     let data = DataDir::new(tmp.join("data"));
     let pool = store::open(&data).await?;
     let t = Instant::now();
-    let s = import::import_run(&pool, &data, &run, false).await?;
+    let s = ingest::import_run(&pool, &data, &run, &ingest::Options::default()).await?;
     let import_t = t.elapsed();
 
     let f3 = files.clone();

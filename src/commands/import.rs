@@ -1,16 +1,61 @@
-//! `ptp-calib import RUN`: validate a run folder and store it, all or nothing.
+//! `ptp-calib import RUN`: validate a run folder and store it, all or nothing ([`crate::ingest`]).
 
 use super::Ctx;
 use crate::cli::ImportArgs;
-use crate::store::{self, import};
+use crate::ingest::{self, Progress, ProgressFn};
+use crate::store;
+use indicatif::{ProgressBar, ProgressStyle};
 use std::io::IsTerminal;
+use std::sync::{Arc, Mutex};
+
+/// Progress bars on stderr for an import when stderr is a terminal (`None` otherwise).
+pub fn terminal_progress() -> Option<ProgressFn> {
+    if !std::io::stderr().is_terminal() {
+        return None;
+    }
+    let bar: Mutex<Option<ProgressBar>> = Mutex::new(None);
+    Some(Arc::new(move |p: Progress| {
+        let Ok(mut bar) = bar.lock() else { return };
+        match p {
+            Progress::Begin { what, total } => {
+                let b = ProgressBar::new(total);
+                let template = format!(
+                    "{{msg}} [{{bar:40}}] {{pos}}/{{len}} {what} ({{per_sec}}, eta {{eta}})"
+                );
+                if let Ok(style) = ProgressStyle::with_template(&template) {
+                    b.set_style(style.progress_chars("=> "));
+                }
+                b.set_message("importing");
+                *bar = Some(b);
+            }
+            Progress::Advance => {
+                if let Some(b) = bar.as_ref() {
+                    b.inc(1);
+                }
+            }
+            Progress::End => {
+                if let Some(b) = bar.take() {
+                    b.finish_and_clear();
+                }
+            }
+        }
+    }))
+}
+
+/// The options of an import run from the command line: progress bars when on a terminal.
+pub fn options() -> ingest::Options {
+    ingest::Options {
+        progress: terminal_progress(),
+        ..ingest::Options::default()
+    }
+}
 
 /// Runs `import`.
 pub async fn run(args: &ImportArgs, ctx: &Ctx) -> anyhow::Result<()> {
     let pool = store::open(&ctx.data).await?;
-    let progress = std::io::stderr().is_terminal();
+    let options = options();
     let started = std::time::Instant::now();
-    let s = import::import_run(&pool, &ctx.data, &args.run, progress).await?;
+    let s = ingest::import_run(&pool, &ctx.data, &args.run, &options).await?;
     if args.json {
         println!("{}", serde_json::to_string_pretty(&s)?);
     } else {

@@ -94,7 +94,7 @@ pub async fn prepare_demo(pool: &SqlitePool, data: &DataDir) -> anyhow::Result<(
         .await
         .context("demo generator panicked")??;
     }
-    let summary = crate::store::import::import_run(pool, data, &run, true).await?;
+    let summary = crate::ingest::import_run(pool, data, &run, &super::import::options()).await?;
     eprintln!(
         "demo dataset: {} episodes, {} steps, {} frontiers imported from {}",
         summary.episodes_new + summary.episodes_unchanged,

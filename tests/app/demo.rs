@@ -3,7 +3,7 @@
 use crate::helpers::{bin, fresh_data};
 use ptp_calib::demo::write_demo;
 use ptp_calib::images::render::{MARKER_RING, count_blobs};
-use ptp_calib::store::import::import_run;
+use ptp_calib::ingest::{Options, import_run};
 use std::collections::BTreeMap;
 use std::path::Path;
 
@@ -57,7 +57,9 @@ async fn demo_imports_and_every_map_marks_every_frontier() {
     let t = fresh_data().await;
     let run = t.dir.path().join("demo");
     write_demo(&run, 4, 7).unwrap();
-    let s = import_run(&t.pool, &t.data, &run, false).await.unwrap();
+    let s = import_run(&t.pool, &t.data, &run, &Options::default())
+        .await
+        .unwrap();
     assert_eq!(s.episodes_new, 4);
     assert!(s.steps >= 4 * 4, "{s:?}");
     assert!(s.frontiers >= s.steps * 3, "{s:?}");

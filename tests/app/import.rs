@@ -3,8 +3,8 @@
 
 use crate::helpers::{TestData, bin, fresh_data};
 use ptp_calib::images::render::{MARKER_RING, count_blobs};
+use ptp_calib::ingest::{Options, import_run};
 use ptp_calib::run_format::RunErrors;
-use ptp_calib::store::import::import_run;
 use ptp_calib::store::status::{Status, status};
 use serde_json::{Value, json};
 use std::path::{Path, PathBuf};
@@ -151,7 +151,7 @@ fn count_files(dir: &Path) -> usize {
 }
 
 async fn problems(t: &TestData, run: &Path) -> Vec<String> {
-    let err = import_run(&t.pool, &t.data, run, false)
+    let err = import_run(&t.pool, &t.data, run, &Options::default())
         .await
         .expect_err("the run must be refused");
     let errs = err
@@ -165,7 +165,9 @@ async fn good_run_is_imported_with_scores_distances_and_maps() {
     let t = fresh_data().await;
     let ep = episode("ep1");
     let run = write_run(&t.dir.path().join("run-a"), &run_json(), &[("ep1", &ep)]);
-    let s = import_run(&t.pool, &t.data, &run, false).await.unwrap();
+    let s = import_run(&t.pool, &t.data, &run, &Options::default())
+        .await
+        .unwrap();
     assert_eq!(
         (s.episodes_new, s.episodes_unchanged, s.steps, s.frontiers),
         (1, 0, 2, 5)
@@ -224,10 +226,10 @@ async fn good_run_is_imported_with_scores_distances_and_maps() {
             .unwrap();
     for (sha, thumb) in &imgs {
         let bytes = std::fs::read(t.data.image_path(sha)).unwrap();
-        assert_eq!(&ptp_calib::store::import::sha256_hex(&bytes), sha);
+        assert_eq!(&ptp_calib::ingest::sha256_hex(&bytes), sha);
         if let Some(th) = thumb {
             let tb = std::fs::read(t.data.thumb_path(sha)).unwrap();
-            assert_eq!(&ptp_calib::store::import::sha256_hex(&tb), th);
+            assert_eq!(&ptp_calib::ingest::sha256_hex(&tb), th);
             let ti = image::load_from_memory(&tb).unwrap();
             assert!(ti.width().max(ti.height()) <= 384);
         }
@@ -484,7 +486,9 @@ async fn broken_runs_are_refused_with_their_error_and_nothing_written() {
         &run_json(),
         &[("other-ep", &other)],
     );
-    import_run(&t.pool, &t.data, &seed, false).await.unwrap();
+    import_run(&t.pool, &t.data, &seed, &Options::default())
+        .await
+        .unwrap();
     let before: Status = status(&t.pool, 2).await.unwrap();
     let images_before = count_files(&t.data.root().join("images"));
     let thumbs_before = count_files(&t.data.root().join("thumbs"));
@@ -559,7 +563,9 @@ async fn importing_twice_changes_nothing() {
         &run_json(),
         &[("ep1", &a), ("ep2", &b)],
     );
-    let first = import_run(&t.pool, &t.data, &run, false).await.unwrap();
+    let first = import_run(&t.pool, &t.data, &run, &Options::default())
+        .await
+        .unwrap();
     assert_eq!(first.episodes_new, 2);
     let st1 = status(&t.pool, 2).await.unwrap();
     let files1 = count_files(&t.data.root().join("images"));
@@ -567,7 +573,9 @@ async fn importing_twice_changes_nothing() {
     let pretty = std::fs::read_to_string(run.join("episodes/ep1/episode.json")).unwrap();
     let v: Value = serde_json::from_str(&pretty).unwrap();
     std::fs::write(run.join("episodes/ep1/episode.json"), v.to_string()).unwrap();
-    let second = import_run(&t.pool, &t.data, &run, false).await.unwrap();
+    let second = import_run(&t.pool, &t.data, &run, &Options::default())
+        .await
+        .unwrap();
     assert_eq!(
         (
             second.episodes_new,
@@ -586,14 +594,18 @@ async fn importing_twice_changes_nothing() {
         &run_json(),
         &[("ep1", &a), ("ep2", &b)],
     );
-    let again = import_run(&t.pool, &t.data, &copy, false).await.unwrap();
+    let again = import_run(&t.pool, &t.data, &copy, &Options::default())
+        .await
+        .unwrap();
     assert_eq!((again.episodes_new, again.episodes_unchanged), (0, 2));
     assert_eq!(status(&t.pool, 2).await.unwrap(), st1);
 
     // Adding an episode to the run imports just that one.
     let c = episode("ep3");
     write_run(&run, &run_json(), &[("ep3", &c)]);
-    let third = import_run(&t.pool, &t.data, &run, false).await.unwrap();
+    let third = import_run(&t.pool, &t.data, &run, &Options::default())
+        .await
+        .unwrap();
     assert_eq!((third.episodes_new, third.episodes_unchanged), (1, 2));
     let st3 = status(&t.pool, 2).await.unwrap();
     assert_eq!((st3.runs, st3.episodes, st3.steps), (1, 3, 6));
@@ -604,7 +616,9 @@ async fn a_changed_episode_is_refused_with_what_differs() {
     let t = fresh_data().await;
     let a = episode("ep1");
     let run = write_run(&t.dir.path().join("changed"), &run_json(), &[("ep1", &a)]);
-    import_run(&t.pool, &t.data, &run, false).await.unwrap();
+    import_run(&t.pool, &t.data, &run, &Options::default())
+        .await
+        .unwrap();
     let before = status(&t.pool, 2).await.unwrap();
     let images_before = count_files(&t.data.root().join("images"));
 
@@ -734,7 +748,9 @@ async fn status_counts_done_partial_and_untouched_steps() {
     let t = fresh_data().await;
     let a = episode("ep1");
     let run = write_run(&t.dir.path().join("st"), &run_json(), &[("ep1", &a)]);
-    import_run(&t.pool, &t.data, &run, false).await.unwrap();
+    import_run(&t.pool, &t.data, &run, &Options::default())
+        .await
+        .unwrap();
     for (name, role) in [
         ("ana", "annotator"),
         ("ben", "annotator"),

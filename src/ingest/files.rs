@@ -1,0 +1,134 @@
+//! Files of one import: the staging folder, paths resolved inside the run folder, writes synced
+//! on I/O threads, and moves into the content-addressed store.
+
+use crate::store::DataDir;
+use anyhow::Context;
+use std::io::Write;
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+
+/// The staging folder of one import, inside the data folder; removed when dropped.
+pub(super) struct Staging {
+    pub(super) dir: PathBuf,
+}
+
+impl Staging {
+    pub(super) fn create(data: &DataDir, now_ms: i64) -> anyhow::Result<Self> {
+        let dir = data
+            .root()
+            .join("staging")
+            .join(format!("import-{}-{now_ms}", std::process::id()));
+        std::fs::create_dir_all(&dir)
+            .with_context(|| format!("cannot create {}", dir.display()))?;
+        Ok(Staging { dir })
+    }
+}
+
+impl Drop for Staging {
+    fn drop(&mut self) {
+        let _ = std::fs::remove_dir_all(&self.dir);
+        if let Some(parent) = self.dir.parent() {
+            let _ = std::fs::remove_dir(parent); // only if empty
+        }
+    }
+}
+
+/// The canonical file a path written in an episode points to, refusing links out of the run
+/// folder. Errors complete a sentence whose subject is the path.
+pub(super) fn resolve_path(root: &Path, episode_dir: &Path, rel: &str) -> Result<PathBuf, String> {
+    let joined = episode_dir.join(rel);
+    let canon = match std::fs::canonicalize(&joined) {
+        Ok(c) => c,
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => {
+            return Err(if std::fs::symlink_metadata(&joined).is_ok() {
+                "is a broken link".to_string()
+            } else {
+                "does not exist".to_string()
+            });
+        }
+        Err(e) => return Err(format!("cannot be opened: {e}")),
+    };
+    if !canon.starts_with(root) {
+        return Err("leads outside the run folder through a link".into());
+    }
+    if !canon.is_file() {
+        return Err("is not a file".into());
+    }
+    Ok(canon)
+}
+
+/// Writes `bytes` to `path` (not yet synced: see [`Syncer`]).
+pub(super) fn write_file(path: &Path, bytes: &[u8]) -> std::io::Result<()> {
+    let mut f = std::fs::File::create(path)?;
+    f.write_all(bytes)
+}
+
+/// Moves a staged (already synced) file into the store unless it is there; true when it was
+/// created.
+pub(super) fn place(dest: &Path, staged: &Path) -> anyhow::Result<bool> {
+    if dest.exists() {
+        return Ok(false);
+    }
+    let parent = dest.parent().expect("store paths have a parent");
+    std::fs::create_dir_all(parent)
+        .with_context(|| format!("cannot create {}", parent.display()))?;
+    std::fs::rename(staged, dest)
+        .with_context(|| format!("cannot move an image into {}", dest.display()))?;
+    Ok(true)
+}
+
+/// Syncs files (and folders) to disk on a few I/O threads.
+///
+/// Every file must be durable before the database refers to it, but an fsync inside a decode
+/// worker leaves a core idle while the disk works (it cost ~25 % of the import time). Handing
+/// the paths to I/O threads lets the disk and the cores work at the same time.
+pub(super) struct Syncer {
+    tx: Option<std::sync::mpsc::Sender<PathBuf>>,
+    threads: Vec<std::thread::JoinHandle<Result<(), String>>>,
+}
+
+impl Syncer {
+    pub(super) fn new(threads: usize) -> Self {
+        let (tx, rx) = std::sync::mpsc::channel::<PathBuf>();
+        let rx = Arc::new(std::sync::Mutex::new(rx));
+        let threads = (0..threads)
+            .map(|_| {
+                let rx = rx.clone();
+                std::thread::spawn(move || {
+                    let mut err = None;
+                    loop {
+                        let next = rx.lock().map_err(|_| "sync queue poisoned")?.recv();
+                        let Ok(p) = next else { break };
+                        if err.is_none() {
+                            if let Err(e) = std::fs::File::open(&p).and_then(|f| f.sync_all()) {
+                                err = Some(format!("cannot sync {}: {e}", p.display()));
+                            }
+                        }
+                    }
+                    err.map_or(Ok(()), Err)
+                })
+            })
+            .collect();
+        Syncer {
+            tx: Some(tx),
+            threads,
+        }
+    }
+
+    pub(super) fn push(&self, path: PathBuf) {
+        if let Some(tx) = &self.tx {
+            let _ = tx.send(path);
+        }
+    }
+
+    /// Waits until everything pushed is on disk.
+    pub(super) fn finish(mut self) -> anyhow::Result<()> {
+        drop(self.tx.take());
+        for t in self.threads.drain(..) {
+            t.join()
+                .map_err(|_| anyhow::anyhow!("a sync thread panicked"))?
+                .map_err(anyhow::Error::msg)?;
+        }
+        Ok(())
+    }
+}
