@@ -18,6 +18,7 @@ pub mod snapshot;
 use crate::atomic::AtomicDir;
 use crate::calib::grid::{Cell, Grid};
 use crate::images;
+use crate::run_format::Key;
 use crate::run_format::wire::{EpisodeFile, FrontierFile, OccupancyFile, RunFile, StepFile};
 use anyhow::Context;
 use house::{House, ROOM_TYPES, RoomType};
@@ -256,6 +257,52 @@ fn path_to(
     )
 }
 
+/// Stable frontier keys across the steps of an episode, as 3D-Mem's `frontier_id`: a frontier
+/// keeps its key while its cluster overlaps the one of the step before; a new region gets a new
+/// key.
+#[derive(Default)]
+struct FrontierKeys {
+    /// The previous step's clusters (sorted cells) with their keys.
+    previous: Vec<(i64, Vec<usize>)>,
+    next: i64,
+}
+
+impl FrontierKeys {
+    /// The keys of this step's clusters (in their order): the largest overlaps are matched
+    /// first, each previous key at most once.
+    fn assign(&mut self, clusters: &[Vec<usize>]) -> Vec<i64> {
+        let mut pairs: Vec<(usize, usize, usize)> = Vec::new();
+        for (n, cl) in clusters.iter().enumerate() {
+            for (o, (_, cells)) in self.previous.iter().enumerate() {
+                let shared = cl.iter().filter(|c| cells.binary_search(c).is_ok()).count();
+                if shared > 0 {
+                    pairs.push((shared, n, o));
+                }
+            }
+        }
+        pairs.sort_by(|a, b| b.0.cmp(&a.0).then(a.1.cmp(&b.1)).then(a.2.cmp(&b.2)));
+        let mut keys: Vec<Option<i64>> = vec![None; clusters.len()];
+        let mut taken = vec![false; self.previous.len()];
+        for (_, n, o) in pairs {
+            if keys[n].is_none() && !taken[o] {
+                keys[n] = Some(self.previous[o].0);
+                taken[o] = true;
+            }
+        }
+        let keys: Vec<i64> = keys
+            .into_iter()
+            .map(|k| {
+                k.unwrap_or_else(|| {
+                    self.next += 1;
+                    self.next
+                })
+            })
+            .collect();
+        self.previous = keys.iter().copied().zip(clusters.iter().cloned()).collect();
+        keys
+    }
+}
+
 /// A frontier of one step.
 struct FrontierPick {
     cell: (usize, usize),
@@ -443,6 +490,7 @@ fn write_episode(
         .collect();
     let mut steps = Vec::new();
     let mut truth_steps = Vec::new();
+    let mut keys = FrontierKeys::default();
     for t in 0..opts.steps {
         // Cells reachable by the agent over seen free cells.
         let mut reach = vec![false; known.len()];
@@ -463,6 +511,7 @@ fn write_episode(
         if clusters.is_empty() {
             break;
         }
+        let step_keys = keys.assign(&clusters);
         let picks: Vec<FrontierPick> = clusters
             .iter()
             .map(|cl| {
@@ -504,6 +553,7 @@ fn write_episode(
                 confidence: None,
                 distance_m: None,
                 score: None,
+                key: Some(Key::Int(step_keys[k])),
             });
         }
         truth_steps.push(serde_json::json!({
@@ -533,6 +583,8 @@ fn write_episode(
             }),
             map_image: None,
             frontiers: files,
+            // The agent walks towards the VLM's favourite (below).
+            chosen: Some(Some(letters[best.1].clone())),
         });
         // Walk towards the VLM's favourite, up to 14 cells, looking around on the way.
         let goal = picks[best.1].cell;
@@ -588,6 +640,17 @@ mod tests {
         cats.sort();
         cats.dedup();
         assert_eq!(cats.len(), 7);
+    }
+
+    #[test]
+    fn frontier_keys_follow_overlapping_clusters() {
+        let mut k = FrontierKeys::default();
+        assert_eq!(k.assign(&[vec![1, 2, 3], vec![10, 11]]), [1, 2]);
+        // The first region moved a little, the second is gone, a third appears.
+        assert_eq!(k.assign(&[vec![3, 4, 5], vec![20, 21]]), [1, 3]);
+        // Two clusters overlap key 1: the larger overlap keeps it, the other is new; key 3's
+        // region was explored.
+        assert_eq!(k.assign(&[vec![5], vec![3, 4]]), [4, 1]);
     }
 
     #[test]

@@ -2,8 +2,10 @@
 //! hashes of its images; JSON formatting, key order, image file names and everything computed
 //! at import (scores, computed distances, rendered maps) do not enter it.
 //!
-//! The hash is SHA-256 of the serialisation below, unchanged since the first release: runs
-//! imported by any version compare equal when their content is.
+//! The hash is SHA-256 of the serialisation below, unchanged since the first release for an
+//! episode without `key` and `chosen` (they are left out when not logged): runs imported by any
+//! version compare equal when their content is. An episode imported before `key` and `chosen`
+//! were read was hashed without them: [`legacy_sha`] is its hash as it was then.
 
 use crate::store::import::{DistanceSource, EpisodeRecord, FrontierRecord, StepRecord};
 use serde::Serialize;
@@ -28,6 +30,8 @@ struct StepContent<'a> {
     occupancy_sha256: &'a Option<String>,
     logged_map_sha256: &'a Option<String>,
     frontiers: Vec<FrontierContent<'a>>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    chosen: Option<&'a Option<String>>,
 }
 
 #[derive(Serialize)]
@@ -38,6 +42,8 @@ struct FrontierContent<'a> {
     logit: Option<f64>,
     confidence: Option<f64>,
     logged_distance_m: Option<f64>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    key: Option<&'a str>,
 }
 
 /// The distance as logged (computed ones are not content).
@@ -49,6 +55,15 @@ fn logged_distance(f: &FrontierRecord) -> Option<f64> {
 
 /// The content hash of an episode (steps in step order).
 pub(super) fn content_sha(ep: &EpisodeRecord) -> String {
+    hash(ep, true)
+}
+
+/// The content hash the episode had when `key` and `chosen` were not read.
+pub(super) fn legacy_sha(ep: &EpisodeRecord) -> String {
+    hash(ep, false)
+}
+
+fn hash(ep: &EpisodeRecord, identity: bool) -> String {
     let c = Content {
         episode_id: &ep.episode_id,
         scene_id: &ep.scene_id,
@@ -75,8 +90,10 @@ pub(super) fn content_sha(ep: &EpisodeRecord) -> String {
                         logit: f.logit,
                         confidence: f.confidence,
                         logged_distance_m: logged_distance(f),
+                        key: f.key_json.as_deref().filter(|_| identity),
                     })
                     .collect(),
+                chosen: s.chosen.as_ref().filter(|_| identity),
             })
             .collect(),
     };
@@ -90,6 +107,14 @@ fn show<T: Serialize>(v: &T) -> String {
         format!("{cut}...")
     } else {
         s
+    }
+}
+
+/// `chosen` as written in the run (`absent` when the step does not say).
+fn shown(chosen: &Option<Option<String>>) -> String {
+    match chosen {
+        None => "absent".into(),
+        Some(c) => show(c),
     }
 }
 
@@ -134,6 +159,7 @@ pub(super) fn diff(old: &EpisodeRecord, new: &EpisodeRecord) -> Vec<String> {
             show(&a.logged_map_sha256),
             show(&b.logged_map_sha256),
         );
+        field(format!("{p} chosen"), shown(&a.chosen), shown(&b.chosen));
         let ids_a: Vec<&str> = a.frontiers.iter().map(|f| f.letter.as_str()).collect();
         let ids_b: Vec<&str> = b.frontiers.iter().map(|f| f.letter.as_str()).collect();
         if ids_a != ids_b {
@@ -159,6 +185,11 @@ pub(super) fn diff(old: &EpisodeRecord, new: &EpisodeRecord) -> Vec<String> {
                 show(&logged_distance(fa)),
                 show(&logged_distance(fb)),
             );
+            field(
+                format!("{q} key"),
+                fa.key_json.clone().unwrap_or_else(|| "absent".into()),
+                fb.key_json.clone().unwrap_or_else(|| "absent".into()),
+            );
         }
     }
     for n in news.keys() {
@@ -172,4 +203,126 @@ pub(super) fn diff(old: &EpisodeRecord, new: &EpisodeRecord) -> Vec<String> {
         out.push(format!("and {more} more differences"));
     }
     out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The content types of the first release, copied: their serialisation is what episodes
+    /// imported then were hashed with.
+    #[derive(Serialize)]
+    struct NormEpisode {
+        episode_id: String,
+        scene_id: Option<String>,
+        question: String,
+        answer: Option<String>,
+        category: Option<String>,
+        steps: Vec<NormStep>,
+    }
+    #[derive(Serialize)]
+    struct NormStep {
+        step: u32,
+        agent: Option<[usize; 2]>,
+        trajectory: Vec<[usize; 2]>,
+        resolution_m: Option<f64>,
+        occupancy_sha256: Option<String>,
+        logged_map_sha256: Option<String>,
+        frontiers: Vec<NormFrontier>,
+    }
+    #[derive(Serialize)]
+    struct NormFrontier {
+        id: String,
+        image_sha256: String,
+        cell: Option<[usize; 2]>,
+        logit: Option<f64>,
+        confidence: Option<f64>,
+        logged_distance_m: Option<f64>,
+    }
+
+    fn frontier(letter: &str, logged: Option<f64>, key: Option<&str>) -> FrontierRecord {
+        FrontierRecord {
+            letter: letter.into(),
+            image_sha256: format!("img-{letter}"),
+            cell: Some([1, 2]),
+            logit: Some(1.5),
+            confidence: None,
+            score: 0.25,
+            distance_m: Some(logged.unwrap_or(9.0)),
+            distance_source: Some(if logged.is_some() {
+                DistanceSource::Logged
+            } else {
+                DistanceSource::Computed
+            }),
+            key_json: key.map(str::to_string),
+        }
+    }
+
+    fn record(identity: bool) -> EpisodeRecord {
+        EpisodeRecord {
+            episode_id: "e1".into(),
+            scene_id: Some("s".into()),
+            question: "Where?".into(),
+            answer: None,
+            category: Some("c".into()),
+            steps: vec![StepRecord {
+                step: 3,
+                agent: Some([0, 1]),
+                trajectory: vec![[0, 0]],
+                resolution_m: Some(0.1),
+                occupancy_sha256: Some("occ".into()),
+                map_sha256: Some("rendered".into()),
+                logged_map_sha256: None,
+                chosen: identity.then(|| Some("A".to_string())),
+                frontiers: vec![
+                    frontier("A", Some(2.5), identity.then_some("7")),
+                    frontier("B", None, None),
+                ],
+            }],
+        }
+    }
+
+    #[test]
+    fn the_hash_of_an_episode_without_identity_is_the_first_releases() {
+        let old = NormEpisode {
+            episode_id: "e1".into(),
+            scene_id: Some("s".into()),
+            question: "Where?".into(),
+            answer: None,
+            category: Some("c".into()),
+            steps: vec![NormStep {
+                step: 3,
+                agent: Some([0, 1]),
+                trajectory: vec![[0, 0]],
+                resolution_m: Some(0.1),
+                occupancy_sha256: Some("occ".into()),
+                logged_map_sha256: None,
+                frontiers: ["A", "B"]
+                    .into_iter()
+                    .map(|l| NormFrontier {
+                        id: l.into(),
+                        image_sha256: format!("img-{l}"),
+                        cell: Some([1, 2]),
+                        logit: Some(1.5),
+                        confidence: None,
+                        logged_distance_m: (l == "A").then_some(2.5),
+                    })
+                    .collect(),
+            }],
+        };
+        let old_sha = crate::ingest::sha256_hex(&serde_json::to_vec(&old).unwrap());
+        assert_eq!(content_sha(&record(false)), old_sha);
+        assert_eq!(legacy_sha(&record(true)), old_sha);
+        assert_ne!(content_sha(&record(true)), old_sha);
+    }
+
+    #[test]
+    fn computed_values_are_not_content() {
+        let mut a = record(true);
+        a.steps[0].frontiers[1].distance_m = Some(1.0);
+        a.steps[0].frontiers[1].score = 1.0;
+        a.steps[0].map_sha256 = None;
+        assert_eq!(content_sha(&a), content_sha(&record(true)));
+        assert!(diff(&record(true), &a).is_empty());
+    }
 }

@@ -68,6 +68,9 @@ pub struct ImportSummary {
     pub distances_computed: u64,
     /// Frontiers found unreachable from the agent (computed distance NULL).
     pub distances_unreachable: u64,
+    /// Unchanged episodes, imported before `key` and `chosen` were read, whose logged `key`s
+    /// and `chosen`s were recorded now (counted in `episodes_unchanged` too).
+    pub episodes_identity_recorded: u64,
 }
 
 /// What an import reports while it works.
@@ -154,12 +157,24 @@ pub async fn import_run(
             ));
         }
     }
+    let identity_since = stored::identity_kept_since_ms(pool).await?;
     let mut new_eps = Vec::new();
+    let mut identities = Vec::new();
     let mut unchanged = 0u64;
     for ep in prepared.episodes {
         match stored::stored_content_sha(pool, &ep.record.episode_id).await? {
             None => new_eps.push(ep),
-            Some(sha) if sha == ep.content_sha => unchanged += 1,
+            Some(h) if h.content_sha256 == ep.content_sha => unchanged += 1,
+            // Stored by a build that did not read `key` and `chosen`, from this very content:
+            // not a change; the identity fields are recorded now.
+            Some(h)
+                if h.imported_at_ms < identity_since
+                    && ep.record.has_identity()
+                    && h.content_sha256 == content::legacy_sha(&ep.record) =>
+            {
+                unchanged += 1;
+                identities.push((ep.record, ep.content_sha));
+            }
             Some(_) => {
                 let old = stored::stored_episode(pool, &ep.record.episode_id).await?;
                 problems.push(changed(&ep, &old));
@@ -172,9 +187,10 @@ pub async fn import_run(
     let mut summary = ImportSummary {
         run: prepared.run.name.clone(),
         episodes_unchanged: unchanged,
+        episodes_identity_recorded: identities.len() as u64,
         ..Default::default()
     };
-    if new_eps.is_empty() {
+    if new_eps.is_empty() && identities.is_empty() {
         // Nothing new (also for a copy of an imported run under another folder name).
         return Ok(summary);
     }
@@ -205,6 +221,7 @@ pub async fn import_run(
         imported_at_ms: options.clock.now_ms(),
         images: &finished.images,
         episodes: &finished.episodes,
+        identities: &identities,
     };
     match stored::write(pool, &write).await {
         Ok(images_stored) => summary.images_stored = images_stored,

@@ -129,6 +129,7 @@ pub(super) fn check_episode(
                 score: f.score,
                 distance_m: f.distance_m,
                 distance_source: f.distance_m.map(|_| DistanceSource::Logged),
+                key_json: f.key.as_ref().map(|k| k.canonical_json()),
             })
             .collect();
         steps.push(StepRecord {
@@ -139,6 +140,7 @@ pub(super) fn check_episode(
             occupancy_sha256: occ_sha,
             map_sha256: None,
             logged_map_sha256: sha_of(sr.map),
+            chosen: st.chosen,
             frontiers,
         });
         grids.push(grid);

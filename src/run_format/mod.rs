@@ -34,6 +34,8 @@ pub const FORMAT_VERSION: u64 = 1;
 pub const FORMAT_TAG: &str = "ptp-run";
 /// Tolerance of a logged `score` against the recomputed step score.
 pub const SCORE_TOLERANCE: f64 = 1e-6;
+/// Longest string `key` of a frontier, in characters.
+pub const MAX_KEY_CHARS: usize = 64;
 
 /// One problem found in a run folder: the file (relative to the run folder), the JSON path
 /// inside it (empty for file-level problems) and what is wrong.
@@ -142,6 +144,10 @@ pub struct Step {
     pub map_image: Option<ImageRef>,
     /// The candidate frontiers, in the logger's order.
     pub frontiers: Vec<Frontier>,
+    /// The frontier the logged agent went to: `None` when the step does not say,
+    /// `Some(None)` for a logged `null` (a memory snapshot, or it stopped), else the frontier's
+    /// `id` (checked to be one of this step's). Never shown to annotators.
+    pub chosen: Option<Option<String>>,
 }
 
 /// A step's occupancy grid, as logged.
@@ -195,4 +201,34 @@ pub struct Frontier {
     pub score: f64,
     /// The logged geodesic distance, used as is.
     pub distance_m: Option<f64>,
+    /// The logger's name for this frontier across the steps of its episode (unique in its
+    /// step).
+    pub key: Option<Key>,
+}
+
+/// A frontier's `key`: a string or an integer (SPEC section 2). The integer 7 and the string
+/// `"7"` are different keys.
+///
+/// ```
+/// use ptp_calib::run_format::Key;
+/// assert_eq!(Key::Int(7).canonical_json(), "7");
+/// assert_eq!(Key::Text("f7".into()).canonical_json(), "\"f7\"");
+/// let k: Key = serde_json::from_str("\"f7\"").unwrap();
+/// assert_eq!(k, Key::Text("f7".into()));
+/// ```
+#[derive(Debug, Clone, PartialEq, Eq, Hash, serde::Serialize, serde::Deserialize)]
+#[serde(untagged)]
+pub enum Key {
+    /// An integer key (3D-Mem's `Frontier.frontier_id`).
+    Int(i64),
+    /// A string key.
+    Text(String),
+}
+
+impl Key {
+    /// The key as canonical JSON text (`7`, `"f7"`): how the store keeps it
+    /// (`frontiers.key_json`).
+    pub fn canonical_json(&self) -> String {
+        serde_json::to_string(self).expect("a key serialises")
+    }
 }

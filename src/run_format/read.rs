@@ -2,8 +2,8 @@
 
 use super::json::{self, NONFINITE};
 use super::{
-    Episode, FORMAT_TAG, FORMAT_VERSION, Frontier, ImageRef, Occupancy, Problem, RunMeta,
-    SCORE_TOLERANCE, Signal, Step,
+    Episode, FORMAT_TAG, FORMAT_VERSION, Frontier, ImageRef, Key, MAX_KEY_CHARS, Occupancy,
+    Problem, RunMeta, SCORE_TOLERANCE, Signal, Step,
 };
 use crate::calib::grid::Grid;
 use crate::calib::score;
@@ -385,14 +385,17 @@ fn parse_step(
     };
     let mut frontiers = Vec::new();
     let fpath = join(path, "frontiers");
+    let mut ids: HashMap<String, usize> = HashMap::new();
+    let listed = matches!(obj.get("frontiers"), Some(Value::Array(_)));
     match obj.get("frontiers") {
         None | Some(Value::Null) => p.add(&fpath, "is required"),
         Some(Value::Array(a)) if a.is_empty() => p.add(&fpath, "must hold at least one frontier"),
         Some(Value::Array(a)) => {
-            let mut ids: HashMap<String, usize> = HashMap::new();
+            let mut keys: HashMap<Key, usize> = HashMap::new();
             let mut parsed: Vec<(Option<Frontier>, Option<f64>)> = Vec::new();
             for (j, f) in a.iter().enumerate() {
-                parsed.push(parse_frontier(f, &format!("{fpath}[{j}]"), p, &mut ids, j));
+                let at = format!("{fpath}[{j}]");
+                parsed.push(parse_frontier(f, &at, p, (&mut ids, &mut keys), j));
             }
             if parsed.iter().all(|(f, _)| f.is_some()) {
                 let fs: Vec<(Frontier, Option<f64>)> =
@@ -402,6 +405,32 @@ fn parse_step(
         }
         Some(v) => p.add(&fpath, format!("must be an array, got {}", kind(v))),
     }
+    let chosen = match obj.get("chosen") {
+        None => None,
+        Some(Value::Null) => Some(None),
+        Some(Value::String(id)) if !id.starts_with(NONFINITE) => {
+            if listed && !ids.contains_key(id) {
+                p.add(
+                    &join(path, "chosen"),
+                    format!(
+                        "{} is not the id of a frontier of this step",
+                        show(&Value::String(id.clone()))
+                    ),
+                );
+            }
+            Some(Some(id.clone()))
+        }
+        Some(v) => {
+            p.add(
+                &join(path, "chosen"),
+                format!(
+                    "must be the id of a frontier of this step or null, got {}",
+                    kind(v)
+                ),
+            );
+            None
+        }
+    };
     if p.list.len() > before {
         return None;
     }
@@ -412,6 +441,7 @@ fn parse_step(
         occupancy,
         map_image,
         frontiers,
+        chosen,
     })
 }
 
@@ -482,11 +512,49 @@ fn parse_occupancy(v: &Value, path: &str, p: &mut Problems) -> Option<Occupancy>
     }
 }
 
+/// A frontier's `key`: a string or a 64-bit integer.
+fn parse_key(v: &Value, path: &str, p: &mut Problems) -> Option<Key> {
+    match v {
+        Value::String(s) if !s.starts_with(NONFINITE) => {
+            let n = s.chars().count();
+            if s.is_empty() {
+                p.add(path, "must not be empty");
+                None
+            } else if n > MAX_KEY_CHARS {
+                p.add(
+                    path,
+                    format!("is {n} characters long; a key has at most {MAX_KEY_CHARS}"),
+                );
+                None
+            } else {
+                Some(Key::Text(s.clone()))
+            }
+        }
+        Value::Number(n) => match n.as_i64() {
+            Some(i) => Some(Key::Int(i)),
+            None => {
+                p.add(
+                    path,
+                    format!("must be a string or a 64-bit integer, got {n}"),
+                );
+                None
+            }
+        },
+        other => {
+            p.add(
+                path,
+                format!("must be a string or an integer, got {}", kind(other)),
+            );
+            None
+        }
+    }
+}
+
 fn parse_frontier(
     v: &Value,
     path: &str,
     p: &mut Problems,
-    ids: &mut HashMap<String, usize>,
+    (ids, keys): (&mut HashMap<String, usize>, &mut HashMap<Key, usize>),
     j: usize,
 ) -> (Option<Frontier>, Option<f64>) {
     let Some(obj) = v.as_object() else {
@@ -545,6 +613,24 @@ fn parse_frontier(
         None | Some(Value::Null) => None,
         Some(v) => number(v, &join(path, "score"), p),
     };
+    let key = match obj.get("key") {
+        None | Some(Value::Null) => None,
+        Some(v) => parse_key(v, &join(path, "key"), p),
+    };
+    if let Some(k) = &key {
+        match keys.get(k) {
+            Some(first) => p.add(
+                &join(path, "key"),
+                format!(
+                    "{} is used twice in this step (also at frontiers[{first}])",
+                    k.canonical_json()
+                ),
+            ),
+            None => {
+                keys.insert(k.clone(), j);
+            }
+        }
+    }
     if p.list.len() > before {
         return (None, None);
     }
@@ -556,6 +642,7 @@ fn parse_frontier(
             signal: signal.expect("checked above"),
             score: f64::NAN,
             distance_m,
+            key,
         }),
         score,
     )

@@ -60,6 +60,24 @@ pub struct StepFile {
     pub map_image: Option<String>,
     /// Frontiers.
     pub frontiers: Vec<FrontierFile>,
+    /// The `id` of the frontier the agent went to: absent (`None`), `null` (`Some(None)`: a
+    /// memory snapshot, or it stopped), or an id.
+    #[serde(
+        default,
+        skip_serializing_if = "Option::is_none",
+        deserialize_with = "logged_option"
+    )]
+    pub chosen: Option<Option<String>>,
+}
+
+/// `Some(value)` for a field that is present, `null` included (serde's default maps `null` to
+/// `None`, which would lose "logged as null").
+fn logged_option<'de, D, T>(d: D) -> Result<Option<Option<T>>, D::Error>
+where
+    D: serde::Deserializer<'de>,
+    T: Deserialize<'de>,
+{
+    Option::<T>::deserialize(d).map(Some)
 }
 
 /// Occupancy in one of the two forms.
@@ -97,4 +115,7 @@ pub struct FrontierFile {
     /// Logged step score.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub score: Option<f64>,
+    /// The frontier's name across the steps of its episode.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub key: Option<super::Key>,
 }

@@ -71,6 +71,10 @@ pub struct StepRecord {
     pub map_sha256: Option<String>,
     /// The logger's own map.
     pub logged_map_sha256: Option<String>,
+    /// The frontier the logged agent went to: `None` when not logged, `Some(None)` when logged
+    /// as `null`, else its letter (`steps.chosen_logged`, `steps.chosen`). Never shown to
+    /// annotators.
+    pub chosen: Option<Option<String>>,
     /// The frontiers, in the logger's order.
     pub frontiers: Vec<FrontierRecord>,
 }
@@ -94,6 +98,17 @@ pub struct FrontierRecord {
     pub distance_m: Option<f64>,
     /// Where the distance came from (NULL: no distance could be had).
     pub distance_source: Option<DistanceSource>,
+    /// The logger's key as canonical JSON text (`7`, `"f7"`), when logged.
+    pub key_json: Option<String>,
+}
+
+impl EpisodeRecord {
+    /// True when any step logged `chosen` or any frontier a `key`.
+    pub fn has_identity(&self) -> bool {
+        self.steps
+            .iter()
+            .any(|s| s.chosen.is_some() || s.frontiers.iter().any(|f| f.key_json.is_some()))
+    }
 }
 
 /// A row of `images`.
@@ -141,6 +156,18 @@ pub struct ImportWrite<'a> {
     pub images: &'a [ImageRow],
     /// The new episodes with their content hashes.
     pub episodes: &'a [(EpisodeRecord, String)],
+    /// Stored episodes whose `key` and `chosen` are recorded now (imported before this build
+    /// read them), with their new content hashes.
+    pub identities: &'a [(EpisodeRecord, String)],
+}
+
+/// A stored episode's content hash and when its run was first imported.
+#[derive(Debug, Clone, PartialEq, Eq, sqlx::FromRow)]
+pub struct StoredHash {
+    /// `episodes.content_sha256`.
+    pub content_sha256: String,
+    /// `runs.imported_at_ms` of its run.
+    pub imported_at_ms: i64,
 }
 
 /// The SHA-256 of every stored image.
@@ -167,13 +194,27 @@ pub async fn stored_run(pool: &SqlitePool, name: &str) -> anyhow::Result<Option<
 pub async fn stored_content_sha(
     pool: &SqlitePool,
     episode_id: &str,
-) -> anyhow::Result<Option<String>> {
-    Ok(
-        sqlx::query_scalar("SELECT content_sha256 FROM episodes WHERE episode_id = ?")
-            .bind(episode_id)
-            .fetch_optional(pool)
-            .await?,
+) -> anyhow::Result<Option<StoredHash>> {
+    Ok(sqlx::query_as(
+        "SELECT e.content_sha256, r.imported_at_ms FROM episodes e JOIN runs r ON r.id = e.run_id \
+          WHERE e.episode_id = ?",
     )
+    .bind(episode_id)
+    .fetch_optional(pool)
+    .await?)
+}
+
+/// When this store started keeping `key` and `chosen` (migration 0005), as Unix milliseconds
+/// (whole seconds, as SQLite records it).
+pub async fn identity_kept_since_ms(pool: &SqlitePool) -> anyhow::Result<i64> {
+    let at: Option<i64> = sqlx::query_scalar(
+        "SELECT CAST(strftime('%s', installed_on) AS INTEGER) * 1000 FROM _sqlx_migrations \
+          WHERE version = 5",
+    )
+    .fetch_optional(pool)
+    .await?
+    .flatten();
+    at.context("the store's schema lacks migration 0005")
 }
 
 #[derive(sqlx::FromRow)]
@@ -187,6 +228,8 @@ struct StepRow {
     occupancy_sha256: Option<String>,
     map_sha256: Option<String>,
     logged_map_sha256: Option<String>,
+    chosen_logged: bool,
+    chosen: Option<String>,
 }
 
 #[derive(sqlx::FromRow)]
@@ -200,6 +243,7 @@ struct FrontierRow {
     score: f64,
     distance_m: Option<f64>,
     distance_source: Option<String>,
+    key_json: Option<String>,
 }
 
 fn pair(r: Option<i64>, c: Option<i64>) -> Option<[usize; 2]> {
@@ -222,7 +266,8 @@ pub async fn stored_episode(pool: &SqlitePool, episode_id: &str) -> anyhow::Resu
     .await?;
     let rows: Vec<StepRow> = sqlx::query_as(
         "SELECT id, step, agent_row, agent_col, trajectory_json, resolution_m, occupancy_sha256, \
-         map_sha256, logged_map_sha256 FROM steps WHERE episode_id = ? ORDER BY step",
+         map_sha256, logged_map_sha256, chosen_logged, chosen FROM steps WHERE episode_id = ? \
+         ORDER BY step",
     )
     .bind(id)
     .fetch_all(pool)
@@ -231,7 +276,8 @@ pub async fn stored_episode(pool: &SqlitePool, episode_id: &str) -> anyhow::Resu
     for s in rows {
         let fs: Vec<FrontierRow> = sqlx::query_as(
             "SELECT letter, image_sha256, cell_row, cell_col, logit, confidence, score, \
-             distance_m, distance_source FROM frontiers WHERE step_id = ? ORDER BY position",
+             distance_m, distance_source, key_json FROM frontiers WHERE step_id = ? \
+             ORDER BY position",
         )
         .bind(s.id)
         .fetch_all(pool)
@@ -248,6 +294,7 @@ pub async fn stored_episode(pool: &SqlitePool, episode_id: &str) -> anyhow::Resu
             occupancy_sha256: s.occupancy_sha256,
             map_sha256: s.map_sha256,
             logged_map_sha256: s.logged_map_sha256,
+            chosen: s.chosen_logged.then_some(s.chosen),
             frontiers: fs
                 .into_iter()
                 .map(|f| FrontierRecord {
@@ -259,6 +306,7 @@ pub async fn stored_episode(pool: &SqlitePool, episode_id: &str) -> anyhow::Resu
                     score: f.score,
                     distance_m: f.distance_m,
                     distance_source: f.distance_source.as_deref().and_then(DistanceSource::parse),
+                    key_json: f.key_json,
                 })
                 .collect(),
         });
@@ -278,6 +326,8 @@ pub async fn write(pool: &SqlitePool, w: &ImportWrite<'_>) -> anyhow::Result<u64
     let mut tx = pool.begin().await?;
     let run_id = match w.existing_run {
         Some(id) => id,
+        // Only identities recorded (episodes of a copy of a stored run): no run to add.
+        None if w.episodes.is_empty() => 0,
         None => sqlx::query(
             "INSERT INTO runs (name, source, dataset, notes, run_json_sha256, imported_at_ms) \
              VALUES (?, ?, ?, ?, ?, ?)",
@@ -331,8 +381,8 @@ pub async fn write(pool: &SqlitePool, w: &ImportWrite<'_>) -> anyhow::Result<u64
                 .then(|| serde_json::to_string(&st.trajectory).expect("serialisable"));
             let sid = sqlx::query(
                 "INSERT INTO steps (episode_id, step, agent_row, agent_col, trajectory_json, \
-                 resolution_m, occupancy_sha256, map_sha256, logged_map_sha256) \
-                 VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?)",
+                 resolution_m, occupancy_sha256, map_sha256, logged_map_sha256, chosen_logged, \
+                 chosen) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
             )
             .bind(eid)
             .bind(st.step as i64)
@@ -343,14 +393,16 @@ pub async fn write(pool: &SqlitePool, w: &ImportWrite<'_>) -> anyhow::Result<u64
             .bind(&st.occupancy_sha256)
             .bind(&st.map_sha256)
             .bind(&st.logged_map_sha256)
+            .bind(st.chosen.is_some())
+            .bind(st.chosen.as_ref().and_then(Option::as_ref))
             .execute(&mut *tx)
             .await?
             .last_insert_rowid();
             for (pos, f) in st.frontiers.iter().enumerate() {
                 sqlx::query(
                     "INSERT INTO frontiers (step_id, position, letter, image_sha256, cell_row, \
-                     cell_col, logit, confidence, score, distance_m, distance_source) \
-                     VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
+                     cell_col, logit, confidence, score, distance_m, distance_source, key_json) \
+                     VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
                 )
                 .bind(sid)
                 .bind(pos as i64)
@@ -363,11 +415,55 @@ pub async fn write(pool: &SqlitePool, w: &ImportWrite<'_>) -> anyhow::Result<u64
                 .bind(f.score)
                 .bind(f.distance_m)
                 .bind(f.distance_source.map(DistanceSource::as_str))
+                .bind(&f.key_json)
                 .execute(&mut *tx)
                 .await?;
             }
         }
     }
+    for (ep, content_sha) in w.identities {
+        record_identity(&mut tx, ep, content_sha).await?;
+    }
     tx.commit().await.context("cannot commit the import")?;
     Ok(images_stored)
+}
+
+/// Records the `key`s and `chosen`s of a stored episode that has none, and its new content
+/// hash.
+async fn record_identity(
+    tx: &mut sqlx::SqliteConnection,
+    ep: &EpisodeRecord,
+    content_sha: &str,
+) -> anyhow::Result<()> {
+    let eid: i64 = sqlx::query_scalar("SELECT id FROM episodes WHERE episode_id = ?")
+        .bind(&ep.episode_id)
+        .fetch_one(&mut *tx)
+        .await?;
+    for st in &ep.steps {
+        let sid: i64 = sqlx::query_scalar("SELECT id FROM steps WHERE episode_id = ? AND step = ?")
+            .bind(eid)
+            .bind(st.step as i64)
+            .fetch_one(&mut *tx)
+            .await?;
+        sqlx::query("UPDATE steps SET chosen_logged = ?, chosen = ? WHERE id = ?")
+            .bind(st.chosen.is_some())
+            .bind(st.chosen.as_ref().and_then(Option::as_ref))
+            .bind(sid)
+            .execute(&mut *tx)
+            .await?;
+        for f in &st.frontiers {
+            sqlx::query("UPDATE frontiers SET key_json = ? WHERE step_id = ? AND letter = ?")
+                .bind(&f.key_json)
+                .bind(sid)
+                .bind(&f.letter)
+                .execute(&mut *tx)
+                .await?;
+        }
+    }
+    sqlx::query("UPDATE episodes SET content_sha256 = ? WHERE id = ?")
+        .bind(content_sha)
+        .bind(eid)
+        .execute(&mut *tx)
+        .await?;
+    Ok(())
 }

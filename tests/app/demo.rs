@@ -110,6 +110,58 @@ async fn demo_imports_and_every_map_marks_every_frontier() {
     assert_eq!((w, h), (480, 360));
 }
 
+#[tokio::test]
+async fn demo_logs_stable_keys_and_the_frontier_the_agent_went_to() {
+    let t = fresh_data().await;
+    let run = t.dir.path().join("demo");
+    write_demo(&run, 6, 7).unwrap();
+    import_run(&t.pool, &t.data, &run, &Options::default())
+        .await
+        .unwrap();
+    // Every step logs `chosen`: the VLM's favourite (highest logit), where the agent walks.
+    let steps: Vec<(i64, i64, Option<String>, String)> = sqlx::query_as(
+        "SELECT s.id, s.chosen_logged, s.chosen,
+                (SELECT letter FROM frontiers WHERE step_id = s.id ORDER BY logit DESC, position LIMIT 1)
+           FROM steps s",
+    )
+    .fetch_all(&t.pool)
+    .await
+    .unwrap();
+    assert!(steps.len() >= 20, "{}", steps.len());
+    for (id, logged, chosen, favourite) in &steps {
+        assert_eq!(*logged, 1, "step {id}");
+        assert_eq!(chosen.as_deref(), Some(favourite.as_str()), "step {id}");
+    }
+    // Every frontier has an integer key; keys persist across steps (a frontier not yet
+    // explored keeps its key) and new regions get new ones.
+    let keys: Vec<(String, i64, Option<String>)> = sqlx::query_as(
+        "SELECT e.episode_id, s.step, f.key_json FROM frontiers f
+           JOIN steps s ON s.id = f.step_id JOIN episodes e ON e.id = s.episode_id",
+    )
+    .fetch_all(&t.pool)
+    .await
+    .unwrap();
+    let mut steps_of: std::collections::HashMap<(String, i64), usize> = Default::default();
+    for (ep, _, key) in &keys {
+        let k: i64 = key
+            .as_deref()
+            .expect("every demo frontier has a key")
+            .parse()
+            .unwrap();
+        *steps_of.entry((ep.clone(), k)).or_default() += 1;
+    }
+    let persistent = steps_of.values().filter(|&&n| n >= 2).count();
+    assert!(
+        persistent * 4 >= steps_of.len(),
+        "{persistent} of {} keys seen in 2+ steps",
+        steps_of.len()
+    );
+    assert!(
+        steps_of.values().any(|&n| n == 1),
+        "new regions get new keys"
+    );
+}
+
 #[test]
 fn demo_command_writes_a_run_folder() {
     let tmp = tempfile::tempdir().unwrap();

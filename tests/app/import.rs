@@ -473,6 +473,34 @@ fn corpus() -> Vec<(&'static str, Mutation, &'static str)> {
             case(|_, _, ep| set(ep, "/steps/0/frontiers", json!([]))),
             "episodes/ep1/episode.json: steps[0].frontiers: must hold at least one frontier",
         ),
+        (
+            "key of the wrong type",
+            case(|_, _, ep| set(ep, "/steps/0/frontiers/1/key", json!([7]))),
+            "episodes/ep1/episode.json: steps[0].frontiers[1].key: must be a string or an integer, got an array",
+        ),
+        (
+            "fractional key",
+            case(|_, _, ep| set(ep, "/steps/0/frontiers/1/key", json!(7.5))),
+            "episodes/ep1/episode.json: steps[0].frontiers[1].key: must be a string or a 64-bit integer, got 7.5",
+        ),
+        (
+            "key used twice in a step",
+            case(|_, _, ep| {
+                set(ep, "/steps/1/frontiers/0/key", json!("f7"));
+                set(ep, "/steps/1/frontiers/2/key", json!("f7"));
+            }),
+            "episodes/ep1/episode.json: steps[1].frontiers[2].key: \"f7\" is used twice in this step (also at frontiers[0])",
+        ),
+        (
+            "chosen names no frontier of the step",
+            case(|_, _, ep| set(ep, "/steps/0/chosen", json!("C"))),
+            "episodes/ep1/episode.json: steps[0].chosen: \"C\" is not the id of a frontier of this step",
+        ),
+        (
+            "chosen of the wrong type",
+            case(|_, _, ep| set(ep, "/steps/1/chosen", json!(1))),
+            "episodes/ep1/episode.json: steps[1].chosen: must be the id of a frontier of this step or null, got a number",
+        ),
     ]
 }
 
@@ -786,5 +814,220 @@ async fn status_counts_done_partial_and_untouched_steps() {
     assert_eq!(
         (st1.steps_done, st1.steps_partial, st1.steps_untouched),
         (2, 0, 0)
+    );
+}
+
+// ---------------------------------------------------------------------------------------------
+// Identity and behaviour fields (SPEC section 2): `key` per frontier, `chosen` per step.
+
+/// `episode(id)` with keys (an integer, a string, none) and `chosen` (a letter, null).
+fn episode_with_identity(id: &str) -> Value {
+    let mut ep = episode(id);
+    set(&mut ep, "/steps/0/frontiers/0/key", json!(7));
+    set(&mut ep, "/steps/0/frontiers/1/key", json!("7"));
+    set(&mut ep, "/steps/0/chosen", json!("B"));
+    set(&mut ep, "/steps/1/frontiers/0/key", json!(7));
+    set(&mut ep, "/steps/1/chosen", Value::Null);
+    ep
+}
+
+/// Per step: (step, chosen_logged, chosen, the frontiers' key_json in order).
+async fn identity_rows(
+    t: &TestData,
+    episode_id: &str,
+) -> Vec<(i64, bool, Option<String>, Vec<Option<String>>)> {
+    let steps: Vec<(i64, i64, bool, Option<String>)> = sqlx::query_as(
+        "SELECT s.id, s.step, s.chosen_logged, s.chosen FROM steps s
+           JOIN episodes e ON e.id = s.episode_id WHERE e.episode_id = ? ORDER BY s.step",
+    )
+    .bind(episode_id)
+    .fetch_all(&t.pool)
+    .await
+    .unwrap();
+    let mut out = Vec::new();
+    for (id, step, logged, chosen) in steps {
+        let keys: Vec<Option<String>> = sqlx::query_scalar(
+            "SELECT key_json FROM frontiers WHERE step_id = ? ORDER BY position",
+        )
+        .bind(id)
+        .fetch_all(&t.pool)
+        .await
+        .unwrap();
+        out.push((step, logged, chosen, keys));
+    }
+    out
+}
+
+#[tokio::test]
+async fn keys_and_chosen_are_stored_and_a_change_of_either_is_refused() {
+    let t = fresh_data().await;
+    let ep = episode_with_identity("ep1");
+    let run = write_run(&t.dir.path().join("identity"), &run_json(), &[("ep1", &ep)]);
+    let s = import_run(&t.pool, &t.data, &run, &Options::default())
+        .await
+        .unwrap();
+    assert_eq!((s.episodes_new, s.episodes_identity_recorded), (1, 0));
+    let some = |s: &str| Some(s.to_string());
+    assert_eq!(
+        identity_rows(&t, "ep1").await,
+        [
+            (0, true, some("B"), vec![some("7"), some("\"7\"")]),
+            (1, true, None, vec![some("7"), None, None]),
+        ]
+    );
+    // Same content again: a no-op.
+    let again = import_run(&t.pool, &t.data, &run, &Options::default())
+        .await
+        .unwrap();
+    assert_eq!(
+        (
+            again.episodes_new,
+            again.episodes_unchanged,
+            again.episodes_identity_recorded
+        ),
+        (0, 1, 0)
+    );
+
+    let before = status(&t.pool, 2).await.unwrap();
+    for (pointer, value, expected) in [
+        (
+            "/steps/0/frontiers/0/key",
+            json!(8),
+            "step 0 frontier A key: was 7, now 8",
+        ),
+        (
+            "/steps/1/frontiers/1/key",
+            json!(3),
+            "step 1 frontier B key: was absent, now 3",
+        ),
+        (
+            "/steps/0/chosen",
+            json!("A"),
+            "step 0 chosen: was \"B\", now \"A\"",
+        ),
+        (
+            "/steps/1/chosen",
+            json!("C"),
+            "step 1 chosen: was null, now \"C\"",
+        ),
+    ] {
+        let mut changed = episode_with_identity("ep1");
+        set(&mut changed, pointer, value);
+        std::fs::write(run.join("episodes/ep1/episode.json"), changed.to_string()).unwrap();
+        let found = problems(&t, &run).await;
+        assert_eq!(found.len(), 1, "{found:#?}");
+        assert!(
+            found[0].contains("was imported before with different content"),
+            "{}",
+            found[0]
+        );
+        assert!(found[0].contains(expected), "{pointer}: {}", found[0]);
+    }
+    // Dropping the fields is a change too.
+    let mut dropped = episode_with_identity("ep1");
+    remove(&mut dropped, "/steps/0/chosen");
+    std::fs::write(run.join("episodes/ep1/episode.json"), dropped.to_string()).unwrap();
+    let found = problems(&t, &run).await;
+    assert!(
+        found[0].contains("step 0 chosen: was \"B\", now absent"),
+        "{}",
+        found[0]
+    );
+    assert_eq!(status(&t.pool, 2).await.unwrap(), before);
+    assert_eq!(identity_rows(&t, "ep1").await[0].2.as_deref(), Some("B"));
+}
+
+#[tokio::test]
+async fn runs_imported_before_keys_were_read_stay_a_no_op_and_gain_their_keys() {
+    use ptp_calib::provenance::Clock;
+    let t = fresh_data().await;
+    // An import by an earlier build: before migration 0005, and the identity fields of the
+    // files were not read (here: not written). Its content hash is the one it had then.
+    let long_ago = Options {
+        clock: Clock::Fixed(1_600_000_000_000),
+        ..Options::default()
+    };
+    let plain = episode("ep1");
+    let run = write_run(
+        &t.dir.path().join("legacy"),
+        &run_json(),
+        &[("ep1", &plain)],
+    );
+    import_run(&t.pool, &t.data, &run, &long_ago).await.unwrap();
+    let st = status(&t.pool, 2).await.unwrap();
+    let sha = |t: &TestData| {
+        let pool = t.pool.clone();
+        async move {
+            sqlx::query_scalar::<_, String>(
+                "SELECT content_sha256 FROM episodes WHERE episode_id = 'ep1'",
+            )
+            .fetch_one(&pool)
+            .await
+            .unwrap()
+        }
+    };
+    let legacy_sha = sha(&t).await;
+
+    // The same files again: nothing happens.
+    let s = import_run(&t.pool, &t.data, &run, &Options::default())
+        .await
+        .unwrap();
+    assert_eq!(
+        (
+            s.episodes_new,
+            s.episodes_unchanged,
+            s.episodes_identity_recorded
+        ),
+        (0, 1, 0)
+    );
+    assert_eq!(sha(&t).await, legacy_sha);
+
+    // The same run as logged with keys and chosen (which the earlier build ignored): not a
+    // change; the fields are recorded, nothing else moves.
+    let with = episode_with_identity("ep1");
+    std::fs::write(run.join("episodes/ep1/episode.json"), with.to_string()).unwrap();
+    let s = import_run(&t.pool, &t.data, &run, &Options::default())
+        .await
+        .unwrap();
+    assert_eq!(
+        (
+            s.episodes_new,
+            s.episodes_unchanged,
+            s.episodes_identity_recorded
+        ),
+        (0, 1, 1)
+    );
+    assert_eq!(status(&t.pool, 2).await.unwrap(), st);
+    assert_eq!(identity_rows(&t, "ep1").await[0].2.as_deref(), Some("B"));
+    assert_ne!(sha(&t).await, legacy_sha);
+    // From now on the fields are content: the same again is a no-op, other keys are refused.
+    let s = import_run(&t.pool, &t.data, &run, &Options::default())
+        .await
+        .unwrap();
+    assert_eq!((s.episodes_unchanged, s.episodes_identity_recorded), (1, 0));
+    let mut other = episode_with_identity("ep1");
+    set(&mut other, "/steps/0/frontiers/0/key", json!(9));
+    std::fs::write(run.join("episodes/ep1/episode.json"), other.to_string()).unwrap();
+    assert!(problems(&t, &run).await[0].contains("step 0 frontier A key: was 7, now 9"));
+
+    // An episode imported by this build without the fields cannot gain them: that is a change.
+    let fresh = write_run(
+        &t.dir.path().join("recent"),
+        &run_json(),
+        &[("ep2", &episode("ep2"))],
+    );
+    import_run(&t.pool, &t.data, &fresh, &Options::default())
+        .await
+        .unwrap();
+    std::fs::write(
+        fresh.join("episodes/ep2/episode.json"),
+        episode_with_identity("ep2").to_string(),
+    )
+    .unwrap();
+    let found = problems(&t, &fresh).await;
+    assert!(
+        found[0].contains("step 0 chosen: was absent, now \"B\""),
+        "{}",
+        found[0]
     );
 }

@@ -495,6 +495,60 @@ async fn step_page_and_api_are_blind() {
     assert_eq!(html.matches(" checked").count(), 2);
 }
 
+/// What an annotator can reach about `step`: the step page, its API answer, `/api/next` and
+/// `/mine`.
+async fn annotator_views(app: &App, u: &User, step: i64) -> Vec<String> {
+    let mut out = Vec::new();
+    for path in [format!("/steps/{step}"), "/mine".to_string()] {
+        let (s, body) = app.page(&path, u).await;
+        assert_eq!(s, StatusCode::OK, "{path}");
+        out.push(body);
+    }
+    for path in [format!("/api/steps/{step}"), "/api/next".to_string()] {
+        let (s, v) = app.api("GET", &path, u, None).await;
+        assert_eq!(s, StatusCode::OK, "{path}");
+        out.push(v.to_string());
+    }
+    out
+}
+
+#[tokio::test]
+async fn the_agents_choice_and_frontier_keys_never_reach_an_annotator() {
+    let app = app_with(3, 2, None).await;
+    let ana = app.user("ana", "annotator").await;
+    let step = app.next(&ana).await.unwrap();
+    let set_identity = |chosen: &'static str, key: &'static str| {
+        let pool = app.t.pool.clone();
+        async move {
+            sqlx::query("UPDATE steps SET chosen_logged = 1, chosen = ?")
+                .bind(chosen)
+                .execute(&pool)
+                .await
+                .unwrap();
+            sqlx::query("UPDATE frontiers SET key_json = json_quote(? || '-' || position)")
+                .bind(key)
+                .execute(&pool)
+                .await
+                .unwrap();
+        }
+    };
+    set_identity("B", "KEY-walrus").await;
+    let first = annotator_views(&app, &ana, step).await;
+    for text in &first {
+        for secret in ["KEY-walrus", "chosen", "key_json"] {
+            assert!(!text.contains(secret), "leaks {secret}: {text}");
+        }
+    }
+    // On values: another pick and other keys change nothing an annotator receives.
+    set_identity("C", "KEY-narwhal").await;
+    assert_eq!(annotator_views(&app, &ana, step).await, first);
+    sqlx::query("UPDATE steps SET chosen_logged = 1, chosen = NULL")
+        .execute(&app.t.pool)
+        .await
+        .unwrap();
+    assert_eq!(annotator_views(&app, &ana, step).await, first);
+}
+
 #[tokio::test]
 async fn question_with_script_renders_as_text() {
     let app = app_with(1, 2, None).await;
