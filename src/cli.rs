@@ -72,6 +72,10 @@ pub struct ImportArgs {
     /// Print the import summary as JSON.
     #[arg(long)]
     pub json: bool,
+    /// Also compute the distances of already imported episodes of this run again (the current
+    /// geodesic rule) and rewrite the computed ones that changed; labels are kept.
+    #[arg(long)]
+    pub recompute_distances: bool,
 }
 
 /// `status`.

@@ -53,7 +53,10 @@ pub fn options() -> ingest::Options {
 /// Runs `import`.
 pub async fn run(args: &ImportArgs, ctx: &Ctx) -> anyhow::Result<()> {
     let pool = store::open(&ctx.data).await?;
-    let options = options();
+    let options = ingest::Options {
+        recompute_distances: args.recompute_distances,
+        ..options()
+    };
     let started = std::time::Instant::now();
     let s = ingest::import_run(&pool, &ctx.data, &args.run, &options).await?;
     if args.json {
@@ -76,6 +79,18 @@ pub async fn run(args: &ImportArgs, ctx: &Ctx) -> anyhow::Result<()> {
             s.distances_computed,
             s.distances_unreachable
         );
+        if args.recompute_distances {
+            println!(
+                "recomputed distances of {} unchanged episodes: {} changed",
+                s.episodes_unchanged, s.distances_recomputed
+            );
+        }
+        if s.episodes_identity_recorded > 0 {
+            println!(
+                "keys and chosen recorded for {} episodes imported before they were read",
+                s.episodes_identity_recorded
+            );
+        }
     }
     pool.close().await;
     Ok(())

@@ -31,7 +31,9 @@ mod steps;
 use crate::provenance::Clock;
 use crate::run_format::{Occupancy, Problem, RunErrors};
 use crate::store::DataDir;
-use crate::store::import::{self as stored, DistanceSource, EpisodeRecord, ImageRow, ImportWrite};
+use crate::store::import::{
+    self as stored, DistanceSource, DistanceUpdate, EpisodeRecord, ImageRow, ImportWrite,
+};
 use anyhow::Context;
 use decode::{ImgDone, ImgJob, StagedImage};
 use files::{Staging, Syncer};
@@ -71,6 +73,9 @@ pub struct ImportSummary {
     /// Unchanged episodes, imported before `key` and `chosen` were read, whose logged `key`s
     /// and `chosen`s were recorded now (counted in `episodes_unchanged` too).
     pub episodes_identity_recorded: u64,
+    /// Computed distances of unchanged episodes rewritten with the current geodesic
+    /// (`--recompute-distances`; only those whose value changed).
+    pub distances_recomputed: u64,
 }
 
 /// What an import reports while it works.
@@ -99,6 +104,10 @@ pub struct Options {
     pub clock: Clock,
     /// Told how far the import has come; `None` reports nothing.
     pub progress: Option<ProgressFn>,
+    /// Compute the distances of already stored (unchanged) episodes again from their grids and
+    /// rewrite the computed ones that differ, in the import's transaction. Logged distances,
+    /// labels and everything else stay as they are.
+    pub recompute_distances: bool,
 }
 
 impl Options {
@@ -161,10 +170,16 @@ pub async fn import_run(
     let mut new_eps = Vec::new();
     let mut identities = Vec::new();
     let mut unchanged = 0u64;
+    let mut recompute = Vec::new();
     for ep in prepared.episodes {
         match stored::stored_content_sha(pool, &ep.record.episode_id).await? {
             None => new_eps.push(ep),
-            Some(h) if h.content_sha256 == ep.content_sha => unchanged += 1,
+            Some(h) if h.content_sha256 == ep.content_sha => {
+                unchanged += 1;
+                if options.recompute_distances {
+                    recompute.push(ep);
+                }
+            }
             // Stored by a build that did not read `key` and `chosen`, from this very content:
             // not a change; the identity fields are recorded now.
             Some(h)
@@ -173,7 +188,10 @@ pub async fn import_run(
                     && h.content_sha256 == content::legacy_sha(&ep.record) =>
             {
                 unchanged += 1;
-                identities.push((ep.record, ep.content_sha));
+                identities.push((ep.record.clone(), ep.content_sha.clone()));
+                if options.recompute_distances {
+                    recompute.push(ep);
+                }
             }
             Some(_) => {
                 let old = stored::stored_episode(pool, &ep.record.episode_id).await?;
@@ -184,13 +202,26 @@ pub async fn import_run(
     if !problems.is_empty() {
         return Err(refuse(problems));
     }
+    let distances = if recompute.is_empty() {
+        Vec::new()
+    } else {
+        let mut was = Vec::with_capacity(recompute.len());
+        for ep in &recompute {
+            was.push(stored::stored_episode(pool, &ep.record.episode_id).await?);
+        }
+        let data2 = data.clone();
+        tokio::task::spawn_blocking(move || recomputed_distances(&data2, recompute, &was))
+            .await
+            .context("import worker panicked")??
+    };
     let mut summary = ImportSummary {
         run: prepared.run.name.clone(),
         episodes_unchanged: unchanged,
         episodes_identity_recorded: identities.len() as u64,
+        distances_recomputed: distances.len() as u64,
         ..Default::default()
     };
-    if new_eps.is_empty() && identities.is_empty() {
+    if new_eps.is_empty() && identities.is_empty() && distances.is_empty() {
         // Nothing new (also for a copy of an imported run under another folder name).
         return Ok(summary);
     }
@@ -222,6 +253,7 @@ pub async fn import_run(
         images: &finished.images,
         episodes: &finished.episodes,
         identities: &identities,
+        distances: &distances,
     };
     match stored::write(pool, &write).await {
         Ok(images_stored) => summary.images_stored = images_stored,
@@ -279,6 +311,48 @@ fn count(summary: &mut ImportSummary, finished: &Finished) {
         }
     }
     summary.images_deduplicated = finished.refs.saturating_sub(summary.images_stored);
+}
+
+/// The computed distances of stored episodes (`was`, in the order of `eps`) that the current
+/// geodesic puts elsewhere.
+fn recomputed_distances(
+    data: &DataDir,
+    eps: Vec<Checked>,
+    was: &[EpisodeRecord],
+) -> anyhow::Result<Vec<DistanceUpdate>> {
+    let file_of = |sha: &str| data.image_path(sha);
+    let per_episode: Vec<anyhow::Result<Vec<DistanceUpdate>>> = eps
+        .into_par_iter()
+        .zip(was)
+        .map(|(mut ep, old)| {
+            let mut updates = Vec::new();
+            for (step, src) in ep.record.steps.iter_mut().zip(&ep.grids) {
+                let Some(src) = src else { continue };
+                steps::compute_distances(step, &steps::load_grid(src, &file_of)?);
+                let Some(old_step) = old.steps.iter().find(|s| s.step == step.step) else {
+                    continue;
+                };
+                for (f, o) in step.frontiers.iter().zip(&old_step.frontiers) {
+                    let computed = o.distance_source == Some(DistanceSource::Computed)
+                        && f.distance_source == Some(DistanceSource::Computed);
+                    if computed && f.distance_m != o.distance_m {
+                        updates.push(DistanceUpdate {
+                            episode_id: ep.record.episode_id.clone(),
+                            step: step.step,
+                            letter: f.letter.clone(),
+                            distance_m: f.distance_m,
+                        });
+                    }
+                }
+            }
+            Ok(updates)
+        })
+        .collect();
+    let mut out = Vec::new();
+    for u in per_episode {
+        out.extend(u?);
+    }
+    Ok(out)
 }
 
 // ---------------------------------------------------------------------------------------------

@@ -159,6 +159,21 @@ pub struct ImportWrite<'a> {
     /// Stored episodes whose `key` and `chosen` are recorded now (imported before this build
     /// read them), with their new content hashes.
     pub identities: &'a [(EpisodeRecord, String)],
+    /// Computed distances of stored frontiers to rewrite (`import --recompute-distances`).
+    pub distances: &'a [DistanceUpdate],
+}
+
+/// A stored frontier's computed distance, computed again.
+#[derive(Debug, Clone, PartialEq)]
+pub struct DistanceUpdate {
+    /// The episode.
+    pub episode_id: String,
+    /// The step number.
+    pub step: u32,
+    /// The frontier's letter.
+    pub letter: String,
+    /// The new distance (`None`: unreachable).
+    pub distance_m: Option<f64>,
 }
 
 /// A stored episode's content hash and when its run was first imported.
@@ -326,7 +341,7 @@ pub async fn write(pool: &SqlitePool, w: &ImportWrite<'_>) -> anyhow::Result<u64
     let mut tx = pool.begin().await?;
     let run_id = match w.existing_run {
         Some(id) => id,
-        // Only identities recorded (episodes of a copy of a stored run): no run to add.
+        // Only stored episodes updated (e.g. from a copy of a stored run): no run to add.
         None if w.episodes.is_empty() => 0,
         None => sqlx::query(
             "INSERT INTO runs (name, source, dataset, notes, run_json_sha256, imported_at_ms) \
@@ -423,6 +438,21 @@ pub async fn write(pool: &SqlitePool, w: &ImportWrite<'_>) -> anyhow::Result<u64
     }
     for (ep, content_sha) in w.identities {
         record_identity(&mut tx, ep, content_sha).await?;
+    }
+    for d in w.distances {
+        // Only computed distances: a logged one is the agent's and is never rewritten. Labels
+        // live in their own table and are not touched.
+        sqlx::query(
+            "UPDATE frontiers SET distance_m = ? WHERE distance_source = 'computed' AND letter = ? \
+               AND step_id = (SELECT s.id FROM steps s JOIN episodes e ON e.id = s.episode_id \
+                               WHERE e.episode_id = ? AND s.step = ?)",
+        )
+        .bind(d.distance_m)
+        .bind(&d.letter)
+        .bind(&d.episode_id)
+        .bind(d.step as i64)
+        .execute(&mut *tx)
+        .await?;
     }
     tx.commit().await.context("cannot commit the import")?;
     Ok(images_stored)

@@ -1031,3 +1031,188 @@ async fn runs_imported_before_keys_were_read_stay_a_no_op_and_gain_their_keys() 
         found[0]
     );
 }
+
+// ---------------------------------------------------------------------------------------------
+// Distances: the core's geodesic, and rewriting them for runs imported before a rule changed.
+
+/// A grid with frontiers on a free cell, on unknown and occupied cells beside free space, on
+/// an unknown cell beside unknown space only, beside free space diagonally only, and on a free
+/// cell in a walled-off pocket.
+const BOUNDARY_ROWS: [&str; 4] = ["....#?", ".##.#?", "...?#.", "##?###"];
+const BOUNDARY_CELLS: [[usize; 2]; 6] = [[0, 3], [2, 3], [1, 1], [0, 5], [3, 2], [2, 5]];
+
+#[tokio::test]
+async fn import_and_prune_compute_the_same_distances_frontier_cells_on_the_boundary_included() {
+    let t = fresh_data().await;
+    let mut ep = episode("ep1");
+    let frontiers: Vec<Value> = BOUNDARY_CELLS
+        .iter()
+        .enumerate()
+        .map(|(i, c)| {
+            json!({"id": ((b'A' + i as u8) as char).to_string(), "image": "frontier/0_0.png",
+                   "cell": c, "logit": -(i as f64)})
+        })
+        .collect();
+    set(
+        &mut ep,
+        "/steps/1",
+        json!({"step": 1, "agent": [0, 0], "occupancy": {"rows": BOUNDARY_ROWS, "resolution_m": 0.25},
+               "frontiers": frontiers}),
+    );
+    let run = write_run(&t.dir.path().join("boundary"), &run_json(), &[("ep1", &ep)]);
+    import_run(&t.pool, &t.data, &run, &Options::default())
+        .await
+        .unwrap();
+    let stored: Vec<Option<f64>> = sqlx::query_scalar(
+        "SELECT f.distance_m FROM frontiers f JOIN steps s ON s.id = f.step_id
+          WHERE s.step = 1 ORDER BY f.position",
+    )
+    .fetch_all(&t.pool)
+    .await
+    .unwrap();
+
+    let ecdf = t.dir.path().join("ecdf.json");
+    std::fs::write(
+        &ecdf,
+        r#"{"format":"ptp-ecdf","version":1,"n":2,"scores":[0.1,0.2],"source":{}}"#,
+    )
+    .unwrap();
+    let line = json!({"step": 1, "agent": [0, 0],
+        "occupancy": {"rows": BOUNDARY_ROWS, "resolution_m": 0.25},
+        "frontiers": BOUNDARY_CELLS.iter().enumerate()
+            .map(|(i, c)| json!({"id": format!("F{i}"), "cell": c, "logit": -(i as f64)}))
+            .collect::<Vec<_>>()});
+    let mut child = std::process::Command::new(bin())
+        .args(["prune", "--alpha", "0.5", "--ecdf"])
+        .arg(&ecdf)
+        .stdin(std::process::Stdio::piped())
+        .stdout(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    use std::io::Write;
+    writeln!(child.stdin.take().unwrap(), "{line}").unwrap();
+    let out = child.wait_with_output().unwrap();
+    assert!(out.status.success());
+    let answer: Value = serde_json::from_slice(&out.stdout).unwrap();
+    let pruned: Vec<Option<f64>> = answer["distances"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(Value::as_f64)
+        .collect();
+    assert_eq!(stored.len(), BOUNDARY_CELLS.len());
+    for (i, (a, b)) in stored.iter().zip(&pruned).enumerate() {
+        match (a, b) {
+            (Some(a), Some(b)) => assert!((a - b).abs() < 1e-12, "frontier {i}: {a} vs {b}"),
+            _ => assert_eq!(a, b, "frontier {i}: import {a:?}, prune {b:?}"),
+        }
+    }
+    // A free cell three steps along the top row: 0.75 m; the walled-off pocket: unreachable.
+    assert!((stored[0].unwrap() - 0.75).abs() < 1e-12, "{stored:?}");
+    assert_eq!(stored[5], None);
+}
+
+#[tokio::test]
+async fn recompute_distances_rewrites_computed_distances_only_and_keeps_every_label() {
+    let t = fresh_data().await;
+    let run = write_run(
+        &t.dir.path().join("recompute"),
+        &run_json(),
+        &[("ep1", &episode("ep1"))],
+    );
+    import_run(&t.pool, &t.data, &run, &Options::default())
+        .await
+        .unwrap();
+    type Row = (i64, Option<f64>, Option<String>);
+    let distances = || async {
+        sqlx::query_as::<_, Row>(
+            "SELECT id, distance_m, distance_source FROM frontiers ORDER BY id",
+        )
+        .fetch_all(&t.pool)
+        .await
+        .unwrap()
+    };
+    let right = distances().await;
+    // Labels of an annotator, which no distance rewrite may touch.
+    let ana = ptp_calib::store::accounts::create(&t.pool, "ana", "annotator")
+        .await
+        .unwrap();
+    let ana = ptp_calib::store::accounts::by_token(&t.pool, &ana)
+        .await
+        .unwrap()
+        .unwrap()
+        .id;
+    sqlx::query(
+        "INSERT INTO labels (frontier_id, annotator_id, label, updated_at_ms)
+         SELECT id, ?, 'bad', 1 FROM frontiers",
+    )
+    .bind(ana)
+    .execute(&t.pool)
+    .await
+    .unwrap();
+    // As if an earlier rule had stored other distances.
+    sqlx::query(
+        "UPDATE frontiers SET distance_m = 99 WHERE distance_source = 'computed' AND distance_m IS NOT NULL",
+    )
+    .execute(&t.pool)
+    .await
+    .unwrap();
+    let stale = distances().await;
+    let labels = |pool: sqlx::SqlitePool| async move {
+        sqlx::query_as::<_, (i64, i64, String)>(
+            "SELECT frontier_id, annotator_id, label FROM labels ORDER BY frontier_id",
+        )
+        .fetch_all(&pool)
+        .await
+        .unwrap()
+    };
+    let labels_before = labels(t.pool.clone()).await;
+    let data = t.data.root().to_path_buf();
+
+    // A plain re-import is a no-op: stored distances stay as they are.
+    let (code, out, err) = cli(&data, &["import", run.to_str().unwrap(), "--json"]);
+    assert_eq!(code, 0, "{err}");
+    let v: Value = serde_json::from_str(&out).unwrap();
+    assert_eq!(
+        (
+            v["episodes_unchanged"].as_u64(),
+            v["distances_recomputed"].as_u64()
+        ),
+        (Some(1), Some(0))
+    );
+    assert_eq!(distances().await, stale);
+
+    // --recompute-distances rewrites the computed ones, the logged one stays.
+    let (code, out, err) = cli(
+        &data,
+        &[
+            "import",
+            run.to_str().unwrap(),
+            "--recompute-distances",
+            "--json",
+        ],
+    );
+    assert_eq!(code, 0, "{err}");
+    let v: Value = serde_json::from_str(&out).unwrap();
+    assert_eq!(v["distances_recomputed"], 3, "{v}");
+    assert_eq!(v["episodes_new"], 0);
+    assert_eq!(distances().await, right);
+    assert!(
+        right
+            .iter()
+            .any(|r| r.2.as_deref() == Some("logged") && r.1 == Some(3.4))
+    );
+    assert_eq!(labels(t.pool.clone()).await, labels_before);
+    let (code, out, _) = cli(
+        &data,
+        &[
+            "import",
+            run.to_str().unwrap(),
+            "--recompute-distances",
+            "--json",
+        ],
+    );
+    assert_eq!(code, 0);
+    let v: Value = serde_json::from_str(&out).unwrap();
+    assert_eq!(v["distances_recomputed"], 0, "{v}");
+}
