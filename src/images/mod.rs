@@ -2,9 +2,11 @@
 //! rendered for annotators.
 
 use crate::calib::grid::{Cell, Grid};
+use crate::run_format::limits::MAX_GRID_SIDE;
 use image::codecs::jpeg::JpegEncoder;
 use image::codecs::png::{CompressionType, FilterType, PngEncoder};
-use image::{DynamicImage, ImageEncoder, ImageFormat, RgbImage};
+use image::{DynamicImage, ImageEncoder, ImageFormat, ImageReader, Limits, RgbImage};
+use std::io::Cursor;
 
 pub mod font;
 pub mod render;
@@ -40,30 +42,184 @@ pub fn sniff(bytes: &[u8]) -> Result<(ImageFormat, &'static str), String> {
     }
 }
 
-/// Decodes a PNG or JPEG fully (so a truncated file is caught), returning the image.
+/// What a PNG or JPEG is, read from its header alone (nothing is decoded).
 ///
 /// ```
 /// let mut png = Vec::new();
 /// image::RgbImage::new(3, 2)
 ///     .write_to(&mut std::io::Cursor::new(&mut png), image::ImageFormat::Png)
 ///     .unwrap();
-/// let (info, _) = ptp_calib::images::decode(&png).unwrap();
+/// let info = ptp_calib::images::header(&png).unwrap();
 /// assert_eq!((info.mime, info.width, info.height), ("image/png", 3, 2));
-/// assert!(ptp_calib::images::decode(&png[..png.len() - 20]).is_err());
-/// assert!(ptp_calib::images::decode(b"hello").is_err());
 /// ```
-pub fn decode(bytes: &[u8]) -> Result<(ImageInfo, DynamicImage), String> {
+pub fn header(bytes: &[u8]) -> Result<ImageInfo, String> {
     let (format, mime) = sniff(bytes)?;
-    let img = image::load_from_memory_with_format(bytes, format)
+    let (width, height) = ImageReader::with_format(Cursor::new(bytes), format)
+        .into_dimensions()
         .map_err(|e| format!("cannot be decoded as {}: {e}", &mime[6..]))?;
-    Ok((
-        ImageInfo {
-            mime,
-            width: img.width(),
-            height: img.height(),
-        },
-        img,
-    ))
+    Ok(ImageInfo {
+        mime,
+        width,
+        height,
+    })
+}
+
+/// [`header`] of an image file, reading no more of it than the header.
+pub fn file_header(path: &std::path::Path) -> Result<ImageInfo, String> {
+    use std::io::Read;
+    let mut start = Vec::with_capacity(16);
+    let file = std::fs::File::open(path).map_err(|e| format!("cannot be read: {e}"))?;
+    file.take(16)
+        .read_to_end(&mut start)
+        .map_err(|e| format!("cannot be read: {e}"))?;
+    let (format, mime) = sniff(&start)?;
+    let file = std::fs::File::open(path).map_err(|e| format!("cannot be read: {e}"))?;
+    let (width, height) = ImageReader::with_format(std::io::BufReader::new(file), format)
+        .into_dimensions()
+        .map_err(|e| format!("cannot be decoded as {}: {e}", &mime[6..]))?;
+    Ok(ImageInfo {
+        mime,
+        width,
+        height,
+    })
+}
+
+/// Decodes a PNG or JPEG fully (so a truncated file is caught), returning the image; an image
+/// wider or taller than `max_side` pixels is refused from its header, before anything is
+/// decoded.
+///
+/// ```
+/// let mut png = Vec::new();
+/// image::RgbImage::new(3, 2)
+///     .write_to(&mut std::io::Cursor::new(&mut png), image::ImageFormat::Png)
+///     .unwrap();
+/// let (info, _) = ptp_calib::images::decode(&png, 8).unwrap();
+/// assert_eq!((info.mime, info.width, info.height), ("image/png", 3, 2));
+/// assert!(ptp_calib::images::decode(&png[..png.len() - 20], 8).is_err());
+/// assert!(ptp_calib::images::decode(b"hello", 8).is_err());
+/// let e = ptp_calib::images::decode(&png, 2).unwrap_err();
+/// assert_eq!(e, "is 3 × 2 pixels; an image has at most 2 × 2");
+/// ```
+pub fn decode(bytes: &[u8], max_side: u32) -> Result<(ImageInfo, DynamicImage), String> {
+    let info = header(bytes)?;
+    within(&info, max_side, "an image")?;
+    let format = sniff(bytes)?.0;
+    if format == ImageFormat::Jpeg {
+        jpeg_complete(bytes)?;
+    }
+    let mut reader = ImageReader::with_format(Cursor::new(bytes), format);
+    let mut limits = Limits::default();
+    limits.max_image_width = Some(max_side);
+    limits.max_image_height = Some(max_side);
+    reader.limits(limits);
+    let img = reader
+        .decode()
+        .map_err(|e| format!("cannot be decoded as {}: {e}", &info.mime[6..]))?;
+    Ok((info, img))
+}
+
+/// Refuses an image larger than `max_side` on either side, naming it `what`.
+pub fn within(info: &ImageInfo, max_side: u32, what: &str) -> Result<(), String> {
+    if info.width > max_side || info.height > max_side {
+        return Err(format!(
+            "is {} × {} pixels; {what} has at most {max_side} × {max_side}",
+            info.width, info.height
+        ));
+    }
+    Ok(())
+}
+
+/// Checks that a JPEG's data runs to its end-of-image marker.
+///
+/// The `image` crate's JPEG decoder (zune-jpeg, which `image` runs in its lenient mode) fills
+/// the rows a truncated file lacks with grey and succeeds; Pillow refuses such a file ("image
+/// file is truncated"). This walks the marker segments (skipping each by its length, so an
+/// embedded EXIF thumbnail is not mistaken for the image) and the entropy-coded data of each
+/// scan, where a 0xFF byte is always followed by a stuffed 0x00 or a restart marker, up to EOI.
+///
+/// ```
+/// let mut jpg = Vec::new();
+/// image::RgbImage::new(64, 48)
+///     .write_to(&mut std::io::Cursor::new(&mut jpg), image::ImageFormat::Jpeg)
+///     .unwrap();
+/// assert!(ptp_calib::images::jpeg_complete(&jpg).is_ok());
+/// let cut = &jpg[..jpg.len() * 3 / 10];
+/// assert!(ptp_calib::images::jpeg_complete(cut).unwrap_err().starts_with("is truncated"));
+/// ```
+pub fn jpeg_complete(b: &[u8]) -> Result<(), String> {
+    let truncated =
+        || "is truncated: the JPEG data ends before its end-of-image marker".to_string();
+    if !b.starts_with(&[0xFF, 0xD8]) {
+        return Err("is not a JPEG image (no start-of-image marker)".into());
+    }
+    let mut i = 2;
+    loop {
+        // A marker: 0xFF (fill bytes allowed), then its code. Stray bytes between segments are
+        // skipped, as lenient decoders do.
+        while i < b.len() && b[i] != 0xFF {
+            i += 1;
+        }
+        while i < b.len() && b[i] == 0xFF {
+            i += 1;
+        }
+        let Some(&code) = b.get(i) else {
+            return Err(truncated());
+        };
+        i += 1;
+        match code {
+            0xD9 => return Ok(()),
+            // Standalone markers carry no length.
+            0x01 | 0xD0..=0xD8 => continue,
+            _ => {}
+        }
+        let len = match b.get(i..i + 2) {
+            Some(l) => u16::from_be_bytes([l[0], l[1]]) as usize,
+            None => return Err(truncated()),
+        };
+        if len < 2 {
+            return Err(format!("is not a valid JPEG: a segment of length {len}"));
+        }
+        i += len;
+        if i > b.len() {
+            return Err(truncated());
+        }
+        if code == 0xDA {
+            // Entropy-coded data up to the next marker that is not a stuffed byte or a restart.
+            loop {
+                let Some(at) = memchr::memchr(0xFF, &b[i..]) else {
+                    return Err(truncated());
+                };
+                let j = i + at;
+                match b.get(j + 1) {
+                    None => return Err(truncated()),
+                    Some(0x00) | Some(0xD0..=0xD7) => i = j + 2,
+                    Some(_) => {
+                        i = j;
+                        break;
+                    }
+                }
+            }
+        }
+    }
+}
+
+/// The `(rows, cols)` of an occupancy PNG from its header alone, refusing a grid larger than
+/// [`MAX_GRID_SIDE`] cells a side.
+///
+/// ```
+/// use ptp_calib::calib::grid::Grid;
+/// use ptp_calib::images::{grid_size, grid_to_png};
+/// let g = Grid::from_rows(&[".#?", "..."], 0.1).unwrap();
+/// assert_eq!(grid_size(&grid_to_png(&g)).unwrap(), (2, 3));
+/// ```
+pub fn grid_size(bytes: &[u8]) -> Result<(usize, usize), String> {
+    let format = image::guess_format(bytes).map_err(|_| "not a PNG image".to_string())?;
+    if format != image::ImageFormat::Png {
+        return Err(format!("must be a PNG image, got {format:?}"));
+    }
+    let info = header(bytes)?;
+    within(&info, MAX_GRID_SIDE as u32, "an occupancy grid")?;
+    Ok((info.height as usize, info.width as usize))
 }
 
 /// A JPEG thumbnail whose longest side is at most [`THUMB_MAX`] (never enlarged).
@@ -104,11 +260,9 @@ pub fn png_rgb(img: &RgbImage) -> Vec<u8> {
 /// Decodes an occupancy PNG (8-bit grey, one pixel per cell: 255 free, 0 occupied, 127 unknown).
 ///
 /// Errors are plain sentences; callers prefix the file or field they came from.
+/// A grid larger than [`MAX_GRID_SIDE`] cells a side is refused from its header.
 pub fn grid_from_png(bytes: &[u8], resolution_m: f64) -> Result<Grid, String> {
-    let format = image::guess_format(bytes).map_err(|_| "not a PNG image".to_string())?;
-    if format != image::ImageFormat::Png {
-        return Err(format!("must be a PNG image, got {format:?}"));
-    }
+    grid_size(bytes)?;
     let img = image::load_from_memory_with_format(bytes, image::ImageFormat::Png)
         .map_err(|e| format!("cannot decode PNG: {e}"))?;
     let image::DynamicImage::ImageLuma8(grey) = img else {
@@ -160,13 +314,13 @@ mod tests {
     fn thumbnails_are_small_jpegs_never_enlarged() {
         let big = DynamicImage::ImageRgb8(RgbImage::from_pixel(640, 480, image::Rgb([9, 99, 199])));
         let t = thumbnail_jpeg(&big);
-        let (info, _) = decode(&t).unwrap();
+        let (info, _) = decode(&t, 8192).unwrap();
         assert_eq!(
             (info.mime, info.width, info.height),
             ("image/jpeg", 384, 288)
         );
         let small = DynamicImage::ImageRgb8(RgbImage::new(100, 50));
-        let (info, _) = decode(&thumbnail_jpeg(&small)).unwrap();
+        let (info, _) = decode(&thumbnail_jpeg(&small), 8192).unwrap();
         assert_eq!((info.width, info.height), (100, 50));
     }
 

@@ -1,6 +1,7 @@
 //! The occupancy map annotators see: free / occupied / unknown in a clear palette, the
 //! trajectory, the agent, and every frontier with a cell marked by a lettered disc carrying the
-//! same letter as its snapshot card.
+//! same letter as its snapshot card (ids longer than three characters in smaller type, longer
+//! than six cut with `…`, so a marker's size never depends on its id).
 //!
 //! Markers never overlap: a marker that would touch an earlier one (or the agent) is moved to
 //! the nearest free spot around its cell and joined to the cell by a leader line. The renderer
@@ -32,6 +33,22 @@ pub const WHITE: Rgb<u8> = Rgb([255, 255, 255]);
 pub const TARGET_PX: usize = 640;
 /// Scale of the marker letters (font pixels → image pixels).
 const LETTER_SCALE: u32 = 2;
+/// Ids up to this many characters are drawn at [`LETTER_SCALE`]; longer ones at half of it, up
+/// to twice as many characters, and beyond that cut with `…`: a marker never grows with its id.
+const FULL_LABEL_CHARS: usize = 3;
+
+/// The text and scale of a frontier's marker.
+fn label(id: &str) -> (String, u32) {
+    let n = id.chars().count();
+    if n <= FULL_LABEL_CHARS {
+        (id.to_string(), LETTER_SCALE)
+    } else if n <= 2 * FULL_LABEL_CHARS {
+        (id.to_string(), LETTER_SCALE / 2)
+    } else {
+        let cut: String = id.chars().take(2 * FULL_LABEL_CHARS - 1).collect();
+        (format!("{cut}…"), LETTER_SCALE / 2)
+    }
+}
 
 /// A frontier to mark.
 #[derive(Debug, Clone)]
@@ -125,8 +142,9 @@ impl Canvas {
 }
 
 fn marker_radius(id: &str) -> i64 {
-    let w = font::text_width(id, LETTER_SCALE) as i64;
-    let h = font::text_height(LETTER_SCALE) as i64;
+    let (text, scale) = label(id);
+    let w = font::text_width(&text, scale) as i64;
+    let h = font::text_height(scale) as i64;
     // The text box's half-diagonal plus room for the 2-pixel ring.
     let half_diag = (((w * w + h * h) as f64).sqrt() / 2.0).ceil() as i64;
     (half_diag + 3).max(11)
@@ -255,14 +273,15 @@ pub fn render_map(input: &MapInput<'_>) -> RenderedMap {
     for m in &placed {
         cv.disc(m.center.0, m.center.1, m.radius, MARKER_RING);
         cv.disc(m.center.0, m.center.1, m.radius - 2, MARKER_FILL);
-        let tw = font::text_width(&m.id, LETTER_SCALE) as i64;
-        let th = font::text_height(LETTER_SCALE) as i64;
+        let (text, scale) = label(&m.id);
+        let tw = font::text_width(&text, scale) as i64;
+        let th = font::text_height(scale) as i64;
         font::draw_text(
             &mut cv.img,
             m.center.0 - tw / 2,
             m.center.1 - th / 2,
-            &m.id,
-            LETTER_SCALE,
+            &text,
+            scale,
             WHITE,
         );
     }
@@ -391,6 +410,32 @@ mod tests {
             assert!(white > 20, "marker {} has {white} letter pixels", mk.id);
         }
         assert_eq!(m.scale, 8);
+    }
+
+    #[test]
+    fn a_long_id_never_grows_the_marker_or_the_map() {
+        let g = open_grid(30);
+        let map = |id: &str| {
+            let fs = [MapFrontier {
+                id,
+                cell: Some((10, 10)),
+            }];
+            render_map(&MapInput {
+                grid: &g,
+                agent: None,
+                trajectory: &[],
+                frontiers: &fs,
+            })
+        };
+        let short = map("ABC");
+        for id in ["ABCD", "ABCDEF", "ABCDEFGHIJKLMNOP", &"W".repeat(5000)] {
+            let long = map(id);
+            let ((w, h), (sw, sh)) = (long.image.dimensions(), short.image.dimensions());
+            assert!(w <= sw && h <= sh, "{id}: {w}×{h} > {sw}×{sh}");
+            assert!(long.markers[0].radius <= short.markers[0].radius, "{id}");
+            assert_eq!(long.markers[0].id, id);
+        }
+        assert_eq!(label("ABCDEFG"), ("ABCDE…".to_string(), 1));
     }
 
     #[test]

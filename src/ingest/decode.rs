@@ -2,9 +2,12 @@
 //! fully (so a truncated file is caught), thumbnailed when it is a snapshot, checked as an
 //! occupancy grid when a step uses it as one, and staged.
 
+use super::budget::Budget;
 use super::files::{Syncer, write_file};
-use crate::images::{self, ImageInfo};
+use crate::images::{self, ImageInfo, THUMB_MAX};
+use crate::run_format::limits::{MAX_GRID_SIDE, MAX_IMAGE_BYTES, MAX_IMAGE_SIDE, mib};
 use std::collections::HashSet;
+use std::io::Read;
 use std::path::{Path, PathBuf};
 
 /// A distinct image file and what it is used as.
@@ -31,6 +34,36 @@ pub(super) struct ImgDone {
     pub(super) staged: Option<StagedImage>,
 }
 
+/// The memory a job needs at most: the file, the decoded pixels (4 bytes each at most), a grid's
+/// cells and their decoded grey pixels, the thumbnail.
+fn estimate(size: u64, info: &ImageInfo, grid: bool) -> u64 {
+    let px = info.width as u64 * info.height as u64;
+    let thumb = (THUMB_MAX as u64).pow(2) * 3;
+    size + px * 4 + if grid { px * 2 } else { 0 } + thumb
+}
+
+/// Reads a file of at most `max` bytes (checked before reading, and while reading in case it
+/// grows).
+pub(super) fn read_bounded(path: &Path, max: u64, what: &str) -> Result<Vec<u8>, String> {
+    let file = std::fs::File::open(path).map_err(|e| format!("cannot be read: {e}"))?;
+    let size = file
+        .metadata()
+        .map_err(|e| format!("cannot be read: {e}"))?
+        .len();
+    let too_big = |n: u64| format!("is {}; {what} has at most {}", mib(n), mib(max));
+    if size > max {
+        return Err(too_big(size));
+    }
+    let mut bytes = Vec::with_capacity(size as usize);
+    file.take(max + 1)
+        .read_to_end(&mut bytes)
+        .map_err(|e| format!("cannot be read: {e}"))?;
+    if bytes.len() as u64 > max {
+        return Err(too_big(bytes.len() as u64));
+    }
+    Ok(bytes)
+}
+
 /// Runs job `i`; errors complete a sentence whose subject is the image's path.
 pub(super) fn process_image(
     i: usize,
@@ -38,8 +71,28 @@ pub(super) fn process_image(
     known: &HashSet<String>,
     staging: &Path,
     syncer: &Syncer,
+    budget: &Budget,
 ) -> Result<ImgDone, String> {
-    let bytes = std::fs::read(&job.path).map_err(|e| format!("cannot be read: {e}"))?;
+    // Sizes first, from the file's length and the image's header: nothing large is read or
+    // decoded for an image over the limits.
+    let size = std::fs::metadata(&job.path)
+        .map_err(|e| format!("cannot be read: {e}"))?
+        .len();
+    if size > MAX_IMAGE_BYTES {
+        return Err(format!(
+            "is {}; an image file has at most {}",
+            mib(size),
+            mib(MAX_IMAGE_BYTES)
+        ));
+    }
+    let head = images::file_header(&job.path)?;
+    if job.grid {
+        images::within(&head, MAX_GRID_SIDE as u32, "an occupancy grid")?;
+    } else {
+        images::within(&head, MAX_IMAGE_SIDE, "an image")?;
+    }
+    let _lease = budget.take(estimate(size, &head, job.grid));
+    let bytes = read_bounded(&job.path, MAX_IMAGE_BYTES, "an image file")?;
     let sha = super::sha256_hex(&bytes);
     // A stored image was checked as a picture when first stored, but maybe not as a grid.
     let grid_size = if job.grid {
@@ -55,7 +108,12 @@ pub(super) fn process_image(
             staged: None,
         });
     }
-    let (info, img) = images::decode(&bytes)?;
+    let max_side = if job.grid {
+        MAX_GRID_SIDE as u32
+    } else {
+        MAX_IMAGE_SIDE
+    };
+    let (info, img) = images::decode(&bytes, max_side)?;
     let thumb = if job.thumb {
         let t = images::thumbnail_jpeg(&img);
         let tp = staging.join(format!("{i}.thumb"));

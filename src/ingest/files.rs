@@ -13,13 +13,18 @@ pub(super) struct Staging {
 }
 
 impl Staging {
+    /// A new folder, its own even for imports of one process in the same millisecond.
     pub(super) fn create(data: &DataDir, now_ms: i64) -> anyhow::Result<Self> {
+        static NEXT: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(0);
+        let k = NEXT.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
         let dir = data
             .root()
             .join("staging")
-            .join(format!("import-{}-{now_ms}", std::process::id()));
-        std::fs::create_dir_all(&dir)
-            .with_context(|| format!("cannot create {}", dir.display()))?;
+            .join(format!("import-{}-{now_ms}-{k}", std::process::id()));
+        let parent = dir.parent().expect("inside staging/");
+        std::fs::create_dir_all(parent)
+            .with_context(|| format!("cannot create {}", parent.display()))?;
+        std::fs::create_dir(&dir).with_context(|| format!("cannot create {}", dir.display()))?;
         Ok(Staging { dir })
     }
 }
@@ -31,6 +36,59 @@ impl Drop for Staging {
             let _ = std::fs::remove_dir(parent); // only if empty
         }
     }
+}
+
+/// The data folder's import lock: one import at a time compares with the store, places files
+/// and writes, so two imports never race for the same run or episode, and a failed import
+/// removes only files no other import can have relied on. Held until dropped (also across
+/// processes: an OS file lock on `import.lock`).
+pub(super) struct ImportLock {
+    _file: std::fs::File,
+}
+
+impl ImportLock {
+    /// Waits for the lock (blocking: call it off the async workers).
+    pub(super) fn acquire(data: &DataDir) -> anyhow::Result<Self> {
+        let path = data.root().join("import.lock");
+        let file = std::fs::OpenOptions::new()
+            .create(true)
+            .truncate(false)
+            .write(true)
+            .open(&path)
+            .with_context(|| format!("cannot open {}", path.display()))?;
+        if !flock(&file, false).with_context(|| format!("cannot lock {}", path.display()))? {
+            tracing::warn!("another import is writing to this data folder; waiting for it");
+            flock(&file, true).with_context(|| format!("cannot lock {}", path.display()))?;
+        }
+        Ok(ImportLock { _file: file })
+    }
+}
+
+/// An exclusive `flock(2)` on `file`, released when the file is closed; false when `wait` is
+/// false and another process (or import) holds it.
+#[cfg(unix)]
+fn flock(file: &std::fs::File, wait: bool) -> std::io::Result<bool> {
+    use std::os::fd::AsRawFd;
+    let op = libc::LOCK_EX | if wait { 0 } else { libc::LOCK_NB };
+    loop {
+        // SAFETY: the descriptor is open for as long as `file` lives; flock has no other
+        // preconditions.
+        if unsafe { libc::flock(file.as_raw_fd(), op) } == 0 {
+            return Ok(true);
+        }
+        let e = std::io::Error::last_os_error();
+        match e.raw_os_error() {
+            Some(libc::EINTR) => continue,
+            Some(libc::EWOULDBLOCK) if !wait => return Ok(false),
+            _ => return Err(e),
+        }
+    }
+}
+
+/// Elsewhere imports are not serialised across processes (ptp-calib targets Unix).
+#[cfg(not(unix))]
+fn flock(_file: &std::fs::File, _wait: bool) -> std::io::Result<bool> {
+    Ok(true)
 }
 
 /// The canonical file a path written in an episode points to, refusing links out of the run

@@ -22,6 +22,7 @@
 //!
 //! Progress is reported through [`Options::progress`]; drawing it is the caller's business.
 
+mod budget;
 mod content;
 mod decode;
 mod files;
@@ -35,6 +36,7 @@ use crate::store::import::{
     self as stored, DistanceSource, DistanceUpdate, EpisodeRecord, ImageRow, ImportWrite,
 };
 use anyhow::Context;
+use budget::Budget;
 use decode::{ImgDone, ImgJob, StagedImage};
 use files::{Staging, Syncer};
 use rayon::prelude::*;
@@ -151,7 +153,11 @@ pub async fn import_run(
             .context("import worker panicked")??;
     tracing::debug!("import: read, validated and staged in {:?}", t0.elapsed());
 
-    // Phase 3: compare with what is stored.
+    // Phase 3: compare with what is stored; from here to the commit, one import at a time.
+    let data2 = data.clone();
+    let _lock = tokio::task::spawn_blocking(move || files::ImportLock::acquire(&data2))
+        .await
+        .context("import worker panicked")??;
     let mut problems = Vec::new();
     let existing_run = stored::stored_run(pool, &prepared.run.name).await?;
     if let Some((_, sha)) = &existing_run {
@@ -321,6 +327,7 @@ fn recomputed_distances(
     was: &[EpisodeRecord],
 ) -> anyhow::Result<Vec<DistanceUpdate>> {
     let file_of = |sha: &str| data.image_path(sha);
+    let budget = Budget::new(budget::IMPORT_BUDGET_BYTES);
     let per_episode: Vec<anyhow::Result<Vec<DistanceUpdate>>> = eps
         .into_par_iter()
         .zip(was)
@@ -328,6 +335,7 @@ fn recomputed_distances(
             let mut updates = Vec::new();
             for (step, src) in ep.record.steps.iter_mut().zip(&ep.grids) {
                 let Some(src) = src else { continue };
+                let _lease = budget.take(src.estimate());
                 steps::compute_distances(step, &steps::load_grid(src, &file_of)?);
                 let Some(old_step) = old.steps.iter().find(|s| s.step == step.step) else {
                     continue;
@@ -375,7 +383,8 @@ fn prepare(
     let root = std::fs::canonicalize(run)
         .with_context(|| format!("cannot open run folder {}", run.display()))?;
     let mut problems = Vec::new();
-    let folder = folder::read(&root, &mut problems)?;
+    let budget = Budget::new(budget::IMPORT_BUDGET_BYTES);
+    let folder = folder::read(&root, &budget, &mut problems)?;
     let episodes = folder.episodes;
 
     // Resolve image references: one job per distinct file.
@@ -437,7 +446,7 @@ fn prepare(
         .par_iter()
         .enumerate()
         .map(|(i, job)| {
-            let r = decode::process_image(i, job, known, &staging.dir, &syncer);
+            let r = decode::process_image(i, job, known, &staging.dir, &syncer, &budget);
             options.report(Progress::Advance);
             r
         })
@@ -531,6 +540,7 @@ fn finish(
         .iter()
         .map(|e| e.grids.iter().flatten().count())
         .sum::<usize>();
+    let budget = Budget::new(budget::IMPORT_BUDGET_BYTES);
     options.report(Progress::Begin {
         what: "maps",
         total: total as u64,
@@ -552,9 +562,11 @@ fn finish(
                             occupancy: None,
                         });
                     };
+                    let _lease = budget.take(src.estimate());
                     let grid = steps::load_grid(src, &file_of)?;
                     steps::compute_distances(step, &grid);
                     let (info, png) = steps::render_map(step, &grid);
+                    drop(grid);
                     let map =
                         steps::stage(staging, &format!("map-{e}-{s}.png"), &png, info, &syncer)?;
                     step.map_sha256 = Some(map.sha.clone());

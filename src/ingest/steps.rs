@@ -15,7 +15,21 @@ pub(super) enum GridSource {
     /// Logged as text rows (already parsed).
     Rows(Grid),
     /// Logged as a PNG: the file with these bytes, decoded at this resolution.
-    Png { sha: String, resolution_m: f64 },
+    Png {
+        sha: String,
+        resolution_m: f64,
+        size: (usize, usize),
+    },
+}
+
+impl GridSource {
+    /// See [`estimate`].
+    pub(super) fn estimate(&self) -> u64 {
+        match self {
+            GridSource::Rows(g) => estimate(g.rows(), g.cols()),
+            GridSource::Png { size, .. } => estimate(size.0, size.1),
+        }
+    }
 }
 
 /// A validated episode with its images resolved: ready to compare and, if new, to finish.
@@ -83,13 +97,13 @@ pub(super) fn check_episode(
             Some(Occupancy::Image { resolution_m, .. }) => {
                 let done = sr.occupancy.and_then(|j| results[j].as_ref().ok());
                 let sha = done.map(|d| d.sha.clone());
-                let grid = sha.clone().map(|sha| GridSource::Png { sha, resolution_m });
-                (
-                    grid,
-                    done.and_then(|d| d.grid_size),
-                    Some(resolution_m),
+                let size = done.and_then(|d| d.grid_size);
+                let grid = sha.clone().zip(size).map(|(sha, size)| GridSource::Png {
                     sha,
-                )
+                    resolution_m,
+                    size,
+                });
+                (grid, size, Some(resolution_m), sha)
             }
         };
         if let Some(size) = size {
@@ -191,7 +205,9 @@ pub(super) fn load_grid(
 ) -> anyhow::Result<Grid> {
     match src {
         GridSource::Rows(g) => Ok(g.clone()),
-        GridSource::Png { sha, resolution_m } => {
+        GridSource::Png {
+            sha, resolution_m, ..
+        } => {
             let path = file_of(sha);
             let bytes = std::fs::read(&path)
                 .map_err(|e| anyhow::anyhow!("cannot read {}: {e}", path.display()))?;
@@ -227,6 +243,15 @@ pub(super) fn stage(
         size: bytes.len() as u64,
         path,
     })
+}
+
+/// The memory a step's grid work needs at most: the grid and its distance field (about 32
+/// bytes a cell), the map's pixels and their PNG.
+pub(super) fn estimate(rows: usize, cols: usize) -> u64 {
+    let cells = (rows * cols) as u64;
+    let scale = (render::TARGET_PX / rows.max(cols).max(1)).clamp(1, 8) as u64;
+    let map_px = (rows as u64 * scale + 256) * (cols as u64 * scale + 256);
+    cells * 32 + map_px * 3 * 2
 }
 
 /// The map annotators see for a step, as PNG bytes.

@@ -21,6 +21,7 @@
 //! ```
 
 mod json;
+pub mod limits;
 mod read;
 pub mod wire;
 
@@ -34,8 +35,6 @@ pub const FORMAT_VERSION: u64 = 1;
 pub const FORMAT_TAG: &str = "ptp-run";
 /// Tolerance of a logged `score` against the recomputed step score.
 pub const SCORE_TOLERANCE: f64 = 1e-6;
-/// Longest string `key` of a frontier, in characters.
-pub const MAX_KEY_CHARS: usize = 64;
 
 /// One problem found in a run folder: the file (relative to the run folder), the JSON path
 /// inside it (empty for file-level problems) and what is wrong.

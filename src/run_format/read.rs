@@ -1,9 +1,13 @@
 //! The validating reader: one pass over the JSON value, every problem collected.
 
 use super::json::{self, NONFINITE};
+use super::limits::{
+    MAX_FRONTIERS, MAX_GRID_SIDE, MAX_ID_CHARS, MAX_KEY_CHARS, MAX_RESOLUTION_M,
+    MAX_TRAJECTORY_POINTS,
+};
 use super::{
-    Episode, FORMAT_TAG, FORMAT_VERSION, Frontier, ImageRef, Key, MAX_KEY_CHARS, Occupancy,
-    Problem, RunMeta, SCORE_TOLERANCE, Signal, Step,
+    Episode, FORMAT_TAG, FORMAT_VERSION, Frontier, ImageRef, Key, Occupancy, Problem, RunMeta,
+    SCORE_TOLERANCE, Signal, Step,
 };
 use crate::calib::grid::Grid;
 use crate::calib::score;
@@ -119,9 +123,20 @@ fn cell(v: &Value, path: &str, p: &mut Problems) -> Option<(usize, usize)> {
         );
         return None;
     };
-    let r = index(&a[0], &format!("{path}[0]"), p);
-    let c = index(&a[1], &format!("{path}[1]"), p);
-    Some((r? as usize, c? as usize))
+    let mut coordinate = |v: &Value, at: String| {
+        let x = index(v, &at, p)?;
+        if x >= MAX_GRID_SIDE as u64 {
+            p.add(
+                &at,
+                format!("{x} is beyond the largest grid ({MAX_GRID_SIDE} cells a side)"),
+            );
+            return None;
+        }
+        Some(x as usize)
+    };
+    let r = coordinate(&a[0], format!("{path}[0]"));
+    let c = coordinate(&a[1], format!("{path}[1]"));
+    Some((r?, c?))
 }
 
 fn string(v: &Value, path: &str, p: &mut Problems) -> Option<String> {
@@ -363,7 +378,15 @@ fn parse_step(
     let mut trajectory = Vec::new();
     match obj.get("trajectory") {
         None | Some(Value::Null) => {}
+        Some(Value::Array(a)) if a.len() > MAX_TRAJECTORY_POINTS => p.add(
+            &join(path, "trajectory"),
+            format!(
+                "has {} points; a trajectory has at most {MAX_TRAJECTORY_POINTS}",
+                a.len()
+            ),
+        ),
         Some(Value::Array(a)) => {
+            trajectory.reserve(a.len());
             for (k, c) in a.iter().enumerate() {
                 if let Some(c) = cell(c, &format!("{path}.trajectory[{k}]"), p) {
                     trajectory.push(c);
@@ -390,6 +413,13 @@ fn parse_step(
     match obj.get("frontiers") {
         None | Some(Value::Null) => p.add(&fpath, "is required"),
         Some(Value::Array(a)) if a.is_empty() => p.add(&fpath, "must hold at least one frontier"),
+        Some(Value::Array(a)) if a.len() > MAX_FRONTIERS => p.add(
+            &fpath,
+            format!(
+                "has {} frontiers; a step has at most {MAX_FRONTIERS}",
+                a.len()
+            ),
+        ),
         Some(Value::Array(a)) => {
             let mut keys: HashMap<Key, usize> = HashMap::new();
             let mut parsed: Vec<(Option<Frontier>, Option<f64>)> = Vec::new();
@@ -461,7 +491,17 @@ fn parse_occupancy(v: &Value, path: &str, p: &mut Problems) -> Option<Occupancy>
             p,
             |r| r > 0.0,
             "> 0 metres per cell",
-        ),
+        )
+        .and_then(|r| {
+            if r > MAX_RESOLUTION_M {
+                p.add(
+                    &join(path, "resolution_m"),
+                    format!("must be at most {MAX_RESOLUTION_M} metres per cell, got {r}"),
+                );
+                return None;
+            }
+            Some(r)
+        }),
     };
     let image = obj.get("image").filter(|v| !v.is_null());
     let rows = obj.get("rows").filter(|v| !v.is_null());
@@ -489,9 +529,25 @@ fn parse_occupancy(v: &Value, path: &str, p: &mut Problems) -> Option<Occupancy>
                 );
                 return None;
             };
+            if a.len() > MAX_GRID_SIDE {
+                p.add(
+                    &join(path, "rows"),
+                    format!("has {} rows; a grid has at most {MAX_GRID_SIDE}", a.len()),
+                );
+                return None;
+            }
             let mut lines = Vec::with_capacity(a.len());
             for (k, r) in a.iter().enumerate() {
-                lines.push(string(r, &format!("{path}.rows[{k}]"), p)?);
+                let line = string(r, &format!("{path}.rows[{k}]"), p)?;
+                let n = line.chars().count();
+                if n > MAX_GRID_SIDE {
+                    p.add(
+                        &format!("{path}.rows[{k}]"),
+                        format!("has {n} cells; a grid row has at most {MAX_GRID_SIDE}"),
+                    );
+                    return None;
+                }
+                lines.push(line);
             }
             let res = resolution_m?;
             match Grid::from_rows(&lines, res) {
@@ -562,7 +618,18 @@ fn parse_frontier(
         return (None, None);
     };
     let before = p.list.len();
-    let id = required_string(obj, "id", path, p);
+    let id = required_string(obj, "id", path, p).filter(|id| {
+        let n = id.chars().count();
+        if n > MAX_ID_CHARS {
+            p.add(
+                &join(path, "id"),
+                format!(
+                    "is {n} characters long; an id has at most {MAX_ID_CHARS} (the letters shown to the VLM)"
+                ),
+            );
+        }
+        n <= MAX_ID_CHARS
+    });
     if let Some(id) = &id {
         if ids.contains_key(id) {
             p.add(
@@ -870,6 +937,61 @@ mod tests {
             parse_run_json("{").unwrap_err()[0]
                 .to_string()
                 .starts_with("run.json: invalid JSON")
+        );
+    }
+
+    #[test]
+    fn limits_are_checked_with_the_field_named() {
+        let long_id = "W".repeat(17);
+        assert_eq!(
+            errs(&ep(&format!(
+                r#"[{{"id":"{long_id}","image":"a.png","logit":1}}]"#
+            ))),
+            [
+                "steps[0].frontiers[0].id: is 17 characters long; an id has at most 16 (the letters shown to the VLM)"
+            ]
+        );
+        let many: Vec<String> = (0..257)
+            .map(|i| format!(r#"{{"id":"F{i}","image":"a.png","logit":1}}"#))
+            .collect();
+        assert_eq!(
+            errs(&ep(&format!("[{}]", many.join(",")))),
+            ["steps[0].frontiers: has 257 frontiers; a step has at most 256"]
+        );
+        let step = |extra: &str| {
+            format!(
+                r#"{{"episode_id": "e", "question": "q", "steps": [{{"step": 0, {extra},
+                "frontiers": [{{"id":"A","image":"a.png","logit":1,"cell":[0,4096]}}]}}]}}"#
+            )
+        };
+        let points = vec!["[1,1]"; 100_001].join(",");
+        assert_eq!(
+            errs(&step(&format!(r#""trajectory": [{points}]"#))),
+            [
+                "steps[0].trajectory: has 100001 points; a trajectory has at most 100000",
+                "steps[0].frontiers[0].cell[1]: 4096 is beyond the largest grid (4096 cells a side)",
+            ]
+        );
+        let rows = vec![r#"".""#; 4097].join(",");
+        let wide = ".".repeat(4097);
+        assert_eq!(
+            errs(&step(&format!(
+                r#""occupancy": {{"rows": [{rows}], "resolution_m": 0.1}}, "agent": [18446744073709551615, 0]"#
+            ))),
+            [
+                "steps[0].agent[0]: 18446744073709551615 is beyond the largest grid (4096 cells a side)",
+                "steps[0].occupancy.rows: has 4097 rows; a grid has at most 4096",
+                "steps[0].frontiers[0].cell[1]: 4096 is beyond the largest grid (4096 cells a side)",
+            ]
+        );
+        assert_eq!(
+            errs(&step(&format!(
+                r#""occupancy": {{"rows": ["{wide}"], "resolution_m": 1000}}"#
+            )))[..2],
+            [
+                "steps[0].occupancy.resolution_m: must be at most 100 metres per cell, got 1000",
+                "steps[0].occupancy.rows[0]: has 4097 cells; a grid row has at most 4096",
+            ]
         );
     }
 

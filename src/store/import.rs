@@ -337,7 +337,31 @@ pub async fn stored_episode(pool: &SqlitePool, episode_id: &str) -> anyhow::Resu
 }
 
 /// Writes a run's new episodes in ONE transaction; returns how many image rows were added.
+///
+/// Everything the schema checks was validated before; the one constraint left to fire is a
+/// UNIQUE one when another import stored the same run or episode since this one compared, which
+/// is reported as such (never as a raw database error).
 pub async fn write(pool: &SqlitePool, w: &ImportWrite<'_>) -> anyhow::Result<u64> {
+    match write_tx(pool, w).await {
+        Err(e) if is_unique_violation(&e) => Err(anyhow::anyhow!(
+            "another import stored run {:?} or some of its episodes while this one ran; \
+             nothing was imported by this one (import again: what the other stored is then \
+             found unchanged)",
+            w.run.name
+        )),
+        r => r,
+    }
+}
+
+fn is_unique_violation(e: &anyhow::Error) -> bool {
+    e.chain().any(|c| {
+        c.downcast_ref::<sqlx::Error>()
+            .and_then(|e| e.as_database_error())
+            .is_some_and(|d| d.is_unique_violation())
+    })
+}
+
+async fn write_tx(pool: &SqlitePool, w: &ImportWrite<'_>) -> anyhow::Result<u64> {
     let mut tx = pool.begin().await?;
     let run_id = match w.existing_run {
         Some(id) => id,

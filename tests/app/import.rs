@@ -1216,3 +1216,180 @@ async fn recompute_distances_rewrites_computed_distances_only_and_keeps_every_la
     let v: Value = serde_json::from_str(&out).unwrap();
     assert_eq!(v["distances_recomputed"], 0, "{v}");
 }
+
+// ---------------------------------------------------------------------------------------------
+// The schema's constraints: every value that would break one is refused by the reader, naming
+// its field; no raw database error reaches a user of `import`.
+
+#[test]
+fn sentinel_logits_import_with_the_smallest_positive_score() {
+    let tmp = tempfile::tempdir().unwrap();
+    let data = tmp.path().join("data");
+    let mut ep = episode("ep1");
+    set(&mut ep, "/steps/0/frontiers/0/logit", json!(0));
+    set(&mut ep, "/steps/0/frontiers/1/logit", json!(-1000));
+    // A confidence so small that c / max c is subnormal is clamped the same way.
+    set(&mut ep, "/steps/1/frontiers/2/confidence", json!(1e-320));
+    let run = write_run(&tmp.path().join("sentinel"), &run_json(), &[("ep1", &ep)]);
+    let (code, out, err) = cli(&data, &["import", run.to_str().unwrap(), "--json"]);
+    assert_eq!(code, 0, "{err}");
+    assert!(!err.contains("constraint"), "{err}");
+    let v: Value = serde_json::from_str(&out).unwrap();
+    assert_eq!(v["frontiers"], 5);
+    let scores: Vec<f64> = tokio::runtime::Runtime::new().unwrap().block_on(async {
+        let pool = ptp_calib::store::open(&ptp_calib::store::DataDir::new(&data))
+            .await
+            .unwrap();
+        sqlx::query_scalar(
+            "SELECT f.score FROM frontiers f JOIN steps s ON s.id = f.step_id ORDER BY s.step, f.position",
+        )
+        .fetch_all(&pool)
+        .await
+        .unwrap()
+    });
+    assert_eq!(
+        scores,
+        [1.0, f64::MIN_POSITIVE, 1.0, 0.5, f64::MIN_POSITIVE],
+        "logits 0 and -1000, then confidences 0.6, 0.3, 1e-320"
+    );
+}
+
+#[tokio::test]
+async fn every_schema_constraint_is_checked_by_the_reader_with_the_field_named() {
+    let t = fresh_data().await;
+    // (constraint in migrations/, mutation, the problem it gives)
+    let cases: Vec<(&str, Mutation, &str)> = vec![
+        (
+            "frontiers.score CHECK (score > 0 AND score <= 1)",
+            case(|_, _, ep| set(ep, "/steps/1/frontiers/1/confidence", json!(0))),
+            "steps[1].frontiers[1].confidence: must be in (0, 1], got 0",
+        ),
+        (
+            "frontiers CHECK ((logit IS NULL) <> (confidence IS NULL)): both",
+            case(|_, _, ep| set(ep, "/steps/0/frontiers/0/confidence", json!(0.5))),
+            "steps[0].frontiers[0]: needs exactly one of logit, confidence (has both)",
+        ),
+        (
+            "frontiers CHECK ((logit IS NULL) <> (confidence IS NULL)): neither",
+            case(|_, _, ep| remove(ep, "/steps/0/frontiers/0/logit")),
+            "steps[0].frontiers[0]: needs exactly one of logit, confidence (has neither)",
+        ),
+        (
+            "steps.step CHECK (step >= 0)",
+            case(|_, _, ep| set(ep, "/steps/1/step", json!(-1))),
+            "steps[1].step: must be an integer >= 0, got -1",
+        ),
+        (
+            "steps UNIQUE (episode_id, step)",
+            case(|_, _, ep| set(ep, "/steps/1/step", json!(0))),
+            "steps[1].step: step 0 appears twice (also at steps[0])",
+        ),
+        (
+            "frontiers UNIQUE (step_id, letter)",
+            case(|_, _, ep| set(ep, "/steps/1/frontiers/2/id", json!("A"))),
+            "steps[1].frontiers[2].id: \"A\" is used twice in this step",
+        ),
+        (
+            "frontiers.letter NOT NULL",
+            case(|_, _, ep| remove(ep, "/steps/1/frontiers/2/id")),
+            "steps[1].frontiers[2].id: is required",
+        ),
+        (
+            "frontiers.image_sha256 NOT NULL",
+            case(|_, _, ep| remove(ep, "/steps/1/frontiers/2/image")),
+            "steps[1].frontiers[2].image: is required",
+        ),
+        (
+            "episodes.question NOT NULL",
+            case(|_, _, ep| remove(ep, "/question")),
+            "question: is required",
+        ),
+        (
+            "steps.chosen CHECK (chosen IS NULL OR chosen_logged = 1)",
+            case(|_, _, ep| set(ep, "/steps/0/chosen", json!(["A"]))),
+            "steps[0].chosen: must be the id of a frontier of this step or null, got an array",
+        ),
+    ];
+    for (i, (constraint, mutation, expected)) in cases.into_iter().enumerate() {
+        let run = broken_run(&t.dir.path().join(format!("c-{i}")), &mutation);
+        let err = import_run(&t.pool, &t.data, &run, &Options::default())
+            .await
+            .expect_err(constraint);
+        let text = format!("{err:#}");
+        assert!(
+            text.contains(&format!("episodes/ep1/episode.json: {expected}")),
+            "{constraint}: {text}"
+        );
+        assert!(!text.contains("constraint"), "{constraint}: {text}");
+    }
+    assert_eq!(status(&t.pool, 2).await.unwrap(), Status::default());
+}
+
+#[tokio::test]
+async fn concurrent_imports_of_one_run_take_turns_and_lose_no_file() {
+    // Without the import lock two imports raced for runs.name / episodes.episode_id (a raw
+    // UNIQUE error) and the loser removed image files the winner's rows pointed to.
+    let t = fresh_data().await;
+    let run = write_run(
+        &t.dir.path().join("race"),
+        &run_json(),
+        &[("ep1", &episode("ep1")), ("ep2", &episode("ep2"))],
+    );
+    let o = Options::default();
+    let go = || import_run(&t.pool, &t.data, &run, &o);
+    let (a, b, c, d) = tokio::join!(go(), go(), go(), go());
+    let mut news = Vec::new();
+    for r in [a, b, c, d] {
+        let s = r.unwrap_or_else(|e| panic!("{e:#}"));
+        news.push((s.episodes_new, s.episodes_unchanged));
+    }
+    news.sort();
+    assert_eq!(news, [(0, 2), (0, 2), (0, 2), (2, 0)]);
+    let st = status(&t.pool, 2).await.unwrap();
+    assert_eq!((st.runs, st.episodes, st.steps), (1, 2, 4));
+    let (code, out, err) = cli(t.data.root(), &["check"]);
+    assert_eq!(code, 0, "{out}{err}");
+}
+
+#[tokio::test]
+async fn a_unique_violation_at_write_is_reported_in_words() {
+    // What is left if two writers still meet (e.g. an import lock the file system does not
+    // honour): the second write of one run is refused in words, never as a database error.
+    use ptp_calib::store::import::{ImportWrite, RunRow, write};
+    let t = fresh_data().await;
+    let run = RunRow {
+        name: "twice".into(),
+        source: None,
+        dataset: None,
+        notes: None,
+        run_json_sha256: "x".into(),
+    };
+    let episodes = [(
+        ptp_calib::store::import::EpisodeRecord {
+            episode_id: "e".into(),
+            scene_id: None,
+            question: "q".into(),
+            answer: None,
+            category: None,
+            steps: vec![],
+        },
+        "sha".to_string(),
+    )];
+    let w = ImportWrite {
+        run: &run,
+        existing_run: None,
+        imported_at_ms: 1,
+        images: &[],
+        episodes: &episodes,
+        identities: &[],
+        distances: &[],
+    };
+    write(&t.pool, &w).await.unwrap();
+    let e = write(&t.pool, &w).await.unwrap_err();
+    let text = format!("{e:#}");
+    assert!(
+        text.contains("another import stored run \"twice\""),
+        "{text}"
+    );
+    assert!(!text.contains("constraint"), "{text}");
+}
