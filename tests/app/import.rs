@@ -304,6 +304,29 @@ fn corpus() -> Vec<(&'static str, Mutation, &'static str)> {
             "run.json: is missing; a run folder holds run.json and episodes/<episode_id>/episode.json",
         ),
         (
+            "run.json is a link leaving the run",
+            case(|d, run, _| {
+                let outside = d.parent().unwrap().join("outside-run.json");
+                std::fs::write(&outside, run.to_string()).unwrap();
+                std::fs::remove_file(d.join("run.json")).unwrap();
+                std::os::unix::fs::symlink(&outside, d.join("run.json")).unwrap();
+                *run = Value::Null;
+            }),
+            "run.json: leads outside the run folder through a link",
+        ),
+        (
+            "episode.json is a link leaving the run",
+            case(|d, _, ep| {
+                let outside = d.parent().unwrap().join("outside-episode.json");
+                std::fs::write(&outside, ep.to_string()).unwrap();
+                let inside = ep_dir(d).join("episode.json");
+                std::fs::remove_file(&inside).unwrap();
+                std::os::unix::fs::symlink(&outside, &inside).unwrap();
+                *ep = Value::Null;
+            }),
+            "episodes/ep1/episode.json: leads outside the run folder through a link",
+        ),
+        (
             "wrong format",
             case(|_, run, _| set(run, "/format", json!("ptp-ecdf"))),
             "run.json: format: must be \"ptp-run\", got \"ptp-ecdf\"",

@@ -790,3 +790,242 @@ async fn sigterm_shuts_down_cleanly() {
     check_passes(&data);
     record("reliability: SIGTERM: in-flight work finished, exit 0, WAL checkpointed, check ok");
 }
+
+// ---------------------------------------------------------------------------------------------
+// Hostile runs (issue 13, #3 and #8): each import limit refuses its attack with the file and
+// field, and the import process's peak memory stays bounded.
+
+/// Peak resident memory the import may reach on a refused hostile run.
+const IMPORT_PEAK_RSS_LIMIT: u64 = 500 << 20;
+
+/// Runs `ptp-calib --data DATA import RUN` to its end: exit code, stderr and the child's peak
+/// resident set size in bytes.
+///
+/// The peak is the `VmHWM` of `/proc/<pid>/status`, read every 2 ms while the child runs: it
+/// is the high-water mark of the child's own address space and never decreases, so any read
+/// after the peak sees it. (`wait4`'s `ru_maxrss` would not do: Linux folds the address space
+/// the child had before `exec` — this test process's — into it.)
+fn import_measured(data: &Path, run: &Path, threads: usize) -> (i32, String, u64) {
+    use std::io::Read;
+    let mut child = Command::new(bin())
+        .env("RAYON_NUM_THREADS", threads.to_string())
+        .arg("--data")
+        .arg(data)
+        .arg("import")
+        .arg(run)
+        .stdout(Stdio::null())
+        .stderr(Stdio::piped())
+        .spawn()
+        .expect("start import");
+    let mut stderr = child.stderr.take().expect("piped");
+    let reader = std::thread::spawn(move || {
+        let mut s = String::new();
+        let _ = stderr.read_to_string(&mut s);
+        s
+    });
+    let status_file = format!("/proc/{}/status", child.id());
+    let mut peak_kib = 0u64;
+    let status = loop {
+        if let Ok(text) = std::fs::read_to_string(&status_file) {
+            let hwm = text
+                .lines()
+                .find_map(|l| l.strip_prefix("VmHWM:"))
+                .and_then(|v| v.trim().trim_end_matches("kB").trim().parse::<u64>().ok());
+            peak_kib = peak_kib.max(hwm.unwrap_or(0));
+        }
+        if let Some(s) = child.try_wait().expect("wait for import") {
+            break s;
+        }
+        std::thread::sleep(Duration::from_millis(2));
+    };
+    assert!(peak_kib > 0, "the import's memory was never read");
+    (
+        status.code().unwrap_or(-1),
+        reader.join().unwrap(),
+        peak_kib * 1024,
+    )
+}
+
+fn grey_png(w: u32, h: u32) -> Vec<u8> {
+    use image::ImageEncoder;
+    let px = vec![127u8; w as usize * h as usize];
+    let mut out = Vec::new();
+    image::codecs::png::PngEncoder::new_with_quality(
+        &mut out,
+        image::codecs::png::CompressionType::Default,
+        image::codecs::png::FilterType::NoFilter,
+    )
+    .write_image(&px, w, h, image::ExtendedColorType::L8)
+    .unwrap();
+    out
+}
+
+fn rgb_jpeg(w: u32, h: u32) -> Vec<u8> {
+    let img = image::RgbImage::from_fn(w, h, |x, y| image::Rgb([x as u8, y as u8, (x ^ y) as u8]));
+    let mut out = Vec::new();
+    img.write_to(
+        &mut std::io::Cursor::new(&mut out),
+        image::ImageFormat::Jpeg,
+    )
+    .unwrap();
+    out
+}
+
+/// A run of one episode `ep1` whose one step is `step` (its frontiers' images `a.png` etc. and
+/// `maps/0.png` written by the caller, or the small defaults here).
+fn hostile_run(root: &Path, step: serde_json::Value) -> std::path::PathBuf {
+    let ep = root.join("episodes/ep1");
+    std::fs::create_dir_all(ep.join("maps")).unwrap();
+    std::fs::write(
+        root.join("run.json"),
+        r#"{"format": "ptp-run", "version": 1}"#,
+    )
+    .unwrap();
+    std::fs::write(ep.join("a.png"), grey_png(32, 24)).unwrap();
+    std::fs::write(ep.join("maps/0.png"), grey_png(8, 8)).unwrap();
+    let episode =
+        serde_json::json!({"episode_id": "ep1", "question": "Where is the sink?", "steps": [step]});
+    std::fs::write(ep.join("episode.json"), episode.to_string()).unwrap();
+    root.to_path_buf()
+}
+
+#[test]
+fn hostile_runs_are_refused_by_the_import_limits_with_bounded_memory() {
+    let dir = tempfile::tempdir().unwrap();
+    let frontier = |id: &str, image: &str| serde_json::json!({"id": id, "image": image, "logit": 1.0, "cell": [1, 1]});
+    let mut figures = Vec::new();
+    let mut attack = |name: &str, run: std::path::PathBuf, expected: &[&str]| {
+        let data = dir.path().join(format!("data-{}", figures.len()));
+        let (code, err, peak) = import_measured(&data, &run, 2);
+        assert_ne!(code, 0, "{name}: imported");
+        for e in expected {
+            assert!(err.contains(e), "{name}: expected {e:?} in {err}");
+        }
+        assert!(!err.contains("constraint"), "{name}: {err}");
+        assert!(
+            peak < IMPORT_PEAK_RSS_LIMIT,
+            "{name}: peak RSS {} MB",
+            peak >> 20
+        );
+        figures.push(format!("{name} {} MB", peak >> 20));
+        // Nothing half-written: the store holds nothing.
+        let st = ptp_ok(&data, &["status".as_ref(), "--json".as_ref()]);
+        let v: serde_json::Value = serde_json::from_slice(&st.stdout).unwrap();
+        assert_eq!(v["episodes"], 0, "{name}");
+    };
+
+    // A 5,000-character frontier id (took 10.7 GB and 60 s: the map grew to fit the label).
+    let long_id = "W".repeat(5000);
+    attack(
+        "5,000-character id",
+        hostile_run(
+            &dir.path().join("long-id"),
+            serde_json::json!({"step": 0, "agent": [0, 0],
+                "occupancy": {"image": "maps/0.png", "resolution_m": 0.1},
+                "frontiers": [frontier(&long_id, "a.png")]}),
+        ),
+        &[
+            "episodes/ep1/episode.json: steps[0].frontiers[0].id: is 5000 characters long; an id has at most 16",
+        ],
+    );
+
+    // A 200 MB episode.json of valid JSON (took 4.5 GB): trajectories of 100,000 points.
+    let big = hostile_run(
+        &dir.path().join("big-json"),
+        serde_json::json!({"step": 0, "frontiers": [frontier("A", "a.png")]}),
+    );
+    {
+        use std::io::Write;
+        let path = big.join("episodes/ep1/episode.json");
+        let mut f = std::io::BufWriter::new(std::fs::File::create(&path).unwrap());
+        write!(f, r#"{{"episode_id": "ep1", "question": "q", "steps": ["#).unwrap();
+        let points = vec!["[1,1]"; 100_000].join(",");
+        let mut step = 0;
+        while f.get_ref().metadata().unwrap().len() < 200 << 20 {
+            if step > 0 {
+                write!(f, ",").unwrap();
+            }
+            write!(
+                f,
+                r#"{{"step": {step}, "trajectory": [{points}], "frontiers": [{{"id": "A", "image": "a.png", "logit": 1}}]}}"#
+            )
+            .unwrap();
+            f.flush().unwrap();
+            step += 1;
+        }
+        write!(f, "]}}").unwrap();
+    }
+    attack(
+        "200 MB episode.json",
+        big,
+        &[
+            "episodes/ep1/episode.json: is 200.",
+            "MiB; an episode.json has at most 64.0 MiB",
+        ],
+    );
+
+    // A 16,000² PNG (279 KB took 2.8 GB and gave a 16,032² map), as occupancy and as snapshot.
+    let huge = hostile_run(
+        &dir.path().join("huge-png"),
+        serde_json::json!({"step": 0, "agent": [0, 0],
+            "occupancy": {"image": "maps/huge.png", "resolution_m": 0.1},
+            "frontiers": [frontier("A", "snap.png")]}),
+    );
+    let png = grey_png(16_000, 16_000);
+    std::fs::write(huge.join("episodes/ep1/maps/huge.png"), &png).unwrap();
+    std::fs::write(huge.join("episodes/ep1/snap.png"), &png).unwrap();
+    drop(png);
+    attack(
+        "16,000² PNG",
+        huge,
+        &[
+            "episodes/ep1/episode.json: steps[0].occupancy.image: \"maps/huge.png\": is 16000 × 16000 pixels; an occupancy grid has at most 4096 × 4096",
+            "episodes/ep1/episode.json: steps[0].frontiers[0].image: \"snap.png\": is 16000 × 16000 pixels; an image has at most 8192 × 8192",
+        ],
+    );
+
+    // A JPEG cut to 30 % (imported as a valid 640 × 480 image; Pillow refuses it).
+    let cut = hostile_run(
+        &dir.path().join("cut-jpeg"),
+        serde_json::json!({"step": 0, "frontiers": [frontier("A", "cut.jpg")]}),
+    );
+    let jpg = rgb_jpeg(640, 480);
+    std::fs::write(cut.join("episodes/ep1/cut.jpg"), &jpg[..jpg.len() * 3 / 10]).unwrap();
+    attack(
+        "JPEG cut to 30 %",
+        cut,
+        &["episodes/ep1/episode.json: steps[0].frontiers[0].image: \"cut.jpg\": is truncated"],
+    );
+
+    // Memory does not grow with the number of cores: 12 large snapshots (50 MB decoded each)
+    // on 32 worker threads are decoded a few at a time, within the import's budget.
+    let many = hostile_run(
+        &dir.path().join("many-large"),
+        serde_json::json!({"step": 0, "frontiers": (0..12)
+            .map(|k| frontier(&format!("F{k}"), &format!("big-{k}.jpg")))
+            .collect::<Vec<_>>()}),
+    );
+    let jpg = rgb_jpeg(4096, 4096);
+    for k in 0..12 {
+        std::fs::write(many.join(format!("episodes/ep1/big-{k}.jpg")), &jpg).unwrap();
+    }
+    drop(jpg);
+    let data = dir.path().join("data-many");
+    let (code, err, peak) = import_measured(&data, &many, 32);
+    assert_eq!(code, 0, "{err}");
+    assert!(
+        peak < IMPORT_PEAK_RSS_LIMIT,
+        "12 × 4096² on 32 threads: peak RSS {} MB",
+        peak >> 20
+    );
+    figures.push(format!(
+        "12 × 4096² snapshots imported on 32 threads {} MB",
+        peak >> 20
+    ));
+
+    record(&format!(
+        "reliability: hostile runs refused by the import limits with the file and field, peak RSS of the import (limit {} MB): {}",
+        IMPORT_PEAK_RSS_LIMIT >> 20,
+        figures.join(", ")
+    ));
+}
