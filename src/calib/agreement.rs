@@ -507,162 +507,47 @@ fn bootstrap_kappa(units: &[Confusion], opts: &AgreementOptions) -> (Option<[f64
 /// assert_eq!(r.krippendorff_units, 2);
 /// ```
 pub fn agreement(steps: &[StepRecord], opts: &AgreementOptions) -> Agreement {
-    // Annotator names → dense indices, by name.
-    let mut names: Vec<&str> = Vec::new();
-    let mut flagged_steps = 0u64;
-    for s in steps {
-        if s.flagged {
-            flagged_steps += 1;
-            continue;
+    let counted: Vec<&StepRecord> = steps.iter().filter(|s| !s.flagged).collect();
+    let names = Names::of(&counted);
+    let tally = Tally::of(&counted, &names);
+    let pairs = tally.pairs(&names);
+    let top = tally.top_pair();
+    let (annotators, confusion, cohen_kappa, cohen_kappa_reason, per_step) = match top {
+        Some((a, b)) => {
+            let confusion = tally.pair(a, b);
+            let (kappa, reason) = kappa_parts(&confusion);
+            let names_ab = vec![names.list[a].to_string(), names.list[b].to_string()];
+            let per_step = PerStep::of(&counted, names.list[a], names.list[b]);
+            (names_ab, confusion, kappa, reason, per_step)
         }
-        for f in &s.frontiers {
-            names.extend(f.labels.iter().map(|(n, _)| n.as_str()));
-        }
-    }
-    names.sort_unstable();
-    names.dedup();
-    let index: HashMap<&str, usize> = names.iter().enumerate().map(|(i, n)| (*n, i)).collect();
-    let k = names.len();
-
-    // Pass 1: every pair's totals and α's sums.
-    let mut pair_conf = vec![Confusion::default(); k * k];
-    let mut alpha = AlphaAcc::default();
-    let (mut total_bad, mut total_not_bad) = (0u64, 0u64);
-    let mut alpha_units = 0u64;
-    let mut row: Vec<Option<Label>> = vec![None; k];
-    let mut touched: Vec<usize> = Vec::new();
-    let each_frontier = |f: &super::labelled::FrontierRecord,
-                         row: &mut Vec<Option<Label>>,
-                         touched: &mut Vec<usize>| {
-        for i in touched.drain(..) {
-            row[i] = None;
-        }
-        for (n, l) in &f.labels {
-            let i = index[n.as_str()];
-            if row[i].is_none() {
-                row[i] = Some(*l);
-                touched.push(i);
-            }
-        }
-        touched.sort_unstable();
+        None => (
+            names.owned(),
+            Confusion::default(),
+            None,
+            Some(Undefined::FewerThanTwoAnnotators.reason()),
+            PerStep::default(),
+        ),
     };
-    for s in steps.iter().filter(|s| !s.flagged) {
-        for f in &s.frontiers {
-            each_frontier(f, &mut row, &mut touched);
-            let bad = touched
-                .iter()
-                .filter(|i| row[**i] == Some(Label::Bad))
-                .count() as u64;
-            let m = touched.len() as u64;
-            if m >= 2 {
-                alpha_units += 1;
-                total_bad += bad;
-                total_not_bad += m - bad;
-                alpha.unit(&[bad, m - bad]);
-            }
-            for (x, &i) in touched.iter().enumerate() {
-                for &j in &touched[x + 1..] {
-                    pair_conf[i * k + j].add(row[i].expect("set"), row[j].expect("set"));
-                }
-            }
-        }
-    }
-    let (krippendorff_alpha, krippendorff_alpha_reason) =
-        match alpha.alpha([total_bad, total_not_bad].into_iter()) {
-            Ok(a) => (Some(a), None),
-            Err(e) => (None, Some(e.reason())),
-        };
-
-    let mut pairs = Vec::new();
-    let mut top: Option<(usize, usize)> = None;
-    for i in 0..k {
-        for j in i + 1..k {
-            let c = pair_conf[i * k + j];
-            pairs.push(PairAgreement {
-                a: names[i].to_string(),
-                b: names[j].to_string(),
-                figures: Figures::of(c),
-            });
-            if top.is_none_or(|(ti, tj)| c.items() > pair_conf[ti * k + tj].items()) {
-                top = Some((i, j));
-            }
-        }
-    }
-
-    let all_annotators: Vec<String> = names.iter().map(|n| n.to_string()).collect();
-    let Some((ta, tb)) = top else {
-        let reason = Some(Undefined::FewerThanTwoAnnotators.reason());
-        return Agreement {
-            annotators: all_annotators.clone(),
-            all_annotators,
-            items: 0,
-            steps: 0,
-            flagged_steps,
-            percent_agreement: None,
-            prevalence_bad: None,
-            cohen_kappa: None,
-            cohen_kappa_reason: reason,
-            cohen_kappa_ci95: None,
-            bootstrap: BootstrapInfo {
-                resamples: opts.bootstrap,
-                seed: opts.seed,
-                unit: "step",
-                undefined: 0,
-            },
-            krippendorff_alpha,
-            krippendorff_alpha_reason,
-            krippendorff_units: alpha_units,
-            confusion: Confusion::default(),
-            pairs,
-            by_category: BTreeMap::new(),
-        };
-    };
-
-    // Pass 2: the top pair per step (bootstrap units) and per category.
-    let mut units: Vec<Confusion> = Vec::new();
-    let mut cats: BTreeMap<String, Confusion> = BTreeMap::new();
-    for s in steps.iter().filter(|s| !s.flagged) {
-        let mut c = Confusion::default();
-        for f in &s.frontiers {
-            let get = |who: usize| {
-                f.labels
-                    .iter()
-                    .find(|(n, _)| n.as_str() == names[who])
-                    .map(|(_, l)| *l)
-            };
-            if let (Some(a), Some(b)) = (get(ta), get(tb)) {
-                c.add(a, b);
-            }
-        }
-        if c.items() > 0 {
-            units.push(c);
-            if let Some(cat) = &s.category {
-                cats.entry(cat.clone()).or_default().merge(&c);
-            }
-        }
-    }
-    let confusion = pair_conf[ta * k + tb];
-    let (cohen_kappa, cohen_kappa_reason) = kappa_parts(&confusion);
-    let (ci, undefined) = if cohen_kappa.is_some() {
-        bootstrap_kappa(&units, opts)
+    let (cohen_kappa_ci95, undefined) = if cohen_kappa.is_some() {
+        bootstrap_kappa(&per_step.units, opts)
     } else {
         (None, 0)
     };
-    let by_category = cats
-        .into_iter()
-        .map(|(cat, c)| (cat, Figures::of(c)))
-        .collect();
+    let (krippendorff_alpha, krippendorff_alpha_reason) = match tally.alpha() {
+        Ok(a) => (Some(a), None),
+        Err(e) => (None, Some(e.reason())),
+    };
     Agreement {
-        annotators: vec![names[ta].to_string(), names[tb].to_string()],
-        all_annotators,
+        annotators,
+        all_annotators: names.owned(),
         items: confusion.items(),
-        steps: units.len() as u64,
-        flagged_steps,
+        steps: per_step.units.len() as u64,
+        flagged_steps: (steps.len() - counted.len()) as u64,
         percent_agreement: confusion.percent_agreement(),
         prevalence_bad: confusion.prevalence_bad(),
         cohen_kappa,
         cohen_kappa_reason,
-        cohen_kappa_ci95: ci,
+        cohen_kappa_ci95,
         bootstrap: BootstrapInfo {
             resamples: opts.bootstrap,
             seed: opts.seed,
@@ -671,10 +556,168 @@ pub fn agreement(steps: &[StepRecord], opts: &AgreementOptions) -> Agreement {
         },
         krippendorff_alpha,
         krippendorff_alpha_reason,
-        krippendorff_units: alpha_units,
+        krippendorff_units: tally.alpha_units,
         confusion,
         pairs,
-        by_category,
+        by_category: per_step
+            .categories
+            .into_iter()
+            .map(|(cat, c)| (cat, Figures::of(c)))
+            .collect(),
+    }
+}
+
+/// The annotators with labels in the counted steps, by name, as dense indices.
+struct Names<'a> {
+    list: Vec<&'a str>,
+    index: HashMap<&'a str, usize>,
+}
+
+impl<'a> Names<'a> {
+    fn of(steps: &[&'a StepRecord]) -> Self {
+        let mut list: Vec<&str> = steps
+            .iter()
+            .flat_map(|s| &s.frontiers)
+            .flat_map(|f| f.labels.iter().map(|(n, _)| n.as_str()))
+            .collect();
+        list.sort_unstable();
+        list.dedup();
+        let index = list.iter().enumerate().map(|(i, n)| (*n, i)).collect();
+        Names { list, index }
+    }
+
+    fn owned(&self) -> Vec<String> {
+        self.list.iter().map(|n| n.to_string()).collect()
+    }
+}
+
+/// One pass over every counted frontier: every pair's confusion and Krippendorff's sums.
+struct Tally {
+    k: usize,
+    /// Row-major `k × k`, the upper triangle used (`[i * k + j]`, `i < j`).
+    pair_conf: Vec<Confusion>,
+    alpha: AlphaAcc,
+    /// Labels of α's pairable units, per value.
+    totals: [u64; 2],
+    /// Frontiers with labels from two or more annotators.
+    alpha_units: u64,
+}
+
+impl Tally {
+    fn of(steps: &[&StepRecord], names: &Names) -> Self {
+        let k = names.list.len();
+        let mut t = Tally {
+            k,
+            pair_conf: vec![Confusion::default(); k * k],
+            alpha: AlphaAcc::default(),
+            totals: [0, 0],
+            alpha_units: 0,
+        };
+        // A frontier's labels by annotator index (first label of a repeated name), and which
+        // indices are set, kept between frontiers to avoid an allocation each.
+        let mut row: Vec<Option<Label>> = vec![None; k];
+        let mut touched: Vec<usize> = Vec::new();
+        for f in steps.iter().flat_map(|s| &s.frontiers) {
+            for i in touched.drain(..) {
+                row[i] = None;
+            }
+            for (n, l) in &f.labels {
+                let i = names.index[n.as_str()];
+                if row[i].is_none() {
+                    row[i] = Some(*l);
+                    touched.push(i);
+                }
+            }
+            touched.sort_unstable();
+            t.frontier(&row, &touched);
+        }
+        t
+    }
+
+    /// Adds one frontier whose labels are `row[i]` for the annotators `touched` (ascending).
+    fn frontier(&mut self, row: &[Option<Label>], touched: &[usize]) {
+        let m = touched.len() as u64;
+        if m >= 2 {
+            let bad = touched
+                .iter()
+                .filter(|i| row[**i] == Some(Label::Bad))
+                .count() as u64;
+            self.alpha_units += 1;
+            self.totals[0] += bad;
+            self.totals[1] += m - bad;
+            self.alpha.unit(&[bad, m - bad]);
+        }
+        for (x, &i) in touched.iter().enumerate() {
+            for &j in &touched[x + 1..] {
+                self.pair_conf[i * self.k + j].add(row[i].expect("set"), row[j].expect("set"));
+            }
+        }
+    }
+
+    fn pair(&self, i: usize, j: usize) -> Confusion {
+        self.pair_conf[i * self.k + j]
+    }
+
+    /// Every pair, by names.
+    fn pairs(&self, names: &Names) -> Vec<PairAgreement> {
+        let mut out = Vec::new();
+        for i in 0..self.k {
+            for j in i + 1..self.k {
+                out.push(PairAgreement {
+                    a: names.list[i].to_string(),
+                    b: names.list[j].to_string(),
+                    figures: Figures::of(self.pair(i, j)),
+                });
+            }
+        }
+        out
+    }
+
+    /// The pair with the most shared items (ties: the first by name), if there are two names.
+    fn top_pair(&self) -> Option<(usize, usize)> {
+        let mut top: Option<(usize, usize)> = None;
+        for i in 0..self.k {
+            for j in i + 1..self.k {
+                if top.is_none_or(|(a, b)| self.pair(i, j).items() > self.pair(a, b).items()) {
+                    top = Some((i, j));
+                }
+            }
+        }
+        top
+    }
+
+    fn alpha(&self) -> Result<f64, Undefined> {
+        self.alpha.alpha(self.totals.into_iter())
+    }
+}
+
+/// The top pair's confusion per step holding a shared item (the bootstrap's units) and per
+/// category.
+#[derive(Default)]
+struct PerStep {
+    units: Vec<Confusion>,
+    categories: BTreeMap<String, Confusion>,
+}
+
+impl PerStep {
+    fn of(steps: &[&StepRecord], a: &str, b: &str) -> Self {
+        let mut out = PerStep::default();
+        for s in steps {
+            let mut c = Confusion::default();
+            for f in &s.frontiers {
+                let label = |who: &str| f.labels.iter().find(|(n, _)| n == who).map(|(_, l)| *l);
+                if let (Some(la), Some(lb)) = (label(a), label(b)) {
+                    c.add(la, lb);
+                }
+            }
+            if c.items() > 0 {
+                out.units.push(c);
+                if let Some(cat) = &s.category {
+                    out.categories.entry(cat.clone()).or_default().merge(&c);
+                }
+            }
+        }
+        out
     }
 }
 
