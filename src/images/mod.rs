@@ -54,27 +54,28 @@ pub fn sniff(bytes: &[u8]) -> Result<(ImageFormat, &'static str), String> {
 /// ```
 pub fn header(bytes: &[u8]) -> Result<ImageInfo, String> {
     let (format, mime) = sniff(bytes)?;
-    let (width, height) = ImageReader::with_format(Cursor::new(bytes), format)
-        .into_dimensions()
-        .map_err(|e| format!("cannot be decoded as {}: {e}", &mime[6..]))?;
-    Ok(ImageInfo {
-        mime,
-        width,
-        height,
-    })
+    dimensions(Cursor::new(bytes), format, mime)
 }
 
 /// [`header`] of an image file, reading no more of it than the header.
 pub fn file_header(path: &std::path::Path) -> Result<ImageInfo, String> {
     use std::io::Read;
+    let open = || std::fs::File::open(path).map_err(|e| format!("cannot be read: {e}"));
     let mut start = Vec::with_capacity(16);
-    let file = std::fs::File::open(path).map_err(|e| format!("cannot be read: {e}"))?;
-    file.take(16)
+    open()?
+        .take(16)
         .read_to_end(&mut start)
         .map_err(|e| format!("cannot be read: {e}"))?;
     let (format, mime) = sniff(&start)?;
-    let file = std::fs::File::open(path).map_err(|e| format!("cannot be read: {e}"))?;
-    let (width, height) = ImageReader::with_format(std::io::BufReader::new(file), format)
+    dimensions(std::io::BufReader::new(open()?), format, mime)
+}
+
+fn dimensions<R: std::io::BufRead + std::io::Seek>(
+    reader: R,
+    format: ImageFormat,
+    mime: &'static str,
+) -> Result<ImageInfo, String> {
+    let (width, height) = ImageReader::with_format(reader, format)
         .into_dimensions()
         .map_err(|e| format!("cannot be decoded as {}: {e}", &mime[6..]))?;
     Ok(ImageInfo {

@@ -64,6 +64,14 @@ pub async fn signed_in(pool: &SqlitePool, name: &str, role: &str) -> (i64, Strin
     (id, token, format!("{}={sid}", ptp_calib::web::auth::COOKIE))
 }
 
+/// `img` encoded as `format` (PNG, JPEG) in memory.
+pub fn encoded(img: &image::RgbImage, format: image::ImageFormat) -> Vec<u8> {
+    let mut out = Vec::new();
+    img.write_to(&mut std::io::Cursor::new(&mut out), format)
+        .unwrap();
+    out
+}
+
 /// The `ptp-calib` binary built for this test run.
 pub fn bin() -> PathBuf {
     PathBuf::from(env!("CARGO_BIN_EXE_ptp-calib"))

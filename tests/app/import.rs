@@ -1,7 +1,7 @@
 //! `import` and `status`: a good run, the corpus of broken runs (each refused with its error
 //! text, nothing written), re-import, changed content, and the CLI surface.
 
-use crate::helpers::{TestData, bin, fresh_data};
+use crate::helpers::{TestData, bin, encoded, fresh_data};
 use ptp_calib::images::render::{MARKER_RING, count_blobs};
 use ptp_calib::ingest::{Options, import_run};
 use ptp_calib::run_format::RunErrors;
@@ -10,22 +10,17 @@ use serde_json::{Value, json};
 use std::path::{Path, PathBuf};
 
 fn png_rgb(w: u32, h: u32, c: [u8; 3]) -> Vec<u8> {
-    let img = image::RgbImage::from_pixel(w, h, image::Rgb(c));
-    let mut out = Vec::new();
-    img.write_to(&mut std::io::Cursor::new(&mut out), image::ImageFormat::Png)
-        .unwrap();
-    out
+    encoded(
+        &image::RgbImage::from_pixel(w, h, image::Rgb(c)),
+        image::ImageFormat::Png,
+    )
 }
 
 fn jpeg_rgb(w: u32, h: u32, c: [u8; 3]) -> Vec<u8> {
-    let img = image::RgbImage::from_pixel(w, h, image::Rgb(c));
-    let mut out = Vec::new();
-    img.write_to(
-        &mut std::io::Cursor::new(&mut out),
+    encoded(
+        &image::RgbImage::from_pixel(w, h, image::Rgb(c)),
         image::ImageFormat::Jpeg,
     )
-    .unwrap();
-    out
 }
 
 const ROWS: [&str; 5] = ["......", "......", ".####.", "......", "??????"];
@@ -496,6 +491,34 @@ fn corpus() -> Vec<(&'static str, Mutation, &'static str)> {
             case(|_, _, ep| set(ep, "/steps/0/frontiers", json!([]))),
             "episodes/ep1/episode.json: steps[0].frontiers: must hold at least one frontier",
         ),
+        // The schema's constraints not covered above (migrations/: each CHECK, NOT NULL and
+        // UNIQUE an import writes; duplicate steps and ids, logit/confidence above): refused by
+        // the reader with the field named, never as a database error.
+        (
+            "frontiers.score CHECK (score > 0 AND score <= 1)",
+            case(|_, _, ep| set(ep, "/steps/1/frontiers/1/confidence", json!(0))),
+            "episodes/ep1/episode.json: steps[1].frontiers[1].confidence: must be in (0, 1], got 0",
+        ),
+        (
+            "steps.step CHECK (step >= 0)",
+            case(|_, _, ep| set(ep, "/steps/1/step", json!(-1))),
+            "episodes/ep1/episode.json: steps[1].step: must be an integer >= 0, got -1",
+        ),
+        (
+            "frontiers.letter NOT NULL",
+            case(|_, _, ep| remove(ep, "/steps/1/frontiers/2/id")),
+            "episodes/ep1/episode.json: steps[1].frontiers[2].id: is required",
+        ),
+        (
+            "frontiers.image_sha256 NOT NULL",
+            case(|_, _, ep| remove(ep, "/steps/1/frontiers/2/image")),
+            "episodes/ep1/episode.json: steps[1].frontiers[2].image: is required",
+        ),
+        (
+            "episodes.question NOT NULL",
+            case(|_, _, ep| remove(ep, "/question")),
+            "episodes/ep1/episode.json: question: is required",
+        ),
         (
             "key of the wrong type",
             case(|_, _, ep| set(ep, "/steps/0/frontiers/1/key", json!([7]))),
@@ -551,6 +574,10 @@ async fn broken_runs_are_refused_with_their_error_and_nothing_written() {
         assert!(
             found.iter().any(|p| p.contains(expected)),
             "{name}: expected {expected:?} among {found:#?}"
+        );
+        assert!(
+            found.iter().all(|p| !p.contains("constraint")),
+            "{name}: {found:#?}"
         );
         assert_eq!(
             status(&t.pool, 2).await.unwrap(),
@@ -1275,77 +1302,6 @@ fn sentinel_logits_import_with_the_smallest_positive_score() {
         [1.0, f64::MIN_POSITIVE, 1.0, 0.5, f64::MIN_POSITIVE],
         "logits 0 and -1000, then confidences 0.6, 0.3, 1e-320"
     );
-}
-
-#[tokio::test]
-async fn every_schema_constraint_is_checked_by_the_reader_with_the_field_named() {
-    let t = fresh_data().await;
-    // (constraint in migrations/, mutation, the problem it gives)
-    let cases: Vec<(&str, Mutation, &str)> = vec![
-        (
-            "frontiers.score CHECK (score > 0 AND score <= 1)",
-            case(|_, _, ep| set(ep, "/steps/1/frontiers/1/confidence", json!(0))),
-            "steps[1].frontiers[1].confidence: must be in (0, 1], got 0",
-        ),
-        (
-            "frontiers CHECK ((logit IS NULL) <> (confidence IS NULL)): both",
-            case(|_, _, ep| set(ep, "/steps/0/frontiers/0/confidence", json!(0.5))),
-            "steps[0].frontiers[0]: needs exactly one of logit, confidence (has both)",
-        ),
-        (
-            "frontiers CHECK ((logit IS NULL) <> (confidence IS NULL)): neither",
-            case(|_, _, ep| remove(ep, "/steps/0/frontiers/0/logit")),
-            "steps[0].frontiers[0]: needs exactly one of logit, confidence (has neither)",
-        ),
-        (
-            "steps.step CHECK (step >= 0)",
-            case(|_, _, ep| set(ep, "/steps/1/step", json!(-1))),
-            "steps[1].step: must be an integer >= 0, got -1",
-        ),
-        (
-            "steps UNIQUE (episode_id, step)",
-            case(|_, _, ep| set(ep, "/steps/1/step", json!(0))),
-            "steps[1].step: step 0 appears twice (also at steps[0])",
-        ),
-        (
-            "frontiers UNIQUE (step_id, letter)",
-            case(|_, _, ep| set(ep, "/steps/1/frontiers/2/id", json!("A"))),
-            "steps[1].frontiers[2].id: \"A\" is used twice in this step",
-        ),
-        (
-            "frontiers.letter NOT NULL",
-            case(|_, _, ep| remove(ep, "/steps/1/frontiers/2/id")),
-            "steps[1].frontiers[2].id: is required",
-        ),
-        (
-            "frontiers.image_sha256 NOT NULL",
-            case(|_, _, ep| remove(ep, "/steps/1/frontiers/2/image")),
-            "steps[1].frontiers[2].image: is required",
-        ),
-        (
-            "episodes.question NOT NULL",
-            case(|_, _, ep| remove(ep, "/question")),
-            "question: is required",
-        ),
-        (
-            "steps.chosen CHECK (chosen IS NULL OR chosen_logged = 1)",
-            case(|_, _, ep| set(ep, "/steps/0/chosen", json!(["A"]))),
-            "steps[0].chosen: must be the id of a frontier of this step or null, got an array",
-        ),
-    ];
-    for (i, (constraint, mutation, expected)) in cases.into_iter().enumerate() {
-        let run = broken_run(&t.dir.path().join(format!("c-{i}")), &mutation);
-        let err = import_run(&t.pool, &t.data, &run, &Options::default())
-            .await
-            .expect_err(constraint);
-        let text = format!("{err:#}");
-        assert!(
-            text.contains(&format!("episodes/ep1/episode.json: {expected}")),
-            "{constraint}: {text}"
-        );
-        assert!(!text.contains("constraint"), "{constraint}: {text}");
-    }
-    assert_eq!(status(&t.pool, 2).await.unwrap(), Status::default());
 }
 
 #[tokio::test]

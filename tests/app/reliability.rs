@@ -862,13 +862,7 @@ fn grey_png(w: u32, h: u32) -> Vec<u8> {
 
 fn rgb_jpeg(w: u32, h: u32) -> Vec<u8> {
     let img = image::RgbImage::from_fn(w, h, |x, y| image::Rgb([x as u8, y as u8, (x ^ y) as u8]));
-    let mut out = Vec::new();
-    img.write_to(
-        &mut std::io::Cursor::new(&mut out),
-        image::ImageFormat::Jpeg,
-    )
-    .unwrap();
-    out
+    crate::helpers::encoded(&img, image::ImageFormat::Jpeg)
 }
 
 /// A run of one episode `ep1` whose one step is `step` (its frontiers' images `a.png` etc. and
