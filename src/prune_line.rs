@@ -251,7 +251,7 @@ pub fn answer<R>(
                         ),
                     ));
                 }
-                field.distance_m_signed(r, c)
+                field.frontier_distance_m_signed(r, c)
             }
             _ => unreachable!("validated above"),
         };

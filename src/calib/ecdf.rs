@@ -305,27 +305,83 @@ pub fn dkw_epsilon(n: usize) -> f64 {
     ((2.0f64 / 0.05).ln() / (2.0 * n as f64)).sqrt()
 }
 
-/// Smallest pool size whose 95 % DKW half-width is at most `target` (> 0).
+/// Smallest pool size whose 95 % DKW half-width is at most `target`.
+///
+/// Closed form, `⌈ln(2/0.05) / (2·target²)⌉`, then at most a few steps either way to absorb
+/// rounding, so it answers in O(1) whatever the target (a request can send any). It never loops
+/// on its input: a `target` that is NaN or ≤ 0 has no pool size that reaches it and gets
+/// `usize::MAX`; a target so small that the size does not fit (below ~3.2e-10) saturates at
+/// `usize::MAX`; a target ≥ ~1.36 needs one score. Exact (the smallest such n) while
+/// the size stays below 2⁵³, where every integer is a double.
 ///
 /// ```
 /// use ptp_calib::calib::ecdf::{dkw_epsilon, dkw_n_for};
 /// let n = dkw_n_for(0.02);
 /// assert!(dkw_epsilon(n) <= 0.02 && dkw_epsilon(n - 1) > 0.02);
+/// assert_eq!(dkw_n_for(1e-100), usize::MAX); // far beyond any pool: saturates, at once
+/// assert_eq!(dkw_n_for(f64::NAN), usize::MAX);
 /// ```
 pub fn dkw_n_for(target: f64) -> usize {
-    let mut n = ((2.0f64 / 0.05).ln() / (2.0 * target * target)).ceil() as usize;
-    while n > 1 && dkw_epsilon(n - 1) <= target {
-        n -= 1;
+    if target.is_nan() || target <= 0.0 {
+        return usize::MAX;
     }
-    while dkw_epsilon(n) > target {
-        n += 1;
+    let exact = (2.0f64 / 0.05).ln() / (2.0 * target * target);
+    // 2⁵³: beyond it the closed form is all a double can say (and it may not fit a usize).
+    const EXACT_LIMIT: f64 = 9_007_199_254_740_992.0;
+    if !(exact < EXACT_LIMIT) {
+        // `as` saturates: +∞ (a subnormal target squares to 0) and huge values give usize::MAX.
+        return exact.ceil() as usize;
     }
-    n.max(1)
+    let mut n = (exact.ceil() as usize).max(1);
+    // The closed form is off by at most one or two from rounding; the loops are bounded anyway.
+    for _ in 0..4 {
+        if n > 1 && dkw_epsilon(n - 1) <= target {
+            n -= 1;
+        }
+    }
+    for _ in 0..4 {
+        if dkw_epsilon(n) > target {
+            n += 1;
+        }
+    }
+    n
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn dkw_n_for_answers_at_once_for_the_worst_targets() {
+        // Each of these once cast to usize::MAX and then counted towards 2⁶⁴ (issue 13).
+        let started = std::time::Instant::now();
+        for t in [1e-10, 1e-100, 1e-300, 5e-324, f64::MIN_POSITIVE / 3.0] {
+            assert_eq!(dkw_n_for(t), usize::MAX, "{t}");
+        }
+        for t in [0.0, -0.0, -1.0, f64::NAN, f64::NEG_INFINITY] {
+            assert_eq!(dkw_n_for(t), usize::MAX, "{t} has no pool size");
+        }
+        assert_eq!(dkw_n_for(f64::INFINITY), 1);
+        assert_eq!(dkw_n_for(1.0), 2);
+        assert_eq!(dkw_n_for(2.0), 1);
+        // Below the limit of exact doubles it is the smallest n, well inside usize.
+        let n = dkw_n_for(1e-8);
+        assert!(n > 10usize.pow(16) && n < usize::MAX);
+        assert!(started.elapsed() < std::time::Duration::from_secs(1));
+    }
+
+    #[test]
+    fn dkw_n_for_is_the_smallest_pool() {
+        for i in 1..=2000 {
+            let t = 10f64.powf(-(i as f64) / 400.0); // 1 down to 1e-5
+            let n = dkw_n_for(t);
+            assert!(dkw_epsilon(n) <= t, "{t}: {n}");
+            assert!(
+                n == 1 || dkw_epsilon(n - 1) > t,
+                "{t}: {n} is not the smallest"
+            );
+        }
+    }
 
     #[test]
     fn n_equals_one() {

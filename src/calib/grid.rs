@@ -4,6 +4,13 @@
 //! Moves are 8-connected: orthogonal cost 1, diagonal cost √2, and a diagonal move is allowed
 //! only when both orthogonal cells it cuts past are walkable (no corner cutting). Distance in
 //! metres is the cell cost times the grid's resolution.
+//!
+//! A frontier lies where explored meets unexplored space, so a logger may put it on an unknown
+//! or occupied cell. [`DistanceField::frontier_cost`] is the one place of the boundary rule: a
+//! frontier on a walkable cell is reached at it; otherwise from the best reachable walkable
+//! 8-neighbour (+1 orthogonal, +√2 diagonal, no corner rule on this last step); it is
+//! unreachable only when no neighbour is reachable. `prune`, import, `POST /api/prune` and the
+//! Python package all ask it.
 
 use std::collections::VecDeque;
 use std::fmt;
@@ -288,15 +295,20 @@ impl Grid {
         let start = (agent.0 + 1) * w + agent.1 + 1;
         walkable[start] = true;
         let mut dist = vec![f64::INFINITY; (rows + 2) * w];
+        let mut diagonals = vec![0u32; (rows + 2) * w];
         // Only two edge weights exist (1 and √2), so Dijkstra needs no heap: one FIFO queue per
         // weight stays sorted, because nodes settle in non-decreasing order of distance and each
         // queue only ever receives "settled distance + its own weight". Pop the smaller front.
         // An entry is stale when a shorter distance was found after it was queued.
+        //
+        // Every path costs a + b·√2 (a orthogonal, b diagonal moves), and distinct (a, b) differ
+        // by far more than rounding, so the shortest (a, b) of a cell is unique. Distances are
+        // kept in that canonical form (`cost_of`) instead of as sums in path order, so any
+        // correct search, such as the Python package's, gives bit-identical numbers.
         let mut q1: VecDeque<(f64, u32)> = VecDeque::with_capacity(4 * (rows + cols));
         let mut q2: VecDeque<(f64, u32)> = VecDeque::with_capacity(4 * (rows + cols));
         dist[start] = 0.0;
         q1.push_back((0.0, start as u32));
-        let diag = std::f64::consts::SQRT_2;
         loop {
             let take1 = match (q1.front(), q2.front()) {
                 (None, None) => break,
@@ -314,6 +326,8 @@ impl Grid {
             if d > dist[u] {
                 continue;
             }
+            let b = diagonals[u];
+            let a = orthogonals(d, b);
             let (up, down, left, right) = (u - w, u + w, u - 1, u + 1);
             let (wu, wd, wl, wr) = (
                 walkable[up],
@@ -321,47 +335,67 @@ impl Grid {
                 walkable[left],
                 walkable[right],
             );
-            let mut relax = |v: usize, nd: f64, q: &mut VecDeque<(f64, u32)>| {
+            let mut relax = |v: usize, nd: f64, nb: u32, q: &mut VecDeque<(f64, u32)>| {
                 if nd < dist[v] {
                     dist[v] = nd;
+                    diagonals[v] = nb;
                     q.push_back((nd, v as u32));
                 }
             };
-            let d1 = d + 1.0;
+            let d1 = cost_of(a + 1, b);
             if wu {
-                relax(up, d1, &mut q1);
+                relax(up, d1, b, &mut q1);
             }
             if wd {
-                relax(down, d1, &mut q1);
+                relax(down, d1, b, &mut q1);
             }
             if wl {
-                relax(left, d1, &mut q1);
+                relax(left, d1, b, &mut q1);
             }
             if wr {
-                relax(right, d1, &mut q1);
+                relax(right, d1, b, &mut q1);
             }
             // Diagonals: the target and both cells cut past must be walkable.
-            let d2 = d + diag;
+            let d2 = cost_of(a, b + 1);
             if wu && wl && walkable[up - 1] {
-                relax(up - 1, d2, &mut q2);
+                relax(up - 1, d2, b + 1, &mut q2);
             }
             if wu && wr && walkable[up + 1] {
-                relax(up + 1, d2, &mut q2);
+                relax(up + 1, d2, b + 1, &mut q2);
             }
             if wd && wl && walkable[down - 1] {
-                relax(down - 1, d2, &mut q2);
+                relax(down - 1, d2, b + 1, &mut q2);
             }
             if wd && wr && walkable[down + 1] {
-                relax(down + 1, d2, &mut q2);
+                relax(down + 1, d2, b + 1, &mut q2);
             }
         }
         Some(DistanceField {
             cols,
             rows,
             dist,
+            diagonals,
+            walkable,
             resolution_m: self.resolution_m,
         })
     }
+}
+
+/// The cost of `a` orthogonal and `b` diagonal moves, `a + b·√2`, rounded the one canonical way
+/// (the product first, then the sum; no fused multiply-add).
+///
+/// ```
+/// use ptp_calib::calib::grid::cost_of;
+/// assert_eq!(cost_of(3, 0), 3.0);
+/// assert_eq!(cost_of(1, 2), 1.0 + 2.0 * std::f64::consts::SQRT_2);
+/// ```
+pub fn cost_of(orthogonal: u32, diagonal: u32) -> f64 {
+    orthogonal as f64 + diagonal as f64 * std::f64::consts::SQRT_2
+}
+
+/// The number of orthogonal moves behind a canonical cost with `b` diagonal ones.
+fn orthogonals(cost: f64, b: u32) -> u32 {
+    (cost - b as f64 * std::f64::consts::SQRT_2).round() as u32
 }
 
 /// Geodesic distances from one agent cell to every cell of a grid.
@@ -369,14 +403,24 @@ impl Grid {
 pub struct DistanceField {
     rows: usize,
     cols: usize,
-    /// Padded with one cell on every side, `(rows + 2) × (cols + 2)`.
+    /// Canonical cost per cell ([`cost_of`]), infinite when unreachable; padded with one cell on
+    /// every side, `(rows + 2) × (cols + 2)`, like the two arrays below.
     dist: Vec<f64>,
+    /// Diagonal moves on a shortest path to the cell (the orthogonal ones follow from `dist`).
+    diagonals: Vec<u32>,
+    /// Free cells and the agent's own cell.
+    walkable: Vec<bool>,
     resolution_m: f64,
 }
 
 impl DistanceField {
-    /// Distance in cell units (1 per orthogonal step, √2 per diagonal), `None` if unreachable
-    /// or outside the grid.
+    fn index(&self, cell: (usize, usize)) -> Option<usize> {
+        (cell.0 < self.rows && cell.1 < self.cols)
+            .then(|| (cell.0 + 1) * (self.cols + 2) + cell.1 + 1)
+    }
+
+    /// Distance in cell units (1 per orthogonal step, √2 per diagonal) to the cell itself, `None`
+    /// if unreachable, not walkable or outside the grid.
     ///
     /// ```
     /// # use ptp_calib::calib::grid::Grid;
@@ -384,14 +428,12 @@ impl DistanceField {
     /// assert_eq!(d.cost((1, 1)), Some(std::f64::consts::SQRT_2));
     /// ```
     pub fn cost(&self, cell: (usize, usize)) -> Option<f64> {
-        if cell.0 >= self.rows || cell.1 >= self.cols {
-            return None;
-        }
-        let d = self.dist[(cell.0 + 1) * (self.cols + 2) + cell.1 + 1];
+        let d = self.dist[self.index(cell)?];
         d.is_finite().then_some(d)
     }
 
-    /// Distance in metres (cost × resolution), `None` if unreachable or outside the grid.
+    /// Distance in metres (cost × resolution) to the cell itself, `None` if unreachable, not
+    /// walkable or outside the grid.
     ///
     /// ```
     /// # use ptp_calib::calib::grid::Grid;
@@ -402,18 +444,75 @@ impl DistanceField {
         self.cost(cell).map(|c| c * self.resolution_m)
     }
 
-    /// Distance in metres to a signed cell (`None` if outside, unreachable).
+    /// The cost of reaching a frontier at `cell` (SPEC section 1, "Frontier cells on the
+    /// boundary"): at the cell itself when it is walkable (free, or the agent's own); otherwise
+    /// from the best reachable walkable 8-neighbour, plus 1 for an orthogonal neighbour or √2
+    /// for a diagonal one (no corner rule on this last step). `None` when unreachable or outside.
+    ///
+    /// ```
+    /// # use ptp_calib::calib::grid::Grid;
+    /// // The frontier sits on the unknown cell (0, 2), beside the free cell (0, 1).
+    /// let d = Grid::from_rows(&["..?"], 0.1).unwrap().geodesic_from((0, 0)).unwrap();
+    /// assert_eq!(d.cost((0, 2)), None);
+    /// assert_eq!(d.frontier_cost((0, 2)), Some(2.0));
+    /// ```
+    pub fn frontier_cost(&self, cell: (usize, usize)) -> Option<f64> {
+        let i = self.index(cell)?;
+        if self.walkable[i] {
+            return self.cost(cell);
+        }
+        let w = self.cols + 2;
+        let mut best = f64::INFINITY;
+        for (j, diagonal) in [
+            (i - w, false),
+            (i + w, false),
+            (i - 1, false),
+            (i + 1, false),
+            (i - w - 1, true),
+            (i - w + 1, true),
+            (i + w - 1, true),
+            (i + w + 1, true),
+        ] {
+            let d = self.dist[j];
+            if !d.is_finite() {
+                continue;
+            }
+            let b = self.diagonals[j];
+            let a = orthogonals(d, b);
+            let c = if diagonal {
+                cost_of(a, b + 1)
+            } else {
+                cost_of(a + 1, b)
+            };
+            best = best.min(c);
+        }
+        best.is_finite().then_some(best)
+    }
+
+    /// [`Self::frontier_cost`] in metres (cost × resolution).
+    ///
+    /// ```
+    /// # use ptp_calib::calib::grid::Grid;
+    /// let d = Grid::from_rows(&["..#"], 0.5).unwrap().geodesic_from((0, 0)).unwrap();
+    /// assert_eq!(d.frontier_distance_m((0, 2)), Some(1.0)); // reached from (0, 1)
+    /// ```
+    pub fn frontier_distance_m(&self, cell: (usize, usize)) -> Option<f64> {
+        self.frontier_cost(cell).map(|c| c * self.resolution_m)
+    }
+
+    /// [`Self::frontier_distance_m`] of a signed cell (`None` if outside).
     ///
     /// ```
     /// # use ptp_calib::calib::grid::Grid;
     /// let d = Grid::from_rows(&[".."], 1.0).unwrap().geodesic_from((0, 0)).unwrap();
-    /// assert_eq!(d.distance_m_signed(-1, 0), None);
+    /// assert_eq!(d.frontier_distance_m_signed(-1, 0), None);
+    /// assert_eq!(d.frontier_distance_m_signed(0, 1), Some(1.0));
     /// ```
-    pub fn distance_m_signed(&self, row: i64, col: i64) -> Option<f64> {
+    pub fn frontier_distance_m_signed(&self, row: i64, col: i64) -> Option<f64> {
         if row < 0 || col < 0 {
             return None;
         }
-        self.distance_m((row as usize, col as usize))
+        self.frontier_distance_m((row as usize, col as usize))
     }
 }
 
@@ -498,6 +597,84 @@ mod tests {
         assert!(Grid::from_rows::<&str>(&[], 0.1).is_err());
     }
 
+    const R2: f64 = std::f64::consts::SQRT_2;
+
+    #[test]
+    fn boundary_frontier_on_unknown_cell_beside_free_space() {
+        let g = Grid::from_rows(&["...?", "...?"], 0.1).unwrap();
+        let d = g.geodesic_from((0, 0)).unwrap();
+        // (0, 3) is unknown: reached from (0, 2) (cost 2) plus one orthogonal step; the
+        // diagonal neighbour (1, 2) would give 1 + √2 + √2.
+        assert_eq!(d.cost((0, 3)), None);
+        assert_eq!(d.frontier_cost((0, 3)), Some(3.0));
+        assert_eq!(d.frontier_distance_m((0, 3)), Some(3.0 * 0.1));
+        // A frontier on a free cell is reached at the cell itself.
+        assert_eq!(d.frontier_cost((1, 2)), d.cost((1, 2)));
+        assert_eq!(d.frontier_cost((1, 2)), Some(1.0 + R2));
+    }
+
+    #[test]
+    fn boundary_frontier_beside_a_wall_only() {
+        // On an occupied cell with a free neighbour: reached from that neighbour.
+        let g = Grid::from_rows(&["..#", "..."], 1.0).unwrap();
+        let d = g.geodesic_from((0, 0)).unwrap();
+        assert_eq!(d.frontier_cost((0, 2)), Some(2.0));
+        // On an unknown cell whose neighbours are walls and unknown cells only: unreachable.
+        let g = Grid::from_rows(&["..#?", "..#?", "..##"], 1.0).unwrap();
+        let d = g.geodesic_from((0, 0)).unwrap();
+        assert_eq!(d.frontier_cost((0, 3)), None);
+        assert_eq!(d.frontier_cost((1, 3)), None);
+        // The wall cell itself touches free space: reached from (0, 1).
+        assert_eq!(d.frontier_cost((0, 2)), Some(2.0));
+    }
+
+    #[test]
+    fn boundary_frontier_with_a_diagonal_only_neighbour() {
+        // (0, 2) is unknown; its only free neighbour is the diagonal (1, 1), and both cells that
+        // step cuts past are walls: no corner rule on the last step, so it still counts.
+        let g = Grid::from_rows(&[".#?", "..#"], 1.0).unwrap();
+        let d = g.geodesic_from((0, 0)).unwrap();
+        assert_eq!(d.cost((1, 1)), Some(2.0)); // (0,0) → (1,0) → (1,1): the diagonal cuts (0,1)
+        assert_eq!(d.frontier_cost((0, 2)), Some(2.0 + R2));
+    }
+
+    #[test]
+    fn boundary_frontier_in_an_unreachable_pocket() {
+        // The frontier's free neighbours lie behind the wall in column 2: nothing reaches them.
+        let g = Grid::from_rows(&["..#..?", "..#...", "..#..."], 1.0).unwrap();
+        let d = g.geodesic_from((0, 0)).unwrap();
+        assert_eq!(d.frontier_cost((0, 5)), None);
+        assert_eq!(d.frontier_cost((1, 4)), None);
+        // A free frontier cell is reached at the cell or not at all, even with a reachable
+        // diagonal neighbour: here (1, 1) is free but cut off by the corner rule.
+        let g = Grid::from_rows(&[".#", "#."], 1.0).unwrap();
+        let d = g.geodesic_from((0, 0)).unwrap();
+        assert_eq!(d.frontier_cost((1, 1)), None);
+        // The agent's own cell is walkable even when unknown: a frontier there is at 0.
+        let g = Grid::from_rows(&["?.."], 1.0).unwrap();
+        let d = g.geodesic_from((0, 0)).unwrap();
+        assert_eq!(d.frontier_cost((0, 0)), Some(0.0));
+        assert_eq!(d.frontier_cost((0, 2)), Some(2.0));
+        assert_eq!(d.frontier_cost((5, 5)), None);
+    }
+
+    #[test]
+    fn costs_are_canonical_sums() {
+        // a + b·√2 computed once, never a running sum in path order: seven diagonal steps
+        // summed one by one give 9.899494936611667, the canonical form 9.899494936611665.
+        let rows = vec!["........"; 8];
+        let g = Grid::from_rows(&rows, 1.0).unwrap();
+        let d = g.geodesic_from((0, 0)).unwrap();
+        let running = (0..7).fold(0.0, |s, _| s + R2);
+        assert_ne!(running, cost_of(0, 7));
+        assert_eq!(d.cost((7, 7)), Some(cost_of(0, 7)));
+        assert_eq!(d.cost((2, 3)), Some(cost_of(1, 2)));
+        assert_eq!(d.frontier_cost((2, 3)), Some(cost_of(1, 2)));
+        let g = Grid::from_rows(&["....", "....", "...?"], 1.0).unwrap();
+        let d = g.geodesic_from((0, 0)).unwrap();
+        assert_eq!(d.frontier_cost((2, 3)), Some(cost_of(1, 2)));
+    }
+
     fn grid_strategy() -> impl Strategy<Value = (Vec<String>, (usize, usize))> {
         (2usize..14, 2usize..14).prop_flat_map(|(r, c)| {
             (
@@ -567,6 +744,76 @@ mod tests {
         }
     }
 
+    /// A plain Dijkstra (binary heap) from the agent on a graph of walkable cells plus one sink
+    /// node for the frontier: a walkable frontier cell is joined to the sink at cost 0; any
+    /// other is joined from each walkable 8-neighbour at 1 or √2 (no corner rule on that edge).
+    fn plain_dijkstra_to_frontier(
+        g: &Grid,
+        agent: (usize, usize),
+        frontier: (usize, usize),
+    ) -> Option<f64> {
+        use std::cmp::Reverse;
+        use std::collections::BinaryHeap;
+        let (rows, cols) = (g.rows(), g.cols());
+        let walk = |r: i64, c: i64| {
+            g.contains(r, c)
+                && ((r as usize, c as usize) == agent
+                    || g.cell(r as usize, c as usize) == Some(Cell::Free))
+        };
+        let sink = rows * cols;
+        let mut dist = vec![f64::INFINITY; rows * cols + 1];
+        let mut heap = BinaryHeap::new();
+        let key = |d: f64| Reverse((d * 1e9).round() as u64);
+        dist[agent.0 * cols + agent.1] = 0.0;
+        heap.push((key(0.0), agent.0 * cols + agent.1));
+        let f_walkable = walk(frontier.0 as i64, frontier.1 as i64);
+        while let Some((Reverse(k), u)) = heap.pop() {
+            let du = dist[u];
+            if (du * 1e9).round() as u64 != k || u == sink {
+                continue;
+            }
+            let (r, c) = ((u / cols) as i64, (u % cols) as i64);
+            let mut edges: Vec<(usize, f64)> = Vec::new();
+            for (dr, dc) in [
+                (-1i64, -1i64),
+                (-1, 0),
+                (-1, 1),
+                (0, -1),
+                (0, 1),
+                (1, -1),
+                (1, 0),
+                (1, 1),
+            ] {
+                let (nr, nc) = (r + dr, c + dc);
+                if !g.contains(nr, nc) {
+                    continue;
+                }
+                let diagonal = dr != 0 && dc != 0;
+                let w = if diagonal {
+                    std::f64::consts::SQRT_2
+                } else {
+                    1.0
+                };
+                if (nr as usize, nc as usize) == frontier && !f_walkable {
+                    edges.push((sink, w));
+                }
+                if walk(nr, nc) && (!diagonal || (walk(r + dr, c) && walk(r, c + dc))) {
+                    edges.push((nr as usize * cols + nc as usize, w));
+                }
+            }
+            if f_walkable && (r as usize, c as usize) == frontier {
+                edges.push((sink, 0.0));
+            }
+            for (v, w) in edges {
+                if du + w < dist[v] - 1e-12 {
+                    dist[v] = du + w;
+                    heap.push((key(du + w), v));
+                }
+            }
+        }
+        dist[sink].is_finite().then_some(dist[sink])
+    }
+
     proptest! {
         #[test]
         fn geodesic_at_least_euclidean((rows, agent) in grid_strategy(), res in 1u32..10) {
@@ -598,6 +845,19 @@ mod tests {
                         Some(x) => prop_assert!((x - w).abs() < 1e-9, "({r},{c}): {x} vs {w}"),
                     }
                 }
+            }
+        }
+
+        #[test]
+        fn boundary_rule_equals_plain_dijkstra((rows, agent) in grid_strategy(), f in (0usize..14, 0usize..14)) {
+            let g = Grid::from_rows(&rows, 1.0).unwrap();
+            let frontier = (f.0 % g.rows(), f.1 % g.cols());
+            let d = g.geodesic_from(agent).unwrap();
+            let want = plain_dijkstra_to_frontier(&g, agent, frontier);
+            match (d.frontier_cost(frontier), want) {
+                (None, None) => {}
+                (Some(x), Some(w)) => prop_assert!((x - w).abs() < 1e-9, "{frontier:?}: {x} vs {w}"),
+                (x, w) => prop_assert!(false, "{frontier:?}: {x:?} vs {w:?}"),
             }
         }
 

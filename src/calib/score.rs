@@ -4,6 +4,11 @@
 //! frontier `i` is `s_i = c_i / max_j c_j`, which lies in (0, 1] and is exactly 1 for every
 //! argmax frontier (ties included). From logits it is computed as `exp(z_i − max z)`, which
 //! neither overflows nor divides.
+//!
+//! A logit gap beyond ~745 (a logger's sentinel such as −1e4) underflows `exp` to 0, and a gap
+//! beyond ~708 to a subnormal number; such a score is clamped to [`MIN_SCORE`], the smallest
+//! positive normal double, so every score stays in (0, 1] wherever it is used: `prune`, import
+//! and the exports all take their scores from here.
 
 use std::fmt;
 
@@ -93,20 +98,31 @@ fn check(signal: Signal<'_>) -> Result<(), ScoreError> {
     Ok(())
 }
 
+/// The smallest step score: `f64::MIN_POSITIVE` (2.2e-308), what an underflowing score becomes.
+pub const MIN_SCORE: f64 = f64::MIN_POSITIVE;
+
+/// Clamps an underflowed (zero or subnormal) score up to [`MIN_SCORE`].
+fn clamp(s: f64) -> f64 {
+    s.max(MIN_SCORE)
+}
+
 fn max_of(v: &[f64]) -> f64 {
     v.iter().copied().fold(f64::NEG_INFINITY, f64::max)
 }
 
-/// Step scores `s_i` in (0, 1]: `exp(z_i − max z)` from logits, `c_i / max c` from confidences.
+/// Step scores `s_i` in (0, 1]: `exp(z_i − max z)` from logits, `c_i / max c` from confidences,
+/// each at least [`MIN_SCORE`].
 ///
 /// ```
-/// use ptp_calib::calib::score::{step_scores, Signal};
+/// use ptp_calib::calib::score::{step_scores, Signal, MIN_SCORE};
 /// let s = step_scores(Signal::Logits(&[2.0, 2.0, 1.0])).unwrap();
 /// assert_eq!(s[0], 1.0);
 /// assert_eq!(s[1], 1.0); // ties at the top all score exactly 1
 /// assert!((s[2] - (-1.0f64).exp()).abs() < 1e-15);
 /// let s = step_scores(Signal::Confidences(&[0.5, 0.25])).unwrap();
 /// assert_eq!(s, vec![1.0, 0.5]);
+/// // A sentinel logit underflows exp to 0: clamped to the smallest normal double.
+/// assert_eq!(step_scores(Signal::Logits(&[3.0, -1e4])).unwrap(), vec![1.0, MIN_SCORE]);
 /// ```
 pub fn step_scores(signal: Signal<'_>) -> Result<Vec<f64>, ScoreError> {
     let mut out = Vec::with_capacity(signal.len());
@@ -128,11 +144,11 @@ pub fn step_scores_into(signal: Signal<'_>, out: &mut Vec<f64>) -> Result<(), Sc
     match signal {
         Signal::Logits(z) => {
             let m = max_of(z);
-            out.extend(z.iter().map(|v| (v - m).exp()));
+            out.extend(z.iter().map(|v| clamp((v - m).exp())));
         }
         Signal::Confidences(c) => {
             let m = max_of(c);
-            out.extend(c.iter().map(|v| v / m));
+            out.extend(c.iter().map(|v| clamp(v / m)));
         }
     }
     Ok(())
@@ -231,10 +247,43 @@ mod tests {
     #[test]
     fn huge_logits_do_not_overflow() {
         let s = step_scores(Signal::Logits(&[1e300, 1e300 - 1e299])).unwrap();
-        assert_eq!(s[0], 1.0);
-        assert_eq!(s[1], 0.0f64.max(s[1]));
+        assert_eq!(s, vec![1.0, MIN_SCORE]);
         let c = confidences(Signal::Logits(&[800.0, 799.0])).unwrap();
         assert!(c.iter().all(|v| v.is_finite()));
+    }
+
+    #[test]
+    fn underflowing_scores_are_clamped_to_the_smallest_normal() {
+        assert_eq!(MIN_SCORE, 2.2250738585072014e-308);
+        // A logger's sentinel: exp(-10003) is 0.
+        let s = step_scores(Signal::Logits(&[3.0, -1e4, 2.0])).unwrap();
+        assert_eq!(s, vec![1.0, MIN_SCORE, (-1.0f64).exp()]);
+        // Gap 740: exp gives a subnormal (> 0 but below MIN_POSITIVE), clamped too.
+        assert!((-740.0f64).exp() > 0.0 && (-740.0f64).exp() < MIN_SCORE);
+        assert_eq!(
+            step_scores(Signal::Logits(&[0.0, -740.0])).unwrap()[1],
+            MIN_SCORE
+        );
+        // Gap 700: a normal double, left as it is.
+        assert_eq!(
+            step_scores(Signal::Logits(&[0.0, -700.0])).unwrap()[1],
+            (-700.0f64).exp()
+        );
+        // A subnormal confidence scores below MIN_POSITIVE: clamped.
+        let s = step_scores(Signal::Confidences(&[1.0, 1e-310])).unwrap();
+        assert_eq!(s, vec![1.0, MIN_SCORE]);
+        // Every score in (0, 1], the argmax exactly 1.
+        let mut buf = Vec::new();
+        for gap in [0.0, 1.0, 700.0, 708.5, 745.0, 746.0, 1e4, 1e300] {
+            step_scores_into(Signal::Logits(&[0.0, -gap]), &mut buf).unwrap();
+            assert!(buf.iter().all(|s| *s > 0.0 && *s <= 1.0), "{gap}: {buf:?}");
+            assert!(buf[1] >= MIN_SCORE && buf[0] == 1.0);
+        }
+        // Confidences from a sentinel's softmax may be 0; they are reported, not scored.
+        assert_eq!(
+            confidences(Signal::Logits(&[0.0, -1e4])).unwrap(),
+            vec![1.0, 0.0]
+        );
     }
 
     #[test]

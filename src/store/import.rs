@@ -803,7 +803,7 @@ fn ready_episode(
             .iter()
             .map(|f| match (f.distance_m, f.cell, &field) {
                 (Some(d), _, _) => (Some(d), Some("logged")),
-                (None, Some(c), Some(df)) => (df.distance_m(c), Some("computed")),
+                (None, Some(c), Some(df)) => (df.frontier_distance_m(c), Some("computed")),
                 _ => (None, None),
             })
             .collect();
