@@ -9,8 +9,17 @@ use crate::calib::score::Signal;
 use serde::{Deserialize, Serialize};
 use serde_json::value::RawValue;
 use std::borrow::Cow;
+use std::collections::HashSet;
 use std::fmt;
 use std::path::Path;
+
+/// The most frontiers one step may hold: a VLM is shown a handful, and the bound keeps the
+/// work of one line or request small whatever a client sends.
+pub const MAX_FRONTIERS: usize = 256;
+
+/// The deepest nesting of arrays and objects a step may have. A step itself needs three levels
+/// (step → frontiers → frontier); the rest is room for the echoed `step` value.
+pub const MAX_DEPTH: usize = 64;
 
 /// One input step, borrowing from the JSON text it was parsed from.
 #[derive(Debug, Deserialize)]
@@ -18,8 +27,8 @@ pub struct StepIn<'a> {
     /// Any JSON value, echoed verbatim in the answer (null when absent).
     #[serde(default, borrow)]
     pub step: Option<&'a RawValue>,
-    /// The frontiers, in the agent's order.
-    #[serde(borrow)]
+    /// The frontiers, in the agent's order (at most [`MAX_FRONTIERS`]).
+    #[serde(borrow, deserialize_with = "bounded_frontiers")]
     pub frontiers: Vec<FrontierIn<'a>>,
     /// Occupancy grid, needed when a frontier gives a `cell` instead of `distance_m`.
     #[serde(default)]
@@ -27,6 +36,37 @@ pub struct StepIn<'a> {
     /// The agent's cell `[row, col]`, needed with `occupancy`.
     #[serde(default)]
     pub agent: Option<[i64; 2]>,
+}
+
+/// Deserialises the frontiers, refusing the array as soon as it holds more than
+/// [`MAX_FRONTIERS`] (before the rest of it is read into memory).
+fn bounded_frontiers<'de: 'a, 'a, D>(de: D) -> Result<Vec<FrontierIn<'a>>, D::Error>
+where
+    D: serde::Deserializer<'de>,
+{
+    struct Bounded<'a>(std::marker::PhantomData<&'a ()>);
+    impl<'de: 'a, 'a> serde::de::Visitor<'de> for Bounded<'a> {
+        type Value = Vec<FrontierIn<'a>>;
+        fn expecting(&self, f: &mut fmt::Formatter) -> fmt::Result {
+            write!(f, "an array of at most {MAX_FRONTIERS} frontiers")
+        }
+        fn visit_seq<A: serde::de::SeqAccess<'de>>(
+            self,
+            mut seq: A,
+        ) -> Result<Self::Value, A::Error> {
+            let mut out = Vec::with_capacity(seq.size_hint().unwrap_or(0).min(MAX_FRONTIERS));
+            while let Some(f) = seq.next_element()? {
+                if out.len() == MAX_FRONTIERS {
+                    return Err(serde::de::Error::custom(format!(
+                        "more than {MAX_FRONTIERS} frontiers in one step (the limit)"
+                    )));
+                }
+                out.push(f);
+            }
+            Ok(out)
+        }
+    }
+    de.deserialize_seq(Bounded(std::marker::PhantomData))
 }
 
 /// One input frontier.
@@ -120,8 +160,61 @@ fn null_raw() -> &'static RawValue {
     NULL.get_or_init(|| RawValue::from_string("null".to_string()).expect("valid JSON"))
 }
 
+/// Refuses JSON text nested deeper than [`MAX_DEPTH`], naming the top-level field it is in.
+///
+/// serde skips and borrows raw values without a depth limit, and re-parsing an echoed value of
+/// 128+ levels (to build a JSON answer) fails; bounding the input keeps every later step safe.
+fn check_depth(json: &str) -> Result<(), FieldError> {
+    let bytes = json.as_bytes();
+    // Fast path: fewer opening brackets than the limit cannot nest deeper than it.
+    if memchr::memchr2_iter(b'[', b'{', bytes).count() <= MAX_DEPTH {
+        return Ok(());
+    }
+    let (mut depth, mut in_string, mut escaped) = (0usize, false, false);
+    // The last string seen at depth 1 (a key once a ':' follows it) and the current key.
+    let (mut string_start, mut last_string, mut key) = (0usize, (0usize, 0usize), None);
+    for (i, &b) in bytes.iter().enumerate() {
+        if in_string {
+            if escaped {
+                escaped = false;
+            } else if b == b'\\' {
+                escaped = true;
+            } else if b == b'"' {
+                in_string = false;
+                if depth == 1 {
+                    last_string = (string_start, i);
+                }
+            }
+            continue;
+        }
+        match b {
+            b'"' => {
+                in_string = true;
+                string_start = i + 1;
+            }
+            b':' if depth == 1 => key = Some(last_string),
+            b'[' | b'{' => {
+                depth += 1;
+                if depth > MAX_DEPTH {
+                    let field = key.map(|(a, z)| json[a..z].to_string()).unwrap_or_default();
+                    return Err(FieldError::new(
+                        field,
+                        format!(
+                            "nested deeper than {MAX_DEPTH} levels of arrays and objects (the limit)"
+                        ),
+                    ));
+                }
+            }
+            b']' | b'}' => depth = depth.saturating_sub(1),
+            _ => {}
+        }
+    }
+    Ok(())
+}
+
 /// Parses one step from JSON text, naming the field on failure.
 pub fn parse_step(json: &str) -> Result<StepIn<'_>, FieldError> {
+    check_depth(json)?;
     // Fast path without path tracking; on failure parse again to name the field.
     if let Ok(step) = serde_json::from_str(json) {
         return Ok(step);
@@ -173,13 +266,13 @@ pub fn answer<R>(
     let mut uses_logits = None;
     scratch.values.clear();
     let mut needs_grid = None;
+    if let Some(i) = first_duplicate(&step.frontiers) {
+        return Err(FieldError::new(
+            format!("frontiers[{i}].id"),
+            format!("duplicate id {:?}", step.frontiers[i].id),
+        ));
+    }
     for (i, f) in step.frontiers.iter().enumerate() {
-        if step.frontiers[..i].iter().any(|g| g.id == f.id) {
-            return Err(FieldError::new(
-                format!("frontiers[{i}].id"),
-                format!("duplicate id {:?}", f.id),
-            ));
-        }
         let (is_logit, v) = match (f.logit, f.confidence) {
             (Some(z), None) => (true, z),
             (None, Some(c)) => (false, c),
@@ -295,6 +388,17 @@ pub fn answer<R>(
         fallback: o.fallback,
     };
     Ok(emit(&out))
+}
+
+/// The index of the first frontier whose id an earlier one has: O(K) with a hash set (a few
+/// pairwise comparisons for the usual handful, where hashing costs more than it saves).
+fn first_duplicate(frontiers: &[FrontierIn<'_>]) -> Option<usize> {
+    if frontiers.len() <= 8 {
+        return (1..frontiers.len())
+            .find(|&i| frontiers[..i].iter().any(|g| g.id == frontiers[i].id));
+    }
+    let mut seen = HashSet::with_capacity(frontiers.len());
+    frontiers.iter().position(|f| !seen.insert(f.id.as_ref()))
 }
 
 fn distance_field(

@@ -328,8 +328,9 @@ pub fn dkw_n_for(target: f64) -> usize {
     let exact = (2.0f64 / 0.05).ln() / (2.0 * target * target);
     // 2⁵³: beyond it the closed form is all a double can say (and it may not fit a usize).
     const EXACT_LIMIT: f64 = 9_007_199_254_740_992.0;
-    if !(exact < EXACT_LIMIT) {
-        // `as` saturates: +∞ (a subnormal target squares to 0) and huge values give usize::MAX.
+    if exact >= EXACT_LIMIT {
+        // NaN is excluded above, so this is +∞ (a subnormal target squares to 0) or huge; `as`
+        // saturates both to usize::MAX.
         return exact.ceil() as usize;
     }
     let mut n = (exact.ceil() as usize).max(1);

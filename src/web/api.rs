@@ -6,10 +6,12 @@ use super::annotate::{cards, open_step, require_labeller};
 use super::auth::ApiUser;
 use super::error::AppError;
 use crate::calib::holm::Alpha;
-use crate::prune_line::{ImageAccess, Scratch, answer, parse_step};
+use crate::prune_line::{FieldError, ImageAccess, Scratch, answer, parse_step};
 use crate::store::annotate::{self, Source};
 use axum::extract::rejection::JsonRejection;
 use axum::extract::{Path, Query, State};
+use axum::http::header;
+use axum::response::{IntoResponse, Response};
 use axum::routing::{get, post, put};
 use axum::{Json, Router};
 use serde::Deserialize;
@@ -130,7 +132,7 @@ async fn prune(
     ApiUser(_): ApiUser,
     Query(q): Query<AlphaQuery>,
     body: String,
-) -> Result<Json<Value>, AppError> {
+) -> Result<Response, AppError> {
     let raw = q
         .alpha
         .ok_or_else(|| AppError::BadRequest("missing query parameter alpha".into()))?;
@@ -139,26 +141,34 @@ async fn prune(
         .ok()
         .and_then(|a| Alpha::new(a).ok())
         .ok_or_else(|| AppError::BadRequest(format!("alpha must be in (0, 1], got {raw:?}")))?;
-    let ecdf = state.ecdf().ok_or(AppError::Unavailable(
-        "this server has no ECDF: start it with `ptp-calib serve --ecdf FILE`",
-    ))?;
-    let step = parse_step(&body).map_err(|e| AppError::Unprocessable {
-        field: e.field.clone(),
-        message: e.message.clone(),
-    })?;
-    let mut scratch = Scratch::default();
-    let out = answer(
-        ecdf,
-        alpha,
-        state.on_empty(),
-        &step,
-        ImageAccess::Refused,
-        &mut scratch,
-        |o| serde_json::to_value(o),
-    )
-    .map_err(|e| AppError::Unprocessable {
-        field: e.field.clone(),
-        message: e.message.clone(),
-    })?;
-    Ok(Json(out.map_err(anyhow::Error::from)?))
+    if state.ecdf().is_none() {
+        return Err(AppError::Unavailable(
+            "this server has no ECDF: start it with `ptp-calib serve --ecdf FILE`",
+        ));
+    }
+    // Parsing, the geodesic search and Holm are CPU work: off the async workers. The answer is
+    // written as text (the echoed `step` is never re-parsed into a value).
+    let text = tokio::task::spawn_blocking(move || {
+        let ecdf = state.ecdf().expect("checked above");
+        let unprocessable = |e: FieldError| AppError::Unprocessable {
+            field: e.field,
+            message: e.message,
+        };
+        let step = parse_step(&body).map_err(unprocessable)?;
+        let mut scratch = Scratch::default();
+        answer(
+            ecdf,
+            alpha,
+            state.on_empty(),
+            &step,
+            ImageAccess::Refused,
+            &mut scratch,
+            |o| serde_json::to_string(o),
+        )
+        .map_err(unprocessable)?
+        .map_err(|e| AppError::Internal(e.into()))
+    })
+    .await
+    .map_err(|e| AppError::Internal(e.into()))??;
+    Ok(([(header::CONTENT_TYPE, "application/json")], text).into_response())
 }

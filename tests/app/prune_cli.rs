@@ -401,3 +401,148 @@ fn many_blocks_keep_their_order_and_stop_at_the_first_bad_line() {
             .contains(&format!("\"step\":{}", bad_at - 1))
     );
 }
+
+#[test]
+fn sentinel_logit_scores_the_smallest_normal_double() {
+    let dir = tempfile::tempdir().unwrap();
+    let ecdf = write_ecdf(dir.path(), &[0.05, 0.1, 0.2, 0.3]);
+    // A logger marks "no answer" with -1e4: exp(-1e4 - 3) underflows to 0 unless clamped.
+    let input = r#"{"step": 1, "frontiers": [{"id": "A", "logit": 3.0, "distance_m": 2.0}, {"id": "B", "logit": -1e4, "distance_m": 1.0}, {"id": "C", "logit": -740, "distance_m": 3.0}]}"#;
+    let (code, out, err) = prune(&ecdf, "1", &[], input);
+    assert_eq!(code, 0, "{err}");
+    let v: serde_json::Value = serde_json::from_str(out.trim()).unwrap();
+    let scores: Vec<f64> = v["scores"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|s| s.as_f64().unwrap())
+        .collect();
+    assert_eq!(scores, vec![1.0, f64::MIN_POSITIVE, f64::MIN_POSITIVE]);
+    assert!(scores.iter().all(|s| *s > 0.0 && *s <= 1.0));
+    // Below the whole pool: p = 1, pruned; the argmax (p = 0.2 ≤ 1/3) is kept and chosen.
+    assert_eq!(v["p_values"], serde_json::json!([0.2, 1.0, 1.0]));
+    assert_eq!(v["kept"], serde_json::json!(["A"]));
+    assert_eq!(v["chosen"], "A");
+    // The confidence of a sentinel is 0 as softmax says; only the score is clamped.
+    assert_eq!(v["confidences"][1], 0.0);
+}
+
+#[test]
+fn frontier_on_an_unknown_cell_is_reached_from_its_free_neighbour() {
+    let dir = tempfile::tempdir().unwrap();
+    let ecdf = write_ecdf(dir.path(), &[0.05, 0.1, 0.2, 0.3]);
+    // Row 0 "...?", row 1 "...#", row 2 "?#??". A on the unknown (0, 3): from (0, 2) (cost 2)
+    // + 1. B on the wall (1, 3): from (1, 2) (1 + √2) + 1, or from (0, 2) + √2, the same.
+    // C on the unknown (2, 3): its only free neighbour is the diagonal (1, 2), and both cells
+    // that step cuts past are blocked: no corner rule on the last step, 1 + √2 + √2.
+    // D on the unknown (2, 0): from (1, 0) + 1.
+    let input = r#"{"frontiers": [{"id": "A", "logit": 1.0, "cell": [0, 3]}, {"id": "B", "logit": 1.0, "cell": [1, 3]}, {"id": "C", "logit": 1.0, "cell": [2, 3]}, {"id": "D", "logit": 1.0, "cell": [2, 0]}], "occupancy": {"rows": ["...?", "...#", "?#??"], "resolution_m": 0.5}, "agent": [0, 0]}"#;
+    let (code, out, err) = prune(&ecdf, "0.5", &[], input);
+    assert_eq!(code, 0, "{err}");
+    let v: serde_json::Value = serde_json::from_str(out.trim()).unwrap();
+    let r2 = std::f64::consts::SQRT_2;
+    assert_eq!(
+        v["distances"],
+        serde_json::json!([
+            3.0 * 0.5,
+            (2.0 + r2) * 0.5,
+            (1.0 + 2.0 * r2) * 0.5,
+            2.0 * 0.5
+        ])
+    );
+    assert_eq!(v["chosen"], "D");
+    // A pocket: nothing free and reachable around the frontier.
+    let input = r#"{"frontiers": [{"id": "A", "logit": 1.0, "cell": [0, 3]}], "occupancy": {"rows": ["..#?", "..##"], "resolution_m": 1}, "agent": [0, 0]}"#;
+    let (code, out, err) = prune(&ecdf, "0.5", &[], input);
+    assert_eq!(code, 0, "{err}");
+    let v: serde_json::Value = serde_json::from_str(out.trim()).unwrap();
+    assert_eq!(v["distances"], serde_json::json!([null]));
+    assert_eq!(v["chosen"], serde_json::Value::Null);
+}
+
+fn frontiers_json(k: usize, dup_at: Option<usize>) -> String {
+    let fs: Vec<serde_json::Value> = (0..k)
+        .map(|i| {
+            let id = if Some(i) == dup_at {
+                "F0".to_string()
+            } else {
+                format!("F{i}")
+            };
+            serde_json::json!({"id": id, "logit": (i % 7) as f64, "distance_m": 1.0 + i as f64})
+        })
+        .collect();
+    serde_json::json!({"step": k, "frontiers": fs}).to_string()
+}
+
+#[test]
+fn frontier_count_and_duplicates_are_bounded() {
+    let dir = tempfile::tempdir().unwrap();
+    let ecdf = write_ecdf(dir.path(), &[0.05, 0.1, 0.2, 0.3]);
+    let (code, out, err) = prune(&ecdf, "0.5", &[], &frontiers_json(256, None));
+    assert_eq!(code, 0, "{err}");
+    let v: serde_json::Value = serde_json::from_str(out.trim()).unwrap();
+    assert_eq!(v["scores"].as_array().unwrap().len(), 256);
+    for k in [257, 1_000_000] {
+        let line = format!("{}\n{}\n", frontiers_json(3, None), frontiers_json(k, None));
+        let (code, out, err) = prune(&ecdf, "0.5", &[], &line);
+        assert_eq!(code, 2, "{k}");
+        assert!(
+            err.contains("line 2: frontiers: more than 256 frontiers in one step"),
+            "{k}: {err}"
+        );
+        assert_eq!(out.lines().count(), 1);
+    }
+    // A duplicate late in a large step is found (a hash set, not all pairs).
+    let (code, _, err) = prune(&ecdf, "0.5", &[], &frontiers_json(200, Some(199)));
+    assert_eq!(code, 2);
+    assert!(
+        err.contains("line 1: frontiers[199].id: duplicate id \"F0\""),
+        "{err}"
+    );
+    let (code, _, err) = prune(&ecdf, "0.5", &[], &frontiers_json(5, Some(3)));
+    assert_eq!(code, 2);
+    assert!(err.contains("frontiers[3].id: duplicate id"), "{err}");
+}
+
+fn nested(depth: usize) -> String {
+    format!("{}1{}", "[".repeat(depth), "]".repeat(depth))
+}
+
+#[test]
+fn json_nesting_depth_is_bounded() {
+    let dir = tempfile::tempdir().unwrap();
+    let ecdf = write_ecdf(dir.path(), &[0.5]);
+    let line = |step: &str| {
+        format!(
+            r#"{{"step": {step}, "frontiers": [{{"id": "A", "logit": 1.0, "distance_m": 1.0}}]}}"#
+        )
+    };
+    // 63 levels inside the step object's 64th: echoed as given.
+    let (code, out, err) = prune(&ecdf, "0.5", &[], &line(&nested(63)));
+    assert_eq!(code, 0, "{err}");
+    assert!(
+        out.starts_with(&format!(r#"{{"step":{}"#, nested(63))),
+        "{out}"
+    );
+    for depth in [64, 200, 1_000_000] {
+        let (code, out, err) = prune(&ecdf, "0.5", &[], &line(&nested(depth)));
+        assert_eq!(code, 2, "{depth}");
+        assert!(
+            err.contains("line 1: step: nested deeper than 64 levels"),
+            "{depth}: {err}"
+        );
+        assert!(out.is_empty());
+    }
+    // Brackets inside strings do not count.
+    let text = format!(r#""{}""#, "[{".repeat(500));
+    let (code, _, err) = prune(&ecdf, "0.5", &[], &line(&text));
+    assert_eq!(code, 0, "{err}");
+    // An unknown field nested too deep is named too.
+    let deep = format!(
+        r#"{{"frontiers": [{{"id": "A", "logit": 1.0, "distance_m": 1.0}}], "extra": {}}}"#,
+        nested(100)
+    );
+    let (code, _, err) = prune(&ecdf, "0.5", &[], &deep);
+    assert_eq!(code, 2);
+    assert!(err.contains("line 1: extra: nested deeper"), "{err}");
+}

@@ -955,6 +955,103 @@ async fn prune_endpoint() {
 }
 
 #[tokio::test]
+async fn prune_endpoint_bounds_depth_and_frontiers_and_applies_the_core_rules() {
+    let ecdf = Ecdf::from_scores(vec![0.05, 0.1, 0.2, 0.3]).unwrap();
+    let app = app_with(1, 2, Some(ecdf)).await;
+    let ana = app.user("ana", "annotator").await;
+    let raw = |body: String| {
+        Request::post("/api/prune?alpha=0.5")
+            .header(header::AUTHORIZATION, format!("Bearer {}", ana.token))
+            .header(header::CONTENT_TYPE, "application/json")
+            .body(Body::from(body))
+            .unwrap()
+    };
+    // A step nested 128+ deep once gave a 500 and a backtrace: now a 422 naming the field.
+    for depth in [65, 128, 200, 100_000] {
+        let body = format!(
+            r#"{{"step": {}1{}, "frontiers": [{{"id": "A", "logit": 1.0, "distance_m": 1.0}}]}}"#,
+            "[".repeat(depth),
+            "]".repeat(depth)
+        );
+        let (st, _, b) = app.send(raw(body)).await;
+        assert_eq!(st, StatusCode::UNPROCESSABLE_ENTITY, "{depth}");
+        let v: Value = serde_json::from_str(&b).unwrap();
+        assert_eq!(v["field"], "step", "{depth}");
+        assert!(
+            v["error"]
+                .as_str()
+                .unwrap()
+                .contains("nested deeper than 64"),
+            "{v}"
+        );
+    }
+    // 63 levels in the echoed step are answered and echoed as sent.
+    let echoed = format!("{}1{}", "[".repeat(63), "]".repeat(63));
+    let body = format!(
+        r#"{{"step": {echoed}, "frontiers": [{{"id": "A", "logit": 1.0, "distance_m": 1.0}}]}}"#
+    );
+    let (st, h, b) = app.send(raw(body)).await;
+    assert_eq!(st, StatusCode::OK, "{b}");
+    assert_eq!(h[header::CONTENT_TYPE], "application/json");
+    assert!(b.starts_with(&format!(r#"{{"step":{echoed},"#)), "{b}");
+    // K is bounded: 256 answered, 257 refused.
+    let frontiers = |k: usize| -> Vec<Value> {
+        (0..k)
+            .map(|i| json!({"id": format!("F{i}"), "logit": (i % 5) as f64, "distance_m": 1.0}))
+            .collect()
+    };
+    let (st, v) = app
+        .api(
+            "POST",
+            "/api/prune?alpha=0.5",
+            &ana,
+            Some(json!({"frontiers": frontiers(256)})),
+        )
+        .await;
+    assert_eq!(st, StatusCode::OK, "{v}");
+    assert_eq!(v["scores"].as_array().unwrap().len(), 256);
+    let (st, v) = app
+        .api(
+            "POST",
+            "/api/prune?alpha=0.5",
+            &ana,
+            Some(json!({"frontiers": frontiers(20_000)})),
+        )
+        .await;
+    assert_eq!(st, StatusCode::UNPROCESSABLE_ENTITY);
+    assert_eq!(v["field"], "frontiers");
+    assert!(
+        v["error"].as_str().unwrap().contains("more than 256"),
+        "{v}"
+    );
+    // A duplicate late in a large step.
+    let mut fs = frontiers(100);
+    fs[99]["id"] = json!("F3");
+    let (st, v) = app
+        .api(
+            "POST",
+            "/api/prune?alpha=0.5",
+            &ana,
+            Some(json!({"frontiers": fs})),
+        )
+        .await;
+    assert_eq!(st, StatusCode::UNPROCESSABLE_ENTITY);
+    assert_eq!(v["field"], "frontiers[99].id");
+    // The sentinel logit is clamped; a frontier on an unknown cell is reached from its neighbour.
+    let step = json!({"frontiers": [
+        {"id": "A", "logit": 3.0, "cell": [0, 3]},
+        {"id": "B", "logit": -1e4, "distance_m": 1.0}],
+        "occupancy": {"rows": ["...?"], "resolution_m": 0.5}, "agent": [0, 0]});
+    let (st, v) = app
+        .api("POST", "/api/prune?alpha=0.5", &ana, Some(step))
+        .await;
+    assert_eq!(st, StatusCode::OK, "{v}");
+    assert_eq!(v["scores"], json!([1.0, f64::MIN_POSITIVE]));
+    assert_eq!(v["distances"], json!([1.5, 1.0]));
+    assert_eq!(v["chosen"], "A");
+}
+
+#[tokio::test]
 async fn server_errors_do_not_leak_internals() {
     let app = app_with(1, 2, None).await;
     let ana = app.user("ana", "annotator").await;
