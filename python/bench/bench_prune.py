@@ -1,0 +1,95 @@
+"""Benchmark of the package's prune (issue 12 targets), printing one line per figure.
+
+    python3 python/bench/bench_prune.py [--ignore-targets]
+
+- K = 10 frontiers, N = 3,600 pool scores, distances given: target <= 50 µs per step.
+- A 200 × 200 occupancy grid (a house: rooms, doors, an unexplored corner), 10 frontier cells:
+  target <= 200 ms per step in numpy alone.
+- Also shown, without a target: a 200 × 200 serpentine maze (the geodesic's worst case: the
+  sweeps repeat once per turn of the longest path) and a 600 × 600 house.
+
+Exits 1 when a target is missed, unless --ignore-targets.
+"""
+
+import os
+import random
+import statistics
+import sys
+import time
+
+sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
+
+import numpy as np  # noqa: E402
+
+from ptp_calib import Ecdf, prune  # noqa: E402
+
+
+def house(n: int) -> np.ndarray:
+    g = np.full((n, n), 255, np.uint8)
+    r, c = np.indices((n, n))
+    wall = ((r % 50 == 0) & (c % 50 > 8)) | ((c % 50 == 0) & (r % 50 > 8))
+    g[wall] = 0
+    g[(r > n * 3 // 4) & (c > n * 3 // 4)] = 127
+    return g
+
+
+def maze(n: int) -> np.ndarray:
+    """Horizontal corridors joined alternately at the right and the left end."""
+    g = np.full((n, n), 255, np.uint8)
+    for k, row in enumerate(range(2, n, 3)):
+        g[row, :] = 0
+        g[row, n - 2 if k % 2 == 0 else 1] = 255
+    return g
+
+
+def per_step_distances(ecdf, rng, steps=20000):
+    work = [([rng.uniform(-4, 4) for _ in range(10)], [rng.uniform(0.3, 25) for _ in range(10)])
+            for _ in range(steps)]
+    runs = []
+    for _ in range(5):
+        t = time.perf_counter()
+        for z, d in work:
+            prune(ecdf, logits=z, distances=d, alpha=0.5)
+        runs.append((time.perf_counter() - t) / steps * 1e6)
+    return statistics.median(runs)
+
+
+def per_step_grid(ecdf, rng, grid, reps):
+    n = grid.shape[0]
+    free = np.argwhere(grid == 255)
+    runs = []
+    for _ in range(reps):
+        agent = free[rng.randrange(len(free))].tolist()
+        cells = [[rng.randrange(n), rng.randrange(n)] for _ in range(10)]
+        z = [rng.uniform(-4, 4) for _ in range(10)]
+        t = time.perf_counter()
+        prune(ecdf, logits=z, cells=cells, occupancy=grid, agent=agent, resolution_m=0.1)
+        runs.append((time.perf_counter() - t) * 1e3)
+    return statistics.median(runs), max(runs)
+
+
+def main() -> int:
+    ignore = "--ignore-targets" in sys.argv[1:]
+    rng = random.Random(9)
+    ecdf = Ecdf([rng.uniform(0.0005, 0.999) ** 2 for _ in range(3600)])
+    missed = []
+    us = per_step_distances(ecdf, rng)
+    print(f"prune, K = 10, N = 3,600, distances given: {us:.1f} µs per step (median of 5 x 20,000; target <= 50)")
+    if us > 50:
+        missed.append("distances")
+    med, worst = per_step_grid(ecdf, rng, house(200), 20)
+    print(f"prune, 200 x 200 house grid, 10 cells: {med:.0f} ms median, {worst:.0f} ms max of 20 agents (target <= 200)")
+    if med > 200:
+        missed.append("grid")
+    med, worst = per_step_grid(ecdf, rng, maze(200), 3)
+    print(f"prune, 200 x 200 serpentine maze (worst case), 10 cells: {med:.0f} ms median, {worst:.0f} ms max of 3 (no target)")
+    med, worst = per_step_grid(ecdf, rng, house(600), 3)
+    print(f"prune, 600 x 600 house grid, 10 cells: {med:.0f} ms median, {worst:.0f} ms max of 3 (no target)")
+    if missed and not ignore:
+        print(f"targets missed: {', '.join(missed)}", file=sys.stderr)
+        return 1
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,36 @@
+"""Every public name of the package has a docstring, and the docstrings' examples run."""
+
+import doctest
+import inspect
+
+import pytest
+
+import ptp_calib
+from ptp_calib import core, ecdf, grid, run, threedmem
+
+MODULES = [ptp_calib, core, ecdf, grid, run, threedmem]
+
+
+@pytest.mark.parametrize("module", MODULES, ids=lambda m: m.__name__)
+def test_public_names_have_docstrings(module):
+    assert inspect.getdoc(module)
+    missing = []
+    for name, obj in vars(module).items():
+        if name.startswith("_") or not (inspect.isfunction(obj) or inspect.isclass(obj)):
+            continue
+        if getattr(obj, "__module__", None) != module.__name__:
+            continue
+        if not inspect.getdoc(obj):
+            missing.append(name)
+        if inspect.isclass(obj):
+            for m, f in vars(obj).items():
+                if not m.startswith("_") and (inspect.isfunction(f) or isinstance(f, property)):
+                    if not inspect.getdoc(f):
+                        missing.append(f"{name}.{m}")
+    assert not missing, f"{module.__name__}: no docstring on {missing}"
+
+
+@pytest.mark.parametrize("module", MODULES, ids=lambda m: m.__name__)
+def test_docstring_examples(module):
+    result = doctest.testmod(module, optionflags=doctest.ELLIPSIS)
+    assert result.failed == 0
