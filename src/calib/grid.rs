@@ -393,9 +393,11 @@ pub fn cost_of(orthogonal: u32, diagonal: u32) -> f64 {
     orthogonal as f64 + diagonal as f64 * std::f64::consts::SQRT_2
 }
 
-/// The number of orthogonal moves behind a canonical cost with `b` diagonal ones.
+/// The number of orthogonal moves behind a canonical cost with `b` diagonal ones. The difference
+/// is an integer up to rounding, so adding one half and truncating rounds it (`f64::round` is a
+/// library call on baseline x86-64, and this runs once per settled cell).
 fn orthogonals(cost: f64, b: u32) -> u32 {
-    (cost - b as f64 * std::f64::consts::SQRT_2).round() as u32
+    (cost - b as f64 * std::f64::consts::SQRT_2 + 0.5) as u32
 }
 
 /// Geodesic distances from one agent cell to every cell of a grid.
@@ -688,14 +690,31 @@ mod tests {
         })
     }
 
-    /// Obviously-correct reference: relax every allowed move until nothing changes.
-    fn reference(g: &Grid, agent: (usize, usize)) -> Vec<f64> {
-        let (rows, cols) = (g.rows(), g.cols());
-        let walk = |r: i64, c: i64| {
+    /// The 8 moves of the references below.
+    const NEIGHBOURS: [(i64, i64); 8] = [
+        (-1, -1),
+        (-1, 0),
+        (-1, 1),
+        (0, -1),
+        (0, 1),
+        (1, -1),
+        (1, 0),
+        (1, 1),
+    ];
+
+    /// Free cells and the agent's own, by signed position (false outside the grid).
+    fn walkable(g: &Grid, agent: (usize, usize)) -> impl Fn(i64, i64) -> bool + '_ {
+        move |r, c| {
             g.contains(r, c)
                 && ((r as usize, c as usize) == agent
                     || g.cell(r as usize, c as usize) == Some(Cell::Free))
-        };
+        }
+    }
+
+    /// Obviously-correct reference: relax every allowed move until nothing changes.
+    fn reference(g: &Grid, agent: (usize, usize)) -> Vec<f64> {
+        let (rows, cols) = (g.rows(), g.cols());
+        let walk = walkable(g, agent);
         let mut d = vec![f64::INFINITY; rows * cols];
         d[agent.0 * cols + agent.1] = 0.0;
         loop {
@@ -706,16 +725,7 @@ mod tests {
                     if !du.is_finite() {
                         continue;
                     }
-                    for (dr, dc) in [
-                        (-1i64, -1i64),
-                        (-1, 0),
-                        (-1, 1),
-                        (0, -1),
-                        (0, 1),
-                        (1, -1),
-                        (1, 0),
-                        (1, 1),
-                    ] {
+                    for (dr, dc) in NEIGHBOURS {
                         let (nr, nc) = (r + dr, c + dc);
                         if !walk(nr, nc) {
                             continue;
@@ -755,11 +765,7 @@ mod tests {
         use std::cmp::Reverse;
         use std::collections::BinaryHeap;
         let (rows, cols) = (g.rows(), g.cols());
-        let walk = |r: i64, c: i64| {
-            g.contains(r, c)
-                && ((r as usize, c as usize) == agent
-                    || g.cell(r as usize, c as usize) == Some(Cell::Free))
-        };
+        let walk = walkable(g, agent);
         let sink = rows * cols;
         let mut dist = vec![f64::INFINITY; rows * cols + 1];
         let mut heap = BinaryHeap::new();
@@ -774,16 +780,7 @@ mod tests {
             }
             let (r, c) = ((u / cols) as i64, (u % cols) as i64);
             let mut edges: Vec<(usize, f64)> = Vec::new();
-            for (dr, dc) in [
-                (-1i64, -1i64),
-                (-1, 0),
-                (-1, 1),
-                (0, -1),
-                (0, 1),
-                (1, -1),
-                (1, 0),
-                (1, 1),
-            ] {
+            for (dr, dc) in NEIGHBOURS {
                 let (nr, nc) = (r + dr, c + dc);
                 if !g.contains(nr, nc) {
                     continue;

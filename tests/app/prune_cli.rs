@@ -546,3 +546,74 @@ fn json_nesting_depth_is_bounded() {
     assert_eq!(code, 2);
     assert!(err.contains("line 1: extra: nested deeper"), "{err}");
 }
+
+/// Import and `prune` agree on the two rules real logs need: a sentinel logit's score is the
+/// clamped one (never a database constraint error), and a frontier on an unknown cell gets the
+/// boundary rule's distance.
+#[test]
+fn import_stores_the_clamped_score_and_the_boundary_distance() {
+    let dir = tempfile::tempdir().unwrap();
+    let run = dir.path().join("run");
+    let ep = run.join("episodes").join("e1");
+    std::fs::create_dir_all(&ep).unwrap();
+    std::fs::write(
+        run.join("run.json"),
+        r#"{"format": "ptp-run", "version": 1}"#,
+    )
+    .unwrap();
+    for (name, c) in [("a.png", 10u8), ("b.png", 200)] {
+        image::RgbImage::from_pixel(8, 8, image::Rgb([c, c, c]))
+            .save(ep.join(name))
+            .unwrap();
+    }
+    let step = serde_json::json!({"step": 0, "agent": [0, 0],
+        "occupancy": {"rows": ["...?", "...?"], "resolution_m": 0.5},
+        "frontiers": [{"id": "A", "image": "a.png", "logit": 3.0, "cell": [0, 3]},
+                      {"id": "B", "image": "b.png", "logit": -1e4, "cell": [1, 1]}]});
+    let episode =
+        serde_json::json!({"episode_id": "e1", "question": "q?", "steps": [step.clone()]});
+    std::fs::write(ep.join("episode.json"), episode.to_string()).unwrap();
+    let data = dir.path().join("data");
+    let out = Command::new(bin())
+        .arg("--data")
+        .arg(&data)
+        .arg("import")
+        .arg(&run)
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let db = rusqlite::Connection::open(data.join("ptp.sqlite")).unwrap();
+    let rows: Vec<(String, f64, Option<f64>)> = db
+        .prepare("SELECT letter, score, distance_m FROM frontiers ORDER BY position")
+        .unwrap()
+        .query_map([], |r| Ok((r.get(0)?, r.get(1)?, r.get(2)?)))
+        .unwrap()
+        .map(Result::unwrap)
+        .collect();
+    // A on the unknown (0, 3): from (0, 2) + 1 = 3 cells; B at (1, 1): √2.
+    assert_eq!(
+        rows,
+        vec![
+            ("A".to_string(), 1.0, Some(3.0 * 0.5)),
+            (
+                "B".to_string(),
+                f64::MIN_POSITIVE,
+                Some(std::f64::consts::SQRT_2 * 0.5)
+            ),
+        ]
+    );
+    // `prune` on the same step gives the same score and distances.
+    let ecdf = write_ecdf(dir.path(), &[0.05, 0.1, 0.2, 0.3]);
+    let (code, out, err) = prune(&ecdf, "0.5", &[], &step.to_string());
+    assert_eq!(code, 0, "{err}");
+    let v: serde_json::Value = serde_json::from_str(out.trim()).unwrap();
+    assert_eq!(v["scores"], serde_json::json!([1.0, f64::MIN_POSITIVE]));
+    assert_eq!(
+        v["distances"],
+        serde_json::json!([1.5, std::f64::consts::SQRT_2 * 0.5])
+    );
+}

@@ -994,30 +994,17 @@ async fn prune_endpoint_bounds_depth_and_frontiers_and_applies_the_core_rules() 
     assert_eq!(st, StatusCode::OK, "{b}");
     assert_eq!(h[header::CONTENT_TYPE], "application/json");
     assert!(b.starts_with(&format!(r#"{{"step":{echoed},"#)), "{b}");
+    let prune = |body: Value| app.api("POST", "/api/prune?alpha=0.5", &ana, Some(body));
     // K is bounded: 256 answered, 257 refused.
     let frontiers = |k: usize| -> Vec<Value> {
         (0..k)
             .map(|i| json!({"id": format!("F{i}"), "logit": (i % 5) as f64, "distance_m": 1.0}))
             .collect()
     };
-    let (st, v) = app
-        .api(
-            "POST",
-            "/api/prune?alpha=0.5",
-            &ana,
-            Some(json!({"frontiers": frontiers(256)})),
-        )
-        .await;
+    let (st, v) = prune(json!({"frontiers": frontiers(256)})).await;
     assert_eq!(st, StatusCode::OK, "{v}");
     assert_eq!(v["scores"].as_array().unwrap().len(), 256);
-    let (st, v) = app
-        .api(
-            "POST",
-            "/api/prune?alpha=0.5",
-            &ana,
-            Some(json!({"frontiers": frontiers(20_000)})),
-        )
-        .await;
+    let (st, v) = prune(json!({"frontiers": frontiers(20_000)})).await;
     assert_eq!(st, StatusCode::UNPROCESSABLE_ENTITY);
     assert_eq!(v["field"], "frontiers");
     assert!(
@@ -1027,14 +1014,7 @@ async fn prune_endpoint_bounds_depth_and_frontiers_and_applies_the_core_rules() 
     // A duplicate late in a large step.
     let mut fs = frontiers(100);
     fs[99]["id"] = json!("F3");
-    let (st, v) = app
-        .api(
-            "POST",
-            "/api/prune?alpha=0.5",
-            &ana,
-            Some(json!({"frontiers": fs})),
-        )
-        .await;
+    let (st, v) = prune(json!({"frontiers": fs})).await;
     assert_eq!(st, StatusCode::UNPROCESSABLE_ENTITY);
     assert_eq!(v["field"], "frontiers[99].id");
     // The sentinel logit is clamped; a frontier on an unknown cell is reached from its neighbour.
@@ -1042,9 +1022,7 @@ async fn prune_endpoint_bounds_depth_and_frontiers_and_applies_the_core_rules() 
         {"id": "A", "logit": 3.0, "cell": [0, 3]},
         {"id": "B", "logit": -1e4, "distance_m": 1.0}],
         "occupancy": {"rows": ["...?"], "resolution_m": 0.5}, "agent": [0, 0]});
-    let (st, v) = app
-        .api("POST", "/api/prune?alpha=0.5", &ana, Some(step))
-        .await;
+    let (st, v) = prune(step).await;
     assert_eq!(st, StatusCode::OK, "{v}");
     assert_eq!(v["scores"], json!([1.0, f64::MIN_POSITIVE]));
     assert_eq!(v["distances"], json!([1.5, 1.0]));
