@@ -294,20 +294,22 @@ impl Grid {
         }
         let start = (agent.0 + 1) * w + agent.1 + 1;
         walkable[start] = true;
-        let mut dist = vec![f64::INFINITY; (rows + 2) * w];
-        let mut diagonals = vec![0u32; (rows + 2) * w];
+        // Per cell the move counts (a orthogonal, b diagonal) of the shortest path found so far;
+        // `UNREACHED` in `a` until one is found. Its cost is `cost_of(a, b)`, computed when
+        // needed: the same 8 bytes per cell a distance would take.
+        let mut moves = vec![[UNREACHED, 0u32]; (rows + 2) * w];
         // Only two edge weights exist (1 and √2), so Dijkstra needs no heap: one FIFO queue per
         // weight stays sorted, because nodes settle in non-decreasing order of distance and each
         // queue only ever receives "settled distance + its own weight". Pop the smaller front.
         // An entry is stale when a shorter distance was found after it was queued.
         //
-        // Every path costs a + b·√2 (a orthogonal, b diagonal moves), and distinct (a, b) differ
-        // by far more than rounding, so the shortest (a, b) of a cell is unique. Distances are
-        // kept in that canonical form (`cost_of`) instead of as sums in path order, so any
-        // correct search, such as the Python package's, gives bit-identical numbers.
+        // Every path costs a + b·√2, and distinct (a, b) differ by far more than rounding, so
+        // the shortest (a, b) of a cell is unique. Distances are kept in that canonical form
+        // instead of as sums in path order, so any correct search, such as the Python
+        // package's, gives bit-identical numbers.
         let mut q1: VecDeque<(f64, u32)> = VecDeque::with_capacity(4 * (rows + cols));
         let mut q2: VecDeque<(f64, u32)> = VecDeque::with_capacity(4 * (rows + cols));
-        dist[start] = 0.0;
+        moves[start] = [0, 0];
         q1.push_back((0.0, start as u32));
         loop {
             let take1 = match (q1.front(), q2.front()) {
@@ -323,11 +325,10 @@ impl Grid {
             }
             .expect("non-empty");
             let u = u as usize;
-            if d > dist[u] {
+            let [a, b] = moves[u];
+            if d > cost_of(a, b) {
                 continue;
             }
-            let b = diagonals[u];
-            let a = orthogonals(d, b);
             let (up, down, left, right) = (u - w, u + w, u - 1, u + 1);
             let (wu, wd, wl, wr) = (
                 walkable[up],
@@ -335,51 +336,53 @@ impl Grid {
                 walkable[left],
                 walkable[right],
             );
-            let mut relax = |v: usize, nd: f64, nb: u32, q: &mut VecDeque<(f64, u32)>| {
-                if nd < dist[v] {
-                    dist[v] = nd;
-                    diagonals[v] = nb;
+            let mut relax = |v: usize, nd: f64, m: [u32; 2], q: &mut VecDeque<(f64, u32)>| {
+                let [va, vb] = moves[v];
+                if va == UNREACHED || nd < cost_of(va, vb) {
+                    moves[v] = m;
                     q.push_back((nd, v as u32));
                 }
             };
-            let d1 = cost_of(a + 1, b);
+            let (m1, d1) = ([a + 1, b], cost_of(a + 1, b));
             if wu {
-                relax(up, d1, b, &mut q1);
+                relax(up, d1, m1, &mut q1);
             }
             if wd {
-                relax(down, d1, b, &mut q1);
+                relax(down, d1, m1, &mut q1);
             }
             if wl {
-                relax(left, d1, b, &mut q1);
+                relax(left, d1, m1, &mut q1);
             }
             if wr {
-                relax(right, d1, b, &mut q1);
+                relax(right, d1, m1, &mut q1);
             }
             // Diagonals: the target and both cells cut past must be walkable.
-            let d2 = cost_of(a, b + 1);
+            let (m2, d2) = ([a, b + 1], cost_of(a, b + 1));
             if wu && wl && walkable[up - 1] {
-                relax(up - 1, d2, b + 1, &mut q2);
+                relax(up - 1, d2, m2, &mut q2);
             }
             if wu && wr && walkable[up + 1] {
-                relax(up + 1, d2, b + 1, &mut q2);
+                relax(up + 1, d2, m2, &mut q2);
             }
             if wd && wl && walkable[down - 1] {
-                relax(down - 1, d2, b + 1, &mut q2);
+                relax(down - 1, d2, m2, &mut q2);
             }
             if wd && wr && walkable[down + 1] {
-                relax(down + 1, d2, b + 1, &mut q2);
+                relax(down + 1, d2, m2, &mut q2);
             }
         }
         Some(DistanceField {
             cols,
             rows,
-            dist,
-            diagonals,
+            moves,
             walkable,
             resolution_m: self.resolution_m,
         })
     }
 }
+
+/// `a` of a cell no path has reached yet.
+const UNREACHED: u32 = u32::MAX;
 
 /// The cost of `a` orthogonal and `b` diagonal moves, `a + b·√2`, rounded the one canonical way
 /// (the product first, then the sum; no fused multiply-add).
@@ -393,23 +396,15 @@ pub fn cost_of(orthogonal: u32, diagonal: u32) -> f64 {
     orthogonal as f64 + diagonal as f64 * std::f64::consts::SQRT_2
 }
 
-/// The number of orthogonal moves behind a canonical cost with `b` diagonal ones. The difference
-/// is an integer up to rounding, so adding one half and truncating rounds it (`f64::round` is a
-/// library call on baseline x86-64, and this runs once per settled cell).
-fn orthogonals(cost: f64, b: u32) -> u32 {
-    (cost - b as f64 * std::f64::consts::SQRT_2 + 0.5) as u32
-}
-
 /// Geodesic distances from one agent cell to every cell of a grid.
 #[derive(Debug, Clone)]
 pub struct DistanceField {
     rows: usize,
     cols: usize,
-    /// Canonical cost per cell ([`cost_of`]), infinite when unreachable; padded with one cell on
-    /// every side, `(rows + 2) × (cols + 2)`, like the two arrays below.
-    dist: Vec<f64>,
-    /// Diagonal moves on a shortest path to the cell (the orthogonal ones follow from `dist`).
-    diagonals: Vec<u32>,
+    /// Orthogonal and diagonal moves of a shortest path to each cell (cost: [`cost_of`]),
+    /// `[UNREACHED, _]` when unreachable; padded with one cell on every side,
+    /// `(rows + 2) × (cols + 2)`, like `walkable`.
+    moves: Vec<[u32; 2]>,
     /// Free cells and the agent's own cell.
     walkable: Vec<bool>,
     resolution_m: f64,
@@ -430,8 +425,8 @@ impl DistanceField {
     /// assert_eq!(d.cost((1, 1)), Some(std::f64::consts::SQRT_2));
     /// ```
     pub fn cost(&self, cell: (usize, usize)) -> Option<f64> {
-        let d = self.dist[self.index(cell)?];
-        d.is_finite().then_some(d)
+        let [a, b] = self.moves[self.index(cell)?];
+        (a != UNREACHED).then(|| cost_of(a, b))
     }
 
     /// Distance in metres (cost × resolution) to the cell itself, `None` if unreachable, not
@@ -475,12 +470,10 @@ impl DistanceField {
             (i + w - 1, true),
             (i + w + 1, true),
         ] {
-            let d = self.dist[j];
-            if !d.is_finite() {
+            let [a, b] = self.moves[j];
+            if a == UNREACHED {
                 continue;
             }
-            let b = self.diagonals[j];
-            let a = orthogonals(d, b);
             let c = if diagonal {
                 cost_of(a, b + 1)
             } else {
