@@ -8,7 +8,9 @@
 - Also shown, without a target: a 200 × 200 serpentine maze (the geodesic's worst case: the
   sweeps repeat once per turn of the longest path) and a 600 × 600 house.
 
-Exits 1 when a target is missed, unless --ignore-targets.
+Times are CPU time of this process (``time.process_time``): on a machine shared with other
+work, wall time mostly measures the others. Wall time is printed beside it. Exits 1 when a
+target is missed (on CPU time), unless --ignore-targets.
 """
 
 import os
@@ -42,16 +44,25 @@ def maze(n: int) -> np.ndarray:
     return g
 
 
+def timed(f):
+    """(CPU seconds, wall seconds) of one call of f."""
+    c, w = time.process_time(), time.perf_counter()
+    f()
+    return time.process_time() - c, time.perf_counter() - w
+
+
 def per_step_distances(ecdf, rng, steps=20000):
     work = [([rng.uniform(-4, 4) for _ in range(10)], [rng.uniform(0.3, 25) for _ in range(10)])
             for _ in range(steps)]
-    runs = []
-    for _ in range(5):
-        t = time.perf_counter()
+
+    def all_steps():
         for z, d in work:
             prune(ecdf, logits=z, distances=d, alpha=0.5)
-        runs.append((time.perf_counter() - t) / steps * 1e6)
-    return statistics.median(runs)
+
+    runs = [timed(all_steps) for _ in range(5)]
+    cpu = statistics.median(r[0] for r in runs) / steps * 1e6
+    wall = statistics.median(r[1] for r in runs) / steps * 1e6
+    return cpu, wall
 
 
 def per_step_grid(ecdf, rng, grid, reps):
@@ -62,10 +73,10 @@ def per_step_grid(ecdf, rng, grid, reps):
         agent = free[rng.randrange(len(free))].tolist()
         cells = [[rng.randrange(n), rng.randrange(n)] for _ in range(10)]
         z = [rng.uniform(-4, 4) for _ in range(10)]
-        t = time.perf_counter()
-        prune(ecdf, logits=z, cells=cells, occupancy=grid, agent=agent, resolution_m=0.1)
-        runs.append((time.perf_counter() - t) * 1e3)
-    return statistics.median(runs), max(runs)
+        runs.append(timed(lambda: prune(ecdf, logits=z, cells=cells, occupancy=grid, agent=agent,
+                                        resolution_m=0.1)))
+    cpu = [r[0] * 1e3 for r in runs]
+    return statistics.median(cpu), max(cpu), statistics.median(r[1] * 1e3 for r in runs)
 
 
 def main() -> int:
@@ -73,18 +84,20 @@ def main() -> int:
     rng = random.Random(9)
     ecdf = Ecdf([rng.uniform(0.0005, 0.999) ** 2 for _ in range(3600)])
     missed = []
-    us = per_step_distances(ecdf, rng)
-    print(f"prune, K = 10, N = 3,600, distances given: {us:.1f} µs per step (median of 5 x 20,000; target <= 50)")
+    us, wall = per_step_distances(ecdf, rng)
+    print(f"prune, K = 10, N = 3,600, distances given: {us:.1f} µs CPU per step "
+          f"(median of 5 x 20,000; wall {wall:.1f} µs; target <= 50)")
     if us > 50:
         missed.append("distances")
-    med, worst = per_step_grid(ecdf, rng, house(200), 20)
-    print(f"prune, 200 x 200 house grid, 10 cells: {med:.0f} ms median, {worst:.0f} ms max of 20 agents (target <= 200)")
-    if med > 200:
-        missed.append("grid")
-    med, worst = per_step_grid(ecdf, rng, maze(200), 3)
-    print(f"prune, 200 x 200 serpentine maze (worst case), 10 cells: {med:.0f} ms median, {worst:.0f} ms max of 3 (no target)")
-    med, worst = per_step_grid(ecdf, rng, house(600), 3)
-    print(f"prune, 600 x 600 house grid, 10 cells: {med:.0f} ms median, {worst:.0f} ms max of 3 (no target)")
+    for name, grid, reps, target in [("200 x 200 house grid", house(200), 20, 200),
+                                     ("200 x 200 serpentine maze (worst case)", maze(200), 3, None),
+                                     ("600 x 600 house grid", house(600), 3, None)]:
+        med, worst, wall = per_step_grid(ecdf, rng, grid, reps)
+        goal = f"target <= {target}" if target else "no target"
+        print(f"prune, {name}, 10 cells: {med:.0f} ms CPU median, {worst:.0f} ms max of {reps} "
+              f"agents (wall {wall:.0f} ms median; {goal})")
+        if target and med > target:
+            missed.append(name)
     if missed and not ignore:
         print(f"targets missed: {', '.join(missed)}", file=sys.stderr)
         return 1
