@@ -181,7 +181,7 @@ pub(super) fn check_episode(
 /// The geodesic distance the import stores for a frontier at `cell`: the core's, the same
 /// function `prune` uses, so both follow SPEC section 1 by construction.
 pub(super) fn frontier_distance(field: &DistanceField, cell: [usize; 2]) -> Option<f64> {
-    field.distance_m_signed(cell[0] as i64, cell[1] as i64)
+    field.frontier_distance_m_signed(cell[0] as i64, cell[1] as i64)
 }
 
 /// Fills in the computed distances of a step from its grid.
