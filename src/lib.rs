@@ -19,6 +19,10 @@ pub mod eval_report;
 pub mod export;
 /// Image decoding, thumbnails and map rendering.
 pub mod images;
+/// Run folder → staged images, thumbnails, maps, distances → one store transaction.
+pub mod ingest;
+/// Tool name and version, the clock and RFC 3339 formatting (injectable for reproducible outputs).
+pub mod provenance;
 /// The `prune` line protocol (SPEC section 4).
 pub mod prune_line;
 /// The run folder format (SPEC section 2): types and validation.

@@ -6,6 +6,7 @@
 
 use crate::demo::{DemoOptions, write_demo_with};
 use crate::images::{THUMB_MAX, THUMB_QUALITY};
+use crate::ingest;
 use crate::store::{DataDir, Store, synth};
 use anyhow::Context;
 use image::ImageEncoder;
@@ -92,7 +93,7 @@ async fn bench(tmp: &Path, episodes: u32) -> anyhow::Result<()> {
     let data = DataDir::new(tmp.join("data"));
     let store = Store::open(&data).await?;
     let t = Instant::now();
-    let s = store.import_run(&run, false).await?;
+    let s = ingest::import_run(&store, &run, &ingest::Options::default()).await?;
     let import_t = t.elapsed();
 
     let f3 = files.clone();

@@ -114,7 +114,7 @@ pub async fn prepare_demo(store: &Store) -> anyhow::Result<()> {
         .await
         .context("demo generator panicked")??;
     }
-    let summary = store.import_run(&run, true).await?;
+    let summary = crate::ingest::import_run(store, &run, &super::import::options()).await?;
     eprintln!(
         "demo dataset: {} episodes, {} steps, {} frontiers imported from {}",
         summary.episodes_new + summary.episodes_unchanged,

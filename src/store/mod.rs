@@ -261,15 +261,6 @@ impl Store {
         Ok(n == 0)
     }
 
-    /// Imports a run folder (see [`import::import_run`]).
-    pub async fn import_run(
-        &self,
-        run: &Path,
-        progress: bool,
-    ) -> anyhow::Result<import::ImportSummary> {
-        import::import_run(self.pool(), self.data(), run, progress).await
-    }
-
     /// Every step with its frontiers, labels and adjudications (see [`dataset::load`]).
     pub async fn load_dataset(&self) -> anyhow::Result<Vec<crate::calib::labelled::StepRecord>> {
         dataset::load(self.pool()).await

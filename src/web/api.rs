@@ -7,13 +7,14 @@ use super::auth::{Annotator, Api, SignedIn};
 use super::error::{AppError, AppJson};
 use crate::calib::holm::Alpha;
 use crate::calib::policy::Label;
-use crate::prune_line::{ImageAccess, Scratch, answer, parse_step};
+use crate::prune_line::{FieldError, ImageAccess, Scratch, answer, parse_step};
 use crate::store::annotate::{Counts, SaveRequest, Source};
 use axum::Router;
 use axum::extract::{Path, Query, State};
+use axum::http::header;
+use axum::response::{IntoResponse, Response};
 use axum::routing::{get, post, put};
 use serde::{Deserialize, Serialize};
-use serde_json::Value;
 use std::collections::BTreeMap;
 
 /// Routes of this area (nested under `/api`).
@@ -178,7 +179,7 @@ async fn prune(
     _: SignedIn<Api>,
     Query(q): Query<AlphaQuery>,
     body: String,
-) -> Result<AppJson<Value>, AppError> {
+) -> Result<Response, AppError> {
     let raw = q
         .alpha
         .ok_or_else(|| AppError::BadRequest("missing query parameter alpha".into()))?;
@@ -187,26 +188,34 @@ async fn prune(
         .ok()
         .and_then(|a| Alpha::new(a).ok())
         .ok_or_else(|| AppError::BadRequest(format!("alpha must be in (0, 1], got {raw:?}")))?;
-    let ecdf = state.ecdf().ok_or(AppError::Unavailable(
-        "this server has no ECDF: start it with `ptp-calib serve --ecdf FILE`",
-    ))?;
-    let step = parse_step(&body).map_err(|e| AppError::Unprocessable {
-        field: e.field.clone(),
-        message: e.message.clone(),
-    })?;
-    let mut scratch = Scratch::default();
-    let out = answer(
-        ecdf,
-        alpha,
-        state.on_empty(),
-        &step,
-        ImageAccess::Refused,
-        &mut scratch,
-        |o| serde_json::to_value(o),
-    )
-    .map_err(|e| AppError::Unprocessable {
-        field: e.field.clone(),
-        message: e.message.clone(),
-    })?;
-    Ok(AppJson(out.map_err(anyhow::Error::from)?))
+    if state.ecdf().is_none() {
+        return Err(AppError::Unavailable(
+            "this server has no ECDF: start it with `ptp-calib serve --ecdf FILE`",
+        ));
+    }
+    // Parsing, the geodesic search and Holm are CPU work: off the async workers. The answer is
+    // written as text (the echoed `step` is never re-parsed into a value).
+    let text = tokio::task::spawn_blocking(move || {
+        let ecdf = state.ecdf().expect("checked above");
+        let unprocessable = |e: FieldError| AppError::Unprocessable {
+            field: e.field,
+            message: e.message,
+        };
+        let step = parse_step(&body).map_err(unprocessable)?;
+        let mut scratch = Scratch::default();
+        answer(
+            ecdf,
+            alpha,
+            state.on_empty(),
+            &step,
+            ImageAccess::Refused,
+            &mut scratch,
+            |o| serde_json::to_string(o),
+        )
+        .map_err(unprocessable)?
+        .map_err(|e| AppError::Internal(e.into()))
+    })
+    .await
+    .map_err(|e| AppError::Internal(e.into()))??;
+    Ok(([(header::CONTENT_TYPE, "application/json")], text).into_response())
 }

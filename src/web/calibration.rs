@@ -123,11 +123,7 @@ pub fn valid_export_name(name: &str) -> bool {
 }
 
 fn default_name(policy: Policy) -> String {
-    let t = humantime::format_rfc3339_seconds(std::time::SystemTime::now()).to_string();
-    let stamp: String = t
-        .chars()
-        .filter(|c| c.is_ascii_digit() || *c == 'T')
-        .collect();
+    let stamp = crate::provenance::compact_utc(crate::provenance::now_ms());
     format!("{}-{stamp}", policy.as_str())
 }
 

@@ -39,6 +39,12 @@ pub enum AppError {
         /// What is wrong.
         message: String,
     },
+    /// 413: the request body is over the server's limit.
+    #[error("request body larger than {limit} bytes")]
+    TooLarge {
+        /// The limit, in bytes.
+        limit: usize,
+    },
     /// 503.
     #[error("{0}")]
     Unavailable(&'static str),
@@ -104,8 +110,14 @@ impl From<AdjudicationError> for AppError {
 }
 
 impl From<JsonRejection> for AppError {
-    /// A body that is not the JSON the route takes: 422 naming the body.
+    /// A body over the server's limit: 413; any other body that is not the JSON the route
+    /// takes: 422 naming the body.
     fn from(e: JsonRejection) -> Self {
+        if e.status() == StatusCode::PAYLOAD_TOO_LARGE {
+            return AppError::TooLarge {
+                limit: super::BODY_LIMIT,
+            };
+        }
         AppError::Unprocessable {
             field: "body".into(),
             message: e.body_text(),
@@ -158,6 +170,7 @@ impl AppError {
             AppError::NotFound => StatusCode::NOT_FOUND,
             AppError::Conflict(_) => StatusCode::CONFLICT,
             AppError::Unprocessable { .. } => StatusCode::UNPROCESSABLE_ENTITY,
+            AppError::TooLarge { .. } => StatusCode::PAYLOAD_TOO_LARGE,
             AppError::Unavailable(_) => StatusCode::SERVICE_UNAVAILABLE,
             AppError::Internal(_) => StatusCode::INTERNAL_SERVER_ERROR,
         }

@@ -58,6 +58,14 @@ pub async fn signed_in(store: &Store, name: &str, role: Role) -> (i64, String, S
     )
 }
 
+/// `img` encoded as `format` (PNG, JPEG) in memory.
+pub fn encoded(img: &image::RgbImage, format: image::ImageFormat) -> Vec<u8> {
+    let mut out = Vec::new();
+    img.write_to(&mut std::io::Cursor::new(&mut out), format)
+        .unwrap();
+    out
+}
+
 /// The `ptp-calib` binary built for this test run.
 pub fn bin() -> PathBuf {
     PathBuf::from(env!("CARGO_BIN_EXE_ptp-calib"))

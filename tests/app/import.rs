@@ -1,30 +1,26 @@
 //! `import` and `status`: a good run, the corpus of broken runs (each refused with its error
 //! text, nothing written), re-import, changed content, and the CLI surface.
 
-use crate::helpers::{TestData, bin, fresh_data};
+use crate::helpers::{TestData, bin, encoded, fresh_data};
 use ptp_calib::images::render::{MARKER_RING, count_blobs};
+use ptp_calib::ingest::{Options, import_run};
 use ptp_calib::run_format::RunErrors;
 use ptp_calib::store::status::Status;
 use serde_json::{Value, json};
 use std::path::{Path, PathBuf};
 
 fn png_rgb(w: u32, h: u32, c: [u8; 3]) -> Vec<u8> {
-    let img = image::RgbImage::from_pixel(w, h, image::Rgb(c));
-    let mut out = Vec::new();
-    img.write_to(&mut std::io::Cursor::new(&mut out), image::ImageFormat::Png)
-        .unwrap();
-    out
+    encoded(
+        &image::RgbImage::from_pixel(w, h, image::Rgb(c)),
+        image::ImageFormat::Png,
+    )
 }
 
 fn jpeg_rgb(w: u32, h: u32, c: [u8; 3]) -> Vec<u8> {
-    let img = image::RgbImage::from_pixel(w, h, image::Rgb(c));
-    let mut out = Vec::new();
-    img.write_to(
-        &mut std::io::Cursor::new(&mut out),
+    encoded(
+        &image::RgbImage::from_pixel(w, h, image::Rgb(c)),
         image::ImageFormat::Jpeg,
     )
-    .unwrap();
-    out
 }
 
 const ROWS: [&str; 5] = ["......", "......", ".####.", "......", "??????"];
@@ -150,9 +146,7 @@ fn count_files(dir: &Path) -> usize {
 }
 
 async fn problems(t: &TestData, run: &Path) -> Vec<String> {
-    let err = t
-        .store
-        .import_run(run, false)
+    let err = import_run(&t.store, run, &Options::default())
         .await
         .expect_err("the run must be refused");
     let errs = err
@@ -166,7 +160,9 @@ async fn good_run_is_imported_with_scores_distances_and_maps() {
     let t = fresh_data().await;
     let ep = episode("ep1");
     let run = write_run(&t.dir.path().join("run-a"), &run_json(), &[("ep1", &ep)]);
-    let s = t.store.import_run(&run, false).await.unwrap();
+    let s = import_run(&t.store, &run, &Options::default())
+        .await
+        .unwrap();
     assert_eq!(
         (s.episodes_new, s.episodes_unchanged, s.steps, s.frontiers),
         (1, 0, 2, 5)
@@ -222,10 +218,10 @@ async fn good_run_is_imported_with_scores_distances_and_maps() {
         .unwrap();
     for (sha, thumb) in &imgs {
         let bytes = std::fs::read(t.data.image_path(sha)).unwrap();
-        assert_eq!(&ptp_calib::store::import::sha256_hex(&bytes), sha);
+        assert_eq!(&ptp_calib::ingest::sha256_hex(&bytes), sha);
         if let Some(th) = thumb {
             let tb = std::fs::read(t.data.thumb_path(sha)).unwrap();
-            assert_eq!(&ptp_calib::store::import::sha256_hex(&tb), th);
+            assert_eq!(&ptp_calib::ingest::sha256_hex(&tb), th);
             let ti = image::load_from_memory(&tb).unwrap();
             assert!(ti.width().max(ti.height()) <= 384);
         }
@@ -295,6 +291,29 @@ fn corpus() -> Vec<(&'static str, Mutation, &'static str)> {
                 std::fs::remove_file(d.join("run.json")).unwrap();
             }),
             "run.json: is missing; a run folder holds run.json and episodes/<episode_id>/episode.json",
+        ),
+        (
+            "run.json is a link leaving the run",
+            case(|d, run, _| {
+                let outside = d.parent().unwrap().join("outside-run.json");
+                std::fs::write(&outside, run.to_string()).unwrap();
+                std::fs::remove_file(d.join("run.json")).unwrap();
+                std::os::unix::fs::symlink(&outside, d.join("run.json")).unwrap();
+                *run = Value::Null;
+            }),
+            "run.json: leads outside the run folder through a link",
+        ),
+        (
+            "episode.json is a link leaving the run",
+            case(|d, _, ep| {
+                let outside = d.parent().unwrap().join("outside-episode.json");
+                std::fs::write(&outside, ep.to_string()).unwrap();
+                let inside = ep_dir(d).join("episode.json");
+                std::fs::remove_file(&inside).unwrap();
+                std::os::unix::fs::symlink(&outside, &inside).unwrap();
+                *ep = Value::Null;
+            }),
+            "episodes/ep1/episode.json: leads outside the run folder through a link",
         ),
         (
             "wrong format",
@@ -466,6 +485,62 @@ fn corpus() -> Vec<(&'static str, Mutation, &'static str)> {
             case(|_, _, ep| set(ep, "/steps/0/frontiers", json!([]))),
             "episodes/ep1/episode.json: steps[0].frontiers: must hold at least one frontier",
         ),
+        // The schema's constraints not covered above (migrations/: each CHECK, NOT NULL and
+        // UNIQUE an import writes; duplicate steps and ids, logit/confidence above): refused by
+        // the reader with the field named, never as a database error.
+        (
+            "frontiers.score CHECK (score > 0 AND score <= 1)",
+            case(|_, _, ep| set(ep, "/steps/1/frontiers/1/confidence", json!(0))),
+            "episodes/ep1/episode.json: steps[1].frontiers[1].confidence: must be in (0, 1], got 0",
+        ),
+        (
+            "steps.step CHECK (step >= 0)",
+            case(|_, _, ep| set(ep, "/steps/1/step", json!(-1))),
+            "episodes/ep1/episode.json: steps[1].step: must be an integer >= 0, got -1",
+        ),
+        (
+            "frontiers.letter NOT NULL",
+            case(|_, _, ep| remove(ep, "/steps/1/frontiers/2/id")),
+            "episodes/ep1/episode.json: steps[1].frontiers[2].id: is required",
+        ),
+        (
+            "frontiers.image_sha256 NOT NULL",
+            case(|_, _, ep| remove(ep, "/steps/1/frontiers/2/image")),
+            "episodes/ep1/episode.json: steps[1].frontiers[2].image: is required",
+        ),
+        (
+            "episodes.question NOT NULL",
+            case(|_, _, ep| remove(ep, "/question")),
+            "episodes/ep1/episode.json: question: is required",
+        ),
+        (
+            "key of the wrong type",
+            case(|_, _, ep| set(ep, "/steps/0/frontiers/1/key", json!([7]))),
+            "episodes/ep1/episode.json: steps[0].frontiers[1].key: must be a string or an integer, got an array",
+        ),
+        (
+            "fractional key",
+            case(|_, _, ep| set(ep, "/steps/0/frontiers/1/key", json!(7.5))),
+            "episodes/ep1/episode.json: steps[0].frontiers[1].key: must be a string or a 64-bit integer, got 7.5",
+        ),
+        (
+            "key used twice in a step",
+            case(|_, _, ep| {
+                set(ep, "/steps/1/frontiers/0/key", json!("f7"));
+                set(ep, "/steps/1/frontiers/2/key", json!("f7"));
+            }),
+            "episodes/ep1/episode.json: steps[1].frontiers[2].key: \"f7\" is used twice in this step (also at frontiers[0])",
+        ),
+        (
+            "chosen names no frontier of the step",
+            case(|_, _, ep| set(ep, "/steps/0/chosen", json!("C"))),
+            "episodes/ep1/episode.json: steps[0].chosen: \"C\" is not the id of a frontier of this step",
+        ),
+        (
+            "chosen of the wrong type",
+            case(|_, _, ep| set(ep, "/steps/1/chosen", json!(1))),
+            "episodes/ep1/episode.json: steps[1].chosen: must be the id of a frontier of this step or null, got a number",
+        ),
     ]
 }
 
@@ -479,7 +554,9 @@ async fn broken_runs_are_refused_with_their_error_and_nothing_written() {
         &run_json(),
         &[("other-ep", &other)],
     );
-    t.store.import_run(&seed, false).await.unwrap();
+    import_run(&t.store, &seed, &Options::default())
+        .await
+        .unwrap();
     let before: Status = t.store.status(2).await.unwrap();
     let images_before = count_files(&t.data.root().join("images"));
     let thumbs_before = count_files(&t.data.root().join("thumbs"));
@@ -491,6 +568,10 @@ async fn broken_runs_are_refused_with_their_error_and_nothing_written() {
         assert!(
             found.iter().any(|p| p.contains(expected)),
             "{name}: expected {expected:?} among {found:#?}"
+        );
+        assert!(
+            found.iter().all(|p| !p.contains("constraint")),
+            "{name}: {found:#?}"
         );
         assert_eq!(
             t.store.status(2).await.unwrap(),
@@ -554,7 +635,9 @@ async fn importing_twice_changes_nothing() {
         &run_json(),
         &[("ep1", &a), ("ep2", &b)],
     );
-    let first = t.store.import_run(&run, false).await.unwrap();
+    let first = import_run(&t.store, &run, &Options::default())
+        .await
+        .unwrap();
     assert_eq!(first.episodes_new, 2);
     let st1 = t.store.status(2).await.unwrap();
     let files1 = count_files(&t.data.root().join("images"));
@@ -562,7 +645,9 @@ async fn importing_twice_changes_nothing() {
     let pretty = std::fs::read_to_string(run.join("episodes/ep1/episode.json")).unwrap();
     let v: Value = serde_json::from_str(&pretty).unwrap();
     std::fs::write(run.join("episodes/ep1/episode.json"), v.to_string()).unwrap();
-    let second = t.store.import_run(&run, false).await.unwrap();
+    let second = import_run(&t.store, &run, &Options::default())
+        .await
+        .unwrap();
     assert_eq!(
         (
             second.episodes_new,
@@ -581,14 +666,18 @@ async fn importing_twice_changes_nothing() {
         &run_json(),
         &[("ep1", &a), ("ep2", &b)],
     );
-    let again = t.store.import_run(&copy, false).await.unwrap();
+    let again = import_run(&t.store, &copy, &Options::default())
+        .await
+        .unwrap();
     assert_eq!((again.episodes_new, again.episodes_unchanged), (0, 2));
     assert_eq!(t.store.status(2).await.unwrap(), st1);
 
     // Adding an episode to the run imports just that one.
     let c = episode("ep3");
     write_run(&run, &run_json(), &[("ep3", &c)]);
-    let third = t.store.import_run(&run, false).await.unwrap();
+    let third = import_run(&t.store, &run, &Options::default())
+        .await
+        .unwrap();
     assert_eq!((third.episodes_new, third.episodes_unchanged), (1, 2));
     let st3 = t.store.status(2).await.unwrap();
     assert_eq!((st3.runs, st3.episodes, st3.steps), (1, 3, 6));
@@ -599,7 +688,9 @@ async fn a_changed_episode_is_refused_with_what_differs() {
     let t = fresh_data().await;
     let a = episode("ep1");
     let run = write_run(&t.dir.path().join("changed"), &run_json(), &[("ep1", &a)]);
-    t.store.import_run(&run, false).await.unwrap();
+    import_run(&t.store, &run, &Options::default())
+        .await
+        .unwrap();
     let before = t.store.status(2).await.unwrap();
     let images_before = count_files(&t.data.root().join("images"));
 
@@ -730,7 +821,9 @@ async fn status_counts_done_partial_and_untouched_steps() {
     let t = fresh_data().await;
     let a = episode("ep1");
     let run = write_run(&t.dir.path().join("st"), &run_json(), &[("ep1", &a)]);
-    t.store.import_run(&run, false).await.unwrap();
+    import_run(&t.store, &run, &Options::default())
+        .await
+        .unwrap();
     for (name, role) in [
         ("ana", "annotator"),
         ("ben", "annotator"),
@@ -762,4 +855,512 @@ async fn status_counts_done_partial_and_untouched_steps() {
         (st1.steps_done, st1.steps_partial, st1.steps_untouched),
         (2, 0, 0)
     );
+}
+
+// ---------------------------------------------------------------------------------------------
+// Identity and behaviour fields (SPEC section 2): `key` per frontier, `chosen` per step.
+
+/// `episode(id)` with keys (an integer, a string, none) and `chosen` (a letter, null).
+fn episode_with_identity(id: &str) -> Value {
+    let mut ep = episode(id);
+    set(&mut ep, "/steps/0/frontiers/0/key", json!(7));
+    set(&mut ep, "/steps/0/frontiers/1/key", json!("7"));
+    set(&mut ep, "/steps/0/chosen", json!("B"));
+    set(&mut ep, "/steps/1/frontiers/0/key", json!(7));
+    set(&mut ep, "/steps/1/chosen", Value::Null);
+    ep
+}
+
+/// Per step: (step, chosen_logged, chosen, the frontiers' key_json in order).
+async fn identity_rows(
+    t: &TestData,
+    episode_id: &str,
+) -> Vec<(i64, bool, Option<String>, Vec<Option<String>>)> {
+    let steps: Vec<(i64, i64, bool, Option<String>)> = t
+        .store
+        .raw_rows(
+            "SELECT s.id, s.step, s.chosen_logged, s.chosen FROM steps s
+           JOIN episodes e ON e.id = s.episode_id WHERE e.episode_id = ? ORDER BY s.step",
+            (episode_id,),
+        )
+        .await
+        .unwrap();
+    let mut out = Vec::new();
+    for (id, step, logged, chosen) in steps {
+        let keys: Vec<Option<String>> = t
+            .store
+            .raw_column(
+                "SELECT key_json FROM frontiers WHERE step_id = ? ORDER BY position",
+                (id,),
+            )
+            .await
+            .unwrap();
+        out.push((step, logged, chosen, keys));
+    }
+    out
+}
+
+#[tokio::test]
+async fn keys_and_chosen_are_stored_and_a_change_of_either_is_refused() {
+    let t = fresh_data().await;
+    let ep = episode_with_identity("ep1");
+    let run = write_run(&t.dir.path().join("identity"), &run_json(), &[("ep1", &ep)]);
+    let s = import_run(&t.store, &run, &Options::default())
+        .await
+        .unwrap();
+    assert_eq!((s.episodes_new, s.episodes_identity_recorded), (1, 0));
+    let some = |s: &str| Some(s.to_string());
+    assert_eq!(
+        identity_rows(&t, "ep1").await,
+        [
+            (0, true, some("B"), vec![some("7"), some("\"7\"")]),
+            (1, true, None, vec![some("7"), None, None]),
+        ]
+    );
+    // Same content again: a no-op.
+    let again = import_run(&t.store, &run, &Options::default())
+        .await
+        .unwrap();
+    assert_eq!(
+        (
+            again.episodes_new,
+            again.episodes_unchanged,
+            again.episodes_identity_recorded
+        ),
+        (0, 1, 0)
+    );
+
+    let before = t.store.status(2).await.unwrap();
+    for (pointer, value, expected) in [
+        (
+            "/steps/0/frontiers/0/key",
+            json!(8),
+            "step 0 frontier A key: was 7, now 8",
+        ),
+        (
+            "/steps/1/frontiers/1/key",
+            json!(3),
+            "step 1 frontier B key: was absent, now 3",
+        ),
+        (
+            "/steps/0/chosen",
+            json!("A"),
+            "step 0 chosen: was \"B\", now \"A\"",
+        ),
+        (
+            "/steps/1/chosen",
+            json!("C"),
+            "step 1 chosen: was null, now \"C\"",
+        ),
+    ] {
+        let mut changed = episode_with_identity("ep1");
+        set(&mut changed, pointer, value);
+        std::fs::write(run.join("episodes/ep1/episode.json"), changed.to_string()).unwrap();
+        let found = problems(&t, &run).await;
+        assert_eq!(found.len(), 1, "{found:#?}");
+        assert!(
+            found[0].contains("was imported before with different content"),
+            "{}",
+            found[0]
+        );
+        assert!(found[0].contains(expected), "{pointer}: {}", found[0]);
+    }
+    // Dropping the fields is a change too.
+    let mut dropped = episode_with_identity("ep1");
+    remove(&mut dropped, "/steps/0/chosen");
+    std::fs::write(run.join("episodes/ep1/episode.json"), dropped.to_string()).unwrap();
+    let found = problems(&t, &run).await;
+    assert!(
+        found[0].contains("step 0 chosen: was \"B\", now absent"),
+        "{}",
+        found[0]
+    );
+    assert_eq!(t.store.status(2).await.unwrap(), before);
+    assert_eq!(identity_rows(&t, "ep1").await[0].2.as_deref(), Some("B"));
+}
+
+#[tokio::test]
+async fn runs_imported_before_keys_were_read_stay_a_no_op_and_gain_their_keys() {
+    use ptp_calib::provenance::Clock;
+    let t = fresh_data().await;
+    // An import by an earlier build: before migration 0005, and the identity fields of the
+    // files were not read (here: not written). Its content hash is the one it had then.
+    let long_ago = Options {
+        clock: Clock::Fixed(1_600_000_000_000),
+        ..Options::default()
+    };
+    let plain = episode("ep1");
+    let run = write_run(
+        &t.dir.path().join("legacy"),
+        &run_json(),
+        &[("ep1", &plain)],
+    );
+    import_run(&t.store, &run, &long_ago).await.unwrap();
+    let st = t.store.status(2).await.unwrap();
+    let sha = |t: &TestData| {
+        let store = t.store.clone();
+        async move {
+            store
+                .raw_scalar::<String>(
+                    "SELECT content_sha256 FROM episodes WHERE episode_id = 'ep1'",
+                    (),
+                )
+                .await
+                .unwrap()
+        }
+    };
+    let legacy_sha = sha(&t).await;
+
+    // The same files again: nothing happens.
+    let s = import_run(&t.store, &run, &Options::default())
+        .await
+        .unwrap();
+    assert_eq!(
+        (
+            s.episodes_new,
+            s.episodes_unchanged,
+            s.episodes_identity_recorded
+        ),
+        (0, 1, 0)
+    );
+    assert_eq!(sha(&t).await, legacy_sha);
+
+    // The same run as logged with keys and chosen (which the earlier build ignored): not a
+    // change; the fields are recorded, nothing else moves.
+    let with = episode_with_identity("ep1");
+    std::fs::write(run.join("episodes/ep1/episode.json"), with.to_string()).unwrap();
+    let s = import_run(&t.store, &run, &Options::default())
+        .await
+        .unwrap();
+    assert_eq!(
+        (
+            s.episodes_new,
+            s.episodes_unchanged,
+            s.episodes_identity_recorded
+        ),
+        (0, 1, 1)
+    );
+    assert_eq!(t.store.status(2).await.unwrap(), st);
+    assert_eq!(identity_rows(&t, "ep1").await[0].2.as_deref(), Some("B"));
+    assert_ne!(sha(&t).await, legacy_sha);
+    // From now on the fields are content: the same again is a no-op, other keys are refused.
+    let s = import_run(&t.store, &run, &Options::default())
+        .await
+        .unwrap();
+    assert_eq!((s.episodes_unchanged, s.episodes_identity_recorded), (1, 0));
+    let mut other = episode_with_identity("ep1");
+    set(&mut other, "/steps/0/frontiers/0/key", json!(9));
+    std::fs::write(run.join("episodes/ep1/episode.json"), other.to_string()).unwrap();
+    assert!(problems(&t, &run).await[0].contains("step 0 frontier A key: was 7, now 9"));
+
+    // An episode imported by this build without the fields cannot gain them: that is a change.
+    let fresh = write_run(
+        &t.dir.path().join("recent"),
+        &run_json(),
+        &[("ep2", &episode("ep2"))],
+    );
+    import_run(&t.store, &fresh, &Options::default())
+        .await
+        .unwrap();
+    std::fs::write(
+        fresh.join("episodes/ep2/episode.json"),
+        episode_with_identity("ep2").to_string(),
+    )
+    .unwrap();
+    let found = problems(&t, &fresh).await;
+    assert!(
+        found[0].contains("step 0 chosen: was absent, now \"B\""),
+        "{}",
+        found[0]
+    );
+}
+
+// ---------------------------------------------------------------------------------------------
+// Distances: the core's geodesic, and rewriting them for runs imported before a rule changed.
+
+/// A grid with frontiers on a free cell, on unknown and occupied cells beside free space, on
+/// an unknown cell beside unknown space only, beside free space diagonally only, and on a free
+/// cell in a walled-off pocket.
+const BOUNDARY_ROWS: [&str; 4] = ["....#?", ".##.#?", "...?#.", "##?###"];
+const BOUNDARY_CELLS: [[usize; 2]; 6] = [[0, 3], [2, 3], [1, 1], [0, 5], [3, 2], [2, 5]];
+
+#[tokio::test]
+async fn import_and_prune_compute_the_same_distances_frontier_cells_on_the_boundary_included() {
+    let t = fresh_data().await;
+    let mut ep = episode("ep1");
+    let frontiers: Vec<Value> = BOUNDARY_CELLS
+        .iter()
+        .enumerate()
+        .map(|(i, c)| {
+            json!({"id": ((b'A' + i as u8) as char).to_string(), "image": "frontier/0_0.png",
+                   "cell": c, "logit": -(i as f64)})
+        })
+        .collect();
+    set(
+        &mut ep,
+        "/steps/1",
+        json!({"step": 1, "agent": [0, 0], "occupancy": {"rows": BOUNDARY_ROWS, "resolution_m": 0.25},
+               "frontiers": frontiers}),
+    );
+    let run = write_run(&t.dir.path().join("boundary"), &run_json(), &[("ep1", &ep)]);
+    import_run(&t.store, &run, &Options::default())
+        .await
+        .unwrap();
+    let stored: Vec<Option<f64>> = t
+        .store
+        .raw_column(
+            "SELECT f.distance_m FROM frontiers f JOIN steps s ON s.id = f.step_id
+          WHERE s.step = 1 ORDER BY f.position",
+            (),
+        )
+        .await
+        .unwrap();
+
+    let ecdf = t.dir.path().join("ecdf.json");
+    std::fs::write(
+        &ecdf,
+        r#"{"format":"ptp-ecdf","version":1,"n":2,"scores":[0.1,0.2],"source":{}}"#,
+    )
+    .unwrap();
+    let line = json!({"step": 1, "agent": [0, 0],
+        "occupancy": {"rows": BOUNDARY_ROWS, "resolution_m": 0.25},
+        "frontiers": BOUNDARY_CELLS.iter().enumerate()
+            .map(|(i, c)| json!({"id": format!("F{i}"), "cell": c, "logit": -(i as f64)}))
+            .collect::<Vec<_>>()});
+    let mut child = std::process::Command::new(bin())
+        .args(["prune", "--alpha", "0.5", "--ecdf"])
+        .arg(&ecdf)
+        .stdin(std::process::Stdio::piped())
+        .stdout(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    use std::io::Write;
+    writeln!(child.stdin.take().unwrap(), "{line}").unwrap();
+    let out = child.wait_with_output().unwrap();
+    assert!(out.status.success());
+    let answer: Value = serde_json::from_slice(&out.stdout).unwrap();
+    let pruned: Vec<Option<f64>> = answer["distances"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(Value::as_f64)
+        .collect();
+    assert_eq!(stored.len(), BOUNDARY_CELLS.len());
+    for (i, (a, b)) in stored.iter().zip(&pruned).enumerate() {
+        match (a, b) {
+            (Some(a), Some(b)) => assert!((a - b).abs() < 1e-12, "frontier {i}: {a} vs {b}"),
+            _ => assert_eq!(a, b, "frontier {i}: import {a:?}, prune {b:?}"),
+        }
+    }
+    // A free cell three steps along the top row: 0.75 m; the walled-off pocket: unreachable.
+    assert!((stored[0].unwrap() - 0.75).abs() < 1e-12, "{stored:?}");
+    assert_eq!(stored[5], None);
+}
+
+#[tokio::test]
+async fn recompute_distances_rewrites_computed_distances_only_and_keeps_every_label() {
+    let t = fresh_data().await;
+    let run = write_run(
+        &t.dir.path().join("recompute"),
+        &run_json(),
+        &[("ep1", &episode("ep1"))],
+    );
+    import_run(&t.store, &run, &Options::default())
+        .await
+        .unwrap();
+    type Row = (i64, Option<f64>, Option<String>);
+    let distances = || async {
+        t.store
+            .raw_rows::<Row>(
+                "SELECT id, distance_m, distance_source FROM frontiers ORDER BY id",
+                (),
+            )
+            .await
+            .unwrap()
+    };
+    let right = distances().await;
+    // Labels of an annotator, which no distance rewrite may touch.
+    let ana = t
+        .store
+        .create_account("ana", ptp_calib::store::Role::Annotator)
+        .await
+        .unwrap();
+    let ana = t.store.account_by_token(&ana).await.unwrap().unwrap().id;
+    t.store
+        .raw_execute(
+            "INSERT INTO labels (frontier_id, annotator_id, label, updated_at_ms)
+         SELECT id, ?, 'bad', 1 FROM frontiers",
+            (ana,),
+        )
+        .await
+        .unwrap();
+    // As if an earlier rule had stored other distances.
+    t.store.raw_execute("UPDATE frontiers SET distance_m = 99 WHERE distance_source = 'computed' AND distance_m IS NOT NULL", ()).await
+    .unwrap();
+    let stale = distances().await;
+    let labels = |store: ptp_calib::store::Store| async move {
+        store
+            .raw_rows::<(i64, i64, String)>(
+                "SELECT frontier_id, annotator_id, label FROM labels ORDER BY frontier_id",
+                (),
+            )
+            .await
+            .unwrap()
+    };
+    let labels_before = labels(t.store.clone()).await;
+    let data = t.data.root().to_path_buf();
+
+    // A plain re-import is a no-op: stored distances stay as they are.
+    let (code, out, err) = cli(&data, &["import", run.to_str().unwrap(), "--json"]);
+    assert_eq!(code, 0, "{err}");
+    let v: Value = serde_json::from_str(&out).unwrap();
+    assert_eq!(
+        (
+            v["episodes_unchanged"].as_u64(),
+            v["distances_recomputed"].as_u64()
+        ),
+        (Some(1), Some(0))
+    );
+    assert_eq!(distances().await, stale);
+
+    // --recompute-distances rewrites the computed ones, the logged one stays.
+    let (code, out, err) = cli(
+        &data,
+        &[
+            "import",
+            run.to_str().unwrap(),
+            "--recompute-distances",
+            "--json",
+        ],
+    );
+    assert_eq!(code, 0, "{err}");
+    let v: Value = serde_json::from_str(&out).unwrap();
+    assert_eq!(v["distances_recomputed"], 3, "{v}");
+    assert_eq!(v["episodes_new"], 0);
+    assert_eq!(distances().await, right);
+    assert!(
+        right
+            .iter()
+            .any(|r| r.2.as_deref() == Some("logged") && r.1 == Some(3.4))
+    );
+    assert_eq!(labels(t.store.clone()).await, labels_before);
+    let (code, out, _) = cli(
+        &data,
+        &[
+            "import",
+            run.to_str().unwrap(),
+            "--recompute-distances",
+            "--json",
+        ],
+    );
+    assert_eq!(code, 0);
+    let v: Value = serde_json::from_str(&out).unwrap();
+    assert_eq!(v["distances_recomputed"], 0, "{v}");
+}
+
+// ---------------------------------------------------------------------------------------------
+// The schema's constraints: every value that would break one is refused by the reader, naming
+// its field; no raw database error reaches a user of `import`.
+
+#[test]
+fn sentinel_logits_import_with_the_smallest_positive_score() {
+    let tmp = tempfile::tempdir().unwrap();
+    let data = tmp.path().join("data");
+    let mut ep = episode("ep1");
+    set(&mut ep, "/steps/0/frontiers/0/logit", json!(0));
+    set(&mut ep, "/steps/0/frontiers/1/logit", json!(-1000));
+    // A confidence so small that c / max c is subnormal is clamped the same way.
+    set(&mut ep, "/steps/1/frontiers/2/confidence", json!(1e-320));
+    let run = write_run(&tmp.path().join("sentinel"), &run_json(), &[("ep1", &ep)]);
+    let (code, out, err) = cli(&data, &["import", run.to_str().unwrap(), "--json"]);
+    assert_eq!(code, 0, "{err}");
+    assert!(!err.contains("constraint"), "{err}");
+    let v: Value = serde_json::from_str(&out).unwrap();
+    assert_eq!(v["frontiers"], 5);
+    let scores: Vec<f64> = tokio::runtime::Runtime::new().unwrap().block_on(async {
+        let store = ptp_calib::store::Store::open(&ptp_calib::store::DataDir::new(&data))
+            .await
+            .unwrap();
+        store
+            .raw_column(
+                "SELECT f.score FROM frontiers f JOIN steps s ON s.id = f.step_id ORDER BY s.step, f.position",
+                (),
+            )
+            .await
+        .unwrap()
+    });
+    assert_eq!(
+        scores,
+        [1.0, f64::MIN_POSITIVE, 1.0, 0.5, f64::MIN_POSITIVE],
+        "logits 0 and -1000, then confidences 0.6, 0.3, 1e-320"
+    );
+}
+
+#[tokio::test]
+async fn concurrent_imports_of_one_run_take_turns_and_lose_no_file() {
+    // Without the import lock two imports raced for runs.name / episodes.episode_id (a raw
+    // UNIQUE error) and the loser removed image files the winner's rows pointed to.
+    let t = fresh_data().await;
+    let run = write_run(
+        &t.dir.path().join("race"),
+        &run_json(),
+        &[("ep1", &episode("ep1")), ("ep2", &episode("ep2"))],
+    );
+    let o = Options::default();
+    let go = || import_run(&t.store, &run, &o);
+    let (a, b, c, d) = tokio::join!(go(), go(), go(), go());
+    let mut news = Vec::new();
+    for r in [a, b, c, d] {
+        let s = r.unwrap_or_else(|e| panic!("{e:#}"));
+        news.push((s.episodes_new, s.episodes_unchanged));
+    }
+    news.sort();
+    assert_eq!(news, [(0, 2), (0, 2), (0, 2), (2, 0)]);
+    let st = t.store.status(2).await.unwrap();
+    assert_eq!((st.runs, st.episodes, st.steps), (1, 2, 4));
+    let (code, out, err) = cli(t.data.root(), &["check"]);
+    assert_eq!(code, 0, "{out}{err}");
+}
+
+#[tokio::test]
+async fn a_unique_violation_at_write_is_reported_in_words() {
+    // What is left if two writers still meet (e.g. an import lock the file system does not
+    // honour): the second write of one run is refused in words, never as a database error.
+    use ptp_calib::store::import::{ImportWrite, RunRow, write};
+    let t = fresh_data().await;
+    let run = RunRow {
+        name: "twice".into(),
+        source: None,
+        dataset: None,
+        notes: None,
+        run_json_sha256: "x".into(),
+    };
+    let episodes = [(
+        ptp_calib::store::import::EpisodeRecord {
+            episode_id: "e".into(),
+            scene_id: None,
+            question: "q".into(),
+            answer: None,
+            category: None,
+            steps: vec![],
+        },
+        "sha".to_string(),
+    )];
+    let w = ImportWrite {
+        run: &run,
+        existing_run: None,
+        imported_at_ms: 1,
+        images: &[],
+        episodes: &episodes,
+        identities: &[],
+        distances: &[],
+    };
+    write(&t.store, &w).await.unwrap();
+    let e = write(&t.store, &w).await.unwrap_err();
+    let text = format!("{e:#}");
+    assert!(
+        text.contains("another import stored run \"twice\""),
+        "{text}"
+    );
+    assert!(!text.contains("constraint"), "{text}");
 }

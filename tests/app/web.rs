@@ -511,6 +511,62 @@ async fn step_page_and_api_are_blind() {
     assert_eq!(html.matches(" checked").count(), 2);
 }
 
+/// What an annotator can reach about `step`: the step page, its API answer, `/api/next` and
+/// `/mine`.
+async fn annotator_views(app: &App, u: &User, step: i64) -> Vec<String> {
+    let mut out = Vec::new();
+    for path in [format!("/steps/{step}"), "/mine".to_string()] {
+        let (s, body) = app.page(&path, u).await;
+        assert_eq!(s, StatusCode::OK, "{path}");
+        out.push(body);
+    }
+    for path in [format!("/api/steps/{step}"), "/api/next".to_string()] {
+        let (s, v) = app.api("GET", &path, u, None).await;
+        assert_eq!(s, StatusCode::OK, "{path}");
+        out.push(v.to_string());
+    }
+    out
+}
+
+#[tokio::test]
+async fn the_agents_choice_and_frontier_keys_never_reach_an_annotator() {
+    let app = app_with(3, 2, None).await;
+    let ana = app.user("ana", Role::Annotator).await;
+    let step = app.next(&ana).await.unwrap();
+    let set_identity = |chosen: &'static str, key: &'static str| {
+        let store = app.t.store.clone();
+        async move {
+            store
+                .raw_execute("UPDATE steps SET chosen_logged = 1, chosen = ?", (chosen,))
+                .await
+                .unwrap();
+            store
+                .raw_execute(
+                    "UPDATE frontiers SET key_json = json_quote(? || '-' || position)",
+                    (key,),
+                )
+                .await
+                .unwrap();
+        }
+    };
+    set_identity("B", "KEY-walrus").await;
+    let first = annotator_views(&app, &ana, step).await;
+    for text in &first {
+        for secret in ["KEY-walrus", "chosen", "key_json"] {
+            assert!(!text.contains(secret), "leaks {secret}: {text}");
+        }
+    }
+    // On values: another pick and other keys change nothing an annotator receives.
+    set_identity("C", "KEY-narwhal").await;
+    assert_eq!(annotator_views(&app, &ana, step).await, first);
+    app.t
+        .store
+        .raw_execute("UPDATE steps SET chosen_logged = 1, chosen = NULL", ())
+        .await
+        .unwrap();
+    assert_eq!(annotator_views(&app, &ana, step).await, first);
+}
+
 #[tokio::test]
 async fn question_with_script_renders_as_text() {
     let app = app_with(1, 2, None).await;
@@ -712,10 +768,7 @@ async fn request_body_limit() {
                 .unwrap(),
         )
         .await;
-    assert!(
-        s == StatusCode::PAYLOAD_TOO_LARGE || s == StatusCode::UNPROCESSABLE_ENTITY,
-        "{s}"
-    );
+    assert_eq!(s, StatusCode::PAYLOAD_TOO_LARGE);
     assert_eq!(app.count("SELECT count(*) FROM labels").await, 0);
     let (s, _, _) = app
         .send(
@@ -809,18 +862,43 @@ async fn step_form_needs_same_origin_and_works_without_js() {
             .await,
         1
     );
-    // Prefetch names image URLs only.
-    let (st, body) = app.page(&format!("/steps/{s2}/prefetch"), &ana).await;
+}
+
+/// The step page's prefetch names exactly the map and thumbnail URLs of the step `next` gives
+/// after this one, and nothing else (the old check ran `.all()` over an empty list).
+#[tokio::test]
+async fn prefetch_names_the_next_steps_images() {
+    let app = app_with(3, 2, None).await;
+    let ana = app.user("ana", Role::Annotator).await;
+    let s1 = app.next(&ana).await.unwrap();
+    let (st, body) = app.page(&format!("/steps/{s1}/prefetch"), &ana).await;
     assert_eq!(st, StatusCode::OK);
-    let v: Value = serde_json::from_str(&body).unwrap();
-    assert!(
-        v["urls"]
+    let urls: Vec<String> = serde_json::from_str::<Value>(&body).unwrap()["urls"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|u| u.as_str().unwrap().to_string())
+        .collect();
+    assert_eq!(app.put(&ana, s1, &[], None).await.0, StatusCode::OK);
+    let s2 = app.next(&ana).await.unwrap();
+    assert_ne!(s2, s1);
+    let (_, v) = app
+        .api("GET", &format!("/api/steps/{s2}"), &ana, None)
+        .await;
+    let mut want: Vec<String> = v["map_url"]
+        .as_str()
+        .map(str::to_string)
+        .into_iter()
+        .collect();
+    want.extend(
+        v["frontiers"]
             .as_array()
             .unwrap()
             .iter()
-            .all(|u| u.as_str().unwrap().starts_with("/thumbs/")
-                || u.as_str().unwrap().starts_with("/images/"))
+            .map(|f| f["thumb_url"].as_str().unwrap().to_string()),
     );
+    assert_eq!(want.len(), 3 + usize::from(v["map_url"].is_string()));
+    assert_eq!(urls, want, "prefetch names the next step's images");
 }
 
 #[tokio::test]
@@ -977,6 +1055,81 @@ async fn prune_endpoint() {
         .await;
     assert_eq!(st, StatusCode::UNPROCESSABLE_ENTITY);
     assert_eq!(v["field"], "frontiers[0]");
+}
+
+#[tokio::test]
+async fn prune_endpoint_bounds_depth_and_frontiers_and_applies_the_core_rules() {
+    let ecdf = Ecdf::from_scores(vec![0.05, 0.1, 0.2, 0.3]).unwrap();
+    let app = app_with(1, 2, Some(ecdf)).await;
+    let ana = app.user("ana", Role::Annotator).await;
+    let raw = |body: String| {
+        Request::post("/api/prune?alpha=0.5")
+            .header(header::AUTHORIZATION, format!("Bearer {}", ana.token))
+            .header(header::CONTENT_TYPE, "application/json")
+            .body(Body::from(body))
+            .unwrap()
+    };
+    // A step nested 128+ deep once gave a 500 and a backtrace: now a 422 naming the field.
+    for depth in [65, 128, 200, 100_000] {
+        let body = format!(
+            r#"{{"step": {}1{}, "frontiers": [{{"id": "A", "logit": 1.0, "distance_m": 1.0}}]}}"#,
+            "[".repeat(depth),
+            "]".repeat(depth)
+        );
+        let (st, _, b) = app.send(raw(body)).await;
+        assert_eq!(st, StatusCode::UNPROCESSABLE_ENTITY, "{depth}");
+        let v: Value = serde_json::from_str(&b).unwrap();
+        assert_eq!(v["field"], "step", "{depth}");
+        assert!(
+            v["error"]
+                .as_str()
+                .unwrap()
+                .contains("nested deeper than 64"),
+            "{v}"
+        );
+    }
+    // 63 levels in the echoed step are answered and echoed as sent.
+    let echoed = format!("{}1{}", "[".repeat(63), "]".repeat(63));
+    let body = format!(
+        r#"{{"step": {echoed}, "frontiers": [{{"id": "A", "logit": 1.0, "distance_m": 1.0}}]}}"#
+    );
+    let (st, h, b) = app.send(raw(body)).await;
+    assert_eq!(st, StatusCode::OK, "{b}");
+    assert_eq!(h[header::CONTENT_TYPE], "application/json");
+    assert!(b.starts_with(&format!(r#"{{"step":{echoed},"#)), "{b}");
+    let prune = |body: Value| app.api("POST", "/api/prune?alpha=0.5", &ana, Some(body));
+    // K is bounded: 256 answered, 257 refused.
+    let frontiers = |k: usize| -> Vec<Value> {
+        (0..k)
+            .map(|i| json!({"id": format!("F{i}"), "logit": (i % 5) as f64, "distance_m": 1.0}))
+            .collect()
+    };
+    let (st, v) = prune(json!({"frontiers": frontiers(256)})).await;
+    assert_eq!(st, StatusCode::OK, "{v}");
+    assert_eq!(v["scores"].as_array().unwrap().len(), 256);
+    let (st, v) = prune(json!({"frontiers": frontiers(20_000)})).await;
+    assert_eq!(st, StatusCode::UNPROCESSABLE_ENTITY);
+    assert_eq!(v["field"], "frontiers");
+    assert!(
+        v["error"].as_str().unwrap().contains("more than 256"),
+        "{v}"
+    );
+    // A duplicate late in a large step.
+    let mut fs = frontiers(100);
+    fs[99]["id"] = json!("F3");
+    let (st, v) = prune(json!({"frontiers": fs})).await;
+    assert_eq!(st, StatusCode::UNPROCESSABLE_ENTITY);
+    assert_eq!(v["field"], "frontiers[99].id");
+    // The sentinel logit is clamped; a frontier on an unknown cell is reached from its neighbour.
+    let step = json!({"frontiers": [
+        {"id": "A", "logit": 3.0, "cell": [0, 3]},
+        {"id": "B", "logit": -1e4, "distance_m": 1.0}],
+        "occupancy": {"rows": ["...?"], "resolution_m": 0.5}, "agent": [0, 0]});
+    let (st, v) = prune(step).await;
+    assert_eq!(st, StatusCode::OK, "{v}");
+    assert_eq!(v["scores"], json!([1.0, f64::MIN_POSITIVE]));
+    assert_eq!(v["distances"], json!([1.5, 1.0]));
+    assert_eq!(v["chosen"], "A");
 }
 
 #[tokio::test]
