@@ -876,7 +876,8 @@ async fn identity_rows(
     t: &TestData,
     episode_id: &str,
 ) -> Vec<(i64, bool, Option<String>, Vec<Option<String>>)> {
-    let steps: Vec<(i64, i64, bool, Option<String>)> = t
+    // SQLite's booleans come back as integers.
+    let steps: Vec<(i64, i64, i64, Option<String>)> = t
         .store
         .raw_rows(
             "SELECT s.id, s.step, s.chosen_logged, s.chosen FROM steps s
@@ -895,7 +896,7 @@ async fn identity_rows(
             )
             .await
             .unwrap();
-        out.push((step, logged, chosen, keys));
+        out.push((step, logged != 0, chosen, keys));
     }
     out
 }
