@@ -2,15 +2,25 @@
 
 use super::{Ctx, open_existing};
 use crate::atomic;
-use crate::cli::AdjudicationsCmd;
-use crate::store::adjudication;
+use clap::Subcommand;
+use std::path::PathBuf;
+
+/// `adjudications ...`.
+#[derive(Debug, Subcommand)]
+pub enum AdjudicationsCmd {
+    /// Export decisions as CSV.
+    Export {
+        /// The CSV file to write.
+        file: PathBuf,
+    },
+}
 
 /// Runs `adjudications export`.
 pub async fn run(cmd: AdjudicationsCmd, ctx: &Ctx) -> anyhow::Result<()> {
-    let pool = open_existing(ctx).await?;
+    let store = open_existing(ctx).await?;
     match cmd {
         AdjudicationsCmd::Export { file } => {
-            let (bytes, rows) = adjudication::export_csv(&pool).await?;
+            let (bytes, rows) = store.adjudications_csv().await?;
             atomic::write_file(&file, &bytes)?;
             eprintln!("wrote {} ({rows} decisions)", file.display());
         }

@@ -1,12 +1,42 @@
 //! `ptp-calib annotators add|list|revoke`.
 
 use super::Ctx;
-use crate::cli::AnnotatorsCmd;
-use crate::store::{self, accounts};
+use crate::store::{Role, Store};
+use clap::Subcommand;
+
+/// `annotators ...`.
+#[derive(Debug, Subcommand)]
+pub enum AnnotatorsCmd {
+    /// Create an account and print its token and login link, once.
+    Add {
+        /// Account name.
+        name: String,
+        /// Role of the account.
+        #[arg(long, value_enum, default_value_t = Role::Annotator)]
+        role: Role,
+        /// Print JSON.
+        #[arg(long)]
+        json: bool,
+        /// Base of the login link.
+        #[arg(long, default_value = "http://127.0.0.1:8080")]
+        base_url: String,
+    },
+    /// List accounts.
+    List {
+        /// Print JSON.
+        #[arg(long)]
+        json: bool,
+    },
+    /// Revoke an account's token; its sessions stop working at once.
+    Revoke {
+        /// Account name.
+        name: String,
+    },
+}
 
 /// Runs an `annotators` subcommand.
 pub async fn run(cmd: &AnnotatorsCmd, ctx: &Ctx) -> anyhow::Result<()> {
-    let pool = store::open(&ctx.data).await?;
+    let store = Store::open(&ctx.data).await?;
     match cmd {
         AnnotatorsCmd::Add {
             name,
@@ -14,7 +44,7 @@ pub async fn run(cmd: &AnnotatorsCmd, ctx: &Ctx) -> anyhow::Result<()> {
             json,
             base_url,
         } => {
-            let token = accounts::create(&pool, name, role.as_str()).await?;
+            let token = store.create_account(name, *role).await?;
             let login_url = format!("{}/login?token={token}", base_url.trim_end_matches('/'));
             if *json {
                 println!(
@@ -28,7 +58,7 @@ pub async fn run(cmd: &AnnotatorsCmd, ctx: &Ctx) -> anyhow::Result<()> {
             }
         }
         AnnotatorsCmd::List { json } => {
-            let rows = accounts::list(&pool).await?;
+            let rows = store.accounts().await?;
             if *json {
                 println!("{}", serde_json::to_string(&rows)?);
             } else if rows.is_empty() {
@@ -51,7 +81,7 @@ pub async fn run(cmd: &AnnotatorsCmd, ctx: &Ctx) -> anyhow::Result<()> {
             }
         }
         AnnotatorsCmd::Revoke { name } => {
-            accounts::revoke(&pool, name).await?;
+            store.revoke_account(name).await?;
             println!("Revoked {name:?}: its token and sessions no longer work.");
         }
     }

@@ -3,7 +3,7 @@
 use super::Ctx;
 use crate::cli::ImportArgs;
 use crate::ingest::{self, Progress, ProgressFn};
-use crate::store;
+use crate::store::Store;
 use indicatif::{ProgressBar, ProgressStyle};
 use std::io::IsTerminal;
 use std::sync::{Arc, Mutex};
@@ -52,13 +52,13 @@ pub fn options() -> ingest::Options {
 
 /// Runs `import`.
 pub async fn run(args: &ImportArgs, ctx: &Ctx) -> anyhow::Result<()> {
-    let pool = store::open(&ctx.data).await?;
+    let store = Store::open(&ctx.data).await?;
     let options = ingest::Options {
         recompute_distances: args.recompute_distances,
         ..options()
     };
     let started = std::time::Instant::now();
-    let s = ingest::import_run(&pool, &ctx.data, &args.run, &options).await?;
+    let s = ingest::import_run(&store, &args.run, &options).await?;
     if args.json {
         println!("{}", serde_json::to_string_pretty(&s)?);
     } else {
@@ -92,6 +92,6 @@ pub async fn run(args: &ImportArgs, ctx: &Ctx) -> anyhow::Result<()> {
             );
         }
     }
-    pool.close().await;
+    store.close().await;
     Ok(())
 }

@@ -31,10 +31,10 @@ mod steps;
 
 use crate::provenance::Clock;
 use crate::run_format::{Occupancy, Problem, RunErrors};
-use crate::store::DataDir;
 use crate::store::import::{
     self as stored, DistanceSource, DistanceUpdate, EpisodeRecord, ImageRow, ImportWrite,
 };
+use crate::store::{DataDir, Store};
 use anyhow::Context;
 use budget::Budget;
 use decode::{ImgDone, ImgJob, StagedImage};
@@ -42,7 +42,6 @@ use files::{Staging, Syncer};
 use rayon::prelude::*;
 use serde::Serialize;
 use sha2::{Digest, Sha256};
-use sqlx::SqlitePool;
 use std::collections::{HashMap, HashSet};
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
@@ -131,16 +130,16 @@ pub fn sha256_hex(bytes: &[u8]) -> String {
 /// nothing is written. Importing the same content again is a no-op; changed content for an
 /// already imported episode is refused with what differs.
 pub async fn import_run(
-    pool: &SqlitePool,
-    data: &DataDir,
+    store: &Store,
     run: &Path,
     options: &Options,
 ) -> anyhow::Result<ImportSummary> {
+    let data = store.data();
     let t0 = std::time::Instant::now();
     if !run.is_dir() {
         anyhow::bail!("{}: not a folder (expected a run folder)", run.display());
     }
-    let known = Arc::new(stored::image_hashes(pool).await?);
+    let known = Arc::new(stored::image_hashes(store).await?);
     let (run_owned, data_owned, known2, opts) = (
         run.to_path_buf(),
         data.clone(),
@@ -159,7 +158,7 @@ pub async fn import_run(
         .await
         .context("import worker panicked")??;
     let mut problems = Vec::new();
-    let existing_run = stored::stored_run(pool, &prepared.run.name).await?;
+    let existing_run = stored::stored_run(store, &prepared.run.name).await?;
     if let Some((_, sha)) = &existing_run {
         if *sha != prepared.run.run_json_sha256 {
             problems.push(Problem::at(
@@ -172,13 +171,13 @@ pub async fn import_run(
             ));
         }
     }
-    let identity_since = stored::identity_kept_since_ms(pool).await?;
+    let identity_since = stored::identity_kept_since_ms(store).await?;
     let mut new_eps = Vec::new();
     let mut identities = Vec::new();
     let mut unchanged = 0u64;
     let mut recompute = Vec::new();
     for ep in prepared.episodes {
-        match stored::stored_content_sha(pool, &ep.record.episode_id).await? {
+        match stored::stored_content_sha(store, &ep.record.episode_id).await? {
             None => new_eps.push(ep),
             Some(h) if h.content_sha256 == ep.content_sha => {
                 unchanged += 1;
@@ -200,7 +199,7 @@ pub async fn import_run(
                 }
             }
             Some(_) => {
-                let old = stored::stored_episode(pool, &ep.record.episode_id).await?;
+                let old = stored::stored_episode(store, &ep.record.episode_id).await?;
                 problems.push(changed(&ep, &old));
             }
         }
@@ -213,7 +212,7 @@ pub async fn import_run(
     } else {
         let mut was = Vec::with_capacity(recompute.len());
         for ep in &recompute {
-            was.push(stored::stored_episode(pool, &ep.record.episode_id).await?);
+            was.push(stored::stored_episode(store, &ep.record.episode_id).await?);
         }
         let data2 = data.clone();
         tokio::task::spawn_blocking(move || recomputed_distances(&data2, recompute, &was))
@@ -261,7 +260,7 @@ pub async fn import_run(
         identities: &identities,
         distances: &distances,
     };
-    match stored::write(pool, &write).await {
+    match stored::write(store, &write).await {
         Ok(images_stored) => summary.images_stored = images_stored,
         Err(e) => {
             for p in &finished.created {

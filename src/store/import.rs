@@ -6,6 +6,7 @@
 //! builds them from a run folder, this module writes them, and reads them back for the
 //! comparison with a re-imported episode.
 
+use super::Store;
 use anyhow::Context;
 use sqlx::SqlitePool;
 use std::collections::HashSet;
@@ -186,7 +187,8 @@ pub struct StoredHash {
 }
 
 /// The SHA-256 of every stored image.
-pub async fn image_hashes(pool: &SqlitePool) -> anyhow::Result<HashSet<String>> {
+pub async fn image_hashes(store: &Store) -> anyhow::Result<HashSet<String>> {
+    let pool = store.pool();
     Ok(sqlx::query_scalar::<_, String>("SELECT sha256 FROM images")
         .fetch_all(pool)
         .await
@@ -196,7 +198,8 @@ pub async fn image_hashes(pool: &SqlitePool) -> anyhow::Result<HashSet<String>> 
 }
 
 /// The row id and `run.json` hash of the run of this name, if stored.
-pub async fn stored_run(pool: &SqlitePool, name: &str) -> anyhow::Result<Option<(i64, String)>> {
+pub async fn stored_run(store: &Store, name: &str) -> anyhow::Result<Option<(i64, String)>> {
+    let pool = store.pool();
     Ok(
         sqlx::query_as("SELECT id, run_json_sha256 FROM runs WHERE name = ?")
             .bind(name)
@@ -207,9 +210,10 @@ pub async fn stored_run(pool: &SqlitePool, name: &str) -> anyhow::Result<Option<
 
 /// The content hash of the stored episode with this id, if any.
 pub async fn stored_content_sha(
-    pool: &SqlitePool,
+    store: &Store,
     episode_id: &str,
 ) -> anyhow::Result<Option<StoredHash>> {
+    let pool = store.pool();
     Ok(sqlx::query_as(
         "SELECT e.content_sha256, r.imported_at_ms FROM episodes e JOIN runs r ON r.id = e.run_id \
           WHERE e.episode_id = ?",
@@ -221,7 +225,8 @@ pub async fn stored_content_sha(
 
 /// When this store started keeping `key` and `chosen` (migration 0005), as Unix milliseconds
 /// (whole seconds, as SQLite records it).
-pub async fn identity_kept_since_ms(pool: &SqlitePool) -> anyhow::Result<i64> {
+pub async fn identity_kept_since_ms(store: &Store) -> anyhow::Result<i64> {
+    let pool = store.pool();
     let at: Option<i64> = sqlx::query_scalar(
         "SELECT CAST(strftime('%s', installed_on) AS INTEGER) * 1000 FROM _sqlx_migrations \
           WHERE version = 5",
@@ -266,7 +271,8 @@ fn pair(r: Option<i64>, c: Option<i64>) -> Option<[usize; 2]> {
 }
 
 /// The stored episode with this id (which must exist), steps by number.
-pub async fn stored_episode(pool: &SqlitePool, episode_id: &str) -> anyhow::Result<EpisodeRecord> {
+pub async fn stored_episode(store: &Store, episode_id: &str) -> anyhow::Result<EpisodeRecord> {
+    let pool = store.pool();
     let (id, scene_id, question, answer, category): (
         i64,
         Option<String>,
@@ -341,7 +347,8 @@ pub async fn stored_episode(pool: &SqlitePool, episode_id: &str) -> anyhow::Resu
 /// Everything the schema checks was validated before; the one constraint left to fire is a
 /// UNIQUE one when another import stored the same run or episode since this one compared, which
 /// is reported as such (never as a raw database error).
-pub async fn write(pool: &SqlitePool, w: &ImportWrite<'_>) -> anyhow::Result<u64> {
+pub async fn write(store: &Store, w: &ImportWrite<'_>) -> anyhow::Result<u64> {
+    let pool = store.pool();
     match write_tx(pool, w).await {
         Err(e) if is_unique_violation(&e) => Err(anyhow::anyhow!(
             "another import stored run {:?} or some of its episodes while this one ran; \

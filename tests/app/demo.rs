@@ -57,7 +57,7 @@ async fn demo_imports_and_every_map_marks_every_frontier() {
     let t = fresh_data().await;
     let run = t.dir.path().join("demo");
     write_demo(&run, 4, 7).unwrap();
-    let s = import_run(&t.pool, &t.data, &run, &Options::default())
+    let s = import_run(&t.store, &run, &Options::default())
         .await
         .unwrap();
     assert_eq!(s.episodes_new, 4);
@@ -71,8 +71,9 @@ async fn demo_imports_and_every_map_marks_every_frontier() {
     assert!(s.distances_computed > s.frontiers * 9 / 10, "{s:?}");
 
     // Real OpenEQA questions and categories.
-    let cats: Vec<String> = sqlx::query_scalar("SELECT DISTINCT category FROM episodes")
-        .fetch_all(&t.pool)
+    let cats: Vec<String> = t
+        .store
+        .raw_column("SELECT DISTINCT category FROM episodes", ())
         .await
         .unwrap();
     let known = [
@@ -86,13 +87,15 @@ async fn demo_imports_and_every_map_marks_every_frontier() {
     ];
     assert!(cats.iter().all(|c| known.contains(&c.as_str())), "{cats:?}");
 
-    let maps: Vec<(String, i64)> = sqlx::query_as(
-        "SELECT s.map_sha256, COUNT(*) FROM steps s JOIN frontiers f ON f.step_id = s.id
+    let maps: Vec<(String, i64)> = t
+        .store
+        .raw_rows(
+            "SELECT s.map_sha256, COUNT(*) FROM steps s JOIN frontiers f ON f.step_id = s.id
           GROUP BY s.id ORDER BY s.id",
-    )
-    .fetch_all(&t.pool)
-    .await
-    .unwrap();
+            (),
+        )
+        .await
+        .unwrap();
     assert_eq!(maps.len() as u64, s.steps);
     for (sha, n) in maps {
         let img = image::load_from_memory(&std::fs::read(t.data.image_path(&sha)).unwrap())
@@ -101,10 +104,7 @@ async fn demo_imports_and_every_map_marks_every_frontier() {
         assert_eq!(count_blobs(&img, MARKER_RING, 20) as i64, n, "map {sha}");
     }
     // Snapshots are real pictures of some size, with thumbnails.
-    let (w, h): (i64, i64) = sqlx::query_as(
-        "SELECT i.width, i.height FROM frontiers f JOIN images i ON i.sha256 = f.image_sha256 LIMIT 1",
-    )
-    .fetch_one(&t.pool)
+    let (w, h): (i64, i64) = t.store.raw_row("SELECT i.width, i.height FROM frontiers f JOIN images i ON i.sha256 = f.image_sha256 LIMIT 1", ())
     .await
     .unwrap();
     assert_eq!((w, h), (480, 360));
@@ -115,17 +115,13 @@ async fn demo_logs_stable_keys_and_the_frontier_the_agent_went_to() {
     let t = fresh_data().await;
     let run = t.dir.path().join("demo");
     write_demo(&run, 6, 7).unwrap();
-    import_run(&t.pool, &t.data, &run, &Options::default())
+    import_run(&t.store, &run, &Options::default())
         .await
         .unwrap();
     // Every step logs `chosen`: the VLM's favourite (highest logit), where the agent walks.
-    let steps: Vec<(i64, i64, Option<String>, String)> = sqlx::query_as(
-        "SELECT s.id, s.chosen_logged, s.chosen,
+    let steps: Vec<(i64, i64, Option<String>, String)> = t.store.raw_rows("SELECT s.id, s.chosen_logged, s.chosen,
                 (SELECT letter FROM frontiers WHERE step_id = s.id ORDER BY logit DESC, position LIMIT 1)
-           FROM steps s",
-    )
-    .fetch_all(&t.pool)
-    .await
+           FROM steps s", ()).await
     .unwrap();
     assert!(steps.len() >= 20, "{}", steps.len());
     for (id, logged, chosen, favourite) in &steps {
@@ -134,13 +130,15 @@ async fn demo_logs_stable_keys_and_the_frontier_the_agent_went_to() {
     }
     // Every frontier has an integer key; keys persist across steps (a frontier not yet
     // explored keeps its key) and new regions get new ones.
-    let keys: Vec<(String, i64, Option<String>)> = sqlx::query_as(
-        "SELECT e.episode_id, s.step, f.key_json FROM frontiers f
+    let keys: Vec<(String, i64, Option<String>)> = t
+        .store
+        .raw_rows(
+            "SELECT e.episode_id, s.step, f.key_json FROM frontiers f
            JOIN steps s ON s.id = f.step_id JOIN episodes e ON e.id = s.episode_id",
-    )
-    .fetch_all(&t.pool)
-    .await
-    .unwrap();
+            (),
+        )
+        .await
+        .unwrap();
     let mut steps_of: std::collections::HashMap<(String, i64), usize> = Default::default();
     for (ep, _, key) in &keys {
         let k: i64 = key

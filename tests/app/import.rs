@@ -5,7 +5,7 @@ use crate::helpers::{TestData, bin, encoded, fresh_data};
 use ptp_calib::images::render::{MARKER_RING, count_blobs};
 use ptp_calib::ingest::{Options, import_run};
 use ptp_calib::run_format::RunErrors;
-use ptp_calib::store::status::{Status, status};
+use ptp_calib::store::status::Status;
 use serde_json::{Value, json};
 use std::path::{Path, PathBuf};
 
@@ -146,7 +146,7 @@ fn count_files(dir: &Path) -> usize {
 }
 
 async fn problems(t: &TestData, run: &Path) -> Vec<String> {
-    let err = import_run(&t.pool, &t.data, run, &Options::default())
+    let err = import_run(&t.store, run, &Options::default())
         .await
         .expect_err("the run must be refused");
     let errs = err
@@ -160,7 +160,7 @@ async fn good_run_is_imported_with_scores_distances_and_maps() {
     let t = fresh_data().await;
     let ep = episode("ep1");
     let run = write_run(&t.dir.path().join("run-a"), &run_json(), &[("ep1", &ep)]);
-    let s = import_run(&t.pool, &t.data, &run, &Options::default())
+    let s = import_run(&t.store, &run, &Options::default())
         .await
         .unwrap();
     assert_eq!(
@@ -178,18 +178,15 @@ async fn good_run_is_imported_with_scores_distances_and_maps() {
     assert_eq!(s.images_deduplicated, 10 - s.images_stored);
     assert_eq!((s.distances_logged, s.distances_computed), (1, 3));
 
-    let st = status(&t.pool, 2).await.unwrap();
+    let st = t.store.status(2).await.unwrap();
     assert_eq!(
         (st.runs, st.episodes, st.steps, st.frontiers, st.images),
         (1, 1, 2, 5, s.images_stored as i64)
     );
     assert_eq!(st.steps_untouched, 2);
 
-    let rows: Vec<FrontierDb> = sqlx::query_as(
-        "SELECT s.step, f.letter, f.logit, f.confidence, f.score, f.distance_m, f.distance_source
-               FROM frontiers f JOIN steps s ON s.id = f.step_id ORDER BY s.step, f.position",
-    )
-    .fetch_all(&t.pool)
+    let rows: Vec<FrontierDb> = t.store.raw_rows("SELECT s.step, f.letter, f.logit, f.confidence, f.score, f.distance_m, f.distance_source
+               FROM frontiers f JOIN steps s ON s.id = f.step_id ORDER BY s.step, f.position", ())
     .await
     .unwrap();
     assert_eq!(rows.len(), 5);
@@ -214,11 +211,11 @@ async fn good_run_is_imported_with_scores_distances_and_maps() {
 
     // Images are content-addressed files with thumbnails; each rendered map shows one marker
     // per frontier with a cell.
-    let imgs: Vec<(String, Option<String>)> =
-        sqlx::query_as("SELECT sha256, thumb_sha256 FROM images")
-            .fetch_all(&t.pool)
-            .await
-            .unwrap();
+    let imgs: Vec<(String, Option<String>)> = t
+        .store
+        .raw_rows("SELECT sha256, thumb_sha256 FROM images", ())
+        .await
+        .unwrap();
     for (sha, thumb) in &imgs {
         let bytes = std::fs::read(t.data.image_path(sha)).unwrap();
         assert_eq!(&ptp_calib::ingest::sha256_hex(&bytes), sha);
@@ -231,11 +228,8 @@ async fn good_run_is_imported_with_scores_distances_and_maps() {
     }
     let thumbs = imgs.iter().filter(|i| i.1.is_some()).count();
     assert_eq!(thumbs, 3);
-    let maps: Vec<(String, i64)> = sqlx::query_as(
-        "SELECT s.map_sha256, COUNT(f.cell_row) FROM steps s JOIN frontiers f ON f.step_id = s.id
-          GROUP BY s.id ORDER BY s.step",
-    )
-    .fetch_all(&t.pool)
+    let maps: Vec<(String, i64)> = t.store.raw_rows("SELECT s.map_sha256, COUNT(f.cell_row) FROM steps s JOIN frontiers f ON f.step_id = s.id
+          GROUP BY s.id ORDER BY s.step", ())
     .await
     .unwrap();
     assert_eq!(maps.iter().map(|m| m.1).collect::<Vec<_>>(), [2, 2]);
@@ -245,11 +239,11 @@ async fn good_run_is_imported_with_scores_distances_and_maps() {
             .to_rgb8();
         assert_eq!(count_blobs(&img, MARKER_RING, 20) as i64, n);
     }
-    let logged: Option<String> =
-        sqlx::query_scalar("SELECT logged_map_sha256 FROM steps WHERE step = 0")
-            .fetch_one(&t.pool)
-            .await
-            .unwrap();
+    let logged: Option<String> = t
+        .store
+        .raw_scalar("SELECT logged_map_sha256 FROM steps WHERE step = 0", ())
+        .await
+        .unwrap();
     assert!(logged.is_some());
     // No staging left behind.
     assert_eq!(count_files(&t.data.root().join("staging")), 0);
@@ -560,10 +554,10 @@ async fn broken_runs_are_refused_with_their_error_and_nothing_written() {
         &run_json(),
         &[("other-ep", &other)],
     );
-    import_run(&t.pool, &t.data, &seed, &Options::default())
+    import_run(&t.store, &seed, &Options::default())
         .await
         .unwrap();
-    let before: Status = status(&t.pool, 2).await.unwrap();
+    let before: Status = t.store.status(2).await.unwrap();
     let images_before = count_files(&t.data.root().join("images"));
     let thumbs_before = count_files(&t.data.root().join("thumbs"));
     assert!(before.frontiers > 0);
@@ -580,7 +574,7 @@ async fn broken_runs_are_refused_with_their_error_and_nothing_written() {
             "{name}: {found:#?}"
         );
         assert_eq!(
-            status(&t.pool, 2).await.unwrap(),
+            t.store.status(2).await.unwrap(),
             before,
             "{name}: status changed"
         );
@@ -629,7 +623,7 @@ async fn every_problem_of_a_run_is_reported_not_just_the_first() {
             "episodes/ep3/episode.json: question: must not be empty",
         ]
     );
-    assert_eq!(status(&t.pool, 2).await.unwrap(), Status::default());
+    assert_eq!(t.store.status(2).await.unwrap(), Status::default());
 }
 
 #[tokio::test]
@@ -641,17 +635,17 @@ async fn importing_twice_changes_nothing() {
         &run_json(),
         &[("ep1", &a), ("ep2", &b)],
     );
-    let first = import_run(&t.pool, &t.data, &run, &Options::default())
+    let first = import_run(&t.store, &run, &Options::default())
         .await
         .unwrap();
     assert_eq!(first.episodes_new, 2);
-    let st1 = status(&t.pool, 2).await.unwrap();
+    let st1 = t.store.status(2).await.unwrap();
     let files1 = count_files(&t.data.root().join("images"));
     // Reformatting the JSON is not a change of content.
     let pretty = std::fs::read_to_string(run.join("episodes/ep1/episode.json")).unwrap();
     let v: Value = serde_json::from_str(&pretty).unwrap();
     std::fs::write(run.join("episodes/ep1/episode.json"), v.to_string()).unwrap();
-    let second = import_run(&t.pool, &t.data, &run, &Options::default())
+    let second = import_run(&t.store, &run, &Options::default())
         .await
         .unwrap();
     assert_eq!(
@@ -663,7 +657,7 @@ async fn importing_twice_changes_nothing() {
         ),
         (0, 2, 0, 0)
     );
-    assert_eq!(status(&t.pool, 2).await.unwrap(), st1);
+    assert_eq!(t.store.status(2).await.unwrap(), st1);
     assert_eq!(count_files(&t.data.root().join("images")), files1);
 
     // A copy of the run under another name holds nothing new either.
@@ -672,20 +666,20 @@ async fn importing_twice_changes_nothing() {
         &run_json(),
         &[("ep1", &a), ("ep2", &b)],
     );
-    let again = import_run(&t.pool, &t.data, &copy, &Options::default())
+    let again = import_run(&t.store, &copy, &Options::default())
         .await
         .unwrap();
     assert_eq!((again.episodes_new, again.episodes_unchanged), (0, 2));
-    assert_eq!(status(&t.pool, 2).await.unwrap(), st1);
+    assert_eq!(t.store.status(2).await.unwrap(), st1);
 
     // Adding an episode to the run imports just that one.
     let c = episode("ep3");
     write_run(&run, &run_json(), &[("ep3", &c)]);
-    let third = import_run(&t.pool, &t.data, &run, &Options::default())
+    let third = import_run(&t.store, &run, &Options::default())
         .await
         .unwrap();
     assert_eq!((third.episodes_new, third.episodes_unchanged), (1, 2));
-    let st3 = status(&t.pool, 2).await.unwrap();
+    let st3 = t.store.status(2).await.unwrap();
     assert_eq!((st3.runs, st3.episodes, st3.steps), (1, 3, 6));
 }
 
@@ -694,10 +688,10 @@ async fn a_changed_episode_is_refused_with_what_differs() {
     let t = fresh_data().await;
     let a = episode("ep1");
     let run = write_run(&t.dir.path().join("changed"), &run_json(), &[("ep1", &a)]);
-    import_run(&t.pool, &t.data, &run, &Options::default())
+    import_run(&t.store, &run, &Options::default())
         .await
         .unwrap();
-    let before = status(&t.pool, 2).await.unwrap();
+    let before = t.store.status(2).await.unwrap();
     let images_before = count_files(&t.data.root().join("images"));
 
     let mut changed = episode("ep1");
@@ -726,13 +720,14 @@ async fn a_changed_episode_is_refused_with_what_differs() {
         "{p}"
     );
     assert!(p.contains("step 1 frontier B image: was "), "{p}");
-    assert_eq!(status(&t.pool, 2).await.unwrap(), before);
+    assert_eq!(t.store.status(2).await.unwrap(), before);
     assert_eq!(count_files(&t.data.root().join("images")), images_before);
-    let ep4: Option<i64> = sqlx::query_scalar("SELECT id FROM episodes WHERE episode_id = 'ep4'")
-        .fetch_optional(&t.pool)
+    let ep4: Vec<i64> = t
+        .store
+        .raw_column("SELECT id FROM episodes WHERE episode_id = 'ep4'", ())
         .await
         .unwrap();
-    assert_eq!(ep4, None);
+    assert_eq!(ep4.first(), None);
 }
 
 fn cli(data: &Path, args: &[&str]) -> (i32, String, String) {
@@ -826,7 +821,7 @@ async fn status_counts_done_partial_and_untouched_steps() {
     let t = fresh_data().await;
     let a = episode("ep1");
     let run = write_run(&t.dir.path().join("st"), &run_json(), &[("ep1", &a)]);
-    import_run(&t.pool, &t.data, &run, &Options::default())
+    import_run(&t.store, &run, &Options::default())
         .await
         .unwrap();
     for (name, role) in [
@@ -834,33 +829,28 @@ async fn status_counts_done_partial_and_untouched_steps() {
         ("ben", "annotator"),
         ("root", "admin"),
     ] {
-        sqlx::query(
-            "INSERT INTO annotators (name, role, token_sha256, created_at_ms) VALUES (?, ?, ?, 0)",
-        )
-        .bind(name)
-        .bind(role)
-        .bind(format!("hash-{name}"))
-        .execute(&t.pool)
+        t.store.raw_execute("INSERT INTO annotators (name, role, token_sha256, created_at_ms) VALUES (?, ?, ?, 0)", (name, role, format!("hash-{name}")))
         .await
         .unwrap();
     }
     // ana labels every frontier of both steps; ben all of step 0 and one frontier of step 1.
-    sqlx::query(
-        "INSERT INTO labels (frontier_id, annotator_id, label, updated_at_ms)
+    t.store
+        .raw_execute(
+            "INSERT INTO labels (frontier_id, annotator_id, label, updated_at_ms)
          SELECT f.id, a.id, 'bad', 0 FROM frontiers f JOIN steps s ON s.id = f.step_id, annotators a
           WHERE a.name = 'ana' OR (a.name = 'ben' AND (s.step = 0 OR f.position = 0))",
-    )
-    .execute(&t.pool)
-    .await
-    .unwrap();
-    let st = status(&t.pool, 2).await.unwrap();
+            (),
+        )
+        .await
+        .unwrap();
+    let st = t.store.status(2).await.unwrap();
     assert_eq!(st.annotators, 2);
     assert_eq!(st.labels, 5 + 3);
     assert_eq!(
         (st.steps_done, st.steps_partial, st.steps_untouched),
         (1, 1, 0)
     );
-    let st1 = status(&t.pool, 1).await.unwrap();
+    let st1 = t.store.status(1).await.unwrap();
     assert_eq!(
         (st1.steps_done, st1.steps_partial, st1.steps_untouched),
         (2, 0, 0)
@@ -886,24 +876,27 @@ async fn identity_rows(
     t: &TestData,
     episode_id: &str,
 ) -> Vec<(i64, bool, Option<String>, Vec<Option<String>>)> {
-    let steps: Vec<(i64, i64, bool, Option<String>)> = sqlx::query_as(
-        "SELECT s.id, s.step, s.chosen_logged, s.chosen FROM steps s
+    // SQLite's booleans come back as integers.
+    let steps: Vec<(i64, i64, i64, Option<String>)> = t
+        .store
+        .raw_rows(
+            "SELECT s.id, s.step, s.chosen_logged, s.chosen FROM steps s
            JOIN episodes e ON e.id = s.episode_id WHERE e.episode_id = ? ORDER BY s.step",
-    )
-    .bind(episode_id)
-    .fetch_all(&t.pool)
-    .await
-    .unwrap();
-    let mut out = Vec::new();
-    for (id, step, logged, chosen) in steps {
-        let keys: Vec<Option<String>> = sqlx::query_scalar(
-            "SELECT key_json FROM frontiers WHERE step_id = ? ORDER BY position",
+            (episode_id,),
         )
-        .bind(id)
-        .fetch_all(&t.pool)
         .await
         .unwrap();
-        out.push((step, logged, chosen, keys));
+    let mut out = Vec::new();
+    for (id, step, logged, chosen) in steps {
+        let keys: Vec<Option<String>> = t
+            .store
+            .raw_column(
+                "SELECT key_json FROM frontiers WHERE step_id = ? ORDER BY position",
+                (id,),
+            )
+            .await
+            .unwrap();
+        out.push((step, logged != 0, chosen, keys));
     }
     out
 }
@@ -913,7 +906,7 @@ async fn keys_and_chosen_are_stored_and_a_change_of_either_is_refused() {
     let t = fresh_data().await;
     let ep = episode_with_identity("ep1");
     let run = write_run(&t.dir.path().join("identity"), &run_json(), &[("ep1", &ep)]);
-    let s = import_run(&t.pool, &t.data, &run, &Options::default())
+    let s = import_run(&t.store, &run, &Options::default())
         .await
         .unwrap();
     assert_eq!((s.episodes_new, s.episodes_identity_recorded), (1, 0));
@@ -926,7 +919,7 @@ async fn keys_and_chosen_are_stored_and_a_change_of_either_is_refused() {
         ]
     );
     // Same content again: a no-op.
-    let again = import_run(&t.pool, &t.data, &run, &Options::default())
+    let again = import_run(&t.store, &run, &Options::default())
         .await
         .unwrap();
     assert_eq!(
@@ -938,7 +931,7 @@ async fn keys_and_chosen_are_stored_and_a_change_of_either_is_refused() {
         (0, 1, 0)
     );
 
-    let before = status(&t.pool, 2).await.unwrap();
+    let before = t.store.status(2).await.unwrap();
     for (pointer, value, expected) in [
         (
             "/steps/0/frontiers/0/key",
@@ -983,7 +976,7 @@ async fn keys_and_chosen_are_stored_and_a_change_of_either_is_refused() {
         "{}",
         found[0]
     );
-    assert_eq!(status(&t.pool, 2).await.unwrap(), before);
+    assert_eq!(t.store.status(2).await.unwrap(), before);
     assert_eq!(identity_rows(&t, "ep1").await[0].2.as_deref(), Some("B"));
 }
 
@@ -1003,23 +996,24 @@ async fn runs_imported_before_keys_were_read_stay_a_no_op_and_gain_their_keys() 
         &run_json(),
         &[("ep1", &plain)],
     );
-    import_run(&t.pool, &t.data, &run, &long_ago).await.unwrap();
-    let st = status(&t.pool, 2).await.unwrap();
+    import_run(&t.store, &run, &long_ago).await.unwrap();
+    let st = t.store.status(2).await.unwrap();
     let sha = |t: &TestData| {
-        let pool = t.pool.clone();
+        let store = t.store.clone();
         async move {
-            sqlx::query_scalar::<_, String>(
-                "SELECT content_sha256 FROM episodes WHERE episode_id = 'ep1'",
-            )
-            .fetch_one(&pool)
-            .await
-            .unwrap()
+            store
+                .raw_scalar::<String>(
+                    "SELECT content_sha256 FROM episodes WHERE episode_id = 'ep1'",
+                    (),
+                )
+                .await
+                .unwrap()
         }
     };
     let legacy_sha = sha(&t).await;
 
     // The same files again: nothing happens.
-    let s = import_run(&t.pool, &t.data, &run, &Options::default())
+    let s = import_run(&t.store, &run, &Options::default())
         .await
         .unwrap();
     assert_eq!(
@@ -1036,7 +1030,7 @@ async fn runs_imported_before_keys_were_read_stay_a_no_op_and_gain_their_keys() 
     // change; the fields are recorded, nothing else moves.
     let with = episode_with_identity("ep1");
     std::fs::write(run.join("episodes/ep1/episode.json"), with.to_string()).unwrap();
-    let s = import_run(&t.pool, &t.data, &run, &Options::default())
+    let s = import_run(&t.store, &run, &Options::default())
         .await
         .unwrap();
     assert_eq!(
@@ -1047,11 +1041,11 @@ async fn runs_imported_before_keys_were_read_stay_a_no_op_and_gain_their_keys() 
         ),
         (0, 1, 1)
     );
-    assert_eq!(status(&t.pool, 2).await.unwrap(), st);
+    assert_eq!(t.store.status(2).await.unwrap(), st);
     assert_eq!(identity_rows(&t, "ep1").await[0].2.as_deref(), Some("B"));
     assert_ne!(sha(&t).await, legacy_sha);
     // From now on the fields are content: the same again is a no-op, other keys are refused.
-    let s = import_run(&t.pool, &t.data, &run, &Options::default())
+    let s = import_run(&t.store, &run, &Options::default())
         .await
         .unwrap();
     assert_eq!((s.episodes_unchanged, s.episodes_identity_recorded), (1, 0));
@@ -1066,7 +1060,7 @@ async fn runs_imported_before_keys_were_read_stay_a_no_op_and_gain_their_keys() 
         &run_json(),
         &[("ep2", &episode("ep2"))],
     );
-    import_run(&t.pool, &t.data, &fresh, &Options::default())
+    import_run(&t.store, &fresh, &Options::default())
         .await
         .unwrap();
     std::fs::write(
@@ -1110,16 +1104,18 @@ async fn import_and_prune_compute_the_same_distances_frontier_cells_on_the_bound
                "frontiers": frontiers}),
     );
     let run = write_run(&t.dir.path().join("boundary"), &run_json(), &[("ep1", &ep)]);
-    import_run(&t.pool, &t.data, &run, &Options::default())
+    import_run(&t.store, &run, &Options::default())
         .await
         .unwrap();
-    let stored: Vec<Option<f64>> = sqlx::query_scalar(
-        "SELECT f.distance_m FROM frontiers f JOIN steps s ON s.id = f.step_id
+    let stored: Vec<Option<f64>> = t
+        .store
+        .raw_column(
+            "SELECT f.distance_m FROM frontiers f JOIN steps s ON s.id = f.step_id
           WHERE s.step = 1 ORDER BY f.position",
-    )
-    .fetch_all(&t.pool)
-    .await
-    .unwrap();
+            (),
+        )
+        .await
+        .unwrap();
 
     let ecdf = t.dir.path().join("ecdf.json");
     std::fs::write(
@@ -1170,53 +1166,49 @@ async fn recompute_distances_rewrites_computed_distances_only_and_keeps_every_la
         &run_json(),
         &[("ep1", &episode("ep1"))],
     );
-    import_run(&t.pool, &t.data, &run, &Options::default())
+    import_run(&t.store, &run, &Options::default())
         .await
         .unwrap();
     type Row = (i64, Option<f64>, Option<String>);
     let distances = || async {
-        sqlx::query_as::<_, Row>(
-            "SELECT id, distance_m, distance_source FROM frontiers ORDER BY id",
-        )
-        .fetch_all(&t.pool)
-        .await
-        .unwrap()
+        t.store
+            .raw_rows::<Row>(
+                "SELECT id, distance_m, distance_source FROM frontiers ORDER BY id",
+                (),
+            )
+            .await
+            .unwrap()
     };
     let right = distances().await;
     // Labels of an annotator, which no distance rewrite may touch.
-    let ana = ptp_calib::store::accounts::create(&t.pool, "ana", "annotator")
+    let ana = t
+        .store
+        .create_account("ana", ptp_calib::store::Role::Annotator)
         .await
         .unwrap();
-    let ana = ptp_calib::store::accounts::by_token(&t.pool, &ana)
-        .await
-        .unwrap()
-        .unwrap()
-        .id;
-    sqlx::query(
-        "INSERT INTO labels (frontier_id, annotator_id, label, updated_at_ms)
+    let ana = t.store.account_by_token(&ana).await.unwrap().unwrap().id;
+    t.store
+        .raw_execute(
+            "INSERT INTO labels (frontier_id, annotator_id, label, updated_at_ms)
          SELECT id, ?, 'bad', 1 FROM frontiers",
-    )
-    .bind(ana)
-    .execute(&t.pool)
-    .await
-    .unwrap();
+            (ana,),
+        )
+        .await
+        .unwrap();
     // As if an earlier rule had stored other distances.
-    sqlx::query(
-        "UPDATE frontiers SET distance_m = 99 WHERE distance_source = 'computed' AND distance_m IS NOT NULL",
-    )
-    .execute(&t.pool)
-    .await
+    t.store.raw_execute("UPDATE frontiers SET distance_m = 99 WHERE distance_source = 'computed' AND distance_m IS NOT NULL", ()).await
     .unwrap();
     let stale = distances().await;
-    let labels = |pool: sqlx::SqlitePool| async move {
-        sqlx::query_as::<_, (i64, i64, String)>(
-            "SELECT frontier_id, annotator_id, label FROM labels ORDER BY frontier_id",
-        )
-        .fetch_all(&pool)
-        .await
-        .unwrap()
+    let labels = |store: ptp_calib::store::Store| async move {
+        store
+            .raw_rows::<(i64, i64, String)>(
+                "SELECT frontier_id, annotator_id, label FROM labels ORDER BY frontier_id",
+                (),
+            )
+            .await
+            .unwrap()
     };
-    let labels_before = labels(t.pool.clone()).await;
+    let labels_before = labels(t.store.clone()).await;
     let data = t.data.root().to_path_buf();
 
     // A plain re-import is a no-op: stored distances stay as they are.
@@ -1252,7 +1244,7 @@ async fn recompute_distances_rewrites_computed_distances_only_and_keeps_every_la
             .iter()
             .any(|r| r.2.as_deref() == Some("logged") && r.1 == Some(3.4))
     );
-    assert_eq!(labels(t.pool.clone()).await, labels_before);
+    assert_eq!(labels(t.store.clone()).await, labels_before);
     let (code, out, _) = cli(
         &data,
         &[
@@ -1287,14 +1279,15 @@ fn sentinel_logits_import_with_the_smallest_positive_score() {
     let v: Value = serde_json::from_str(&out).unwrap();
     assert_eq!(v["frontiers"], 5);
     let scores: Vec<f64> = tokio::runtime::Runtime::new().unwrap().block_on(async {
-        let pool = ptp_calib::store::open(&ptp_calib::store::DataDir::new(&data))
+        let store = ptp_calib::store::Store::open(&ptp_calib::store::DataDir::new(&data))
             .await
             .unwrap();
-        sqlx::query_scalar(
-            "SELECT f.score FROM frontiers f JOIN steps s ON s.id = f.step_id ORDER BY s.step, f.position",
-        )
-        .fetch_all(&pool)
-        .await
+        store
+            .raw_column(
+                "SELECT f.score FROM frontiers f JOIN steps s ON s.id = f.step_id ORDER BY s.step, f.position",
+                (),
+            )
+            .await
         .unwrap()
     });
     assert_eq!(
@@ -1315,7 +1308,7 @@ async fn concurrent_imports_of_one_run_take_turns_and_lose_no_file() {
         &[("ep1", &episode("ep1")), ("ep2", &episode("ep2"))],
     );
     let o = Options::default();
-    let go = || import_run(&t.pool, &t.data, &run, &o);
+    let go = || import_run(&t.store, &run, &o);
     let (a, b, c, d) = tokio::join!(go(), go(), go(), go());
     let mut news = Vec::new();
     for r in [a, b, c, d] {
@@ -1324,7 +1317,7 @@ async fn concurrent_imports_of_one_run_take_turns_and_lose_no_file() {
     }
     news.sort();
     assert_eq!(news, [(0, 2), (0, 2), (0, 2), (2, 0)]);
-    let st = status(&t.pool, 2).await.unwrap();
+    let st = t.store.status(2).await.unwrap();
     assert_eq!((st.runs, st.episodes, st.steps), (1, 2, 4));
     let (code, out, err) = cli(t.data.root(), &["check"]);
     assert_eq!(code, 0, "{out}{err}");
@@ -1363,8 +1356,8 @@ async fn a_unique_violation_at_write_is_reported_in_words() {
         identities: &[],
         distances: &[],
     };
-    write(&t.pool, &w).await.unwrap();
-    let e = write(&t.pool, &w).await.unwrap_err();
+    write(&t.store, &w).await.unwrap();
+    let e = write(&t.store, &w).await.unwrap_err();
     let text = format!("{e:#}");
     assert!(
         text.contains("another import stored run \"twice\""),

@@ -586,14 +586,19 @@ fn import_stores_the_clamped_score_and_the_boundary_distance() {
         "{}",
         String::from_utf8_lossy(&out.stderr)
     );
-    let db = rusqlite::Connection::open(data.join("ptp.sqlite")).unwrap();
-    let rows: Vec<(String, f64, Option<f64>)> = db
-        .prepare("SELECT letter, score, distance_m FROM frontiers ORDER BY position")
-        .unwrap()
-        .query_map([], |r| Ok((r.get(0)?, r.get(1)?, r.get(2)?)))
-        .unwrap()
-        .map(Result::unwrap)
-        .collect();
+    let rows: Vec<(String, f64, Option<f64>)> =
+        tokio::runtime::Runtime::new().unwrap().block_on(async {
+            let store = ptp_calib::store::Store::open(&ptp_calib::store::DataDir::new(&data))
+                .await
+                .unwrap();
+            store
+                .raw_rows(
+                    "SELECT letter, score, distance_m FROM frontiers ORDER BY position",
+                    (),
+                )
+                .await
+                .unwrap()
+        });
     // A on the unknown (0, 3): from (0, 2) + 1 = 3 cells; B at (1, 1): √2.
     assert_eq!(
         rows,

@@ -6,7 +6,7 @@ use axum::Router;
 use axum::body::Body;
 use axum::http::{Request, StatusCode, header};
 use ptp_calib::calib::ecdf::Ecdf;
-use ptp_calib::store::accounts;
+use ptp_calib::store::Role;
 use ptp_calib::store::synth::{SynthSpec, generate};
 use ptp_calib::web::{self, AppState};
 use serde_json::{Value, json};
@@ -27,14 +27,13 @@ pub struct User {
 /// A store of `steps` synthetic steps with 3 frontiers each and no labels.
 pub async fn app_with(steps: u32, per_step: u32, ecdf: Option<Ecdf>) -> App {
     let t = unlabelled_store(steps, 3, 3).await;
-    let router =
-        web::router(AppState::new(t.pool.clone(), t.data.clone(), per_step, ecdf).expect("engine"));
+    let router = web::router(AppState::new(t.store.clone(), per_step, ecdf));
     App { t, router }
 }
 
 impl App {
-    pub async fn user(&self, name: &str, role: &str) -> User {
-        let (id, token, cookie) = signed_in(&self.t.pool, name, role).await;
+    pub async fn user(&self, name: &str, role: Role) -> User {
+        let (id, token, cookie) = signed_in(&self.t.store, name, role).await;
         User { id, token, cookie }
     }
 
@@ -142,10 +141,7 @@ impl App {
     }
 
     pub async fn count(&self, sql: &'static str) -> i64 {
-        sqlx::query_scalar(sql)
-            .fetch_one(&self.t.pool)
-            .await
-            .unwrap()
+        self.t.store.raw_scalar(sql, ()).await.unwrap()
     }
 }
 
@@ -212,8 +208,8 @@ async fn api_without_valid_token_is_401_json() {
 #[tokio::test]
 async fn wrong_role_is_403() {
     let app = app_with(2, 2, None).await;
-    let ana = app.user("ana", "annotator").await;
-    let admin = app.user("root", "admin").await;
+    let ana = app.user("ana", Role::Annotator).await;
+    let admin = app.user("root", Role::Admin).await;
     assert_eq!(app.page("/progress", &ana).await.0, StatusCode::FORBIDDEN);
     assert_eq!(app.page("/progress", &admin).await.0, StatusCode::OK);
     assert_eq!(app.page("/steps/1", &admin).await.0, StatusCode::FORBIDDEN);
@@ -235,14 +231,17 @@ async fn wrong_role_is_403() {
         StatusCode::OK
     );
     // An adjudicator labels like an annotator.
-    let adj = app.user("judge", "adjudicator").await;
+    let adj = app.user("judge", Role::Adjudicator).await;
     assert!(app.next(&adj).await.is_some());
 }
 
 #[tokio::test]
 async fn login_link_sets_a_strict_httponly_cookie_storing_only_a_hash() {
     let app = app_with(2, 2, None).await;
-    let token = accounts::create(&app.t.pool, "ana", "annotator")
+    let token = app
+        .t
+        .store
+        .create_account("ana", Role::Annotator)
         .await
         .unwrap();
     let (s, h, body) = app.open_login_link(&token).await;
@@ -254,13 +253,17 @@ async fn login_link_sets_a_strict_httponly_cookie_storing_only_a_hash() {
     assert!(!cookie.contains("Secure"), "plain HTTP: {cookie}");
     let pair = cookie.split(';').next().unwrap().to_string();
     let sid = pair.split_once('=').unwrap().1.to_string();
-    let stored: Vec<String> = sqlx::query_scalar("SELECT id_sha256 FROM sessions")
-        .fetch_all(&app.t.pool)
+    let stored: Vec<String> = app
+        .t
+        .store
+        .raw_column("SELECT id_sha256 FROM sessions", ())
         .await
         .unwrap();
     assert_eq!(stored, vec![hex::encode(Sha256::digest(sid.as_bytes()))]);
-    let tokens: Vec<String> = sqlx::query_scalar("SELECT token_sha256 FROM annotators")
-        .fetch_all(&app.t.pool)
+    let tokens: Vec<String> = app
+        .t
+        .store
+        .raw_column("SELECT token_sha256 FROM annotators", ())
         .await
         .unwrap();
     assert!(!tokens.contains(&token));
@@ -290,7 +293,10 @@ async fn login_link_sets_a_strict_httponly_cookie_storing_only_a_hash() {
 #[tokio::test]
 async fn pasted_token_login_needs_same_origin_and_logout_ends_the_session() {
     let app = app_with(2, 2, None).await;
-    let token = accounts::create(&app.t.pool, "ana", "annotator")
+    let token = app
+        .t
+        .store
+        .create_account("ana", Role::Annotator)
         .await
         .unwrap();
     let post = |origin: Option<&'static str>, body: String| {
@@ -350,10 +356,10 @@ async fn pasted_token_login_needs_same_origin_and_logout_ends_the_session() {
 #[tokio::test]
 async fn revoked_token_and_sessions_stop_at_once() {
     let app = app_with(2, 2, None).await;
-    let ana = app.user("ana", "annotator").await;
+    let ana = app.user("ana", Role::Annotator).await;
     assert!(app.next(&ana).await.is_some());
     assert_eq!(app.page("/mine", &ana).await.0, StatusCode::OK);
-    accounts::revoke(&app.t.pool, "ana").await.unwrap();
+    app.t.store.revoke_account("ana").await.unwrap();
     assert_eq!(
         app.api("GET", "/api/next", &ana, None).await.0,
         StatusCode::UNAUTHORIZED
@@ -375,21 +381,28 @@ fn spellings(x: f64) -> Vec<String> {
 #[tokio::test]
 async fn step_page_and_api_are_blind() {
     let app = app_with(3, 2, None).await;
-    let ana = app.user("ana", "annotator").await;
-    let ben = app.user("ben", "annotator").await;
+    let ana = app.user("ana", Role::Annotator).await;
+    let ben = app.user("ben", Role::Annotator).await;
     // Distinctive values that must never reach an annotator.
-    sqlx::query(
-        "UPDATE frontiers SET logit = 7.654321 + position, distance_m = 4.321987 + position",
-    )
-    .execute(&app.t.pool)
-    .await
-    .unwrap();
-    sqlx::query("UPDATE frontiers SET score = 0.4567891 + position * 0.1")
-        .execute(&app.t.pool)
+    app.t
+        .store
+        .raw_execute(
+            "UPDATE frontiers SET logit = 7.654321 + position, distance_m = 4.321987 + position",
+            (),
+        )
         .await
         .unwrap();
-    sqlx::query("UPDATE episodes SET answer = 'ANSWER-zebra-cupboard'")
-        .execute(&app.t.pool)
+    app.t
+        .store
+        .raw_execute(
+            "UPDATE frontiers SET score = 0.4567891 + position * 0.1",
+            (),
+        )
+        .await
+        .unwrap();
+    app.t
+        .store
+        .raw_execute("UPDATE episodes SET answer = 'ANSWER-zebra-cupboard'", ())
         .await
         .unwrap();
     let step = app.next(&ben).await.unwrap();
@@ -410,12 +423,15 @@ async fn step_page_and_api_are_blind() {
         .await;
     assert_eq!(s, StatusCode::OK);
     let api_text = api.to_string();
-    let frontiers: Vec<(f64, f64, f64)> =
-        sqlx::query_as("SELECT logit, score, distance_m FROM frontiers WHERE step_id = ?")
-            .bind(step)
-            .fetch_all(&app.t.pool)
-            .await
-            .unwrap();
+    let frontiers: Vec<(f64, f64, f64)> = app
+        .t
+        .store
+        .raw_rows(
+            "SELECT logit, score, distance_m FROM frontiers WHERE step_id = ?",
+            (step,),
+        )
+        .await
+        .unwrap();
     for text in [&html, &api_text] {
         for (z, sc, d) in &frontiers {
             for x in [*z, *sc, *d] {
@@ -515,19 +531,20 @@ async fn annotator_views(app: &App, u: &User, step: i64) -> Vec<String> {
 #[tokio::test]
 async fn the_agents_choice_and_frontier_keys_never_reach_an_annotator() {
     let app = app_with(3, 2, None).await;
-    let ana = app.user("ana", "annotator").await;
+    let ana = app.user("ana", Role::Annotator).await;
     let step = app.next(&ana).await.unwrap();
     let set_identity = |chosen: &'static str, key: &'static str| {
-        let pool = app.t.pool.clone();
+        let store = app.t.store.clone();
         async move {
-            sqlx::query("UPDATE steps SET chosen_logged = 1, chosen = ?")
-                .bind(chosen)
-                .execute(&pool)
+            store
+                .raw_execute("UPDATE steps SET chosen_logged = 1, chosen = ?", (chosen,))
                 .await
                 .unwrap();
-            sqlx::query("UPDATE frontiers SET key_json = json_quote(? || '-' || position)")
-                .bind(key)
-                .execute(&pool)
+            store
+                .raw_execute(
+                    "UPDATE frontiers SET key_json = json_quote(? || '-' || position)",
+                    (key,),
+                )
                 .await
                 .unwrap();
         }
@@ -542,8 +559,9 @@ async fn the_agents_choice_and_frontier_keys_never_reach_an_annotator() {
     // On values: another pick and other keys change nothing an annotator receives.
     set_identity("C", "KEY-narwhal").await;
     assert_eq!(annotator_views(&app, &ana, step).await, first);
-    sqlx::query("UPDATE steps SET chosen_logged = 1, chosen = NULL")
-        .execute(&app.t.pool)
+    app.t
+        .store
+        .raw_execute("UPDATE steps SET chosen_logged = 1, chosen = NULL", ())
         .await
         .unwrap();
     assert_eq!(annotator_views(&app, &ana, step).await, first);
@@ -552,13 +570,10 @@ async fn the_agents_choice_and_frontier_keys_never_reach_an_annotator() {
 #[tokio::test]
 async fn question_with_script_renders_as_text() {
     let app = app_with(1, 2, None).await;
-    sqlx::query(
-        "UPDATE episodes SET question = '<script>alert(1)</script> where?', category = '<b>x</b>'",
-    )
-    .execute(&app.t.pool)
+    app.t.store.raw_execute("UPDATE episodes SET question = '<script>alert(1)</script> where?', category = '<b>x</b>'", ())
     .await
     .unwrap();
-    let ana = app.user("ana", "annotator").await;
+    let ana = app.user("ana", Role::Annotator).await;
     let (s, html) = app.page("/steps/1", &ana).await;
     assert_eq!(s, StatusCode::OK);
     assert!(!html.contains("<script>alert(1)"));
@@ -573,9 +588,9 @@ async fn question_with_script_renders_as_text() {
 #[tokio::test]
 async fn queue_fills_started_steps_first_and_never_over_per_step() {
     let app = app_with(4, 2, None).await;
-    let ana = app.user("ana", "annotator").await;
-    let ben = app.user("ben", "annotator").await;
-    let carl = app.user("carl", "annotator").await;
+    let ana = app.user("ana", Role::Annotator).await;
+    let ben = app.user("ben", Role::Annotator).await;
+    let carl = app.user("carl", Role::Annotator).await;
     let s1 = app.next(&ana).await.unwrap();
     assert_eq!(app.next(&ana).await, Some(s1), "same lease again on reload");
     assert_eq!(
@@ -609,22 +624,26 @@ async fn queue_fills_started_steps_first_and_never_over_per_step() {
     assert_eq!(app.next(&ana).await, Some(s2));
     // Half-labelled beats untouched: Carl finished s2 alone, Ben gets s2 after ana releases it.
     assert_eq!(app.put(&carl, s2, &["B"], None).await.0, StatusCode::OK);
-    sqlx::query("DELETE FROM step_leases")
-        .execute(&app.t.pool)
+    app.t
+        .store
+        .raw_execute("DELETE FROM step_leases", ())
         .await
         .unwrap();
     assert_eq!(app.next(&ben).await, Some(s2));
     // An expired lease frees its slot.
     let s3 = app.next(&carl).await.unwrap();
     assert!(s3 != s1 && s3 != s2);
-    sqlx::query("UPDATE step_leases SET expires_at_ms = 0 WHERE annotator_id = ?")
-        .bind(carl.id)
-        .execute(&app.t.pool)
+    app.t
+        .store
+        .raw_execute(
+            "UPDATE step_leases SET expires_at_ms = 0 WHERE annotator_id = ?",
+            (carl.id,),
+        )
         .await
         .unwrap();
     assert_eq!(app.put(&ben, s2, &[], None).await.0, StatusCode::OK);
-    let dave = app.user("dave", "annotator").await;
-    let erin = app.user("erin", "annotator").await;
+    let dave = app.user("dave", Role::Annotator).await;
+    let erin = app.user("erin", Role::Annotator).await;
     assert_eq!(app.next(&dave).await, Some(s3));
     assert_eq!(
         app.next(&erin).await,
@@ -657,7 +676,7 @@ async fn queue_fills_started_steps_first_and_never_over_per_step() {
 #[tokio::test]
 async fn put_labels_is_idempotent_and_records_history_of_changes_only() {
     let app = app_with(2, 2, None).await;
-    let ana = app.user("ana", "annotator").await;
+    let ana = app.user("ana", Role::Annotator).await;
     let s = app.next(&ana).await.unwrap();
     let (st, v) = app.put(&ana, s, &["B"], None).await;
     assert_eq!(st, StatusCode::OK);
@@ -677,12 +696,15 @@ async fn put_labels_is_idempotent_and_records_history_of_changes_only() {
     );
     let (_, v) = app.put(&ana, s, &["B", "C"], Some("broken images")).await;
     assert_eq!(v["changed"], 1);
-    let rows: Vec<(Option<String>, String, String)> = sqlx::query_as(
-        "SELECT old_label, new_label, source FROM label_history ORDER BY id DESC LIMIT 1",
-    )
-    .fetch_all(&app.t.pool)
-    .await
-    .unwrap();
+    let rows: Vec<(Option<String>, String, String)> = app
+        .t
+        .store
+        .raw_rows(
+            "SELECT old_label, new_label, source FROM label_history ORDER BY id DESC LIMIT 1",
+            (),
+        )
+        .await
+        .unwrap();
     assert_eq!(
         rows,
         vec![(Some("not_bad".into()), "bad".into(), "api".into())]
@@ -735,7 +757,7 @@ async fn put_labels_is_idempotent_and_records_history_of_changes_only() {
 #[tokio::test]
 async fn request_body_limit() {
     let app = app_with(1, 2, None).await;
-    let ana = app.user("ana", "annotator").await;
+    let ana = app.user("ana", Role::Annotator).await;
     let big = format!("{{\"bad\": [], \"flag\": \"{}\"}}", "x".repeat(2 << 20));
     let (s, _, _) = app
         .send(
@@ -762,7 +784,7 @@ async fn request_body_limit() {
 #[tokio::test]
 async fn step_form_needs_same_origin_and_works_without_js() {
     let app = app_with(2, 2, None).await;
-    let ana = app.user("ana", "annotator").await;
+    let ana = app.user("ana", Role::Annotator).await;
     let s = app.next(&ana).await.unwrap();
     let path = format!("/steps/{s}");
     let (st, _, _) = app.form(&path, &ana, "bad=A&then=next", None).await;
@@ -783,8 +805,10 @@ async fn step_form_needs_same_origin_and_works_without_js() {
     assert_eq!(h[header::LOCATION], "/");
     let (_, v) = app.api("GET", &format!("/api/steps/{s}"), &ana, None).await;
     assert_eq!(v["labels"], json!({"A": "bad", "B": "not_bad", "C": "bad"}));
-    let history: Vec<String> = sqlx::query_scalar("SELECT DISTINCT source FROM label_history")
-        .fetch_all(&app.t.pool)
+    let history: Vec<String> = app
+        .t
+        .store
+        .raw_column("SELECT DISTINCT source FROM label_history", ())
         .await
         .unwrap();
     assert_eq!(history, vec!["web".to_string()]);
@@ -822,8 +846,9 @@ async fn step_form_needs_same_origin_and_works_without_js() {
             .0,
         StatusCode::FORBIDDEN
     );
-    sqlx::query("UPDATE step_leases SET expires_at_ms = 1")
-        .execute(&app.t.pool)
+    app.t
+        .store
+        .raw_execute("UPDATE step_leases SET expires_at_ms = 1", ())
         .await
         .unwrap();
     assert_eq!(
@@ -844,7 +869,7 @@ async fn step_form_needs_same_origin_and_works_without_js() {
 #[tokio::test]
 async fn prefetch_names_the_next_steps_images() {
     let app = app_with(3, 2, None).await;
-    let ana = app.user("ana", "annotator").await;
+    let ana = app.user("ana", Role::Annotator).await;
     let s1 = app.next(&ana).await.unwrap();
     let (st, body) = app.page(&format!("/steps/{s1}/prefetch"), &ana).await;
     assert_eq!(st, StatusCode::OK);
@@ -879,7 +904,7 @@ async fn prefetch_names_the_next_steps_images() {
 #[tokio::test]
 async fn my_recent_steps_and_history() {
     let app = app_with(3, 2, None).await;
-    let ana = app.user("ana", "annotator").await;
+    let ana = app.user("ana", Role::Annotator).await;
     let s1 = app.next(&ana).await.unwrap();
     app.put(&ana, s1, &["A"], None).await;
     let s2 = app.next(&ana).await.unwrap();
@@ -904,9 +929,9 @@ async fn my_recent_steps_and_history() {
 #[tokio::test]
 async fn progress_page_for_admin() {
     let app = app_with(3, 2, None).await;
-    let ana = app.user("ana", "annotator").await;
-    let ben = app.user("ben", "annotator").await;
-    let admin = app.user("root", "admin").await;
+    let ana = app.user("ana", Role::Annotator).await;
+    let ben = app.user("ben", Role::Annotator).await;
+    let admin = app.user("root", Role::Admin).await;
     let s = app.next(&ana).await.unwrap();
     app.put(&ana, s, &["A"], Some("unclear <question>")).await;
     assert_eq!(app.next(&ben).await, Some(s));
@@ -933,9 +958,11 @@ async fn progress_page_for_admin() {
 #[tokio::test]
 async fn images_by_hash_only() {
     let app = app_with(1, 2, None).await;
-    let ana = app.user("ana", "annotator").await;
-    let sha: String = sqlx::query_scalar("SELECT sha256 FROM images LIMIT 1")
-        .fetch_one(&app.t.pool)
+    let ana = app.user("ana", Role::Annotator).await;
+    let sha: String = app
+        .t
+        .store
+        .raw_scalar("SELECT sha256 FROM images LIMIT 1", ())
         .await
         .unwrap();
     let (st, body) = app.page(&format!("/images/{sha}"), &ana).await;
@@ -974,7 +1001,7 @@ async fn images_by_hash_only() {
 #[tokio::test]
 async fn prune_endpoint() {
     let app = app_with(1, 2, None).await;
-    let ana = app.user("ana", "annotator").await;
+    let ana = app.user("ana", Role::Annotator).await;
     let step = json!({"step": 1, "frontiers": [{"id": "A", "logit": 2.0, "distance_m": 1.0}, {"id": "B", "logit": -3.0, "distance_m": 2.0}]});
     let (st, v) = app
         .api("POST", "/api/prune?alpha=0.5", &ana, Some(step.clone()))
@@ -984,7 +1011,7 @@ async fn prune_endpoint() {
 
     let ecdf = Ecdf::from_scores((1..=50).map(|i| i as f64 / 1000.0).collect()).unwrap();
     let app = app_with(1, 2, Some(ecdf)).await;
-    let ana = app.user("ana", "annotator").await;
+    let ana = app.user("ana", Role::Annotator).await;
     let (st, v) = app
         .api("POST", "/api/prune?alpha=0.5", &ana, Some(step.clone()))
         .await;
@@ -1034,7 +1061,7 @@ async fn prune_endpoint() {
 async fn prune_endpoint_bounds_depth_and_frontiers_and_applies_the_core_rules() {
     let ecdf = Ecdf::from_scores(vec![0.05, 0.1, 0.2, 0.3]).unwrap();
     let app = app_with(1, 2, Some(ecdf)).await;
-    let ana = app.user("ana", "annotator").await;
+    let ana = app.user("ana", Role::Annotator).await;
     let raw = |body: String| {
         Request::post("/api/prune?alpha=0.5")
             .header(header::AUTHORIZATION, format!("Bearer {}", ana.token))
@@ -1108,9 +1135,10 @@ async fn prune_endpoint_bounds_depth_and_frontiers_and_applies_the_core_rules() 
 #[tokio::test]
 async fn server_errors_do_not_leak_internals() {
     let app = app_with(1, 2, None).await;
-    let ana = app.user("ana", "annotator").await;
-    sqlx::query("DROP TABLE step_fill")
-        .execute(&app.t.pool)
+    let ana = app.user("ana", Role::Annotator).await;
+    app.t
+        .store
+        .raw_execute("DROP TABLE step_fill", ())
         .await
         .unwrap();
     let (st, v) = app.api("GET", "/api/next", &ana, None).await;
@@ -1124,7 +1152,7 @@ async fn server_errors_do_not_leak_internals() {
 #[tokio::test]
 async fn unknown_api_route_is_json_404_and_security_headers_are_set() {
     let app = app_with(1, 2, None).await;
-    let ana = app.user("ana", "annotator").await;
+    let ana = app.user("ana", Role::Annotator).await;
     let (st, v) = app.api("GET", "/api/nope", &ana, None).await;
     assert_eq!(st, StatusCode::NOT_FOUND);
     assert_eq!(v["error"], "not found");
@@ -1243,29 +1271,21 @@ fn serve_demo_prints_working_links_with_fresh_tokens_each_start() {
         .build()
         .unwrap();
     rt.block_on(async {
-        let pool = ptp_calib::store::open(&ptp_calib::store::DataDir::new(&data))
+        let pool = ptp_calib::store::Store::open(&ptp_calib::store::DataDir::new(&data))
             .await
             .unwrap();
-        let names: Vec<String> =
-            sqlx::query_scalar("SELECT name || ':' || role FROM annotators ORDER BY name")
-                .fetch_all(&pool)
-                .await
-                .unwrap();
+        let names: Vec<String> = pool
+            .raw_column(
+                "SELECT name || ':' || role FROM annotators ORDER BY name",
+                (),
+            )
+            .await
+            .unwrap();
         assert_eq!(names, ["admin:admin", "ana:annotator", "ben:annotator"]);
         for (old, new) in first.iter().zip(&second) {
             let tok = |l: &str| l.split("token=").nth(1).unwrap().to_string();
-            assert!(
-                accounts::by_token(&pool, &tok(old))
-                    .await
-                    .unwrap()
-                    .is_none()
-            );
-            assert!(
-                accounts::by_token(&pool, &tok(new))
-                    .await
-                    .unwrap()
-                    .is_some()
-            );
+            assert!(pool.account_by_token(&tok(old)).await.unwrap().is_none());
+            assert!(pool.account_by_token(&tok(new)).await.unwrap().is_some());
         }
     });
 }
@@ -1287,56 +1307,58 @@ async fn queue_counts_labels_from_any_writer() {
     )
     .await
     .unwrap();
-    let counts = ptp_calib::store::annotate::counts(&t.conn(), 2).unwrap();
+    let counts = t.store.counts(2).await.unwrap();
     assert_eq!(
         (counts.steps, counts.steps_done, counts.steps_partial),
         (10, 10, 0)
     );
-    let router = web::router(AppState::new(t.pool.clone(), t.data.clone(), 2, None).unwrap());
+    let router = web::router(AppState::new(t.store.clone(), 2, None));
     let app = App { t, router };
-    let carl = app.user("carl", "annotator").await;
+    let carl = app.user("carl", Role::Annotator).await;
     assert_eq!(
         app.next(&carl).await,
         None,
         "every step already has two annotators"
     );
     // Removing one of ben's labels makes that step partial again, and carl may take it.
-    let r = sqlx::query("DELETE FROM labels WHERE id = (SELECT l.id FROM labels l JOIN annotators a ON a.id = l.annotator_id WHERE a.name = 'ben' ORDER BY l.id LIMIT 1)")
-        .execute(&app.t.pool)
+    let r = app.t.store.raw_execute("DELETE FROM labels WHERE id = (SELECT l.id FROM labels l JOIN annotators a ON a.id = l.annotator_id WHERE a.name = 'ben' ORDER BY l.id LIMIT 1)", ())
         .await
         .unwrap();
-    assert_eq!(r.rows_affected(), 1);
-    let counts = ptp_calib::store::annotate::counts(&app.t.conn(), 2).unwrap();
+    assert_eq!(r, 1);
+    let counts = app.t.store.counts(2).await.unwrap();
     assert_eq!((counts.steps_done, counts.steps_partial), (9, 1));
     assert_eq!(app.next(&carl).await, Some(1));
     assert_eq!(app.put(&carl, 1, &["A"], None).await.0, StatusCode::OK);
     // The histogram behind the counts (migration 0004) agrees with counting the tables.
-    let direct = |c: &rusqlite::Connection| -> (i64, i64, i64) {
-        c.query_row(
-            "SELECT (SELECT count(*) FROM steps), \
-                    (SELECT count(*) FROM step_fill WHERE done >= 2), \
-                    (SELECT count(*) FROM step_fill WHERE done > 0 AND done < 2)",
-            [],
-            |r| Ok((r.get(0)?, r.get(1)?, r.get(2)?)),
-        )
-        .unwrap()
+    let store = &app.t.store;
+    let direct = || async {
+        store
+            .raw_row::<(i64, i64, i64)>(
+                "SELECT (SELECT count(*) FROM steps), \
+                        (SELECT count(*) FROM step_fill WHERE done >= 2), \
+                        (SELECT count(*) FROM step_fill WHERE done > 0 AND done < 2)",
+                (),
+            )
+            .await
+            .unwrap()
     };
-    let c = app.t.conn();
-    let counts = ptp_calib::store::annotate::counts(&c, 2).unwrap();
+    let counts = store.counts(2).await.unwrap();
     assert_eq!(
         (counts.steps, counts.steps_done, counts.steps_partial),
-        direct(&c)
+        direct().await
     );
     assert_eq!((counts.steps_done, counts.steps_partial), (10, 0));
-    c.execute(
-        "DELETE FROM labels WHERE annotator_id = (SELECT id FROM annotators WHERE name = 'ana')",
-        [],
-    )
-    .unwrap();
-    let counts = ptp_calib::store::annotate::counts(&c, 2).unwrap();
+    store
+        .raw_execute(
+            "DELETE FROM labels WHERE annotator_id = (SELECT id FROM annotators WHERE name = 'ana')",
+            (),
+        )
+        .await
+        .unwrap();
+    let counts = store.counts(2).await.unwrap();
     assert_eq!(
         (counts.steps, counts.steps_done, counts.steps_partial),
-        direct(&c)
+        direct().await
     );
     assert_eq!((counts.steps_done, counts.steps_partial), (0, 10));
 }
@@ -1344,33 +1366,27 @@ async fn queue_counts_labels_from_any_writer() {
 #[tokio::test]
 async fn a_step_is_done_only_when_every_frontier_is_labelled() {
     let app = app_with(1, 1, None).await;
-    let ana = app.user("ana", "annotator").await;
+    let ana = app.user("ana", Role::Annotator).await;
     // Two of the three frontiers labelled directly: not done, ana still gets the step.
-    sqlx::query("INSERT INTO labels (frontier_id, annotator_id, label, updated_at_ms) SELECT id, ?, 'bad', 0 FROM frontiers WHERE position < 2")
-        .bind(ana.id)
-        .execute(&app.t.pool)
+    app.t.store.raw_execute("INSERT INTO labels (frontier_id, annotator_id, label, updated_at_ms) SELECT id, ?, 'bad', 0 FROM frontiers WHERE position < 2", (ana.id,))
         .await
         .unwrap();
     assert_eq!(app.next(&ana).await, Some(1));
-    assert_eq!(
-        ptp_calib::store::annotate::my_done(&app.t.conn(), ana.id).unwrap(),
-        0
-    );
+    assert_eq!(app.t.store.steps_done_by(ana.id).await.unwrap(), 0);
     assert_eq!(app.put(&ana, 1, &["A"], None).await.0, StatusCode::OK);
-    assert_eq!(
-        ptp_calib::store::annotate::my_done(&app.t.conn(), ana.id).unwrap(),
-        1
-    );
+    assert_eq!(app.t.store.steps_done_by(ana.id).await.unwrap(), 1);
     assert_eq!(app.next(&ana).await, None);
 }
 
 #[tokio::test]
 async fn cookies_are_secure_when_served_over_https() {
     let t = fresh_data().await;
-    let token = accounts::create(&t.pool, "ana", "annotator").await.unwrap();
-    let state = AppState::new(t.pool.clone(), t.data.clone(), 2, None)
-        .unwrap()
-        .with_secure_cookies(true);
+    let token = t
+        .store
+        .create_account("ana", Role::Annotator)
+        .await
+        .unwrap();
+    let state = AppState::new(t.store.clone(), 2, None).with_secure_cookies(true);
     let app = App {
         t,
         router: web::router(state),
@@ -1380,4 +1396,136 @@ async fn cookies_are_secure_when_served_over_https() {
     let cookie = h[header::SET_COOKIE].to_str().unwrap();
     assert!(cookie.contains("; Secure"), "{cookie}");
     assert!(cookie.contains("HttpOnly") && cookie.contains("SameSite=Strict"));
+}
+
+/// Log lines captured from the `tracing` subscriber installed for one test.
+#[derive(Clone, Default)]
+struct LogBuf(std::sync::Arc<std::sync::Mutex<Vec<u8>>>);
+
+impl std::io::Write for LogBuf {
+    fn write(&mut self, b: &[u8]) -> std::io::Result<usize> {
+        self.0.lock().unwrap().extend_from_slice(b);
+        Ok(b.len())
+    }
+    fn flush(&mut self) -> std::io::Result<()> {
+        Ok(())
+    }
+}
+
+impl<'a> tracing_subscriber::fmt::MakeWriter<'a> for LogBuf {
+    type Writer = LogBuf;
+    fn make_writer(&'a self) -> LogBuf {
+        self.clone()
+    }
+}
+
+#[tokio::test]
+async fn every_request_runs_in_a_span_with_method_route_status_and_latency() {
+    let app = app_with(1, 2, None).await;
+    let ana = app.user("ana", Role::Annotator).await;
+    let logs = LogBuf::default();
+    let subscriber = tracing_subscriber::fmt()
+        .with_writer(logs.clone())
+        .with_max_level(tracing::Level::DEBUG)
+        .with_ansi(false)
+        .finish();
+    let _guard = tracing::subscriber::set_default(subscriber);
+    assert_eq!(app.put(&ana, 1, &["A"], None).await.0, StatusCode::OK);
+    // A 500: its error line carries the span, so the log names the route that failed.
+    break_the_progress_counts(&app).await;
+    let (st, _) = app.api("GET", "/api/progress", &ana, None).await;
+    assert_eq!(st, StatusCode::INTERNAL_SERVER_ERROR);
+    let text = String::from_utf8(logs.0.lock().unwrap().clone()).unwrap();
+    let put = text
+        .lines()
+        .find(|l| l.contains("answered"))
+        .unwrap_or_else(|| panic!("no response event in:\n{text}"));
+    assert!(
+        put.contains(r#"request{method=PUT path="/api/steps/{step_id}/labels""#),
+        "{put}"
+    );
+    assert!(put.contains("status=200"), "{put}");
+    assert!(put.contains("latency_ms="), "{put}");
+    let error = text
+        .lines()
+        .find(|l| l.contains("ERROR"))
+        .unwrap_or_else(|| panic!("no error line in:\n{text}"));
+    assert!(
+        error.contains(r#"request{method=GET path="/api/progress""#),
+        "{error}"
+    );
+    assert!(
+        text.lines()
+            .any(|l| l.contains(r#"path="/api/progress""#) && l.contains("status=500")),
+        "{text}"
+    );
+}
+
+async fn break_the_progress_counts(app: &App) {
+    app.t
+        .store
+        .raw_execute("DROP TABLE fill_histogram", ())
+        .await
+        .unwrap();
+}
+
+#[tokio::test]
+async fn refusals_answer_in_the_route_s_format_and_bad_bodies_get_the_error_body() {
+    let app = app_with(2, 2, None).await;
+    let ana = app.user("ana", Role::Annotator).await;
+    let admin = app.user("root", Role::Admin).await;
+    // A page: an HTML error page. The page script's heartbeat: JSON. The JSON API: JSON.
+    let (s, body) = app.page("/steps/1", &admin).await;
+    assert_eq!(s, StatusCode::FORBIDDEN);
+    assert!(body.starts_with("<!doctype html>"), "{body}");
+    let (s, _, body) = app
+        .form("/steps/1/lease", &admin, "", Some("http://127.0.0.1:8080"))
+        .await;
+    assert_eq!(s, StatusCode::FORBIDDEN);
+    let v: Value = serde_json::from_str(&body).unwrap();
+    assert!(v["error"].as_str().unwrap().contains("label steps"), "{v}");
+    let (s, v) = app.api("GET", "/api/next", &admin, None).await;
+    assert_eq!(s, StatusCode::FORBIDDEN);
+    assert!(v["error"].as_str().unwrap().contains("label steps"), "{v}");
+    // The step form answers JSON to the script, HTML to a plain post.
+    let (s, _, body) = app
+        .send(
+            Request::post("/steps/1")
+                .header(header::HOST, "127.0.0.1:8080")
+                .header(header::ORIGIN, "http://127.0.0.1:8080")
+                .header(header::COOKIE, &admin.cookie)
+                .header(header::ACCEPT, "application/json")
+                .header(header::CONTENT_TYPE, "application/x-www-form-urlencoded")
+                .body(Body::from("bad=A"))
+                .unwrap(),
+        )
+        .await;
+    assert_eq!(s, StatusCode::FORBIDDEN);
+    assert!(serde_json::from_str::<Value>(&body).unwrap()["error"].is_string());
+    let (s, _, body) = app
+        .form("/steps/1", &admin, "bad=A", Some("http://127.0.0.1:8080"))
+        .await;
+    assert_eq!(s, StatusCode::FORBIDDEN);
+    assert!(body.starts_with("<!doctype html>"), "{body}");
+    // A body that is not the route's JSON: 422 with the app's error body naming the body.
+    for (content_type, body) in [
+        ("application/json", "{not json"),
+        ("application/json", r#"{"bad": ["A"], "annotator": "ben"}"#),
+        ("text/plain", r#"{"bad": []}"#),
+    ] {
+        let (s, _, text) = app
+            .send(
+                Request::put("/api/steps/1/labels")
+                    .header(header::AUTHORIZATION, format!("Bearer {}", ana.token))
+                    .header(header::CONTENT_TYPE, content_type)
+                    .body(Body::from(body))
+                    .unwrap(),
+            )
+            .await;
+        assert_eq!(s, StatusCode::UNPROCESSABLE_ENTITY, "{body}: {text}");
+        let v: Value = serde_json::from_str(&text).unwrap();
+        assert_eq!(v["field"], "body", "{text}");
+        assert!(v["error"].as_str().unwrap().starts_with("body: "), "{text}");
+        assert_eq!(v.as_object().unwrap().len(), 2, "{text}");
+    }
 }
