@@ -11,7 +11,7 @@ use crate::calib::eval::{EcdfMode, Figure, Planner, PlannerMetric, Prepared, Set
 use crate::calib::holm::{Alpha, OnEmpty};
 use crate::calib::policy::Policy;
 use crate::eval_report::{self, Inputs};
-use crate::store::{self, DataDir, dataset, synth};
+use crate::store::{DataDir, Store, synth};
 use std::path::Path;
 use std::time::Instant;
 
@@ -46,7 +46,7 @@ fn fmt_cpu(s: Option<f64>) -> String {
 
 async fn bench(root: &Path, steps: u32, enforce: bool) -> anyhow::Result<()> {
     let data = DataDir::new(root.join("data"));
-    let pool = store::open(&data).await?;
+    let store = Store::open(&data).await?;
     let t = Instant::now();
     synth::generate(
         &data,
@@ -77,7 +77,7 @@ async fn bench(root: &Path, steps: u32, enforce: bool) -> anyhow::Result<()> {
     ] {
         let t = Instant::now();
         let c = cpu_seconds();
-        let (records, traces) = dataset::load_with_traces(&pool).await?;
+        let (records, traces) = store.load_dataset_with_traces().await?;
         let load_s = t.elapsed().as_secs_f64();
         let p = Prepared::with_traces(&records, &traces, Policy::Both, 5, 1)
             .map_err(|e| anyhow::anyhow!("{e}"))?;
@@ -106,7 +106,7 @@ async fn bench(root: &Path, steps: u32, enforce: bool) -> anyhow::Result<()> {
     // sweep-alpha over 10 αs.
     let t = Instant::now();
     let c = cpu_seconds();
-    let (records, traces) = dataset::load_with_traces(&pool).await?;
+    let (records, traces) = store.load_dataset_with_traces().await?;
     let p = Prepared::with_traces(&records, &traces, Policy::Both, 5, 1)
         .map_err(|e| anyhow::anyhow!("{e}"))?;
     let alphas: Vec<Alpha> = ALPHAS
@@ -120,7 +120,7 @@ async fn bench(root: &Path, steps: u32, enforce: bool) -> anyhow::Result<()> {
     eval_report::replay_output(&p, &records, &inp, &replays)?.write(&root.join("sweep"))?;
     let sweep_s = t.elapsed().as_secs_f64();
     let sweep_cpu = cpu(c);
-    pool.close().await;
+    store.close().await;
 
     let threads = rayon::current_num_threads();
     eprintln!(

@@ -7,7 +7,7 @@ use crate::calib::eval::Prepared;
 use crate::calib::labelled::StepRecord;
 use crate::cli::EvalArgs;
 use crate::eval_report::{Inputs, Output};
-use crate::store::{self, dataset};
+use crate::store::Store;
 use anyhow::Context;
 use indicatif::{ProgressBar, ProgressStyle};
 use std::io::IsTerminal;
@@ -22,15 +22,16 @@ pub async fn load(ctx: &Ctx, eval: &EvalArgs) -> anyhow::Result<(Vec<StepRecord>
             ctx.data.root().display()
         );
     }
-    let pool = store::open(&ctx.data).await?;
-    let (steps, traces) = dataset::load_with_traces(&pool)
+    let store = Store::open(&ctx.data).await?;
+    let (steps, traces) = store
+        .load_dataset_with_traces()
         .await
         .context("cannot load the labelled steps")?;
-    pool.close().await;
+    store.close().await;
     let prepared = Prepared::with_traces(
         &steps,
         &traces,
-        eval.policy.into(),
+        eval.policy,
         eval.folds as usize,
         eval.seed,
     )
@@ -38,7 +39,7 @@ pub async fn load(ctx: &Ctx, eval: &EvalArgs) -> anyhow::Result<(Vec<StepRecord>
     if prepared.counts().steps_judged == 0 {
         anyhow::bail!(
             "no step has a frontier labelled under policy {} ({} steps, {} flagged)",
-            crate::calib::policy::Policy::from(eval.policy).as_str(),
+            eval.policy.as_str(),
             prepared.counts().steps_total,
             prepared.counts().steps_flagged
         );
@@ -55,7 +56,7 @@ pub fn inputs(
 ) -> Inputs {
     Inputs::new(
         command,
-        eval.policy.into(),
+        eval.policy,
         steps,
         eval.seed,
         eval.folds as usize,

@@ -1,17 +1,40 @@
 //! `backup`, `restore` and `check`.
 
 use super::Ctx;
-use crate::cli::{BackupArgs, CheckArgs, RestoreArgs};
-use crate::store::{self, backup};
+use crate::store::Store;
+use clap::Args;
+use std::path::PathBuf;
+
+/// `backup OUT`.
+#[derive(Debug, Args)]
+pub struct BackupArgs {
+    /// Folder to write (must not exist).
+    pub out: PathBuf,
+}
+
+/// `restore BACKUP`.
+#[derive(Debug, Args)]
+pub struct RestoreArgs {
+    /// A folder written by `backup`.
+    pub backup: PathBuf,
+}
+
+/// `check`.
+#[derive(Debug, Args)]
+pub struct CheckArgs {
+    /// Print JSON.
+    #[arg(long)]
+    pub json: bool,
+}
 
 /// `ptp-calib backup OUT`.
 pub async fn backup(args: &BackupArgs, ctx: &Ctx) -> anyhow::Result<()> {
     if ctx.data.is_fresh() {
         anyhow::bail!("{}: no database to back up", ctx.data.root().display());
     }
-    let pool = store::open(&ctx.data).await?;
-    let m = backup::backup(&pool, &ctx.data, &args.out).await?;
-    pool.close().await;
+    let store = Store::open(&ctx.data).await?;
+    let m = store.backup(&args.out).await?;
+    store.close().await;
     println!(
         "backup written to {} ({} files, manifest.json lists their SHA-256)",
         args.out.display(),
@@ -22,7 +45,7 @@ pub async fn backup(args: &BackupArgs, ctx: &Ctx) -> anyhow::Result<()> {
 
 /// `ptp-calib restore BACKUP`.
 pub async fn restore(args: &RestoreArgs, ctx: &Ctx) -> anyhow::Result<()> {
-    let n = backup::restore(&args.backup, &ctx.data).await?;
+    let n = Store::restore(&args.backup, &ctx.data).await?;
     println!("restored {n} files into {}", ctx.data.root().display());
     Ok(())
 }
@@ -32,9 +55,9 @@ pub async fn check(args: &CheckArgs, ctx: &Ctx) -> anyhow::Result<()> {
     if ctx.data.is_fresh() {
         anyhow::bail!("{}: no database to check", ctx.data.root().display());
     }
-    let pool = store::open(&ctx.data).await?;
-    let problems = backup::check(&pool, &ctx.data).await?;
-    pool.close().await;
+    let store = Store::open(&ctx.data).await?;
+    let problems = store.check().await?;
+    store.close().await;
     if args.json {
         println!(
             "{}",

@@ -1,8 +1,12 @@
 //! The validating reader: one pass over the JSON value, every problem collected.
 
 use super::json::{self, NONFINITE};
+use super::limits::{
+    MAX_FRONTIERS, MAX_GRID_SIDE, MAX_ID_CHARS, MAX_KEY_CHARS, MAX_RESOLUTION_M,
+    MAX_TRAJECTORY_POINTS,
+};
 use super::{
-    Episode, FORMAT_TAG, FORMAT_VERSION, Frontier, ImageRef, Occupancy, Problem, RunMeta,
+    Episode, FORMAT_TAG, FORMAT_VERSION, Frontier, ImageRef, Key, Occupancy, Problem, RunMeta,
     SCORE_TOLERANCE, Signal, Step,
 };
 use crate::calib::grid::Grid;
@@ -119,9 +123,20 @@ fn cell(v: &Value, path: &str, p: &mut Problems) -> Option<(usize, usize)> {
         );
         return None;
     };
-    let r = index(&a[0], &format!("{path}[0]"), p);
-    let c = index(&a[1], &format!("{path}[1]"), p);
-    Some((r? as usize, c? as usize))
+    let mut coordinate = |v: &Value, at: String| {
+        let x = index(v, &at, p)?;
+        if x >= MAX_GRID_SIDE as u64 {
+            p.add(
+                &at,
+                format!("{x} is beyond the largest grid ({MAX_GRID_SIDE} cells a side)"),
+            );
+            return None;
+        }
+        Some(x as usize)
+    };
+    let r = coordinate(&a[0], format!("{path}[0]"));
+    let c = coordinate(&a[1], format!("{path}[1]"));
+    Some((r?, c?))
 }
 
 fn string(v: &Value, path: &str, p: &mut Problems) -> Option<String> {
@@ -363,7 +378,15 @@ fn parse_step(
     let mut trajectory = Vec::new();
     match obj.get("trajectory") {
         None | Some(Value::Null) => {}
+        Some(Value::Array(a)) if a.len() > MAX_TRAJECTORY_POINTS => p.add(
+            &join(path, "trajectory"),
+            format!(
+                "has {} points; a trajectory has at most {MAX_TRAJECTORY_POINTS}",
+                a.len()
+            ),
+        ),
         Some(Value::Array(a)) => {
+            trajectory.reserve(a.len());
             for (k, c) in a.iter().enumerate() {
                 if let Some(c) = cell(c, &format!("{path}.trajectory[{k}]"), p) {
                     trajectory.push(c);
@@ -385,14 +408,24 @@ fn parse_step(
     };
     let mut frontiers = Vec::new();
     let fpath = join(path, "frontiers");
+    let mut ids: HashMap<String, usize> = HashMap::new();
+    let listed = matches!(obj.get("frontiers"), Some(Value::Array(_)));
     match obj.get("frontiers") {
         None | Some(Value::Null) => p.add(&fpath, "is required"),
         Some(Value::Array(a)) if a.is_empty() => p.add(&fpath, "must hold at least one frontier"),
+        Some(Value::Array(a)) if a.len() > MAX_FRONTIERS => p.add(
+            &fpath,
+            format!(
+                "has {} frontiers; a step has at most {MAX_FRONTIERS}",
+                a.len()
+            ),
+        ),
         Some(Value::Array(a)) => {
-            let mut ids: HashMap<String, usize> = HashMap::new();
+            let mut keys: HashMap<Key, usize> = HashMap::new();
             let mut parsed: Vec<(Option<Frontier>, Option<f64>)> = Vec::new();
             for (j, f) in a.iter().enumerate() {
-                parsed.push(parse_frontier(f, &format!("{fpath}[{j}]"), p, &mut ids, j));
+                let at = format!("{fpath}[{j}]");
+                parsed.push(parse_frontier(f, &at, p, (&mut ids, &mut keys), j));
             }
             if parsed.iter().all(|(f, _)| f.is_some()) {
                 let fs: Vec<(Frontier, Option<f64>)> =
@@ -402,6 +435,32 @@ fn parse_step(
         }
         Some(v) => p.add(&fpath, format!("must be an array, got {}", kind(v))),
     }
+    let chosen = match obj.get("chosen") {
+        None => None,
+        Some(Value::Null) => Some(None),
+        Some(Value::String(id)) if !id.starts_with(NONFINITE) => {
+            if listed && !ids.contains_key(id) {
+                p.add(
+                    &join(path, "chosen"),
+                    format!(
+                        "{} is not the id of a frontier of this step",
+                        show(&Value::String(id.clone()))
+                    ),
+                );
+            }
+            Some(Some(id.clone()))
+        }
+        Some(v) => {
+            p.add(
+                &join(path, "chosen"),
+                format!(
+                    "must be the id of a frontier of this step or null, got {}",
+                    kind(v)
+                ),
+            );
+            None
+        }
+    };
     if p.list.len() > before {
         return None;
     }
@@ -412,6 +471,7 @@ fn parse_step(
         occupancy,
         map_image,
         frontiers,
+        chosen,
     })
 }
 
@@ -431,7 +491,17 @@ fn parse_occupancy(v: &Value, path: &str, p: &mut Problems) -> Option<Occupancy>
             p,
             |r| r > 0.0,
             "> 0 metres per cell",
-        ),
+        )
+        .and_then(|r| {
+            if r > MAX_RESOLUTION_M {
+                p.add(
+                    &join(path, "resolution_m"),
+                    format!("must be at most {MAX_RESOLUTION_M} metres per cell, got {r}"),
+                );
+                return None;
+            }
+            Some(r)
+        }),
     };
     let image = obj.get("image").filter(|v| !v.is_null());
     let rows = obj.get("rows").filter(|v| !v.is_null());
@@ -459,9 +529,25 @@ fn parse_occupancy(v: &Value, path: &str, p: &mut Problems) -> Option<Occupancy>
                 );
                 return None;
             };
+            if a.len() > MAX_GRID_SIDE {
+                p.add(
+                    &join(path, "rows"),
+                    format!("has {} rows; a grid has at most {MAX_GRID_SIDE}", a.len()),
+                );
+                return None;
+            }
             let mut lines = Vec::with_capacity(a.len());
             for (k, r) in a.iter().enumerate() {
-                lines.push(string(r, &format!("{path}.rows[{k}]"), p)?);
+                let line = string(r, &format!("{path}.rows[{k}]"), p)?;
+                let n = line.chars().count();
+                if n > MAX_GRID_SIDE {
+                    p.add(
+                        &format!("{path}.rows[{k}]"),
+                        format!("has {n} cells; a grid row has at most {MAX_GRID_SIDE}"),
+                    );
+                    return None;
+                }
+                lines.push(line);
             }
             let res = resolution_m?;
             match Grid::from_rows(&lines, res) {
@@ -482,11 +568,49 @@ fn parse_occupancy(v: &Value, path: &str, p: &mut Problems) -> Option<Occupancy>
     }
 }
 
+/// A frontier's `key`: a string or a 64-bit integer.
+fn parse_key(v: &Value, path: &str, p: &mut Problems) -> Option<Key> {
+    match v {
+        Value::String(s) if !s.starts_with(NONFINITE) => {
+            let n = s.chars().count();
+            if s.is_empty() {
+                p.add(path, "must not be empty");
+                None
+            } else if n > MAX_KEY_CHARS {
+                p.add(
+                    path,
+                    format!("is {n} characters long; a key has at most {MAX_KEY_CHARS}"),
+                );
+                None
+            } else {
+                Some(Key::Text(s.clone()))
+            }
+        }
+        Value::Number(n) => match n.as_i64() {
+            Some(i) => Some(Key::Int(i)),
+            None => {
+                p.add(
+                    path,
+                    format!("must be a string or a 64-bit integer, got {n}"),
+                );
+                None
+            }
+        },
+        other => {
+            p.add(
+                path,
+                format!("must be a string or an integer, got {}", kind(other)),
+            );
+            None
+        }
+    }
+}
+
 fn parse_frontier(
     v: &Value,
     path: &str,
     p: &mut Problems,
-    ids: &mut HashMap<String, usize>,
+    (ids, keys): (&mut HashMap<String, usize>, &mut HashMap<Key, usize>),
     j: usize,
 ) -> (Option<Frontier>, Option<f64>) {
     let Some(obj) = v.as_object() else {
@@ -494,7 +618,18 @@ fn parse_frontier(
         return (None, None);
     };
     let before = p.list.len();
-    let id = required_string(obj, "id", path, p);
+    let id = required_string(obj, "id", path, p).filter(|id| {
+        let n = id.chars().count();
+        if n > MAX_ID_CHARS {
+            p.add(
+                &join(path, "id"),
+                format!(
+                    "is {n} characters long; an id has at most {MAX_ID_CHARS} (the letters shown to the VLM)"
+                ),
+            );
+        }
+        n <= MAX_ID_CHARS
+    });
     if let Some(id) = &id {
         if ids.contains_key(id) {
             p.add(
@@ -545,6 +680,24 @@ fn parse_frontier(
         None | Some(Value::Null) => None,
         Some(v) => number(v, &join(path, "score"), p),
     };
+    let key = match obj.get("key") {
+        None | Some(Value::Null) => None,
+        Some(v) => parse_key(v, &join(path, "key"), p),
+    };
+    if let Some(k) = &key {
+        match keys.get(k) {
+            Some(first) => p.add(
+                &join(path, "key"),
+                format!(
+                    "{} is used twice in this step (also at frontiers[{first}])",
+                    k.canonical_json()
+                ),
+            ),
+            None => {
+                keys.insert(k.clone(), j);
+            }
+        }
+    }
     if p.list.len() > before {
         return (None, None);
     }
@@ -556,6 +709,7 @@ fn parse_frontier(
             signal: signal.expect("checked above"),
             score: f64::NAN,
             distance_m,
+            key,
         }),
         score,
     )
@@ -783,6 +937,61 @@ mod tests {
             parse_run_json("{").unwrap_err()[0]
                 .to_string()
                 .starts_with("run.json: invalid JSON")
+        );
+    }
+
+    #[test]
+    fn limits_are_checked_with_the_field_named() {
+        let long_id = "W".repeat(17);
+        assert_eq!(
+            errs(&ep(&format!(
+                r#"[{{"id":"{long_id}","image":"a.png","logit":1}}]"#
+            ))),
+            [
+                "steps[0].frontiers[0].id: is 17 characters long; an id has at most 16 (the letters shown to the VLM)"
+            ]
+        );
+        let many: Vec<String> = (0..257)
+            .map(|i| format!(r#"{{"id":"F{i}","image":"a.png","logit":1}}"#))
+            .collect();
+        assert_eq!(
+            errs(&ep(&format!("[{}]", many.join(",")))),
+            ["steps[0].frontiers: has 257 frontiers; a step has at most 256"]
+        );
+        let step = |extra: &str| {
+            format!(
+                r#"{{"episode_id": "e", "question": "q", "steps": [{{"step": 0, {extra},
+                "frontiers": [{{"id":"A","image":"a.png","logit":1,"cell":[0,4096]}}]}}]}}"#
+            )
+        };
+        let points = vec!["[1,1]"; 100_001].join(",");
+        assert_eq!(
+            errs(&step(&format!(r#""trajectory": [{points}]"#))),
+            [
+                "steps[0].trajectory: has 100001 points; a trajectory has at most 100000",
+                "steps[0].frontiers[0].cell[1]: 4096 is beyond the largest grid (4096 cells a side)",
+            ]
+        );
+        let rows = vec![r#"".""#; 4097].join(",");
+        let wide = ".".repeat(4097);
+        assert_eq!(
+            errs(&step(&format!(
+                r#""occupancy": {{"rows": [{rows}], "resolution_m": 0.1}}, "agent": [18446744073709551615, 0]"#
+            ))),
+            [
+                "steps[0].agent[0]: 18446744073709551615 is beyond the largest grid (4096 cells a side)",
+                "steps[0].occupancy.rows: has 4097 rows; a grid has at most 4096",
+                "steps[0].frontiers[0].cell[1]: 4096 is beyond the largest grid (4096 cells a side)",
+            ]
+        );
+        assert_eq!(
+            errs(&step(&format!(
+                r#""occupancy": {{"rows": ["{wide}"], "resolution_m": 1000}}"#
+            )))[..2],
+            [
+                "steps[0].occupancy.resolution_m: must be at most 100 metres per cell, got 1000",
+                "steps[0].occupancy.rows[0]: has 4097 cells; a grid row has at most 4096",
+            ]
         );
     }
 

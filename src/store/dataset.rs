@@ -7,11 +7,11 @@
 //! [`load_with_traces`]) and hand the result (plain values of [`crate::calib::labelled`] and
 //! [`crate::calib::eval::trace`]) to the pure core, which never reaches back into the store.
 
+use super::Store;
 use crate::calib::eval::trace::{FrontierTrace, LoggedChoice, StepTrace};
 use crate::calib::labelled::{FrontierRecord, StepRecord};
 use crate::calib::policy::Label;
 use anyhow::Context;
-use sqlx::SqlitePool;
 use std::path::Path;
 
 struct Row {
@@ -43,8 +43,8 @@ fn cell(row: Option<i64>, col: Option<i64>) -> Option<[i64; 2]> {
 }
 
 /// Loads every step, ordered by run, episode id and step number.
-pub async fn load(pool: &SqlitePool) -> anyhow::Result<Vec<StepRecord>> {
-    Ok(load_with_traces(pool).await?.0)
+pub async fn load(store: &Store) -> anyhow::Result<Vec<StepRecord>> {
+    Ok(load_with_traces(store).await?.0)
 }
 
 /// Loads every step as [`load`] does, with one [`StepTrace`] per step (same index, same
@@ -59,10 +59,8 @@ pub async fn load(pool: &SqlitePool) -> anyhow::Result<Vec<StepRecord>> {
 /// cost that dominates here) is the number of frontiers, not of labels. SQLite walks the
 /// frontiers in their `(step_id, position)` index order and folds the labels unsorted (no sort
 /// in the database); the steps and each frontier's labels are ordered here.
-pub async fn load_with_traces(
-    pool: &SqlitePool,
-) -> anyhow::Result<(Vec<StepRecord>, Vec<StepTrace>)> {
-    let path = pool.connect_options().get_filename().to_path_buf();
+pub async fn load_with_traces(store: &Store) -> anyhow::Result<(Vec<StepRecord>, Vec<StepTrace>)> {
+    let path = store.data().db_path();
     tokio::task::spawn_blocking(move || read(&path))
         .await
         .context("the dataset reader stopped")?
@@ -108,7 +106,7 @@ fn row(r: &rusqlite::Row<'_>) -> rusqlite::Result<Row> {
 }
 
 fn read(path: &Path) -> anyhow::Result<(Vec<StepRecord>, Vec<StepTrace>)> {
-    let conn = crate::store::engine::connect(path)?;
+    let conn = super::connection::rusqlite(path)?;
     // One snapshot for the frontiers and the flags.
     let tx = conn.unchecked_transaction()?;
     let rows: Vec<Row> = tx

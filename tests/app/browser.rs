@@ -8,7 +8,7 @@ use crate::helpers::{serve_loopback, unlabelled_store};
 use fantoccini::actions::{InputSource, KeyAction, KeyActions};
 use fantoccini::key::Key;
 use fantoccini::{Client, ClientBuilder};
-use ptp_calib::store::accounts;
+use ptp_calib::store::Role;
 use ptp_calib::web::{self, AppState};
 use serde_json::{Value, json};
 use std::path::PathBuf;
@@ -84,6 +84,11 @@ pub(crate) fn driver() -> Option<Driver> {
 impl Driver {
     /// A new browser session with its own profile folder.
     pub(crate) async fn session(&self, name: &str) -> Client {
+        self.session_with(name, true).await
+    }
+
+    /// A new browser session; `javascript: false` turns page scripts off (content setting).
+    pub(crate) async fn session_with(&self, name: &str, javascript: bool) -> Client {
         let profile = self._profiles.path().join(name);
         std::fs::create_dir_all(&profile).unwrap();
         let mut caps = serde_json::Map::new();
@@ -96,7 +101,11 @@ impl Driver {
                     "--no-first-run", "--disable-background-networking",
                     "--disable-component-update", "--disable-sync",
                     format!("--user-data-dir={}", profile.display()),
-                ]
+                ],
+                "prefs": {
+                    "profile.managed_default_content_settings.javascript":
+                        if javascript { 1 } else { 2 }
+                }
             }),
         );
         let start = Instant::now();
@@ -179,15 +188,29 @@ fn step_of(path: &Value) -> i64 {
         .unwrap_or_else(|| panic!("not a step page: {path}"))
 }
 
+#[cfg_attr(
+    ptp_no_browser,
+    ignore = "needs chromium and chromedriver (apt-get install chromium chromium-driver)"
+)]
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn label_by_keyboard_blind_second_annotator_and_no_third() {
     let Some(driver) = driver() else { return };
     let t = unlabelled_store(4, 3, 5).await;
-    let app = web::router(AppState::new(t.pool.clone(), t.data.clone(), 2, None).unwrap());
+    let app = web::router(AppState::new(t.store.clone(), 2, None));
     let (base, server) = serve_loopback(app).await;
-    let ana_token = accounts::create(&t.pool, "ana", "annotator").await.unwrap();
-    let ben_token = accounts::create(&t.pool, "ben", "annotator").await.unwrap();
-    let carl_token = accounts::create(&t.pool, "carl", "annotator")
+    let ana_token = t
+        .store
+        .create_account("ana", Role::Annotator)
+        .await
+        .unwrap();
+    let ben_token = t
+        .store
+        .create_account("ben", Role::Annotator)
+        .await
+        .unwrap();
+    let carl_token = t
+        .store
+        .create_account("carl", Role::Annotator)
         .await
         .unwrap();
 
@@ -258,12 +281,8 @@ async fn label_by_keyboard_blind_second_annotator_and_no_third() {
         newest.contains("B") && newest.contains("not_bad → bad"),
         "{newest}"
     );
-    let labels: Vec<(String, String)> = sqlx::query_as(
-        "SELECT f.letter, l.label FROM labels l JOIN frontiers f ON f.id = l.frontier_id \
-         JOIN annotators a ON a.id = l.annotator_id WHERE a.name = 'ana' AND f.step_id = ? ORDER BY f.position",
-    )
-    .bind(first)
-    .fetch_all(&t.pool)
+    let labels: Vec<(String, String)> = t.store.raw_rows("SELECT f.letter, l.label FROM labels l JOIN frontiers f ON f.id = l.frontier_id \
+         JOIN annotators a ON a.id = l.annotator_id WHERE a.name = 'ana' AND f.step_id = ? ORDER BY f.position", (first,))
     .await
     .unwrap();
     assert_eq!(
@@ -322,24 +341,114 @@ async fn label_by_keyboard_blind_second_annotator_and_no_third() {
         s["path"] != format!("/steps/{ben_second}")
     })
     .await;
-    let reason: String = sqlx::query_scalar(
-        "SELECT reason FROM flags fl JOIN annotators a ON a.id = fl.annotator_id WHERE a.name = 'ben' AND fl.step_id = ?",
-    )
-    .bind(ben_second)
-    .fetch_one(&t.pool)
+    let reason: String = t.store.raw_scalar("SELECT reason FROM flags fl JOIN annotators a ON a.id = fl.annotator_id WHERE a.name = 'ben' AND fl.step_id = ?", (ben_second,))
     .await
     .unwrap();
     assert_eq!(reason, "unclear question");
-    let n: i64 = sqlx::query_scalar(
-        "SELECT count(DISTINCT l.annotator_id) FROM labels l JOIN frontiers f ON f.id = l.frontier_id WHERE f.step_id = ?",
-    )
-    .bind(first)
-    .fetch_one(&t.pool)
+    let n: i64 = t.store.raw_scalar("SELECT count(DISTINCT l.annotator_id) FROM labels l JOIN frontiers f ON f.id = l.frontier_id WHERE f.step_id = ?", (first,))
     .await
     .unwrap();
     assert_eq!(n, 2);
 
     ana.close().await.unwrap();
     ben.close().await.unwrap();
+    server.abort();
+}
+
+/// Without JavaScript the step page still labels a step: clicking a card checks it and shows it
+/// bad (CSS only), keys do nothing, and "Save & next" is a plain form post.
+#[cfg_attr(
+    ptp_no_browser,
+    ignore = "needs chromium and chromedriver (apt-get install chromium chromium-driver)"
+)]
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_step_page_labels_without_javascript() {
+    let Some(driver) = driver() else { return };
+    let t = unlabelled_store(3, 3, 8).await;
+    let app = web::router(AppState::new(t.store.clone(), 2, None));
+    let (base, server) = serve_loopback(app).await;
+    let token = t
+        .store
+        .create_account("ana", Role::Annotator)
+        .await
+        .unwrap();
+    let c = driver.session_with("nojs", false).await;
+    c.goto(&format!("{base}/login?token={token}"))
+        .await
+        .unwrap();
+    // The logged-in page refreshes to / by a meta refresh, / redirects to the first step.
+    let start = Instant::now();
+    let first = loop {
+        let url = c.current_url().await.unwrap();
+        if let Some(id) = url.path().strip_prefix("/steps/") {
+            break id.parse::<i64>().unwrap();
+        }
+        assert!(
+            start.elapsed() < TIMEOUT,
+            "no step page without JavaScript: {url}"
+        );
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    };
+    let border = |letter: &'static str| {
+        let c = c.clone();
+        async move {
+            c.find(fantoccini::Locator::Id(&format!("card-{letter}")))
+                .await
+                .unwrap()
+                .css_value("border-top-color")
+                .await
+                .unwrap()
+        }
+    };
+    let plain = border("A").await;
+    // Keys belong to the script: with scripts off, B stays unchecked.
+    press(&c, &['b']).await;
+    c.find(fantoccini::Locator::Id("card-A"))
+        .await
+        .unwrap()
+        .click()
+        .await
+        .unwrap();
+    let bad = border("A").await;
+    assert_ne!(bad, plain, "a checked card looks bad without JavaScript");
+    assert_eq!(bad, "rgba(192, 57, 43, 1)", "the bad colour");
+    assert_eq!(
+        border("B").await,
+        plain,
+        "keys do nothing without JavaScript"
+    );
+    c.find(fantoccini::Locator::Id("save-next"))
+        .await
+        .unwrap()
+        .click()
+        .await
+        .unwrap();
+    let start = Instant::now();
+    loop {
+        let url = c.current_url().await.unwrap();
+        if url.path().starts_with("/steps/") && url.path() != format!("/steps/{first}") {
+            break;
+        }
+        assert!(
+            start.elapsed() < TIMEOUT,
+            "the form post did not move on: {url}"
+        );
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+    let labels: Vec<(String, String)> = t
+        .store
+        .raw_rows(
+            "SELECT f.letter, l.label FROM labels l JOIN frontiers f ON f.id = l.frontier_id \
+         WHERE f.step_id = ? ORDER BY f.position",
+            (first,),
+        )
+        .await
+        .unwrap();
+    assert_eq!(
+        labels,
+        [("A", "bad"), ("B", "not_bad"), ("C", "not_bad")]
+            .map(|(a, b)| (a.to_string(), b.to_string()))
+    );
+    c.close().await.ok();
     server.abort();
 }

@@ -3,7 +3,7 @@
 use crate::helpers::{bin, fresh_data};
 use ptp_calib::demo::write_demo;
 use ptp_calib::images::render::{MARKER_RING, count_blobs};
-use ptp_calib::store::import::import_run;
+use ptp_calib::ingest::{Options, import_run};
 use std::collections::BTreeMap;
 use std::path::Path;
 
@@ -57,7 +57,9 @@ async fn demo_imports_and_every_map_marks_every_frontier() {
     let t = fresh_data().await;
     let run = t.dir.path().join("demo");
     write_demo(&run, 4, 7).unwrap();
-    let s = import_run(&t.pool, &t.data, &run, false).await.unwrap();
+    let s = import_run(&t.store, &run, &Options::default())
+        .await
+        .unwrap();
     assert_eq!(s.episodes_new, 4);
     assert!(s.steps >= 4 * 4, "{s:?}");
     assert!(s.frontiers >= s.steps * 3, "{s:?}");
@@ -69,8 +71,9 @@ async fn demo_imports_and_every_map_marks_every_frontier() {
     assert!(s.distances_computed > s.frontiers * 9 / 10, "{s:?}");
 
     // Real OpenEQA questions and categories.
-    let cats: Vec<String> = sqlx::query_scalar("SELECT DISTINCT category FROM episodes")
-        .fetch_all(&t.pool)
+    let cats: Vec<String> = t
+        .store
+        .raw_column("SELECT DISTINCT category FROM episodes", ())
         .await
         .unwrap();
     let known = [
@@ -84,13 +87,15 @@ async fn demo_imports_and_every_map_marks_every_frontier() {
     ];
     assert!(cats.iter().all(|c| known.contains(&c.as_str())), "{cats:?}");
 
-    let maps: Vec<(String, i64)> = sqlx::query_as(
-        "SELECT s.map_sha256, COUNT(*) FROM steps s JOIN frontiers f ON f.step_id = s.id
+    let maps: Vec<(String, i64)> = t
+        .store
+        .raw_rows(
+            "SELECT s.map_sha256, COUNT(*) FROM steps s JOIN frontiers f ON f.step_id = s.id
           GROUP BY s.id ORDER BY s.id",
-    )
-    .fetch_all(&t.pool)
-    .await
-    .unwrap();
+            (),
+        )
+        .await
+        .unwrap();
     assert_eq!(maps.len() as u64, s.steps);
     for (sha, n) in maps {
         let img = image::load_from_memory(&std::fs::read(t.data.image_path(&sha)).unwrap())
@@ -99,13 +104,60 @@ async fn demo_imports_and_every_map_marks_every_frontier() {
         assert_eq!(count_blobs(&img, MARKER_RING, 20) as i64, n, "map {sha}");
     }
     // Snapshots are real pictures of some size, with thumbnails.
-    let (w, h): (i64, i64) = sqlx::query_as(
-        "SELECT i.width, i.height FROM frontiers f JOIN images i ON i.sha256 = f.image_sha256 LIMIT 1",
-    )
-    .fetch_one(&t.pool)
+    let (w, h): (i64, i64) = t.store.raw_row("SELECT i.width, i.height FROM frontiers f JOIN images i ON i.sha256 = f.image_sha256 LIMIT 1", ())
     .await
     .unwrap();
     assert_eq!((w, h), (480, 360));
+}
+
+#[tokio::test]
+async fn demo_logs_stable_keys_and_the_frontier_the_agent_went_to() {
+    let t = fresh_data().await;
+    let run = t.dir.path().join("demo");
+    write_demo(&run, 6, 7).unwrap();
+    import_run(&t.store, &run, &Options::default())
+        .await
+        .unwrap();
+    // Every step logs `chosen`: the VLM's favourite (highest logit), where the agent walks.
+    let steps: Vec<(i64, i64, Option<String>, String)> = t.store.raw_rows("SELECT s.id, s.chosen_logged, s.chosen,
+                (SELECT letter FROM frontiers WHERE step_id = s.id ORDER BY logit DESC, position LIMIT 1)
+           FROM steps s", ()).await
+    .unwrap();
+    assert!(steps.len() >= 20, "{}", steps.len());
+    for (id, logged, chosen, favourite) in &steps {
+        assert_eq!(*logged, 1, "step {id}");
+        assert_eq!(chosen.as_deref(), Some(favourite.as_str()), "step {id}");
+    }
+    // Every frontier has an integer key; keys persist across steps (a frontier not yet
+    // explored keeps its key) and new regions get new ones.
+    let keys: Vec<(String, i64, Option<String>)> = t
+        .store
+        .raw_rows(
+            "SELECT e.episode_id, s.step, f.key_json FROM frontiers f
+           JOIN steps s ON s.id = f.step_id JOIN episodes e ON e.id = s.episode_id",
+            (),
+        )
+        .await
+        .unwrap();
+    let mut steps_of: std::collections::HashMap<(String, i64), usize> = Default::default();
+    for (ep, _, key) in &keys {
+        let k: i64 = key
+            .as_deref()
+            .expect("every demo frontier has a key")
+            .parse()
+            .unwrap();
+        *steps_of.entry((ep.clone(), k)).or_default() += 1;
+    }
+    let persistent = steps_of.values().filter(|&&n| n >= 2).count();
+    assert!(
+        persistent * 4 >= steps_of.len(),
+        "{persistent} of {} keys seen in 2+ steps",
+        steps_of.len()
+    );
+    assert!(
+        steps_of.values().any(|&n| n == 1),
+        "new regions get new keys"
+    );
 }
 
 #[test]

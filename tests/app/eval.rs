@@ -8,7 +8,7 @@ use ptp_calib::calib::holm::{Alpha, OnEmpty};
 use ptp_calib::calib::labelled::StepRecord;
 use ptp_calib::calib::policy::Policy;
 use ptp_calib::eval_report::{self, Inputs};
-use ptp_calib::store::{dataset, synth};
+use ptp_calib::store::synth;
 use std::collections::HashMap;
 use std::path::Path;
 use std::process::Command;
@@ -21,7 +21,7 @@ async fn store(steps: u32) -> (TestData, Vec<StepRecord>) {
         ..Default::default()
     };
     synth::generate(&t.data, &spec).await.unwrap();
-    let records = dataset::load(&t.pool).await.unwrap();
+    let records = t.store.load_dataset().await.unwrap();
     (t, records)
 }
 
@@ -719,8 +719,8 @@ async fn replay_and_sweep_files_are_the_same_bytes_whatever_the_threads() {
 #[tokio::test]
 async fn a_store_without_logged_choices_leaves_the_logged_columns_empty() {
     let (t, _) = store(64).await;
-    sqlx::query("UPDATE steps SET chosen_logged = 0, chosen = NULL")
-        .execute(&t.pool)
+    t.store
+        .raw_execute("UPDATE steps SET chosen_logged = 0, chosen = NULL", ())
         .await
         .unwrap();
     let out = t.dir.path().join("nolog");
@@ -751,11 +751,7 @@ async fn a_store_without_logged_choices_leaves_the_logged_columns_empty() {
 #[tokio::test]
 async fn a_logged_choice_naming_no_frontier_is_refused_with_its_step() {
     let (t, _) = store(16).await;
-    sqlx::query(
-        "UPDATE steps SET chosen_logged = 1, chosen = 'Z' WHERE id = (SELECT min(id) FROM steps)",
-    )
-    .execute(&t.pool)
-    .await
+    t.store.raw_execute("UPDATE steps SET chosen_logged = 1, chosen = 'Z' WHERE id = (SELECT min(id) FROM steps)", ()).await
     .unwrap();
     let out = t.dir.path().join("bad");
     let o = Command::new(bin())
@@ -810,8 +806,8 @@ async fn the_store_hands_over_traces_and_labels_in_order() {
         seed: 3,
     };
     synth::generate(&t.data, &spec).await.unwrap();
-    let (steps, traces) = dataset::load_with_traces(&t.pool).await.unwrap();
-    assert_eq!(dataset::load(&t.pool).await.unwrap(), steps);
+    let (steps, traces) = t.store.load_dataset_with_traces().await.unwrap();
+    assert_eq!(t.store.load_dataset().await.unwrap(), steps);
     assert_eq!(steps.len(), 40);
     assert_eq!(traces.len(), 40);
     // Ordered by run, episode, step; labels by annotator name.
@@ -832,13 +828,14 @@ async fn the_store_hands_over_traces_and_labels_in_order() {
     type StepCols = (i64, Option<i64>, Option<i64>, i64, Option<String>);
     type FrontierCols = (Option<i64>, Option<i64>, String, Option<String>);
     for (s, tr) in steps.iter().zip(&traces) {
-        let (_, row, col, logged, chosen): StepCols = sqlx::query_as(
-            "SELECT id, agent_row, agent_col, chosen_logged, chosen FROM steps WHERE id = ?",
-        )
-        .bind(s.step_id)
-        .fetch_one(&t.pool)
-        .await
-        .unwrap();
+        let (_, row, col, logged, chosen): StepCols = t
+            .store
+            .raw_row(
+                "SELECT id, agent_row, agent_col, chosen_logged, chosen FROM steps WHERE id = ?",
+                (s.step_id,),
+            )
+            .await
+            .unwrap();
         assert_eq!(tr.agent, Some([row.unwrap(), col.unwrap()]));
         let want = match (logged, chosen) {
             (0, _) => LoggedChoice::NotLogged,
@@ -848,13 +845,14 @@ async fn the_store_hands_over_traces_and_labels_in_order() {
         assert_eq!(tr.chosen, want);
         assert_eq!(tr.frontiers.len(), s.frontiers.len());
         for (f, ft) in s.frontiers.iter().zip(&tr.frontiers) {
-            let (r, c, img, key): FrontierCols = sqlx::query_as(
-                "SELECT cell_row, cell_col, image_sha256, key_json FROM frontiers WHERE id = ?",
-            )
-            .bind(f.frontier_id)
-            .fetch_one(&t.pool)
-            .await
-            .unwrap();
+            let (r, c, img, key): FrontierCols = t
+                .store
+                .raw_row(
+                    "SELECT cell_row, cell_col, image_sha256, key_json FROM frontiers WHERE id = ?",
+                    (f.frontier_id,),
+                )
+                .await
+                .unwrap();
             assert_eq!(ft.cell, Some([r.unwrap(), c.unwrap()]));
             assert_eq!(ft.image_sha256.as_deref(), Some(img.as_str()));
             assert_eq!(ft.key, key);

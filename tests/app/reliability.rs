@@ -5,7 +5,7 @@
 //! prints after the tests.
 
 use crate::helpers::{bin, fresh_data};
-use ptp_calib::store::{self, DataDir, synth};
+use ptp_calib::store::{DataDir, Store, synth};
 use std::collections::{BTreeSet, HashMap};
 use std::io::{BufRead, BufReader};
 use std::path::Path;
@@ -139,7 +139,7 @@ async fn synthetic_store(steps: u32, frontiers: u32) -> (tempfile::TempDir, Data
     synth::generate(&t.data, &spec)
         .await
         .expect("synthetic store");
-    t.pool.close().await;
+    t.store.close().await;
     (t.dir, t.data)
 }
 
@@ -232,11 +232,8 @@ async fn annotate_loop(
 
 /// Reads the database directly: (step id, annotator name) → frontier letters labelled bad.
 async fn labels_in_db(data: &DataDir) -> HashMap<(i64, String), BTreeSet<String>> {
-    let pool = store::open(data).await.unwrap();
-    let rows: Vec<(i64, String, String, String)> = sqlx::query_as(
-        "SELECT f.step_id, a.name, f.letter, l.label FROM labels l JOIN frontiers f ON f.id = l.frontier_id JOIN annotators a ON a.id = l.annotator_id",
-    )
-    .fetch_all(&pool)
+    let pool = Store::open(data).await.unwrap();
+    let rows: Vec<(i64, String, String, String)> = pool.raw_rows("SELECT f.step_id, a.name, f.letter, l.label FROM labels l JOIN frontiers f ON f.id = l.frontier_id JOIN annotators a ON a.id = l.annotator_id", ())
     .await
     .unwrap();
     pool.close().await;
@@ -335,9 +332,9 @@ async fn sixty_four_clients_on_a_few_steps() {
     let put_acks = Arc::new(std::sync::atomic::AtomicU64::new(0));
     let acked: Arc<Mutex<Acked>> = Arc::new(Mutex::new(HashMap::new()));
     let step_ids: Vec<i64> = {
-        let pool = store::open(&data).await.unwrap();
-        let ids: Vec<(i64,)> = sqlx::query_as("SELECT id FROM steps ORDER BY id")
-            .fetch_all(&pool)
+        let pool = Store::open(&data).await.unwrap();
+        let ids: Vec<(i64,)> = pool
+            .raw_rows("SELECT id FROM steps ORDER BY id", ())
             .await
             .unwrap();
         pool.close().await;
@@ -430,9 +427,8 @@ async fn sixty_four_clients_on_a_few_steps() {
         *per_step.entry(*step).or_default() += 1;
     }
     let over = per_step.values().filter(|n| **n > 2).count();
-    let pool = store::open(&data).await.unwrap();
-    let dup: i64 = sqlx::query_scalar("SELECT COUNT(*) FROM (SELECT frontier_id, annotator_id FROM labels GROUP BY 1, 2 HAVING COUNT(*) > 1)")
-        .fetch_one(&pool)
+    let pool = Store::open(&data).await.unwrap();
+    let dup: i64 = pool.raw_scalar("SELECT COUNT(*) FROM (SELECT frontier_id, annotator_id FROM labels GROUP BY 1, 2 HAVING COUNT(*) > 1)", ())
         .await
         .unwrap();
     pool.close().await;
@@ -510,9 +506,8 @@ fn status(data: &DataDir) -> serde_json::Value {
 async fn abuse_over_loopback() {
     let (_dir, data) = synthetic_store(4, 3).await;
     {
-        let pool = store::open(&data).await.unwrap();
-        sqlx::query("UPDATE episodes SET question = '<script>alert(1)</script><img src=x onerror=alert(2)> where?'")
-            .execute(&pool)
+        let pool = Store::open(&data).await.unwrap();
+        pool.raw_execute("UPDATE episodes SET question = '<script>alert(1)</script><img src=x onerror=alert(2)> where?'", ())
             .await
             .unwrap();
         pool.close().await;
@@ -680,22 +675,29 @@ async fn abuse_over_loopback() {
         );
     }
 
-    // A 50 MB body is refused early, without the server reading it all.
+    // A body announced as 50 MB is refused with 413 before any of it is read: the headers
+    // alone get the answer (the body is never sent).
     tried += 1;
-    let big = vec![b' '; 50 * 1024 * 1024];
-    let t0 = Instant::now();
-    let r = http
-        .put(format!("{base}/api/steps/1/labels"))
-        .bearer_auth(&ana)
-        .header("content-type", "application/json")
-        .body(big)
-        .send()
-        .await;
-    match r {
-        Ok(r) => assert_eq!(r.status(), 413),
-        Err(e) => assert!(e.is_request() || e.is_body(), "{e}"), // connection closed early is fine too
+    {
+        use std::io::{Read, Write};
+        let addr = base.trim_start_matches("http://").to_string();
+        let mut sock = std::net::TcpStream::connect(&addr).unwrap();
+        sock.set_read_timeout(Some(Duration::from_secs(10)))
+            .unwrap();
+        write!(
+            sock,
+            "PUT /api/steps/1/labels HTTP/1.1\r\nHost: {addr}\r\nAuthorization: Bearer {ana}\r\n\
+             Content-Type: application/json\r\nContent-Length: {}\r\n\r\n",
+            50 * 1024 * 1024
+        )
+        .unwrap();
+        let t0 = Instant::now();
+        let mut head = [0u8; 12];
+        sock.read_exact(&mut head)
+            .expect("an answer before the body is sent");
+        assert_eq!(&head, b"HTTP/1.1 413", "{}", String::from_utf8_lossy(&head));
+        assert!(t0.elapsed() < Duration::from_secs(5));
     }
-    assert!(t0.elapsed() < Duration::from_secs(10));
 
     // HTML in the question and in a flag reason renders as text.
     tried += 1;
@@ -746,6 +748,7 @@ async fn abuse_over_loopback() {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn sigterm_shuts_down_cleanly() {
+    use std::io::{Read, Write};
     let (_dir, data) = synthetic_store(4, 3).await;
     let ana = add_account(data.root(), "ana", "annotator");
     let mut server = Server::start(data.root(), &[]);
@@ -757,6 +760,23 @@ async fn sigterm_shuts_down_cleanly() {
         .await
         .unwrap();
     assert!(r.status().is_success());
+    // A second save is in flight when the signal arrives: its headers and half its body are
+    // sent, the rest only once the server has stopped accepting connections.
+    let addr = server.base.trim_start_matches("http://").to_string();
+    let body = br#"{"bad": ["B", "C"], "flag": null}"#;
+    let mut sock = std::net::TcpStream::connect(&addr).unwrap();
+    sock.set_read_timeout(Some(Duration::from_secs(20)))
+        .unwrap();
+    write!(
+        sock,
+        "PUT /api/steps/2/labels HTTP/1.1\r\nHost: {addr}\r\nAuthorization: Bearer {ana}\r\n\
+         Content-Type: application/json\r\nContent-Length: {}\r\nConnection: close\r\n\r\n",
+        body.len()
+    )
+    .unwrap();
+    sock.write_all(&body[..10]).unwrap();
+    sock.flush().unwrap();
+    tokio::time::sleep(Duration::from_millis(200)).await;
     let pid = server.child.id().to_string();
     assert!(
         Command::new("kill")
@@ -764,6 +784,25 @@ async fn sigterm_shuts_down_cleanly() {
             .status()
             .unwrap()
             .success()
+    );
+    let refusing = Instant::now() + Duration::from_secs(10);
+    while std::net::TcpStream::connect(&addr).is_ok() {
+        assert!(
+            Instant::now() < refusing,
+            "server still accepts connections after SIGTERM"
+        );
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
+    assert!(
+        server.child.try_wait().unwrap().is_none(),
+        "server exited with a request in flight"
+    );
+    sock.write_all(&body[10..]).unwrap();
+    let mut answer = String::new();
+    sock.read_to_string(&mut answer).unwrap();
+    assert!(
+        answer.starts_with("HTTP/1.1 200"),
+        "the in-flight save was not answered: {answer:?}"
     );
     let deadline = Instant::now() + Duration::from_secs(20);
     let status = loop {
@@ -783,10 +822,252 @@ async fn sigterm_shuts_down_cleanly() {
         !wal.exists() || std::fs::metadata(&wal).unwrap().len() == 0,
         "WAL left behind"
     );
+    let labels = labels_in_db(&data).await;
     assert_eq!(
-        labels_in_db(&data).await[&(1, "ana".to_string())],
+        labels[&(1, "ana".to_string())],
         BTreeSet::from(["A".to_string()])
     );
+    assert_eq!(
+        labels[&(2, "ana".to_string())],
+        BTreeSet::from(["B".to_string(), "C".to_string()]),
+        "the save in flight at SIGTERM is stored"
+    );
     check_passes(&data);
-    record("reliability: SIGTERM: in-flight work finished, exit 0, WAL checkpointed, check ok");
+    record(
+        "reliability: SIGTERM: a save in flight when the signal arrived finished (200, stored), \
+         exit 0, WAL checkpointed, check ok",
+    );
+}
+
+// ---------------------------------------------------------------------------------------------
+// Hostile runs (issue 13, #3 and #8): each import limit refuses its attack with the file and
+// field, and the import process's peak memory stays bounded.
+
+/// Peak resident memory the import may reach on a refused hostile run.
+const IMPORT_PEAK_RSS_LIMIT: u64 = 500 << 20;
+
+/// Runs `ptp-calib --data DATA import RUN` to its end: exit code, stderr and the child's peak
+/// resident set size in bytes.
+///
+/// The peak is the `VmHWM` of `/proc/<pid>/status`, read every 2 ms while the child runs: it
+/// is the high-water mark of the child's own address space and never decreases, so any read
+/// after the peak sees it. (`wait4`'s `ru_maxrss` would not do: Linux folds the address space
+/// the child had before `exec` — this test process's — into it.)
+fn import_measured(data: &Path, run: &Path, threads: usize) -> (i32, String, u64) {
+    use std::io::Read;
+    let mut child = Command::new(bin())
+        .env("RAYON_NUM_THREADS", threads.to_string())
+        .arg("--data")
+        .arg(data)
+        .arg("import")
+        .arg(run)
+        .stdout(Stdio::null())
+        .stderr(Stdio::piped())
+        .spawn()
+        .expect("start import");
+    let mut stderr = child.stderr.take().expect("piped");
+    let reader = std::thread::spawn(move || {
+        let mut s = String::new();
+        let _ = stderr.read_to_string(&mut s);
+        s
+    });
+    let status_file = format!("/proc/{}/status", child.id());
+    let mut peak_kib = 0u64;
+    let status = loop {
+        if let Ok(text) = std::fs::read_to_string(&status_file) {
+            let hwm = text
+                .lines()
+                .find_map(|l| l.strip_prefix("VmHWM:"))
+                .and_then(|v| v.trim().trim_end_matches("kB").trim().parse::<u64>().ok());
+            peak_kib = peak_kib.max(hwm.unwrap_or(0));
+        }
+        if let Some(s) = child.try_wait().expect("wait for import") {
+            break s;
+        }
+        std::thread::sleep(Duration::from_millis(2));
+    };
+    assert!(peak_kib > 0, "the import's memory was never read");
+    (
+        status.code().unwrap_or(-1),
+        reader.join().unwrap(),
+        peak_kib * 1024,
+    )
+}
+
+fn grey_png(w: u32, h: u32) -> Vec<u8> {
+    use image::ImageEncoder;
+    let px = vec![127u8; w as usize * h as usize];
+    let mut out = Vec::new();
+    image::codecs::png::PngEncoder::new_with_quality(
+        &mut out,
+        image::codecs::png::CompressionType::Default,
+        image::codecs::png::FilterType::NoFilter,
+    )
+    .write_image(&px, w, h, image::ExtendedColorType::L8)
+    .unwrap();
+    out
+}
+
+fn rgb_jpeg(w: u32, h: u32) -> Vec<u8> {
+    let img = image::RgbImage::from_fn(w, h, |x, y| image::Rgb([x as u8, y as u8, (x ^ y) as u8]));
+    crate::helpers::encoded(&img, image::ImageFormat::Jpeg)
+}
+
+/// A run of one episode `ep1` whose one step is `step` (its frontiers' images `a.png` etc. and
+/// `maps/0.png` written by the caller, or the small defaults here).
+fn hostile_run(root: &Path, step: serde_json::Value) -> std::path::PathBuf {
+    let ep = root.join("episodes/ep1");
+    std::fs::create_dir_all(ep.join("maps")).unwrap();
+    std::fs::write(
+        root.join("run.json"),
+        r#"{"format": "ptp-run", "version": 1}"#,
+    )
+    .unwrap();
+    std::fs::write(ep.join("a.png"), grey_png(32, 24)).unwrap();
+    std::fs::write(ep.join("maps/0.png"), grey_png(8, 8)).unwrap();
+    let episode =
+        serde_json::json!({"episode_id": "ep1", "question": "Where is the sink?", "steps": [step]});
+    std::fs::write(ep.join("episode.json"), episode.to_string()).unwrap();
+    root.to_path_buf()
+}
+
+#[test]
+fn hostile_runs_are_refused_by_the_import_limits_with_bounded_memory() {
+    let dir = tempfile::tempdir().unwrap();
+    let frontier = |id: &str, image: &str| serde_json::json!({"id": id, "image": image, "logit": 1.0, "cell": [1, 1]});
+    let mut figures = Vec::new();
+    let mut attack = |name: &str, run: std::path::PathBuf, expected: &[&str]| {
+        let data = dir.path().join(format!("data-{}", figures.len()));
+        let (code, err, peak) = import_measured(&data, &run, 2);
+        assert_ne!(code, 0, "{name}: imported");
+        for e in expected {
+            assert!(err.contains(e), "{name}: expected {e:?} in {err}");
+        }
+        assert!(!err.contains("constraint"), "{name}: {err}");
+        assert!(
+            peak < IMPORT_PEAK_RSS_LIMIT,
+            "{name}: peak RSS {} MB",
+            peak >> 20
+        );
+        figures.push(format!("{name} {} MB", peak >> 20));
+        // Nothing half-written: the store holds nothing.
+        let st = ptp_ok(&data, &["status".as_ref(), "--json".as_ref()]);
+        let v: serde_json::Value = serde_json::from_slice(&st.stdout).unwrap();
+        assert_eq!(v["episodes"], 0, "{name}");
+    };
+
+    // A 5,000-character frontier id (took 10.7 GB and 60 s: the map grew to fit the label).
+    let long_id = "W".repeat(5000);
+    attack(
+        "5,000-character id",
+        hostile_run(
+            &dir.path().join("long-id"),
+            serde_json::json!({"step": 0, "agent": [0, 0],
+                "occupancy": {"image": "maps/0.png", "resolution_m": 0.1},
+                "frontiers": [frontier(&long_id, "a.png")]}),
+        ),
+        &[
+            "episodes/ep1/episode.json: steps[0].frontiers[0].id: is 5000 characters long; an id has at most 16",
+        ],
+    );
+
+    // A 200 MB episode.json of valid JSON (took 4.5 GB): trajectories of 100,000 points.
+    let big = hostile_run(
+        &dir.path().join("big-json"),
+        serde_json::json!({"step": 0, "frontiers": [frontier("A", "a.png")]}),
+    );
+    {
+        use std::io::Write;
+        let path = big.join("episodes/ep1/episode.json");
+        let mut f = std::io::BufWriter::new(std::fs::File::create(&path).unwrap());
+        write!(f, r#"{{"episode_id": "ep1", "question": "q", "steps": ["#).unwrap();
+        let points = vec!["[1,1]"; 100_000].join(",");
+        let mut step = 0;
+        while f.get_ref().metadata().unwrap().len() < 200 << 20 {
+            if step > 0 {
+                write!(f, ",").unwrap();
+            }
+            write!(
+                f,
+                r#"{{"step": {step}, "trajectory": [{points}], "frontiers": [{{"id": "A", "image": "a.png", "logit": 1}}]}}"#
+            )
+            .unwrap();
+            f.flush().unwrap();
+            step += 1;
+        }
+        write!(f, "]}}").unwrap();
+    }
+    attack(
+        "200 MB episode.json",
+        big,
+        &[
+            "episodes/ep1/episode.json: is 200.",
+            "MiB; an episode.json has at most 64.0 MiB",
+        ],
+    );
+
+    // A 16,000² PNG (279 KB took 2.8 GB and gave a 16,032² map), as occupancy and as snapshot.
+    let huge = hostile_run(
+        &dir.path().join("huge-png"),
+        serde_json::json!({"step": 0, "agent": [0, 0],
+            "occupancy": {"image": "maps/huge.png", "resolution_m": 0.1},
+            "frontiers": [frontier("A", "snap.png")]}),
+    );
+    let png = grey_png(16_000, 16_000);
+    std::fs::write(huge.join("episodes/ep1/maps/huge.png"), &png).unwrap();
+    std::fs::write(huge.join("episodes/ep1/snap.png"), &png).unwrap();
+    drop(png);
+    attack(
+        "16,000² PNG",
+        huge,
+        &[
+            "episodes/ep1/episode.json: steps[0].occupancy.image: \"maps/huge.png\": is 16000 × 16000 pixels; an occupancy grid has at most 4096 × 4096",
+            "episodes/ep1/episode.json: steps[0].frontiers[0].image: \"snap.png\": is 16000 × 16000 pixels; an image has at most 8192 × 8192",
+        ],
+    );
+
+    // A JPEG cut to 30 % (imported as a valid 640 × 480 image; Pillow refuses it).
+    let cut = hostile_run(
+        &dir.path().join("cut-jpeg"),
+        serde_json::json!({"step": 0, "frontiers": [frontier("A", "cut.jpg")]}),
+    );
+    let jpg = rgb_jpeg(640, 480);
+    std::fs::write(cut.join("episodes/ep1/cut.jpg"), &jpg[..jpg.len() * 3 / 10]).unwrap();
+    attack(
+        "JPEG cut to 30 %",
+        cut,
+        &["episodes/ep1/episode.json: steps[0].frontiers[0].image: \"cut.jpg\": is truncated"],
+    );
+
+    // Memory does not grow with the number of cores: 12 large snapshots (50 MB decoded each)
+    // on 32 worker threads are decoded a few at a time, within the import's budget.
+    let many = hostile_run(
+        &dir.path().join("many-large"),
+        serde_json::json!({"step": 0, "frontiers": (0..12)
+            .map(|k| frontier(&format!("F{k}"), &format!("big-{k}.jpg")))
+            .collect::<Vec<_>>()}),
+    );
+    let jpg = rgb_jpeg(4096, 4096);
+    for k in 0..12 {
+        std::fs::write(many.join(format!("episodes/ep1/big-{k}.jpg")), &jpg).unwrap();
+    }
+    drop(jpg);
+    let data = dir.path().join("data-many");
+    let (code, err, peak) = import_measured(&data, &many, 32);
+    assert_eq!(code, 0, "{err}");
+    assert!(
+        peak < IMPORT_PEAK_RSS_LIMIT,
+        "12 × 4096² on 32 threads: peak RSS {} MB",
+        peak >> 20
+    );
+    figures.push(format!(
+        "12 × 4096² snapshots imported on 32 threads {} MB",
+        peak >> 20
+    ));
+
+    record(&format!(
+        "reliability: hostile runs refused by the import limits with the file and field, peak RSS of the import (limit {} MB): {}",
+        IMPORT_PEAK_RSS_LIMIT >> 20,
+        figures.join(", ")
+    ));
 }
