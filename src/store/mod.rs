@@ -263,7 +263,19 @@ impl Store {
 
     /// Every step with its frontiers, labels and adjudications (see [`dataset::load`]).
     pub async fn load_dataset(&self) -> anyhow::Result<Vec<crate::calib::labelled::StepRecord>> {
-        dataset::load(self.pool()).await
+        dataset::load(self).await
+    }
+
+    /// Every step as [`Store::load_dataset`] gives it, with one trace per step (agent, choice,
+    /// frontier cells, images and keys) for the offline evaluation (see
+    /// [`dataset::load_with_traces`]).
+    pub async fn load_dataset_with_traces(
+        &self,
+    ) -> anyhow::Result<(
+        Vec<crate::calib::labelled::StepRecord>,
+        Vec<crate::calib::eval::StepTrace>,
+    )> {
+        dataset::load_with_traces(self).await
     }
 
     /// The store's counts (see [`status::status`]).
