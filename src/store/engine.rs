@@ -31,6 +31,13 @@
 //! surviving a crash of the process, not waited for on disk), so a `next` is not held up behind
 //! the labels' sync. Everything else is synced.
 //!
+//! **Checkpoints** run on a thread of their own ([`checkpointer`]): the writer's connection has
+//! SQLite's auto-checkpoint turned off, so copying the WAL back into the database file (and that
+//! file's sync) never runs inside a group commit, where it held up every write waiting behind
+//! it. The checkpointer runs a `PASSIVE` checkpoint (it never blocks the writer or a reader) a
+//! moment after writes were committed; should the WAL still pass [`WAL_LIMIT_PAGES`] (the
+//! checkpointer stopped), the writer checkpoints itself.
+//!
 //! The in-process **write lane** ([`Engine::lane`]) is held by the writer thread for each batch
 //! and by the store's sqlx writers, so that in one process they queue in FIFO order here instead
 //! of sleeping in SQLite's busy handler.
@@ -48,6 +55,14 @@ pub(super) const MAX_BATCH: usize = 64;
 
 /// Read connections kept, and reads run at once.
 const READERS: usize = 4;
+
+/// How long the checkpointer waits after a commit before it checkpoints (more commits in the
+/// meantime join the same checkpoint).
+const CHECKPOINT_EVERY: std::time::Duration = std::time::Duration::from_millis(200);
+
+/// WAL size (pages) past which the writer checkpoints itself: SQLite's own auto-checkpoint
+/// threshold is 1,000; this is a backstop the checkpointer normally keeps far from.
+pub(super) const WAL_LIMIT_PAGES: i64 = 20_000;
 
 fn connect_reader(db_path: &Path) -> rusqlite::Result<Connection> {
     let c = connection::rusqlite(db_path)?;
@@ -81,6 +96,9 @@ struct EngineInner {
     db_path: PathBuf,
     jobs: Option<mpsc::UnboundedSender<Job>>,
     thread: Option<std::thread::JoinHandle<()>>,
+    /// Dropping it stops the checkpointer.
+    checkpoints: Option<std::sync::mpsc::Sender<()>>,
+    checkpointer: Option<std::thread::JoinHandle<()>>,
     lane: Arc<tokio::sync::Mutex<()>>,
     readers: Mutex<Vec<Connection>>,
     read_slots: Semaphore,
@@ -119,6 +137,10 @@ impl Drop for EngineInner {
         if let Some(t) = self.thread.take() {
             let _ = t.join();
         }
+        self.checkpoints.take();
+        if let Some(t) = self.checkpointer.take() {
+            let _ = t.join();
+        }
     }
 }
 
@@ -131,9 +153,21 @@ impl Engine {
     /// Starts the writer thread on the database at `db_path` (already created and migrated).
     pub(super) fn start(db_path: &Path) -> Result<Engine, StoreError> {
         let conn = connection::rusqlite(db_path)?;
+        conn.pragma_update(None, "wal_autocheckpoint", 0)?;
+        let checkpoint_conn = connection::rusqlite(db_path)?;
         let lane = Arc::new(tokio::sync::Mutex::new(()));
         let batches = Arc::new(AtomicU64::new(0));
         let (tx, rx) = mpsc::unbounded_channel();
+        let (ctx, crx) = std::sync::mpsc::channel();
+        let checkpointer = {
+            let batches = batches.clone();
+            std::thread::Builder::new()
+                .name("ptp-checkpoint".into())
+                .spawn(move || checkpointer(checkpoint_conn, crx, batches))
+                .map_err(|e| {
+                    StoreError(Kind::Commit(format!("cannot start the checkpoint thread: {e}")))
+                })?
+        };
         let thread = {
             let lane = lane.clone();
             let batches = batches.clone();
@@ -149,6 +183,8 @@ impl Engine {
                 db_path: db_path.to_path_buf(),
                 jobs: Some(tx),
                 thread: Some(thread),
+                checkpoints: Some(ctx),
+                checkpointer: Some(checkpointer),
                 lane,
                 readers: Mutex::new(Vec::new()),
                 read_slots: Semaphore::new(READERS),
@@ -299,6 +335,52 @@ fn writer(
             batches.fetch_add(1, Ordering::Relaxed);
             commit_batch(&conn, synced.drain(..));
         }
+        if wal_pages(&conn).is_some_and(|p| p > WAL_LIMIT_PAGES) {
+            tracing::warn!("the WAL passed {WAL_LIMIT_PAGES} pages: the writer checkpoints");
+            if let Err(e) = checkpoint(&conn) {
+                tracing::error!("checkpoint failed: {e}");
+            }
+        }
+    }
+}
+
+/// Pages in the WAL that no checkpoint has copied back yet (`None` when SQLite will not say).
+fn wal_pages(conn: &Connection) -> Option<i64> {
+    // A NOOP checkpoint copies nothing; it reports (busy, frames in the WAL, frames checkpointed).
+    conn.query_row("PRAGMA wal_checkpoint(NOOP)", [], |r| {
+        Ok((r.get::<_, i64>(1)?, r.get::<_, i64>(2)?))
+    })
+    .ok()
+    .map(|(log, done)| log - done)
+}
+
+/// A `PASSIVE` checkpoint: copies what it can of the WAL into the database file without
+/// waiting for any reader or writer.
+fn checkpoint(conn: &Connection) -> rusqlite::Result<()> {
+    conn.query_row("PRAGMA wal_checkpoint(PASSIVE)", [], |_| Ok(()))
+}
+
+/// The checkpoint thread: a moment after writes were committed, one `PASSIVE` checkpoint; stops
+/// when its channel's sender is dropped.
+fn checkpointer(
+    conn: Connection,
+    stop: std::sync::mpsc::Receiver<()>,
+    batches: Arc<AtomicU64>,
+) {
+    use std::sync::mpsc::RecvTimeoutError;
+    let mut seen = batches.load(Ordering::Relaxed);
+    loop {
+        match stop.recv_timeout(CHECKPOINT_EVERY) {
+            Err(RecvTimeoutError::Timeout) => {}
+            Ok(()) | Err(RecvTimeoutError::Disconnected) => return,
+        }
+        let now = batches.load(Ordering::Relaxed);
+        if now != seen {
+            seen = now;
+            if let Err(e) = checkpoint(&conn) {
+                tracing::warn!("checkpoint failed (retried later): {e}");
+            }
+        }
     }
 }
 
@@ -389,6 +471,44 @@ mod tests {
 
     fn is(e: &StoreError, want: fn(&Kind) -> bool) -> bool {
         want(&e.0)
+    }
+
+    /// The writer never checkpoints in a group commit (its auto-checkpoint is off); the
+    /// checkpoint thread copies the WAL back a moment after writes, so the WAL does not grow.
+    #[tokio::test]
+    async fn checkpoints_run_on_their_own_thread_and_keep_the_wal_small() {
+        let (_dir, t) = fresh().await;
+        let engine = Engine::start(&t.data().db_path()).unwrap();
+        let auto: i64 = engine
+            .write(|c, _| {
+                c.query_row("PRAGMA wal_autocheckpoint", [], |r| r.get(0))
+                    .map_err(StoreError::from)
+            })
+            .await
+            .unwrap();
+        assert_eq!(auto, 0, "the writer does not checkpoint inside a commit");
+        for i in 0..200 {
+            engine
+                .write(move |c, now| {
+                    c.execute(
+                        "INSERT INTO runs (name, run_json_sha256, imported_at_ms) VALUES (?, 'x', ?)",
+                        rusqlite::params![format!("r{i}"), now],
+                    )
+                    .map_err(StoreError::from)
+                })
+                .await
+                .unwrap();
+        }
+        let probe = connection::rusqlite(&t.data().db_path()).unwrap();
+        assert!(wal_pages(&probe).unwrap() > 0, "writes left frames in the WAL");
+        let deadline = std::time::Instant::now() + std::time::Duration::from_secs(10);
+        while wal_pages(&probe).unwrap() > 0 {
+            assert!(
+                std::time::Instant::now() < deadline,
+                "the checkpointer did not copy the WAL back"
+            );
+            tokio::time::sleep(std::time::Duration::from_millis(20)).await;
+        }
     }
 
     #[tokio::test]
