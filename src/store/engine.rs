@@ -165,7 +165,9 @@ impl Engine {
                 .name("ptp-checkpoint".into())
                 .spawn(move || checkpointer(checkpoint_conn, crx, batches))
                 .map_err(|e| {
-                    StoreError(Kind::Commit(format!("cannot start the checkpoint thread: {e}")))
+                    StoreError(Kind::Commit(format!(
+                        "cannot start the checkpoint thread: {e}"
+                    )))
                 })?
         };
         let thread = {
@@ -362,11 +364,7 @@ fn checkpoint(conn: &Connection) -> rusqlite::Result<()> {
 
 /// The checkpoint thread: a moment after writes were committed, one `PASSIVE` checkpoint; stops
 /// when its channel's sender is dropped.
-fn checkpointer(
-    conn: Connection,
-    stop: std::sync::mpsc::Receiver<()>,
-    batches: Arc<AtomicU64>,
-) {
+fn checkpointer(conn: Connection, stop: std::sync::mpsc::Receiver<()>, batches: Arc<AtomicU64>) {
     use std::sync::mpsc::RecvTimeoutError;
     let mut seen = batches.load(Ordering::Relaxed);
     loop {
@@ -500,7 +498,10 @@ mod tests {
                 .unwrap();
         }
         let probe = connection::rusqlite(&t.data().db_path()).unwrap();
-        assert!(wal_pages(&probe).unwrap() > 0, "writes left frames in the WAL");
+        assert!(
+            wal_pages(&probe).unwrap() > 0,
+            "writes left frames in the WAL"
+        );
         let deadline = std::time::Instant::now() + std::time::Duration::from_secs(10);
         while wal_pages(&probe).unwrap() > 0 {
             assert!(
