@@ -35,6 +35,7 @@ use crate::atomic::AtomicDir;
 use crate::calib::ecdf::{Ecdf, EcdfArtifact, dkw_epsilon, dkw_n_for};
 use crate::calib::labelled::{Pool, StepRecord, build_pool};
 use crate::calib::policy::Policy;
+use crate::csv_cell::text;
 use crate::store::Store;
 use serde::Serialize;
 use sha2::{Digest, Sha256};
@@ -371,11 +372,11 @@ pub fn build(
         let (s, f) = (&steps[si], &steps[si].frontiers[fi]);
         pool_csv
             .write_record([
-                s.episode_id.as_str(),
+                &*text(&s.episode_id),
                 &s.step.to_string(),
-                &f.letter,
+                &text(&f.letter),
                 &f.score.to_string(),
-                category_of(si),
+                &text(category_of(si)),
             ])
             .expect("write to memory");
     }
@@ -394,11 +395,11 @@ pub fn build(
         let (s, f) = (&steps[e.step], &steps[e.step].frontiers[e.frontier]);
         excluded_csv
             .write_record([
-                s.episode_id.as_str(),
+                &*text(&s.episode_id),
                 &s.step.to_string(),
-                &f.letter,
+                &text(&f.letter),
                 &f.score.to_string(),
-                category_of(e.step),
+                &text(category_of(e.step)),
                 e.reason,
             ])
             .expect("write to memory");

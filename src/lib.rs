@@ -11,6 +11,8 @@ pub mod calib;
 pub mod cli;
 /// One module per subcommand.
 pub mod commands;
+/// Text cells of written CSV files, neutralised against spreadsheet formulas (and read back).
+pub mod csv_cell;
 /// The demo run generator (OpenEQA questions in generated houses).
 pub mod demo;
 /// The offline evaluation's tables, reports and plots.

@@ -8,6 +8,7 @@ use crate::calib::eval::{
 };
 use crate::calib::holm::OnEmpty;
 use crate::calib::policy::Policy;
+use crate::csv_cell::text;
 use anyhow::Context;
 use serde_json::{Value, json};
 use std::fmt::Write as _;
@@ -298,7 +299,7 @@ fn replay_csv(p: &Prepared, replays: &[Replay]) -> anyhow::Result<Vec<u8>> {
         for ((name, s), pool_n) in p.row_names().iter().zip(&r.summaries).zip(&r.pool_n) {
             let mut rec = vec![
                 num(r.settings.alpha.get()),
-                name.to_string(),
+                text(name).into_owned(),
                 r.mode.as_str().to_string(),
                 pool_n.to_string(),
                 s.steps.to_string(),
@@ -343,7 +344,7 @@ fn steps_csv(
         "same_as_argmax",
     ])?;
     let letter = |si: usize, i: Option<usize>| {
-        i.map(|i| steps[si].frontiers[i].letter.clone())
+        i.map(|i| text(&steps[si].frontiers[i].letter).into_owned())
             .unwrap_or_default()
     };
     let b = |x: bool| if x { "1" } else { "0" }.to_string();
@@ -352,10 +353,10 @@ fn steps_csv(
         w.write_record([
             num(r.settings.alpha.get()),
             r.mode.as_str().to_string(),
-            s.run.clone(),
-            s.episode_id.clone(),
+            text(&s.run).into_owned(),
+            text(&s.episode_id).into_owned(),
             s.step.to_string(),
-            p.categories()[j.category].clone(),
+            text(&p.categories()[j.category]).into_owned(),
             j.pool.fold.to_string(),
             j.k.to_string(),
             j.kept.to_string(),
@@ -553,7 +554,7 @@ fn ablate_csv(p: &Prepared, a: &Ablation, levels: &[f64]) -> anyhow::Result<Vec<
             let mut rec = vec![
                 num(levels[r.level]),
                 r.rep.to_string(),
-                name.to_string(),
+                text(name).into_owned(),
                 r.n_inverted.to_string(),
                 r.pool_n.to_string(),
                 opt(r.ks),

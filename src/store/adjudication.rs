@@ -9,6 +9,7 @@
 use super::sql_types::columns;
 use super::{Store, StoreError};
 use crate::calib::policy::Label;
+use crate::csv_cell::text;
 use crate::store::Role;
 use rusqlite::{Connection, OptionalExtension, params};
 use std::collections::HashMap;
@@ -437,14 +438,14 @@ async fn export_csv(pool: &sqlx::SqlitePool) -> Result<(Vec<u8>, usize), StoreEr
             .map(|v| v.join(";"))
             .unwrap_or_default();
         w.write_record([
-            r.episode_id.as_str(),
+            &*text(&r.episode_id),
             step.as_str(),
-            r.frontier.as_str(),
+            &text(&r.frontier),
             r.label.as_str(),
-            r.adjudicator.as_str(),
-            r.note.as_deref().unwrap_or(""),
+            &text(&r.adjudicator),
+            &text(r.note.as_deref().unwrap_or("")),
             at.as_str(),
-            labels.as_str(),
+            &text(&labels),
         ])
         .expect("write to memory");
     }

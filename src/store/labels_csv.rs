@@ -13,6 +13,7 @@
 
 use super::{Store, StoreError};
 use crate::calib::policy::Label;
+use crate::csv_cell::{restore, text};
 use crate::store::{Role, now_ms};
 use sqlx::SqlitePool;
 use std::collections::{HashMap, HashSet};
@@ -227,8 +228,14 @@ fn validate(
             continue;
         }
         let field = |k: usize| rec.get(col[k]).unwrap_or("");
-        let (episode, step_raw, letter, who, label_raw) =
-            (field(0), field(1), field(2), field(3), field(4));
+        // Text cells as exported (a formula-looking cell carries a `'`: see `csv_cell`).
+        let (episode, step_raw, letter, who, label_raw) = (
+            restore(field(0)),
+            field(1),
+            restore(field(2)),
+            restore(field(3)),
+            field(4),
+        );
         let mut problem = |message: String| {
             problems.push(Problem { line, message });
         };
@@ -442,10 +449,10 @@ pub fn to_csv(rows: &[LabelRow]) -> Vec<u8> {
     for r in rows {
         let step = r.step.to_string();
         w.write_record([
-            r.episode_id.as_str(),
+            &*text(&r.episode_id),
             step.as_str(),
-            r.frontier.as_str(),
-            r.annotator.as_str(),
+            &text(&r.frontier),
+            &text(&r.annotator),
             r.label.as_str(),
         ])
         .expect("write to memory");

@@ -386,3 +386,46 @@ async fn evaluation_refuses_an_empty_store() {
     assert!(String::from_utf8_lossy(&out.stderr).contains("no step has a frontier labelled"));
     assert!(!t.dir.path().join("x").exists());
 }
+
+/// Issue 13 #9: the evaluation's CSV files quote text cells a spreadsheet would run as
+/// formulas (categories, run names, episode ids), and write numbers as they are.
+#[tokio::test]
+async fn evaluation_csv_cells_are_neutralised() {
+    let (t, _) = store(64).await;
+    t.store
+        .raw_execute(
+            "UPDATE episodes SET category = '=cmd|'' /C calc''!A0', episode_id = '-' || episode_id",
+            (),
+        )
+        .await
+        .unwrap();
+    t.store
+        .raw_execute("UPDATE runs SET name = '@run'", ())
+        .await
+        .unwrap();
+    let out = t.dir.path().join("formula");
+    run(
+        &t,
+        &["replay", "--alpha", "0.5", "--out", out.to_str().unwrap()],
+        "2",
+    );
+    for name in ["results.csv", "steps.csv"] {
+        let rows = read_csv(&out.join(name));
+        assert!(!rows.is_empty(), "{name}");
+        for r in &rows {
+            for (col, v) in r {
+                assert!(
+                    !v.starts_with(['=', '+', '-', '@', '\t', '\r']),
+                    "{name}: {col} = {v:?}"
+                );
+            }
+        }
+        if name == "steps.csv" {
+            assert!(rows.iter().all(|r| r["category"] == "'=cmd|' /C calc'!A0"));
+            assert!(
+                rows.iter()
+                    .all(|r| r["run"] == "'@run" && r["episode_id"].starts_with("'-"))
+            );
+        }
+    }
+}

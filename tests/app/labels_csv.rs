@@ -311,3 +311,149 @@ async fn cli_import_and_export() {
     assert!(!out.status.success());
     assert!(!dir.path().join("nowhere").exists());
 }
+
+/// Every cell of a CSV file, by row (header included).
+fn cells(csv: &[u8]) -> Vec<Vec<String>> {
+    csv::ReaderBuilder::new()
+        .has_headers(false)
+        .from_reader(csv)
+        .records()
+        .map(|r| r.unwrap().iter().map(str::to_string).collect())
+        .collect()
+}
+
+/// No cell a spreadsheet would run as a formula.
+fn assert_no_formula(name: &str, csv: &[u8]) {
+    for row in cells(csv) {
+        for c in row {
+            assert!(
+                !c.starts_with(['=', '+', '-', '@', '\t', '\r']),
+                "{name}: formula cell {c:?}"
+            );
+        }
+    }
+}
+
+/// Issue 13 #9: episode ids, frontier letters, names, categories and notes that a spreadsheet
+/// would run as formulas are written with a leading `'` in every CSV export, numbers as they
+/// are; the labels CSV reads its own export back unchanged.
+#[tokio::test]
+async fn formula_cells_are_neutralised_and_round_trip() {
+    let people = [
+        ("-ana", "annotator"),
+        ("ben", "annotator"),
+        ("-judy", "adjudicator"),
+    ];
+    let episodes = || -> Vec<crate::export::EpisodeSpec<'static>> {
+        vec![
+            ("=1+2", Some("@home"), vec![vec![1.0, 0.5, 0.25]]),
+            ("-x", Some("+kitchen"), vec![vec![1.0, 0.4]]),
+        ]
+    };
+    let src = build_store(&episodes(), &people).await;
+    let dst = build_store(&episodes(), &people).await;
+    for fx in [&src, &dst] {
+        fx.t.store
+            .raw_execute(
+                "UPDATE frontiers SET letter = '+B' WHERE id = ?",
+                (fx.fid("=1+2", 0, "B"),),
+            )
+            .await
+            .unwrap();
+    }
+    let mut fids = src.frontiers.clone();
+    fids.insert(("=1+2".into(), 0, "+B".into()), src.fid("=1+2", 0, "B"));
+    for (ep, letter, ana, ben) in [
+        ("=1+2", "A", "not_bad", "not_bad"),
+        ("=1+2", "+B", "bad", "bad"),
+        ("=1+2", "C", "bad", "not_bad"),
+        ("-x", "A", "not_bad", "not_bad"),
+        ("-x", "B", "bad", "bad"),
+    ] {
+        let fid = fids[&(ep.to_string(), 0, letter.to_string())];
+        for (who, l) in [("-ana", ana), ("ben", ben)] {
+            src.t.store.raw_execute("INSERT INTO labels (frontier_id, annotator_id, label, updated_at_ms) VALUES (?, ?, ?, 0)", (fid, src.people[who], l))
+                .await
+                .unwrap();
+        }
+    }
+
+    // Labels CSV: text cells quoted, numbers as they are.
+    let (csv, rows) = src.t.store.labels_csv().await.unwrap();
+    assert_eq!(rows, 10);
+    assert_no_formula("labels CSV", &csv);
+    let text = String::from_utf8(csv.clone()).unwrap();
+    assert!(text.contains("\n'=1+2,0,'+B,'-ana,bad\n"), "{text}");
+    assert!(text.contains("\n'-x,0,B,ben,bad\n"), "{text}");
+    // ... and read back unchanged: the same labels, the same export.
+    let s = dst.t.store.import_labels(&csv).await.unwrap();
+    assert_eq!((s.rows, s.inserted), (10, 10));
+    let stored: String = dst
+        .t
+        .store
+        .raw_scalar(
+            "SELECT e.episode_id || '/' || f.letter || '/' || a.name FROM labels l \
+             JOIN frontiers f ON f.id = l.frontier_id JOIN steps s ON s.id = f.step_id \
+             JOIN episodes e ON e.id = s.episode_id JOIN annotators a ON a.id = l.annotator_id \
+             WHERE f.letter = '+B' AND a.name = '-ana'",
+            (),
+        )
+        .await
+        .unwrap();
+    assert_eq!(stored, "=1+2/+B/-ana");
+    assert_eq!(dst.t.store.labels_csv().await.unwrap().0, csv);
+
+    // The export's pool.csv and excluded.csv.
+    let steps = src.t.store.load_dataset().await.unwrap();
+    let export = ptp_calib::export::build(
+        &steps,
+        ptp_calib::calib::policy::Policy::Either,
+        false,
+        "2026-01-01T00:00:00Z",
+        "t",
+    )
+    .unwrap();
+    for (name, bytes) in &export.files {
+        if name.ends_with(".csv") {
+            assert_no_formula(name, bytes);
+        }
+    }
+    let pool = &export
+        .files
+        .iter()
+        .find(|(n, _)| n == "pool.csv")
+        .unwrap()
+        .1;
+    let pool = cells(pool);
+    assert!(
+        pool.contains(&vec![
+            "'=1+2".into(),
+            "0".into(),
+            "'+B".into(),
+            "0.5".into(),
+            "'@home".into()
+        ]),
+        "{pool:?}"
+    );
+
+    // The adjudications CSV: a note typed as a formula, names and letters.
+    let judy = src.people["-judy"];
+    src.t
+        .store
+        .decide(
+            judy,
+            src.fid("=1+2", 0, "C"),
+            ptp_calib::calib::policy::Label::Bad,
+            Some("=HYPERLINK(\"http://x\")"),
+        )
+        .await
+        .unwrap();
+    let (adj, n) = src.t.store.adjudications_csv().await.unwrap();
+    assert_eq!(n, 1);
+    assert_no_formula("adjudications CSV", &adj);
+    let row = &cells(&adj)[1];
+    assert_eq!(row[0], "'=1+2");
+    assert_eq!(row[4], "'-judy");
+    assert_eq!(row[5], "'=HYPERLINK(\"http://x\")");
+    assert_eq!(row[7], "'-ana=bad;ben=not_bad");
+}
