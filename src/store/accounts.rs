@@ -17,11 +17,11 @@ pub const SESSION_MS: i64 = 30 * 24 * 3600 * 1000;
 )]
 #[serde(rename_all = "lowercase")]
 pub enum Role {
-    /// Labels steps.
+    /// Labels steps (and sees no one else's labels).
     Annotator,
-    /// Labels steps, sees agreement and resolves disagreements.
+    /// Sees agreement and every annotator's labels, resolves disagreements; never labels.
     Adjudicator,
-    /// Sees progress and agreement, adjudicates, exports.
+    /// Sees progress and agreement, adjudicates, exports; never labels.
     Admin,
 }
 
@@ -45,9 +45,10 @@ impl Role {
         }
     }
 
-    /// Annotators and adjudicators label steps.
+    /// Only annotators label steps: a role that sees others' labels (adjudicator, admin) never
+    /// labels, so no label is ever given after reading someone else's (blindness by role).
     pub fn labels(self) -> bool {
-        matches!(self, Role::Annotator | Role::Adjudicator)
+        self == Role::Annotator
     }
 
     /// Adjudicators and admins see agreement and decide disagreements.
@@ -83,7 +84,7 @@ impl Account {
     pub fn is_admin(&self) -> bool {
         self.role.is_admin()
     }
-    /// Annotators and adjudicators label steps.
+    /// Only annotators label steps (see [`Role::labels`]).
     pub fn labels(&self) -> bool {
         self.role.labels()
     }

@@ -3,8 +3,9 @@
 //! decisions with their append-only history, and the CSV export.
 //!
 //! A frontier is *disputed* when it has labels from two or more annotators and they are not all
-//! the same. A step is in the queue while it is not flagged and some disputed frontier of it has
-//! no decision yet.
+//! the same. A step is in the queue while it is not flagged, has all the annotators it needs
+//! (`per_step` finished it: before that, showing its labels could reach someone who still has to
+//! label it) and some disputed frontier of it has no decision yet.
 
 use super::sql_types::columns;
 use super::{Store, StoreError};
@@ -36,10 +37,11 @@ pub struct QueueItem {
     pub decided: i64,
 }
 
-/// Steps with disputed frontiers, by episode id and step number; with `include_decided` false
-/// (the queue proper) only those where some disputed frontier still lacks a decision. Flagged
-/// steps are left out: they are out of agreement and export anyway.
-fn queue(c: &Connection, include_decided: bool) -> rusqlite::Result<Vec<QueueItem>> {
+/// Steps with disputed frontiers finished by at least `per_step` annotators, by episode id and
+/// step number; with `include_decided` false (the queue proper) only those where some disputed
+/// frontier still lacks a decision. Flagged steps are left out: they are out of agreement and
+/// export anyway.
+fn queue(c: &Connection, include_decided: bool, per_step: u32) -> rusqlite::Result<Vec<QueueItem>> {
     c.prepare_cached(
         "WITH disputed AS (
              SELECT frontier_id FROM labels GROUP BY frontier_id HAVING COUNT(DISTINCT label) > 1
@@ -50,13 +52,15 @@ fn queue(c: &Connection, include_decided: bool) -> rusqlite::Result<Vec<QueueIte
          JOIN frontiers f ON f.id = d.frontier_id
          JOIN steps s ON s.id = f.step_id
          JOIN episodes e ON e.id = s.episode_id
+         JOIN step_fill sf ON sf.step_id = s.id
          LEFT JOIN adjudications a ON a.frontier_id = d.frontier_id
          WHERE NOT EXISTS (SELECT 1 FROM flags fl WHERE fl.step_id = s.id AND fl.resolved_at_ms IS NULL)
+           AND sf.done >= ?2
          GROUP BY s.id
-         HAVING ? OR COUNT(a.frontier_id) < COUNT(*)
+         HAVING ?1 OR COUNT(a.frontier_id) < COUNT(*)
          ORDER BY e.episode_id, s.step",
     )?
-    .query_map([include_decided], columns!(QueueItem { step_id, episode_id, step, category, question, disputed, decided }))?
+    .query_map(params![include_decided, i64::from(per_step)], columns!(QueueItem { step_id, episode_id, step, category, question, disputed, decided }))?
     .collect()
 }
 
@@ -108,6 +112,9 @@ pub struct StepView {
     pub map_sha256: Option<String>,
     /// True when an annotator's flag on the step is unresolved.
     pub flagged: bool,
+    /// How many annotators have finished the step (a label for each of its frontiers): the
+    /// view is shown only once this reaches the annotators a step needs.
+    pub finished_by: i64,
     /// Every annotator with a label on this step, by name.
     pub annotators: Vec<String>,
     /// The frontiers in the logger's order.
@@ -129,10 +136,11 @@ fn step_view(c: &Connection, step_id: i64) -> rusqlite::Result<Option<StepView>>
     let Some(mut view) = c
         .prepare_cached(
             "SELECT s.id AS step_id, e.episode_id, s.step, e.question, e.category, s.map_sha256,
-                EXISTS (SELECT 1 FROM flags fl WHERE fl.step_id = s.id AND fl.resolved_at_ms IS NULL) AS flagged
+                EXISTS (SELECT 1 FROM flags fl WHERE fl.step_id = s.id AND fl.resolved_at_ms IS NULL) AS flagged,
+                COALESCE((SELECT done FROM step_fill sf WHERE sf.step_id = s.id), 0) AS finished_by
          FROM steps s JOIN episodes e ON e.id = s.episode_id WHERE s.id = ?",
         )?
-        .query_row([step_id], columns!(StepView { step_id, episode_id, step, question, category, map_sha256, flagged; annotators: Vec::new(), frontiers: Vec::new() }))
+        .query_row([step_id], columns!(StepView { step_id, episode_id, step, question, category, map_sha256, flagged, finished_by; annotators: Vec::new(), frontiers: Vec::new() }))
         .optional()?
     else {
         return Ok(None);
@@ -312,15 +320,19 @@ fn decide_in(
 
 /// Adjudication on the engine (the review pages); the CSV export on sqlx (the CLI).
 impl Store {
-    /// The adjudication queue (see the module docs); with `include_decided`, decided steps too.
+    /// The adjudication queue (see the module docs) of steps that need `per_step` annotators;
+    /// with `include_decided`, decided steps too.
     pub async fn adjudication_queue(
         &self,
         include_decided: bool,
+        per_step: u32,
     ) -> Result<Vec<QueueItem>, StoreError> {
-        self.read(move |c| queue(c, include_decided)).await
+        self.read(move |c| queue(c, include_decided, per_step))
+            .await
     }
 
-    /// The adjudicator's view of a step, `None` when there is no such step.
+    /// The adjudicator's view of a step, `None` when there is no such step. The caller shows it
+    /// only when [`StepView::finished_by`] reaches the annotators a step needs.
     pub async fn adjudication_view(&self, step_id: i64) -> Result<Option<StepView>, StoreError> {
         self.read(move |c| step_view(c, step_id)).await
     }

@@ -3,7 +3,8 @@
 //!
 //! - `GET /adjudicate[?all=1]` — steps with undecided disputed frontiers (`all`: decided too).
 //! - `GET /adjudicate/steps/{step_id}` — question, map, snapshots and every annotator's label
-//!   with their name (the only page that shows one person's labels to another), with a form.
+//!   with their name (the only page that shows one person's labels to another), with a form;
+//!   409 until the step has all the annotators it needs (`serve --per-step`).
 //! - `POST /adjudicate/steps/{step_id}` — `label-<frontier_id>=bad|not_bad` and
 //!   `note-<frontier_id>=...` for each decided frontier, saved in one transaction with history.
 
@@ -51,7 +52,10 @@ async fn queue_page(
 ) -> Result<Response, PageError> {
     let user = user.into_account();
     let all = truthy(&q.all);
-    let items = state.store().adjudication_queue(all).await?;
+    let items = state
+        .store()
+        .adjudication_queue(all, state.per_step())
+        .await?;
     Ok(QueuePage { user, items, all }.into_response())
 }
 
@@ -102,18 +106,30 @@ struct SavedQuery {
     saved: Option<usize>,
 }
 
-/// The adjudicator's view of a step; 404 when there is none.
+/// The adjudicator's view of a step; 404 when there is none, 409 before the step has all the
+/// annotators it needs (its labels are shown to no one while someone may still label it).
 async fn view_of(state: &AppState, step_id: i64) -> Result<StepView, AppError> {
-    state
+    let view = state
         .store()
         .adjudication_view(step_id)
         .await?
-        .ok_or(AppError::NotFound)
+        .ok_or(AppError::NotFound)?;
+    let needed = i64::from(state.per_step());
+    if view.finished_by < needed {
+        return Err(AppError::Conflict(format!(
+            "this step has {} of the {needed} annotators it needs; it can be adjudicated once all              have labelled it",
+            view.finished_by
+        )));
+    }
+    Ok(view)
 }
 
 /// The next step of the queue after `current` (wrapping to the first), if any other is left.
 async fn next_in_queue(state: &AppState, current: i64) -> Result<Option<i64>, AppError> {
-    let q = state.store().adjudication_queue(false).await?;
+    let q = state
+        .store()
+        .adjudication_queue(false, state.per_step())
+        .await?;
     let pos = q.iter().position(|i| i.step_id == current);
     let after = pos.map_or(0, |p| p + 1);
     Ok(q[after.min(q.len())..]

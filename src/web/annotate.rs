@@ -34,11 +34,15 @@ struct NothingLeft {
     done: i64,
 }
 
-/// `/`: an annotator goes to their next step (or learns nothing is left); an admin to progress.
+/// `/`: an annotator goes to their next step (or learns nothing is left); an admin to progress,
+/// an adjudicator to the adjudication queue (neither labels).
 async fn home(State(state): State<AppState>, user: SignedIn) -> Result<Response, PageError> {
     let user = user.into_account();
     if user.is_admin() {
         return Ok(Redirect::to("/progress").into_response());
+    }
+    if !user.labels() {
+        return Ok(Redirect::to("/adjudicate").into_response());
     }
     let next = state.store().next_step(user.id, state.per_step()).await?;
     match next {

@@ -183,10 +183,11 @@ role_extractor!(
     "refused"
 );
 role_extractor!(
-    /// An account that labels steps (annotators and adjudicators).
+    /// An account that labels steps: annotators only (adjudicators and admins see others'
+    /// labels, so they never label).
     Annotator,
     Role::labels,
-    "only annotator and adjudicator accounts label steps"
+    "only annotator accounts label steps (adjudicator and admin accounts see others' labels)"
 );
 role_extractor!(
     /// An account that reviews (adjudicators and admins): agreement and adjudication.

@@ -116,8 +116,11 @@ async fn adjudication_queue_view_and_decisions() {
     let pool = &fx.t.store;
     let judy = fx.people["judy"];
     // policy_store decided every dispute of ep-a/0; ep-b/0 has none; ep-b/1 is flagged.
-    assert!(pool.adjudication_queue(false).await.unwrap().is_empty());
-    let all = pool.adjudication_queue(true).await.unwrap();
+    assert!(pool.adjudication_queue(false, 2).await.unwrap().is_empty());
+    // ben never labelled ep-a/0's F: the step is finished by ana alone, so it is adjudicated
+    // only where a step needs one annotator; needing two, its labels are shown to no one yet.
+    assert!(pool.adjudication_queue(true, 2).await.unwrap().is_empty());
+    let all = pool.adjudication_queue(true, 1).await.unwrap();
     assert_eq!(all.len(), 1);
     assert_eq!(
         (
@@ -135,7 +138,7 @@ async fn adjudication_queue_view_and_decisions() {
             .await
             .unwrap();
     }
-    let q = pool.adjudication_queue(false).await.unwrap();
+    let q = pool.adjudication_queue(false, 2).await.unwrap();
     assert_eq!(q.len(), 1);
     assert_eq!((q[0].episode_id.as_str(), q[0].step), ("ep-b", 0));
     assert_eq!((q[0].disputed, q[0].decided), (1, 0));
@@ -224,7 +227,7 @@ async fn adjudication_queue_view_and_decisions() {
         .unwrap_err();
     assert!(matches!(e, AdjudicationError::NotDisputed(_)), "{e}");
     assert_eq!(history().await, before);
-    assert_eq!(pool.adjudication_queue(false).await.unwrap().len(), 1);
+    assert_eq!(pool.adjudication_queue(false, 2).await.unwrap().len(), 1);
     pool.raw_execute(
         "UPDATE annotators SET revoked_at_ms = 1 WHERE id = ?",
         (judy,),
@@ -247,7 +250,7 @@ async fn adjudication_queue_view_and_decisions() {
             .await
             .unwrap()
     );
-    assert!(pool.adjudication_queue(false).await.unwrap().is_empty());
+    assert!(pool.adjudication_queue(false, 2).await.unwrap().is_empty());
     assert!(
         !pool
             .decide(judy, c, Label::Bad, Some("the bin is visible"))

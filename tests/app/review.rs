@@ -110,6 +110,18 @@ impl App {
     async fn count(&self, sql: &'static str) -> i64 {
         self.t.store.raw_scalar(sql, ()).await.unwrap()
     }
+
+    /// The id of frontier `letter` of step `step_id`.
+    async fn frontier(&self, step_id: i64, letter: &str) -> i64 {
+        self.t
+            .store
+            .raw_scalar(
+                "SELECT id FROM frontiers WHERE step_id = ? AND letter = ?",
+                (step_id, letter),
+            )
+            .await
+            .unwrap()
+    }
 }
 
 /// `<tag id="ID" data-value="V"` → V.
@@ -344,6 +356,70 @@ async fn agreement_page_with_no_labels_says_undefined() {
     assert_eq!(text_of(&body, "kappa"), "undefined");
     assert!(body.contains("fewer than two annotators have labels"));
     assert!(body.contains("id=\"no-pair\""));
+}
+
+/// Issue 13 #2: an adjudicator sees a step's labels only once it has all its annotators. The
+/// attack: the adjudicator opened a step ana alone had labelled, read her labels, and could have
+/// labelled it the same (labelling is refused to adjudicators too: `web::accounts_that_see_...`).
+#[tokio::test]
+async fn adjudication_waits_for_all_the_step_annotators() {
+    use ptp_calib::store::annotate::{SaveRequest, Source};
+    let app = app(6, false).await;
+    let judge = app.user("judge", Role::Adjudicator).await;
+    let ana = app.user("ana", Role::Annotator).await;
+    let ben = app.user("ben", Role::Annotator).await;
+    let save = |who: i64, bad: &[&str]| SaveRequest {
+        step_id: 1,
+        annotator: who,
+        per_step: 3,
+        bad: bad.iter().map(|s| s.to_string()).collect(),
+        flag: None,
+        source: Source::Web,
+    };
+    app.t.store.save_labels(save(ana.id, &["A"])).await.unwrap();
+    let (s, body) = app.page("/adjudicate/steps/1", &judge).await;
+    assert_eq!(s, StatusCode::CONFLICT, "{body}");
+    assert!(body.contains("1 of the 2 annotators"), "{body}");
+    assert!(
+        !body.contains("ana"),
+        "no name or label before the step is full: {body}"
+    );
+    // A decision posted for it is refused the same way, and writes nothing.
+    let form = format!("label-{}=bad", app.frontier(1, "A").await);
+    let (s, _, _) = app
+        .post("/adjudicate/steps/1", Some(&judge), &form, Some(ORIGIN))
+        .await;
+    assert_eq!(s, StatusCode::CONFLICT);
+    assert_eq!(app.count("SELECT COUNT(*) FROM adjudications").await, 0);
+
+    // ben disagrees on A and B: the step is full, disputed, listed and open.
+    app.t.store.save_labels(save(ben.id, &["B"])).await.unwrap();
+    let (s, body) = app.page("/adjudicate", &judge).await;
+    assert_eq!(s, StatusCode::OK);
+    assert!(body.contains("href=\"/adjudicate/steps/1\""), "{body}");
+    let (s, body) = app.page("/adjudicate/steps/1", &judge).await;
+    assert_eq!(s, StatusCode::OK);
+    assert!(body.contains("<th>ana</th>") && body.contains("<th>ben</th>"));
+
+    // Where a step needs three annotators, two are not enough.
+    let three = web::router(AppState::new(app.t.store.clone(), 3, None));
+    let get = |path: &str| {
+        Request::get(path)
+            .header(header::COOKIE, &judge.cookie)
+            .body(Body::empty())
+            .unwrap()
+    };
+    let r = three
+        .clone()
+        .oneshot(get("/adjudicate/steps/1"))
+        .await
+        .unwrap();
+    assert_eq!(r.status(), StatusCode::CONFLICT);
+    let r = three.oneshot(get("/adjudicate")).await.unwrap();
+    let body = axum::body::to_bytes(r.into_body(), usize::MAX)
+        .await
+        .unwrap();
+    assert!(!String::from_utf8_lossy(&body).contains("/adjudicate/steps/1"));
 }
 
 #[tokio::test]

@@ -230,9 +230,64 @@ async fn wrong_role_is_403() {
         app.api("GET", "/api/progress", &admin, None).await.0,
         StatusCode::OK
     );
-    // An adjudicator labels like an annotator.
-    let adj = app.user("judge", Role::Adjudicator).await;
-    assert!(app.next(&adj).await.is_some());
+}
+
+/// Issue 13 #2: the roles that see others' labels (adjudicator, admin) never label, on the API
+/// and on the pages alike (403), and their `/` leads to their own pages, not to a step.
+#[tokio::test]
+async fn accounts_that_see_labels_cannot_label() {
+    let app = app_with(2, 2, None).await;
+    for (name, role, home) in [
+        ("judge", Role::Adjudicator, "/adjudicate"),
+        ("root", Role::Admin, "/progress"),
+    ] {
+        let u = app.user(name, role).await;
+        for (method, path) in [("GET", "/api/next"), ("GET", "/api/steps/1")] {
+            let (s, v) = app.api(method, path, &u, None).await;
+            assert_eq!(s, StatusCode::FORBIDDEN, "{name}: {method} {path}");
+            assert!(
+                v["error"].as_str().unwrap().contains("only annotator"),
+                "{v}"
+            );
+        }
+        assert_eq!(app.put(&u, 1, &["A"], None).await.0, StatusCode::FORBIDDEN);
+        for path in ["/steps/1", "/mine", "/steps/1/prefetch"] {
+            assert_eq!(
+                app.page(path, &u).await.0,
+                StatusCode::FORBIDDEN,
+                "{name}: {path}"
+            );
+        }
+        let form = Request::post("/steps/1")
+            .header(header::COOKIE, &u.cookie)
+            .header(header::HOST, "localhost")
+            .header(header::ORIGIN, "http://localhost")
+            .header(header::CONTENT_TYPE, "application/x-www-form-urlencoded")
+            .body(Body::from("bad=A&then=next"))
+            .unwrap();
+        assert_eq!(
+            app.send(form).await.0,
+            StatusCode::FORBIDDEN,
+            "{name}: form post"
+        );
+        let (s, loc) = app.page("/", &u).await;
+        assert!(s.is_redirection(), "{name}: {s}");
+        assert_eq!(loc, home, "{name}");
+    }
+    let labels: i64 = app
+        .t
+        .store
+        .raw_scalar("SELECT COUNT(*) FROM labels", ())
+        .await
+        .unwrap();
+    assert_eq!(labels, 0, "no label was written by a reviewing account");
+    let leases: i64 = app
+        .t
+        .store
+        .raw_scalar("SELECT COUNT(*) FROM step_leases", ())
+        .await
+        .unwrap();
+    assert_eq!(leases, 0, "no step was reserved for a reviewing account");
 }
 
 #[tokio::test]
