@@ -40,6 +40,10 @@ pub const DEMO_ACCOUNTS: [(&str, Role); 3] = [
 /// Runs the server until Ctrl-C.
 pub async fn run(args: &ServeArgs, ctx: &Ctx) -> anyhow::Result<()> {
     let store = Store::open(&ctx.data).await?;
+    let pruned = store.prune_sessions().await?;
+    if pruned > 0 {
+        tracing::info!(pruned, "expired browser sessions deleted");
+    }
     // "Empty" means no run imported yet, so an interrupted first start is completed next time.
     let fresh = store.has_no_runs().await?;
     let ecdf = args

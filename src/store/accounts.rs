@@ -10,6 +10,16 @@ use sha2::{Digest, Sha256};
 /// How long a browser session lasts.
 pub const SESSION_MS: i64 = 30 * 24 * 3600 * 1000;
 
+/// Most live browser sessions one account keeps: opening another ends its oldest (a person has
+/// a few browsers, not hundreds; logins cannot grow the table without bound).
+pub const MAX_SESSIONS_PER_ACCOUNT: i64 = 16;
+
+/// Deletes every expired session (inside a write).
+fn prune_expired(c: &Connection, now: i64) -> rusqlite::Result<usize> {
+    c.prepare_cached("DELETE FROM sessions WHERE expires_at_ms <= ?")?
+        .execute([now])
+}
+
 /// What an account may do. Stored as its lowercase name (`annotator`, `adjudicator`, `admin`);
 /// the same spelling on the command line (`--role`), in JSON and on the pages.
 #[derive(
@@ -266,13 +276,15 @@ impl Store {
 
     /// Opens a browser session for the live account owning `token`: the account and the session
     /// id for the cookie, or `None` for an unknown or revoked token. One write: the token is
-    /// checked in the same transaction that stores the session.
+    /// checked in the same transaction that stores the session, which also deletes every
+    /// expired session and the account's oldest beyond [`MAX_SESSIONS_PER_ACCOUNT`].
     pub async fn open_session(&self, token: &str) -> Result<Option<(Account, String)>, StoreError> {
         let token = token.to_string();
         self.write(move |c, now| {
             let Some(account) = by_token_in(c, &token)? else {
                 return Ok(None);
             };
+            prune_expired(c, now)?;
             let sid = new_secret();
             c.prepare_cached(
                 "INSERT INTO sessions (id_sha256, annotator_id, created_at_ms, expires_at_ms) \
@@ -284,9 +296,21 @@ impl Store {
                 now,
                 now + SESSION_MS
             ])?;
+            c.prepare_cached(
+                "DELETE FROM sessions WHERE annotator_id = ?1 AND rowid NOT IN \
+                 (SELECT rowid FROM sessions WHERE annotator_id = ?1 \
+                  ORDER BY created_at_ms DESC, rowid DESC LIMIT ?2)",
+            )?
+            .execute(rusqlite::params![account.id, MAX_SESSIONS_PER_ACCOUNT])?;
             Ok(Some((account, sid)))
         })
         .await
+    }
+
+    /// Deletes every expired session (the server does at start; each login does too). Returns
+    /// how many.
+    pub async fn prune_sessions(&self) -> Result<usize, StoreError> {
+        self.write(prune_expired).await
     }
 
     /// Ends a session (logout).

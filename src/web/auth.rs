@@ -300,10 +300,16 @@ struct LoginPage {
     error: Option<&'static str>,
 }
 
+/// The login link's confirm page: whose account the link opens, a button that POSTs it.
 #[derive(Template, WebTemplate)]
-#[template(path = "pages/logged_in.html")]
-struct LoggedIn {
+#[template(path = "pages/login_confirm.html")]
+struct LoginConfirm {
+    /// The account the token opens.
     name: String,
+    /// The token, posted back by the form.
+    token: String,
+    /// The account this browser is signed in as now, if another one.
+    current: Option<String>,
 }
 
 #[derive(Deserialize)]
@@ -311,28 +317,41 @@ struct TokenQuery {
     token: Option<String>,
 }
 
-/// `GET /login` shows the paste-a-token form; `GET /login?token=...` (the login link) opens a
-/// session. It answers with a tiny page that refreshes to `/` rather than a 303: a link clicked
-/// in a mail client is a cross-site navigation, and a SameSite=Strict cookie would not be sent
-/// on a redirect that is part of it, while a refresh is a same-site navigation.
+/// `GET /login` shows the paste-a-token form; `GET /login?token=...` (the login link) shows
+/// whose account the link opens and a button: the session starts only with that form's
+/// same-origin `POST /login`, so a link (or an image, or a colleague's page) can never switch a
+/// browser into another account, and no GET creates a session. The confirm page is never
+/// cached.
 async fn login_page(
     State(state): State<AppState>,
+    headers: HeaderMap,
     Query(q): Query<TokenQuery>,
 ) -> Result<Response, PageError> {
-    let Some(token) = q.token.filter(|t| !t.trim().is_empty()) else {
+    let Some(token) = q
+        .token
+        .map(|t| t.trim().to_string())
+        .filter(|t| !t.is_empty())
+    else {
         return Ok(LoginPage { error: None }.into_response());
     };
-    match start_session(&state, &token).await? {
-        Some((account, cookie)) => Ok((
-            [
-                (header::SET_COOKIE, cookie),
-                (header::CACHE_CONTROL, "no-store".to_string()),
-            ],
-            LoggedIn { name: account.name },
-        )
-            .into_response()),
-        None => Ok(bad_token()),
+    let Some(account) = state.store().account_by_token(&token).await? else {
+        return Ok(bad_token());
+    };
+    let current = match session_id(&headers) {
+        Some(sid) => state.store().account_by_session(&sid).await?,
+        None => None,
     }
+    .map(|a| a.name)
+    .filter(|n| *n != account.name);
+    Ok((
+        [(header::CACHE_CONTROL, "no-store")],
+        LoginConfirm {
+            name: account.name,
+            token,
+            current,
+        },
+    )
+        .into_response())
 }
 
 #[derive(Deserialize)]

@@ -9,7 +9,8 @@ use crate::store::adjudication::AdjudicationError;
 use crate::store::annotate::SaveError;
 use axum::extract::rejection::JsonRejection;
 use axum::extract::{FromRequest, Request};
-use axum::http::StatusCode;
+use axum::http::{HeaderMap, StatusCode, header};
+use axum::middleware::Next;
 use axum::response::{Html, IntoResponse, Response};
 use serde::Serialize;
 
@@ -48,6 +49,16 @@ pub enum AppError {
     /// 503.
     #[error("{0}")]
     Unavailable(&'static str),
+    /// Any other refusal with its own status: what the framework answered before a handler
+    /// ran (a path, query or form that does not parse, a method the route lacks, a timeout),
+    /// reshaped by [`one_error_shape`].
+    #[error("{message}")]
+    Refused {
+        /// The framework's status.
+        status: StatusCode,
+        /// What it said.
+        message: String,
+    },
     /// 500: logged, never shown.
     #[error(transparent)]
     Internal(#[from] anyhow::Error),
@@ -172,6 +183,7 @@ impl AppError {
             AppError::Unprocessable { .. } => StatusCode::UNPROCESSABLE_ENTITY,
             AppError::TooLarge { .. } => StatusCode::PAYLOAD_TOO_LARGE,
             AppError::Unavailable(_) => StatusCode::SERVICE_UNAVAILABLE,
+            AppError::Refused { status, .. } => *status,
             AppError::Internal(_) => StatusCode::INTERNAL_SERVER_ERROR,
         }
     }
@@ -229,6 +241,82 @@ impl IntoResponse for PageError {
         );
         (status, Html(body)).into_response()
     }
+}
+
+/// Whether an error answer to this request is JSON (`/api/*`, or a script asking for JSON) or
+/// the app's HTML error page (every other page).
+pub fn answers_json(path: &str, headers: &HeaderMap) -> bool {
+    path == "/api" || path.starts_with("/api/") || super::auth::wants_json(headers)
+}
+
+/// `e` in the shape the request takes: [`ErrorBody`] JSON or the HTML error page.
+pub fn shaped(e: AppError, json: bool) -> Response {
+    if json {
+        e.into_response()
+    } else {
+        PageError(e).into_response()
+    }
+}
+
+/// Most bytes of a framework refusal's text read back to reshape it.
+const REFUSAL_TEXT_LIMIT: usize = 4096;
+
+/// Middleware giving every error answer of the app one shape (issue 13 #10): an error status
+/// whose body is neither the app's JSON nor its HTML page (axum's plain-text rejections of a
+/// path, query, form or body that does not parse, an empty 404 or 405, the body limit's 413, a
+/// timeout's 408) is answered again as [`ErrorBody`] JSON for the API and script requests and as
+/// the error page for pages, with the same status and headers (e.g. `Allow`). A 5xx keeps only
+/// its status's name: its text could be internal.
+pub async fn one_error_shape(req: Request, next: Next) -> Response {
+    let json = answers_json(req.uri().path(), req.headers());
+    let res = next.run(req).await;
+    let status = res.status();
+    let own = res
+        .headers()
+        .get(header::CONTENT_TYPE)
+        .and_then(|v| v.to_str().ok())
+        .is_some_and(|t| t.starts_with("application/json") || t.starts_with("text/html"));
+    if !(status.is_client_error() || status.is_server_error()) || own {
+        return res;
+    }
+    let (parts, body) = res.into_parts();
+    let text = if status.is_server_error() {
+        None
+    } else {
+        axum::body::to_bytes(body, REFUSAL_TEXT_LIMIT)
+            .await
+            .ok()
+            .and_then(|b| String::from_utf8(b.to_vec()).ok())
+            .map(|t| t.trim().to_string())
+            .filter(|t| !t.is_empty())
+    };
+    let e = match status {
+        StatusCode::NOT_FOUND => AppError::NotFound,
+        StatusCode::PAYLOAD_TOO_LARGE => AppError::TooLarge {
+            limit: super::BODY_LIMIT,
+        },
+        _ => AppError::Refused {
+            status,
+            message: text.unwrap_or_else(|| {
+                status
+                    .canonical_reason()
+                    .unwrap_or("refused")
+                    .to_lowercase()
+            }),
+        },
+    };
+    let mut out = shaped(e, json);
+    for (k, v) in &parts.headers {
+        if k != header::CONTENT_TYPE && k != header::CONTENT_LENGTH {
+            out.headers_mut().entry(k).or_insert_with(|| v.clone());
+        }
+    }
+    out
+}
+
+/// The app's answer to a path no route has: 404 in the request's shape.
+pub async fn not_found(uri: axum::http::Uri, headers: HeaderMap) -> Response {
+    shaped(AppError::NotFound, answers_json(uri.path(), &headers))
 }
 
 /// Minimal HTML escaping for the error page.

@@ -136,10 +136,14 @@ pub fn router(state: AppState) -> Router {
         .merge(calibration::router())
         .nest("/api", api::router())
         .merge(assets::router())
+        .fallback(error::not_found)
         .layer(DefaultBodyLimit::max(BODY_LIMIT))
         // Refuse an oversized body with 413 before reading it: at once when Content-Length
         // says so, and as soon as a streamed body passes the limit.
         .layer(tower_http::limit::RequestBodyLimitLayer::new(BODY_LIMIT))
+        // One shape for every error answer, the framework's own refusals included (outside the
+        // body limit, so its 413 is reshaped too).
+        .layer(axum::middleware::from_fn(error::one_error_shape))
         .layer(SetResponseHeaderLayer::if_not_present(
             header::X_CONTENT_TYPE_OPTIONS,
             HeaderValue::from_static("nosniff"),

@@ -128,6 +128,20 @@ impl Driver {
     }
 }
 
+/// Opens a login link and presses its confirm page's "Sign in" button (a plain form POST, with
+/// or without JavaScript): the session starts with that POST, never with the link's GET.
+pub(crate) async fn sign_in(c: &Client, link: &str) {
+    c.goto(link).await.unwrap();
+    c.wait()
+        .at_most(TIMEOUT)
+        .for_element(fantoccini::Locator::Id("sign-in"))
+        .await
+        .unwrap_or_else(|e| panic!("no sign-in button at {link}: {e}"))
+        .click()
+        .await
+        .unwrap();
+}
+
 /// The page's state as the test reads it.
 async fn state(c: &Client) -> Value {
     let v = c
@@ -216,9 +230,7 @@ async fn label_by_keyboard_blind_second_annotator_and_no_third() {
 
     // Ana logs in by link and lands on her first step.
     let ana = driver.session("ana").await;
-    ana.goto(&format!("{base}/login?token={ana_token}"))
-        .await
-        .unwrap();
+    sign_in(&ana, &format!("{base}/login?token={ana_token}")).await;
     let s = wait_for(&ana, "ana's first step", |s| {
         s["path"].as_str().is_some_and(|p| p.starts_with("/steps/"))
     })
@@ -293,9 +305,7 @@ async fn label_by_keyboard_blind_second_annotator_and_no_third() {
     // Ben, in a second browser session, gets the same first step as its second annotator, and
     // does not see Ana's labels.
     let ben = driver.session("ben").await;
-    ben.goto(&format!("{base}/login?token={ben_token}"))
-        .await
-        .unwrap();
+    sign_in(&ben, &format!("{base}/login?token={ben_token}")).await;
     let s = wait_for(&ben, "ben's step", |s| {
         s["path"].as_str().is_some_and(|p| p.starts_with("/steps/"))
     })
@@ -373,10 +383,8 @@ async fn the_step_page_labels_without_javascript() {
         .await
         .unwrap();
     let c = driver.session_with("nojs", false).await;
-    c.goto(&format!("{base}/login?token={token}"))
-        .await
-        .unwrap();
-    // The logged-in page refreshes to / by a meta refresh, / redirects to the first step.
+    sign_in(&c, &format!("{base}/login?token={token}")).await;
+    // Signing in redirects to /, which redirects to the first step.
     let start = Instant::now();
     let first = loop {
         let url = c.current_url().await.unwrap();

@@ -75,9 +75,7 @@ async fn a_save_while_the_server_is_down_is_sent_when_it_returns_and_html_stays_
     let (stop, handle) = serve(state.clone(), addr).await;
 
     let c = driver.session("offline").await;
-    c.goto(&format!("{base}/login?token={token}"))
-        .await
-        .unwrap();
+    crate::browser::sign_in(&c, &format!("{base}/login?token={token}")).await;
     let s = wait(&c, "the first step", |s| {
         s["path"].as_str().is_some_and(|p| p.starts_with("/steps/"))
     })
@@ -141,9 +139,7 @@ async fn a_save_while_the_server_is_down_is_sent_when_it_returns_and_html_stays_
         .unwrap();
     assert!(r.status().is_success(), "{}", r.status());
     let a = driver.session("admin").await;
-    a.goto(&format!("{base}/login?token={admin}"))
-        .await
-        .unwrap();
+    crate::browser::sign_in(&a, &format!("{base}/login?token={admin}")).await;
     wait(&a, "the admin's landing page", |s| {
         s["path"].as_str().is_some()
     })
@@ -188,9 +184,7 @@ async fn a_change_made_while_a_save_is_retrying_is_saved_too() {
     let (stop, handle) = serve(state.clone(), addr).await;
 
     let c = driver.session("lost-change").await;
-    c.goto(&format!("http://{addr}/login?token={token}"))
-        .await
-        .unwrap();
+    crate::browser::sign_in(&c, &format!("http://{addr}/login?token={token}")).await;
     let s = wait(&c, "the first step", |s| {
         s["path"].as_str().is_some_and(|p| p.starts_with("/steps/"))
     })

@@ -618,7 +618,10 @@ async fn abuse_over_loopback() {
 
     // Cross-origin form POST with a valid session is refused and writes nothing.
     let login = http
-        .get(format!("{base}/login?token={admin}"))
+        .post(format!("{base}/login"))
+        .header("origin", &base)
+        .header("content-type", "application/x-www-form-urlencoded")
+        .body(format!("token={admin}"))
         .send()
         .await
         .unwrap();

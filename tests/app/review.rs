@@ -811,9 +811,7 @@ mod browser {
         let disputed: Vec<_> = dis.iter().filter(|o| o.step_id == d.step_id).collect();
 
         let c = driver.session("review").await;
-        c.goto(&format!("{base}/login?token={token}"))
-            .await
-            .unwrap();
+        crate::browser::sign_in(&c, &format!("{base}/login?token={token}")).await;
         wait_for(&c, "the admin's landing page", |s| s["path"] == "/progress").await;
         let path = format!("/adjudicate/steps/{}", d.step_id);
         c.goto(&format!("{base}{path}")).await.unwrap();

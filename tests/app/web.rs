@@ -37,6 +37,19 @@ impl App {
         User { id, token, cookie }
     }
 
+    /// The login link's confirm button: `POST /login` with the token, from this server's page.
+    pub async fn confirm_login(&self, token: &str) -> (StatusCode, axum::http::HeaderMap, String) {
+        self.send(
+            Request::post("/login")
+                .header(header::HOST, "127.0.0.1:8080")
+                .header(header::ORIGIN, "http://127.0.0.1:8080")
+                .header(header::CONTENT_TYPE, "application/x-www-form-urlencoded")
+                .body(Body::from(format!("token={token}")))
+                .unwrap(),
+        )
+        .await
+    }
+
     /// `GET /login?token=TOKEN`, as a login link opens it.
     pub async fn open_login_link(
         &self,
@@ -299,9 +312,28 @@ async fn login_link_sets_a_strict_httponly_cookie_storing_only_a_hash() {
         .create_account("ana", Role::Annotator)
         .await
         .unwrap();
-    let (s, h, body) = app.open_login_link(&token).await;
-    assert_eq!(s, StatusCode::OK);
-    assert!(body.contains("url=/"), "refreshes to /: {body}");
+    // The link shows whose account it opens and a button; it starts no session (issue 13 #10:
+    // a GET could be a colleague's link, an image or a prefetch).
+    for _ in 0..3 {
+        let (s, h, body) = app.open_login_link(&token).await;
+        assert_eq!(s, StatusCode::OK);
+        assert!(h.get(header::SET_COOKIE).is_none(), "a GET set a cookie");
+        assert_eq!(h[header::CACHE_CONTROL], "no-store");
+        assert!(body.contains("Sign in as ana"), "{body}");
+        assert!(body.contains("method=\"post\" action=\"/login\""), "{body}");
+        assert!(body.contains(&format!("value=\"{token}\"")), "{body}");
+    }
+    let sessions: i64 = app
+        .t
+        .store
+        .raw_scalar("SELECT COUNT(*) FROM sessions", ())
+        .await
+        .unwrap();
+    assert_eq!(sessions, 0, "no GET creates a session");
+    // Its button posts the token from this server's page: now the session starts.
+    let (s, h, _) = app.confirm_login(&token).await;
+    assert_eq!(s, StatusCode::SEE_OTHER);
+    assert_eq!(h[header::LOCATION], "/");
     let cookie = h[header::SET_COOKIE].to_str().unwrap().to_string();
     assert!(cookie.contains("HttpOnly"), "{cookie}");
     assert!(cookie.contains("SameSite=Strict"), "{cookie}");
@@ -1446,8 +1478,8 @@ async fn cookies_are_secure_when_served_over_https() {
         t,
         router: web::router(state),
     };
-    let (s, h, _) = app.open_login_link(&token).await;
-    assert_eq!(s, StatusCode::OK);
+    let (s, h, _) = app.confirm_login(&token).await;
+    assert_eq!(s, StatusCode::SEE_OTHER);
     let cookie = h[header::SET_COOKIE].to_str().unwrap();
     assert!(cookie.contains("; Secure"), "{cookie}");
     assert!(cookie.contains("HttpOnly") && cookie.contains("SameSite=Strict"));
@@ -1583,4 +1615,245 @@ async fn refusals_answer_in_the_route_s_format_and_bad_bodies_get_the_error_body
         assert!(v["error"].as_str().unwrap().starts_with("body: "), "{text}");
         assert_eq!(v.as_object().unwrap().len(), 2, "{text}");
     }
+}
+
+/// Issue 13 #10: every error answer has the app's shape, the framework's own refusals (a path
+/// that does not parse, an unknown route, a wrong method, a body limit, a form without its
+/// content type) included: `{"error": ...}` JSON on `/api/*` and for scripts, the app's error
+/// page on pages, with the framework's status.
+#[tokio::test]
+async fn every_error_answer_has_the_app_shape() {
+    let app = app_with(2, 2, None).await;
+    let ana = app.user("ana", Role::Annotator).await;
+    let huge = "x".repeat(web::BODY_LIMIT + 10);
+    let cases: Vec<(&str, &str, Option<&str>, Option<&str>, String, StatusCode)> = vec![
+        (
+            "GET",
+            "/steps/9223372036854775808",
+            None,
+            None,
+            String::new(),
+            StatusCode::BAD_REQUEST,
+        ),
+        (
+            "GET",
+            "/steps/abc",
+            None,
+            None,
+            String::new(),
+            StatusCode::BAD_REQUEST,
+        ),
+        (
+            "GET",
+            "/steps/-1x/prefetch",
+            None,
+            None,
+            String::new(),
+            StatusCode::BAD_REQUEST,
+        ),
+        (
+            "GET",
+            "/no/such/page",
+            None,
+            None,
+            String::new(),
+            StatusCode::NOT_FOUND,
+        ),
+        (
+            "DELETE",
+            "/steps/1",
+            None,
+            None,
+            String::new(),
+            StatusCode::METHOD_NOT_ALLOWED,
+        ),
+        (
+            "POST",
+            "/steps/1",
+            Some("text/plain"),
+            None,
+            "bad=A".into(),
+            StatusCode::UNSUPPORTED_MEDIA_TYPE,
+        ),
+        (
+            "POST",
+            "/steps/1",
+            Some("application/x-www-form-urlencoded"),
+            None,
+            huge.clone(),
+            StatusCode::PAYLOAD_TOO_LARGE,
+        ),
+        (
+            "GET",
+            "/api/steps/9223372036854775808",
+            None,
+            None,
+            String::new(),
+            StatusCode::BAD_REQUEST,
+        ),
+        (
+            "GET",
+            "/api/steps/abc",
+            None,
+            None,
+            String::new(),
+            StatusCode::BAD_REQUEST,
+        ),
+        (
+            "GET",
+            "/api/no/such/call",
+            None,
+            None,
+            String::new(),
+            StatusCode::NOT_FOUND,
+        ),
+        (
+            "DELETE",
+            "/api/next",
+            None,
+            None,
+            String::new(),
+            StatusCode::METHOD_NOT_ALLOWED,
+        ),
+        (
+            "PUT",
+            "/api/steps/1/labels",
+            Some("application/json"),
+            None,
+            huge,
+            StatusCode::PAYLOAD_TOO_LARGE,
+        ),
+        // A script's fetch asks for JSON, and gets it.
+        (
+            "GET",
+            "/steps/abc/prefetch",
+            None,
+            Some("application/json"),
+            String::new(),
+            StatusCode::BAD_REQUEST,
+        ),
+    ];
+    for (method, path, ctype, accept, body, status) in cases {
+        let mut req = Request::builder()
+            .method(method)
+            .uri(path)
+            .header(header::HOST, "127.0.0.1:8080")
+            .header(header::ORIGIN, "http://127.0.0.1:8080")
+            .header(header::COOKIE, &ana.cookie)
+            .header(header::AUTHORIZATION, format!("Bearer {}", ana.token));
+        if let Some(c) = ctype {
+            req = req.header(header::CONTENT_TYPE, c);
+        }
+        if let Some(a) = accept {
+            req = req.header(header::ACCEPT, a);
+        }
+        let (s, h, b) = app.send(req.body(Body::from(body)).unwrap()).await;
+        assert_eq!(s, status, "{method} {path}: {b}");
+        let ct = h[header::CONTENT_TYPE].to_str().unwrap();
+        if path.starts_with("/api/") || accept.is_some() {
+            assert!(ct.starts_with("application/json"), "{method} {path}: {ct}");
+            let v: Value = serde_json::from_str(&b).unwrap();
+            assert!(
+                !v["error"].as_str().unwrap().is_empty(),
+                "{method} {path}: {v}"
+            );
+        } else {
+            assert!(ct.starts_with("text/html"), "{method} {path}: {ct}");
+            assert!(
+                b.contains(&format!("<h1>{}</h1>", status.as_u16()))
+                    && b.contains("Back to labelling"),
+                "{method} {path}: {b}"
+            );
+        }
+        if status == StatusCode::METHOD_NOT_ALLOWED {
+            assert!(h.contains_key(header::ALLOW), "{method} {path}: Allow kept");
+        }
+    }
+}
+
+/// Issue 13 #10: expired sessions are deleted (at each login and when the server starts), and
+/// one account keeps at most `MAX_SESSIONS_PER_ACCOUNT` live sessions (the oldest go first).
+#[tokio::test]
+async fn sessions_are_pruned_and_bounded() {
+    use ptp_calib::store::accounts::MAX_SESSIONS_PER_ACCOUNT;
+    let app = app_with(2, 2, None).await;
+    let token = app
+        .t
+        .store
+        .create_account("ana", Role::Annotator)
+        .await
+        .unwrap();
+    let (_, h, _) = app.confirm_login(&token).await;
+    let first = h[header::SET_COOKIE]
+        .to_str()
+        .unwrap()
+        .split(';')
+        .next()
+        .unwrap()
+        .to_string();
+    // Another account's session, expired long ago.
+    app.t
+        .store
+        .raw_execute("INSERT INTO sessions (id_sha256, annotator_id, created_at_ms, expires_at_ms) SELECT 'old', id, 0, 1 FROM annotators", ())
+        .await
+        .unwrap();
+    for _ in 0..MAX_SESSIONS_PER_ACCOUNT + 4 {
+        assert_eq!(app.confirm_login(&token).await.0, StatusCode::SEE_OTHER);
+    }
+    assert_eq!(
+        app.count("SELECT COUNT(*) FROM sessions WHERE id_sha256 = 'old'")
+            .await,
+        0
+    );
+    assert_eq!(
+        app.count("SELECT COUNT(*) FROM sessions").await,
+        MAX_SESSIONS_PER_ACCOUNT
+    );
+    let oldest = User {
+        id: 0,
+        token: token.clone(),
+        cookie: first,
+    };
+    assert_eq!(
+        app.page("/", &oldest).await.1,
+        "/login",
+        "the oldest session ended"
+    );
+    // The server prunes expired ones on its own too.
+    app.t
+        .store
+        .raw_execute("UPDATE sessions SET expires_at_ms = 1", ())
+        .await
+        .unwrap();
+    assert_eq!(
+        app.t.store.prune_sessions().await.unwrap(),
+        MAX_SESSIONS_PER_ACCOUNT as usize
+    );
+    assert_eq!(app.count("SELECT COUNT(*) FROM sessions").await, 0);
+}
+
+/// The login link's confirm page says which account this browser is signed in as, when another.
+#[tokio::test]
+async fn login_link_names_the_account_it_would_replace() {
+    let app = app_with(2, 2, None).await;
+    let ben = app.user("ben", Role::Annotator).await;
+    let token = app
+        .t
+        .store
+        .create_account("ana", Role::Annotator)
+        .await
+        .unwrap();
+    let (s, h, body) = app
+        .send(
+            Request::get(format!("/login?token={token}"))
+                .header(header::COOKIE, &ben.cookie)
+                .body(Body::empty())
+                .unwrap(),
+        )
+        .await;
+    assert_eq!(s, StatusCode::OK);
+    assert!(h.get(header::SET_COOKIE).is_none());
+    assert!(body.contains("signed in as ben now"), "{body}");
+    // ben's session is untouched by the GET.
+    assert!(app.page("/", &ben).await.1.starts_with("/steps/"));
 }
