@@ -1626,7 +1626,16 @@ async fn every_error_answer_has_the_app_shape() {
     let app = app_with(2, 2, None).await;
     let ana = app.user("ana", Role::Annotator).await;
     let huge = "x".repeat(web::BODY_LIMIT + 10);
-    let cases: Vec<(&str, &str, Option<&str>, Option<&str>, String, StatusCode)> = vec![
+    // (method, path, content type, accept, body, status)
+    type Case<'a> = (
+        &'a str,
+        &'a str,
+        Option<&'a str>,
+        Option<&'a str>,
+        String,
+        StatusCode,
+    );
+    let cases: Vec<Case> = vec![
         (
             "GET",
             "/steps/9223372036854775808",
