@@ -569,13 +569,18 @@ pub async fn export(
 }
 
 /// Loads the store and computes [`precision`] under `policy` (the admin page's live figures).
+///
+/// The store is read on the engine's blocking read pool and the pool counted on the blocking
+/// pool, so neither runs on an async worker.
 pub async fn store_precision(
     store: &Store,
     policy: Policy,
     target: f64,
 ) -> anyhow::Result<Precision> {
     let steps = store.load_dataset().await?;
-    policy_precision(&steps, policy, target)
+    tokio::task::spawn_blocking(move || policy_precision(&steps, policy, target))
+        .await
+        .map_err(|e| anyhow::anyhow!("precision task failed: {e}"))?
         .ok_or_else(|| anyhow::anyhow!("target ε must be in (0, 1], got {target}"))
 }
 

@@ -4,11 +4,12 @@
 //! Agreement, export and the offline evaluation all start from [`load`] and hand the result (plain
 //! values of [`crate::calib::labelled`]) to the pure core, which never reaches back into the store.
 
+use super::StoreError;
+use super::sql_types::columns;
 use crate::calib::labelled::{FrontierRecord, StepRecord};
 use crate::calib::policy::Label;
-use sqlx::SqlitePool;
+use rusqlite::Connection;
 
-#[derive(sqlx::FromRow)]
 struct Row {
     step_id: i64,
     run: String,
@@ -19,17 +20,25 @@ struct Row {
     letter: String,
     score: f64,
     distance_m: Option<f64>,
-    adjudication: Option<String>,
+    adjudication: Option<Label>,
     /// `name US label` pairs separated by RS (ASCII 31 / 30), ordered by annotator name.
     labels: Option<String>,
 }
 
-/// Loads every step, ordered by run, episode id and step number.
+/// Loads every step, ordered by run, episode id and step number, in the caller's read
+/// transaction (one snapshot: the flags and the labels are of the same moment).
 ///
 /// One row per frontier, its labels folded into one string by SQLite, so the row count (the
-/// cost that dominates here) is the number of frontiers, not of labels.
-pub async fn load(pool: &SqlitePool) -> anyhow::Result<Vec<StepRecord>> {
-    let rows: Vec<Row> = sqlx::query_as(
+/// cost that dominates here) is the number of frontiers, not of labels. It runs on one of the
+/// engine's read connections on the blocking pool ([`super::Store::load_dataset`]): at 60,000
+/// frontiers the rows take a few hundred milliseconds to decode, which must not happen on an
+/// async worker of the web server (the calibration page's live figures call it per keystroke).
+pub(super) fn load(c: &Connection) -> Result<Vec<StepRecord>, StoreError> {
+    let flagged: std::collections::HashSet<i64> = c
+        .prepare("SELECT DISTINCT step_id FROM flags WHERE resolved_at_ms IS NULL")?
+        .query_map([], |r| r.get(0))?
+        .collect::<rusqlite::Result<_>>()?;
+    let mut stmt = c.prepare(
         "SELECT s.id AS step_id, r.name AS run, e.episode_id, s.step, e.category,
                 f.id AS frontier_id, f.letter, f.score, f.distance_m, a.label AS adjudication,
                 (SELECT group_concat(name || char(31) || label, char(30)) FROM
@@ -41,16 +50,26 @@ pub async fn load(pool: &SqlitePool) -> anyhow::Result<Vec<StepRecord>> {
          JOIN frontiers f ON f.step_id = s.id
          LEFT JOIN adjudications a ON a.frontier_id = f.id
          ORDER BY r.name, e.episode_id, s.step, f.position",
-    )
-    .fetch_all(pool)
-    .await?;
-    let flagged: Vec<(i64,)> =
-        sqlx::query_as("SELECT DISTINCT step_id FROM flags WHERE resolved_at_ms IS NULL")
-            .fetch_all(pool)
-            .await?;
-    let flagged: std::collections::HashSet<i64> = flagged.into_iter().map(|(s,)| s).collect();
+    )?;
+    let rows = stmt.query_map(
+        [],
+        columns!(Row {
+            step_id,
+            run,
+            episode_id,
+            step,
+            category,
+            frontier_id,
+            letter,
+            score,
+            distance_m,
+            adjudication,
+            labels
+        }),
+    )?;
     let mut steps: Vec<StepRecord> = Vec::new();
     for r in rows {
+        let r = r?;
         if steps.last().map(|s| s.step_id) != Some(r.step_id) {
             steps.push(StepRecord {
                 step_id: r.step_id,
@@ -62,15 +81,6 @@ pub async fn load(pool: &SqlitePool) -> anyhow::Result<Vec<StepRecord>> {
                 frontiers: Vec::new(),
             });
         }
-        let adjudication = match r.adjudication.as_deref() {
-            None => None,
-            Some(s) => Some(Label::parse(s).ok_or_else(|| {
-                anyhow::anyhow!(
-                    "adjudications: frontier {} has invalid label {s:?}",
-                    r.frontier_id
-                )
-            })?),
-        };
         steps
             .last_mut()
             .expect("pushed")
@@ -81,13 +91,16 @@ pub async fn load(pool: &SqlitePool) -> anyhow::Result<Vec<StepRecord>> {
                 score: r.score,
                 distance_m: r.distance_m,
                 labels: parse_labels(r.frontier_id, r.labels.as_deref())?,
-                adjudication,
+                adjudication: r.adjudication,
             });
     }
     Ok(steps)
 }
 
-fn parse_labels(frontier_id: i64, folded: Option<&str>) -> anyhow::Result<Vec<(String, Label)>> {
+fn parse_labels(
+    frontier_id: i64,
+    folded: Option<&str>,
+) -> Result<Vec<(String, Label)>, StoreError> {
     let Some(folded) = folded else {
         return Ok(Vec::new());
     };
@@ -95,10 +108,14 @@ fn parse_labels(frontier_id: i64, folded: Option<&str>) -> anyhow::Result<Vec<(S
         .split('\u{1e}')
         .map(|pair| {
             let (name, label) = pair.split_once('\u{1f}').ok_or_else(|| {
-                anyhow::anyhow!("labels: frontier {frontier_id}: malformed label list")
+                StoreError::corrupt(format!(
+                    "labels: frontier {frontier_id}: malformed label list"
+                ))
             })?;
             let label = Label::parse(label).ok_or_else(|| {
-                anyhow::anyhow!("labels: frontier {frontier_id} has invalid label {label:?}")
+                StoreError::corrupt(format!(
+                    "labels: frontier {frontier_id} has invalid label {label:?}"
+                ))
             })?;
             Ok((name.to_string(), label))
         })

@@ -1,11 +1,13 @@
 //! The store: the only place with SQL. One [`Store`] owns both connection kinds and every
 //! statement; the rest of the crate sees domain types and one error type, [`StoreError`].
 //!
-//! - **sqlx** (an async pool) keeps the schema and the batch paths: migrations, import, export,
-//!   labels CSV, backups, the CLI's account management.
+//! - **sqlx** (an async pool) keeps the schema and the batch paths: migrations, import, the
+//!   export's write side, labels CSV, backups, the CLI's account management.
 //! - **the engine** (`engine.rs`, rusqlite on its own threads) owns the web server's whole
 //!   request path, authentication included: reads on pooled `query_only` connections, writes
-//!   group-committed by one writer thread. How writes queue (the in-process write lane) is the
+//!   group-committed by one writer thread. The whole-store read that agreement, export and the
+//!   calibration figures start from (`dataset.rs`) runs there too, on the blocking pool, so its
+//!   row decoding never occupies an async worker of the web server. How writes queue (the in-process write lane) is the
 //!   store's private business.
 //!
 //! Both open their connections through [`connection`], the one place that sets the pragmas.
@@ -261,9 +263,10 @@ impl Store {
         Ok(n == 0)
     }
 
-    /// Every step with its frontiers, labels and adjudications (see [`dataset::load`]).
+    /// Every step with its frontiers, labels and adjudications, in one read snapshot on the
+    /// engine's blocking read pool (see `dataset::load`).
     pub async fn load_dataset(&self) -> anyhow::Result<Vec<crate::calib::labelled::StepRecord>> {
-        dataset::load(self.pool()).await
+        Ok(self.engine().read(dataset::load).await?)
     }
 
     /// The store's counts (see [`status::status`]).

@@ -168,6 +168,7 @@ async fn agreement_page(
     user: Reviewer,
 ) -> Result<Response, PageError> {
     let user = user.into_account();
+    let turn = state.whole_store_turn().await;
     let steps = state.store().load_dataset().await?;
     let (report, disagreements) = tokio::task::spawn_blocking(move || {
         let report = agreement(&steps, &AgreementOptions::default());
@@ -175,6 +176,7 @@ async fn agreement_page(
     })
     .await
     .map_err(join_error)?;
+    drop(turn);
     let pairs = report
         .pairs
         .iter()

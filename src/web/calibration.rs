@@ -87,16 +87,32 @@ fn parse_policy(s: Option<&str>) -> Result<Policy, AppError> {
     }
 }
 
-fn parse_target(s: Option<&str>) -> Result<f64, AppError> {
-    match s.map(str::trim).filter(|s| !s.is_empty()) {
-        None => Ok(DEFAULT_TARGET_EPSILON),
-        Some(s) => match s.parse::<f64>() {
-            Ok(t) if t > 0.0 && t <= 1.0 => Ok(t),
-            _ => Err(AppError::Unprocessable {
-                field: "target".into(),
-                message: format!("target ε must be a number in (0, 1], got {s:?}"),
-            }),
-        },
+/// Smallest target ε the page takes: it needs about 1.8 × 10⁸ pooled labels, far beyond any
+/// pool, and every figure of the answer stays an exact integer in JSON (≤ 2⁵³).
+pub const MIN_TARGET: f64 = 1e-4;
+
+/// Longest target text parsed (a decimal number needs far fewer characters).
+pub const MAX_TARGET_CHARS: usize = 24;
+
+/// The target ε of a query or form: empty → the default; otherwise a plain decimal number
+/// (digits, `.`, an exponent; no `inf`, `NaN` or hex) of at most [`MAX_TARGET_CHARS`]
+/// characters in [[`MIN_TARGET`], 1]. Anything else is a 422 naming `target`, answered at once.
+pub fn parse_target(s: Option<&str>) -> Result<f64, AppError> {
+    let Some(s) = s.map(str::trim).filter(|s| !s.is_empty()) else {
+        return Ok(DEFAULT_TARGET_EPSILON);
+    };
+    let plain = s.len() <= MAX_TARGET_CHARS
+        && s.bytes()
+            .all(|b| b.is_ascii_digit() || matches!(b, b'.' | b'e' | b'E' | b'+' | b'-'));
+    match s.parse::<f64>() {
+        Ok(t) if plain && (MIN_TARGET..=1.0).contains(&t) => Ok(t),
+        _ => Err(AppError::Unprocessable {
+            field: "target".into(),
+            message: format!(
+                "target ε must be a number from {MIN_TARGET} to 1, got {:?}",
+                s.chars().take(MAX_TARGET_CHARS).collect::<String>()
+            ),
+        }),
     }
 }
 
@@ -135,7 +151,10 @@ impl CalibrationPage {
         target: f64,
         dir: PathBuf,
     ) -> Result<Self, AppError> {
-        let precision = export::store_precision(state.store(), policy, target).await?;
+        let precision = {
+            let _turn = state.whole_store_turn().await;
+            export::store_precision(state.store(), policy, target).await?
+        };
         Ok(CalibrationPage {
             user,
             policies: Policy::ALL,
@@ -183,7 +202,10 @@ async fn precision_json(
 ) -> Result<Response, AppError> {
     let policy = parse_policy(q.policy.as_deref())?;
     let target = parse_target(q.target.as_deref())?;
-    let p = export::store_precision(state.store(), policy, target).await?;
+    let p = {
+        let _turn = state.whole_store_turn().await;
+        export::store_precision(state.store(), policy, target).await?
+    };
     Ok(([(header::CACHE_CONTROL, "no-store")], AppJson(p)).into_response())
 }
 
@@ -209,6 +231,7 @@ async fn export_post(
     let dir = exports_dir(ext);
     let name = f.name.trim().to_string();
     let result = if valid_export_name(&name) {
+        let _turn = state.whole_store_turn().await;
         export::export(state.store(), policy, &dir.join(&name), by_category)
             .await
             .map_err(AppError::from)
@@ -251,6 +274,30 @@ async fn export_post(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn targets_are_parsed_strictly_and_bounded() {
+        assert_eq!(parse_target(None).unwrap(), DEFAULT_TARGET_EPSILON);
+        assert_eq!(parse_target(Some("  ")).unwrap(), DEFAULT_TARGET_EPSILON);
+        for (s, t) in [
+            ("0.02", 0.02),
+            ("1", 1.0),
+            ("1e-4", 1e-4),
+            (" 5E-2 ", 0.05),
+            ("+0.5", 0.5),
+        ] {
+            assert_eq!(parse_target(Some(s)).unwrap(), t, "{s}");
+        }
+        let long = format!("0.{}1", "0".repeat(MAX_TARGET_CHARS));
+        for bad in [
+            "0", "-1", "1e-10", "1e-100", "1e-300", "5e-324", "1.5", "1e308", "NaN", "nan", "inf",
+            "-inf", "infinity", "0x10", "1/50", "0.02;", "２", &long,
+        ] {
+            let e = parse_target(Some(bad)).unwrap_err();
+            assert_eq!(e.status(), StatusCode::UNPROCESSABLE_ENTITY, "{bad}");
+            assert!(e.to_string().starts_with("target: "), "{bad}: {e}");
+        }
+    }
 
     #[test]
     fn export_names() {

@@ -47,7 +47,14 @@ struct Inner {
     ecdf: Option<Ecdf>,
     on_empty: OnEmpty,
     secure_cookies: bool,
+    whole_store: tokio::sync::Semaphore,
 }
+
+/// Whole-store computations (agreement, the calibration figures, an export) run this many at a
+/// time; others wait their turn. Each loads every frontier of the store and works on it on the
+/// blocking pool, so at once they would take every core (and hold a copy of the store each),
+/// while annotators' requests need a core free.
+pub const WHOLE_STORE_AT_ONCE: usize = 1;
 
 impl AppState {
     /// State over an open store; `per_step` annotators per step; the ECDF for `POST /api/prune`.
@@ -59,6 +66,7 @@ impl AppState {
                 ecdf,
                 on_empty: OnEmpty::KeepAll,
                 secure_cookies: false,
+                whole_store: tokio::sync::Semaphore::new(WHOLE_STORE_AT_ONCE),
             }),
         }
     }
@@ -93,6 +101,15 @@ impl AppState {
     /// The empty-set policy of `POST /api/prune`.
     pub fn on_empty(&self) -> OnEmpty {
         self.inner.on_empty
+    }
+    /// Waits for a turn to run a whole-store computation (see [`WHOLE_STORE_AT_ONCE`]); the
+    /// turn ends when the permit drops.
+    pub async fn whole_store_turn(&self) -> tokio::sync::SemaphorePermit<'_> {
+        self.inner
+            .whole_store
+            .acquire()
+            .await
+            .expect("the semaphore is never closed")
     }
 }
 

@@ -1074,3 +1074,187 @@ fn hostile_runs_are_refused_by_the_import_limits_with_bounded_memory() {
         figures.join(", ")
     ));
 }
+
+// ---------------------------------------------------------------------------------------------
+// Issue 13 #1 and #5: no request can stall the server.
+
+/// A labelled synthetic store in a fresh folder, closed again so a server process can own it.
+async fn labelled_store(steps: u32) -> (tempfile::TempDir, DataDir) {
+    let t = fresh_data().await;
+    let spec = synth::SynthSpec {
+        steps,
+        frontiers_per_step: 6,
+        ..Default::default()
+    };
+    synth::generate(&t.data, &spec)
+        .await
+        .expect("synthetic store");
+    t.store.close().await;
+    (t.dir, t.data)
+}
+
+/// A browser session of the token's account, as its login link's confirm button opens it: the
+/// `Cookie` header value.
+async fn session_cookie(base: &str, token: &str) -> String {
+    let r = reqwest::Client::builder()
+        .redirect(reqwest::redirect::Policy::none())
+        .build()
+        .unwrap()
+        .post(format!("{base}/login"))
+        .header("origin", base)
+        .header("content-type", "application/x-www-form-urlencoded")
+        .body(format!("token={token}"))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 303);
+    r.headers()["set-cookie"]
+        .to_str()
+        .unwrap()
+        .split(';')
+        .next()
+        .unwrap()
+        .to_string()
+}
+
+/// Sorted latencies: (median, p99, max) in ms.
+fn spread_ms(v: &mut [Duration]) -> (f64, f64, f64) {
+    v.sort();
+    let at = |p: f64| {
+        let i = ((p * v.len() as f64).ceil() as usize).clamp(1, v.len()) - 1;
+        v[i].as_secs_f64() * 1000.0
+    };
+    (at(0.5), at(0.99), at(1.0))
+}
+
+/// The calibration page's live figures (`GET /calibration/precision?target=…`) once pinned a
+/// worker at 100 % CPU for the target 1e-10 (counting towards 2⁶⁴ on an async worker) and
+/// stalled everyone. Now every target is parsed strictly and bounded — the worst answer at once
+/// (422 naming `target`) — and the whole-store work runs off the async workers, one at a time,
+/// so annotators' requests stay fast while admins keep asking.
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn precision_requests_never_stall_the_server() {
+    let (_dir, data) = labelled_store(4000).await;
+    let admin = add_account(data.root(), "root", "admin");
+    let ana = add_account(data.root(), "ana-web", "annotator");
+    let server = Server::start(data.root(), &[]);
+    let base = server.base.clone();
+    let cookie = session_cookie(&base, &admin).await;
+    let http = client();
+    let precision = {
+        let (http, base, cookie) = (http.clone(), base.clone(), cookie.clone());
+        move |target: String| {
+            let (http, base, cookie) = (http.clone(), base.clone(), cookie.clone());
+            async move {
+                let t0 = Instant::now();
+                let r = http
+                    // Every target here is URL-safe as it is (digits, letters, '.', '-').
+                    .get(format!("{base}/calibration/precision?target={target}"))
+                    .header("cookie", cookie)
+                    .header("accept", "application/json")
+                    .send()
+                    .await
+                    .unwrap();
+                let status = r.status().as_u16();
+                let v: serde_json::Value = r.json().await.unwrap();
+                (status, v, t0.elapsed())
+            }
+        }
+    };
+    // One valid request first: the store's figures, and how long a whole-store load takes.
+    let (status, v, one) = precision("0.02".into()).await;
+    assert_eq!(status, 200, "{v}");
+    assert!(v["n"].as_u64().unwrap() > 1000, "{v}");
+    let worst: Vec<String> = [
+        "1e-10", "1e-100", "1e-300", "5e-324", "0", "-0", "-1", "NaN", "inf", "1e400",
+    ]
+    .iter()
+    .map(|s| s.to_string())
+    .chain([
+        format!("1{}", "0".repeat(5000)),
+        format!("0.{}1", "0".repeat(400)),
+    ])
+    .collect();
+    let mut refused = Vec::new();
+    for t in &worst {
+        let (status, v, took) = precision(t.clone()).await;
+        assert_eq!(status, 422, "{t:.20}: {v}");
+        assert_eq!(v["field"], "target", "{v}");
+        refused.push(took);
+    }
+    let (_, _, worst_idle) = spread_ms(&mut refused);
+    assert!(worst_idle < 100.0, "a worst target took {worst_idle:.1} ms");
+
+    // Several admins keep asking for the figures (whole-store loads back to back) while an
+    // annotator works: the annotator's requests and the worst targets still answer at once.
+    let stop = Instant::now() + Duration::from_secs(4);
+    let loaders: Vec<_> = (0..4)
+        .map(|_| {
+            let precision = precision.clone();
+            tokio::spawn(async move {
+                let mut n = 0u32;
+                while Instant::now() < stop {
+                    let (status, _, _) = precision("0.01".into()).await;
+                    assert_eq!(status, 200);
+                    n += 1;
+                }
+                n
+            })
+        })
+        .collect();
+    tokio::time::sleep(Duration::from_millis(300)).await;
+    let annotator = {
+        let (http, base) = (http.clone(), base.clone());
+        tokio::spawn(async move {
+            let mut theirs = Vec::new();
+            while Instant::now() + Duration::from_millis(300) < stop {
+                for path in ["/api/progress", "/login"] {
+                    let t0 = Instant::now();
+                    let r = http
+                        .get(format!("{base}{path}"))
+                        .bearer_auth(&ana)
+                        .send()
+                        .await
+                        .unwrap();
+                    assert!(r.status().is_success(), "{path}: {}", r.status());
+                    let _ = r.bytes().await.unwrap();
+                    theirs.push(t0.elapsed());
+                }
+                tokio::time::sleep(Duration::from_millis(10)).await;
+            }
+            theirs
+        })
+    };
+    let mut refused_busy = Vec::new();
+    let mut k = 0usize;
+    while Instant::now() + Duration::from_millis(300) < stop {
+        let (status, _, took) = precision(worst[k % worst.len()].clone()).await;
+        assert_eq!(status, 422);
+        refused_busy.push(took);
+        k += 1;
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
+    let mut theirs = annotator.await.unwrap();
+    let mut loads = 0;
+    for l in loaders {
+        loads += l.await.unwrap();
+    }
+    server.kill();
+    let (p50, p99, max) = spread_ms(&mut theirs);
+    let (_, _, worst_busy) = spread_ms(&mut refused_busy);
+    record(&format!(
+        "reliability: precision requests: {} worst targets (1e-10 … 1e-300, 0, -1, NaN, inf, a 5,001-digit number) refused (422) in ≤ {worst_idle:.1} ms idle, ≤ {worst_busy:.1} ms while 4 admins ran {loads} whole-store loads ({:.0} ms alone); meanwhile {} annotator requests (/api/progress, /login): median {p50:.1} ms, p99 {p99:.1} ms, max {max:.1} ms",
+        worst.len(),
+        one.as_secs_f64() * 1000.0,
+        theirs.len()
+    ));
+    assert!(loads >= 4, "the loads did not run: {loads}");
+    assert!(
+        worst_busy < 100.0,
+        "a worst target took {worst_busy:.1} ms under load"
+    );
+    assert!(
+        p99 < 100.0,
+        "annotators' requests slowed: p99 {p99:.1} ms, max {max:.1} ms"
+    );
+}
