@@ -3,11 +3,13 @@
 use super::Ctx;
 use crate::store::accounts::AccountError;
 use crate::store::{Role, Store};
+use crate::web::server::{self, Limits};
 use crate::web::{self, AppState};
 use anyhow::Context;
 use clap::Args;
 use std::net::SocketAddr;
 use std::path::PathBuf;
+use std::time::Duration;
 
 /// `serve`.
 #[derive(Debug, Args)]
@@ -28,6 +30,50 @@ pub struct ServeArgs {
     /// front) also marks session cookies Secure.
     #[arg(long)]
     pub base_url: Option<String>,
+    /// A request's head must arrive within this of its first byte (a new connection: of being
+    /// accepted), e.g. `10s`, `500ms`.
+    #[arg(long, default_value = "10s", value_parser = limit_duration)]
+    pub header_timeout: Duration,
+    /// A kept-alive connection without a request for this long is closed.
+    #[arg(long, default_value = "60s", value_parser = limit_duration)]
+    pub idle_timeout: Duration,
+    /// A request not answered within this (its body read included) gets 408.
+    #[arg(long, default_value = "30s", value_parser = limit_duration)]
+    pub request_timeout: Duration,
+    /// Connections served at once; one beyond gets 503 (lowered to fit `ulimit -n` if needed).
+    #[arg(long, default_value_t = 256, value_parser = clap::value_parser!(u32).range(1..=65_536))]
+    pub max_connections: u32,
+    /// On Ctrl-C or SIGTERM, how long requests in flight may take to finish before the
+    /// connections still open are dropped.
+    #[arg(long, default_value = "10s", value_parser = limit_duration)]
+    pub shutdown_grace: Duration,
+}
+
+/// A server time limit on the command line: a duration (`10s`, `1m`, `250ms`) from 100 ms to
+/// one hour.
+fn limit_duration(s: &str) -> Result<Duration, String> {
+    let d =
+        humantime::parse_duration(s).map_err(|e| format!("{s:?}: {e} (e.g. 10s, 500ms, 2m)"))?;
+    if d < Duration::from_millis(100) || d > Duration::from_secs(3600) {
+        return Err(format!("{s:?}: must be from 100ms to 1h"));
+    }
+    Ok(d)
+}
+
+impl ServeArgs {
+    /// The connection limits these flags give, fitted to the file descriptor limit.
+    pub fn limits(&self) -> Limits {
+        let (max_connections, note) = server::fit_to_file_limit(self.max_connections as usize);
+        if let Some(note) = note {
+            eprintln!("warning: {note}");
+        }
+        Limits {
+            header_timeout: self.header_timeout,
+            idle_timeout: self.idle_timeout,
+            max_connections,
+            shutdown_grace: self.shutdown_grace,
+        }
+    }
 }
 
 /// The demo accounts `serve --demo` creates and prints login links for.
@@ -69,7 +115,9 @@ pub async fn run(args: &ServeArgs, ctx: &Ctx) -> anyhow::Result<()> {
     let state = AppState::new(store, args.per_step, ecdf)
         // Behind a TLS proxy (`--base-url https://…`) the session cookie must not travel in the
         // clear.
-        .with_secure_cookies(base.starts_with("https://"));
+        .with_secure_cookies(base.starts_with("https://"))
+        .with_request_timeout(args.request_timeout);
+    let limits = args.limits();
     eprintln!(
         "ptp-calib serving {} on http://{addr} ({} annotators per step{})",
         ctx.data.root().display(),
@@ -80,10 +128,13 @@ pub async fn run(args: &ServeArgs, ctx: &Ctx) -> anyhow::Result<()> {
             ""
         }
     );
-    axum::serve(listener, web::router(state))
-        .with_graceful_shutdown(shutdown_signal())
-        .await
-        .context("server failed")?;
+    let stopped = server::serve(listener, web::router(state), limits, shutdown_signal()).await;
+    if stopped.dropped > 0 {
+        eprintln!(
+            "ptp-calib: {} connection(s) still open after the {:?} grace period were dropped",
+            stopped.dropped, limits.shutdown_grace
+        );
+    }
     // The router and its state are dropped by now; closing the pool checkpoints the WAL, and
     // dropping the last store stops the engine once its queued writes are committed.
     closer.close().await;
@@ -153,7 +204,8 @@ pub async fn print_demo_logins(store: &Store, base: &str) -> anyhow::Result<()> 
     Ok(())
 }
 
-/// Resolves on Ctrl-C or SIGTERM: in-flight requests then finish and the pool closes cleanly.
+/// Resolves on Ctrl-C or SIGTERM: in-flight requests then finish (within the grace period)
+/// and the pool closes cleanly.
 async fn shutdown_signal() {
     let ctrl_c = async {
         let _ = tokio::signal::ctrl_c().await;

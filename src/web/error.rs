@@ -295,6 +295,10 @@ pub async fn one_error_shape(req: Request, next: Next) -> Response {
         StatusCode::PAYLOAD_TOO_LARGE => AppError::TooLarge {
             limit: super::BODY_LIMIT,
         },
+        StatusCode::REQUEST_TIMEOUT => AppError::Refused {
+            status,
+            message: "the request was not completed within the server's request timeout".into(),
+        },
         _ => AppError::Refused {
             status,
             message: text.unwrap_or_else(|| {

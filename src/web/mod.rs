@@ -12,7 +12,7 @@ use crate::calib::holm::OnEmpty;
 use crate::store::{DataDir, Store};
 use axum::Router;
 use axum::extract::{DefaultBodyLimit, MatchedPath, Request};
-use axum::http::{HeaderName, HeaderValue, header};
+use axum::http::{HeaderName, HeaderValue, StatusCode, header};
 use axum::response::Response;
 use std::sync::Arc;
 use std::time::Duration;
@@ -28,6 +28,7 @@ pub mod auth;
 pub mod calibration;
 pub mod error;
 pub mod progress;
+pub mod server;
 
 pub use error::{AppError, AppJson};
 
@@ -48,6 +49,7 @@ struct Inner {
     on_empty: OnEmpty,
     secure_cookies: bool,
     whole_store: tokio::sync::Semaphore,
+    request_timeout: Option<Duration>,
 }
 
 /// Whole-store computations (agreement, the calibration figures, an export) run this many at a
@@ -67,6 +69,7 @@ impl AppState {
                 on_empty: OnEmpty::KeepAll,
                 secure_cookies: false,
                 whole_store: tokio::sync::Semaphore::new(WHOLE_STORE_AT_ONCE),
+                request_timeout: None,
             }),
         }
     }
@@ -75,6 +78,14 @@ impl AppState {
     pub fn with_secure_cookies(mut self, on: bool) -> Self {
         if let Some(inner) = Arc::get_mut(&mut self.inner) {
             inner.secure_cookies = on;
+        }
+        self
+    }
+    /// Answers a request that is not done after `d` (its body read included) with 408 in the
+    /// app's error shape (`serve --request-timeout`). Call right after [`AppState::new`].
+    pub fn with_request_timeout(mut self, d: Duration) -> Self {
+        if let Some(inner) = Arc::get_mut(&mut self.inner) {
+            inner.request_timeout = Some(d);
         }
         self
     }
@@ -144,7 +155,7 @@ fn on_response(res: &Response, latency: Duration, span: &tracing::Span) {
 
 /// The whole app: pages, API, assets, with the body limit and security headers.
 pub fn router(state: AppState) -> Router {
-    Router::new()
+    let app = Router::new()
         .merge(auth::router())
         .merge(annotate::router())
         .merge(progress::router())
@@ -157,7 +168,16 @@ pub fn router(state: AppState) -> Router {
         .layer(DefaultBodyLimit::max(BODY_LIMIT))
         // Refuse an oversized body with 413 before reading it: at once when Content-Length
         // says so, and as soon as a streamed body passes the limit.
-        .layer(tower_http::limit::RequestBodyLimitLayer::new(BODY_LIMIT))
+        .layer(tower_http::limit::RequestBodyLimitLayer::new(BODY_LIMIT));
+    // The request timeout: the handler, body read included (its empty 408 is reshaped below).
+    let app = match state.inner.request_timeout {
+        Some(d) => app.layer(tower_http::timeout::TimeoutLayer::with_status_code(
+            StatusCode::REQUEST_TIMEOUT,
+            d,
+        )),
+        None => app,
+    };
+    app
         // One shape for every error answer, the framework's own refusals included (outside the
         // body limit, so its 413 is reshaped too).
         .layer(axum::middleware::from_fn(error::one_error_shape))

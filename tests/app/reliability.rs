@@ -1258,3 +1258,353 @@ async fn precision_requests_never_stall_the_server() {
         "annotators' requests slowed: p99 {p99:.1} ms, max {max:.1} ms"
     );
 }
+
+/// One HTTP/1.1 response read off a raw socket: status, head and body (by `Content-Length`).
+fn read_response(sock: &mut std::net::TcpStream) -> (u16, String, String) {
+    use std::io::Read;
+    let mut buf = Vec::new();
+    let mut byte = [0u8; 1];
+    while !buf.ends_with(b"\r\n\r\n") {
+        let n = sock.read(&mut byte).expect("read a response head");
+        assert!(
+            n > 0,
+            "closed before a response: {:?}",
+            String::from_utf8_lossy(&buf)
+        );
+        buf.push(byte[0]);
+    }
+    let head = String::from_utf8(buf).unwrap();
+    let status: u16 = head[9..12].parse().unwrap();
+    let len: usize = head
+        .lines()
+        .find_map(|l| {
+            let (k, v) = l.split_once(':')?;
+            k.eq_ignore_ascii_case("content-length")
+                .then(|| v.trim().parse().unwrap())
+        })
+        .unwrap_or(0);
+    let mut body = vec![0u8; len];
+    sock.read_exact(&mut body).unwrap();
+    (status, head, String::from_utf8_lossy(&body).into_owned())
+}
+
+/// Waits until the server closes `sock` (EOF or reset), for at most `limit`: how long it took
+/// from `since`, `None` if it stayed open.
+fn closed_after(
+    sock: &mut std::net::TcpStream,
+    since: Instant,
+    limit: Duration,
+) -> Option<Duration> {
+    use std::io::Read;
+    sock.set_read_timeout(Some(Duration::from_millis(50)))
+        .unwrap();
+    let mut buf = [0u8; 4096];
+    while since.elapsed() < limit {
+        match sock.read(&mut buf) {
+            Ok(0) => return Some(since.elapsed()),
+            Ok(_) => {}
+            Err(e)
+                if matches!(
+                    e.kind(),
+                    std::io::ErrorKind::WouldBlock | std::io::ErrorKind::TimedOut
+                ) => {}
+            Err(_) => return Some(since.elapsed()),
+        }
+    }
+    None
+}
+
+fn connect(base: &str) -> std::net::TcpStream {
+    std::net::TcpStream::connect(base.trim_start_matches("http://")).unwrap()
+}
+
+/// Issue 13 #5: 40 idle, 40 slow-header and 40 slow-body connections once stayed open 105 s
+/// (and 300 idle sockets locked real users out). Now a new connection must send its request
+/// head within the header timeout (counted from its first byte: trickling does not help), a
+/// kept-alive one may idle only the idle timeout, and a request must be done within the
+/// request timeout (a slow body gets 408).
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn slow_and_idle_connections_are_closed_after_their_timeouts() {
+    use std::io::Write;
+    let (_dir, data) = synthetic_store(4, 3).await;
+    let ana = add_account(data.root(), "ana", "annotator");
+    let server = Server::start(
+        data.root(),
+        &[
+            "--header-timeout",
+            "1s",
+            "--idle-timeout",
+            "3s",
+            "--request-timeout",
+            "2s",
+        ],
+    );
+    let base = server.base.clone();
+    let limit = Duration::from_secs(8);
+    let mut attacks = Vec::new();
+    // 40 silent connections: nothing ever sent.
+    for _ in 0..40 {
+        let base = base.clone();
+        attacks.push(std::thread::spawn(move || {
+            let mut s = connect(&base);
+            (
+                "silent",
+                closed_after(&mut s, Instant::now(), limit),
+                String::new(),
+            )
+        }));
+    }
+    // 40 slow headers: a byte every 200 ms, never the end of the head.
+    for _ in 0..40 {
+        let base = base.clone();
+        attacks.push(std::thread::spawn(move || {
+            let mut s = connect(&base);
+            let t0 = Instant::now();
+            s.write_all(b"GET /login HTTP/1.1\r\nHost: x\r\nX-Slow: ")
+                .unwrap();
+            let mut w = s.try_clone().unwrap();
+            std::thread::spawn(move || {
+                while t0.elapsed() < Duration::from_secs(8) && w.write_all(b"a").is_ok() {
+                    std::thread::sleep(Duration::from_millis(200));
+                }
+            });
+            (
+                "slow header",
+                closed_after(&mut s, t0, limit),
+                String::new(),
+            )
+        }));
+    }
+    // 40 slow bodies: the head at once, then a byte of the body every 300 ms.
+    for _ in 0..40 {
+        let (base, ana) = (base.clone(), ana.clone());
+        attacks.push(std::thread::spawn(move || {
+            let mut s = connect(&base);
+            let t0 = Instant::now();
+            write!(
+                s,
+                "PUT /api/steps/1/labels HTTP/1.1\r\nHost: x\r\nAuthorization: Bearer {ana}\r\n\
+                 Content-Type: application/json\r\nContent-Length: 40\r\n\r\n{{\"bad\""
+            )
+            .unwrap();
+            let mut w = s.try_clone().unwrap();
+            std::thread::spawn(move || {
+                while t0.elapsed() < Duration::from_secs(8) && w.write_all(b" ").is_ok() {
+                    std::thread::sleep(Duration::from_millis(300));
+                }
+            });
+            let (status, _, body) = read_response(&mut s);
+            let answered = t0.elapsed();
+            assert_eq!(status, 408, "{body}");
+            let v: serde_json::Value = serde_json::from_str(&body).unwrap();
+            assert!(
+                v["error"].as_str().unwrap().contains("request timeout"),
+                "{v}"
+            );
+            ("slow body", Some(answered), body)
+        }));
+    }
+    // A kept-alive connection that goes quiet after its answer.
+    let idle = {
+        let base = base.clone();
+        std::thread::spawn(move || {
+            let mut s = connect(&base);
+            s.write_all(b"GET /login HTTP/1.1\r\nHost: x\r\n\r\n")
+                .unwrap();
+            let (status, _, _) = read_response(&mut s);
+            assert_eq!(status, 200);
+            closed_after(&mut s, Instant::now(), limit)
+        })
+    };
+    let mut worst: HashMap<&str, Duration> = HashMap::new();
+    let mut best: HashMap<&str, Duration> = HashMap::new();
+    for a in attacks {
+        let (what, closed, _) = a.join().unwrap();
+        let closed = closed.unwrap_or_else(|| panic!("a {what} connection stayed open"));
+        let w = worst.entry(what).or_insert(closed);
+        *w = (*w).max(closed);
+        let b = best.entry(what).or_insert(closed);
+        *b = (*b).min(closed);
+    }
+    let idle = idle
+        .join()
+        .unwrap()
+        .expect("an idle kept-alive connection stayed open");
+    // The server still answers real users.
+    let r = client()
+        .get(format!("{base}/api/progress"))
+        .bearer_auth(&ana)
+        .send()
+        .await
+        .unwrap();
+    assert!(r.status().is_success());
+    server.kill();
+    let s = |d: Duration| format!("{:.1} s", d.as_secs_f64());
+    record(&format!(
+        "reliability: slow and idle connections closed (header timeout 1 s, idle 3 s, request 2 s): 40 silent after {}–{}, 40 trickling a header byte every 200 ms after {}–{}, 40 slow bodies answered 408 after {}–{}, an idle kept-alive connection after {}; a real user still served",
+        s(best["silent"]),
+        s(worst["silent"]),
+        s(best["slow header"]),
+        s(worst["slow header"]),
+        s(best["slow body"]),
+        s(worst["slow body"]),
+        s(idle)
+    ));
+    // Never before the limit; soon after it (a loaded machine's slack).
+    for (what, lo, hi) in [
+        ("silent", 0.9, 4.0),
+        ("slow header", 0.9, 4.0),
+        ("slow body", 1.9, 5.0),
+    ] {
+        assert!(
+            best[what].as_secs_f64() >= lo,
+            "{what} closed early: {:?}",
+            best[what]
+        );
+        assert!(
+            worst[what].as_secs_f64() < hi,
+            "{what} closed late: {:?}",
+            worst[what]
+        );
+    }
+    assert!(
+        idle.as_secs_f64() >= 2.9 && idle.as_secs_f64() < 6.0,
+        "the idle connection was closed after {idle:?}, the idle timeout is 3 s"
+    );
+}
+
+/// Issue 13 #5: beyond `--max-connections` a connection gets a clear 503 (the app's JSON error
+/// body, `Retry-After`) instead of a file descriptor; a freed slot serves again.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn connections_beyond_the_cap_get_a_clear_503() {
+    use std::io::Write;
+    let (_dir, data) = synthetic_store(4, 3).await;
+    let server = Server::start(data.root(), &["--max-connections", "4"]);
+    let get = b"GET /login HTTP/1.1\r\nHost: x\r\n\r\n";
+    let mut held: Vec<std::net::TcpStream> = (0..4)
+        .map(|_| {
+            let mut s = connect(&server.base);
+            s.write_all(get).unwrap();
+            assert_eq!(read_response(&mut s).0, 200);
+            s
+        })
+        .collect();
+    let mut refused = Vec::new();
+    for _ in 0..3 {
+        let mut s = connect(&server.base);
+        s.write_all(get).unwrap();
+        let (status, head, body) = read_response(&mut s);
+        assert_eq!(status, 503, "{head}{body}");
+        assert!(
+            head.to_ascii_lowercase().contains("retry-after: 1"),
+            "{head}"
+        );
+        let v: serde_json::Value = serde_json::from_str(&body).unwrap();
+        assert!(
+            v["error"]
+                .as_str()
+                .unwrap()
+                .contains("limit of 4 connections"),
+            "{v}"
+        );
+        assert!(closed_after(&mut s, Instant::now(), Duration::from_secs(5)).is_some());
+        refused.push(v["error"].as_str().unwrap().to_string());
+    }
+    // The held connections still work, and a freed slot is served again.
+    held[0].write_all(get).unwrap();
+    assert_eq!(read_response(&mut held[0]).0, 200);
+    drop(held.pop());
+    let deadline = Instant::now() + Duration::from_secs(5);
+    let served = loop {
+        let mut s = connect(&server.base);
+        s.write_all(get).unwrap();
+        let (status, _, _) = read_response(&mut s);
+        if status == 200 {
+            break Instant::now();
+        }
+        assert!(Instant::now() < deadline, "the freed slot was never served");
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    };
+    let _ = served;
+    server.kill();
+    record(&format!(
+        "reliability: connection cap 4: 4 held, 3 more answered 503 {:?} with Retry-After and closed, a freed slot served again",
+        refused[0]
+    ));
+}
+
+/// Issue 13 #5: three half-sent headers (and a stalled body) once kept the server from ever
+/// exiting on SIGTERM. Now it stops accepting at once and drops what is still open after the
+/// grace period, exits 0 and leaves the database checkpointed and whole.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn sigterm_exits_within_the_grace_period_with_stalled_connections_open() {
+    use std::io::Write;
+    let (_dir, data) = synthetic_store(4, 3).await;
+    let ana = add_account(data.root(), "ana", "annotator");
+    let mut server = Server::start(
+        data.root(),
+        &[
+            "--header-timeout",
+            "60s",
+            "--request-timeout",
+            "60s",
+            "--shutdown-grace",
+            "2s",
+        ],
+    );
+    let mut stalled: Vec<std::net::TcpStream> = (0..3)
+        .map(|_| {
+            let mut s = connect(&server.base);
+            s.write_all(b"GET /login HTTP/1.1\r\nHost: x\r\nX-Half: ")
+                .unwrap();
+            s
+        })
+        .collect();
+    let mut body = connect(&server.base);
+    write!(
+        body,
+        "PUT /api/steps/1/labels HTTP/1.1\r\nHost: x\r\nAuthorization: Bearer {ana}\r\n\
+         Content-Type: application/json\r\nContent-Length: 40\r\n\r\n{{\"bad\""
+    )
+    .unwrap();
+    stalled.push(body);
+    tokio::time::sleep(Duration::from_millis(300)).await;
+    let t0 = Instant::now();
+    assert!(
+        Command::new("kill")
+            .args(["-TERM", &server.child.id().to_string()])
+            .status()
+            .unwrap()
+            .success()
+    );
+    let status = loop {
+        if let Some(s) = server.child.try_wait().unwrap() {
+            break s;
+        }
+        assert!(
+            t0.elapsed() < Duration::from_secs(10),
+            "the server did not exit within the grace period (2 s) with stalled connections open"
+        );
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    };
+    let took = t0.elapsed();
+    assert!(status.success(), "exit status after SIGTERM: {status}");
+    for s in &mut stalled {
+        assert!(closed_after(s, Instant::now(), Duration::from_secs(2)).is_some());
+    }
+    let wal = data.root().join("ptp.sqlite-wal");
+    assert!(
+        !wal.exists() || std::fs::metadata(&wal).unwrap().len() == 0,
+        "WAL left behind"
+    );
+    check_passes(&data);
+    record(&format!(
+        "reliability: SIGTERM with 3 half-sent headers and a stalled body open: exited 0 after {:.1} s (grace period 2 s), WAL checkpointed, check ok",
+        took.as_secs_f64()
+    ));
+    assert!(
+        took >= Duration::from_millis(1900),
+        "the grace period was not given: {took:?}"
+    );
+    assert!(took < Duration::from_secs(5), "exit took {took:?}");
+}
