@@ -4,7 +4,10 @@
 //! synthetic store (`--steps`, default 32,000 steps × 7 frontiers: the demo dataset's 96 steps
 //! would be used up by 32 annotators in a tenth of a second), then:
 //! 1. measures the step page's server time (the router called directly, no network) on that
-//!    store;
+//!    store, three ways, each printed on its own line: a **cold** pass (2,000 pages never
+//!    served before, by an account with no labels: the first open of a page also reserves the
+//!    step), a **warm** pass (the same pages again), and an account **with history** (the same
+//!    account after labelling 500 steps, opening 2,000 other pages never served before);
 //! 2. runs `clients` annotators for `seconds`, each looping `GET /api/next` → `GET /steps/{id}`
 //!    (the HTML page) → `PUT /api/steps/{id}/labels`, and prints p50/p99 latencies and PUTs/s;
 //! 3. checks every acknowledged PUT is in the database exactly as acknowledged, that no step has
@@ -85,25 +88,32 @@ pub async fn run(clients: u32, seconds: u64, steps: u32, enforce: bool) -> anyho
     let state = AppState::new(store.clone(), PER_STEP, None);
     let app = web::router(state);
 
-    // 1. Step page server time on the synthetic store.
+    // 1. Step page server time on the synthetic store: cold, warm, and with history.
     let (probe_id, probe_token, cookie) = annotator(&store, "probe").await?;
-    let samples = 2000i64;
-    let step_ids = store.newest_steps(samples).await?;
+    let samples = 2000usize;
+    let newest = store.newest_steps(2 * samples as i64).await?;
+    let (step_ids, fresh_ids) = newest.split_at(newest.len().min(samples));
     let get_page = |id: i64| {
         Request::get(format!("/steps/{id}"))
             .header(header::COOKIE, &cookie)
             .body(Body::empty())
             .expect("request")
     };
-    // First open takes the lease (a write); the timed pass measures the steady state.
-    time_in_process(&app, step_ids.iter().map(|&id| get_page(id))).await?;
-    let page_times = time_in_process(&app, step_ids.iter().map(|&id| get_page(id))).await?;
-    println!(
-        "step page server time, {steps} steps in store: median {:.2} ms, p99 {:.2} ms ({} requests, router called in-process)",
-        percentile_ms(&page_times, 50.0),
-        percentile_ms(&page_times, 99.0),
-        page_times.len()
+    let report = |what: &str, times: &[Duration]| {
+        println!(
+            "step page server time, {steps} steps in store, {what}: median {:.2} ms, p99 {:.2} ms ({} requests, router called in-process)",
+            percentile_ms(times, 50.0),
+            percentile_ms(times, 99.0),
+            times.len()
+        );
+    };
+    let cold = time_in_process(&app, step_ids.iter().map(|&id| get_page(id))).await?;
+    report(
+        "cold (pages never served before, an account with no labels)",
+        &cold,
     );
+    let page_times = time_in_process(&app, step_ids.iter().map(|&id| get_page(id))).await?;
+    report("warm (the same pages again)", &page_times);
     // The same for label PUTs, one at a time (server time of one write transaction).
     let auth = format!("Bearer {probe_token}");
     let puts = step_ids.iter().take(500).map(|id| {
@@ -120,6 +130,16 @@ pub async fn run(clients: u32, seconds: u64, steps: u32, enforce: bool) -> anyho
         percentile_ms(&put_times, 99.0),
         put_times.len()
     );
+    // The same account, now with labelled steps (its history, "my steps done", the previous
+    // step), opening pages no one has served yet.
+    let history = time_in_process(&app, fresh_ids.iter().map(|&id| get_page(id))).await?;
+    report(
+        &format!(
+            "an account with history ({} labelled steps; pages never served before)",
+            put_times.len()
+        ),
+        &history,
+    );
     let probe_labels = store.label_count(probe_id).await?;
     store.release_leases(probe_id).await?;
 
@@ -127,7 +147,16 @@ pub async fn run(clients: u32, seconds: u64, steps: u32, enforce: bool) -> anyho
     let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await?;
     let addr = listener.local_addr()?;
     let app_after = app.clone();
-    let server = tokio::spawn(async move { axum::serve(listener, app).await });
+    // The server's own accept loop and limits, as `serve` runs it.
+    let (stop_server, stopped) = tokio::sync::oneshot::channel::<()>();
+    let server = tokio::spawn(web::server::serve(
+        listener,
+        app,
+        web::server::Limits::default(),
+        async move {
+            let _ = stopped.await;
+        },
+    ));
     let base = format!("http://{addr}");
     let mut accounts_ = Vec::new();
     for i in 0..clients {
@@ -159,7 +188,8 @@ pub async fn run(clients: u32, seconds: u64, steps: u32, enforce: bool) -> anyho
         all.ran_out |= s.ran_out;
     }
     let elapsed = start.elapsed().as_secs_f64();
-    server.abort();
+    let _ = stop_server.send(());
+    let _ = server.await;
     for v in [&mut all.next, &mut all.page, &mut all.put] {
         v.sort();
     }

@@ -186,7 +186,11 @@ fn bench_serve_runs_and_verifies_its_writes() {
         String::from_utf8_lossy(&out.stderr)
     );
     for want in [
-        "step page server time, 3000 steps in store: median",
+        // The step page three ways (issue 16): never served before, again, and by an account
+        // with labelled steps.
+        "step page server time, 3000 steps in store, cold (pages never served before, an account with no labels): median",
+        "step page server time, 3000 steps in store, warm (the same pages again): median",
+        "step page server time, 3000 steps in store, an account with history (500 labelled steps; pages never served before): median",
         "PUT /api/steps/{id}/labels",
         "label PUTs/s:",
         "group commits:",
