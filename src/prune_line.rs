@@ -534,9 +534,91 @@ mod tests {
         fn arbitrary_json_never_panics_and_refusals_name_a_field(v in json_value()) {
             match run(&v.to_string()) {
                 Ok(out) => prop_assert!(out.starts_with('{'), "answer is an object: {}", out),
-                Err(e) => prop_assert!(!e.message.is_empty()),
+                Err(e) => {
+                    prop_assert!(!e.message.is_empty());
+                    // The field named is where the input is: every step of its path but the
+                    // last (which may be the missing one) exists in the value sent.
+                    let path = segments(&e.field);
+                    let parent = &path[..path.len().saturating_sub(1)];
+                    prop_assert!(
+                        resolve(&v, parent).is_some(),
+                        "{:?} names {:?}, which is not in {}", e.message, e.field, v
+                    );
+                }
             }
         }
+
+        /// A valid step with one field of one frontier broken: the refusal names exactly that
+        /// field (issue 16: not just a non-empty message).
+        #[test]
+        fn a_broken_field_is_named_exactly(
+            k in 1usize..8,
+            at in 0usize..8,
+            kind in 0usize..CORRUPTIONS.len(),
+        ) {
+            let i = at % k;
+            let (what, expect) = CORRUPTIONS[kind];
+            let mut frontiers: Vec<serde_json::Value> = (0..k)
+                .map(|j| serde_json::json!({"id": format!("F{j}"), "logit": j as f64, "distance_m": 1.0 + j as f64}))
+                .collect();
+            let f = frontiers[i].as_object_mut().unwrap();
+            match what {
+                "logit is text" => { f.insert("logit".into(), "x".into()); }
+                "logit is a list" => { f.insert("logit".into(), serde_json::json!([1])); }
+                "distance_m negative" => { f.insert("distance_m".into(), (-1.5).into()); }
+                "distance_m is text" => { f.insert("distance_m".into(), "far".into()); }
+                "id is a number" => { f.insert("id".into(), 7.into()); }
+                "cell is text" => { f.remove("distance_m"); f.insert("cell".into(), "x".into()); }
+                "no score" => { f.remove("logit"); }
+                "logit and confidence" => { f.insert("confidence".into(), 0.5.into()); }
+                "no distance" => { f.remove("distance_m"); }
+                other => unreachable!("{other}"),
+            }
+            let line = serde_json::json!({"step": 1, "frontiers": frontiers}).to_string();
+            let e = run(&line).unwrap_err();
+            prop_assert_eq!(e.field, expect.replace("{i}", &i.to_string()), "{}: {}", what, e.message);
+        }
+    }
+
+    /// Corruptions of frontier `i` and the field their refusal must name.
+    const CORRUPTIONS: [(&str, &str); 9] = [
+        ("logit is text", "frontiers[{i}].logit"),
+        ("logit is a list", "frontiers[{i}].logit"),
+        ("distance_m negative", "frontiers[{i}].distance_m"),
+        ("distance_m is text", "frontiers[{i}].distance_m"),
+        ("id is a number", "frontiers[{i}].id"),
+        ("cell is text", "frontiers[{i}].cell"),
+        ("no score", "frontiers[{i}]"),
+        ("logit and confidence", "frontiers[{i}]"),
+        ("no distance", "frontiers[{i}]"),
+    ];
+
+    /// `frontiers[1].logit` → `["frontiers", "[1]", "logit"]`; empty for the whole line.
+    fn segments(path: &str) -> Vec<String> {
+        let mut out = Vec::new();
+        for part in path.split('.').filter(|p| !p.is_empty()) {
+            let (name, rest) = part.split_at(part.find('[').unwrap_or(part.len()));
+            if !name.is_empty() {
+                out.push(name.to_string());
+            }
+            for idx in rest.split_inclusive(']') {
+                out.push(idx.to_string());
+            }
+        }
+        out
+    }
+
+    /// The value at `path` (segments of [`segments`]) in `v`, if there is one.
+    fn resolve<'a>(v: &'a serde_json::Value, path: &[String]) -> Option<&'a serde_json::Value> {
+        path.iter()
+            .try_fold(v, |v, seg| match seg.strip_prefix('[') {
+                Some(i) => v.get(i.trim_end_matches(']').parse::<usize>().ok()?),
+                None => v.get(seg.as_str()),
+            })
+    }
+
+    proptest! {
+        #![proptest_config(ProptestConfig { cases: 2000, ..ProptestConfig::default() })]
 
         #[test]
         fn well_formed_steps_always_answer(

@@ -260,6 +260,7 @@ pub async fn import_run(
         identities: &identities,
         distances: &distances,
     };
+    stored::test_pause("staged");
     match stored::write(store, &write).await {
         Ok(images_stored) => summary.images_stored = images_stored,
         Err(e) => {

@@ -368,6 +368,26 @@ fn is_unique_violation(e: &anyhow::Error) -> bool {
     })
 }
 
+/// The environment variable naming the import phase [`test_pause`] stops at (debug builds only).
+pub const TEST_PAUSE_VAR: &str = "PTP_TEST_PAUSE_AT";
+
+/// A test-only pause point: in a debug build, when `PTP_TEST_PAUSE_AT` names `phase`, prints
+/// `ptp-test: import paused at PHASE` on stderr and waits to be killed, so the reliability
+/// suite kills an import deliberately in that phase (`staged`: files in place, nothing written
+/// yet; `write`: inside the transaction, rows written; `commit`: every row written, the commit
+/// next; `committed`: just after the commit). Release builds compile it to nothing.
+pub fn test_pause(phase: &str) {
+    #[cfg(debug_assertions)]
+    if std::env::var(TEST_PAUSE_VAR).as_deref() == Ok(phase) {
+        eprintln!("ptp-test: import paused at {phase}");
+        loop {
+            std::thread::sleep(std::time::Duration::from_secs(3600));
+        }
+    }
+    #[cfg(not(debug_assertions))]
+    let _ = phase;
+}
+
 async fn write_tx(pool: &SqlitePool, w: &ImportWrite<'_>) -> anyhow::Result<u64> {
     let mut tx = pool.begin().await?;
     let run_id = match w.existing_run {
@@ -406,7 +426,10 @@ async fn write_tx(pool: &SqlitePool, w: &ImportWrite<'_>) -> anyhow::Result<u64>
         .context("cannot insert an image")?;
         images_stored += r.rows_affected();
     }
-    for (ep, content_sha) in w.episodes {
+    for (i, (ep, content_sha)) in w.episodes.iter().enumerate() {
+        if i == 1 {
+            test_pause("write");
+        }
         let eid = sqlx::query(
             "INSERT INTO episodes (run_id, episode_id, scene_id, question, answer, category, \
              content_sha256) VALUES (?, ?, ?, ?, ?, ?, ?)",
@@ -485,7 +508,9 @@ async fn write_tx(pool: &SqlitePool, w: &ImportWrite<'_>) -> anyhow::Result<u64>
         .execute(&mut *tx)
         .await?;
     }
+    test_pause("commit");
     tx.commit().await.context("cannot commit the import")?;
+    test_pause("committed");
     Ok(images_stored)
 }
 

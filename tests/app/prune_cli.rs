@@ -622,3 +622,68 @@ fn import_stores_the_clamped_score_and_the_boundary_distance() {
         serde_json::json!([1.5, std::f64::consts::SQRT_2 * 0.5])
     );
 }
+
+proptest::proptest! {
+    #![proptest_config(proptest::prelude::ProptestConfig { cases: 300, ..Default::default() })]
+
+    /// Issue 16: a stream of good steps (blank lines and CRLF among them) with one broken field
+    /// on one line stops at that line, and the refusal names its physical line number and the
+    /// field, whatever the number of workers; the lines before it are answered.
+    #[test]
+    fn a_broken_line_is_named_by_number_and_field(
+        lines in proptest::collection::vec((0u8..4, 1usize..5), 1..120),
+        bad_at in 0usize..120,
+        corruption in 0usize..4,
+        workers in 1usize..4,
+    ) {
+        use ptp_calib::calib::ecdf::Ecdf;
+        use ptp_calib::calib::holm::{Alpha, OnEmpty};
+        let bad_at = bad_at % lines.len();
+        let mut text = String::new();
+        let mut good_before = 0u64;
+        let mut expect = None;
+        for (n, (shape, k)) in lines.iter().enumerate() {
+            let number = n + 1;
+            let frontiers: Vec<serde_json::Value> = (0..*k)
+                .map(|j| serde_json::json!({"id": format!("F{j}"), "logit": j as f64, "distance_m": 1.0}))
+                .collect();
+            let mut step = serde_json::json!({"step": n, "frontiers": frontiers});
+            if n == bad_at {
+                let i = k - 1;
+                let f = &mut step["frontiers"][i];
+                let field = match corruption {
+                    0 => { f["logit"] = "x".into(); format!("frontiers[{i}].logit") }
+                    1 => { f["distance_m"] = (-2.0).into(); format!("frontiers[{i}].distance_m") }
+                    2 => { f["confidence"] = 0.5.into(); format!("frontiers[{i}]") }
+                    _ => { f["id"] = 7.into(); format!("frontiers[{i}].id") }
+                };
+                expect = Some(format!("line {number}: {field}: "));
+                text.push_str(&step.to_string());
+                text.push('\n');
+                break;
+            }
+            match shape {
+                0 => text.push('\n'), // a blank line: counted, not answered
+                1 => { text.push_str(&step.to_string()); text.push_str("\r\n"); good_before += 1; }
+                _ => { text.push_str(&step.to_string()); text.push('\n'); good_before += 1; }
+            }
+        }
+        let ecdf = std::sync::Arc::new(Ecdf::from_scores(vec![0.1, 0.5, 0.9]).unwrap());
+        let mut out = Vec::new();
+        let e = ptp_calib::commands::prune::stream(
+            ecdf,
+            Alpha::new(0.5).unwrap(),
+            OnEmpty::KeepAll,
+            std::path::PathBuf::from("."),
+            std::io::Cursor::new(text.into_bytes()),
+            &mut out,
+            workers,
+        )
+        .unwrap_err()
+        .to_string();
+        let expect = expect.unwrap();
+        proptest::prop_assert!(e.starts_with(&expect), "{:?} does not start with {:?}", e, expect);
+        let answered = out.iter().filter(|b| **b == b'\n').count() as u64;
+        proptest::prop_assert_eq!(answered, good_before);
+    }
+}

@@ -444,52 +444,101 @@ async fn sixty_four_clients_on_a_few_steps() {
     assert_eq!((lost, dup, over), (0, 0, 0));
 }
 
+/// SIGKILL lands deliberately in each phase of an import (issue 16: timed kills never showed
+/// which phase they hit): the import stops at a test-only pause point (`PTP_TEST_PAUSE_AT`,
+/// debug builds), says so on stderr, and is killed there. Before the commit the store holds
+/// nothing of the run; after it, all of it; `check` passes every time.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-async fn import_killed_half_way_leaves_all_or_nothing() {
+#[cfg_attr(
+    not(debug_assertions),
+    ignore = "the import's pause points exist only in debug builds"
+)]
+async fn import_killed_in_each_phase_leaves_all_or_nothing() {
+    use std::io::Read;
     let dir = tempfile::tempdir().unwrap();
     let run = dir.path().join("run");
-    ptp_calib::demo::write_demo(&run, 16, 11).unwrap();
+    // Several episodes, so the `write` pause (after the first episode's rows) is mid-transaction.
+    ptp_calib::demo::write_demo(&run, 6, 11).unwrap();
     let data = DataDir::new(dir.path().join("data"));
-    // Let an import complete once elsewhere to learn the full counts and how long it takes.
+    // Let an import complete once elsewhere to learn the full counts.
     let reference = DataDir::new(dir.path().join("reference"));
-    let t0 = Instant::now();
     ptp_ok(reference.root(), &["import".as_ref(), run.as_os_str()]);
-    let full_ms = t0.elapsed().as_millis() as u64;
     let full = status(&reference);
-    let mut kills = 0;
     let mut outcomes = Vec::new();
-    for frac in [0.2, 0.5, 0.8, 0.95] {
+    for (phase, expect_whole) in [
+        ("staged", false),
+        ("write", false),
+        ("commit", false),
+        ("committed", true),
+    ] {
         let mut child = Command::new(bin())
             .arg("--data")
             .arg(data.root())
             .arg("import")
             .arg(&run)
+            .env(ptp_calib::store::import::TEST_PAUSE_VAR, phase)
             .stdout(Stdio::null())
-            .stderr(Stdio::null())
+            .stderr(Stdio::piped())
             .spawn()
             .unwrap();
-        std::thread::sleep(Duration::from_millis((full_ms as f64 * frac) as u64));
-        let killed = child.try_wait().unwrap().is_none();
-        let _ = child.kill();
-        let _ = child.wait();
-        kills += killed as u32;
+        // Wait for the import to say it reached the phase, then kill it there.
+        let mut stderr = child.stderr.take().unwrap();
+        let (tx, rx) = std::sync::mpsc::channel();
+        std::thread::spawn(move || {
+            let mut seen = Vec::new();
+            let mut buf = [0u8; 256];
+            while let Ok(n) = stderr.read(&mut buf) {
+                if n == 0 {
+                    break;
+                }
+                seen.extend_from_slice(&buf[..n]);
+                let _ = tx.send(String::from_utf8_lossy(&seen).into_owned());
+            }
+        });
+        let marker = format!("ptp-test: import paused at {phase}");
+        let deadline = Instant::now() + Duration::from_secs(120);
+        loop {
+            match rx.recv_timeout(Duration::from_millis(100)) {
+                Ok(text) if text.contains(&marker) => break,
+                Ok(_) | Err(std::sync::mpsc::RecvTimeoutError::Timeout) => {}
+                Err(std::sync::mpsc::RecvTimeoutError::Disconnected) => {
+                    panic!("the import ended before reaching {phase}")
+                }
+            }
+            assert!(
+                Instant::now() < deadline,
+                "the import never reached {phase}"
+            );
+        }
+        assert!(
+            child.try_wait().unwrap().is_none(),
+            "the import exited at {phase}"
+        );
+        child.kill().unwrap();
+        child.wait().unwrap();
         let s = status(&data);
         let whole = s["episodes"] == full["episodes"]
             && s["steps"] == full["steps"]
             && s["frontiers"] == full["frontiers"];
-        let none = s["episodes"] == 0 && s["steps"] == 0;
-        assert!(whole || none, "after a kill at {frac}: {s} (full: {full})");
-        outcomes.push(if whole { "whole" } else { "nothing" });
+        let none = s["episodes"] == 0 && s["steps"] == 0 && s["frontiers"] == 0;
+        assert!(
+            if expect_whole { whole } else { none },
+            "killed at {phase}: {s} (full: {full})"
+        );
+        outcomes.push(format!(
+            "{phase} → {}",
+            if whole { "whole" } else { "nothing" }
+        ));
         if data.db_path().exists() {
             check_passes(&data);
         }
     }
-    // A final import completes and equals the reference.
+    // Importing again completes (a no-op after the committed kill) and equals the reference.
     ptp_ok(data.root(), &["import".as_ref(), run.as_os_str()]);
     assert_eq!(status(&data)["frontiers"], full["frontiers"]);
     check_passes(&data);
     record(&format!(
-        "reliability: import killed {kills} times mid-run ({}), store whole or empty every time, check ok",
+        "reliability: import killed by SIGKILL in each phase ({}), store whole or empty every time, check ok",
         outcomes.join(", ")
     ));
 }
