@@ -559,11 +559,19 @@ async fn abuse_over_loopback() {
         pool.raw_execute("UPDATE episodes SET question = '<script>alert(1)</script><img src=x onerror=alert(2)> where?'", ())
             .await
             .unwrap();
+        // An episode id a spreadsheet would run (issue 13 #9).
+        pool.raw_execute(
+            "UPDATE episodes SET episode_id = '=HYPERLINK(\"http://evil.example\")'",
+            (),
+        )
+        .await
+        .unwrap();
         pool.close().await;
     }
     let ana = add_account(data.root(), "ana", "annotator");
     let ben = add_account(data.root(), "ben", "annotator");
     let admin = add_account(data.root(), "root", "admin");
+    let judge = add_account(data.root(), "judge", "adjudicator");
     let server = Server::start(data.root(), &[]);
     let base = server.base.clone();
     let http = reqwest::Client::builder()
@@ -791,10 +799,118 @@ async fn abuse_over_loopback() {
         !progress.contains("<script>alert(3)"),
         "flag reason rendered as HTML"
     );
+
+    // Issue 13 #2: the adjudicator opens a step ana alone labelled (refused, nothing shown),
+    // then tries to label it like her (refused on every labelling route).
+    tried += 1;
+    assert!(put(ana.clone(), 4, vec!["A"]).await.is_success());
+    let judge_cookie = session_cookie(&base, &judge).await;
+    let r = http
+        .get(format!("{base}/adjudicate/steps/4"))
+        .header("cookie", &judge_cookie)
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 409);
+    assert!(!r.text().await.unwrap().contains("<th>ana</th>"));
+    for (method, path) in [("GET", "/api/next"), ("GET", "/api/steps/4")] {
+        tried += 1;
+        let r = http
+            .request(method.parse().unwrap(), format!("{base}{path}"))
+            .bearer_auth(&judge)
+            .send()
+            .await
+            .unwrap();
+        assert_eq!(r.status(), 403, "adjudicator {method} {path}");
+    }
+    tried += 1;
+    assert_eq!(put(judge.clone(), 4, vec!["A"]).await, 403);
+    tried += 1;
+    let r = http
+        .post(format!("{base}/steps/4"))
+        .header("cookie", &judge_cookie)
+        .header("origin", &base)
+        .header("content-type", "application/x-www-form-urlencoded")
+        .body("bad=A&then=next")
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 403, "adjudicator's step form");
+    assert!(
+        !labels_in_db(&data)
+            .await
+            .contains_key(&(4, "judge".to_string()))
+    );
+
+    // Issue 13 #10: a login link opens no session by itself (a colleague's link cannot switch
+    // this browser), and path-parse failures answer in the app's error shape.
+    tried += 1;
+    let r = http
+        .get(format!("{base}/login?token={ben}"))
+        .header("cookie", &cookie)
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 200);
+    assert!(
+        r.headers().get("set-cookie").is_none(),
+        "a GET started a session"
+    );
+    let ana_cookie = session_cookie(&base, &ana).await;
+    for (path, json) in [
+        ("/steps/9223372036854775808", false),
+        ("/steps/abc", false),
+        ("/api/steps/9223372036854775808", true),
+    ] {
+        tried += 1;
+        let r = http
+            .get(format!("{base}{path}"))
+            .header("cookie", &ana_cookie)
+            .bearer_auth(&ana)
+            .send()
+            .await
+            .unwrap();
+        assert_eq!(r.status(), 400, "{path}");
+        let ct = r.headers()["content-type"].to_str().unwrap().to_string();
+        let body = r.text().await.unwrap();
+        if json {
+            assert!(ct.starts_with("application/json"), "{path}: {ct}");
+            assert!(serde_json::from_str::<serde_json::Value>(&body).unwrap()["error"].is_string());
+        } else {
+            assert!(
+                ct.starts_with("text/html") && body.contains("<h1>400</h1>"),
+                "{path}: {body}"
+            );
+        }
+    }
     server.kill();
+
+    // Issue 13 #9: the labels export quotes the formula, and reads back unchanged.
+    tried += 1;
+    let csv = data.root().join("labels.csv");
+    ptp_ok(
+        data.root(),
+        &["labels".as_ref(), "export".as_ref(), csv.as_os_str()],
+    );
+    let text = std::fs::read_to_string(&csv).unwrap();
+    assert!(
+        text.lines()
+            .skip(1)
+            .all(|l| l.starts_with("\"'=HYPERLINK(\"\"http://evil.example\"\")\",")),
+        "{text}"
+    );
+    let out = ptp_ok(
+        data.root(),
+        &["labels".as_ref(), "import".as_ref(), csv.as_os_str()],
+    );
+    let said = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        said.contains("0 new") && said.contains("0 changed"),
+        "{said}"
+    );
     check_passes(&data);
     record(&format!(
-        "reliability: abuse suite: {tried} hostile requests tried, all refused or rendered inert, labels written as another user = 0"
+        "reliability: abuse suite: {tried} hostile requests tried, all refused or rendered inert, labels written as another user = 0, labels by a reviewing account = 0, sessions opened by a GET = 0, formula cells in the labels CSV = 0 (read back unchanged)"
     ));
 }
 
