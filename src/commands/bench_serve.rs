@@ -269,8 +269,10 @@ pub async fn run(clients: u32, seconds: u64, steps: u32, enforce: bool) -> anyho
     let rate = all.acks.len() as f64 / elapsed;
     let targets = [
         (
-            "step page server time median <= 5 ms",
-            percentile_ms(&page_times, 50.0) <= 5.0,
+            "step page server time median <= 5 ms (cold, warm and with history)",
+            [&cold, &page_times, &history]
+                .iter()
+                .all(|t| percentile_ms(t, 50.0) <= 5.0),
         ),
         (
             "step page p99 < 50 ms under load",
