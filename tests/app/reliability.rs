@@ -674,36 +674,26 @@ async fn abuse_over_loopback() {
     assert_eq!(v["labels"]["B"], "bad");
 
     // Cross-origin form POST with a valid session is refused and writes nothing.
-    let login = http
-        .post(format!("{base}/login"))
-        .header("origin", &base)
-        .header("content-type", "application/x-www-form-urlencoded")
-        .body(format!("token={admin}"))
-        .send()
-        .await
-        .unwrap();
-    let cookie = login
-        .headers()
-        .get("set-cookie")
-        .expect("session cookie")
-        .to_str()
-        .unwrap()
-        .split(';')
-        .next()
-        .unwrap()
-        .to_string();
+    let cookie = session_cookie(&base, &admin).await;
+    // The step form posted with a session cookie from `origin`: its status.
+    let step_form = |step: i64, cookie: String, origin: String, body: &'static str| {
+        let (http, base) = (http.clone(), base.clone());
+        async move {
+            http.post(format!("{base}/steps/{step}"))
+                .header("cookie", cookie)
+                .header("origin", origin)
+                .header("content-type", "application/x-www-form-urlencoded")
+                .body(body)
+                .send()
+                .await
+                .unwrap()
+                .status()
+        }
+    };
     for origin in ["http://evil.example", "null"] {
         tried += 1;
-        let r = http
-            .post(format!("{base}/steps/2"))
-            .header("cookie", &cookie)
-            .header("origin", origin)
-            .header("content-type", "application/x-www-form-urlencoded")
-            .body("bad=A&bad=B")
-            .send()
-            .await
-            .unwrap();
-        assert_eq!(r.status(), 403, "origin {origin}");
+        let status = step_form(2, cookie.clone(), origin.into(), "bad=A&bad=B").await;
+        assert_eq!(status, 403, "origin {origin}");
     }
     assert!(
         !labels_in_db(&data)
@@ -826,16 +816,8 @@ async fn abuse_over_loopback() {
     tried += 1;
     assert_eq!(put(judge.clone(), 4, vec!["A"]).await, 403);
     tried += 1;
-    let r = http
-        .post(format!("{base}/steps/4"))
-        .header("cookie", &judge_cookie)
-        .header("origin", &base)
-        .header("content-type", "application/x-www-form-urlencoded")
-        .body("bad=A&then=next")
-        .send()
-        .await
-        .unwrap();
-    assert_eq!(r.status(), 403, "adjudicator's step form");
+    let status = step_form(4, judge_cookie.clone(), base.clone(), "bad=A&then=next").await;
+    assert_eq!(status, 403, "adjudicator's step form");
     assert!(
         !labels_in_db(&data)
             .await

@@ -160,6 +160,12 @@ impl App {
 
 const ORIGIN: Option<&str> = Some("http://127.0.0.1:8080");
 
+/// The `name=value` pair of a response's `Set-Cookie` (what a browser sends back).
+fn cookie_pair(h: &axum::http::HeaderMap) -> String {
+    let set = h[header::SET_COOKIE].to_str().unwrap();
+    set.split(';').next().unwrap().to_string()
+}
+
 #[tokio::test]
 async fn pages_without_session_redirect_to_login() {
     let app = app_with(2, 2, None).await;
@@ -338,7 +344,7 @@ async fn login_link_sets_a_strict_httponly_cookie_storing_only_a_hash() {
     assert!(cookie.contains("HttpOnly"), "{cookie}");
     assert!(cookie.contains("SameSite=Strict"), "{cookie}");
     assert!(!cookie.contains("Secure"), "plain HTTP: {cookie}");
-    let pair = cookie.split(';').next().unwrap().to_string();
+    let pair = cookie_pair(&h);
     let sid = pair.split_once('=').unwrap().1.to_string();
     let stored: Vec<String> = app
         .t
@@ -404,13 +410,7 @@ async fn pasted_token_login_needs_same_origin_and_logout_ends_the_session() {
     let (s, h, _) = app.send(post(ORIGIN, format!("token={token}"))).await;
     assert!(s.is_redirection());
     assert_eq!(h[header::LOCATION], "/");
-    let cookie = h[header::SET_COOKIE]
-        .to_str()
-        .unwrap()
-        .split(';')
-        .next()
-        .unwrap()
-        .to_string();
+    let cookie = cookie_pair(&h);
     // A whole pasted link works too.
     let (s, _, _) = app
         .send(post(
@@ -1793,13 +1793,7 @@ async fn sessions_are_pruned_and_bounded() {
         .await
         .unwrap();
     let (_, h, _) = app.confirm_login(&token).await;
-    let first = h[header::SET_COOKIE]
-        .to_str()
-        .unwrap()
-        .split(';')
-        .next()
-        .unwrap()
-        .to_string();
+    let first = cookie_pair(&h);
     // Another account's session, expired long ago.
     app.t
         .store
