@@ -570,8 +570,8 @@ pub async fn export(
 
 /// Loads the store and computes [`precision`] under `policy` (the admin page's live figures).
 ///
-/// The store is read on the engine's blocking read pool and the pool counted on the blocking
-/// pool, so neither runs on an async worker.
+/// The store is read on a blocking thread (see `Store::load_dataset`) and the pool counted on
+/// the blocking pool, so neither runs on an async worker.
 pub async fn store_precision(
     store: &Store,
     policy: Policy,

@@ -1,13 +1,11 @@
 //! The store: the only place with SQL. One [`Store`] owns both connection kinds and every
 //! statement; the rest of the crate sees domain types and one error type, [`StoreError`].
 //!
-//! - **sqlx** (an async pool) keeps the schema and the batch paths: migrations, import, the
-//!   export's write side, labels CSV, backups, the CLI's account management.
+//! - **sqlx** (an async pool) keeps the schema and the batch paths: migrations, import, export,
+//!   labels CSV, backups, the CLI's account management.
 //! - **the engine** (`engine.rs`, rusqlite on its own threads) owns the web server's whole
 //!   request path, authentication included: reads on pooled `query_only` connections, writes
-//!   group-committed by one writer thread. The whole-store read that agreement, export and the
-//!   calibration figures start from (`dataset.rs`) runs there too, on the blocking pool, so its
-//!   row decoding never occupies an async worker of the web server. How writes queue (the in-process write lane) is the
+//!   group-committed by one writer thread. How writes queue (the in-process write lane) is the
 //!   store's private business.
 //!
 //! Both open their connections through [`connection`], the one place that sets the pragmas.
@@ -263,10 +261,21 @@ impl Store {
         Ok(n == 0)
     }
 
-    /// Every step with its frontiers, labels and adjudications, in one read snapshot on the
-    /// engine's blocking read pool (see `dataset::load`).
+    /// Every step with its frontiers, labels and adjudications (see [`dataset::load`]).
     pub async fn load_dataset(&self) -> anyhow::Result<Vec<crate::calib::labelled::StepRecord>> {
-        Ok(self.engine().read(dataset::load).await?)
+        dataset::load(self).await
+    }
+
+    /// Every step as [`Store::load_dataset`] gives it, with one trace per step (agent, choice,
+    /// frontier cells, images and keys) for the offline evaluation (see
+    /// [`dataset::load_with_traces`]).
+    pub async fn load_dataset_with_traces(
+        &self,
+    ) -> anyhow::Result<(
+        Vec<crate::calib::labelled::StepRecord>,
+        Vec<crate::calib::eval::StepTrace>,
+    )> {
+        dataset::load_with_traces(self).await
     }
 
     /// The store's counts (see [`status::status`]).
