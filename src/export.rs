@@ -35,6 +35,7 @@ use crate::atomic::AtomicDir;
 use crate::calib::ecdf::{Ecdf, EcdfArtifact, dkw_epsilon, dkw_n_for};
 use crate::calib::labelled::{Pool, StepRecord, build_pool};
 use crate::calib::policy::Policy;
+use crate::csv_cell::text;
 use crate::store::Store;
 use serde::Serialize;
 use sha2::{Digest, Sha256};
@@ -371,11 +372,11 @@ pub fn build(
         let (s, f) = (&steps[si], &steps[si].frontiers[fi]);
         pool_csv
             .write_record([
-                s.episode_id.as_str(),
+                &*text(&s.episode_id),
                 &s.step.to_string(),
-                &f.letter,
+                &text(&f.letter),
                 &f.score.to_string(),
-                category_of(si),
+                &text(category_of(si)),
             ])
             .expect("write to memory");
     }
@@ -394,11 +395,11 @@ pub fn build(
         let (s, f) = (&steps[e.step], &steps[e.step].frontiers[e.frontier]);
         excluded_csv
             .write_record([
-                s.episode_id.as_str(),
+                &*text(&s.episode_id),
                 &s.step.to_string(),
-                &f.letter,
+                &text(&f.letter),
                 &f.score.to_string(),
-                category_of(e.step),
+                &text(category_of(e.step)),
                 e.reason,
             ])
             .expect("write to memory");
@@ -568,13 +569,18 @@ pub async fn export(
 }
 
 /// Loads the store and computes [`precision`] under `policy` (the admin page's live figures).
+///
+/// The store is read on a blocking thread (see `Store::load_dataset`) and the pool counted on
+/// the blocking pool, so neither runs on an async worker.
 pub async fn store_precision(
     store: &Store,
     policy: Policy,
     target: f64,
 ) -> anyhow::Result<Precision> {
     let steps = store.load_dataset().await?;
-    policy_precision(&steps, policy, target)
+    tokio::task::spawn_blocking(move || policy_precision(&steps, policy, target))
+        .await
+        .map_err(|e| anyhow::anyhow!("precision task failed: {e}"))?
         .ok_or_else(|| anyhow::anyhow!("target ε must be in (0, 1], got {target}"))
 }
 

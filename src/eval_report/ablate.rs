@@ -6,6 +6,7 @@ use super::{
     json_bytes, md_head, metric_pos, num, opt, plot,
 };
 use crate::calib::eval::{Ablation, LevelSummary, Metric, Prepared, Spread};
+use crate::csv_cell::text;
 use serde_json::{Value, json};
 use std::fmt::Write as _;
 
@@ -68,7 +69,7 @@ fn ablate_csv(p: &Prepared, a: &Ablation, levels: &[f64]) -> anyhow::Result<Vec<
             let mut rec = vec![
                 num(levels[r.level]),
                 r.rep.to_string(),
-                name.to_string(),
+                text(name).into_owned(),
                 r.n_inverted.to_string(),
                 r.pool_n.to_string(),
                 opt(r.ks),

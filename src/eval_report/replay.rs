@@ -11,6 +11,7 @@ use crate::calib::eval::{
     Figure, Figures, IntervalKind, Metric, Planner, PlannerMetric, Prepared, Replay, Summary,
 };
 use crate::calib::labelled::StepRecord;
+use crate::csv_cell::text;
 use serde_json::{Value, json};
 use std::fmt::Write as _;
 
@@ -87,7 +88,7 @@ fn replay_csv(p: &Prepared, replays: &[Replay]) -> anyhow::Result<Vec<u8>> {
         {
             let mut rec = vec![
                 num(r.settings.alpha.get()),
-                name.to_string(),
+                text(name).into_owned(),
                 r.mode.as_str().to_string(),
                 pool_n.to_string(),
                 s.steps.to_string(),
@@ -152,7 +153,7 @@ fn steps_csv(p: &Prepared, steps: &[StepRecord], r: &Replay) -> anyhow::Result<V
     }
     w.write_record(&head)?;
     let letter = |si: usize, i: Option<usize>| {
-        i.map(|i| steps[si].frontiers[i].letter.clone())
+        i.map(|i| text(&steps[si].frontiers[i].letter).into_owned())
             .unwrap_or_default()
     };
     let b = |x: bool| if x { "1" } else { "0" }.to_string();
@@ -161,10 +162,10 @@ fn steps_csv(p: &Prepared, steps: &[StepRecord], r: &Replay) -> anyhow::Result<V
         let mut rec = vec![
             num(r.settings.alpha.get()),
             r.mode.as_str().to_string(),
-            s.run.clone(),
-            s.episode_id.clone(),
+            text(&s.run).into_owned(),
+            text(&s.episode_id).into_owned(),
             s.step.to_string(),
-            p.categories()[j.category].clone(),
+            text(&p.categories()[j.category]).into_owned(),
             j.pool.fold.to_string(),
             j.k.to_string(),
             j.kept.to_string(),

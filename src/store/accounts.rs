@@ -10,6 +10,16 @@ use sha2::{Digest, Sha256};
 /// How long a browser session lasts.
 pub const SESSION_MS: i64 = 30 * 24 * 3600 * 1000;
 
+/// Most live browser sessions one account keeps: opening another ends its oldest (a person has
+/// a few browsers, not hundreds; logins cannot grow the table without bound).
+pub const MAX_SESSIONS_PER_ACCOUNT: i64 = 16;
+
+/// Deletes every expired session (inside a write).
+fn prune_expired(c: &Connection, now: i64) -> rusqlite::Result<usize> {
+    c.prepare_cached("DELETE FROM sessions WHERE expires_at_ms <= ?")?
+        .execute([now])
+}
+
 /// What an account may do. Stored as its lowercase name (`annotator`, `adjudicator`, `admin`);
 /// the same spelling on the command line (`--role`), in JSON and on the pages.
 #[derive(
@@ -17,11 +27,11 @@ pub const SESSION_MS: i64 = 30 * 24 * 3600 * 1000;
 )]
 #[serde(rename_all = "lowercase")]
 pub enum Role {
-    /// Labels steps.
+    /// Labels steps (and sees no one else's labels).
     Annotator,
-    /// Labels steps, sees agreement and resolves disagreements.
+    /// Sees agreement and every annotator's labels, resolves disagreements; never labels.
     Adjudicator,
-    /// Sees progress and agreement, adjudicates, exports.
+    /// Sees progress and agreement, adjudicates, exports; never labels.
     Admin,
 }
 
@@ -45,9 +55,10 @@ impl Role {
         }
     }
 
-    /// Annotators and adjudicators label steps.
+    /// Only annotators label steps: a role that sees others' labels (adjudicator, admin) never
+    /// labels, so no label is ever given after reading someone else's (blindness by role).
     pub fn labels(self) -> bool {
-        matches!(self, Role::Annotator | Role::Adjudicator)
+        self == Role::Annotator
     }
 
     /// Adjudicators and admins see agreement and decide disagreements.
@@ -83,7 +94,7 @@ impl Account {
     pub fn is_admin(&self) -> bool {
         self.role.is_admin()
     }
-    /// Annotators and adjudicators label steps.
+    /// Only annotators label steps (see [`Role::labels`]).
     pub fn labels(&self) -> bool {
         self.role.labels()
     }
@@ -265,13 +276,15 @@ impl Store {
 
     /// Opens a browser session for the live account owning `token`: the account and the session
     /// id for the cookie, or `None` for an unknown or revoked token. One write: the token is
-    /// checked in the same transaction that stores the session.
+    /// checked in the same transaction that stores the session, which also deletes every
+    /// expired session and the account's oldest beyond [`MAX_SESSIONS_PER_ACCOUNT`].
     pub async fn open_session(&self, token: &str) -> Result<Option<(Account, String)>, StoreError> {
         let token = token.to_string();
         self.write(move |c, now| {
             let Some(account) = by_token_in(c, &token)? else {
                 return Ok(None);
             };
+            prune_expired(c, now)?;
             let sid = new_secret();
             c.prepare_cached(
                 "INSERT INTO sessions (id_sha256, annotator_id, created_at_ms, expires_at_ms) \
@@ -283,9 +296,21 @@ impl Store {
                 now,
                 now + SESSION_MS
             ])?;
+            c.prepare_cached(
+                "DELETE FROM sessions WHERE annotator_id = ?1 AND rowid NOT IN \
+                 (SELECT rowid FROM sessions WHERE annotator_id = ?1 \
+                  ORDER BY created_at_ms DESC, rowid DESC LIMIT ?2)",
+            )?
+            .execute(rusqlite::params![account.id, MAX_SESSIONS_PER_ACCOUNT])?;
             Ok(Some((account, sid)))
         })
         .await
+    }
+
+    /// Deletes every expired session (the server does at start; each login does too). Returns
+    /// how many.
+    pub async fn prune_sessions(&self) -> Result<usize, StoreError> {
+        self.write(prune_expired).await
     }
 
     /// Ends a session (logout).

@@ -12,7 +12,7 @@ use crate::calib::holm::OnEmpty;
 use crate::store::{DataDir, Store};
 use axum::Router;
 use axum::extract::{DefaultBodyLimit, MatchedPath, Request};
-use axum::http::{HeaderName, HeaderValue, header};
+use axum::http::{HeaderName, HeaderValue, StatusCode, header};
 use axum::response::Response;
 use std::sync::Arc;
 use std::time::Duration;
@@ -28,6 +28,7 @@ pub mod auth;
 pub mod calibration;
 pub mod error;
 pub mod progress;
+pub mod server;
 
 pub use error::{AppError, AppJson};
 
@@ -47,7 +48,15 @@ struct Inner {
     ecdf: Option<Ecdf>,
     on_empty: OnEmpty,
     secure_cookies: bool,
+    whole_store: tokio::sync::Semaphore,
+    request_timeout: Option<Duration>,
 }
+
+/// Whole-store computations (agreement, the calibration figures, an export) run this many at a
+/// time; others wait their turn. Each loads every frontier of the store and works on it on the
+/// blocking pool, so at once they would take every core (and hold a copy of the store each),
+/// while annotators' requests need a core free.
+pub const WHOLE_STORE_AT_ONCE: usize = 1;
 
 impl AppState {
     /// State over an open store; `per_step` annotators per step; the ECDF for `POST /api/prune`.
@@ -59,6 +68,8 @@ impl AppState {
                 ecdf,
                 on_empty: OnEmpty::KeepAll,
                 secure_cookies: false,
+                whole_store: tokio::sync::Semaphore::new(WHOLE_STORE_AT_ONCE),
+                request_timeout: None,
             }),
         }
     }
@@ -67,6 +78,14 @@ impl AppState {
     pub fn with_secure_cookies(mut self, on: bool) -> Self {
         if let Some(inner) = Arc::get_mut(&mut self.inner) {
             inner.secure_cookies = on;
+        }
+        self
+    }
+    /// Answers a request that is not done after `d` (its body read included) with 408 in the
+    /// app's error shape (`serve --request-timeout`). Call right after [`AppState::new`].
+    pub fn with_request_timeout(mut self, d: Duration) -> Self {
+        if let Some(inner) = Arc::get_mut(&mut self.inner) {
+            inner.request_timeout = Some(d);
         }
         self
     }
@@ -93,6 +112,15 @@ impl AppState {
     /// The empty-set policy of `POST /api/prune`.
     pub fn on_empty(&self) -> OnEmpty {
         self.inner.on_empty
+    }
+    /// Waits for a turn to run a whole-store computation (see [`WHOLE_STORE_AT_ONCE`]); the
+    /// turn ends when the permit drops.
+    pub async fn whole_store_turn(&self) -> tokio::sync::SemaphorePermit<'_> {
+        self.inner
+            .whole_store
+            .acquire()
+            .await
+            .expect("the semaphore is never closed")
     }
 }
 
@@ -127,7 +155,7 @@ fn on_response(res: &Response, latency: Duration, span: &tracing::Span) {
 
 /// The whole app: pages, API, assets, with the body limit and security headers.
 pub fn router(state: AppState) -> Router {
-    Router::new()
+    let app = Router::new()
         .merge(auth::router())
         .merge(annotate::router())
         .merge(progress::router())
@@ -136,10 +164,23 @@ pub fn router(state: AppState) -> Router {
         .merge(calibration::router())
         .nest("/api", api::router())
         .merge(assets::router())
+        .fallback(error::not_found)
         .layer(DefaultBodyLimit::max(BODY_LIMIT))
         // Refuse an oversized body with 413 before reading it: at once when Content-Length
         // says so, and as soon as a streamed body passes the limit.
-        .layer(tower_http::limit::RequestBodyLimitLayer::new(BODY_LIMIT))
+        .layer(tower_http::limit::RequestBodyLimitLayer::new(BODY_LIMIT));
+    // The request timeout: the handler, body read included (its empty 408 is reshaped below).
+    let app = match state.inner.request_timeout {
+        Some(d) => app.layer(tower_http::timeout::TimeoutLayer::with_status_code(
+            StatusCode::REQUEST_TIMEOUT,
+            d,
+        )),
+        None => app,
+    };
+    app
+        // One shape for every error answer, the framework's own refusals included (outside the
+        // body limit, so its 413 is reshaped too).
+        .layer(axum::middleware::from_fn(error::one_error_shape))
         .layer(SetResponseHeaderLayer::if_not_present(
             header::X_CONTENT_TYPE_OPTIONS,
             HeaderValue::from_static("nosniff"),

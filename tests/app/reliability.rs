@@ -444,52 +444,101 @@ async fn sixty_four_clients_on_a_few_steps() {
     assert_eq!((lost, dup, over), (0, 0, 0));
 }
 
+/// SIGKILL lands deliberately in each phase of an import (issue 16: timed kills never showed
+/// which phase they hit): the import stops at a test-only pause point (`PTP_TEST_PAUSE_AT`,
+/// debug builds), says so on stderr, and is killed there. Before the commit the store holds
+/// nothing of the run; after it, all of it; `check` passes every time.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-async fn import_killed_half_way_leaves_all_or_nothing() {
+#[cfg_attr(
+    not(debug_assertions),
+    ignore = "the import's pause points exist only in debug builds"
+)]
+async fn import_killed_in_each_phase_leaves_all_or_nothing() {
+    use std::io::Read;
     let dir = tempfile::tempdir().unwrap();
     let run = dir.path().join("run");
-    ptp_calib::demo::write_demo(&run, 16, 11).unwrap();
+    // Several episodes, so the `write` pause (after the first episode's rows) is mid-transaction.
+    ptp_calib::demo::write_demo(&run, 6, 11).unwrap();
     let data = DataDir::new(dir.path().join("data"));
-    // Let an import complete once elsewhere to learn the full counts and how long it takes.
+    // Let an import complete once elsewhere to learn the full counts.
     let reference = DataDir::new(dir.path().join("reference"));
-    let t0 = Instant::now();
     ptp_ok(reference.root(), &["import".as_ref(), run.as_os_str()]);
-    let full_ms = t0.elapsed().as_millis() as u64;
     let full = status(&reference);
-    let mut kills = 0;
     let mut outcomes = Vec::new();
-    for frac in [0.2, 0.5, 0.8, 0.95] {
+    for (phase, expect_whole) in [
+        ("staged", false),
+        ("write", false),
+        ("commit", false),
+        ("committed", true),
+    ] {
         let mut child = Command::new(bin())
             .arg("--data")
             .arg(data.root())
             .arg("import")
             .arg(&run)
+            .env(ptp_calib::store::import::TEST_PAUSE_VAR, phase)
             .stdout(Stdio::null())
-            .stderr(Stdio::null())
+            .stderr(Stdio::piped())
             .spawn()
             .unwrap();
-        std::thread::sleep(Duration::from_millis((full_ms as f64 * frac) as u64));
-        let killed = child.try_wait().unwrap().is_none();
-        let _ = child.kill();
-        let _ = child.wait();
-        kills += killed as u32;
+        // Wait for the import to say it reached the phase, then kill it there.
+        let mut stderr = child.stderr.take().unwrap();
+        let (tx, rx) = std::sync::mpsc::channel();
+        std::thread::spawn(move || {
+            let mut seen = Vec::new();
+            let mut buf = [0u8; 256];
+            while let Ok(n) = stderr.read(&mut buf) {
+                if n == 0 {
+                    break;
+                }
+                seen.extend_from_slice(&buf[..n]);
+                let _ = tx.send(String::from_utf8_lossy(&seen).into_owned());
+            }
+        });
+        let marker = format!("ptp-test: import paused at {phase}");
+        let deadline = Instant::now() + Duration::from_secs(120);
+        loop {
+            match rx.recv_timeout(Duration::from_millis(100)) {
+                Ok(text) if text.contains(&marker) => break,
+                Ok(_) | Err(std::sync::mpsc::RecvTimeoutError::Timeout) => {}
+                Err(std::sync::mpsc::RecvTimeoutError::Disconnected) => {
+                    panic!("the import ended before reaching {phase}")
+                }
+            }
+            assert!(
+                Instant::now() < deadline,
+                "the import never reached {phase}"
+            );
+        }
+        assert!(
+            child.try_wait().unwrap().is_none(),
+            "the import exited at {phase}"
+        );
+        child.kill().unwrap();
+        child.wait().unwrap();
         let s = status(&data);
         let whole = s["episodes"] == full["episodes"]
             && s["steps"] == full["steps"]
             && s["frontiers"] == full["frontiers"];
-        let none = s["episodes"] == 0 && s["steps"] == 0;
-        assert!(whole || none, "after a kill at {frac}: {s} (full: {full})");
-        outcomes.push(if whole { "whole" } else { "nothing" });
+        let none = s["episodes"] == 0 && s["steps"] == 0 && s["frontiers"] == 0;
+        assert!(
+            if expect_whole { whole } else { none },
+            "killed at {phase}: {s} (full: {full})"
+        );
+        outcomes.push(format!(
+            "{phase} → {}",
+            if whole { "whole" } else { "nothing" }
+        ));
         if data.db_path().exists() {
             check_passes(&data);
         }
     }
-    // A final import completes and equals the reference.
+    // Importing again completes (a no-op after the committed kill) and equals the reference.
     ptp_ok(data.root(), &["import".as_ref(), run.as_os_str()]);
     assert_eq!(status(&data)["frontiers"], full["frontiers"]);
     check_passes(&data);
     record(&format!(
-        "reliability: import killed {kills} times mid-run ({}), store whole or empty every time, check ok",
+        "reliability: import killed by SIGKILL in each phase ({}), store whole or empty every time, check ok",
         outcomes.join(", ")
     ));
 }
@@ -510,11 +559,19 @@ async fn abuse_over_loopback() {
         pool.raw_execute("UPDATE episodes SET question = '<script>alert(1)</script><img src=x onerror=alert(2)> where?'", ())
             .await
             .unwrap();
+        // An episode id a spreadsheet would run (issue 13 #9).
+        pool.raw_execute(
+            "UPDATE episodes SET episode_id = '=HYPERLINK(\"http://evil.example\")'",
+            (),
+        )
+        .await
+        .unwrap();
         pool.close().await;
     }
     let ana = add_account(data.root(), "ana", "annotator");
     let ben = add_account(data.root(), "ben", "annotator");
     let admin = add_account(data.root(), "root", "admin");
+    let judge = add_account(data.root(), "judge", "adjudicator");
     let server = Server::start(data.root(), &[]);
     let base = server.base.clone();
     let http = reqwest::Client::builder()
@@ -617,33 +674,26 @@ async fn abuse_over_loopback() {
     assert_eq!(v["labels"]["B"], "bad");
 
     // Cross-origin form POST with a valid session is refused and writes nothing.
-    let login = http
-        .get(format!("{base}/login?token={admin}"))
-        .send()
-        .await
-        .unwrap();
-    let cookie = login
-        .headers()
-        .get("set-cookie")
-        .expect("session cookie")
-        .to_str()
-        .unwrap()
-        .split(';')
-        .next()
-        .unwrap()
-        .to_string();
+    let cookie = session_cookie(&base, &admin).await;
+    // The step form posted with a session cookie from `origin`: its status.
+    let step_form = |step: i64, cookie: String, origin: String, body: &'static str| {
+        let (http, base) = (http.clone(), base.clone());
+        async move {
+            http.post(format!("{base}/steps/{step}"))
+                .header("cookie", cookie)
+                .header("origin", origin)
+                .header("content-type", "application/x-www-form-urlencoded")
+                .body(body)
+                .send()
+                .await
+                .unwrap()
+                .status()
+        }
+    };
     for origin in ["http://evil.example", "null"] {
         tried += 1;
-        let r = http
-            .post(format!("{base}/steps/2"))
-            .header("cookie", &cookie)
-            .header("origin", origin)
-            .header("content-type", "application/x-www-form-urlencoded")
-            .body("bad=A&bad=B")
-            .send()
-            .await
-            .unwrap();
-        assert_eq!(r.status(), 403, "origin {origin}");
+        let status = step_form(2, cookie.clone(), origin.into(), "bad=A&bad=B").await;
+        assert_eq!(status, 403, "origin {origin}");
     }
     assert!(
         !labels_in_db(&data)
@@ -739,10 +789,110 @@ async fn abuse_over_loopback() {
         !progress.contains("<script>alert(3)"),
         "flag reason rendered as HTML"
     );
+
+    // Issue 13 #2: the adjudicator opens a step ana alone labelled (refused, nothing shown),
+    // then tries to label it like her (refused on every labelling route).
+    tried += 1;
+    assert!(put(ana.clone(), 4, vec!["A"]).await.is_success());
+    let judge_cookie = session_cookie(&base, &judge).await;
+    let r = http
+        .get(format!("{base}/adjudicate/steps/4"))
+        .header("cookie", &judge_cookie)
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 409);
+    assert!(!r.text().await.unwrap().contains("<th>ana</th>"));
+    for (method, path) in [("GET", "/api/next"), ("GET", "/api/steps/4")] {
+        tried += 1;
+        let r = http
+            .request(method.parse().unwrap(), format!("{base}{path}"))
+            .bearer_auth(&judge)
+            .send()
+            .await
+            .unwrap();
+        assert_eq!(r.status(), 403, "adjudicator {method} {path}");
+    }
+    tried += 1;
+    assert_eq!(put(judge.clone(), 4, vec!["A"]).await, 403);
+    tried += 1;
+    let status = step_form(4, judge_cookie.clone(), base.clone(), "bad=A&then=next").await;
+    assert_eq!(status, 403, "adjudicator's step form");
+    assert!(
+        !labels_in_db(&data)
+            .await
+            .contains_key(&(4, "judge".to_string()))
+    );
+
+    // Issue 13 #10: a login link opens no session by itself (a colleague's link cannot switch
+    // this browser), and path-parse failures answer in the app's error shape.
+    tried += 1;
+    let r = http
+        .get(format!("{base}/login?token={ben}"))
+        .header("cookie", &cookie)
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 200);
+    assert!(
+        r.headers().get("set-cookie").is_none(),
+        "a GET started a session"
+    );
+    let ana_cookie = session_cookie(&base, &ana).await;
+    for (path, json) in [
+        ("/steps/9223372036854775808", false),
+        ("/steps/abc", false),
+        ("/api/steps/9223372036854775808", true),
+    ] {
+        tried += 1;
+        let r = http
+            .get(format!("{base}{path}"))
+            .header("cookie", &ana_cookie)
+            .bearer_auth(&ana)
+            .send()
+            .await
+            .unwrap();
+        assert_eq!(r.status(), 400, "{path}");
+        let ct = r.headers()["content-type"].to_str().unwrap().to_string();
+        let body = r.text().await.unwrap();
+        if json {
+            assert!(ct.starts_with("application/json"), "{path}: {ct}");
+            assert!(serde_json::from_str::<serde_json::Value>(&body).unwrap()["error"].is_string());
+        } else {
+            assert!(
+                ct.starts_with("text/html") && body.contains("<h1>400</h1>"),
+                "{path}: {body}"
+            );
+        }
+    }
     server.kill();
+
+    // Issue 13 #9: the labels export quotes the formula, and reads back unchanged.
+    tried += 1;
+    let csv = data.root().join("labels.csv");
+    ptp_ok(
+        data.root(),
+        &["labels".as_ref(), "export".as_ref(), csv.as_os_str()],
+    );
+    let text = std::fs::read_to_string(&csv).unwrap();
+    assert!(
+        text.lines()
+            .skip(1)
+            .all(|l| l.starts_with("\"'=HYPERLINK(\"\"http://evil.example\"\")\",")),
+        "{text}"
+    );
+    let out = ptp_ok(
+        data.root(),
+        &["labels".as_ref(), "import".as_ref(), csv.as_os_str()],
+    );
+    let said = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        said.contains("0 new") && said.contains("0 changed"),
+        "{said}"
+    );
     check_passes(&data);
     record(&format!(
-        "reliability: abuse suite: {tried} hostile requests tried, all refused or rendered inert, labels written as another user = 0"
+        "reliability: abuse suite: {tried} hostile requests tried, all refused or rendered inert, labels written as another user = 0, labels by a reviewing account = 0, sessions opened by a GET = 0, formula cells in the labels CSV = 0 (read back unchanged)"
     ));
 }
 
@@ -1070,4 +1220,538 @@ fn hostile_runs_are_refused_by_the_import_limits_with_bounded_memory() {
         IMPORT_PEAK_RSS_LIMIT >> 20,
         figures.join(", ")
     ));
+}
+
+// ---------------------------------------------------------------------------------------------
+// Issue 13 #1 and #5: no request can stall the server.
+
+/// A labelled synthetic store in a fresh folder, closed again so a server process can own it.
+async fn labelled_store(steps: u32) -> (tempfile::TempDir, DataDir) {
+    let t = fresh_data().await;
+    let spec = synth::SynthSpec {
+        steps,
+        frontiers_per_step: 6,
+        ..Default::default()
+    };
+    synth::generate(&t.data, &spec)
+        .await
+        .expect("synthetic store");
+    t.store.close().await;
+    (t.dir, t.data)
+}
+
+/// A browser session of the token's account, as its login link's confirm button opens it: the
+/// `Cookie` header value.
+async fn session_cookie(base: &str, token: &str) -> String {
+    let r = reqwest::Client::builder()
+        .redirect(reqwest::redirect::Policy::none())
+        .build()
+        .unwrap()
+        .post(format!("{base}/login"))
+        .header("origin", base)
+        .header("content-type", "application/x-www-form-urlencoded")
+        .body(format!("token={token}"))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 303);
+    r.headers()["set-cookie"]
+        .to_str()
+        .unwrap()
+        .split(';')
+        .next()
+        .unwrap()
+        .to_string()
+}
+
+/// Sorted latencies: (median, p99, max) in ms.
+fn spread_ms(v: &mut [Duration]) -> (f64, f64, f64) {
+    v.sort();
+    let at = |p: f64| {
+        let i = ((p * v.len() as f64).ceil() as usize).clamp(1, v.len()) - 1;
+        v[i].as_secs_f64() * 1000.0
+    };
+    (at(0.5), at(0.99), at(1.0))
+}
+
+/// The calibration page's live figures (`GET /calibration/precision?target=…`) once pinned a
+/// worker at 100 % CPU for the target 1e-10 (counting towards 2⁶⁴ on an async worker) and
+/// stalled everyone. Now every target is parsed strictly and bounded — the worst answer at once
+/// (422 naming `target`) — and the whole-store work runs off the async workers, one at a time,
+/// so annotators' requests stay fast while admins keep asking.
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn precision_requests_never_stall_the_server() {
+    let (_dir, data) = labelled_store(4000).await;
+    let admin = add_account(data.root(), "root", "admin");
+    let ana = add_account(data.root(), "ana-web", "annotator");
+    let server = Server::start(data.root(), &[]);
+    let base = server.base.clone();
+    let cookie = session_cookie(&base, &admin).await;
+    let http = client();
+    let precision = {
+        let (http, base, cookie) = (http.clone(), base.clone(), cookie.clone());
+        move |target: String| {
+            let (http, base, cookie) = (http.clone(), base.clone(), cookie.clone());
+            async move {
+                let t0 = Instant::now();
+                let r = http
+                    // Every target here is URL-safe as it is (digits, letters, '.', '-').
+                    .get(format!("{base}/calibration/precision?target={target}"))
+                    .header("cookie", cookie)
+                    .header("accept", "application/json")
+                    .send()
+                    .await
+                    .unwrap();
+                let status = r.status().as_u16();
+                let v: serde_json::Value = r.json().await.unwrap();
+                (status, v, t0.elapsed())
+            }
+        }
+    };
+    // One valid request first: the store's figures, and how long a whole-store load takes.
+    let (status, v, one) = precision("0.02".into()).await;
+    assert_eq!(status, 200, "{v}");
+    assert!(v["n"].as_u64().unwrap() > 1000, "{v}");
+    let worst: Vec<String> = [
+        "1e-10", "1e-100", "1e-300", "5e-324", "0", "-0", "-1", "NaN", "inf", "1e400",
+    ]
+    .iter()
+    .map(|s| s.to_string())
+    .chain([
+        format!("1{}", "0".repeat(5000)),
+        format!("0.{}1", "0".repeat(400)),
+    ])
+    .collect();
+    let mut refused = Vec::new();
+    for t in &worst {
+        let (status, v, took) = precision(t.clone()).await;
+        assert_eq!(status, 422, "{t:.20}: {v}");
+        assert_eq!(v["field"], "target", "{v}");
+        refused.push(took);
+    }
+    let (_, _, worst_idle) = spread_ms(&mut refused);
+    assert!(worst_idle < 100.0, "a worst target took {worst_idle:.1} ms");
+
+    // Several admins keep asking for the figures (whole-store loads back to back) while an
+    // annotator works: the annotator's requests and the worst targets still answer at once.
+    let stop = Instant::now() + Duration::from_secs(4);
+    let loaders: Vec<_> = (0..4)
+        .map(|_| {
+            let precision = precision.clone();
+            tokio::spawn(async move {
+                let mut n = 0u32;
+                while Instant::now() < stop {
+                    let (status, _, _) = precision("0.01".into()).await;
+                    assert_eq!(status, 200);
+                    n += 1;
+                }
+                n
+            })
+        })
+        .collect();
+    tokio::time::sleep(Duration::from_millis(300)).await;
+    let annotator = {
+        let (http, base) = (http.clone(), base.clone());
+        tokio::spawn(async move {
+            let mut theirs = Vec::new();
+            while Instant::now() + Duration::from_millis(300) < stop {
+                for path in ["/api/progress", "/login"] {
+                    let t0 = Instant::now();
+                    let r = http
+                        .get(format!("{base}{path}"))
+                        .bearer_auth(&ana)
+                        .send()
+                        .await
+                        .unwrap();
+                    assert!(r.status().is_success(), "{path}: {}", r.status());
+                    let _ = r.bytes().await.unwrap();
+                    theirs.push(t0.elapsed());
+                }
+                tokio::time::sleep(Duration::from_millis(10)).await;
+            }
+            theirs
+        })
+    };
+    let mut refused_busy = Vec::new();
+    let mut k = 0usize;
+    while Instant::now() + Duration::from_millis(300) < stop {
+        let (status, _, took) = precision(worst[k % worst.len()].clone()).await;
+        assert_eq!(status, 422);
+        refused_busy.push(took);
+        k += 1;
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
+    let mut theirs = annotator.await.unwrap();
+    let mut loads = 0;
+    for l in loaders {
+        loads += l.await.unwrap();
+    }
+    server.kill();
+    let (p50, p99, max) = spread_ms(&mut theirs);
+    let (_, _, worst_busy) = spread_ms(&mut refused_busy);
+    record(&format!(
+        "reliability: precision requests: {} worst targets (1e-10 … 1e-300, 0, -1, NaN, inf, a 5,001-digit number) refused (422) in ≤ {worst_idle:.1} ms idle, ≤ {worst_busy:.1} ms while 4 admins ran {loads} whole-store loads ({:.0} ms alone); meanwhile {} annotator requests (/api/progress, /login): median {p50:.1} ms, p99 {p99:.1} ms, max {max:.1} ms",
+        worst.len(),
+        one.as_secs_f64() * 1000.0,
+        theirs.len()
+    ));
+    assert!(loads >= 4, "the loads did not run: {loads}");
+    assert!(
+        worst_busy < 100.0,
+        "a worst target took {worst_busy:.1} ms under load"
+    );
+    assert!(
+        p99 < 100.0,
+        "annotators' requests slowed: p99 {p99:.1} ms, max {max:.1} ms"
+    );
+}
+
+/// One HTTP/1.1 response read off a raw socket: status, head and body (by `Content-Length`).
+fn read_response(sock: &mut std::net::TcpStream) -> (u16, String, String) {
+    use std::io::Read;
+    let mut buf = Vec::new();
+    let mut byte = [0u8; 1];
+    while !buf.ends_with(b"\r\n\r\n") {
+        let n = sock.read(&mut byte).expect("read a response head");
+        assert!(
+            n > 0,
+            "closed before a response: {:?}",
+            String::from_utf8_lossy(&buf)
+        );
+        buf.push(byte[0]);
+    }
+    let head = String::from_utf8(buf).unwrap();
+    let status: u16 = head[9..12].parse().unwrap();
+    let len: usize = head
+        .lines()
+        .find_map(|l| {
+            let (k, v) = l.split_once(':')?;
+            k.eq_ignore_ascii_case("content-length")
+                .then(|| v.trim().parse().unwrap())
+        })
+        .unwrap_or(0);
+    let mut body = vec![0u8; len];
+    sock.read_exact(&mut body).unwrap();
+    (status, head, String::from_utf8_lossy(&body).into_owned())
+}
+
+/// Waits until the server closes `sock` (EOF or reset), for at most `limit`: how long it took
+/// from `since`, `None` if it stayed open.
+fn closed_after(
+    sock: &mut std::net::TcpStream,
+    since: Instant,
+    limit: Duration,
+) -> Option<Duration> {
+    use std::io::Read;
+    sock.set_read_timeout(Some(Duration::from_millis(50)))
+        .unwrap();
+    let mut buf = [0u8; 4096];
+    while since.elapsed() < limit {
+        match sock.read(&mut buf) {
+            Ok(0) => return Some(since.elapsed()),
+            Ok(_) => {}
+            Err(e)
+                if matches!(
+                    e.kind(),
+                    std::io::ErrorKind::WouldBlock | std::io::ErrorKind::TimedOut
+                ) => {}
+            Err(_) => return Some(since.elapsed()),
+        }
+    }
+    None
+}
+
+fn connect(base: &str) -> std::net::TcpStream {
+    std::net::TcpStream::connect(base.trim_start_matches("http://")).unwrap()
+}
+
+/// Issue 13 #5: 40 idle, 40 slow-header and 40 slow-body connections once stayed open 105 s
+/// (and 300 idle sockets locked real users out). Now a new connection must send its request
+/// head within the header timeout (counted from its first byte: trickling does not help), a
+/// kept-alive one may idle only the idle timeout, and a request must be done within the
+/// request timeout (a slow body gets 408).
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn slow_and_idle_connections_are_closed_after_their_timeouts() {
+    use std::io::Write;
+    let (_dir, data) = synthetic_store(4, 3).await;
+    let ana = add_account(data.root(), "ana", "annotator");
+    let server = Server::start(
+        data.root(),
+        &[
+            "--header-timeout",
+            "1s",
+            "--idle-timeout",
+            "3s",
+            "--request-timeout",
+            "2s",
+        ],
+    );
+    let base = server.base.clone();
+    let limit = Duration::from_secs(8);
+    let mut attacks = Vec::new();
+    // 40 silent connections: nothing ever sent.
+    for _ in 0..40 {
+        let base = base.clone();
+        attacks.push(std::thread::spawn(move || {
+            let mut s = connect(&base);
+            (
+                "silent",
+                closed_after(&mut s, Instant::now(), limit),
+                String::new(),
+            )
+        }));
+    }
+    // 40 slow headers: a byte every 200 ms, never the end of the head.
+    for _ in 0..40 {
+        let base = base.clone();
+        attacks.push(std::thread::spawn(move || {
+            let mut s = connect(&base);
+            let t0 = Instant::now();
+            s.write_all(b"GET /login HTTP/1.1\r\nHost: x\r\nX-Slow: ")
+                .unwrap();
+            let mut w = s.try_clone().unwrap();
+            std::thread::spawn(move || {
+                while t0.elapsed() < Duration::from_secs(8) && w.write_all(b"a").is_ok() {
+                    std::thread::sleep(Duration::from_millis(200));
+                }
+            });
+            (
+                "slow header",
+                closed_after(&mut s, t0, limit),
+                String::new(),
+            )
+        }));
+    }
+    // 40 slow bodies: the head at once, then a byte of the body every 300 ms.
+    for _ in 0..40 {
+        let (base, ana) = (base.clone(), ana.clone());
+        attacks.push(std::thread::spawn(move || {
+            let mut s = connect(&base);
+            let t0 = Instant::now();
+            write!(
+                s,
+                "PUT /api/steps/1/labels HTTP/1.1\r\nHost: x\r\nAuthorization: Bearer {ana}\r\n\
+                 Content-Type: application/json\r\nContent-Length: 40\r\n\r\n{{\"bad\""
+            )
+            .unwrap();
+            let mut w = s.try_clone().unwrap();
+            std::thread::spawn(move || {
+                while t0.elapsed() < Duration::from_secs(8) && w.write_all(b" ").is_ok() {
+                    std::thread::sleep(Duration::from_millis(300));
+                }
+            });
+            let (status, _, body) = read_response(&mut s);
+            let answered = t0.elapsed();
+            assert_eq!(status, 408, "{body}");
+            let v: serde_json::Value = serde_json::from_str(&body).unwrap();
+            assert!(
+                v["error"].as_str().unwrap().contains("request timeout"),
+                "{v}"
+            );
+            ("slow body", Some(answered), body)
+        }));
+    }
+    // A kept-alive connection that goes quiet after its answer.
+    let idle = {
+        let base = base.clone();
+        std::thread::spawn(move || {
+            let mut s = connect(&base);
+            s.write_all(b"GET /login HTTP/1.1\r\nHost: x\r\n\r\n")
+                .unwrap();
+            let (status, _, _) = read_response(&mut s);
+            assert_eq!(status, 200);
+            closed_after(&mut s, Instant::now(), limit)
+        })
+    };
+    let mut worst: HashMap<&str, Duration> = HashMap::new();
+    let mut best: HashMap<&str, Duration> = HashMap::new();
+    for a in attacks {
+        let (what, closed, _) = a.join().unwrap();
+        let closed = closed.unwrap_or_else(|| panic!("a {what} connection stayed open"));
+        let w = worst.entry(what).or_insert(closed);
+        *w = (*w).max(closed);
+        let b = best.entry(what).or_insert(closed);
+        *b = (*b).min(closed);
+    }
+    let idle = idle
+        .join()
+        .unwrap()
+        .expect("an idle kept-alive connection stayed open");
+    // The server still answers real users.
+    let r = client()
+        .get(format!("{base}/api/progress"))
+        .bearer_auth(&ana)
+        .send()
+        .await
+        .unwrap();
+    assert!(r.status().is_success());
+    server.kill();
+    let s = |d: Duration| format!("{:.1} s", d.as_secs_f64());
+    record(&format!(
+        "reliability: slow and idle connections closed (header timeout 1 s, idle 3 s, request 2 s): 40 silent after {}–{}, 40 trickling a header byte every 200 ms after {}–{}, 40 slow bodies answered 408 after {}–{}, an idle kept-alive connection after {}; a real user still served",
+        s(best["silent"]),
+        s(worst["silent"]),
+        s(best["slow header"]),
+        s(worst["slow header"]),
+        s(best["slow body"]),
+        s(worst["slow body"]),
+        s(idle)
+    ));
+    // Never before the limit; soon after it (a loaded machine's slack).
+    for (what, lo, hi) in [
+        ("silent", 0.9, 4.0),
+        ("slow header", 0.9, 4.0),
+        ("slow body", 1.9, 5.0),
+    ] {
+        assert!(
+            best[what].as_secs_f64() >= lo,
+            "{what} closed early: {:?}",
+            best[what]
+        );
+        assert!(
+            worst[what].as_secs_f64() < hi,
+            "{what} closed late: {:?}",
+            worst[what]
+        );
+    }
+    assert!(
+        idle.as_secs_f64() >= 2.9 && idle.as_secs_f64() < 6.0,
+        "the idle connection was closed after {idle:?}, the idle timeout is 3 s"
+    );
+}
+
+/// Issue 13 #5: beyond `--max-connections` a connection gets a clear 503 (the app's JSON error
+/// body, `Retry-After`) instead of a file descriptor; a freed slot serves again.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn connections_beyond_the_cap_get_a_clear_503() {
+    use std::io::Write;
+    let (_dir, data) = synthetic_store(4, 3).await;
+    let server = Server::start(data.root(), &["--max-connections", "4"]);
+    let get = b"GET /login HTTP/1.1\r\nHost: x\r\n\r\n";
+    let mut held: Vec<std::net::TcpStream> = (0..4)
+        .map(|_| {
+            let mut s = connect(&server.base);
+            s.write_all(get).unwrap();
+            assert_eq!(read_response(&mut s).0, 200);
+            s
+        })
+        .collect();
+    let mut refused = Vec::new();
+    for _ in 0..3 {
+        let mut s = connect(&server.base);
+        s.write_all(get).unwrap();
+        let (status, head, body) = read_response(&mut s);
+        assert_eq!(status, 503, "{head}{body}");
+        assert!(
+            head.to_ascii_lowercase().contains("retry-after: 1"),
+            "{head}"
+        );
+        let v: serde_json::Value = serde_json::from_str(&body).unwrap();
+        assert!(
+            v["error"]
+                .as_str()
+                .unwrap()
+                .contains("limit of 4 connections"),
+            "{v}"
+        );
+        assert!(closed_after(&mut s, Instant::now(), Duration::from_secs(5)).is_some());
+        refused.push(v["error"].as_str().unwrap().to_string());
+    }
+    // The held connections still work, and a freed slot is served again.
+    held[0].write_all(get).unwrap();
+    assert_eq!(read_response(&mut held[0]).0, 200);
+    drop(held.pop());
+    let deadline = Instant::now() + Duration::from_secs(5);
+    let served = loop {
+        let mut s = connect(&server.base);
+        s.write_all(get).unwrap();
+        let (status, _, _) = read_response(&mut s);
+        if status == 200 {
+            break Instant::now();
+        }
+        assert!(Instant::now() < deadline, "the freed slot was never served");
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    };
+    let _ = served;
+    server.kill();
+    record(&format!(
+        "reliability: connection cap 4: 4 held, 3 more answered 503 {:?} with Retry-After and closed, a freed slot served again",
+        refused[0]
+    ));
+}
+
+/// Issue 13 #5: three half-sent headers (and a stalled body) once kept the server from ever
+/// exiting on SIGTERM. Now it stops accepting at once and drops what is still open after the
+/// grace period, exits 0 and leaves the database checkpointed and whole.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn sigterm_exits_within_the_grace_period_with_stalled_connections_open() {
+    use std::io::Write;
+    let (_dir, data) = synthetic_store(4, 3).await;
+    let ana = add_account(data.root(), "ana", "annotator");
+    let mut server = Server::start(
+        data.root(),
+        &[
+            "--header-timeout",
+            "60s",
+            "--request-timeout",
+            "60s",
+            "--shutdown-grace",
+            "2s",
+        ],
+    );
+    let mut stalled: Vec<std::net::TcpStream> = (0..3)
+        .map(|_| {
+            let mut s = connect(&server.base);
+            s.write_all(b"GET /login HTTP/1.1\r\nHost: x\r\nX-Half: ")
+                .unwrap();
+            s
+        })
+        .collect();
+    let mut body = connect(&server.base);
+    write!(
+        body,
+        "PUT /api/steps/1/labels HTTP/1.1\r\nHost: x\r\nAuthorization: Bearer {ana}\r\n\
+         Content-Type: application/json\r\nContent-Length: 40\r\n\r\n{{\"bad\""
+    )
+    .unwrap();
+    stalled.push(body);
+    tokio::time::sleep(Duration::from_millis(300)).await;
+    let t0 = Instant::now();
+    assert!(
+        Command::new("kill")
+            .args(["-TERM", &server.child.id().to_string()])
+            .status()
+            .unwrap()
+            .success()
+    );
+    let status = loop {
+        if let Some(s) = server.child.try_wait().unwrap() {
+            break s;
+        }
+        assert!(
+            t0.elapsed() < Duration::from_secs(10),
+            "the server did not exit within the grace period (2 s) with stalled connections open"
+        );
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    };
+    let took = t0.elapsed();
+    assert!(status.success(), "exit status after SIGTERM: {status}");
+    for s in &mut stalled {
+        assert!(closed_after(s, Instant::now(), Duration::from_secs(2)).is_some());
+    }
+    let wal = data.root().join("ptp.sqlite-wal");
+    assert!(
+        !wal.exists() || std::fs::metadata(&wal).unwrap().len() == 0,
+        "WAL left behind"
+    );
+    check_passes(&data);
+    record(&format!(
+        "reliability: SIGTERM with 3 half-sent headers and a stalled body open: exited 0 after {:.1} s (grace period 2 s), WAL checkpointed, check ok",
+        took.as_secs_f64()
+    ));
+    assert!(
+        took >= Duration::from_millis(1900),
+        "the grace period was not given: {took:?}"
+    );
+    assert!(took < Duration::from_secs(5), "exit took {took:?}");
 }
