@@ -9,7 +9,7 @@ use super::{Store, StoreError};
 use crate::calib::policy::Label;
 use crate::store::Role;
 use rusqlite::{Connection, OptionalExtension, params};
-use std::collections::BTreeMap;
+use std::collections::{BTreeMap, BTreeSet};
 
 /// A step as its annotator may see it.
 #[derive(Debug, Clone)]
@@ -26,12 +26,37 @@ pub struct StepView {
     pub category: Option<String>,
     /// SHA-256 of the rendered map, if any.
     pub map_sha256: Option<String>,
+    /// What the page draws its map from, when the step logged an occupancy grid.
+    pub grid: Option<GridView>,
     /// Frontiers in position (letter) order.
     pub frontiers: Vec<FrontierView>,
     /// This annotator's own labels, by letter.
     pub labels: BTreeMap<String, Label>,
+    /// Letters this annotator marked unsure.
+    pub unsure: BTreeSet<String>,
+    /// This annotator is unsure about the step as a whole.
+    pub step_unsure: bool,
+    /// This annotator's note on the step.
+    pub note: Option<String>,
     /// This annotator's flag reason, if flagged.
     pub flag: Option<String>,
+    /// Position of the step in its episode: `(t, T)`, step t of T (1-based, by step number).
+    pub position: (i64, i64),
+}
+
+/// The occupancy grid of a step and what is drawn over it (cells are `(row, col)`).
+#[derive(Debug, Clone)]
+pub struct GridView {
+    /// SHA-256 of the grid's 8-bit grey PNG (one pixel per cell) in the image store.
+    pub sha256: String,
+    /// Rows and columns of the grid.
+    pub size: (i64, i64),
+    /// Metres per cell.
+    pub resolution_m: f64,
+    /// The agent's cell.
+    pub agent: Option<(i64, i64)>,
+    /// Past agent cells, oldest first.
+    pub trajectory: Vec<(i64, i64)>,
 }
 
 /// One frontier card.
@@ -45,46 +70,138 @@ pub struct FrontierView {
     pub image_sha256: String,
     /// Whether a thumbnail exists.
     pub has_thumb: bool,
+    /// The frontier's cell, when logged.
+    pub cell: Option<(i64, i64)>,
+    /// Continuity with this annotator's earlier steps of the episode.
+    pub seen: Continuity,
+}
+
+/// What this annotator saw of a frontier before, in earlier steps of the same episode (matched
+/// by `key`, else by snapshot; their own labels only).
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct Continuity {
+    /// Not in this annotator's previous step of the episode (`false` when there is none).
+    pub new: bool,
+    /// The latest earlier step (that they were shown) with the same frontier.
+    pub before: Option<SeenBefore>,
+}
+
+/// The same frontier in an earlier step this annotator was shown.
+#[derive(Debug, Clone, PartialEq)]
+pub struct SeenBefore {
+    /// `steps.id` of that step.
+    pub step_id: i64,
+    /// Its step number.
+    pub step: i64,
+    /// The frontier's letter there.
+    pub letter: String,
+    /// This annotator's label there (`None`: not saved).
+    pub label: Option<Label>,
+}
+
+fn pair(a: Option<i64>, b: Option<i64>) -> Option<(i64, i64)> {
+    Some((a?, b?))
 }
 
 /// Loads the blind view of a step for one annotator (no access check: see
 /// [`Store::open_step`]).
 fn step_view(c: &Connection, step_id: i64, annotator: i64) -> rusqlite::Result<Option<StepView>> {
-    let Some(mut view) = c
+    type Head = (
+        StepView,
+        Option<String>,
+        Option<i64>,
+        Option<i64>,
+        Option<f64>,
+        Option<(Option<i64>, Option<i64>)>,
+        Option<String>,
+    );
+    let Some((mut view, grid_sha, w, h, res, agent, trajectory)): Option<Head> = c
         .prepare_cached(
-            "SELECT s.id, e.episode_id, s.step, e.question, e.category, s.map_sha256 \
-             FROM steps s JOIN episodes e ON e.id = s.episode_id WHERE s.id = ?",
+            "SELECT s.id, e.episode_id, s.step, e.question, e.category, s.map_sha256, \
+               s.occupancy_sha256, o.width, o.height, s.resolution_m, s.agent_row, s.agent_col, \
+               s.trajectory_json, \
+               (SELECT count(*) FROM steps p WHERE p.episode_id = s.episode_id AND p.step <= s.step), \
+               (SELECT count(*) FROM steps p WHERE p.episode_id = s.episode_id) \
+             FROM steps s JOIN episodes e ON e.id = s.episode_id \
+             LEFT JOIN images o ON o.sha256 = s.occupancy_sha256 WHERE s.id = ?",
         )?
-        .query_row([step_id], columns!(StepView { step_id, episode_id, step, question, category, map_sha256; frontiers: Vec::new(), labels: BTreeMap::new(), flag: None }))
+        .query_row([step_id], |r| {
+            Ok((
+                StepView {
+                    step_id: r.get(0)?,
+                    episode_id: r.get(1)?,
+                    step: r.get(2)?,
+                    question: r.get(3)?,
+                    category: r.get(4)?,
+                    map_sha256: r.get(5)?,
+                    grid: None,
+                    frontiers: Vec::new(),
+                    labels: BTreeMap::new(),
+                    unsure: BTreeSet::new(),
+                    step_unsure: false,
+                    note: None,
+                    flag: None,
+                    position: (r.get(13)?, r.get(14)?),
+                },
+                r.get(6)?,
+                r.get(7)?,
+                r.get(8)?,
+                r.get(9)?,
+                Some((r.get(10)?, r.get(11)?)),
+                r.get(12)?,
+            ))
+        })
         .optional()?
     else {
         return Ok(None);
     };
+    if let (Some(sha256), Some(w), Some(h), Some(resolution_m)) = (grid_sha, w, h, res) {
+        let trajectory: Vec<(i64, i64)> = trajectory
+            .and_then(|t| serde_json::from_str::<Vec<(i64, i64)>>(&t).ok())
+            .unwrap_or_default();
+        view.grid = Some(GridView {
+            sha256,
+            size: (h, w),
+            resolution_m,
+            agent: agent.and_then(|(r, c)| pair(r, c)),
+            trajectory,
+        });
+    }
     view.frontiers = c
         .prepare_cached(
-            "SELECT f.id, f.letter, f.image_sha256, (i.thumb_sha256 IS NOT NULL) AS has_thumb \
+            "SELECT f.id, f.letter, f.image_sha256, (i.thumb_sha256 IS NOT NULL) AS has_thumb, \
+               f.cell_row, f.cell_col \
              FROM frontiers f LEFT JOIN images i ON i.sha256 = f.image_sha256 \
              WHERE f.step_id = ? ORDER BY f.position",
         )?
-        .query_map(
-            [step_id],
-            columns!(FrontierView {
-                id,
-                letter,
-                image_sha256,
-                has_thumb
-            }),
-        )?
+        .query_map([step_id], |r| {
+            Ok(FrontierView {
+                id: r.get(0)?,
+                letter: r.get(1)?,
+                image_sha256: r.get(2)?,
+                has_thumb: r.get(3)?,
+                cell: pair(r.get(4)?, r.get(5)?),
+                seen: Continuity::default(),
+            })
+        })?
         .collect::<rusqlite::Result<_>>()?;
-    view.labels = c
+    let mine: Vec<(String, Label, bool)> = c
         .prepare_cached(
             // CROSS JOIN keeps the step's frontiers as the outer loop: the planner would otherwise
             // walk every label of the annotator (O(their work) per page instead of O(frontiers)).
-            "SELECT f.letter, l.label FROM frontiers f CROSS JOIN labels l \
+            "SELECT f.letter, l.label, l.unsure FROM frontiers f CROSS JOIN labels l \
              ON l.frontier_id = f.id WHERE f.step_id = ? AND l.annotator_id = ?",
         )?
-        .query_map([step_id, annotator], |r| Ok((r.get(0)?, r.get(1)?)))?
+        .query_map([step_id, annotator], |r| {
+            Ok((r.get(0)?, r.get(1)?, r.get(2)?))
+        })?
         .collect::<rusqlite::Result<_>>()?;
+    for (letter, label, unsure) in mine {
+        if unsure {
+            view.unsure.insert(letter.clone());
+        }
+        view.labels.insert(letter, label);
+    }
     view.flag = c
         .prepare_cached(
             "SELECT reason FROM flags WHERE step_id = ? AND annotator_id = ? \
@@ -92,7 +209,71 @@ fn step_view(c: &Connection, step_id: i64, annotator: i64) -> rusqlite::Result<O
         )?
         .query_row([step_id, annotator], |r| r.get(0))
         .optional()?;
+    if let Some((unsure, note)) = c
+        .prepare_cached(
+            "SELECT unsure, note FROM step_notes WHERE step_id = ? AND annotator_id = ?",
+        )?
+        .query_row([step_id, annotator], |r| Ok((r.get(0)?, r.get(1)?)))
+        .optional()?
+    {
+        view.step_unsure = unsure;
+        view.note = note;
+    }
+    continuity(c, &mut view, annotator)?;
     Ok(Some(view))
+}
+
+/// Fills each frontier's [`Continuity`]: the same frontier (same `key`, or the same snapshot
+/// when it has no key) in earlier steps of the episode that this annotator was shown, with
+/// their own label there. Nothing of another annotator is read.
+fn continuity(c: &Connection, view: &mut StepView, annotator: i64) -> rusqlite::Result<()> {
+    let previous: Option<i64> = c
+        .prepare_cached(
+            "SELECT p.id FROM steps s JOIN steps p ON p.episode_id = s.episode_id AND p.step < s.step \
+             JOIN step_work w ON w.step_id = p.id AND w.annotator_id = ?2 \
+             WHERE s.id = ?1 ORDER BY p.step DESC LIMIT 1",
+        )?
+        .query_row([view.step_id, annotator], |r| r.get(0))
+        .optional()?;
+    let Some(previous) = previous else {
+        return Ok(());
+    };
+    // Every match, latest earlier step first for each frontier.
+    let rows: Vec<(String, SeenBefore)> = c
+        .prepare_cached(
+            "SELECT f.letter, p.id, p.step, g.letter, l.label \
+             FROM frontiers f JOIN steps s ON s.id = f.step_id \
+             JOIN steps p ON p.episode_id = s.episode_id AND p.step < s.step \
+             JOIN step_work w ON w.step_id = p.id AND w.annotator_id = ?2 \
+             JOIN frontiers g ON g.step_id = p.id \
+               AND ((f.key_json IS NOT NULL AND g.key_json = f.key_json) \
+                    OR (f.key_json IS NULL AND g.image_sha256 = f.image_sha256)) \
+             LEFT JOIN labels l ON l.frontier_id = g.id AND l.annotator_id = ?2 \
+             WHERE f.step_id = ?1 ORDER BY f.position, p.step DESC",
+        )?
+        .query_map([view.step_id, annotator], |r| {
+            Ok((
+                r.get(0)?,
+                SeenBefore {
+                    step_id: r.get(1)?,
+                    step: r.get(2)?,
+                    letter: r.get(3)?,
+                    label: r.get(4)?,
+                },
+            ))
+        })?
+        .collect::<rusqlite::Result<_>>()?;
+    for f in &mut view.frontiers {
+        let mut matches = rows.iter().filter(|(l, _)| *l == f.letter).map(|(_, s)| s);
+        let in_previous = rows
+            .iter()
+            .any(|(l, s)| *l == f.letter && s.step_id == previous);
+        f.seen = Continuity {
+            new: !in_previous,
+            before: matches.next().cloned(),
+        };
+    }
+    Ok(())
 }
 
 /// Where a save came from (recorded in the label history).
@@ -113,6 +294,12 @@ impl Source {
     }
 }
 
+/// Longest note on a step, in characters.
+pub const MAX_NOTE_CHARS: usize = 2000;
+
+/// Longest flag reason, in characters.
+pub const MAX_FLAG_CHARS: usize = 500;
+
 /// Why a save was refused.
 #[derive(Debug, thiserror::Error)]
 pub enum SaveError {
@@ -128,6 +315,9 @@ pub enum SaveError {
     /// The flag reason is too long.
     #[error("flag reason longer than 500 characters")]
     FlagTooLong,
+    /// The note is too long.
+    #[error("note longer than 2000 characters")]
+    NoteTooLong,
     /// Database failure.
     #[error(transparent)]
     Db(#[from] StoreError),
@@ -144,10 +334,19 @@ impl From<rusqlite::Error> for SaveError {
 pub struct Saved {
     /// Labels now stored, by letter.
     pub labels: BTreeMap<String, Label>,
+    /// Letters now marked unsure.
+    pub unsure: BTreeSet<String>,
+    /// Unsure about the step as a whole.
+    pub step_unsure: bool,
+    /// The note now stored.
+    pub note: Option<String>,
     /// The flag now stored.
     pub flag: Option<String>,
-    /// How many labels changed (history rows appended).
+    /// How many labels changed (history rows appended), the step's unsure or note included.
     pub changed: usize,
+    /// The save changed something after this annotator had been shown a later step of the
+    /// episode (recorded so in the history).
+    pub after_later: bool,
 }
 
 /// One annotator's save of one step, as queued for a group commit.
@@ -161,15 +360,38 @@ pub struct SaveRequest {
     pub per_step: u32,
     /// Letters labelled bad; every other frontier of the step is not bad.
     pub bad: Vec<String>,
+    /// Letters whose label (bad or not) the annotator is unsure of.
+    pub unsure: Vec<String>,
+    /// Unsure about the step as a whole.
+    pub step_unsure: bool,
+    /// A note on the step, or `None` (blank) for none.
+    pub note: Option<String>,
     /// Flag reason to set, or `None` to clear.
     pub flag: Option<String>,
     /// Where the write came from.
     pub source: Source,
 }
 
+/// A text field as stored: trimmed, blank meaning none.
+fn trimmed(s: &Option<String>) -> Option<&str> {
+    s.as_deref().map(str::trim).filter(|f| !f.is_empty())
+}
+
+/// Whether the annotator has been shown a step of the same episode after this one.
+fn seen_later(c: &Connection, step_id: i64, annotator: i64) -> rusqlite::Result<bool> {
+    c.prepare_cached(
+        "SELECT EXISTS (SELECT 1 FROM steps s \
+           JOIN steps p ON p.episode_id = s.episode_id AND p.step > s.step \
+           JOIN step_work w ON w.step_id = p.id AND w.annotator_id = ?2 WHERE s.id = ?1)",
+    )?
+    .query_row([step_id, annotator], |r| r.get(0))
+}
+
 /// Saves an annotator's labels for every frontier of a step (listed letters bad, the rest not
-/// bad) and sets (`Some`) or clears (`None`) their flag, inside the caller's write transaction
-/// (the engine runs it in a savepoint of a group commit). Idempotent.
+/// bad, `unsure` ones marked so), their unsure-about-the-step and note, and sets (`Some`) or
+/// clears (`None`) their flag, inside the caller's write transaction (the engine runs it in a
+/// savepoint of a group commit). Idempotent. A change made after the annotator was shown a
+/// later step of the same episode is marked `after_later` in the history.
 pub(super) fn save_in(c: &Connection, req: &SaveRequest, now: i64) -> Result<Saved, SaveError> {
     let (step_id, annotator, per_step, bad, source) = (
         req.step_id,
@@ -178,65 +400,126 @@ pub(super) fn save_in(c: &Connection, req: &SaveRequest, now: i64) -> Result<Sav
         &req.bad[..],
         req.source,
     );
-    let flag = req.flag.as_deref().map(str::trim).filter(|f| !f.is_empty());
-    if flag.is_some_and(|f| f.chars().count() > 500) {
+    let flag = trimmed(&req.flag);
+    if flag.is_some_and(|f| f.chars().count() > MAX_FLAG_CHARS) {
         return Err(SaveError::FlagTooLong);
+    }
+    let note = trimmed(&req.note);
+    if note.is_some_and(|n| n.chars().count() > MAX_NOTE_CHARS) {
+        return Err(SaveError::NoteTooLong);
     }
     match queue::access(c, step_id, annotator, per_step, now)? {
         Access::Missing => return Err(SaveError::Missing),
         Access::Full => return Err(SaveError::Full),
         Access::Mine | Access::Leased | Access::Free => {}
     }
-    let current: Vec<(i64, String, Option<Label>)> = c
+    let current: Vec<(i64, String, Option<Label>, Option<bool>)> = c
         .prepare_cached(
-            "SELECT f.id, f.letter, l.label FROM frontiers f \
+            "SELECT f.id, f.letter, l.label, l.unsure FROM frontiers f \
              LEFT JOIN labels l ON l.frontier_id = f.id AND l.annotator_id = ? \
              WHERE f.step_id = ? ORDER BY f.position",
         )?
         .query_map([annotator, step_id], |r| {
-            Ok((r.get(0)?, r.get(1)?, r.get(2)?))
+            Ok((r.get(0)?, r.get(1)?, r.get(2)?, r.get(3)?))
         })?
         .collect::<rusqlite::Result<_>>()?;
     if let Some(unknown) = bad
         .iter()
-        .find(|b| !current.iter().any(|(_, l, _)| l == *b))
+        .chain(&req.unsure)
+        .find(|b| !current.iter().any(|(_, l, _, _)| l == *b))
     {
         return Err(SaveError::UnknownFrontier(unknown.clone()));
     }
+    let after_later = seen_later(c, step_id, annotator)?;
     let mut labels = BTreeMap::new();
+    let mut unsure_now = BTreeSet::new();
     let mut changes = Vec::new();
-    for (fid, letter, old) in &current {
+    for (fid, letter, old, old_unsure) in &current {
         let new = if bad.contains(letter) {
             Label::Bad
         } else {
             Label::NotBad
         };
-        if *old != Some(new) {
-            changes.push(
-                serde_json::json!({"f": fid, "o": old.map(Label::as_str), "n": new.as_str()}),
-            );
+        let unsure = req.unsure.contains(letter);
+        if *old != Some(new) || old_unsure.unwrap_or(false) != unsure {
+            changes.push(serde_json::json!({
+                "f": fid, "o": old.map(Label::as_str), "n": new.as_str(),
+                "ou": *old_unsure, "nu": unsure,
+            }));
+        }
+        if unsure {
+            unsure_now.insert(letter.clone());
         }
         labels.insert(letter.clone(), new);
     }
-    let changed = changes.len();
+    let mut changed = changes.len();
     if changed > 0 {
         // Two statements for the whole step, whatever its size: the changed labels and their
-        // history rows, from one JSON array of {f: frontier, o: old, n: new}.
+        // history rows, from one JSON array of {f: frontier, o/n: old/new label, ou/nu: unsure}.
         let changes = serde_json::Value::Array(changes).to_string();
         c.prepare_cached(
-            "INSERT INTO labels (frontier_id, annotator_id, label, updated_at_ms) \
-             SELECT json_extract(value, '$.f'), ?, json_extract(value, '$.n'), ? \
+            "INSERT INTO labels (frontier_id, annotator_id, label, unsure, updated_at_ms) \
+             SELECT json_extract(value, '$.f'), ?, json_extract(value, '$.n'), \
+                    json_extract(value, '$.nu'), ? \
              FROM json_each(?) WHERE true \
              ON CONFLICT (frontier_id, annotator_id) DO UPDATE \
-             SET label = excluded.label, updated_at_ms = excluded.updated_at_ms",
+             SET label = excluded.label, unsure = excluded.unsure, \
+                 updated_at_ms = excluded.updated_at_ms",
         )?
         .execute(params![annotator, now, &changes])?;
         c.prepare_cached(
-            "INSERT INTO label_history (frontier_id, annotator_id, old_label, new_label, source, changed_at_ms) \
-             SELECT json_extract(value, '$.f'), ?, json_extract(value, '$.o'), json_extract(value, '$.n'), ?, ? \
+            "INSERT INTO label_history (frontier_id, annotator_id, old_label, new_label, source, \
+               changed_at_ms, old_unsure, new_unsure, after_later) \
+             SELECT json_extract(value, '$.f'), ?, json_extract(value, '$.o'), \
+                    json_extract(value, '$.n'), ?, ?, json_extract(value, '$.ou'), \
+                    json_extract(value, '$.nu'), ? \
              FROM json_each(?)",
         )?
-        .execute(params![annotator, source.as_str(), now, &changes])?;
+        .execute(params![
+            annotator,
+            source.as_str(),
+            now,
+            after_later,
+            &changes
+        ])?;
+    }
+    // The step's own unsure and note, with their history.
+    let old: Option<(bool, Option<String>)> = c
+        .prepare_cached(
+            "SELECT unsure, note FROM step_notes WHERE step_id = ? AND annotator_id = ?",
+        )?
+        .query_row([step_id, annotator], |r| Ok((r.get(0)?, r.get(1)?)))
+        .optional()?;
+    let (old_unsure, old_note) = old.clone().unwrap_or((false, None));
+    if old_unsure != req.step_unsure || old_note.as_deref() != note {
+        changed += 1;
+        if req.step_unsure || note.is_some() {
+            c.prepare_cached(
+                "INSERT INTO step_notes (step_id, annotator_id, unsure, note, updated_at_ms) \
+                 VALUES (?, ?, ?, ?, ?) ON CONFLICT (step_id, annotator_id) DO UPDATE SET \
+                 unsure = excluded.unsure, note = excluded.note, updated_at_ms = excluded.updated_at_ms",
+            )?
+            .execute(params![step_id, annotator, req.step_unsure, note, now])?;
+        } else {
+            c.prepare_cached("DELETE FROM step_notes WHERE step_id = ? AND annotator_id = ?")?
+                .execute([step_id, annotator])?;
+        }
+        c.prepare_cached(
+            "INSERT INTO step_note_history (step_id, annotator_id, old_unsure, new_unsure, \
+               old_note, new_note, source, after_later, changed_at_ms) \
+             VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?)",
+        )?
+        .execute(params![
+            step_id,
+            annotator,
+            old.as_ref().map(|o| o.0),
+            req.step_unsure,
+            old_note,
+            note,
+            source.as_str(),
+            after_later,
+            now
+        ])?;
     }
     // Work time: opened -> first save, the figure behind "median seconds per step".
     c.prepare_cached(
@@ -264,13 +547,20 @@ pub(super) fn save_in(c: &Connection, req: &SaveRequest, now: i64) -> Result<Sav
                 .execute([step_id, annotator])?;
         }
     }
-    // Finished: the lease has done its job; the slot is now held by the labels themselves.
+    // Finished: the lease has done its job (the slot is now held by the labels themselves),
+    // and a skipped step is no longer waiting.
     c.prepare_cached("DELETE FROM step_leases WHERE step_id = ? AND annotator_id = ?")?
+        .execute([step_id, annotator])?;
+    c.prepare_cached("DELETE FROM step_skips WHERE step_id = ? AND annotator_id = ?")?
         .execute([step_id, annotator])?;
     Ok(Saved {
         labels,
+        unsure: unsure_now,
+        step_unsure: req.step_unsure,
+        note: note.map(str::to_string),
         flag: flag.map(str::to_string),
         changed,
+        after_later: after_later && changed > 0,
     })
 }
 
@@ -283,20 +573,37 @@ pub struct MyStep {
     pub episode_id: String,
     /// Step index.
     pub step: i64,
+    /// The episode's question.
+    pub question: String,
     /// Last save (Unix ms).
     pub last_saved_at_ms: i64,
     /// Letters labelled bad, comma separated.
     pub bad: String,
+    /// Letters marked unsure, comma separated.
+    pub unsure: String,
+    /// Unsure about the step as a whole.
+    pub step_unsure: bool,
+    /// The note.
+    pub note: Option<String>,
+    /// The open flag's reason.
+    pub flag: Option<String>,
 }
 
 /// The annotator's most recently saved steps, newest first.
 fn my_recent(c: &Connection, annotator: i64, limit: i64) -> rusqlite::Result<Vec<MyStep>> {
     c.prepare_cached(
-        "SELECT w.step_id, e.episode_id, s.step, w.last_saved_at_ms, \
+        "SELECT w.step_id, e.episode_id, s.step, e.question, w.last_saved_at_ms, \
            COALESCE((SELECT group_concat(letter, ', ') FROM (SELECT f.letter FROM frontiers f \
               JOIN labels l ON l.frontier_id = f.id AND l.annotator_id = w.annotator_id \
-              WHERE f.step_id = w.step_id AND l.label = 'bad' ORDER BY f.position)), '') AS bad \
+              WHERE f.step_id = w.step_id AND l.label = 'bad' ORDER BY f.position)), '') AS bad, \
+           COALESCE((SELECT group_concat(letter, ', ') FROM (SELECT f.letter FROM frontiers f \
+              JOIN labels l ON l.frontier_id = f.id AND l.annotator_id = w.annotator_id \
+              WHERE f.step_id = w.step_id AND l.unsure = 1 ORDER BY f.position)), '') AS unsure, \
+           COALESCE(n.unsure, 0), n.note, fl.reason \
          FROM step_work w JOIN steps s ON s.id = w.step_id JOIN episodes e ON e.id = s.episode_id \
+         LEFT JOIN step_notes n ON n.step_id = w.step_id AND n.annotator_id = w.annotator_id \
+         LEFT JOIN flags fl ON fl.step_id = w.step_id AND fl.annotator_id = w.annotator_id \
+              AND fl.resolved_at_ms IS NULL \
          WHERE w.annotator_id = ? AND w.last_saved_at_ms IS NOT NULL \
          ORDER BY w.last_saved_at_ms DESC, w.step_id DESC LIMIT ?",
     )?
@@ -306,8 +613,13 @@ fn my_recent(c: &Connection, annotator: i64, limit: i64) -> rusqlite::Result<Vec
             step_id,
             episode_id,
             step,
+            question,
             last_saved_at_ms,
-            bad
+            bad,
+            unsure,
+            step_unsure,
+            note,
+            flag
         }),
     )?
     .collect()
@@ -327,40 +639,164 @@ fn previous_step(c: &Connection, annotator: i64, current: i64) -> rusqlite::Resu
     .optional()
 }
 
-/// One row of an annotator's own label history.
+/// One row of an annotator's own history of a step: a label change, or a change of the step's
+/// unsure or note.
 #[derive(Debug, Clone)]
 pub struct HistoryRow {
-    /// Frontier letter.
+    /// Frontier letter, or `step` for the step's unsure and note.
     pub letter: String,
-    /// Previous label (none for the first).
-    pub old_label: Option<Label>,
-    /// New label.
-    pub new_label: Label,
+    /// The change, e.g. `not_bad → bad (unsure)` or `note: – → "dark"`.
+    pub change: String,
     /// `web`, `api` or `import`.
     pub source: String,
     /// When (Unix ms).
     pub changed_at_ms: i64,
+    /// Made after this annotator had been shown a later step of the episode.
+    pub after_later: bool,
+}
+
+fn label_text(l: Option<&str>, unsure: Option<bool>) -> String {
+    match (l, unsure) {
+        (None, _) => "–".into(),
+        (Some(l), Some(true)) => format!("{l} (unsure)"),
+        (Some(l), _) => l.to_string(),
+    }
+}
+
+fn note_text(n: &Option<String>) -> String {
+    match n {
+        None => "–".into(),
+        Some(n) => format!("{n:?}"),
+    }
 }
 
 /// The annotator's own history on one step, newest first.
 fn my_history(c: &Connection, step_id: i64, annotator: i64) -> rusqlite::Result<Vec<HistoryRow>> {
+    type Raw = (
+        String,
+        Option<String>,
+        String,
+        Option<bool>,
+        bool,
+        String,
+        i64,
+        bool,
+        i64,
+    );
+    let labels: Vec<Raw> = c
+        .prepare_cached(
+            // Frontiers of the step first (CROSS JOIN fixes the order), as in `step_view`.
+            "SELECT f.letter, h.old_label, h.new_label, h.old_unsure, h.new_unsure, h.source, \
+               h.changed_at_ms, h.after_later, h.id \
+             FROM frontiers f CROSS JOIN label_history h ON h.frontier_id = f.id \
+             WHERE f.step_id = ? AND h.annotator_id = ? ORDER BY h.id DESC",
+        )?
+        .query_map([step_id, annotator], |r| {
+            Ok((
+                r.get(0)?,
+                r.get(1)?,
+                r.get(2)?,
+                r.get(3)?,
+                r.get(4)?,
+                r.get(5)?,
+                r.get(6)?,
+                r.get(7)?,
+                r.get(8)?,
+            ))
+        })?
+        .collect::<rusqlite::Result<_>>()?;
+    let mut rows: Vec<(i64, i64, HistoryRow)> = labels
+        .into_iter()
+        .map(|(letter, old, new, old_u, new_u, source, at, late, id)| {
+            let change = format!(
+                "{} → {}",
+                label_text(old.as_deref(), old_u),
+                label_text(Some(&new), Some(new_u))
+            );
+            (
+                at,
+                id,
+                HistoryRow {
+                    letter,
+                    change,
+                    source,
+                    changed_at_ms: at,
+                    after_later: late,
+                },
+            )
+        })
+        .collect();
+    let notes = c
+        .prepare_cached(
+            "SELECT old_unsure, new_unsure, old_note, new_note, source, changed_at_ms, \
+               after_later, id FROM step_note_history \
+             WHERE step_id = ? AND annotator_id = ? ORDER BY id DESC",
+        )?
+        .query_map([step_id, annotator], |r| {
+            let (old_u, new_u): (Option<bool>, bool) = (r.get(0)?, r.get(1)?);
+            let (old_n, new_n): (Option<String>, Option<String>) = (r.get(2)?, r.get(3)?);
+            let mut parts = Vec::new();
+            if old_u.unwrap_or(false) != new_u {
+                parts.push(
+                    if new_u {
+                        "unsure about the step"
+                    } else {
+                        "no longer unsure"
+                    }
+                    .to_string(),
+                );
+            }
+            if old_n != new_n {
+                parts.push(format!(
+                    "note: {} → {}",
+                    note_text(&old_n),
+                    note_text(&new_n)
+                ));
+            }
+            let at: i64 = r.get(5)?;
+            Ok((
+                at,
+                r.get::<_, i64>(7)?,
+                HistoryRow {
+                    letter: "step".into(),
+                    change: parts.join("; "),
+                    source: r.get(4)?,
+                    changed_at_ms: at,
+                    after_later: r.get(6)?,
+                },
+            ))
+        })?
+        .collect::<rusqlite::Result<Vec<_>>>()?;
+    rows.extend(notes);
+    rows.sort_by(|a, b| (b.0, b.1).cmp(&(a.0, a.1)));
+    Ok(rows.into_iter().map(|(_, _, r)| r).collect())
+}
+
+/// This annotator's progress: steps they finished, and steps still open to them (steps that
+/// need another annotator and that they have not finished).
+#[derive(Debug, Clone, Copy, serde::Serialize, PartialEq, Eq)]
+pub struct MyProgress {
+    /// Steps finished.
+    pub done: i64,
+    /// Steps left for them.
+    pub left: i64,
+}
+
+fn my_progress(c: &Connection, annotator: i64, per_step: u32) -> rusqlite::Result<MyProgress> {
     c.prepare_cached(
-        // Frontiers of the step first (CROSS JOIN fixes the order), as in `step_view`.
-        "SELECT f.letter, h.old_label, h.new_label, h.source, h.changed_at_ms \
-         FROM frontiers f CROSS JOIN label_history h ON h.frontier_id = f.id \
-         WHERE f.step_id = ? AND h.annotator_id = ? ORDER BY h.id DESC",
+        // The histogram gives the steps still needing someone; the annotator's own finished
+        // steps among those are O(their work) through the partial index of migration 0003.
+        "SELECT (SELECT count(*) FROM step_label_counts WHERE annotator_id = ?1 AND n >= needed), \
+           (SELECT COALESCE(sum(steps), 0) FROM fill_histogram WHERE done < ?2) \
+           - (SELECT count(*) FROM step_label_counts c JOIN step_fill f ON f.step_id = c.step_id \
+              WHERE c.annotator_id = ?1 AND c.n >= c.needed AND f.done < ?2)",
     )?
-    .query_map(
-        [step_id, annotator],
-        columns!(HistoryRow {
-            letter,
-            old_label,
-            new_label,
-            source,
-            changed_at_ms
-        }),
-    )?
-    .collect()
+    .query_row([annotator, i64::from(per_step)], |r| {
+        Ok(MyProgress {
+            done: r.get(0)?,
+            left: r.get(1)?,
+        })
+    })
 }
 
 /// Counts behind the progress bar and `GET /api/progress`.
@@ -520,8 +956,8 @@ pub struct StepPage {
     pub previous: Option<i64>,
     /// The annotator's own history on the step, newest first.
     pub history: Vec<HistoryRow>,
-    /// Steps the annotator has finished.
-    pub my_done: i64,
+    /// The annotator's progress.
+    pub mine: MyProgress,
     /// Overall counts.
     pub counts: Counts,
 }
@@ -595,7 +1031,7 @@ impl Store {
                 view,
                 previous: previous_step(c, annotator, step_id)?,
                 history: my_history(c, step_id, annotator)?,
-                my_done: my_done(c, annotator)?,
+                mine: my_progress(c, annotator, per_step)?,
                 counts: counts(c, per_step)?,
             }))
         })
@@ -616,22 +1052,13 @@ impl Store {
         .await
     }
 
-    /// The view of the step `next` would most likely hand out after `after` (not leased): what
-    /// the page prefetches.
-    pub async fn peek_next_view(
+    /// This annotator's progress (see [`MyProgress`]).
+    pub async fn my_progress(
         &self,
         annotator: i64,
         per_step: u32,
-        after: i64,
-    ) -> Result<Option<StepView>, StoreError> {
-        self.read(move |c| {
-            let now = super::now_ms();
-            match queue::peek_after(c, annotator, per_step, after, now)? {
-                Some(next) => step_view(c, next, annotator),
-                None => Ok(None),
-            }
-        })
-        .await
+    ) -> Result<MyProgress, StoreError> {
+        self.read_inline(move |c| my_progress(c, annotator, per_step))
     }
 
     /// Steps this annotator has finished.
@@ -644,13 +1071,13 @@ impl Store {
         self.read(move |c| counts(c, per_step)).await
     }
 
-    /// Overall step counts and this annotator's finished steps, in one snapshot.
+    /// Overall step counts and this annotator's progress, in one snapshot.
     pub async fn counts_with_mine(
         &self,
         annotator: i64,
         per_step: u32,
-    ) -> Result<(Counts, i64), StoreError> {
-        self.read(move |c| Ok((counts(c, per_step)?, my_done(c, annotator)?)))
+    ) -> Result<(Counts, MyProgress), StoreError> {
+        self.read(move |c| Ok((counts(c, per_step)?, my_progress(c, annotator, per_step)?)))
             .await
     }
 

@@ -5,8 +5,12 @@
 use super::AppState;
 use super::auth::{Annotator, Form, Page, SameOrigin, Script, SignedIn, wants_json};
 use super::error::{AppError, AppJson, PageError};
+use super::map::{self, MapView};
+use crate::calib::policy::Label;
 use crate::store::Account;
-use crate::store::annotate::{HistoryRow, MyStep, SaveRequest, Source, StepView};
+use crate::store::annotate::{
+    HistoryRow, MyProgress, MyStep, SaveRequest, Saved, SeenBefore, Source, StepView,
+};
 use crate::store::queue::Access;
 use askama::Template;
 use askama_web::WebTemplate;
@@ -60,6 +64,27 @@ pub struct Card {
     pub image_url: String,
     /// Currently labelled bad by this annotator.
     pub bad: bool,
+    /// Marked unsure by this annotator.
+    pub unsure: bool,
+    /// New since this annotator's previous step of the episode.
+    pub new: bool,
+    /// The same frontier in an earlier step this annotator was shown.
+    pub before: Option<SeenBefore>,
+}
+
+impl Card {
+    /// The continuity hint, e.g. `you said bad at step 3` (empty when there is none; the page's
+    /// script fills in a label it saved itself since the page was rendered).
+    pub fn hint(&self) -> String {
+        match &self.before {
+            None => String::new(),
+            Some(b) => match b.label {
+                Some(Label::Bad) => format!("you said bad at step {}", b.step),
+                Some(Label::NotBad) => format!("you said not bad at step {}", b.step),
+                None => format!("also at step {}", b.step),
+            },
+        }
+    }
 }
 
 /// The cards of a step, in position order.
@@ -75,6 +100,9 @@ pub fn cards(view: &StepView) -> Vec<Card> {
             },
             image_url: format!("/images/{}", f.image_sha256),
             bad: view.labels.get(&f.letter).is_some_and(|l| l.is_bad()),
+            unsure: view.unsure.contains(&f.letter),
+            new: f.seen.new,
+            before: f.seen.before.clone(),
         })
         .collect()
 }
@@ -85,15 +113,12 @@ struct StepPage {
     user: Account,
     view: StepView,
     cards: Vec<Card>,
+    map: Option<MapView>,
     map_url: Option<String>,
     saved: bool,
     prev: Option<i64>,
     history: Vec<HistoryRow>,
-    my_done: i64,
-    steps_total: i64,
-    steps_done: i64,
-    percent: i64,
-    flag_key: &'static str,
+    mine: MyProgress,
 }
 
 impl StepPage {
@@ -102,19 +127,23 @@ impl StepPage {
     }
 }
 
-/// 404 for no such step, 409 when it has all the annotators it needs: why an annotator may not
-/// open a step (the step page and `GET /api/steps/{id}` both answer so).
+/// 404 for no such step, 409 when it has all the annotators it needs or the queue did not give
+/// it to this annotator: why an annotator may not open a step (the step page and
+/// `GET /api/steps/{id}` both answer so).
 pub(super) fn refuse(access: Access) -> Result<(), AppError> {
     match access {
         Access::Missing => Err(AppError::NotFound),
         Access::Full => Err(AppError::Conflict(
             "this step already has all the annotators it needs".into(),
         )),
-        Access::Mine | Access::Leased | Access::Free => Ok(()),
+        Access::Free => Err(AppError::Conflict(
+            "this step was not given to you: your next step is at / (GET /api/next)".into(),
+        )),
+        Access::Mine | Access::Leased => Ok(()),
     }
 }
 
-/// `GET /steps/{step_id}`: the step page.
+/// `GET /steps/{step_id}`: the step page (also what the page's script prefetches).
 async fn step_page(
     State(state): State<AppState>,
     user: Annotator<Page>,
@@ -127,55 +156,67 @@ async fn step_page(
         .await?;
     refuse(access)?;
     let page = page.ok_or(AppError::NotFound)?;
-    let (view, prev, history, my_done, counts) = (
-        page.view,
-        page.previous,
-        page.history,
-        page.my_done,
-        page.counts,
-    );
-    let percent = (counts.steps_done * 100)
-        .checked_div(counts.steps)
-        .unwrap_or(100);
-    let flag_key = if view
-        .frontiers
-        .iter()
-        .any(|f| f.letter.eq_ignore_ascii_case("f"))
-    {
-        "Shift+F"
-    } else {
-        "F"
+    let view = page.view;
+    let map = match &view.grid {
+        Some(g) => {
+            let explored =
+                map::explored_cached(&g.sha256, state.data().image_path(&g.sha256)).await;
+            Some(map::layout(g, &view.frontiers, explored))
+        }
+        None => None,
     };
+    // Without a grid, the logger's own map image (or the one rendered at import).
+    let map_url = view.map_sha256.as_ref().map(|s| format!("/images/{s}"));
     let page = StepPage {
         cards: cards(&view),
-        map_url: view.map_sha256.as_ref().map(|s| format!("/images/{s}")),
+        map,
+        map_url,
         saved: access == Access::Mine,
-        prev,
-        history,
-        my_done,
-        steps_total: counts.steps,
-        steps_done: counts.steps_done,
-        percent,
-        flag_key,
+        prev: page.previous,
+        history: page.history,
+        mine: page.mine,
         user,
         view,
     };
     Ok(([(header::CACHE_CONTROL, "no-store")], page).into_response())
 }
 
-/// What the step form's script gets back from a save.
+/// What the step form's script gets back from a save or a skip.
 #[derive(Serialize)]
 struct SavedJson {
     saved: bool,
-    labels: std::collections::BTreeMap<String, crate::calib::policy::Label>,
+    skipped: bool,
+    labels: std::collections::BTreeMap<String, Label>,
+    unsure: std::collections::BTreeSet<String>,
+    step_unsure: bool,
+    note: Option<String>,
     flag: Option<String>,
     changed: usize,
+    after_later: bool,
     next: String,
+    progress: MyProgress,
 }
 
-/// `POST /steps/{step_id}`: the step form. Fields: `bad` (repeated letters), `flag` (reason,
-/// empty = none), `then` (`next` to go on, anything else to stay). Answers JSON to the script
-/// (`Accept: application/json`), a redirect to a plain form.
+/// The values of a repeated form field.
+fn all(fields: &[(String, String)], name: &str) -> Vec<String> {
+    fields
+        .iter()
+        .filter(|(k, _)| k == name)
+        .map(|(_, v)| v.clone())
+        .collect()
+}
+
+fn one<'a>(fields: &'a [(String, String)], name: &str) -> Option<&'a str> {
+    fields
+        .iter()
+        .find(|(k, _)| k == name)
+        .map(|(_, v)| v.as_str())
+}
+
+/// `POST /steps/{step_id}`: the step form. Fields: `bad` and `unsure` (repeated letters),
+/// `step_unsure` (checkbox), `note`, `flag` (reason, empty = none), `then` (`next` to go on,
+/// `skip` to skip the step without labelling it, anything else to stay). Answers JSON to the
+/// script (`Accept: application/json`), a redirect to a plain form.
 async fn save(
     _: SameOrigin,
     State(state): State<AppState>,
@@ -186,52 +227,83 @@ async fn save(
 ) -> Response {
     let user = user.into_account();
     let json = wants_json(&headers);
+    let then = one(&fields, "then").unwrap_or("stay");
     let result = async {
-        let bad: Vec<String> = fields
-            .iter()
-            .filter(|(k, _)| k == "bad")
-            .map(|(_, v)| v.clone())
-            .collect();
-        let flag = fields
-            .iter()
-            .find(|(k, _)| k == "flag")
-            .map(|(_, v)| v.as_str());
+        if then == "skip" {
+            if !state
+                .store()
+                .skip_step(step_id, user.id, state.per_step())
+                .await?
+            {
+                return Err(AppError::Conflict(
+                    "this step cannot be skipped: it is saved already, or not yours to hold".into(),
+                ));
+            }
+            return Ok(None);
+        }
         let saved = state
             .store()
             .save_labels(SaveRequest {
                 step_id,
                 annotator: user.id,
                 per_step: state.per_step(),
-                bad,
-                flag: flag.map(str::to_string),
+                bad: all(&fields, "bad"),
+                unsure: all(&fields, "unsure"),
+                step_unsure: super::truthy(&one(&fields, "step_unsure").map(str::to_string)),
+                note: one(&fields, "note").map(str::to_string),
+                flag: one(&fields, "flag").map(str::to_string),
                 source: Source::Web,
             })
             .await?;
-        Ok::<_, AppError>(saved)
+        Ok::<_, AppError>(Some(saved))
     }
     .await;
-    let go_next = fields.iter().any(|(k, v)| k == "then" && v == "next");
+    let go_on = then == "next" || then == "skip";
+    let next = if go_on {
+        "/".to_string()
+    } else {
+        format!("/steps/{step_id}")
+    };
     match (result, json) {
-        (Ok(saved), true) => AppJson(SavedJson {
-            saved: true,
-            labels: saved.labels,
-            flag: saved.flag,
-            changed: saved.changed,
-            next: if go_next {
-                "/".to_string()
-            } else {
-                format!("/steps/{step_id}")
-            },
-        })
-        .into_response(),
-        (Ok(_), false) if go_next => Redirect::to("/").into_response(),
-        (Ok(_), false) => Redirect::to(&format!("/steps/{step_id}")).into_response(),
+        (Ok(saved), true) => {
+            let progress = match state.store().my_progress(user.id, state.per_step()).await {
+                Ok(p) => p,
+                Err(e) => return AppError::from(e).into_response(),
+            };
+            let skipped = saved.is_none();
+            let s = saved.unwrap_or(Saved {
+                labels: Default::default(),
+                unsure: Default::default(),
+                step_unsure: false,
+                note: None,
+                flag: None,
+                changed: 0,
+                after_later: false,
+            });
+            AppJson(SavedJson {
+                saved: !skipped,
+                skipped,
+                labels: s.labels,
+                unsure: s.unsure,
+                step_unsure: s.step_unsure,
+                note: s.note,
+                flag: s.flag,
+                changed: s.changed,
+                after_later: s.after_later,
+                next,
+                progress,
+            })
+            .into_response()
+        }
+        (Ok(_), false) => Redirect::to(&next).into_response(),
         (Err(e), true) => e.into_response(),
         (Err(e), false) => PageError(e).into_response(),
     }
 }
 
-/// `POST /steps/{step_id}/lease`: the page's heartbeat renews the lease while it is open.
+/// `POST /steps/{step_id}/lease`: sent by the page when it shows the step and every two
+/// minutes after: records that the step was shown and renews the lease (see
+/// [`crate::store::queue::renew`]).
 #[derive(Serialize)]
 struct Held {
     held: bool,
@@ -254,10 +326,13 @@ async fn heartbeat(
     }
 }
 
-/// `GET /steps/{step_id}/prefetch`: image URLs of the step `next` would most likely give after
-/// this one (not leased), so the script can warm the browser cache.
+/// `GET /steps/{step_id}/prefetch`: the step the annotator gets after this one, leased to them
+/// (see [`crate::store::Store::next_after`]), and its image URLs, so the script can load it
+/// (hidden) while they work; it shows it only once this step is saved.
 #[derive(Serialize)]
 struct Prefetch {
+    step_id: Option<i64>,
+    url: Option<String>,
     urls: Vec<String>,
 }
 
@@ -266,18 +341,31 @@ async fn prefetch(
     user: Annotator<Script>,
     Path(step_id): Path<i64>,
 ) -> Result<AppJson<Prefetch>, AppError> {
-    let view = state
+    let me = user.account().id;
+    let next = state
         .store()
-        .peek_next_view(user.account().id, state.per_step(), step_id)
+        .next_after(me, state.per_step(), step_id)
         .await?;
     let mut urls = Vec::new();
-    if let Some(view) = view {
-        if let Some(m) = &view.map_sha256 {
-            urls.push(format!("/images/{m}"));
+    if let Some(next) = next {
+        let (_, view) = state
+            .store()
+            .open_step_view(next, me, state.per_step())
+            .await?;
+        if let Some(view) = view {
+            match (&view.grid, &view.map_sha256) {
+                (Some(g), _) => urls.push(format!("/images/{}", g.sha256)),
+                (None, Some(m)) => urls.push(format!("/images/{m}")),
+                (None, None) => {}
+            }
+            urls.extend(cards(&view).into_iter().map(|c| c.image_url));
         }
-        urls.extend(cards(&view).into_iter().map(|c| c.thumb_url));
     }
-    Ok(AppJson(Prefetch { urls }))
+    Ok(AppJson(Prefetch {
+        step_id: next,
+        url: next.map(|n| format!("/steps/{n}")),
+        urls,
+    }))
 }
 
 #[derive(Template, WebTemplate)]

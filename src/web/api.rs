@@ -15,7 +15,7 @@ use axum::http::header;
 use axum::response::{IntoResponse, Response};
 use axum::routing::{get, post, put};
 use serde::{Deserialize, Serialize};
-use std::collections::BTreeMap;
+use std::collections::{BTreeMap, BTreeSet};
 
 /// Routes of this area (nested under `/api`).
 pub fn router() -> Router<AppState> {
@@ -63,6 +63,9 @@ struct ApiStep {
     map_url: Option<String>,
     frontiers: Vec<ApiFrontier>,
     labels: BTreeMap<String, Label>,
+    unsure: BTreeSet<String>,
+    step_unsure: bool,
+    note: Option<String>,
     flag: Option<String>,
 }
 
@@ -94,6 +97,9 @@ async fn step(
         category: view.category,
         frontiers,
         labels: view.labels,
+        unsure: view.unsure,
+        step_unsure: view.step_unsure,
+        note: view.note,
         flag: view.flag,
     }))
 }
@@ -104,12 +110,24 @@ struct LabelsBody {
     bad: Vec<String>,
     #[serde(default)]
     flag: Option<String>,
+    /// Letters whose label the annotator is unsure of (none when absent).
+    #[serde(default)]
+    unsure: Vec<String>,
+    /// Unsure about the step as a whole.
+    #[serde(default)]
+    step_unsure: bool,
+    /// A note on the step (none when absent).
+    #[serde(default)]
+    note: Option<String>,
 }
 
 #[derive(Serialize)]
 struct PutAnswer {
     step_id: i64,
     labels: BTreeMap<String, Label>,
+    unsure: BTreeSet<String>,
+    step_unsure: bool,
+    note: Option<String>,
     flag: Option<String>,
     changed: usize,
 }
@@ -127,6 +145,9 @@ async fn put_labels(
             annotator: user.account().id,
             per_step: state.per_step(),
             bad: body.bad,
+            unsure: body.unsure,
+            step_unsure: body.step_unsure,
+            note: body.note,
             flag: body.flag,
             source: Source::Api,
         })
@@ -134,6 +155,9 @@ async fn put_labels(
     Ok(AppJson(PutAnswer {
         step_id,
         labels: saved.labels,
+        unsure: saved.unsure,
+        step_unsure: saved.step_unsure,
+        note: saved.note,
         flag: saved.flag,
         changed: saved.changed,
     }))
@@ -142,6 +166,7 @@ async fn put_labels(
 #[derive(Serialize)]
 struct Mine {
     steps_done: i64,
+    steps_left: i64,
 }
 
 #[derive(Serialize)]
@@ -163,7 +188,10 @@ async fn progress(
         .await?;
     Ok(AppJson(Progress {
         annotator: user.name,
-        mine: Mine { steps_done: mine },
+        mine: Mine {
+            steps_done: mine.done,
+            steps_left: mine.left,
+        },
         overall,
         per_step: state.per_step(),
     }))

@@ -78,6 +78,10 @@ impl From<SaveError> for AppError {
                 field: "flag".into(),
                 message: e.to_string(),
             },
+            SaveError::NoteTooLong => AppError::Unprocessable {
+                field: "note".into(),
+                message: e.to_string(),
+            },
             SaveError::Db(e) => e.into(),
         }
     }

@@ -27,6 +27,7 @@ pub mod assets;
 pub mod auth;
 pub mod calibration;
 pub mod error;
+pub mod map;
 pub mod progress;
 
 pub use error::{AppError, AppJson};
