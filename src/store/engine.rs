@@ -374,6 +374,9 @@ mod tests {
             annotator,
             per_step: 2,
             bad: bad.iter().map(|s| s.to_string()).collect(),
+            unsure: Vec::new(),
+            step_unsure: false,
+            note: None,
             flag: None,
             source: Source::Api,
         }

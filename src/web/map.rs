@@ -15,9 +15,10 @@ use std::collections::HashMap;
 use std::sync::{Mutex, OnceLock};
 
 /// Display width (CSS px) the sizes below are chosen for; the map is drawn at most this wide.
-pub const NOMINAL_PX: f64 = 560.0;
-/// A badge's side at [`NOMINAL_PX`]: 26 px when the map is 360 px wide.
-const BADGE_PX: f64 = 40.0;
+pub const NOMINAL_PX: f64 = 640.0;
+/// A badge's side at [`NOMINAL_PX`]: 24.75 px when the map is 360 px wide (a phone), 48 px at
+/// 700 px (the map's width at 1440 px).
+pub const BADGE_PX: f64 = 44.0;
 /// Entries kept in the explored-area cache before it is emptied.
 const CACHE_MAX: usize = 4096;
 
@@ -396,10 +397,10 @@ mod tests {
         assert!(!a.moved && b.moved);
         assert!((a.x - b.x).abs() >= m.badge || (a.y - b.y).abs() >= m.badge);
         assert_eq!(m.unplaced, ["C"]);
-        // 1 m = 20 cells at 5 cm a cell; the badge is 40 px at the nominal width.
+        // 1 m = 20 cells at 5 cm a cell; the badge is BADGE_PX at the nominal width.
         assert_eq!(m.scale.3, "1 m");
         assert!((m.scale.2 - 20.0).abs() < 1e-9);
-        assert!((m.badge / v[2] * NOMINAL_PX - 40.0).abs() < 1e-9);
+        assert!((m.badge / v[2] * NOMINAL_PX - BADGE_PX).abs() < 1e-9);
         // The agent came from (105, 105): heading down-right, 45°.
         let (_, _, deg) = m.agent.unwrap();
         assert!((deg - 45.0).abs() < 1e-9, "{deg}");

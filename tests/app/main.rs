@@ -12,6 +12,7 @@ mod import;
 mod labels_csv;
 mod layout;
 mod maintenance;
+mod page;
 mod prune_cli;
 mod python_agent;
 mod reliability;

@@ -475,9 +475,12 @@ async fn step_page_and_api_are_blind() {
         "frontiers",
         "labels",
         "map_url",
+        "note",
         "question",
         "step",
         "step_id",
+        "step_unsure",
+        "unsure",
     ];
     want.sort();
     let mut keys = keys;
@@ -485,6 +488,11 @@ async fn step_page_and_api_are_blind() {
     assert_eq!(keys, want);
     assert_eq!(api["labels"], json!({}));
     assert_eq!(api["flag"], Value::Null);
+    assert_eq!(api["unsure"], json!([]));
+    assert_eq!(
+        (&api["step_unsure"], &api["note"]),
+        (&json!(false), &Value::Null)
+    );
     assert_eq!(api["frontiers"][0]["id"], "A");
     assert!(
         api["frontiers"][0]["image_url"]
@@ -574,6 +582,7 @@ async fn question_with_script_renders_as_text() {
     .await
     .unwrap();
     let ana = app.user("ana", Role::Annotator).await;
+    assert_eq!(app.next(&ana).await, Some(1));
     let (s, html) = app.page("/steps/1", &ana).await;
     assert_eq!(s, StatusCode::OK);
     assert!(!html.contains("<script>alert(1)"));
@@ -873,31 +882,41 @@ async fn prefetch_names_the_next_steps_images() {
     let s1 = app.next(&ana).await.unwrap();
     let (st, body) = app.page(&format!("/steps/{s1}/prefetch"), &ana).await;
     assert_eq!(st, StatusCode::OK);
-    let urls: Vec<String> = serde_json::from_str::<Value>(&body).unwrap()["urls"]
+    let v: Value = serde_json::from_str(&body).unwrap();
+    let urls: Vec<String> = v["urls"]
         .as_array()
         .unwrap()
         .iter()
         .map(|u| u.as_str().unwrap().to_string())
         .collect();
-    assert_eq!(app.put(&ana, s1, &[], None).await.0, StatusCode::OK);
-    let s2 = app.next(&ana).await.unwrap();
+    let s2 = v["step_id"].as_i64().expect("a next step");
     assert_ne!(s2, s1);
+    assert_eq!(v["url"], format!("/steps/{s2}"));
+    assert_eq!(app.put(&ana, s1, &[], None).await.0, StatusCode::OK);
+    // The queue gives the prefetched step next: it was leased to ana.
+    assert_eq!(app.next(&ana).await, Some(s2));
     let (_, v) = app
         .api("GET", &format!("/api/steps/{s2}"), &ana, None)
         .await;
-    let mut want: Vec<String> = v["map_url"]
-        .as_str()
-        .map(str::to_string)
-        .into_iter()
-        .collect();
+    // The page draws its map from the occupancy grid when there is one, else shows the map.
+    let grid: Option<String> = app
+        .t
+        .store
+        .raw_scalar("SELECT occupancy_sha256 FROM steps WHERE id = ?", (s2,))
+        .await
+        .unwrap();
+    let map = grid
+        .map(|g| format!("/images/{g}"))
+        .or(v["map_url"].as_str().map(str::to_string));
+    let mut want: Vec<String> = map.into_iter().collect();
     want.extend(
         v["frontiers"]
             .as_array()
             .unwrap()
             .iter()
-            .map(|f| f["thumb_url"].as_str().unwrap().to_string()),
+            .map(|f| f["image_url"].as_str().unwrap().to_string()),
     );
-    assert_eq!(want.len(), 3 + usize::from(v["map_url"].is_string()));
+    assert!(want.len() >= 3);
     assert_eq!(urls, want, "prefetch names the next step's images");
 }
 
@@ -923,7 +942,10 @@ async fn my_recent_steps_and_history() {
     let (_, html) = app.page(&format!("/steps/{s1}"), &ana).await;
     assert!(html.contains("bad → not_bad"));
     assert!(html.contains("not_bad → bad"));
-    assert_eq!(html.matches("class=\"history-row\"").count(), 5);
+    assert_eq!(html.matches("class=\"history-row").count(), 5);
+    // s2 is a later step of the same episode that ana has seen: the two changes are marked.
+    assert_eq!(html.matches("class=\"history-row late\"").count(), 2);
+    assert_eq!(html.matches("after seeing a later step").count(), 2);
 }
 
 #[tokio::test]

@@ -1,0 +1,503 @@
+//! The annotator's page and the queue's blindness (issues 13 and 15), through `web::router`:
+//! leases only the queue gives (at most two per annotator), steps of an episode in order, skip,
+//! unsure and notes stored with history, late edits marked, continuity hints from the
+//! annotator's own labels only, and the agent's choice never on anything an annotator reaches.
+
+use crate::web::{App, User, app_with};
+use axum::http::StatusCode;
+use ptp_calib::store::Role;
+use ptp_calib::store::queue::MAX_LEASES;
+use serde_json::{Value, json};
+
+const ORIGIN: Option<&str> = Some("http://127.0.0.1:8080");
+
+async fn leases_of(app: &App, u: &User) -> i64 {
+    app.t
+        .store
+        .raw_scalar(
+            "SELECT count(*) FROM step_leases WHERE annotator_id = ?",
+            (u.id,),
+        )
+        .await
+        .unwrap()
+}
+
+/// The step form's JSON answer (the page's script posts it so).
+async fn post_step(app: &App, u: &User, step: i64, body: &str) -> (StatusCode, Value) {
+    let req = axum::http::Request::post(format!("/steps/{step}"))
+        .header("host", "127.0.0.1:8080")
+        .header("origin", ORIGIN.unwrap())
+        .header("cookie", &u.cookie)
+        .header("accept", "application/json")
+        .header("content-type", "application/x-www-form-urlencoded")
+        .body(axum::body::Body::from(body.to_string()))
+        .unwrap();
+    let (s, _, b) = app.send(req).await;
+    (s, serde_json::from_str(&b).unwrap_or(Value::String(b)))
+}
+
+async fn prefetch(app: &App, u: &User, step: i64) -> Value {
+    let (s, body) = app.page(&format!("/steps/{step}/prefetch"), u).await;
+    assert_eq!(s, StatusCode::OK, "{body}");
+    serde_json::from_str(&body).unwrap()
+}
+
+async fn shown(app: &App, u: &User, step: i64) -> StatusCode {
+    app.form(&format!("/steps/{step}/lease"), u, "", ORIGIN)
+        .await
+        .0
+}
+
+#[tokio::test]
+async fn walking_ids_leases_nothing_and_leaves_every_step_for_a_third_annotator() {
+    let app = app_with(16, 2, None).await;
+    let ana = app.user("ana", Role::Annotator).await;
+    let ben = app.user("ben", Role::Annotator).await;
+    let carl = app.user("carl", Role::Annotator).await;
+    // Two accounts open every step by id, by every route that opens one.
+    for u in [&ana, &ben] {
+        for id in 1..=16 {
+            let (s, v) = app.api("GET", &format!("/api/steps/{id}"), u, None).await;
+            assert_eq!(s, StatusCode::CONFLICT, "{v}");
+            assert!(v.to_string().contains("not given to you"), "{v}");
+            assert_eq!(
+                app.page(&format!("/steps/{id}"), u).await.0,
+                StatusCode::CONFLICT
+            );
+            assert_eq!(shown(&app, u, id).await, StatusCode::CONFLICT);
+        }
+        assert_eq!(leases_of(&app, u).await, 0, "opening by id leases nothing");
+    }
+    // `next` asked again and again holds one step; the prefetch one more, never a third.
+    let first = app.next(&ana).await.unwrap();
+    for _ in 0..5 {
+        assert_eq!(app.next(&ana).await, Some(first));
+    }
+    assert_eq!(leases_of(&app, &ana).await, 1);
+    let second = prefetch(&app, &ana, first).await["step_id"]
+        .as_i64()
+        .unwrap();
+    for _ in 0..3 {
+        assert_eq!(prefetch(&app, &ana, first).await["step_id"], second);
+        assert_eq!(prefetch(&app, &ana, second).await["step_id"], first);
+    }
+    for id in 1..=16 {
+        app.page(&format!("/steps/{id}/prefetch"), &ana).await;
+    }
+    assert_eq!(leases_of(&app, &ana).await, MAX_LEASES);
+    // The third annotator labels every step but the ones ana holds (per step 2: ben could take
+    // the second slot of those).
+    let mut carl_did = Vec::new();
+    while let Some(s) = app.next(&carl).await {
+        assert_eq!(app.put(&carl, s, &[], None).await.0, StatusCode::OK);
+        carl_did.push(s);
+        assert!(carl_did.len() <= 16);
+    }
+    assert_eq!(carl_did.len(), 16, "every step was open to carl");
+    // A step opened by id without the queue is refused; the step the queue gave is shown.
+    assert_eq!(
+        app.page(&format!("/steps/{first}"), &ana).await.0,
+        StatusCode::OK
+    );
+}
+
+#[tokio::test]
+async fn a_revoked_accounts_leases_drop_at_once() {
+    let app = app_with(8, 1, None).await;
+    let ana = app.user("ana", Role::Annotator).await;
+    let ben = app.user("ben", Role::Annotator).await;
+    let s = app.next(&ana).await.unwrap();
+    prefetch(&app, &ana, s).await;
+    assert_eq!(leases_of(&app, &ana).await, 2);
+    // Any writer that revokes (here raw SQL, as a restore or a future tool would): the trigger
+    // of migration 0006 drops the leases.
+    app.t
+        .store
+        .raw_execute(
+            "UPDATE annotators SET revoked_at_ms = 1 WHERE id = ?",
+            (ana.id,),
+        )
+        .await
+        .unwrap();
+    assert_eq!(leases_of(&app, &ana).await, 0);
+    assert_eq!(app.next(&ben).await, Some(s), "ana's step is free again");
+}
+
+#[tokio::test]
+async fn the_steps_of_an_episode_reach_each_annotator_in_order() {
+    // 16 synthetic steps: two episodes of 8 (steps 1-8 and 9-16).
+    let app = app_with(16, 2, None).await;
+    let ana = app.user("ana", Role::Annotator).await;
+    let ben = app.user("ben", Role::Annotator).await;
+    // Ben has labelled steps 3 and 11 (an import, or another queue order): "started" steps
+    // come first, but ana still gets each episode from its first step.
+    for step in [3, 11] {
+        app.t
+            .store
+            .raw_execute(
+                "INSERT INTO labels (frontier_id, annotator_id, label, updated_at_ms) \
+                 SELECT id, ?, 'not_bad', 0 FROM frontiers WHERE step_id = ?",
+                (ben.id, step),
+            )
+            .await
+            .unwrap();
+    }
+    let mut order = Vec::new();
+    while let Some(s) = app.next(&ana).await {
+        // The prefetch names the step next would give after this one.
+        let after = prefetch(&app, &ana, s).await["step_id"].as_i64();
+        assert_eq!(app.put(&ana, s, &[], None).await.0, StatusCode::OK);
+        order.push(s);
+        if let Some(a) = after {
+            assert_eq!(
+                app.next(&ana).await,
+                Some(a),
+                "the prefetched step comes next"
+            );
+        }
+    }
+    let mut by_episode: Vec<Vec<i64>> = vec![vec![], vec![]];
+    for s in &order {
+        by_episode[((s - 1) / 8) as usize].push(*s);
+    }
+    assert_eq!(by_episode[0], (1..=8).collect::<Vec<_>>(), "{order:?}");
+    assert_eq!(by_episode[1], (9..=16).collect::<Vec<_>>(), "{order:?}");
+}
+
+#[tokio::test]
+async fn a_skipped_step_stays_unlabelled_and_comes_back_when_nothing_else_is_left() {
+    let app = app_with(3, 2, None).await;
+    let ana = app.user("ana", Role::Annotator).await;
+    let s1 = app.next(&ana).await.unwrap();
+    let (st, v) = post_step(&app, &ana, s1, "bad=A&then=skip").await;
+    assert_eq!(st, StatusCode::OK, "{v}");
+    assert_eq!(
+        (v["skipped"].as_bool(), v["saved"].as_bool()),
+        (Some(true), Some(false))
+    );
+    assert_eq!(
+        app.count("SELECT count(*) FROM labels").await,
+        0,
+        "a skip labels nothing"
+    );
+    assert_eq!(
+        leases_of(&app, &ana).await,
+        0,
+        "its slot is free for others"
+    );
+    let mut seen = Vec::new();
+    while let Some(s) = app.next(&ana).await {
+        assert_eq!(app.put(&ana, s, &[], None).await.0, StatusCode::OK);
+        seen.push(s);
+        assert!(seen.len() <= 3);
+    }
+    assert_eq!(seen.len(), 3);
+    assert_eq!(
+        *seen.last().unwrap(),
+        s1,
+        "the skipped step comes back last: {seen:?}"
+    );
+    assert_eq!(app.count("SELECT count(*) FROM step_skips").await, 0);
+    // A finished step is not skipped.
+    let (st, _) = post_step(&app, &ana, s1, "then=skip").await;
+    assert_eq!(st, StatusCode::CONFLICT);
+    // Without JavaScript, the form's skip goes to the next step.
+    let ben = app.user("ben", Role::Annotator).await;
+    let b1 = app.next(&ben).await.unwrap();
+    let (st, h, _) = app
+        .form(&format!("/steps/{b1}"), &ben, "then=skip", ORIGIN)
+        .await;
+    assert!(st.is_redirection());
+    assert_eq!(h["location"], "/");
+    assert_ne!(app.next(&ben).await, Some(b1));
+}
+
+#[tokio::test]
+async fn unsure_and_a_note_are_stored_with_history_and_keep_the_step_in_agreement() {
+    let app = app_with(2, 2, None).await;
+    let ana = app.user("ana", Role::Annotator).await;
+    let s = app.next(&ana).await.unwrap();
+    let (st, v) = post_step(
+        &app,
+        &ana,
+        s,
+        "bad=A&unsure=A&unsure=B&step_unsure=1&note=%20the+sink+is+half+hidden%20&flag=&then=next",
+    )
+    .await;
+    assert_eq!(st, StatusCode::OK, "{v}");
+    assert_eq!(v["unsure"], json!(["A", "B"]));
+    assert_eq!(v["note"], "the sink is half hidden");
+    // Done: this step; left for ana: the other step (this one needs ben, not her).
+    assert_eq!(v["progress"], json!({"done": 1, "left": 1}));
+    let rows: Vec<(String, String, i64)> = app
+        .t
+        .store
+        .raw_rows(
+            "SELECT f.letter, l.label, l.unsure FROM labels l JOIN frontiers f ON f.id = l.frontier_id \
+             WHERE f.step_id = ? ORDER BY f.position",
+            (s,),
+        )
+        .await
+        .unwrap();
+    assert_eq!(
+        rows,
+        [("A", "bad", 1), ("B", "not_bad", 1), ("C", "not_bad", 0)].map(|(a, b, c)| (
+            a.to_string(),
+            b.to_string(),
+            c
+        ))
+    );
+    // The API reads and writes them too; a PUT is the whole state (omitted = none).
+    let (_, api) = app.api("GET", &format!("/api/steps/{s}"), &ana, None).await;
+    assert_eq!(
+        (&api["unsure"], &api["step_unsure"], &api["note"]),
+        (
+            &json!(["A", "B"]),
+            &json!(true),
+            &json!("the sink is half hidden")
+        )
+    );
+    let (st, put) = app
+        .api(
+            "PUT",
+            &format!("/api/steps/{s}/labels"),
+            &ana,
+            Some(json!({"bad": ["A"], "unsure": ["B"], "note": "ok now"})),
+        )
+        .await;
+    assert_eq!(st, StatusCode::OK, "{put}");
+    assert_eq!(
+        put["changed"], 2,
+        "A no longer unsure; the step's unsure and note"
+    );
+    // The history holds every change, unsure and note included.
+    let (_, html) = app.page(&format!("/steps/{s}"), &ana).await;
+    for change in [
+        "– → bad (unsure)",
+        "– → not_bad (unsure)",
+        "bad (unsure) → bad",
+        "unsure about the step; note: – → &#34;the sink is half hidden&#34;",
+    ] {
+        assert!(
+            html.contains(change) || html.contains(&change.replace("&#34;", "&quot;")),
+            "history lacks {change:?}"
+        );
+    }
+    let notes: i64 = app.count("SELECT count(*) FROM step_note_history").await;
+    assert_eq!(notes, 2);
+    // Too long a note is refused, naming the field.
+    let (st, v) = post_step(
+        &app,
+        &ana,
+        s,
+        &format!("note={}&then=stay", "x".repeat(2001)),
+    )
+    .await;
+    assert_eq!(st, StatusCode::UNPROCESSABLE_ENTITY);
+    assert_eq!(v["field"], "note", "{v}");
+    // Unsure is not a flag: the step stays in agreement and export.
+    let ben = app.user("ben", Role::Annotator).await;
+    assert_eq!(app.next(&ben).await, Some(s));
+    app.put(&ben, s, &["A"], None).await;
+    let steps = app.t.store.load_dataset().await.unwrap();
+    let step = steps.iter().find(|r| r.step_id == s).unwrap();
+    assert!(!step.flagged);
+    assert!(step.frontiers.iter().all(|f| f.labels.len() == 2));
+}
+
+#[tokio::test]
+async fn an_edit_after_a_later_step_was_shown_is_marked_but_a_prefetch_is_not_a_showing() {
+    let app = app_with(8, 2, None).await;
+    let ana = app.user("ana", Role::Annotator).await;
+    let s1 = app.next(&ana).await.unwrap();
+    // The page prefetches the next step while ana works on s1: not shown yet.
+    let s2 = prefetch(&app, &ana, s1).await["step_id"].as_i64().unwrap();
+    let (st, v) = post_step(&app, &ana, s1, "bad=A&then=next").await;
+    assert_eq!(st, StatusCode::OK);
+    assert_eq!(
+        v["after_later"], false,
+        "saved before the next step was shown"
+    );
+    // Now the page shows s2 (its "shown" notice), and ana goes back to change s1.
+    assert_eq!(shown(&app, &ana, s2).await, StatusCode::OK);
+    let (st, v) = post_step(&app, &ana, s1, "bad=B&note=changed+my+mind&then=stay").await;
+    assert_eq!(st, StatusCode::OK);
+    assert_eq!(v["after_later"], true);
+    let late: Vec<(i64,)> = app
+        .t
+        .store
+        .raw_rows(
+            "SELECT after_later FROM label_history h JOIN frontiers f ON f.id = h.frontier_id \
+             WHERE f.step_id = ? ORDER BY h.id",
+            (s1,),
+        )
+        .await
+        .unwrap();
+    assert_eq!(late, vec![(0,), (0,), (0,), (1,), (1,)]);
+    let late_notes: i64 = app
+        .count("SELECT count(*) FROM step_note_history WHERE after_later = 1")
+        .await;
+    assert_eq!(late_notes, 1);
+    // An idempotent repeat marks nothing more.
+    let (_, v) = post_step(&app, &ana, s1, "bad=B&note=changed+my+mind&then=stay").await;
+    assert_eq!(
+        (v["changed"].as_u64(), v["after_later"].as_bool()),
+        (Some(0), Some(false))
+    );
+}
+
+/// Gives every frontier of steps 1 and 2 a key, so that step 2's A is step 1's C (key k-c),
+/// step 2's B is new, and step 2's C is step 1's A.
+async fn keyed_pair(app: &App) {
+    for (step, letters) in [(1, ["a", "b", "c"]), (2, ["c", "x", "a"])] {
+        for (pos, k) in letters.iter().enumerate() {
+            app.t
+                .store
+                .raw_execute(
+                    "UPDATE frontiers SET key_json = json_quote(?) WHERE step_id = ? AND position = ?",
+                    (format!("k-{k}"), step, pos as i64),
+                )
+                .await
+                .unwrap();
+        }
+    }
+}
+
+fn hints(html: &str) -> Vec<String> {
+    html.match_indices("class=\"hint\"")
+        .map(|(i, _)| {
+            let rest = &html[i..];
+            let start = rest.find('>').unwrap() + 1;
+            let end = rest.find("</span>").unwrap();
+            rest[start..end].to_string()
+        })
+        .collect()
+}
+
+#[tokio::test]
+async fn continuity_hints_come_from_the_annotators_own_labels_only() {
+    let app = app_with(8, 2, None).await;
+    keyed_pair(&app).await;
+    let ana = app.user("ana", Role::Annotator).await;
+    let ben = app.user("ben", Role::Annotator).await;
+    // Ana: step 1 with A and C bad; Ben: step 1 with nothing bad.
+    assert_eq!(app.next(&ana).await, Some(1));
+    app.put(&ana, 1, &["A", "C"], None).await;
+    assert_eq!(app.next(&ben).await, Some(1));
+    app.put(&ben, 1, &[], None).await;
+    assert_eq!(app.next(&ana).await, Some(2));
+    assert_eq!(app.next(&ben).await, Some(2));
+    let (_, ana_html) = app.page("/steps/2", &ana).await;
+    let (_, ben_html) = app.page("/steps/2", &ben).await;
+    // Step 2's A is step 1's C, its C step 1's A; B is new. Step numbers are the episode's
+    // (synthetic step 1 is step 0).
+    assert_eq!(
+        hints(&ana_html),
+        [
+            "you said bad at step 0 (as C)",
+            "you said bad at step 0 (as A)"
+        ]
+    );
+    assert_eq!(
+        hints(&ben_html),
+        [
+            "you said not bad at step 0 (as C)",
+            "you said not bad at step 0 (as A)"
+        ]
+    );
+    for html in [&ana_html, &ben_html] {
+        assert_eq!(html.matches("class=\"new\"").count(), 1, "B is new");
+        let b = html.find("id=\"card-B\"").unwrap();
+        let c = html.find("id=\"card-C\"").unwrap();
+        assert!(html[b..c].contains("class=\"new\""));
+        for secret in ["k-a", "k-c", "k-x", "key_json"] {
+            assert!(!html.contains(secret), "leaks {secret}");
+        }
+    }
+    // Without keys, the same snapshot matches (synthetic frontiers share one image), and a
+    // third annotator with no earlier step gets no hint at all.
+    app.t
+        .store
+        .raw_execute("UPDATE frontiers SET key_json = NULL", ())
+        .await
+        .unwrap();
+    let (_, html) = app.page("/steps/2", &ana).await;
+    assert_eq!(hints(&html).len(), 3);
+    assert!(
+        hints(&html)
+            .iter()
+            .all(|h| h.starts_with("you said ") && h.contains(" at step 0")),
+        "{:?}",
+        hints(&html)
+    );
+    assert_eq!(html.matches("class=\"new\"").count(), 0);
+    let carl = app.user("carl", Role::Annotator).await;
+    let c = app.next(&carl).await.unwrap();
+    let (_, html) = app.page(&format!("/steps/{c}"), &carl).await;
+    assert!(hints(&html).is_empty());
+}
+
+/// Everything an annotator receives about a step, through every route they can reach.
+async fn reachable(app: &App, u: &User, step: i64) -> Vec<String> {
+    let mut out = Vec::new();
+    for path in [
+        format!("/steps/{step}"),
+        format!("/steps/{step}/prefetch"),
+        "/mine".to_string(),
+        "/".to_string(),
+    ] {
+        let (s, body) = app.page(&path, u).await;
+        assert!(s.is_success() || s.is_redirection(), "{path}: {s}");
+        out.push(body);
+    }
+    for path in [
+        format!("/api/steps/{step}"),
+        "/api/next".to_string(),
+        "/api/progress".to_string(),
+    ] {
+        let (s, v) = app.api("GET", &path, u, None).await;
+        assert_eq!(s, StatusCode::OK, "{path}");
+        out.push(v.to_string());
+    }
+    out
+}
+
+#[tokio::test]
+async fn the_agents_choice_never_reaches_an_annotator_with_hints_on_the_page() {
+    let app = app_with(8, 2, None).await;
+    keyed_pair(&app).await;
+    let ana = app.user("ana", Role::Annotator).await;
+    app.next(&ana).await;
+    app.put(&ana, 1, &["A"], None).await;
+    assert_eq!(app.next(&ana).await, Some(2));
+    let choose = |chosen: Option<&'static str>| {
+        let store = app.t.store.clone();
+        async move {
+            store
+                .raw_execute("UPDATE steps SET chosen_logged = 1, chosen = ?", (chosen,))
+                .await
+                .unwrap();
+        }
+    };
+    choose(Some("A")).await;
+    let save = || post_step(&app, &ana, 2, "bad=C&then=stay");
+    save().await;
+    let saved = save().await;
+    assert_eq!(saved.0, StatusCode::OK);
+    let first = reachable(&app, &ana, 2).await;
+    assert!(!saved.1.to_string().contains("chosen"));
+    assert!(
+        hints(&first[0]).len() == 2,
+        "the page has hints: {:?}",
+        hints(&first[0])
+    );
+    for text in &first {
+        assert!(!text.contains("chosen"), "leaks chosen: {text}");
+    }
+    // On values: every other pick, or none, changes nothing an annotator receives.
+    for pick in [Some("B"), Some("C"), None] {
+        choose(pick).await;
+        assert_eq!(reachable(&app, &ana, 2).await, first, "chosen = {pick:?}");
+        assert_eq!(save().await, saved, "the save's answer, chosen = {pick:?}");
+    }
+}
