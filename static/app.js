@@ -56,7 +56,7 @@
   function setStatus(cls, text) { var s = $("status"); s.className = "status " + cls; s.textContent = text; }
   function restStatus() {
     if (page.busy) return;
-    if (dirty()) setStatus("dirty", "unsaved changes");
+    if (dirty()) setStatus("dirty", "unsaved changes" + (state().flag !== JSON.parse(page.held).flag ? " (flag)" : ""));
     else setStatus(page.restCls, page.restText);
   }
   function sync() {
@@ -401,6 +401,8 @@
       if (page !== me) return;
       me.readyAt = performance.now();
       paintRecord(enterAt);
+      // Says when Enter is taken (tests wait for it rather than for a time).
+      setTimeout(function () { main.dataset.ready = "1"; }, Math.max(0, me.shownAt + GUARD_MS - performance.now()));
     });
     // Shown: tell the server (it starts the work time and holds the lease), then prefetch.
     var shown = fetch(page.url + "/lease", { method: "POST", credentials: "same-origin" }).catch(function () {});

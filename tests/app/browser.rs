@@ -128,18 +128,22 @@ impl Driver {
     }
 }
 
-/// The page's state as the test reads it.
+/// The page's state as the test reads it. `ready` is `guarded` while a step page does not take
+/// Enter yet (until its images are painted and 250 ms have passed, issue 15), so a test presses
+/// Enter when a person's Enter would be taken.
 async fn state(c: &Client) -> Value {
     let v = c
         .execute(
             "var s = document.getElementById('status'); \
+             var ptpReady = function () { var m = document.getElementById('step'); \
+               return m && !m.dataset.ready ? 'guarded' : document.readyState; }; \
              return { path: location.pathname, \
                bad: Array.prototype.map.call(document.querySelectorAll('.card.bad'), function (e) { return e.dataset.letter; }), \
                checked: Array.prototype.map.call(document.querySelectorAll('input[name=bad]:checked'), function (e) { return e.value; }), \
                status: s ? s.textContent : null, \
                history: Array.prototype.map.call(document.querySelectorAll('.history-row'), function (e) { return e.textContent.replace(/\\s+/g, ' ').trim(); }), \
                nothing: !!document.getElementById('nothing-left'), \
-               ready: document.readyState };",
+               ready: ptpReady() };",
             vec![],
         )
         .await;
@@ -225,7 +229,7 @@ async fn label_by_keyboard_blind_second_annotator_and_no_third() {
     .await;
     let first = step_of(&s["path"]);
     assert_eq!(s["bad"], json!([]));
-    assert_eq!(s["status"], "not saved yet");
+    assert_eq!(s["status"], "not labelled yet");
 
     // Keyboard only: A and C bad, then B on and off again.
     press(&ana, &['a', 'c', 'b', 'b']).await;
@@ -330,8 +334,8 @@ async fn label_by_keyboard_blind_second_annotator_and_no_third() {
     })
     .await;
     let ben_second = step_of(&s["path"]);
-    // F flags the step (a reason is proposed and can be edited); Enter saves it.
-    press(&ben, &['f']).await;
+    // `!` flags the step (a reason is proposed and can be edited); Enter saves it.
+    press(&ben, &['!']).await;
     wait_for(&ben, "the flag field", |s| {
         s["status"].as_str().is_some_and(|t| t.contains("flag"))
     })

@@ -12,9 +12,11 @@ use std::net::SocketAddr;
 
 async fn page(c: &Client) -> Value {
     c.execute(
-        "var s = document.getElementById('status'); var q = document.getElementById('question'); \
+        "var s = document.getElementById('status'); \
+             var ptpReady = function () { var m = document.getElementById('step'); \
+               return m && !m.dataset.ready ? 'guarded' : document.readyState; }; var q = document.getElementById('question'); \
          var f = document.getElementById('flags'); \
-         return { path: location.pathname, ready: document.readyState, title: document.title, \
+         return { path: location.pathname, ready: ptpReady(), title: document.title, \
            status: s ? s.textContent : null, question: q ? q.textContent : null, \
            flags: f ? f.textContent : null, injected: !!document.getElementById('pwn') };",
         vec![],
