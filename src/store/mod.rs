@@ -28,6 +28,7 @@ pub mod dataset;
 mod engine;
 pub mod import;
 pub mod labels_csv;
+pub mod notes;
 pub mod queue;
 #[doc(hidden)]
 pub mod raw;

@@ -13,6 +13,7 @@ use super::{AppState, truthy};
 use crate::calib::policy::Label;
 use crate::store::Account;
 use crate::store::adjudication::{self, Decision, MAX_NOTE_CHARS, QueueItem, StepView};
+use crate::store::notes::AnnotatorNote;
 use askama::Template;
 use askama_web::WebTemplate;
 use axum::extract::{Path, Query, State};
@@ -65,6 +66,8 @@ pub struct FrontierCard {
     pub image_url: String,
     /// Each annotator's label, aligned with the step's annotators: `bad`, `not bad` or `–`.
     pub labels: Vec<(String, &'static str)>,
+    /// Whether each of those annotators marked their label unsure (same order).
+    pub unsure: Vec<bool>,
     /// Annotators disagree.
     pub disputed: bool,
     /// Current decision (`bad` / `not_bad`).
@@ -87,6 +90,8 @@ struct StepPage {
     next: Option<i64>,
     saved: Option<usize>,
     max_note: usize,
+    notes: Vec<AnnotatorNote>,
+    has_notes: bool,
 }
 
 fn label_text(l: Option<Label>) -> &'static str {
@@ -131,6 +136,12 @@ async fn adjudicate_page(
 ) -> Result<Response, PageError> {
     let user = user.into_account();
     let view = view_of(&state, step_id).await?;
+    let notes = state.store().step_notes(step_id).await?;
+    let unsure_of = |name: &str, letter: &str| {
+        notes
+            .iter()
+            .any(|n| n.name == name && n.unsure.iter().any(|l| l == letter))
+    };
     let cards: Vec<FrontierCard> = view
         .frontiers
         .iter()
@@ -143,6 +154,11 @@ async fn adjudicate_page(
                 .iter()
                 .zip(&f.labels)
                 .map(|(n, l)| (n.clone(), label_text(*l)))
+                .collect(),
+            unsure: view
+                .annotators
+                .iter()
+                .map(|n| unsure_of(n, &f.letter))
                 .collect(),
             disputed: f.disputed,
             decision: f.decision.as_ref().map(|d| d.label.as_str()),
@@ -178,6 +194,8 @@ async fn adjudicate_page(
             next,
             saved: q.saved,
             max_note: MAX_NOTE_CHARS,
+            has_notes: notes.iter().any(AnnotatorNote::any),
+            notes,
         },
     )
         .into_response())

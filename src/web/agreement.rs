@@ -14,7 +14,9 @@ use super::error::{AppError, PageError};
 use crate::calib::agreement::{
     Agreement, AgreementOptions, Confusion, Disagreement, Figures, agreement, disagreements,
 };
+use crate::calib::drift;
 use crate::store::Account;
+use crate::store::notes::AnnotatorExtras;
 use askama::Template;
 use askama_web::WebTemplate;
 use axum::Router;
@@ -146,6 +148,23 @@ struct AgreementPage {
     disagreements: Vec<Disagreement>,
     total_disagreements: usize,
     undecided: usize,
+    extras: Vec<AnnotatorExtras>,
+    drift: Vec<DriftView>,
+    block: usize,
+}
+
+/// A row of "agreement over time".
+pub struct DriftView {
+    /// The annotator.
+    pub annotator: String,
+    /// `1–200`: positions among their finished steps.
+    pub steps: String,
+    /// Shared items.
+    pub items: u64,
+    /// Percent agreement.
+    pub percent: Figure,
+    /// Width of the bar (0–100).
+    pub bar: u32,
 }
 
 impl AgreementPage {
@@ -169,12 +188,25 @@ async fn agreement_page(
 ) -> Result<Response, PageError> {
     let user = user.into_account();
     let steps = state.store().load_dataset().await?;
-    let (report, disagreements) = tokio::task::spawn_blocking(move || {
+    let extras = state.store().annotator_extras().await?;
+    let order = state.store().work_order().await?;
+    let (report, disagreements, drift) = tokio::task::spawn_blocking(move || {
         let report = agreement(&steps, &AgreementOptions::default());
-        (report, disagreements(&steps))
+        let drift = drift::drift(&steps, &order, drift::BLOCK);
+        (report, disagreements(&steps), drift)
     })
     .await
     .map_err(join_error)?;
+    let drift = drift
+        .into_iter()
+        .map(|d| DriftView {
+            steps: format!("{}–{}", d.from, d.to),
+            items: d.items,
+            bar: d.agreement.map_or(0, |a| (a * 100.0).round() as u32),
+            percent: percent(d.agreement),
+            annotator: d.annotator,
+        })
+        .collect();
     let pairs = report
         .pairs
         .iter()
@@ -206,6 +238,9 @@ async fn agreement_page(
         disagreements,
         total_disagreements,
         undecided,
+        extras,
+        drift,
+        block: drift::BLOCK,
         report,
         user,
     }

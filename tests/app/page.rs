@@ -501,3 +501,92 @@ async fn the_agents_choice_never_reaches_an_annotator_with_hints_on_the_page() {
         assert_eq!(save().await, saved, "the save's answer, chosen = {pick:?}");
     }
 }
+
+#[tokio::test]
+async fn adjudicators_see_unsure_notes_and_late_edits_and_the_agreement_page_counts_them() {
+    let app = app_with(8, 2, None).await;
+    let ana = app.user("ana", Role::Annotator).await;
+    let ben = app.user("ben", Role::Annotator).await;
+    let judge = app.user("judy", Role::Adjudicator).await;
+    let s1 = app.next(&ana).await.unwrap();
+    post_step(
+        &app,
+        &ana,
+        s1,
+        "bad=A&unsure=B&step_unsure=1&note=%3Cb%3Edark%3C%2Fb%3E+room&then=next",
+    )
+    .await;
+    // Ana is shown her next step, then changes s1: a late edit.
+    let s2 = app.next(&ana).await.unwrap();
+    assert_ne!(s2, s1);
+    let (_, v) = post_step(
+        &app,
+        &ana,
+        s1,
+        "bad=A&bad=C&unsure=B&step_unsure=1&note=%3Cb%3Edark%3C%2Fb%3E+room&then=stay",
+    )
+    .await;
+    assert_eq!(v["after_later"], true);
+    assert_eq!(app.next(&ben).await, Some(s1));
+    app.put(&ben, s1, &["A"], None).await;
+    let (st, html) = app.page(&format!("/adjudicate/steps/{s1}"), &judge).await;
+    assert_eq!(st, StatusCode::OK);
+    let notes = &html[html.find("id=\"annotator-notes\"").expect("the notes")..];
+    let notes = &notes[..notes.find("</ul>").unwrap()];
+    assert!(notes.contains("data-annotator=\"ana\""));
+    assert!(
+        !notes.contains("data-annotator=\"ben\""),
+        "ben has nothing to show"
+    );
+    for want in [
+        "unsure about the step",
+        "unsure about B",
+        "&lt;b&gt;dark&lt;/b&gt; room",
+        "changed this step after seeing a later step of the episode",
+    ] {
+        assert!(
+            notes.contains(want)
+                || notes.contains(&want.replace("&lt;", "&#60;").replace("&gt;", "&#62;")),
+            "adjudication view lacks {want:?}: {notes}"
+        );
+    }
+    assert!(!notes.contains("<b>dark"), "a note is text");
+    // Ana's unsure B, under her name in B's card.
+    let b = html.find("id=\"frontier-B\"").unwrap();
+    let c = html.find("id=\"frontier-C\"").unwrap();
+    assert_eq!(html[b..c].matches("unsure-mark").count(), 1);
+    assert_eq!(html[c..].matches("unsure-mark").count(), 0);
+    // The agreement page counts them per annotator and shows agreement over time.
+    let (st, html) = app.page("/agreement", &judge).await;
+    assert_eq!(st, StatusCode::OK);
+    let row = |name: &str| {
+        let i = html
+            .find(&format!(
+                "<tr data-annotator=\"{name}\"><td>{name}</td><td class=\"unsure-labels\">"
+            ))
+            .unwrap();
+        html[i..i + html[i..].find("</tr>").unwrap()].to_string()
+    };
+    let ana_row = row("ana");
+    for (class, n) in [
+        ("unsure-labels", 1),
+        ("unsure-steps", 1),
+        ("notes", 1),
+        ("late-steps", 1),
+        ("skipped", 0),
+    ] {
+        assert!(
+            ana_row.contains(&format!("class=\"{class}\">{n}<")),
+            "{class} {n}: {ana_row}"
+        );
+    }
+    assert!(row("ben").contains("class=\"late-steps\">0<"));
+    let drift = &html[html.find("id=\"drift\"").unwrap()..];
+    // Ana and ben share s1's 3 frontiers: A (bad) and B (not bad) agree, C does not.
+    assert!(
+        drift.contains(
+            "<td>ana</td><td>1–1</td><td>3</td><td data-value=\"0.6666666666666666\">66.7 %</td>"
+        ),
+        "{drift}"
+    );
+}
