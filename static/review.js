@@ -82,6 +82,9 @@
     }
     policy.addEventListener("change", function () {
       if (exportPolicy) exportPolicy.value = policy.value;
+      // The live ECDF follows the policy.
+      var svg = document.getElementById("ecdf-svg");
+      if (svg) svg.src = "/calibration/ecdf.svg?policy=" + encodeURIComponent(policy.value);
       refresh();
     });
     target.addEventListener("input", refresh);

@@ -40,6 +40,116 @@ pub fn router() -> Router<AppState> {
         .route("/calibration", get(calibration_page))
         .route("/calibration/precision", get(precision_json))
         .route("/calibration/export", post(export_post))
+        .route("/calibration/ecdf.svg", get(ecdf_svg))
+        .route("/calibration/export.tar", get(export_tar))
+}
+
+/// Builds the export of the store under `policy` in memory (nothing written), off the async
+/// workers: the same files `ptp-calib export` writes.
+async fn build_export(
+    state: &AppState,
+    policy: Policy,
+    by_category: bool,
+) -> Result<export::Export, AppError> {
+    let steps = state.store().load_dataset().await?;
+    tokio::task::spawn_blocking(move || {
+        export::build(
+            &steps,
+            policy,
+            by_category,
+            &crate::provenance::now_rfc3339(),
+            &crate::provenance::tool_name(),
+        )
+    })
+    .await
+    .map_err(super::agreement::join_error)?
+    .map_err(AppError::from)
+}
+
+/// `GET /calibration/ecdf.svg?policy=P`: the live pool's ECDF with its 95 % DKW band, the
+/// export's `ecdf.svg` drawn from the store as it is now.
+async fn ecdf_svg(
+    State(state): State<AppState>,
+    _: Admin<Page>,
+    Query(q): Query<PrecisionQuery>,
+) -> Result<Response, AppError> {
+    let policy = parse_policy(q.policy.as_deref())?;
+    let export = build_export(&state, policy, false).await?;
+    let svg = export
+        .files
+        .into_iter()
+        .find(|(n, _)| n == "ecdf.svg")
+        .map(|(_, b)| b)
+        .ok_or_else(|| AppError::Internal(anyhow::anyhow!("the export has no ecdf.svg")))?;
+    Ok((
+        [
+            (header::CONTENT_TYPE, "image/svg+xml"),
+            (header::CACHE_CONTROL, "no-store"),
+        ],
+        svg,
+    )
+        .into_response())
+}
+
+#[derive(Deserialize)]
+struct TarQuery {
+    name: Option<String>,
+    policy: Option<String>,
+    by_category: Option<String>,
+}
+
+/// `GET /calibration/export.tar?name=N&policy=P[&by_category=1]`: the export as one archive,
+/// its files in a folder `N/`, built in memory (nothing is written on the server).
+async fn export_tar(
+    State(state): State<AppState>,
+    _: Admin<Page>,
+    Query(q): Query<TarQuery>,
+) -> Result<Response, PageError> {
+    let policy = parse_policy(q.policy.as_deref())?;
+    let name = q
+        .name
+        .map(|n| n.trim().to_string())
+        .filter(|n| !n.is_empty())
+        .unwrap_or_else(|| default_name(policy));
+    if !valid_export_name(&name) {
+        return Err(AppError::Unprocessable {
+            field: "name".into(),
+            message: format!(
+                "export name {name:?}: use 1-{MAX_EXPORT_NAME} letters, digits, '.', '_' or '-' \
+                 (not starting with '.')"
+            ),
+        }
+        .into());
+    }
+    let export = build_export(&state, policy, truthy(&q.by_category)).await?;
+    let tar = tar_of(&name, &export.files).map_err(|e| AppError::Internal(e.into()))?;
+    Ok((
+        [
+            (header::CONTENT_TYPE, "application/x-tar".to_string()),
+            (
+                header::CONTENT_DISPOSITION,
+                format!("attachment; filename=\"{name}.tar\""),
+            ),
+            (header::CACHE_CONTROL, "no-store".to_string()),
+        ],
+        tar,
+    )
+        .into_response())
+}
+
+/// A ustar archive of `files` under the folder `name/` (mode 0644, the current time).
+pub fn tar_of(name: &str, files: &[(String, Vec<u8>)]) -> std::io::Result<Vec<u8>> {
+    let mut b = tar::Builder::new(Vec::new());
+    let mtime = u64::try_from(crate::provenance::now_ms() / 1000).unwrap_or(0);
+    for (file, bytes) in files {
+        let mut h = tar::Header::new_ustar();
+        h.set_size(bytes.len() as u64);
+        h.set_mode(0o644);
+        h.set_mtime(mtime);
+        h.set_entry_type(tar::EntryType::Regular);
+        b.append_data(&mut h, format!("{name}/{file}"), bytes.as_slice())?;
+    }
+    b.into_inner()
 }
 
 impl From<ExportError> for AppError {

@@ -590,3 +590,134 @@ async fn adjudicators_see_unsure_notes_and_late_edits_and_the_agreement_page_cou
         "{drift}"
     );
 }
+
+#[tokio::test]
+async fn the_calibration_page_draws_the_live_ecdf_and_downloads_the_export_as_one_archive() {
+    let t = crate::helpers::fresh_data().await;
+    ptp_calib::store::synth::generate(
+        &t.data,
+        &ptp_calib::store::synth::SynthSpec {
+            steps: 40,
+            frontiers_per_step: 4,
+            ..Default::default()
+        },
+    )
+    .await
+    .unwrap();
+    let router = ptp_calib::web::router(ptp_calib::web::AppState::new(t.store.clone(), 2, None));
+    let app = App { t, router };
+    let admin = app.user("root", Role::Admin).await;
+    let ana = app.user("ann", Role::Annotator).await;
+    let (s, html) = app.page("/calibration?policy=either", &admin).await;
+    assert_eq!(s, StatusCode::OK);
+    assert!(
+        html.contains("src=\"/calibration/ecdf.svg?policy=either\""),
+        "{html}"
+    );
+    assert!(html.contains("formaction=\"/calibration/export.tar\""));
+    let steps = app.t.store.load_dataset().await.unwrap();
+    let want = ptp_calib::export::build(
+        &steps,
+        ptp_calib::calib::policy::Policy::Either,
+        false,
+        "2026-01-01T00:00:00Z",
+        "test",
+    )
+    .unwrap();
+    let file = |name: &str| {
+        want.files
+            .iter()
+            .find(|(n, _)| n == name)
+            .unwrap()
+            .1
+            .clone()
+    };
+    let req = |path: &str, cookie: &str| {
+        axum::http::Request::get(path)
+            .header("cookie", cookie)
+            .body(axum::body::Body::empty())
+            .unwrap()
+    };
+    let r = app
+        .router
+        .clone()
+        .oneshot_into(req("/calibration/ecdf.svg?policy=either", &admin.cookie))
+        .await;
+    assert_eq!(r.0, StatusCode::OK);
+    assert_eq!(r.1["content-type"], "image/svg+xml");
+    assert_eq!(r.2, file("ecdf.svg"), "the export's SVG, with its DKW band");
+    assert!(String::from_utf8_lossy(&r.2).contains("DKW"));
+    // The archive: every file of the export under the chosen name.
+    let r = app
+        .router
+        .clone()
+        .oneshot_into(req(
+            "/calibration/export.tar?name=lab-1&policy=either&target=0.02",
+            &admin.cookie,
+        ))
+        .await;
+    assert_eq!(r.0, StatusCode::OK);
+    assert_eq!(
+        r.1["content-disposition"],
+        "attachment; filename=\"lab-1.tar\""
+    );
+    let mut archive = tar::Archive::new(std::io::Cursor::new(r.2));
+    let mut got = Vec::new();
+    for e in archive.entries().unwrap() {
+        let mut e = e.unwrap();
+        let path = e.path().unwrap().display().to_string();
+        let mut bytes = Vec::new();
+        std::io::Read::read_to_end(&mut e, &mut bytes).unwrap();
+        got.push((path, bytes));
+    }
+    let names: Vec<&str> = got.iter().map(|(n, _)| n.as_str()).collect();
+    assert_eq!(
+        names,
+        [
+            "lab-1/pool.csv",
+            "lab-1/ecdf.json",
+            "lab-1/excluded.csv",
+            "lab-1/ecdf.svg",
+            "lab-1/manifest.json"
+        ]
+    );
+    assert_eq!(got[0].1, file("pool.csv"));
+    let scores = |b: &[u8]| serde_json::from_slice::<Value>(b).unwrap()["scores"].clone();
+    assert_eq!(scores(&got[1].1), scores(&file("ecdf.json")));
+    // Admins only; a bad name is refused with the field.
+    let r = app
+        .router
+        .clone()
+        .oneshot_into(req("/calibration/export.tar", &ana.cookie))
+        .await;
+    assert_eq!(r.0, StatusCode::FORBIDDEN);
+    let r = app
+        .router
+        .clone()
+        .oneshot_into(req("/calibration/export.tar?name=..%2Fx", &admin.cookie))
+        .await;
+    assert_eq!(r.0, StatusCode::UNPROCESSABLE_ENTITY);
+}
+
+/// `oneshot` answering status, headers and body bytes.
+trait OneshotInto {
+    async fn oneshot_into(
+        self,
+        req: axum::http::Request<axum::body::Body>,
+    ) -> (StatusCode, axum::http::HeaderMap, Vec<u8>);
+}
+
+impl OneshotInto for axum::Router {
+    async fn oneshot_into(
+        self,
+        req: axum::http::Request<axum::body::Body>,
+    ) -> (StatusCode, axum::http::HeaderMap, Vec<u8>) {
+        use tower::ServiceExt;
+        let r = self.oneshot(req).await.unwrap();
+        let (s, h) = (r.status(), r.headers().clone());
+        let b = axum::body::to_bytes(r.into_body(), usize::MAX)
+            .await
+            .unwrap();
+        (s, h, b.to_vec())
+    }
+}
