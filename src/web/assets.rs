@@ -14,6 +14,7 @@ const CSS: &str = include_str!("../../static/app.css");
 const JS: &str = include_str!("../../static/app.js");
 const REVIEW_CSS: &str = include_str!("../../static/review.css");
 const REVIEW_JS: &str = include_str!("../../static/review.js");
+const FAVICON: &[u8] = include_bytes!("../../static/favicon.ico");
 
 /// Routes of this area.
 pub fn router() -> Router<AppState> {
@@ -35,6 +36,19 @@ pub fn router() -> Router<AppState> {
         .route(
             "/static/review.js",
             get(|| async { static_file(REVIEW_JS, "text/javascript; charset=utf-8") }),
+        )
+        // Asked for by every browser on every page, signed in or not.
+        .route(
+            "/favicon.ico",
+            get(|| async {
+                (
+                    [
+                        (header::CONTENT_TYPE, "image/x-icon"),
+                        (header::CACHE_CONTROL, "public, max-age=86400"),
+                    ],
+                    FAVICON,
+                )
+            }),
         )
 }
 

@@ -721,3 +721,26 @@ impl OneshotInto for axum::Router {
         (s, h, b.to_vec())
     }
 }
+
+#[tokio::test]
+async fn every_page_has_a_favicon_that_is_served_to_anyone() {
+    let app = app_with(1, 2, None).await;
+    let (s, h, body) = app
+        .send(
+            axum::http::Request::get("/favicon.ico")
+                .body(axum::body::Body::empty())
+                .unwrap(),
+        )
+        .await;
+    assert_eq!(s, StatusCode::OK, "no login needed");
+    assert_eq!(h["content-type"], "image/x-icon");
+    assert!(body.as_bytes().starts_with(&[0, 0, 1, 0]), "an ICO file");
+    let (_, _, login) = app
+        .send(
+            axum::http::Request::get("/login")
+                .body(axum::body::Body::empty())
+                .unwrap(),
+        )
+        .await;
+    assert!(login.contains("<link rel=\"icon\" href=\"/favicon.ico\""));
+}
