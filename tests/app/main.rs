@@ -3,6 +3,7 @@
 mod agreement;
 mod browser;
 mod browser_offline;
+mod browser_page;
 mod concurrency;
 mod demo;
 mod eval;
