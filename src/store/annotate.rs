@@ -768,7 +768,7 @@ fn my_history(c: &Connection, step_id: i64, annotator: i64) -> rusqlite::Result<
         })?
         .collect::<rusqlite::Result<Vec<_>>>()?;
     rows.extend(notes);
-    rows.sort_by(|a, b| (b.0, b.1).cmp(&(a.0, a.1)));
+    rows.sort_by_key(|r| std::cmp::Reverse((r.0, r.1)));
     Ok(rows.into_iter().map(|(_, _, r)| r).collect())
 }
 
