@@ -18,6 +18,7 @@
   var page = null; // the step on screen
   var prefetched = null; // {from, id, url, promise, main, title, at}
   var heartbeat = null;
+  var decoded = {}; // image URLs the page has decoded already (the prefetch's)
 
   function $(id) { return document.getElementById(id); }
   function all(sel, root) { return Array.prototype.slice.call((root || document).querySelectorAll(sel)); }
@@ -85,6 +86,7 @@
         });
         if (r.ok) {
           answer = await r.json();
+          page.savedAt = performance.timeOrigin + performance.now();
           page.held = key(s);
           delay = 400;
           continue;
@@ -149,7 +151,7 @@
       await Promise.all(j.urls.map(function (u) {
         var i = new Image();
         i.src = u;
-        return i.decode().catch(function () {});
+        return i.decode().then(function () { decoded[u] = true; }, function () {});
       }));
       var h = await fetch(j.url, { credentials: "same-origin" });
       if (!h.ok) return;
@@ -157,7 +159,16 @@
       var main = doc.getElementById("step");
       if (!main || main.dataset.step !== p.id) return;
       p.title = doc.title;
-      p.main = document.adoptNode(main);
+      main = document.adoptNode(main);
+      // The page's own pictures, decoded now (hidden: the page is not in the document), so
+      // the swap has nothing left to decode.
+      await Promise.all(all("img", main).map(function (img) {
+        var twin = new Image();
+        Array.prototype.forEach.call(img.attributes, function (a) { twin.setAttribute(a.name, a.value); });
+        img.replaceWith(twin);
+        return twin.decode().catch(function () {});
+      }));
+      p.main = main;
     })().catch(function () {});
     return p;
   }
@@ -176,7 +187,7 @@
     $("step").replaceWith(p.main);
     document.title = p.title;
     history.pushState({ step: p.id }, "", p.url);
-    window.scrollTo(0, 0);
+    if (window.scrollY) window.scrollTo(0, 0);
     init({ msg: msg, from: from, answer: answer });
   }
 
@@ -340,11 +351,15 @@
     });
   }
 
-  function paintRecord(enterAt) {
+  // Enter → painted, for `cargo bench --bench page`: the keydown's time, when the save was
+  // answered, when the new step was in the document, when it was painted.
+  function paintRecord(enterAt, savedAt, swappedAt, decodedAt) {
     if (!enterAt) return;
     try {
       var list = JSON.parse(sessionStorage.getItem("ptp.paints") || "[]");
-      list.push({ step: page.id, enter: enterAt, painted: performance.timeOrigin + performance.now() });
+      list.push({ step: page.id, enter: enterAt, saved: savedAt || null, swapped: swappedAt || null,
+        decoded: decodedAt,
+        painted: performance.timeOrigin + performance.now() });
       sessionStorage.setItem("ptp.paints", JSON.stringify(list.slice(-500)));
     } catch (e) { /* storage off */ }
   }
@@ -392,15 +407,24 @@
     rememberGuidelines();
     var me = page;
     var enterAt = null;
+    var savedAt = carry ? carry.from.savedAt : null;
+    var swappedAt = carry ? performance.timeOrigin + performance.now() : null;
     try { enterAt = carry ? carry.from.enterAt : Number(sessionStorage.getItem("ptp.enterAt")) || null; sessionStorage.removeItem("ptp.enterAt"); } catch (e) { /* storage off */ }
     // Ready for Enter once every image of the step is decoded and painted (two frames).
-    var pics = all("img", main).map(function (i) { return i.decode().catch(function () {}); });
+    var pics = all("img", main).map(function (i) {
+      return i.complete && i.naturalWidth ? null : i.decode().catch(function () {});
+    });
     var grid = main.querySelector("svg image");
-    if (grid) { var gi = new Image(); gi.src = grid.getAttribute("href"); pics.push(gi.decode().catch(function () {})); }
-    Promise.all(pics).then(function () { return frames(2); }).then(function () {
+    if (grid && !decoded[grid.getAttribute("href")]) {
+      var gi = new Image();
+      gi.src = grid.getAttribute("href");
+      pics.push(gi.decode().catch(function () {}));
+    }
+    var decodedAt = null;
+    Promise.all(pics).then(function () { decodedAt = performance.timeOrigin + performance.now(); return frames(2); }).then(function () {
       if (page !== me) return;
       me.readyAt = performance.now();
-      paintRecord(enterAt);
+      paintRecord(enterAt, savedAt, swappedAt, decodedAt);
       // Says when Enter is taken (tests wait for it rather than for a time).
       setTimeout(function () { main.dataset.ready = "1"; }, Math.max(0, me.shownAt + GUARD_MS - performance.now()));
     });

@@ -28,6 +28,7 @@ pub fn router() -> Router<AppState> {
         .route("/steps/{step_id}", get(step_page).post(save))
         .route("/steps/{step_id}/lease", post(heartbeat))
         .route("/steps/{step_id}/prefetch", get(prefetch))
+        .route("/grids/{sha}", get(map::grid_png))
         .route("/mine", get(mine))
 }
 
@@ -354,7 +355,7 @@ async fn prefetch(
             .await?;
         if let Some(view) = view {
             match (&view.grid, &view.map_sha256) {
-                (Some(g), _) => urls.push(format!("/images/{}", g.sha256)),
+                (Some(g), _) => urls.push(format!("/grids/{}", g.sha256)),
                 (None, Some(m)) => urls.push(format!("/images/{m}")),
                 (None, None) => {}
             }

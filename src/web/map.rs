@@ -7,7 +7,9 @@
 //! least 24 px wide from a 360 px wide map upwards.
 //!
 //! The explored area is read from the grid's PNG once per grid (content-addressed, so the
-//! answer never changes) and kept in a small in-process cache.
+//! answer never changes) and kept in a small in-process cache. The grid is served coloured
+//! (`/grids/{sha}`: free, occupied and unknown in the map's palette, still one pixel per cell),
+//! so the browser only scales it: an SVG colour filter would be redrawn on every paint.
 
 use crate::calib::grid::Cell;
 use crate::store::annotate::{FrontierView, GridView};
@@ -88,6 +90,55 @@ pub async fn explored_cached(sha256: &str, path: std::path::PathBuf) -> Option<E
         c.insert(sha256.to_string(), e);
     }
     e
+}
+
+/// The palette: free, occupied, unknown (as on the rendered map and the legend).
+const FREE: [u8; 3] = [246, 243, 233];
+const OCCUPIED: [u8; 3] = [51, 61, 78];
+const UNKNOWN: [u8; 3] = [184, 190, 201];
+
+/// A grid PNG (8-bit grey, one pixel per cell) in the map's colours, one pixel per cell.
+pub fn coloured(png: &[u8]) -> Option<Vec<u8>> {
+    let grid = crate::images::grid_from_png(png, 1.0).ok()?;
+    let mut img = image::RgbImage::new(grid.cols() as u32, grid.rows() as u32);
+    for (px, c) in img.pixels_mut().zip(grid.cells()) {
+        *px = image::Rgb(match c {
+            Cell::Free => FREE,
+            Cell::Occupied => OCCUPIED,
+            Cell::Unknown => UNKNOWN,
+        });
+    }
+    Some(crate::images::png_rgb(&img))
+}
+
+/// `GET /grids/{sha}`: the occupancy grid stored under `sha`, coloured ([`coloured`]); 404 for
+/// any other image.
+pub async fn grid_png(
+    axum::extract::State(state): axum::extract::State<super::AppState>,
+    _: super::auth::AnyUser,
+    axum::extract::Path(sha): axum::extract::Path<String>,
+) -> Result<axum::response::Response, super::AppError> {
+    use axum::response::IntoResponse;
+    if !super::assets::valid_sha(&sha) || state.store().image_mime(&sha).await?.is_none() {
+        return Err(super::AppError::NotFound);
+    }
+    let path = state.data().image_path(&sha);
+    let png = tokio::task::spawn_blocking(move || coloured(&std::fs::read(path).ok()?))
+        .await
+        .map_err(|e| super::AppError::Internal(e.into()))?
+        .ok_or(super::AppError::NotFound)?;
+    Ok((
+        [
+            (axum::http::header::CONTENT_TYPE, "image/png"),
+            // Content-addressed: the grid behind a hash never changes.
+            (
+                axum::http::header::CACHE_CONTROL,
+                "private, max-age=31536000, immutable",
+            ),
+        ],
+        png,
+    )
+        .into_response())
 }
 
 /// A frontier's badge on the map.
@@ -307,7 +358,7 @@ pub fn layout(grid: &GridView, frontiers: &[FrontierView], explored: Option<Exte
     let label = format!("{} m", fmt(metres));
     MapView {
         view_box: format!("{} {} {} {}", fmt(x0), fmt(y0), fmt(w), fmt(h)),
-        grid_url: format!("/images/{}", grid.sha256),
+        grid_url: format!("/grids/{}", grid.sha256),
         cols,
         rows,
         trajectory: grid
@@ -346,6 +397,16 @@ mod tests {
             cell,
             seen: Continuity::default(),
         }
+    }
+
+    #[test]
+    fn the_grid_in_the_map_palette() {
+        let g = crate::calib::grid::Grid::from_rows(&[".#?"], 0.1).unwrap();
+        let png = coloured(&crate::images::grid_to_png(&g)).unwrap();
+        let img = image::load_from_memory(&png).unwrap().to_rgb8();
+        let px: Vec<[u8; 3]> = img.pixels().map(|p| p.0).collect();
+        assert_eq!(px, [FREE, OCCUPIED, UNKNOWN]);
+        assert_eq!(coloured(b"not a png"), None);
     }
 
     #[test]

@@ -89,6 +89,16 @@ impl Driver {
 
     /// A new browser session; `javascript: false` turns page scripts off (content setting).
     pub(crate) async fn session_with(&self, name: &str, javascript: bool) -> Client {
+        self.session_full(name, javascript, None).await
+    }
+
+    /// A new browser session whose viewport is `width` × `height` CSS pixels (a phone's when
+    /// narrow: device metrics emulated).
+    pub(crate) async fn session_sized(&self, name: &str, width: u32, height: u32) -> Client {
+        self.session_full(name, true, Some((width, height))).await
+    }
+
+    async fn session_full(&self, name: &str, javascript: bool, size: Option<(u32, u32)>) -> Client {
         let profile = self._profiles.path().join(name);
         std::fs::create_dir_all(&profile).unwrap();
         let mut caps = serde_json::Map::new();
@@ -108,6 +118,10 @@ impl Driver {
                 }
             }),
         );
+        if let Some((width, height)) = size {
+            caps["goog:chromeOptions"]["mobileEmulation"] =
+                json!({"deviceMetrics": {"width": width, "height": height, "pixelRatio": 1.0}});
+        }
         let start = Instant::now();
         loop {
             let connector = hyper_util::client::legacy::connect::HttpConnector::new();

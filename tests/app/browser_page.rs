@@ -198,9 +198,16 @@ async fn the_letter_f_toggles_frontier_f_and_commands_are_not_letters() {
     let (c, _, first, server) = start(&driver, &t.store, "ana").await;
     assert_eq!(first["checked"], json!([]));
     press(&c, &['f']).await;
-    wait(&c, "F marked bad", |s| s["checked"] == json!(["F"])).await;
+    wait(&c, "F marked bad", |s| {
+        s["checked"] == json!(["F"]) && s["status"] == "unsaved changes"
+    })
+    .await;
+    // Toggled back to what is saved: no unsaved changes.
     press(&c, &['f']).await;
-    wait(&c, "F unmarked", |s| s["checked"] == json!([])).await;
+    wait(&c, "F unmarked", |s| {
+        s["checked"] == json!([]) && s["status"] == "not labelled yet"
+    })
+    .await;
     // Shift+letter: unsure about that frontier; `?` folds the guidelines, remembered.
     keys(
         &c,
@@ -542,5 +549,73 @@ async fn the_client_side_swap_keeps_back_and_reload_right() {
         tokio::time::sleep(Duration::from_millis(50)).await;
     }
     c.close().await.ok();
+    server.abort();
+}
+
+/// What the page measures at a size: card widths, the smallest map badge, whether the question
+/// stays at the top after scrolling, the page's height.
+async fn layout(c: &Client) -> Value {
+    c.execute(
+        "window.scrollTo(0, 400); \
+         var cards = Array.prototype.map.call(document.querySelectorAll('.card'), function (e) { return e.getBoundingClientRect().width; }); \
+         var badges = Array.prototype.map.call(document.querySelectorAll('.marker rect'), function (e) { var r = e.getBoundingClientRect(); return Math.min(r.width, r.height); }); \
+         var q = document.getElementById('question-bar').getBoundingClientRect(); \
+         var gutter = getComputedStyle(document.documentElement).scrollbarGutter; \
+         return { cards: cards, badge: Math.min.apply(null, badges), question_top: q.top, \
+           gutter: gutter, width: innerWidth, legend: !!document.getElementById('legend'), \
+           scale: document.getElementById('scale-bar').textContent.trim() };",
+        vec![],
+    )
+    .await
+    .unwrap()
+}
+
+#[cfg_attr(
+    ptp_no_browser,
+    ignore = "needs chromium and chromedriver (apt-get install chromium chromium-driver)"
+)]
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn cards_and_badges_are_large_and_the_question_stays_pinned_on_a_phone() {
+    let Some(driver) = driver() else { return };
+    let t = unlabelled_store(3, 6, 17).await;
+    with_maps(&t).await;
+    let app = web::router(AppState::new(t.store.clone(), 2, None));
+    let (base, server) = serve_loopback(app).await;
+    for (name, w, h) in [("desk", 1440, 900), ("phone", 390, 844)] {
+        let token = t.store.create_account(name, Role::Annotator).await.unwrap();
+        let c = driver.session_sized(name, w, h).await;
+        c.goto(&format!("{base}/login?token={token}"))
+            .await
+            .unwrap();
+        wait(&c, "the first step", |s| {
+            s["path"].as_str().is_some_and(|p| p.starts_with("/steps/")) && s["ready"] == "complete"
+        })
+        .await;
+        let l = layout(&c).await;
+        assert_eq!(l["width"], w, "{l}");
+        assert_eq!(l["gutter"], "stable", "scrollbar space reserved");
+        assert_eq!((&l["legend"], &l["scale"]), (&json!(true), &json!("1 m")));
+        let badge = l["badge"].as_f64().unwrap();
+        assert!(badge >= 24.0, "{name}: map badges {badge} px");
+        let cards: Vec<f64> = l["cards"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|v| v.as_f64().unwrap())
+            .collect();
+        assert_eq!(cards.len(), 6);
+        if name == "desk" {
+            assert!(
+                cards.iter().all(|w| *w >= 320.0),
+                "cards at 1440 px: {cards:?}"
+            );
+        } else {
+            assert!(
+                l["question_top"].as_f64().unwrap().abs() < 1.0,
+                "the question is pinned: {l}"
+            );
+        }
+        c.close().await.ok();
+    }
     server.abort();
 }

@@ -744,3 +744,44 @@ async fn every_page_has_a_favicon_that_is_served_to_anyone() {
         .await;
     assert!(login.contains("<link rel=\"icon\" href=\"/favicon.ico\""));
 }
+
+#[tokio::test]
+async fn my_progress_and_my_recent_steps_say_what_i_did() {
+    let app = app_with(3, 2, None).await;
+    let ana = app.user("ana", Role::Annotator).await;
+    let s1 = app.next(&ana).await.unwrap();
+    let (_, html) = app.page(&format!("/steps/{s1}"), &ana).await;
+    assert!(html.contains(
+        "<span id=\"my-done\">0</span> done · <span id=\"my-left\">3</span> left for you"
+    ));
+    assert!(
+        html.contains("step 1 of 3 in this episode"),
+        "synthetic episodes of 8 steps, 3 made"
+    );
+    app.put(&ana, s1, &[], Some("broken images")).await;
+    let s2 = app.next(&ana).await.unwrap();
+    post_step(&app, &ana, s2, "bad=A&bad=C&unsure=C&note=dim&then=next").await;
+    let s3 = app.next(&ana).await.unwrap();
+    let (_, html) = app.page(&format!("/steps/{s3}"), &ana).await;
+    assert!(html.contains(
+        "<span id=\"my-done\">2</span> done · <span id=\"my-left\">1</span> left for you"
+    ));
+    assert!(html.contains("step 3 of 3 in this episode"));
+    let (_, mine) = app.page("/mine", &ana).await;
+    let item = |s: i64| {
+        let i = mine.find(&format!("data-step=\"{s}\"")).unwrap();
+        mine[i..i + mine[i..].find("</li>").unwrap()].to_string()
+    };
+    let one = item(s1);
+    assert!(one.contains("Synthetic question"), "{one}");
+    assert!(one.contains("step 0 of episode synth-00000"));
+    assert!(
+        one.contains("flagged: broken images") && one.contains("no bad frontiers"),
+        "{one}"
+    );
+    let two = item(s2);
+    for want in ["bad: A, C", "unsure: C", "note: dim"] {
+        assert!(two.contains(want), "{want}: {two}");
+    }
+    assert!(!two.contains("flagged"));
+}

@@ -906,7 +906,7 @@ async fn prefetch_names_the_next_steps_images() {
         .await
         .unwrap();
     let map = grid
-        .map(|g| format!("/images/{g}"))
+        .map(|g| format!("/grids/{g}"))
         .or(v["map_url"].as_str().map(str::to_string));
     let mut want: Vec<String> = map.into_iter().collect();
     want.extend(
