@@ -112,14 +112,7 @@ async fn export_tar(
         .filter(|n| !n.is_empty())
         .unwrap_or_else(|| default_name(policy));
     if !valid_export_name(&name) {
-        return Err(AppError::Unprocessable {
-            field: "name".into(),
-            message: format!(
-                "export name {name:?}: use 1-{MAX_EXPORT_NAME} letters, digits, '.', '_' or '-' \
-                 (not starting with '.')"
-            ),
-        }
-        .into());
+        return Err(bad_name(&name).into());
     }
     let export = build_export(&state, policy, truthy(&q.by_category)).await?;
     let tar = tar_of(&name, &export.files).map_err(|e| AppError::Internal(e.into()))?;
@@ -232,6 +225,17 @@ pub fn valid_export_name(name: &str) -> bool {
             .all(|c| c.is_ascii_alphanumeric() || matches!(c, '.' | '_' | '-'))
 }
 
+/// The refusal of a name [`valid_export_name`] refuses.
+fn bad_name(name: &str) -> AppError {
+    AppError::Unprocessable {
+        field: "name".into(),
+        message: format!(
+            "export name {name:?}: use 1-{MAX_EXPORT_NAME} letters, digits, '.', '_' or '-' \
+             (not starting with '.')"
+        ),
+    }
+}
+
 fn default_name(policy: Policy) -> String {
     let stamp = crate::provenance::compact_utc(crate::provenance::now_ms());
     format!("{}-{stamp}", policy.as_str())
@@ -323,13 +327,7 @@ async fn export_post(
             .await
             .map_err(AppError::from)
     } else {
-        Err(AppError::Unprocessable {
-            field: "name".into(),
-            message: format!(
-                "export name {name:?}: use 1-{MAX_EXPORT_NAME} letters, digits, '.', '_' or '-' \
-                 (not starting with '.')"
-            ),
-        })
+        Err(bad_name(&name))
     };
     let mut page = CalibrationPage::new(&state, user, policy, target, dir.clone()).await?;
     page.by_category = by_category;
