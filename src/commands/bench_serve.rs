@@ -5,8 +5,8 @@
 //! would be used up by 32 annotators in a tenth of a second), then:
 //! 1. measures the step page's server time (the router called directly, no network) on that
 //!    store, three ways, each printed on its own line: a **cold** pass (2,000 pages never
-//!    served before, by an account with no labels: the first open of a page also reserves the
-//!    step), a **warm** pass (the same pages again), and an account **with history** (the same
+//!    served before, each handed out by the queue, by an account with no labels), a **warm**
+//!    pass (each of those pages a second time), and an account **with history** (the same
 //!    account after labelling 500 steps, opening 2,000 other pages never served before);
 //! 2. runs `clients` annotators for `seconds`, each looping `GET /api/next` → `GET /steps/{id}`
 //!    (the HTML page) → `PUT /api/steps/{id}/labels`, and prints p50/p99 latencies and PUTs/s;
@@ -90,9 +90,11 @@ pub async fn run(clients: u32, seconds: u64, steps: u32, enforce: bool) -> anyho
 
     // 1. Step page server time on the synthetic store: cold, warm, and with history.
     let (probe_id, probe_token, cookie) = annotator(&store, "probe").await?;
-    let samples = 2000usize;
-    let newest = store.newest_steps(2 * samples as i64).await?;
-    let (step_ids, fresh_ids) = newest.split_at(newest.len().min(samples));
+    // Pages as the queue hands them out (a step opened by id that the queue did not give is
+    // refused, issue 13): `next` leases a step, its page is timed, and the step is skipped so the
+    // queue moves on; skipped steps come back only once no untouched step is left, so every
+    // sample is a page never served before.
+    let samples = 2000usize.min(steps as usize / 5).max(1);
     let get_page = |id: i64| {
         Request::get(format!("/steps/{id}"))
             .header(header::COOKIE, &cookie)
@@ -107,23 +109,33 @@ pub async fn run(clients: u32, seconds: u64, steps: u32, enforce: bool) -> anyho
             times.len()
         );
     };
-    let cold = time_in_process(&app, step_ids.iter().map(|&id| get_page(id))).await?;
+    let (mut cold, mut page_times) = (Vec::new(), Vec::new());
+    for _ in 0..samples {
+        let id = queue_next(&store, probe_id).await?;
+        cold.push(time_one(&app, get_page(id)).await?);
+        page_times.push(time_one(&app, get_page(id)).await?);
+        store.skip_step(id, probe_id, PER_STEP).await?;
+    }
+    cold.sort();
+    page_times.sort();
     report(
         "cold (pages never served before, an account with no labels)",
         &cold,
     );
-    let page_times = time_in_process(&app, step_ids.iter().map(|&id| get_page(id))).await?;
-    report("warm (the same pages again)", &page_times);
-    // The same for label PUTs, one at a time (server time of one write transaction).
+    report("warm (the same pages a second time)", &page_times);
+    // Label PUTs, one at a time (server time of one write transaction), on steps the queue gave.
     let auth = format!("Bearer {probe_token}");
-    let puts = step_ids.iter().take(500).map(|id| {
-        Request::put(format!("/api/steps/{id}/labels"))
+    let mut put_times = Vec::new();
+    for _ in 0..500 {
+        let id = queue_next(&store, probe_id).await?;
+        let put = Request::put(format!("/api/steps/{id}/labels"))
             .header(header::AUTHORIZATION, &auth)
             .header(header::CONTENT_TYPE, "application/json")
             .body(Body::from(r#"{"bad": ["B", "E"], "flag": null}"#))
-            .expect("request")
-    });
-    let put_times = time_in_process(&app, puts).await?;
+            .expect("request");
+        put_times.push(time_one(&app, put).await?);
+    }
+    put_times.sort();
     println!(
         "label PUT server time, one at a time: median {:.2} ms, p99 {:.2} ms ({} requests)",
         percentile_ms(&put_times, 50.0),
@@ -131,8 +143,14 @@ pub async fn run(clients: u32, seconds: u64, steps: u32, enforce: bool) -> anyho
         put_times.len()
     );
     // The same account, now with labelled steps (its history, "my steps done", the previous
-    // step), opening pages no one has served yet.
-    let history = time_in_process(&app, fresh_ids.iter().map(|&id| get_page(id))).await?;
+    // step, continuity hints), opening pages no one has served yet.
+    let mut history = Vec::new();
+    for _ in 0..samples {
+        let id = queue_next(&store, probe_id).await?;
+        history.push(time_one(&app, get_page(id)).await?);
+        store.skip_step(id, probe_id, PER_STEP).await?;
+    }
+    history.sort();
     report(
         &format!(
             "an account with history ({} labelled steps; pages never served before)",
@@ -302,6 +320,19 @@ async fn annotator(store: &Store, name: &str) -> anyhow::Result<(i64, String, St
         .await?
         .with_context(|| format!("account {name}"))?;
     Ok((account.id, token, format!("{}={sid}", web::auth::COOKIE)))
+}
+
+/// The probe's next step from the queue (leased to it); an error when none is left.
+async fn queue_next(store: &Store, annotator: i64) -> anyhow::Result<i64> {
+    store
+        .next_step(annotator, PER_STEP)
+        .await?
+        .context("the store ran out of steps for the step-page probe: raise --steps")
+}
+
+/// One request's server time through the router in-process (see [`time_in_process`]).
+async fn time_one(app: &axum::Router, req: Request<Body>) -> anyhow::Result<Duration> {
+    Ok(time_in_process(app, std::iter::once(req)).await?[0])
 }
 
 /// Sends the requests through the router in-process, one at a time, and returns their server

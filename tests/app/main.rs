@@ -3,6 +3,7 @@
 mod agreement;
 mod browser;
 mod browser_offline;
+mod browser_page;
 mod concurrency;
 mod demo;
 mod eval;
@@ -12,6 +13,7 @@ mod import;
 mod labels_csv;
 mod layout;
 mod maintenance;
+mod page;
 mod prune_cli;
 mod python_agent;
 mod reliability;

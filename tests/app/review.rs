@@ -373,6 +373,9 @@ async fn adjudication_waits_for_all_the_step_annotators() {
         annotator: who,
         per_step: 3,
         bad: bad.iter().map(|s| s.to_string()).collect(),
+        unsure: Vec::new(),
+        step_unsure: false,
+        note: None,
         flag: None,
         source: Source::Web,
     };
