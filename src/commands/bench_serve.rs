@@ -301,6 +301,10 @@ pub async fn run(clients: u32, seconds: u64, steps: u32, enforce: bool) -> anyho
             percentile_ms(&all.put, 99.0) < 50.0,
         ),
         (">= 500 label PUTs/s", rate >= 500.0),
+        (
+            ">= 1,400 label PUTs/s with PUT p99 <= 25 ms (issue 11)",
+            rate >= 1400.0 && percentile_ms(&all.put, 99.0) <= 25.0,
+        ),
     ];
     let missed: Vec<&str> = targets.iter().filter(|t| !t.1).map(|t| t.0).collect();
     for (what, met) in &targets {

@@ -783,19 +783,36 @@ pub struct MyProgress {
 }
 
 fn my_progress(c: &Connection, annotator: i64, per_step: u32) -> rusqlite::Result<MyProgress> {
-    c.prepare_cached(
-        // The histogram gives the steps still needing someone; the annotator's own finished
-        // steps among those are O(their work) through the partial index of migration 0003.
-        "SELECT (SELECT count(*) FROM step_label_counts WHERE annotator_id = ?1 AND n >= needed), \
-           (SELECT COALESCE(sum(steps), 0) FROM fill_histogram WHERE done < ?2) \
-           - (SELECT count(*) FROM step_label_counts c JOIN step_fill f ON f.step_id = c.step_id \
-              WHERE c.annotator_id = ?1 AND c.n >= c.needed AND f.done < ?2)",
-    )?
-    .query_row([annotator, i64::from(per_step)], |r| {
-        Ok(MyProgress {
-            done: r.get(0)?,
-            left: r.get(1)?,
-        })
+    // "Left for you": the steps still needing someone (the fill histogram, a few rows) less the
+    // ones among them this annotator finished. Those are counted by walking the smaller of two
+    // sets: the annotator's finished steps (migration 0007 keeps their number) or the partly
+    // filled steps; so the page's cost no longer grows with an annotator's history.
+    let (done, needing, partial): (i64, i64, i64) = c
+        .prepare_cached(
+            "SELECT COALESCE((SELECT steps FROM annotator_done WHERE annotator_id = ?1), 0), \
+               (SELECT COALESCE(sum(steps), 0) FROM fill_histogram WHERE done < ?2), \
+               (SELECT COALESCE(sum(steps), 0) FROM fill_histogram WHERE done > 0 AND done < ?2)",
+        )?
+        .query_row([annotator, i64::from(per_step)], |r| {
+            Ok((r.get(0)?, r.get(1)?, r.get(2)?))
+        })?;
+    let mine_needing: i64 = if done <= partial {
+        c.prepare_cached(
+            "SELECT count(*) FROM step_label_counts c JOIN step_fill f ON f.step_id = c.step_id \
+             WHERE c.annotator_id = ?1 AND c.n >= c.needed AND f.done < ?2",
+        )?
+        .query_row([annotator, i64::from(per_step)], |r| r.get(0))?
+    } else {
+        c.prepare_cached(
+            "SELECT count(*) FROM step_fill f CROSS JOIN step_label_counts c \
+               ON c.step_id = f.step_id AND c.annotator_id = ?1 AND c.n >= c.needed \
+             WHERE f.done > 0 AND f.done < ?2",
+        )?
+        .query_row([annotator, i64::from(per_step)], |r| r.get(0))?
+    };
+    Ok(MyProgress {
+        done,
+        left: needing - mine_needing,
     })
 }
 
@@ -836,7 +853,7 @@ fn counts(c: &Connection, per_step: u32) -> rusqlite::Result<Counts> {
 /// Steps this annotator has finished.
 fn my_done(c: &Connection, annotator: i64) -> rusqlite::Result<i64> {
     c.prepare_cached(
-        "SELECT count(*) FROM step_label_counts WHERE annotator_id = ? AND n >= needed",
+        "SELECT COALESCE((SELECT steps FROM annotator_done WHERE annotator_id = ?), 0)",
     )?
     .query_row([annotator], |r| r.get(0))
 }

@@ -785,3 +785,65 @@ async fn my_progress_and_my_recent_steps_say_what_i_did() {
     }
     assert!(!two.contains("flagged"));
 }
+
+/// "N done · M left for you" from the counter of migration 0007 and the smaller of the two walks
+/// (an annotator's finished steps, or the partly filled steps) agrees with counting the tables,
+/// on both walks and after labels are removed and saved again.
+#[tokio::test]
+async fn my_progress_agrees_with_counting_the_tables() {
+    let app = app_with(12, 2, None).await;
+    let ana = app.user("ana", Role::Annotator).await;
+    let ben = app.user("ben", Role::Annotator).await;
+    for _ in 0..8 {
+        let s = app.next(&ana).await.unwrap();
+        assert_eq!(app.put(&ana, s, &["A"], None).await.0, StatusCode::OK);
+    }
+    for _ in 0..3 {
+        let s = app.next(&ben).await.unwrap();
+        assert_eq!(app.put(&ben, s, &[], None).await.0, StatusCode::OK);
+    }
+    let store = &app.t.store;
+    let direct = |who: i64| async move {
+        store
+            .raw_row::<(i64, i64)>(
+                "SELECT (SELECT count(*) FROM step_label_counts WHERE annotator_id = ?1 \
+                           AND n >= needed), \
+                        (SELECT count(*) FROM step_fill f WHERE f.done < 2 AND NOT EXISTS \
+                           (SELECT 1 FROM step_label_counts c WHERE c.step_id = f.step_id \
+                              AND c.annotator_id = ?1 AND c.n >= c.needed))",
+                (who,),
+            )
+            .await
+            .unwrap()
+    };
+    let check = |who: i64, want: (i64, i64)| async move {
+        let p = store.my_progress(who, 2).await.unwrap();
+        assert_eq!((p.done, p.left), direct(who).await);
+        assert_eq!((p.done, p.left), want);
+    };
+    // ana: 8 done, 5 of them still partial (her walk is the partial steps'); ben: 3 done (his own).
+    check(ana.id, (8, 4)).await;
+    check(ben.id, (3, 9)).await;
+    // One of ana's labels removed: that step is unfinished for her (the counter goes down).
+    store
+        .raw_execute(
+            "DELETE FROM labels WHERE id = (SELECT min(id) FROM labels WHERE annotator_id = ?)",
+            (ana.id,),
+        )
+        .await
+        .unwrap();
+    check(ana.id, (7, 5)).await;
+    check(ben.id, (3, 9)).await;
+    // Saved again through the page: finished once more, counted once.
+    let again = store
+        .raw_scalar::<i64>(
+            "SELECT f.step_id FROM frontiers f JOIN labels l ON l.frontier_id = f.id \
+             WHERE l.annotator_id = ? GROUP BY f.step_id HAVING count(*) < \
+             (SELECT count(*) FROM frontiers g WHERE g.step_id = f.step_id)",
+            (ana.id,),
+        )
+        .await
+        .unwrap();
+    assert_eq!(app.put(&ana, again, &[], None).await.0, StatusCode::OK);
+    check(ana.id, (8, 4)).await;
+}
