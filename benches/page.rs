@@ -116,7 +116,14 @@ async fn main() -> anyhow::Result<()> {
             Err(e) => anyhow::bail!("cannot start chromium: {e}"),
         }
     };
+    // The login link shows a confirm page; its "Sign in" button's POST starts the session.
     c.goto(&format!("{base}/login?token={token}")).await?;
+    c.wait()
+        .at_most(Duration::from_secs(20))
+        .for_element(fantoccini::Locator::Id("sign-in"))
+        .await?
+        .click()
+        .await?;
     until(
         &c,
         "the first step",
