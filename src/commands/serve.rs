@@ -17,8 +17,8 @@ pub struct ServeArgs {
     /// Address to listen on.
     #[arg(long, default_value = "127.0.0.1:8080")]
     pub addr: SocketAddr,
-    /// Annotators each step needs.
-    #[arg(long, default_value_t = 2)]
+    /// Annotators each step needs (1 to 16).
+    #[arg(long, default_value_t = 2, value_parser = clap::value_parser!(u32).range(1..=16))]
     pub per_step: u32,
     /// ECDF artifact used by `POST /api/prune`.
     #[arg(long)]

@@ -782,7 +782,21 @@ pub struct MyProgress {
     pub left: i64,
 }
 
+/// The longest walk [`my_progress_within`] makes on the calling thread (a request's inline read):
+/// about a millisecond. Beyond it the step page counts on the engine's read pool instead.
+const INLINE_PROGRESS_WALK: i64 = 2_000;
+
 fn my_progress(c: &Connection, annotator: i64, per_step: u32) -> rusqlite::Result<MyProgress> {
+    Ok(my_progress_within(c, annotator, per_step, i64::MAX)?.expect("no walk limit"))
+}
+
+/// [`my_progress`], or `None` when the walk it needs is longer than `max_walk` steps.
+fn my_progress_within(
+    c: &Connection,
+    annotator: i64,
+    per_step: u32,
+    max_walk: i64,
+) -> rusqlite::Result<Option<MyProgress>> {
     // "Left for you": the steps still needing someone (the fill histogram, a few rows) less the
     // ones among them this annotator finished. Those are counted by walking the smaller of two
     // sets: the annotator's finished steps (migration 0007 keeps their number) or the partly
@@ -796,6 +810,9 @@ fn my_progress(c: &Connection, annotator: i64, per_step: u32) -> rusqlite::Resul
         .query_row([annotator, i64::from(per_step)], |r| {
             Ok((r.get(0)?, r.get(1)?, r.get(2)?))
         })?;
+    if done.min(partial) > max_walk {
+        return Ok(None);
+    }
     let mine_needing: i64 = if done <= partial {
         c.prepare_cached(
             "SELECT count(*) FROM step_label_counts c JOIN step_fill f ON f.step_id = c.step_id \
@@ -810,10 +827,10 @@ fn my_progress(c: &Connection, annotator: i64, per_step: u32) -> rusqlite::Resul
         )?
         .query_row([annotator, i64::from(per_step)], |r| r.get(0))?
     };
-    Ok(MyProgress {
+    Ok(Some(MyProgress {
         done,
         left: needing - mine_needing,
-    })
+    }))
 }
 
 /// Counts behind the progress bar and `GET /api/progress`.
@@ -1040,19 +1057,33 @@ impl Store {
         annotator: i64,
         per_step: u32,
     ) -> Result<(Access, Option<StepPage>), StoreError> {
-        self.open_and_load(step_id, annotator, per_step, move |c| {
-            let Some(view) = step_view(c, step_id, annotator)? else {
-                return Ok(None);
-            };
-            Ok(Some(StepPage {
-                view,
-                previous: previous_step(c, annotator, step_id)?,
-                history: my_history(c, step_id, annotator)?,
-                mine: my_progress(c, annotator, per_step)?,
-                counts: counts(c, per_step)?,
-            }))
-        })
-        .await
+        let (access, page) = self
+            .open_and_load(step_id, annotator, per_step, move |c| {
+                let Some(view) = step_view(c, step_id, annotator)? else {
+                    return Ok(None);
+                };
+                let mine = my_progress_within(c, annotator, per_step, INLINE_PROGRESS_WALK)?;
+                Ok(Some((
+                    StepPage {
+                        view,
+                        previous: previous_step(c, annotator, step_id)?,
+                        history: my_history(c, step_id, annotator)?,
+                        mine: mine.unwrap_or(MyProgress { done: 0, left: 0 }),
+                        counts: counts(c, per_step)?,
+                    },
+                    mine.is_none(),
+                )))
+            })
+            .await?;
+        let Some((mut page, walk_needed)) = page else {
+            return Ok((access, None));
+        };
+        if walk_needed {
+            // An annotator far ahead of the others: the count walks thousands of her steps, on
+            // the read pool rather than this request's thread.
+            page.mine = self.my_progress(annotator, per_step).await?;
+        }
+        Ok((access, Some(page)))
     }
 
     /// Opens a step for an annotator ([`Store::open_step`]) and loads its blind view when they
@@ -1075,7 +1106,8 @@ impl Store {
         annotator: i64,
         per_step: u32,
     ) -> Result<MyProgress, StoreError> {
-        self.read_inline(move |c| my_progress(c, annotator, per_step))
+        self.read(move |c| my_progress(c, annotator, per_step))
+            .await
     }
 
     /// Steps this annotator has finished.

@@ -5,7 +5,10 @@
 //! annotator, in this order: the step they already hold a lease on; a step others have started
 //! (most occupied first, so half-labelled steps are finished first); the first untouched step;
 //! last, the steps they skipped (oldest skip first). Never a step whose slots are all taken by
-//! others. Every decision runs in one `BEGIN IMMEDIATE` transaction, so two annotators can never
+//! others. "Steps others have started" looks at the first [`STARTED_WINDOW`] partly filled
+//! steps of each fill level (and every step others hold) while untouched steps remain, so an
+//! annotator far ahead of the others does not walk her own finished steps on every `next`;
+//! once nothing untouched is left it looks at them all. Every decision runs in one `BEGIN IMMEDIATE` transaction, so two annotators can never
 //! both take the last slot.
 //!
 //! **Blindness over time** (issue 13): whatever rule picks a step, an annotator is handed the
@@ -243,8 +246,17 @@ fn pick(
     }
 }
 
-/// Rules 2 and 3: a step others started, most occupied first; else the first untouched one.
-/// Steps this annotator skipped wait for rule 4.
+/// How many partly filled steps of each fill level rule 2 first looks at, in import order. An
+/// annotator working ahead of the others has finished most partly filled steps herself; walking
+/// all of them on every `next` made it O(her work) on the writer (20 ms per `next` with 20,000
+/// such steps, 58 ms for the annotator behind her, whose query ordered them all). Past the
+/// window, rule 2 is looked at in full only once no untouched step is left (see [`pick`]).
+pub const STARTED_WINDOW: i64 = 64;
+
+/// Rules 2 and 3: a step others started, most occupied first (the first [`STARTED_WINDOW`]
+/// partly filled steps of each fill level, and every step leased by others); else the first
+/// untouched one; else rule 2 over every partly filled step, when the window did not hold them
+/// all. Steps this annotator skipped wait for rule 4.
 fn started_or_untouched(
     conn: &Connection,
     annotator: i64,
@@ -252,12 +264,54 @@ fn started_or_untouched(
     now: i64,
     skip: i64,
 ) -> rusqlite::Result<Option<i64>> {
-    // 2. Steps others have started (finished by fewer than per_step, or leased): most occupied
-    //    first, then in import order.
-    let started: Option<i64> = conn
+    if let Some(s) = started(conn, annotator, per_step, now, skip, true)? {
+        return Ok(Some(s));
+    }
+    if let Some(s) = untouched(conn, annotator, now, skip)? {
+        return Ok(Some(s));
+    }
+    let widest: i64 = conn
         .prepare_cached(
-            "WITH cand(step_id) AS ( \
-             SELECT step_id FROM step_fill WHERE done > 0 AND done < ?2 \
+            "SELECT COALESCE(max(steps), 0) FROM fill_histogram WHERE done > 0 AND done < ?",
+        )?
+        .query_row([i64::from(per_step)], |r| r.get(0))?;
+    if widest > STARTED_WINDOW {
+        return started(conn, annotator, per_step, now, skip, false);
+    }
+    Ok(None)
+}
+
+/// Rule 2: a step others have started (finished by fewer than `per_step`, or leased), most
+/// occupied first, then in import order; `windowed`: only the first [`STARTED_WINDOW`] partly
+/// filled steps of each fill level are candidates (with every step leased by others).
+fn started(
+    conn: &Connection,
+    annotator: i64,
+    per_step: u32,
+    now: i64,
+    skip: i64,
+    windowed: bool,
+) -> rusqlite::Result<Option<i64>> {
+    // The partly filled steps: by level, each an index range of step_fill(done, step_id).
+    let partial = if windowed {
+        (1..per_step.max(1))
+            .map(|d| {
+                format!(
+                    "SELECT step_id FROM (SELECT step_id FROM step_fill WHERE done = {d} \
+                     ORDER BY step_id LIMIT {STARTED_WINDOW})"
+                )
+            })
+            .chain(std::iter::once(
+                "SELECT step_id FROM step_fill WHERE 0".to_string(),
+            ))
+            .collect::<Vec<_>>()
+            .join(" UNION ALL ")
+    } else {
+        "SELECT step_id FROM step_fill WHERE done > 0 AND done < ?2".to_string()
+    };
+    let sql = format!(
+        "WITH cand(step_id) AS ( \
+             {partial} \
              UNION SELECT step_id FROM step_leases WHERE annotator_id <> ?1 AND expires_at_ms > ?3), \
          occ(step_id, taken) AS ( \
              SELECT step_id, \
@@ -275,13 +329,23 @@ fn started_or_untouched(
                AND NOT EXISTS (SELECT 1 FROM step_skips k WHERE k.step_id = cand.step_id \
                                AND k.annotator_id = ?1)) \
          SELECT step_id FROM occ WHERE taken < ?2 AND taken > 0 \
-         ORDER BY taken DESC, step_id LIMIT 1",
-        )?
-        .query_row(params![annotator, i64::from(per_step), now, skip], |r| r.get(0))
-        .optional()?;
-    if started.is_some() {
-        return Ok(started);
-    }
+         ORDER BY taken DESC, step_id LIMIT 1"
+    );
+    conn.prepare_cached(&sql)?
+        .query_row(params![annotator, i64::from(per_step), now, skip], |r| {
+            r.get(0)
+        })
+        .optional()
+}
+
+/// Rule 3: the first untouched step (nobody finished it, nobody holds it) that this annotator
+/// did not skip.
+fn untouched(
+    conn: &Connection,
+    annotator: i64,
+    now: i64,
+    skip: i64,
+) -> rusqlite::Result<Option<i64>> {
     // 3. The first untouched step (nobody finished it, nobody holds it), by the index on
     //    step_fill(done, step_id).
     conn.prepare_cached(

@@ -847,3 +847,93 @@ async fn my_progress_agrees_with_counting_the_tables() {
     assert_eq!(app.put(&ana, again, &[], None).await.0, StatusCode::OK);
     check(ana.id, (8, 4)).await;
 }
+
+/// An annotator far ahead of the others: rule 2 ("steps others started first") looks at the
+/// first `STARTED_WINDOW` partly filled steps while untouched steps remain, so her `next` does
+/// not walk all of her own finished steps; a step another annotator started beyond that window
+/// still reaches her once nothing untouched is left, and a newcomer gets the half-labelled
+/// steps first.
+#[tokio::test]
+async fn an_annotator_far_ahead_still_gets_every_step() {
+    use ptp_calib::store::annotate::{SaveRequest, Source};
+    use ptp_calib::store::queue::STARTED_WINDOW;
+    let app = app_with(80, 2, None).await;
+    let ana = app.user("ana", Role::Annotator).await;
+    let ben = app.user("ben", Role::Annotator).await;
+    let carl = app.user("carl", Role::Annotator).await;
+    let mut anas = Vec::new();
+    for _ in 0..70 {
+        let s = app.next(&ana).await.unwrap();
+        assert_eq!(app.put(&ana, s, &[], None).await.0, StatusCode::OK);
+        anas.push(s);
+    }
+    assert!(anas.len() as i64 > STARTED_WINDOW);
+    // ben has labelled the last step of the last episode (beyond ana's window of her own
+    // partly filled steps), written through the store as an import or API client would.
+    let last: i64 = app
+        .t
+        .store
+        .raw_scalar("SELECT max(id) FROM steps", ())
+        .await
+        .unwrap();
+    assert!(!anas.contains(&last));
+    app.t
+        .store
+        .save_labels(SaveRequest {
+            step_id: last,
+            annotator: ben.id,
+            per_step: 2,
+            bad: vec!["A".into()],
+            unsure: Vec::new(),
+            step_unsure: false,
+            note: None,
+            flag: None,
+            source: Source::Api,
+        })
+        .await
+        .unwrap();
+    // ana: the untouched steps first (her window holds only her own), then ben's, then nothing.
+    let mut rest = Vec::new();
+    while let Some(s) = app.next(&ana).await {
+        assert_eq!(app.put(&ana, s, &[], None).await.0, StatusCode::OK);
+        rest.push(s);
+        assert!(rest.len() <= 10);
+    }
+    assert_eq!(rest.len(), 10, "{rest:?}");
+    assert_eq!(
+        rest.last(),
+        Some(&last),
+        "ben's step comes once nothing untouched is left"
+    );
+    // carl, new: the half-labelled steps first, in import order.
+    assert_eq!(app.next(&carl).await, Some(anas[0]));
+}
+
+/// The step page's progress for an annotator whose count walks more steps than an inline read
+/// should (an annotator far ahead: thousands of finished, partly filled steps) comes from the
+/// read pool and is the same figure.
+#[tokio::test]
+async fn my_progress_of_an_annotator_far_ahead_is_counted_off_the_request_thread() {
+    let app = app_with(2_200, 2, None).await;
+    let ana = app.user("ana", Role::Annotator).await;
+    // 2,100 finished steps of ana's, written in one statement (the triggers keep the counts).
+    app.t
+        .store
+        .raw_execute(
+            "INSERT INTO labels (frontier_id, annotator_id, label, updated_at_ms) \
+             SELECT f.id, ?, 'not_bad', 0 FROM frontiers f WHERE f.step_id <= 2100",
+            (ana.id,),
+        )
+        .await
+        .unwrap();
+    let s = app.next(&ana).await.unwrap();
+    let (st, html) = app.page(&format!("/steps/{s}"), &ana).await;
+    assert_eq!(st, StatusCode::OK);
+    assert!(
+        html.contains(
+            "<span id=\"my-done\">2100</span> done · <span id=\"my-left\">100</span> left for you"
+        ),
+        "{}",
+        &html[html.find("my-done").unwrap_or(0)..][..200]
+    );
+}
