@@ -11,11 +11,8 @@ use std::time::Instant;
 
 /// Runs the benchmark and prints its figures.
 pub async fn run(reps: u32, _ctx: &Ctx) -> anyhow::Result<()> {
-    let root = std::env::temp_dir().join(format!("ptp-bench-ablate-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&root);
-    let result = bench(reps, &root).await;
-    let _ = std::fs::remove_dir_all(&root);
-    result
+    let root = super::bench_scratch("ablate")?;
+    bench(reps, root.path()).await
 }
 
 async fn bench(reps: u32, root: &std::path::Path) -> anyhow::Result<()> {

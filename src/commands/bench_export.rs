@@ -29,11 +29,8 @@ fn cpu_since(start: Option<f64>) -> Option<f64> {
 /// Runs the bench in a temporary data folder (removed afterwards) and prints the timings as
 /// one JSON object on stdout.
 pub async fn run(steps: u32) -> anyhow::Result<()> {
-    let root = std::env::temp_dir().join(format!("ptp-bench-export-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&root);
-    let result = bench(&root, steps).await;
-    let _ = std::fs::remove_dir_all(&root);
-    result
+    let root = super::bench_scratch("export")?;
+    bench(root.path(), steps).await
 }
 
 async fn bench(root: &std::path::Path, steps: u32) -> anyhow::Result<()> {

@@ -48,14 +48,8 @@ fn snapshot_files(run: &Path) -> anyhow::Result<Vec<PathBuf>> {
 
 /// Runs the benchmark and prints its figures.
 pub async fn run(episodes: u32) -> anyhow::Result<()> {
-    let tmp = std::env::temp_dir().join(format!("ptp-bench-import-{}", std::process::id()));
-    if tmp.exists() {
-        std::fs::remove_dir_all(&tmp)?;
-    }
-    std::fs::create_dir_all(&tmp)?;
-    let result = bench(&tmp, episodes).await;
-    let _ = std::fs::remove_dir_all(&tmp);
-    result
+    let tmp = super::bench_scratch("import")?;
+    bench(tmp.path(), episodes).await
 }
 
 async fn bench(tmp: &Path, episodes: u32) -> anyhow::Result<()> {

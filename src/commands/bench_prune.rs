@@ -53,7 +53,8 @@ pub fn children_peak_rss_kib() -> Option<u64> {
 
 /// Runs the bench and prints one line of figures.
 pub fn run(total: u64) -> anyhow::Result<()> {
-    let dir = tempfile_dir()?;
+    let scratch = super::bench_scratch("prune")?;
+    let dir = scratch.path();
     let mut rng = ChaCha8Rng::seed_from_u64(9);
     let ecdf = Ecdf::from_scores(
         (0..3600)
@@ -119,12 +120,5 @@ pub fn run(total: u64) -> anyhow::Result<()> {
         answered as f64 / secs,
         peak as f64 / 1024.0
     );
-    let _ = std::fs::remove_dir_all(&dir);
     Ok(())
-}
-
-fn tempfile_dir() -> anyhow::Result<std::path::PathBuf> {
-    let dir = std::env::temp_dir().join(format!("ptp-bench-prune-{}", std::process::id()));
-    std::fs::create_dir_all(&dir).with_context(|| format!("cannot create {}", dir.display()))?;
-    Ok(dir)
 }

@@ -23,11 +23,8 @@ const ALPHAS: [f64; 10] = [0.05, 0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9];
 /// Runs the bench in a temporary data folder (removed afterwards) and prints its figures, the
 /// last line as JSON on stdout.
 pub async fn run(steps: u32, enforce: bool) -> anyhow::Result<()> {
-    let root = std::env::temp_dir().join(format!("ptp-bench-replay-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&root);
-    let result = bench(&root, steps, enforce).await;
-    let _ = std::fs::remove_dir_all(&root);
-    result
+    let root = super::bench_scratch("replay")?;
+    bench(root.path(), steps, enforce).await
 }
 
 fn inputs(

@@ -15,7 +15,7 @@
 
 use crate::store::audit::{Acked, Audit};
 use crate::store::synth::{self, SynthSpec};
-use crate::store::{self, DataDir, Role, Store};
+use crate::store::{DataDir, Role, Store};
 use crate::web::{self, AppState};
 use anyhow::{Context, bail};
 use axum::body::Body;
@@ -27,14 +27,6 @@ use tower::ServiceExt;
 
 const FRONTIERS: u32 = 7;
 const PER_STEP: u32 = 2;
-
-struct TempDir(std::path::PathBuf);
-
-impl Drop for TempDir {
-    fn drop(&mut self) {
-        let _ = std::fs::remove_dir_all(&self.0);
-    }
-}
 
 /// Percentile (nearest rank) of sorted durations, in milliseconds.
 pub fn percentile_ms(sorted: &[Duration], p: f64) -> f64 {
@@ -60,13 +52,8 @@ pub async fn run(clients: u32, seconds: u64, steps: u32, enforce: bool) -> anyho
     if clients == 0 || steps == 0 {
         bail!("--clients and --steps must be at least 1");
     }
-    let root = std::env::temp_dir().join(format!(
-        "ptp-bench-serve-{}-{}",
-        std::process::id(),
-        store::now_ms()
-    ));
-    let _guard = TempDir(root.clone());
-    let data = DataDir::new(&root);
+    let root = super::bench_scratch("serve")?;
+    let data = DataDir::new(root.path());
     let store = Store::open(&data).await?;
     eprintln!("database: {} (synchronous=FULL)", data.db_path().display());
     let t = Instant::now();

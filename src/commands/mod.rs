@@ -27,6 +27,30 @@ pub mod serve;
 pub mod status;
 pub mod sweep;
 
+/// A bench's scratch folder, `ptp-bench-NAME-PID` under the system's temp folder (emptied first),
+/// removed when the guard drops (on an error too).
+pub(crate) struct Scratch(std::path::PathBuf);
+
+impl Scratch {
+    pub(crate) fn path(&self) -> &std::path::Path {
+        &self.0
+    }
+}
+
+impl Drop for Scratch {
+    fn drop(&mut self) {
+        let _ = std::fs::remove_dir_all(&self.0);
+    }
+}
+
+pub(crate) fn bench_scratch(name: &str) -> anyhow::Result<Scratch> {
+    use anyhow::Context;
+    let dir = std::env::temp_dir().join(format!("ptp-bench-{name}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).with_context(|| format!("cannot create {}", dir.display()))?;
+    Ok(Scratch(dir))
+}
+
 /// What every command gets: where the data folder is.
 #[derive(Debug, Clone)]
 pub struct Ctx {
