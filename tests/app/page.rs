@@ -24,15 +24,7 @@ async fn leases_of(app: &App, u: &User) -> i64 {
 
 /// The step form's JSON answer (the page's script posts it so).
 async fn post_step(app: &App, u: &User, step: i64, body: &str) -> (StatusCode, Value) {
-    let req = axum::http::Request::post(format!("/steps/{step}"))
-        .header("host", "127.0.0.1:8080")
-        .header("origin", ORIGIN.unwrap())
-        .header("cookie", &u.cookie)
-        .header("accept", "application/json")
-        .header("content-type", "application/x-www-form-urlencoded")
-        .body(axum::body::Body::from(body.to_string()))
-        .unwrap();
-    let (s, _, b) = app.send(req).await;
+    let (s, _, b) = app.script_form(&format!("/steps/{step}"), u, body).await;
     (s, serde_json::from_str(&b).unwrap_or(Value::String(b)))
 }
 

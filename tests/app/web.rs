@@ -153,6 +153,26 @@ impl App {
             .await
     }
 
+    /// A form POST as the step page's script sends it (same origin, answered as JSON).
+    pub async fn script_form(
+        &self,
+        path: &str,
+        u: &User,
+        body: &str,
+    ) -> (StatusCode, axum::http::HeaderMap, String) {
+        self.send(
+            Request::post(path)
+                .header(header::HOST, "127.0.0.1:8080")
+                .header(header::ORIGIN, "http://127.0.0.1:8080")
+                .header(header::COOKIE, &u.cookie)
+                .header(header::ACCEPT, "application/json")
+                .header(header::CONTENT_TYPE, "application/x-www-form-urlencoded")
+                .body(Body::from(body.to_string()))
+                .unwrap(),
+        )
+        .await
+    }
+
     pub async fn count(&self, sql: &'static str) -> i64 {
         self.t.store.raw_scalar(sql, ()).await.unwrap()
     }
@@ -919,18 +939,7 @@ async fn step_form_needs_same_origin_and_works_without_js() {
         "back goes to my previous step"
     );
     // JSON answer for the script.
-    let (st, _, body) = app
-        .send(
-            Request::post(&path)
-                .header(header::HOST, "127.0.0.1:8080")
-                .header(header::ORIGIN, "http://127.0.0.1:8080")
-                .header(header::COOKIE, &ana.cookie)
-                .header(header::ACCEPT, "application/json")
-                .header(header::CONTENT_TYPE, "application/x-www-form-urlencoded")
-                .body(Body::from("bad=B&then=stay"))
-                .unwrap(),
-        )
-        .await;
+    let (st, _, body) = app.script_form(&path, &ana, "bad=B&then=stay").await;
     assert_eq!(st, StatusCode::OK);
     let v: Value = serde_json::from_str(&body).unwrap();
     assert_eq!(v["saved"], true);
@@ -1616,18 +1625,7 @@ async fn refusals_answer_in_the_route_s_format_and_bad_bodies_get_the_error_body
     assert_eq!(s, StatusCode::FORBIDDEN);
     assert!(v["error"].as_str().unwrap().contains("label steps"), "{v}");
     // The step form answers JSON to the script, HTML to a plain post.
-    let (s, _, body) = app
-        .send(
-            Request::post("/steps/1")
-                .header(header::HOST, "127.0.0.1:8080")
-                .header(header::ORIGIN, "http://127.0.0.1:8080")
-                .header(header::COOKIE, &admin.cookie)
-                .header(header::ACCEPT, "application/json")
-                .header(header::CONTENT_TYPE, "application/x-www-form-urlencoded")
-                .body(Body::from("bad=A"))
-                .unwrap(),
-        )
-        .await;
+    let (s, _, body) = app.script_form("/steps/1", &admin, "bad=A").await;
     assert_eq!(s, StatusCode::FORBIDDEN);
     assert!(serde_json::from_str::<Value>(&body).unwrap()["error"].is_string());
     let (s, _, body) = app
