@@ -554,18 +554,28 @@ pub async fn export(
     let steps = store.load_dataset().await.map_err(ExportError::Store)?;
     let out = out.to_path_buf();
     tokio::task::spawn_blocking(move || {
-        let export = build(
-            &steps,
-            policy,
-            by_category,
-            &crate::provenance::now_rfc3339(),
-            &crate::provenance::tool_name(),
-        )?;
+        let export = build_now(&steps, policy, by_category)?;
         write_files(&export.files, &out)?;
         Ok(export.manifest)
     })
     .await
     .map_err(|e| ExportError::Write(anyhow::anyhow!("export task failed: {e}")))?
+}
+
+/// [`build`] stamped with the clock's time and this tool's name: what `export` writes and the
+/// web page serves.
+pub fn build_now(
+    steps: &[StepRecord],
+    policy: Policy,
+    by_category: bool,
+) -> Result<Export, ExportError> {
+    build(
+        steps,
+        policy,
+        by_category,
+        &crate::provenance::now_rfc3339(),
+        &crate::provenance::tool_name(),
+    )
 }
 
 /// Loads the store and computes [`precision`] under `policy` (the admin page's live figures).

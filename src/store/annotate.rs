@@ -899,7 +899,7 @@ fn annotator_stats(c: &Connection) -> rusqlite::Result<Vec<AnnotatorStats>> {
     let mut rows: Vec<(i64, AnnotatorStats)> = c
         .prepare_cached(
             "SELECT a.id, a.name, a.role, \
-               (SELECT count(*) FROM step_label_counts c WHERE c.annotator_id = a.id AND c.n >= c.needed) AS steps_done, \
+               COALESCE((SELECT steps FROM annotator_done d WHERE d.annotator_id = a.id), 0) AS steps_done, \
                (SELECT count(*) FROM labels l WHERE l.annotator_id = a.id) AS labels, \
                COALESCE((SELECT sum(seconds_spent) FROM step_work w WHERE w.annotator_id = a.id), 0.0) AS seconds_total, \
                (a.revoked_at_ms IS NOT NULL) AS revoked \
@@ -992,8 +992,6 @@ pub struct StepPage {
     pub history: Vec<HistoryRow>,
     /// The annotator's progress.
     pub mine: MyProgress,
-    /// Overall counts.
-    pub counts: Counts,
 }
 
 /// Everything the admin progress page shows, read in one snapshot.
@@ -1069,7 +1067,6 @@ impl Store {
                         previous: previous_step(c, annotator, step_id)?,
                         history: my_history(c, step_id, annotator)?,
                         mine: mine.unwrap_or(MyProgress { done: 0, left: 0 }),
-                        counts: counts(c, per_step)?,
                     },
                     mine.is_none(),
                 )))

@@ -52,7 +52,7 @@ async fn queue_page(
     Query(q): Query<QueueQuery>,
 ) -> Result<Response, PageError> {
     let user = user.into_account();
-    let all = truthy(&q.all);
+    let all = truthy(q.all.as_deref());
     let items = state
         .store()
         .adjudication_queue(all, state.per_step())
@@ -122,7 +122,8 @@ async fn view_of(state: &AppState, step_id: i64) -> Result<StepView, AppError> {
     let needed = i64::from(state.per_step());
     if view.finished_by < needed {
         return Err(AppError::Conflict(format!(
-            "this step has {} of the {needed} annotators it needs; it can be adjudicated once all              have labelled it",
+            "this step has {} of the {needed} annotators it needs; it can be adjudicated once \
+             all have labelled it",
             view.finished_by
         )));
     }

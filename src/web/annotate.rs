@@ -254,7 +254,7 @@ async fn save(
                 per_step: state.per_step(),
                 bad: all(&fields, "bad"),
                 unsure: all(&fields, "unsure"),
-                step_unsure: super::truthy(&one(&fields, "step_unsure").map(str::to_string)),
+                step_unsure: super::truthy(one(&fields, "step_unsure")),
                 note: one(&fields, "note").map(str::to_string),
                 flag: one(&fields, "flag").map(str::to_string),
                 source: Source::Web,
@@ -301,8 +301,7 @@ async fn save(
             .into_response()
         }
         (Ok(_), false) => Redirect::to(&next).into_response(),
-        (Err(e), true) => e.into_response(),
-        (Err(e), false) => PageError(e).into_response(),
+        (Err(e), json) => super::error::shaped(e, json),
     }
 }
 

@@ -110,11 +110,7 @@ pub fn wants_json(headers: &HeaderMap) -> bool {
 
 impl Via for Form {
     fn refused(parts: &Parts, e: AppError) -> Response {
-        if wants_json(&parts.headers) {
-            e.into_response()
-        } else {
-            PageError(e).into_response()
-        }
+        super::error::shaped(e, wants_json(&parts.headers))
     }
 }
 
@@ -267,20 +263,14 @@ fn session_cookie(state: &AppState, value: &str, max_age_s: i64) -> String {
     )
 }
 
-/// Opens a browser session for the token's live account: the account and its session cookie
-/// (`Set-Cookie` value), or `None` for an unknown or revoked token.
-async fn start_session(
-    state: &AppState,
-    token: &str,
-) -> Result<Option<(Account, String)>, AppError> {
+/// Opens a browser session for the token's live account: its session cookie (`Set-Cookie`
+/// value), or `None` for an unknown or revoked token.
+async fn start_session(state: &AppState, token: &str) -> Result<Option<String>, AppError> {
     Ok(state
         .store()
         .open_session(token)
         .await?
-        .map(|(account, sid)| {
-            let cookie = session_cookie(state, &sid, accounts::SESSION_MS / 1000);
-            (account, cookie)
-        }))
+        .map(|(_, sid)| session_cookie(state, &sid, accounts::SESSION_MS / 1000)))
 }
 
 /// 401 with the login page and why.
@@ -372,9 +362,7 @@ async fn login_post(
         .map(|(_, t)| t.split('&').next().unwrap_or(t))
         .unwrap_or(raw);
     match start_session(&state, token).await? {
-        Some((_, cookie)) => {
-            Ok(([(header::SET_COOKIE, cookie)], Redirect::to("/")).into_response())
-        }
+        Some(cookie) => Ok(([(header::SET_COOKIE, cookie)], Redirect::to("/")).into_response()),
         None => Ok(bad_token()),
     }
 }

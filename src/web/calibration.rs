@@ -45,25 +45,18 @@ pub fn router() -> Router<AppState> {
 }
 
 /// Builds the export of the store under `policy` in memory (nothing written), off the async
-/// workers: the same files `ptp-calib export` writes.
+/// workers and in its whole-store turn: the same files `ptp-calib export` writes.
 async fn build_export(
     state: &AppState,
     policy: Policy,
     by_category: bool,
 ) -> Result<export::Export, AppError> {
+    let _turn = state.whole_store_turn().await;
     let steps = state.store().load_dataset().await?;
-    tokio::task::spawn_blocking(move || {
-        export::build(
-            &steps,
-            policy,
-            by_category,
-            &crate::provenance::now_rfc3339(),
-            &crate::provenance::tool_name(),
-        )
-    })
-    .await
-    .map_err(super::agreement::join_error)?
-    .map_err(AppError::from)
+    tokio::task::spawn_blocking(move || export::build_now(&steps, policy, by_category))
+        .await
+        .map_err(super::agreement::join_error)?
+        .map_err(AppError::from)
 }
 
 /// `GET /calibration/ecdf.svg?policy=P`: the live pool's ECDF with its 95 % DKW band, the
@@ -114,7 +107,7 @@ async fn export_tar(
     if !valid_export_name(&name) {
         return Err(bad_name(&name).into());
     }
-    let export = build_export(&state, policy, truthy(&q.by_category)).await?;
+    let export = build_export(&state, policy, truthy(q.by_category.as_deref())).await?;
     let tar = tar_of(&name, &export.files).map_err(|e| AppError::Internal(e.into()))?;
     Ok((
         [
@@ -341,7 +334,7 @@ async fn export_post(
     let user = user.into_account();
     let policy = parse_policy(f.policy.as_deref())?;
     let target = parse_target(f.target.as_deref()).unwrap_or(DEFAULT_TARGET_EPSILON);
-    let by_category = truthy(&f.by_category);
+    let by_category = truthy(f.by_category.as_deref());
     let dir = exports_dir(ext);
     let name = f.name.trim().to_string();
     let result = if valid_export_name(&name) {

@@ -126,8 +126,8 @@ impl AppState {
 }
 
 /// A checkbox or query flag: `1`, `true`, `on` or `yes`.
-pub(crate) fn truthy(v: &Option<String>) -> bool {
-    matches!(v.as_deref(), Some("1" | "true" | "on" | "yes"))
+pub(crate) fn truthy(v: Option<&str>) -> bool {
+    matches!(v, Some("1" | "true" | "on" | "yes"))
 }
 
 /// The span every request runs in: method and matched route at once, status and latency
