@@ -104,7 +104,7 @@ fn pair(a: Option<i64>, b: Option<i64>) -> Option<(i64, i64)> {
 }
 
 /// Loads the blind view of a step for one annotator (no access check: see
-/// [`Store::open_step`]).
+/// [`Store::open_and_load`]).
 fn step_view(c: &Connection, step_id: i64, annotator: i64) -> rusqlite::Result<Option<StepView>> {
     type Head = (
         StepView,
@@ -294,8 +294,8 @@ impl Source {
     }
 }
 
-/// Longest note on a step, in characters.
-pub const MAX_NOTE_CHARS: usize = 2000;
+/// Longest note on a step, in characters: the same bound as an adjudication's note.
+pub use super::adjudication::MAX_NOTE_CHARS;
 
 /// Longest flag reason, in characters.
 pub const MAX_FLAG_CHARS: usize = 500;
@@ -313,10 +313,10 @@ pub enum SaveError {
     #[error("step has no frontier {0:?}")]
     UnknownFrontier(String),
     /// The flag reason is too long.
-    #[error("flag reason longer than 500 characters")]
+    #[error("flag reason longer than {MAX_FLAG_CHARS} characters")]
     FlagTooLong,
     /// The note is too long.
-    #[error("note longer than 2000 characters")]
+    #[error("note longer than {MAX_NOTE_CHARS} characters")]
     NoteTooLong,
     /// Database failure.
     #[error(transparent)]
@@ -1015,10 +1015,11 @@ impl Store {
             .await
     }
 
-    /// Opens a step for an annotator (see [`Store::open_step`]) and, when they may work on it,
-    /// loads what `load` reads of it. In the common case (their own step, or one `next` leased
-    /// them) the check and the load are one read, one snapshot; a step with a free slot is
-    /// leased through the group commit first.
+    /// Opens a step for an annotator (the step page or `GET /api/steps/{id}`) and, when they may
+    /// work on it, loads what `load` reads of it. In the common case (their own step, or one
+    /// `next` leased them) the check and the load are one read, one snapshot; a step with a free
+    /// slot that the queue gave them before, whose lease lapsed, is leased again through the
+    /// group commit first ([`queue::open_in`]), and one it did not give them is not loaded.
     async fn open_and_load<T: Send + 'static>(
         &self,
         step_id: i64,
@@ -1039,15 +1040,17 @@ impl Store {
         if a != Access::Free {
             return Ok((a, loaded));
         }
-        let a = self.open_step(step_id, annotator, per_step).await?;
+        let a = self
+            .write_soft(move |c, now| queue::open_in(c, step_id, annotator, per_step, now))
+            .await?;
         let loaded = match a {
-            Access::Full | Access::Missing => None,
-            Access::Mine | Access::Leased | Access::Free => self.read(load).await?,
+            Access::Mine | Access::Leased => self.read(load).await?,
+            Access::Free | Access::Full | Access::Missing => None,
         };
         Ok((a, loaded))
     }
 
-    /// Opens a step for an annotator ([`Store::open_step`]) and loads everything the step page
+    /// Opens a step for an annotator ([`Store::open_and_load`]) and loads everything the step page
     /// shows when they may work on it (`None` otherwise, or when the step has vanished).
     pub async fn open_step_page(
         &self,
@@ -1083,7 +1086,7 @@ impl Store {
         Ok((access, Some(page)))
     }
 
-    /// Opens a step for an annotator ([`Store::open_step`]) and loads its blind view when they
+    /// Opens a step for an annotator ([`Store::open_and_load`]) and loads its blind view when they
     /// may work on it (`GET /api/steps/{id}`).
     pub async fn open_step_view(
         &self,

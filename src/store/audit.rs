@@ -93,16 +93,6 @@ impl Store {
         })
     }
 
-    /// The ids of the `n` most recently imported steps, newest first.
-    pub async fn newest_steps(&self, n: i64) -> Result<Vec<i64>, StoreError> {
-        Ok(
-            sqlx::query_scalar("SELECT id FROM steps ORDER BY id DESC LIMIT ?")
-                .bind(n)
-                .fetch_all(self.pool())
-                .await?,
-        )
-    }
-
     /// How many labels an annotator holds.
     pub async fn label_count(&self, annotator: i64) -> Result<i64, StoreError> {
         Ok(

@@ -11,8 +11,6 @@ use super::Store;
 use crate::calib::eval::trace::{FrontierTrace, LoggedChoice, StepTrace};
 use crate::calib::labelled::{FrontierRecord, StepRecord};
 use crate::calib::policy::Label;
-use anyhow::Context;
-use std::path::Path;
 
 struct Row {
     step_id: i64,
@@ -50,8 +48,8 @@ pub async fn load(store: &Store) -> anyhow::Result<Vec<StepRecord>> {
 /// Loads every step as [`load`] does, with one [`StepTrace`] per step (same index, same
 /// frontier order).
 ///
-/// The rows are read with the engine's rusqlite (the same database file, one read transaction
-/// on a blocking thread): sqlx's driver hands every row over from its worker thread, which made
+/// The rows are read on one of the engine's rusqlite read connections (one read transaction, on
+/// the blocking pool, as every engine read): sqlx's driver hands every row over from its worker thread, which made
 /// this read of 60,000 frontiers 3–5 times slower (0.5–1 s against 0.12–0.2 s), and it is most of
 /// what `replay`, `agreement` and `export` spend.
 ///
@@ -60,10 +58,7 @@ pub async fn load(store: &Store) -> anyhow::Result<Vec<StepRecord>> {
 /// frontiers in their `(step_id, position)` index order and folds the labels unsorted (no sort
 /// in the database); the steps and each frontier's labels are ordered here.
 pub async fn load_with_traces(store: &Store) -> anyhow::Result<(Vec<StepRecord>, Vec<StepTrace>)> {
-    let path = store.data().db_path();
-    tokio::task::spawn_blocking(move || read(&path))
-        .await
-        .context("the dataset reader stopped")?
+    store.engine().read(read).await
 }
 
 const QUERY: &str = "SELECT s.id, r.name, e.episode_id, s.step, e.category,
@@ -105,10 +100,9 @@ fn row(r: &rusqlite::Row<'_>) -> rusqlite::Result<Row> {
     })
 }
 
-fn read(path: &Path) -> anyhow::Result<(Vec<StepRecord>, Vec<StepTrace>)> {
-    let conn = super::connection::rusqlite(path)?;
-    // One snapshot for the frontiers and the flags.
-    let tx = conn.unchecked_transaction()?;
+/// Reads the steps inside the engine's read transaction: one snapshot for the frontiers and the
+/// flags.
+fn read(tx: &rusqlite::Connection) -> anyhow::Result<(Vec<StepRecord>, Vec<StepTrace>)> {
     let rows: Vec<Row> = tx
         .prepare(QUERY)?
         .query_map([], row)?
@@ -117,7 +111,6 @@ fn read(path: &Path) -> anyhow::Result<(Vec<StepRecord>, Vec<StepTrace>)> {
         .prepare("SELECT DISTINCT step_id FROM flags WHERE resolved_at_ms IS NULL")?
         .query_map([], |r| r.get(0))?
         .collect::<rusqlite::Result<_>>()?;
-    drop(tx);
     let mut steps: Vec<StepRecord> = Vec::new();
     let mut traces: Vec<StepTrace> = Vec::new();
     for r in rows {

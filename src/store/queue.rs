@@ -246,6 +246,18 @@ fn pick(
     }
 }
 
+/// Slots of `step` taken by annotators other than `annotator` (finished, or holding a live
+/// lease), as an SQL expression over `s.id`.
+macro_rules! taken_by_others {
+    () => {
+        "(COALESCE((SELECT done FROM step_fill f WHERE f.step_id = s.id), 0) \
+          + (SELECT count(*) FROM step_leases l WHERE l.step_id = s.id AND l.annotator_id <> ?1 \
+               AND l.expires_at_ms > ?3 \
+               AND NOT EXISTS (SELECT 1 FROM step_label_counts c WHERE c.step_id = l.step_id \
+                               AND c.annotator_id = l.annotator_id AND c.n >= c.needed)))"
+    };
+}
+
 /// How many partly filled steps of each fill level rule 2 first looks at, in import order. An
 /// annotator working ahead of the others has finished most partly filled steps herself; walking
 /// all of them on every `next` made it O(her work) on the writer (20 ms per `next` with 20,000
@@ -310,26 +322,19 @@ fn started(
         "SELECT step_id FROM step_fill WHERE done > 0 AND done < ?2".to_string()
     };
     let sql = format!(
-        "WITH cand(step_id) AS ( \
+        "WITH cand(id) AS ( \
              {partial} \
              UNION SELECT step_id FROM step_leases WHERE annotator_id <> ?1 AND expires_at_ms > ?3), \
          occ(step_id, taken) AS ( \
-             SELECT step_id, \
-                    COALESCE((SELECT done FROM step_fill f WHERE f.step_id = cand.step_id), 0) \
-                  + (SELECT count(*) FROM step_leases l \
-                     WHERE l.step_id = cand.step_id AND l.annotator_id <> ?1 \
-                       AND l.expires_at_ms > ?3 \
-                       AND NOT EXISTS (SELECT 1 FROM step_label_counts c \
-                                       WHERE c.step_id = l.step_id \
-                                         AND c.annotator_id = l.annotator_id AND c.n >= c.needed)) \
-             FROM cand \
-             WHERE step_id <> ?4 \
-               AND NOT EXISTS (SELECT 1 FROM step_label_counts c WHERE c.step_id = cand.step_id \
+             SELECT s.id, {taken} FROM cand s \
+             WHERE s.id <> ?4 \
+               AND NOT EXISTS (SELECT 1 FROM step_label_counts c WHERE c.step_id = s.id \
                                AND c.annotator_id = ?1 AND c.n >= c.needed) \
-               AND NOT EXISTS (SELECT 1 FROM step_skips k WHERE k.step_id = cand.step_id \
+               AND NOT EXISTS (SELECT 1 FROM step_skips k WHERE k.step_id = s.id \
                                AND k.annotator_id = ?1)) \
          SELECT step_id FROM occ WHERE taken < ?2 AND taken > 0 \
-         ORDER BY taken DESC, step_id LIMIT 1"
+         ORDER BY taken DESC, step_id LIMIT 1",
+        taken = taken_by_others!()
     );
     conn.prepare_cached(&sql)?
         .query_row(params![annotator, i64::from(per_step), now, skip], |r| {
@@ -357,18 +362,6 @@ fn untouched(
     )?
     .query_row(params![now, skip, annotator], |r| r.get(0))
     .optional()
-}
-
-/// Slots of `step` taken by annotators other than `annotator` (finished, or holding a live
-/// lease), as an SQL expression over `s.id`.
-macro_rules! taken_by_others {
-    () => {
-        "(COALESCE((SELECT done FROM step_fill f WHERE f.step_id = s.id), 0) \
-          + (SELECT count(*) FROM step_leases l WHERE l.step_id = s.id AND l.annotator_id <> ?1 \
-               AND l.expires_at_ms > ?3 \
-               AND NOT EXISTS (SELECT 1 FROM step_label_counts c WHERE c.step_id = l.step_id \
-                               AND c.annotator_id = l.annotator_id AND c.n >= c.needed)))"
-    };
 }
 
 /// Rule 4: a step this annotator skipped that still has a slot for them, oldest skip first.
@@ -445,26 +438,6 @@ pub(super) fn open_in(
 }
 
 impl Store {
-    /// Opens a step for an annotator (step page or `GET /api/steps/{id}`): read-only in the
-    /// common case (their own step, or one the queue leased them); a step the queue gave them
-    /// before whose lease lapsed is leased again through the group commit ([`open_in`]).
-    pub async fn open_step(
-        &self,
-        step: i64,
-        annotator: i64,
-        per_step: u32,
-    ) -> Result<Access, StoreError> {
-        let now = crate::store::now_ms();
-        let a = self
-            .read(move |c| access(c, step, annotator, per_step, now))
-            .await?;
-        if a != Access::Free {
-            return Ok(a);
-        }
-        self.write_soft(move |c, now| open_in(c, step, annotator, per_step, now))
-            .await
-    }
-
     /// The annotator's next step, leased to them (`None`: nothing is left for them), through
     /// the group commit.
     pub async fn next_step(
