@@ -204,7 +204,7 @@ def prune(ecdf: Ecdf,
     dist = _distances(k, distances, cells, occupancy, resolution_m, agent)
     scores = _scores(kind, values)
     conf = _confidences(kind, values)
-    p = ((1 + ecdf.count_greater(scores)) / (1 + ecdf.n)).tolist()
+    p = ecdf.p_values(scores).tolist()
     kept = _holm(p, alpha)
     fallback = not any(kept)
     if fallback:

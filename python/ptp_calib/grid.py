@@ -144,8 +144,9 @@ class DistanceField:
         walk[1:-1, 1:-1] = grid == FREE
         walk[ar + 1, ac + 1] = True
         self._walk = walk
-        d = _sweep(walk, (ar + 1, ac + 1))
-        self._a, self._b, self._reach = _move_counts(walk, d, (ar + 1, ac + 1))
+        pen = _penalties(walk)
+        d = _sweep(walk, pen, (ar + 1, ac + 1))
+        self._a, self._b, self._reach = _move_counts(walk, pen, d, (ar + 1, ac + 1))
         cost = self._a.astype(np.float64) + self._b.astype(np.float64) * SQRT_2
         cost[~self._reach] = np.inf
         #: Canonical cost per cell (padded), +inf when unreachable or not walkable.
@@ -207,12 +208,12 @@ def _penalties(walk: np.ndarray) -> List[np.ndarray]:
     return out
 
 
-def _sweep(walk: np.ndarray, start: Tuple[int, int]) -> np.ndarray:
+def _sweep(walk: np.ndarray, pen: List[np.ndarray], start: Tuple[int, int]) -> np.ndarray:
     """Approximate shortest costs by fast sweeping: line-by-line passes top→bottom,
     bottom→top, left→right and right→left (each line vectorised, taking the three moves from
     the previous line), repeated until nothing changes. Float sums in any order: only used to
-    find the shortest move counts, which give the exact canonical cost."""
-    pen = _penalties(walk)
+    find the shortest move counts, which give the exact canonical cost. `pen`: the
+    move penalties of `walk` (see `_penalties`)."""
     moves = {m: p for m, p in zip(_MOVES, pen)}
     d = np.full(walk.shape, np.inf)
     d[start] = 0.0
@@ -251,12 +252,14 @@ def _sweep(walk: np.ndarray, start: Tuple[int, int]) -> np.ndarray:
             return d
 
 
-def _move_counts(walk: np.ndarray, d: np.ndarray, start: Tuple[int, int]):
+def _move_counts(
+    walk: np.ndarray, pen: List[np.ndarray], d: np.ndarray, start: Tuple[int, int]
+):
     """Orthogonal and diagonal move counts of a shortest path to every reachable cell: each
-    cell's best predecessor by the approximate costs, then pointer jumping along them."""
+    cell's best predecessor by the approximate costs (`pen`: the move penalties of `walk`),
+    then pointer jumping along them."""
     h, w = walk.shape
     reach = np.isfinite(d)
-    pen = _penalties(walk)
     cand = np.full((len(_MOVES), h, w), np.inf)
     for k, ((dr, dc), p) in enumerate(zip(_MOVES, pen)):
         # cand[k][v] = d[v - (dr, dc)] + weight, where the move is allowed.

@@ -22,8 +22,14 @@ pub(super) fn cpu_seconds() -> Option<f64> {
     Some((utime + stime) / 100.0) // USER_HZ is 100 on Linux
 }
 
-fn cpu_since(start: Option<f64>) -> Option<f64> {
+/// CPU seconds since `start` (a [`cpu_seconds`] reading).
+pub(super) fn cpu_since(start: Option<f64>) -> Option<f64> {
     Some(cpu_seconds()? - start?)
+}
+
+/// CPU seconds as text, `?` where `/proc` is missing.
+pub(super) fn fmt_cpu(s: Option<f64>) -> String {
+    s.map(|x| format!("{x:.2} s")).unwrap_or_else(|| "?".into())
 }
 
 /// Runs the bench in a temporary data folder (removed afterwards) and prints the timings as
@@ -73,25 +79,24 @@ async fn bench(root: &std::path::Path, steps: u32) -> anyhow::Result<()> {
     let export_cat_cpu = cpu_since(c);
     store.close().await;
 
-    let cpu = |v: Option<f64>| v.map(|x| format!("{x:.2} s")).unwrap_or_else(|| "?".into());
     let frontiers = steps as u64 * FRONTIERS as u64;
     eprintln!(
         "synthetic store: {steps} steps, {frontiers} frontiers, 2 annotators ({generate_s:.1} s to generate)"
     );
     eprintln!(
         "agreement (load {load_s:.3} s + 1000 bootstrap resamples): {agreement_s:.3} s wall, {} CPU  [kappa {:.3}, items {}]",
-        cpu(agreement_cpu),
+        fmt_cpu(agreement_cpu),
         report.cohen_kappa.unwrap_or(f64::NAN),
         report.items
     );
     eprintln!(
         "export --policy both: {export_s:.3} s wall, {} CPU  [N = {}]",
-        cpu(export_cpu),
+        fmt_cpu(export_cpu),
         manifest.n
     );
     eprintln!(
         "export --policy both --by-category: {export_cat_s:.3} s wall, {} CPU  [{} category files]",
-        cpu(export_cat_cpu),
+        fmt_cpu(export_cat_cpu),
         by_cat.categories.len()
     );
     println!(

@@ -6,7 +6,7 @@
 //! this project's 2-core machine): replay ≤ 1 s, sweep ≤ 3 s; a miss exits non-zero unless
 //! `--ignore-targets`.
 
-use super::bench_export::cpu_seconds;
+use super::bench_export::{cpu_seconds, cpu_since, fmt_cpu};
 use crate::calib::eval::{EcdfMode, Figure, Planner, PlannerMetric, Prepared, Settings};
 use crate::calib::holm::{Alpha, OnEmpty};
 use crate::calib::policy::Policy;
@@ -35,12 +35,6 @@ fn inputs(
     Inputs::new(command, Policy::Both, steps, 1, 5, OnEmpty::KeepAll, alphas)
 }
 
-/// CPU seconds (user + system, all threads) as text, `?` where `/proc` is missing. Reported
-/// beside wall time because the bench machine may be shared.
-fn fmt_cpu(s: Option<f64>) -> String {
-    s.map(|x| format!("{x:.2} s")).unwrap_or_else(|| "?".into())
-}
-
 async fn bench(root: &Path, steps: u32, enforce: bool) -> anyhow::Result<()> {
     let data = DataDir::new(root.join("data"));
     let store = Store::open(&data).await?;
@@ -61,7 +55,6 @@ async fn bench(root: &Path, steps: u32, enforce: bool) -> anyhow::Result<()> {
     };
 
     // replay --alpha 0.5, then with --by-category.
-    let cpu = |since: Option<f64>| Some(cpu_seconds()? - since?);
     let mut replay_s = Vec::new();
     let mut replay_cpu = Vec::new();
     let mut ptp_switch = None;
@@ -88,7 +81,7 @@ async fn bench(root: &Path, steps: u32, enforce: bool) -> anyhow::Result<()> {
         let out = eval_report::replay_output(&p, &records, &inp, &replays)?;
         out.write(&root.join(name))?;
         let s = t.elapsed().as_secs_f64();
-        replay_cpu.push(cpu(c));
+        replay_cpu.push(cpu_since(c));
         ptp_switch =
             replays[0].figures[0].value(Figure::Planner(Planner::Ptp, PlannerMetric::SwitchRate));
         eprintln!(
@@ -116,7 +109,7 @@ async fn bench(root: &Path, steps: u32, enforce: bool) -> anyhow::Result<()> {
     let inp = inputs("sweep-alpha", &records, ALPHAS.to_vec());
     eval_report::replay_output(&p, &records, &inp, &replays)?.write(&root.join("sweep"))?;
     let sweep_s = t.elapsed().as_secs_f64();
-    let sweep_cpu = cpu(c);
+    let sweep_cpu = cpu_since(c);
     store.close().await;
 
     let threads = rayon::current_num_threads();

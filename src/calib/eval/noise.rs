@@ -165,10 +165,9 @@ impl Prepared {
         let clean = self.judge(&clean_pools, settings)?;
         // The clean choice per step position: None when skipped.
         let mut clean_choice: Vec<Option<Option<usize>>> = vec![None; self.steps.len()];
-        let mut out = StepOutcome::default();
-        self.judge_each(&clean_pools, settings, &mut out, |pos, r, _| {
-            clean_choice[pos] = r.ok().map(|j| j.chosen);
-        })?;
+        for j in &clean.records {
+            clean_choice[j.position] = Some(j.chosen);
+        }
         let clean_full = Ecdf::from_sorted(self.pool_scores(None)).ok();
         let reps = spec.reps as usize;
         let total = spec.levels.len() * reps;
