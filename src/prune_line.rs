@@ -14,8 +14,8 @@ use std::fmt;
 use std::path::Path;
 
 /// The most frontiers one step may hold: a VLM is shown a handful, and the bound keeps the
-/// work of one line or request small whatever a client sends.
-pub const MAX_FRONTIERS: usize = 256;
+/// work of one line or request small whatever a client sends (the run format's bound too).
+pub use crate::run_format::limits::MAX_FRONTIERS;
 
 /// The deepest nesting of arrays and objects a step may have. A step itself needs three levels
 /// (step → frontiers → frontier); the rest is room for the echoed `step` value.

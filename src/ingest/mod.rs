@@ -336,7 +336,8 @@ fn recomputed_distances(
             for (step, src) in ep.record.steps.iter_mut().zip(&ep.grids) {
                 let Some(src) = src else { continue };
                 let _lease = budget.take(src.estimate());
-                steps::compute_distances(step, &steps::load_grid(src, &file_of)?);
+                let grid = steps::load_grid(src, &file_of)?;
+                steps::compute_distances(step, &grid);
                 let Some(old_step) = old.steps.iter().find(|s| s.step == step.step) else {
                     continue;
                 };

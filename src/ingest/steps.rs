@@ -4,7 +4,7 @@
 
 use super::decode::ImgDone;
 use super::files::{Syncer, write_file};
-use crate::calib::grid::{DistanceField, Grid};
+use crate::calib::grid::Grid;
 use crate::images::{self, ImageInfo, render};
 use crate::run_format::{Episode, Occupancy, Problem, Signal};
 use crate::store::import::{DistanceSource, EpisodeRecord, FrontierRecord, StepRecord};
@@ -178,12 +178,6 @@ pub(super) fn check_episode(
     })
 }
 
-/// The geodesic distance the import stores for a frontier at `cell`: the core's, the same
-/// function `prune` uses, so both follow SPEC section 1 by construction.
-pub(super) fn frontier_distance(field: &DistanceField, cell: [usize; 2]) -> Option<f64> {
-    field.frontier_distance_m_signed(cell[0] as i64, cell[1] as i64)
-}
-
 /// Fills in the computed distances of a step from its grid.
 pub(super) fn compute_distances(step: &mut StepRecord, grid: &Grid) {
     let field = step.agent.and_then(|[r, c]| grid.geodesic_from((r, c)));
@@ -192,19 +186,21 @@ pub(super) fn compute_distances(step: &mut StepRecord, grid: &Grid) {
             continue;
         }
         if let (Some(cell), Some(field)) = (f.cell, &field) {
-            f.distance_m = frontier_distance(field, cell);
+            // The core's rule, the same function `prune` uses (SPEC section 1).
+            f.distance_m = field.frontier_distance_m((cell[0], cell[1]));
             f.distance_source = Some(DistanceSource::Computed);
         }
     }
 }
 
-/// The grid of a step, decoded again from the stored or staged bytes when logged as a PNG.
-pub(super) fn load_grid(
-    src: &GridSource,
+/// The grid of a step: borrowed when logged as rows, decoded again from the stored or staged
+/// bytes when logged as a PNG.
+pub(super) fn load_grid<'a>(
+    src: &'a GridSource,
     file_of: &dyn Fn(&str) -> PathBuf,
-) -> anyhow::Result<Grid> {
+) -> anyhow::Result<std::borrow::Cow<'a, Grid>> {
     match src {
-        GridSource::Rows(g) => Ok(g.clone()),
+        GridSource::Rows(g) => Ok(std::borrow::Cow::Borrowed(g)),
         GridSource::Png {
             sha, resolution_m, ..
         } => {
@@ -212,6 +208,7 @@ pub(super) fn load_grid(
             let bytes = std::fs::read(&path)
                 .map_err(|e| anyhow::anyhow!("cannot read {}: {e}", path.display()))?;
             images::grid_from_png(&bytes, *resolution_m)
+                .map(std::borrow::Cow::Owned)
                 .map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))
         }
     }

@@ -343,9 +343,4 @@ impl Store {
 }
 
 /// Current time as Unix milliseconds, the unit of every `*_ms` column.
-pub fn now_ms() -> i64 {
-    std::time::SystemTime::now()
-        .duration_since(std::time::UNIX_EPOCH)
-        .map(|d| d.as_millis() as i64)
-        .unwrap_or(0)
-}
+pub use crate::provenance::now_ms;
