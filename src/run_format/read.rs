@@ -409,7 +409,8 @@ fn parse_step(
     let mut frontiers = Vec::new();
     let fpath = join(path, "frontiers");
     let mut ids: HashMap<String, usize> = HashMap::new();
-    let listed = matches!(obj.get("frontiers"), Some(Value::Array(_)));
+    // Whether the frontiers were read, so `chosen` can be checked against their ids.
+    let mut listed = false;
     match obj.get("frontiers") {
         None | Some(Value::Null) => p.add(&fpath, "is required"),
         Some(Value::Array(a)) if a.is_empty() => p.add(&fpath, "must hold at least one frontier"),
@@ -421,6 +422,7 @@ fn parse_step(
             ),
         ),
         Some(Value::Array(a)) => {
+            listed = true;
             let mut keys: HashMap<Key, usize> = HashMap::new();
             let mut parsed: Vec<(Option<Frontier>, Option<f64>)> = Vec::new();
             for (j, f) in a.iter().enumerate() {
@@ -826,6 +828,25 @@ mod tests {
                 "steps[2].frontiers[0].confidence: must be in (0, 1], got 0",
                 "steps[2].frontiers[1].confidence: must be in (0, 1], got 1.5",
             ]
+        );
+    }
+
+    /// A step whose frontiers are refused as a whole (none, or too many) gets that one problem,
+    /// not a second one saying its `chosen` names no frontier.
+    #[test]
+    fn chosen_is_checked_only_against_frontiers_that_were_read() {
+        let text = r#"{"episode_id": "e", "question": "q?",
+            "steps": [{"step": 0, "frontiers": [], "chosen": "A"}]}"#;
+        assert_eq!(
+            errs(text),
+            ["steps[0].frontiers: must hold at least one frontier"]
+        );
+        let text = r#"{"episode_id": "e", "question": "q?",
+            "steps": [{"step": 0, "frontiers": [{"id":"A","image":"a.png","logit":1}],
+                       "chosen": "B"}]}"#;
+        assert_eq!(
+            errs(text),
+            ["steps[0].chosen: \"B\" is not the id of a frontier of this step"]
         );
     }
 
