@@ -238,14 +238,18 @@ pub fn same_origin(headers: &HeaderMap) -> bool {
 }
 
 impl<S: Send + Sync> FromRequestParts<S> for SameOrigin {
-    type Rejection = PageError;
-    async fn from_request_parts(parts: &mut Parts, _: &S) -> Result<Self, PageError> {
+    /// The refusal in the request's shape (a script's JSON or the error page), like every other.
+    type Rejection = Response;
+    async fn from_request_parts(parts: &mut Parts, _: &S) -> Result<Self, Response> {
         if same_origin(&parts.headers) {
             Ok(SameOrigin)
         } else {
-            Err(PageError(AppError::Forbidden(
-                "cross-site request refused (Origin does not match this server)",
-            )))
+            Err(super::error::shaped(
+                AppError::Forbidden(
+                    "cross-site request refused (Origin does not match this server)",
+                ),
+                super::error::answers_json(parts.uri.path(), &parts.headers),
+            ))
         }
     }
 }

@@ -909,6 +909,28 @@ async fn step_form_needs_same_origin_and_works_without_js() {
         .form(&path, &ana, "bad=A&then=next", Some("http://evil.example"))
         .await;
     assert_eq!(st, StatusCode::FORBIDDEN);
+    // A script's refusal is JSON in the one error shape, like every other refusal it gets.
+    let (st, _, body) = app
+        .send(
+            Request::post(&path)
+                .header(header::HOST, "127.0.0.1:8080")
+                .header(header::ORIGIN, "http://evil.example")
+                .header(header::COOKIE, &ana.cookie)
+                .header(header::ACCEPT, "application/json")
+                .header(header::CONTENT_TYPE, "application/x-www-form-urlencoded")
+                .body(Body::from("bad=A"))
+                .unwrap(),
+        )
+        .await;
+    assert_eq!(st, StatusCode::FORBIDDEN);
+    let v: Value = serde_json::from_str(&body).unwrap_or_else(|_| panic!("not JSON: {body}"));
+    assert!(
+        v["error"]
+            .as_str()
+            .unwrap()
+            .contains("cross-site request refused"),
+        "{v}"
+    );
     assert_eq!(
         app.count("SELECT count(*) FROM labels").await,
         0,
