@@ -222,22 +222,27 @@ fn line_panels(
 pub fn sweep_svg(p: &Prepared, replays: &[Replay]) -> anyhow::Result<String> {
     let xs: Vec<f64> = replays.iter().map(|r| r.settings.alpha.get()).collect();
     let names = p.row_names();
-    let panels: Vec<Panel> = TABLE_METRICS
+    // One line per category of a value read off each α's replay.
+    let per_category = |value: &dyn Fn(&Replay, usize) -> Option<f64>| -> Vec<Series> {
+        (0..names.len())
+            .map(|c| Series {
+                color: color(c),
+                width: if c == 0 { 3 } else { 1 },
+                points: replays
+                    .iter()
+                    .map(|r| value(r, c).map(|v| (v, v, v)))
+                    .collect(),
+                band: false,
+                dashed: false,
+            })
+            .collect()
+    };
+    let figure = |f: Figure| per_category(&|r: &Replay, c| r.figures[c].value(f));
+    let mut panels: Vec<Panel> = TABLE_METRICS
         .iter()
         .map(|m| Panel {
             title: m.label().to_string(),
-            series: (0..names.len())
-                .map(|c| Series {
-                    color: color(c),
-                    width: if c == 0 { 3 } else { 1 },
-                    points: replays
-                        .iter()
-                        .map(|r| r.summaries[c].mean(*m).map(|v| (v, v, v)))
-                        .collect(),
-                    band: false,
-                    dashed: false,
-                })
-                .collect(),
+            series: per_category(&|r: &Replay, c| r.summaries[c].mean(*m)),
         })
         .collect();
     let mut legend: Vec<(String, RGBColor)> = names
@@ -248,20 +253,6 @@ pub fn sweep_svg(p: &Prepared, replays: &[Replay]) -> anyhow::Result<String> {
     // Section 12 against α: ptp's stability per category with the closest and argmax planners'
     // overall levels (independent of α) as dashed references; the validity figures, with the
     // line y = α that valid p-values follow.
-    let per_category = |f: Figure| -> Vec<Series> {
-        (0..names.len())
-            .map(|c| Series {
-                color: color(c),
-                width: if c == 0 { 3 } else { 1 },
-                points: replays
-                    .iter()
-                    .map(|r| r.figures[c].value(f).map(|v| (v, v, v)))
-                    .collect(),
-                band: false,
-                dashed: false,
-            })
-            .collect()
-    };
     let reference = |c: RGBColor, v: Option<f64>| Series {
         color: c,
         width: 2,
@@ -269,9 +260,8 @@ pub fn sweep_svg(p: &Prepared, replays: &[Replay]) -> anyhow::Result<String> {
         band: false,
         dashed: true,
     };
-    let mut panels = panels;
     for m in [PlannerMetric::SwitchRate, PlannerMetric::OscillationRate] {
-        let mut series = per_category(Figure::Planner(Planner::Ptp, m));
+        let mut series = figure(Figure::Planner(Planner::Ptp, m));
         for (pl, c) in [
             (Planner::Closest, REF_CLOSEST),
             (Planner::Argmax, REF_ARGMAX),
@@ -286,7 +276,7 @@ pub fn sweep_svg(p: &Prepared, replays: &[Replay]) -> anyhow::Result<String> {
             series,
         });
     }
-    let mut series = per_category(Figure::BadPLeAlpha);
+    let mut series = figure(Figure::BadPLeAlpha);
     series.push(Series {
         color: REF_ALPHA,
         width: 2,
@@ -300,7 +290,7 @@ pub fn sweep_svg(p: &Prepared, replays: &[Replay]) -> anyhow::Result<String> {
     });
     panels.push(Panel {
         title: Figure::FalseKeepRate.label(),
-        series: per_category(Figure::FalseKeepRate),
+        series: figure(Figure::FalseKeepRate),
     });
     legend.extend([
         ("closest (all, dashed)".to_string(), REF_CLOSEST),
