@@ -46,14 +46,9 @@ pub fn drift(steps: &[StepRecord], order: &[(String, i64)], block: usize) -> Vec
     let block = block.max(1);
     let by_id: HashMap<i64, &StepRecord> = steps.iter().map(|s| (s.step_id, s)).collect();
     let mut rows = Vec::new();
-    let mut i = 0;
-    while i < order.len() {
-        let name = &order[i].0;
-        let end = order[i..]
-            .iter()
-            .position(|(n, _)| n != name)
-            .map_or(order.len(), |p| i + p);
-        for (k, chunk) in order[i..end].chunks(block).enumerate() {
+    for theirs in order.chunk_by(|a, b| a.0 == b.0) {
+        let name = &theirs[0].0;
+        for (k, chunk) in theirs.chunks(block).enumerate() {
             let (mut items, mut agree) = (0u64, 0u64);
             for (_, id) in chunk {
                 let Some(step) = by_id.get(id).filter(|s| !s.flagged) else {
@@ -77,7 +72,6 @@ pub fn drift(steps: &[StepRecord], order: &[(String, i64)], block: usize) -> Vec
                 agreement: (items > 0).then(|| agree as f64 / items as f64),
             });
         }
-        i = end;
     }
     rows
 }

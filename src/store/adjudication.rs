@@ -403,9 +403,6 @@ struct ExportRow {
     decided_at_ms: i64,
 }
 
-/// RFC 3339 UTC time with milliseconds of a Unix-ms timestamp.
-pub use crate::provenance::rfc3339_millis as rfc3339_ms;
-
 /// Every current decision as CSV (header [`CSV_HEADER`], LF line endings), sorted by episode id,
 /// step number and frontier position; `annotator_labels` lists the annotators' labels as
 /// `name=label` joined by `;`, by name. Returns the bytes and the number of rows.
@@ -444,7 +441,7 @@ async fn export_csv(pool: &sqlx::SqlitePool) -> Result<(Vec<u8>, usize), StoreEr
     w.write_record(CSV_HEADER).expect("write to memory");
     for r in &rows {
         let step = r.step.to_string();
-        let at = rfc3339_ms(r.decided_at_ms);
+        let at = crate::provenance::rfc3339_millis(r.decided_at_ms);
         let labels = by_frontier
             .get(&r.frontier_id)
             .map(|v| v.join(";"))

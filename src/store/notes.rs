@@ -30,7 +30,7 @@ impl AnnotatorNote {
 
 /// Every annotator with a label on the step, by name, with their extras.
 fn step_notes(c: &Connection, step_id: i64) -> rusqlite::Result<Vec<AnnotatorNote>> {
-    let mut rows: Vec<AnnotatorNote> = c
+    let rows: Vec<(i64, AnnotatorNote)> = c
         .prepare_cached(
             "SELECT a.name, COALESCE(n.unsure, 0), n.note, \
                EXISTS (SELECT 1 FROM label_history h JOIN frontiers g ON g.id = h.frontier_id \
@@ -43,26 +43,30 @@ fn step_notes(c: &Connection, step_id: i64) -> rusqlite::Result<Vec<AnnotatorNot
              ORDER BY a.name",
         )?
         .query_map([step_id], |r| {
-            Ok(AnnotatorNote {
-                name: r.get(0)?,
-                step_unsure: r.get(1)?,
-                note: r.get(2)?,
-                late: r.get(3)?,
-                unsure: Vec::new(),
-            })
+            Ok((
+                r.get(4)?,
+                AnnotatorNote {
+                    name: r.get(0)?,
+                    step_unsure: r.get(1)?,
+                    note: r.get(2)?,
+                    late: r.get(3)?,
+                    unsure: Vec::new(),
+                },
+            ))
         })?
         .collect::<rusqlite::Result<_>>()?;
     let mut letters = c.prepare_cached(
         "SELECT f.letter FROM frontiers f JOIN labels l ON l.frontier_id = f.id \
-         JOIN annotators a ON a.id = l.annotator_id \
-         WHERE f.step_id = ? AND a.name = ? AND l.unsure = 1 ORDER BY f.position",
+         WHERE f.step_id = ? AND l.annotator_id = ? AND l.unsure = 1 ORDER BY f.position",
     )?;
-    for row in &mut rows {
+    let mut notes = Vec::with_capacity(rows.len());
+    for (id, mut row) in rows {
         row.unsure = letters
-            .query_map(params![step_id, row.name], |r| r.get(0))?
+            .query_map(params![step_id, id], |r| r.get(0))?
             .collect::<rusqlite::Result<_>>()?;
+        notes.push(row);
     }
-    Ok(rows)
+    Ok(notes)
 }
 
 /// One annotator's extras over the whole store, for the agreement page.

@@ -13,7 +13,7 @@ use super::error::{AppError, PageError};
 use super::{AppState, truthy};
 use crate::calib::policy::Label;
 use crate::store::Account;
-use crate::store::adjudication::{self, Decision, MAX_NOTE_CHARS, QueueItem, StepView};
+use crate::store::adjudication::{Decision, MAX_NOTE_CHARS, QueueItem, StepView};
 use crate::store::notes::AnnotatorNote;
 use askama::Template;
 use askama_web::WebTemplate;
@@ -183,7 +183,7 @@ async fn adjudicate_page(
                 format!(
                     "{} at {}",
                     d.adjudicator,
-                    adjudication::rfc3339_ms(d.decided_at_ms)
+                    crate::provenance::rfc3339_millis(d.decided_at_ms)
                 )
             }),
             note: f
