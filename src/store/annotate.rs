@@ -329,8 +329,8 @@ impl From<rusqlite::Error> for SaveError {
     }
 }
 
-/// The result of a save.
-#[derive(Debug, Clone)]
+/// The result of a save (nothing saved: the default).
+#[derive(Debug, Clone, Default, serde::Serialize)]
 pub struct Saved {
     /// Labels now stored, by letter.
     pub labels: BTreeMap<String, Label>,

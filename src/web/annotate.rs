@@ -191,13 +191,9 @@ async fn step_page(
 struct SavedJson {
     saved: bool,
     skipped: bool,
-    labels: std::collections::BTreeMap<String, Label>,
-    unsure: std::collections::BTreeSet<String>,
-    step_unsure: bool,
-    note: Option<String>,
-    flag: Option<String>,
-    changed: usize,
-    after_later: bool,
+    /// What the store holds now (labels, unsure, note, flag, changed, after_later).
+    #[serde(flatten)]
+    state: Saved,
     next: String,
     progress: MyProgress,
 }
@@ -276,25 +272,10 @@ async fn save(
                 Err(e) => return AppError::from(e).into_response(),
             };
             let skipped = saved.is_none();
-            let s = saved.unwrap_or(Saved {
-                labels: Default::default(),
-                unsure: Default::default(),
-                step_unsure: false,
-                note: None,
-                flag: None,
-                changed: 0,
-                after_later: false,
-            });
             AppJson(SavedJson {
                 saved: !skipped,
                 skipped,
-                labels: s.labels,
-                unsure: s.unsure,
-                step_unsure: s.step_unsure,
-                note: s.note,
-                flag: s.flag,
-                changed: s.changed,
-                after_later: s.after_later,
+                state: saved.unwrap_or_default(),
                 next,
                 progress,
             })
