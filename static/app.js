@@ -73,6 +73,18 @@
   // ---- saving ----
   // Saves until the server holds the page's latest state, then answers the server's last
   // answer; null when the server refused (the status line says why).
+  // The step form's POST as the script sends it (answered as JSON), and a refusal's reason.
+  function post(s, then) {
+    return fetch(page.url, {
+      method: "POST", body: body(s, then), credentials: "same-origin",
+      headers: { "Accept": "application/json" }
+    });
+  }
+  async function refusal(r) {
+    var err = await r.json().catch(function () { return { error: r.statusText }; });
+    return err.error || r.status;
+  }
+
   async function save(then) {
     var delay = 400;
     var answer = null;
@@ -80,10 +92,7 @@
     while (answer === null || dirty()) {
       var s = state();
       try {
-        var r = await fetch(page.url, {
-          method: "POST", body: body(s, then), credentials: "same-origin",
-          headers: { "Accept": "application/json" }
-        });
+        var r = await post(s, then);
         if (r.ok) {
           answer = await r.json();
           page.savedAt = performance.timeOrigin + performance.now();
@@ -93,8 +102,7 @@
         }
         if (r.status === 401) { location.href = "/login"; return null; }
         if (r.status < 500 && r.status !== 408 && r.status !== 429) {
-          var err = await r.json().catch(function () { return { error: r.statusText }; });
-          setStatus("error", "not saved: " + (err.error || r.status));
+          setStatus("error", "not saved: " + (await refusal(r)));
           return null;
         }
       } catch (e) { /* network: retry */ }
@@ -113,15 +121,9 @@
     if (then === "skip") {
       setStatus("saving", "skipping…");
       try {
-        var r = await fetch(page.url, {
-          method: "POST", body: body(state(), "skip"), credentials: "same-origin",
-          headers: { "Accept": "application/json" }
-        });
+        var r = await post(state(), "skip");
         if (r.ok) answer = await r.json();
-        else {
-          var err = await r.json().catch(function () { return { error: r.statusText }; });
-          setStatus("error", "not skipped: " + (err.error || r.status));
-        }
+        else setStatus("error", "not skipped: " + (await refusal(r)));
       } catch (e) { setStatus("error", "not skipped: the server cannot be reached"); }
     } else {
       answer = await save(then);
