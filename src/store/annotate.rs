@@ -112,7 +112,7 @@ fn step_view(c: &Connection, step_id: i64, annotator: i64) -> rusqlite::Result<O
         Option<i64>,
         Option<i64>,
         Option<f64>,
-        Option<(Option<i64>, Option<i64>)>,
+        Option<(i64, i64)>,
         Option<String>,
     );
     let Some((mut view, grid_sha, w, h, res, agent, trajectory)): Option<Head> = c
@@ -147,7 +147,7 @@ fn step_view(c: &Connection, step_id: i64, annotator: i64) -> rusqlite::Result<O
                 r.get(7)?,
                 r.get(8)?,
                 r.get(9)?,
-                Some((r.get(10)?, r.get(11)?)),
+                pair(r.get(10)?, r.get(11)?),
                 r.get(12)?,
             ))
         })
@@ -163,7 +163,7 @@ fn step_view(c: &Connection, step_id: i64, annotator: i64) -> rusqlite::Result<O
             sha256,
             size: (h, w),
             resolution_m,
-            agent: agent.and_then(|(r, c)| pair(r, c)),
+            agent,
             trajectory,
         });
     }
