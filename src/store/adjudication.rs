@@ -8,6 +8,7 @@
 //! label it) and some disputed frontier of it has no decision yet.
 
 use super::sql_types::columns;
+use super::step_view::{HEADER_COLUMNS, StepHeader};
 use super::{Store, StoreError};
 use crate::calib::policy::Label;
 use crate::csv_cell::text;
@@ -87,7 +88,8 @@ pub struct FrontierView {
     pub letter: String,
     /// SHA-256 of the frontier's image in the image store.
     pub image_sha256: String,
-    /// Each annotator's label, aligned with [`StepView::annotators`] (`None`: not labelled).
+    /// Each annotator's label, aligned with [`AdjudicatorView::annotators`] (`None`: not
+    /// labelled).
     pub labels: Vec<Option<Label>>,
     /// True when the annotators disagree on this frontier.
     pub disputed: bool,
@@ -98,19 +100,10 @@ pub struct FrontierView {
 /// A step as the adjudicator sees it: no logits, scores or answer, every annotator's labels with
 /// their names.
 #[derive(Debug, Clone, PartialEq, Eq, serde::Serialize)]
-pub struct StepView {
-    /// Database id.
-    pub step_id: i64,
-    /// The logger's episode id.
-    pub episode_id: String,
-    /// Step number.
-    pub step: i64,
-    /// The question.
-    pub question: String,
-    /// The episode's category.
-    pub category: Option<String>,
-    /// SHA-256 of the map rendered for annotators, if any.
-    pub map_sha256: Option<String>,
+pub struct AdjudicatorView {
+    /// Which step, and what was asked.
+    #[serde(flatten)]
+    pub header: StepHeader,
     /// True when an annotator's flag on the step is unresolved.
     pub flagged: bool,
     /// How many annotators have finished the step (a label for each of its frontiers): the
@@ -133,16 +126,24 @@ struct FrontierRow {
 }
 
 /// The adjudicator's view of a step, `None` when there is no such step.
-fn step_view(c: &Connection, step_id: i64) -> rusqlite::Result<Option<StepView>> {
+fn adjudicator_view(c: &Connection, step_id: i64) -> rusqlite::Result<Option<AdjudicatorView>> {
     let Some(mut view) = c
-        .prepare_cached(
-            "SELECT s.id AS step_id, e.episode_id, s.step, e.question, e.category, s.map_sha256,
+        .prepare_cached(&format!(
+            "SELECT {HEADER_COLUMNS},
                 EXISTS (SELECT 1 FROM flags fl WHERE fl.step_id = s.id AND fl.resolved_at_ms IS NULL)
                 OR EXISTS (SELECT 1 FROM set_aside_steps x WHERE x.step_id = s.id) AS flagged,
                 COALESCE((SELECT done FROM step_fill sf WHERE sf.step_id = s.id), 0) AS finished_by
-         FROM steps s JOIN episodes e ON e.id = s.episode_id WHERE s.id = ?",
-        )?
-        .query_row([step_id], columns!(StepView { step_id, episode_id, step, question, category, map_sha256, flagged, finished_by; annotators: Vec::new(), frontiers: Vec::new() }))
+         FROM steps s JOIN episodes e ON e.id = s.episode_id WHERE s.id = ?"
+        ))?
+        .query_row([step_id], |r| {
+            Ok(AdjudicatorView {
+                header: StepHeader::from_row(r)?,
+                flagged: r.get(6)?,
+                finished_by: r.get(7)?,
+                annotators: Vec::new(),
+                frontiers: Vec::new(),
+            })
+        })
         .optional()?
     else {
         return Ok(None);
@@ -320,7 +321,7 @@ fn decide_in(
     Ok(changed)
 }
 
-/// Adjudication on the engine (the review pages); the CSV export on sqlx (the CLI).
+/// Adjudication: the review pages and the CSV export.
 impl Store {
     /// The adjudication queue (see the module docs) of steps that need `per_step` annotators;
     /// with `include_decided`, decided steps too.
@@ -334,9 +335,12 @@ impl Store {
     }
 
     /// The adjudicator's view of a step, `None` when there is no such step. The caller shows it
-    /// only when [`StepView::finished_by`] reaches the annotators a step needs.
-    pub async fn adjudication_view(&self, step_id: i64) -> Result<Option<StepView>, StoreError> {
-        self.read(move |c| step_view(c, step_id)).await
+    /// only when [`AdjudicatorView::finished_by`] reaches the annotators a step needs.
+    pub async fn adjudication_view(
+        &self,
+        step_id: i64,
+    ) -> Result<Option<AdjudicatorView>, StoreError> {
+        self.read(move |c| adjudicator_view(c, step_id)).await
     }
 
     /// Records one decision; see [`Store::decide_all`]. Returns whether anything changed.
@@ -386,14 +390,12 @@ pub const CSV_HEADER: [&str; 8] = [
     "annotator_labels",
 ];
 
-#[derive(sqlx::FromRow)]
 struct LabelRow {
     frontier_id: i64,
     name: String,
     label: Label,
 }
 
-#[derive(sqlx::FromRow)]
 struct ExportRow {
     frontier_id: i64,
     episode_id: String,
@@ -407,10 +409,12 @@ struct ExportRow {
 
 /// Every current decision as CSV (header [`CSV_HEADER`], LF line endings), sorted by episode id,
 /// step number and frontier position; `annotator_labels` lists the annotators' labels as
-/// `name=label` joined by `;`, by name. Returns the bytes and the number of rows.
-async fn export_csv(pool: &sqlx::SqlitePool) -> Result<(Vec<u8>, usize), StoreError> {
-    let rows: Vec<ExportRow> = sqlx::query_as(
-        "SELECT a.frontier_id, e.episode_id, s.step, f.letter AS frontier, a.label,
+/// `name=label` joined by `;`, by name. Returns the bytes and the number of rows. Runs inside
+/// the caller's read transaction.
+fn export_csv(c: &Connection) -> rusqlite::Result<(Vec<u8>, usize)> {
+    let rows: Vec<ExportRow> = c
+        .prepare(
+            "SELECT a.frontier_id, e.episode_id, s.step, f.letter AS frontier, a.label,
                 adj.name AS adjudicator, a.note, a.decided_at_ms
          FROM adjudications a
          JOIN frontiers f ON f.id = a.frontier_id
@@ -418,17 +422,37 @@ async fn export_csv(pool: &sqlx::SqlitePool) -> Result<(Vec<u8>, usize), StoreEr
          JOIN episodes e ON e.id = s.episode_id
          JOIN annotators adj ON adj.id = a.adjudicator_id
          ORDER BY e.episode_id, s.step, f.position",
-    )
-    .fetch_all(pool)
-    .await?;
-    let labels: Vec<LabelRow> = sqlx::query_as(
-        "SELECT l.frontier_id, an.name, l.label FROM labels l
+        )?
+        .query_map(
+            [],
+            columns!(ExportRow {
+                frontier_id,
+                episode_id,
+                step,
+                frontier,
+                label,
+                adjudicator,
+                note,
+                decided_at_ms
+            }),
+        )?
+        .collect::<rusqlite::Result<_>>()?;
+    let labels: Vec<LabelRow> = c
+        .prepare(
+            "SELECT l.frontier_id, an.name, l.label FROM labels l
          JOIN annotators an ON an.id = l.annotator_id
          WHERE l.frontier_id IN (SELECT frontier_id FROM adjudications)
          ORDER BY l.frontier_id, an.name",
-    )
-    .fetch_all(pool)
-    .await?;
+        )?
+        .query_map(
+            [],
+            columns!(LabelRow {
+                frontier_id,
+                name,
+                label
+            }),
+        )?
+        .collect::<rusqlite::Result<_>>()?;
     let mut by_frontier: HashMap<i64, Vec<String>> = HashMap::new();
     for l in labels {
         by_frontier.entry(l.frontier_id).or_default().push(format!(
@@ -466,6 +490,6 @@ async fn export_csv(pool: &sqlx::SqlitePool) -> Result<(Vec<u8>, usize), StoreEr
 impl Store {
     /// Every current decision as CSV (see `export_csv`): the bytes and the number of rows.
     pub async fn adjudications_csv(&self) -> Result<(Vec<u8>, usize), StoreError> {
-        export_csv(self.pool()).await
+        self.read(export_csv).await
     }
 }

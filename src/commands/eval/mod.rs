@@ -65,8 +65,7 @@ pub async fn load(ctx: &Ctx, eval: &EvalArgs) -> anyhow::Result<(Vec<StepRecord>
     store.close().await;
     let (steps, traces) = select_runs(steps, traces, &eval.runs)?;
     let prepared =
-        Prepared::with_traces(&steps, &traces, eval.policy, eval.folds as usize, eval.seed)
-            .map_err(|e| anyhow::anyhow!("{e}"))?;
+        Prepared::with_traces(&steps, &traces, eval.policy, eval.folds as usize, eval.seed)?;
     if prepared.counts().steps_judged == 0 {
         let of_runs = match run_list(eval) {
             Some(r) => format!(" of run(s) {}", r.join(", ")),

@@ -50,8 +50,7 @@ pub async fn run(args: &ReplayArgs, ctx: &Ctx) -> anyhow::Result<()> {
         };
         replays.push(
             prepared
-                .judge(&pools, settings)
-                .map_err(|e| anyhow::anyhow!("{e}"))?,
+                .judge(&pools, settings)?,
         );
         bar.inc(1);
     }

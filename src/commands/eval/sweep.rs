@@ -40,8 +40,7 @@ pub async fn run(args: &SweepArgs, ctx: &Ctx) -> anyhow::Result<()> {
     };
     let bar = progress(args.alphas.len() as u64, "sweep-alpha");
     let replays = prepared
-        .sweep_with(&pools, &args.alphas, args.eval.on_empty, &|| bar.inc(1))
-        .map_err(|e| anyhow::anyhow!("{e}"))?;
+        .sweep_with(&pools, &args.alphas, args.eval.on_empty, &|| bar.inc(1))?;
     bar.finish_and_clear();
     let mut inputs = inputs(
         "sweep-alpha",
