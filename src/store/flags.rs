@@ -12,7 +12,7 @@ use rusqlite::{Connection, OptionalExtension, params};
 use std::collections::HashSet;
 
 /// Longest reason for setting a step aside, in characters (the same bound as a flag's reason).
-pub const MAX_REASON_CHARS: usize = super::annotate::MAX_FLAG_CHARS;
+pub const MAX_REASON_CHARS: usize = super::save::MAX_FLAG_CHARS;
 
 /// Most rows each list of the flags page holds.
 pub const LISTED: i64 = 500;

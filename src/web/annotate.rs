@@ -194,7 +194,7 @@ impl StepPage {
     }
     /// The episode's short label.
     fn episode(&self) -> String {
-        short_episode(&self.view.episode_id)
+        short_episode(&self.view.header.episode_id)
     }
     /// Whether this annotator's saved label of `letter` is bad.
     fn is_bad(&self, letter: &str) -> bool {

@@ -186,7 +186,7 @@ fn bench_serve_runs_and_verifies_its_writes() {
         "step page server time after the load",
         "verification: 0 lost or wrong, 0 duplicated, 0 steps over 2 annotators, integrity_check ok",
         "target >= 500 label PUTs/s:",
-        "target >= 1,400 label PUTs/s with PUT p99 <= 25 ms (issue 11):",
+        "target >= 1,400 label PUTs/s with PUT p99 <= 25 ms:",
     ] {
         assert!(stdout.contains(want), "missing {want:?} in:\n{stdout}");
     }
