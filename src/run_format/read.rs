@@ -2,8 +2,9 @@
 
 use super::json::{self, NONFINITE};
 use super::limits::{
-    MAX_FRONTIERS, MAX_GRID_SIDE, MAX_ID_CHARS, MAX_KEY_CHARS, MAX_RESOLUTION_M,
-    MAX_TRAJECTORY_POINTS,
+    self, MAX_ANSWER_CHARS, MAX_CATEGORY_CHARS, MAX_DATASET_CHARS, MAX_EPISODE_ID_CHARS,
+    MAX_FRONTIERS, MAX_GRID_SIDE, MAX_ID_CHARS, MAX_KEY_CHARS, MAX_NOTES_CHARS,
+    MAX_QUESTION_CHARS, MAX_RESOLUTION_M, MAX_SCENE_ID_CHARS, MAX_TRAJECTORY_POINTS,
 };
 use super::{
     Episode, FORMAT_TAG, FORMAT_VERSION, Frontier, ImageRef, Key, Occupancy, Problem, RunMeta,
@@ -183,6 +184,76 @@ fn required_string(
     }
 }
 
+/// `s` when it has at most `max` characters; else a problem at `path` ("is N characters long;
+/// {subject} at most MAX", e.g. subject "a question has").
+fn bounded(
+    s: Option<String>,
+    path: &str,
+    max: usize,
+    subject: &str,
+    p: &mut Problems,
+) -> Option<String> {
+    let s = s?;
+    // Counting stops past the bound: a ten-million-character field costs no more than that.
+    let n = s.chars().take(max + 1).count();
+    if n > max {
+        let n = s.chars().count();
+        p.add(path, format!("is {n} characters long; {subject} at most {max}"));
+        return None;
+    }
+    Some(s)
+}
+
+/// The first control or direction-changing character of `s`, as a problem.
+fn control_in(s: &str) -> Option<String> {
+    s.chars()
+        .find(|&c| limits::is_control(c))
+        .map(|c| format!("contains a control character (U+{:04X})", c as u32))
+}
+
+/// Why an `episode_id` cannot name a folder (see [`MAX_EPISODE_ID_CHARS`]).
+fn episode_id_problem(id: &str) -> Option<String> {
+    let n = id.chars().count();
+    if n > MAX_EPISODE_ID_CHARS {
+        return Some(format!(
+            "is {n} characters long; an episode id has at most {MAX_EPISODE_ID_CHARS}"
+        ));
+    }
+    if let Some(m) = control_in(id) {
+        return Some(m);
+    }
+    if id.contains(['/', '\\']) {
+        return Some("must not contain '/' or '\\' (it names a folder)".into());
+    }
+    if id == "." || id == ".." {
+        return Some("must not be \".\" or \"..\"".into());
+    }
+    if id.trim() != id {
+        return Some("must not start or end with whitespace".into());
+    }
+    None
+}
+
+/// Why a frontier `id` cannot be the letters on a card (see [`MAX_ID_CHARS`]).
+fn frontier_id_problem(id: &str) -> Option<String> {
+    let n = id.chars().count();
+    if n > MAX_ID_CHARS {
+        return Some(format!(
+            "is {n} characters long; an id has at most {MAX_ID_CHARS} (the letters shown to the VLM)"
+        ));
+    }
+    if let Some(m) = control_in(id) {
+        return Some(m);
+    }
+    if id.contains(['/', '\\']) {
+        return Some("must not contain '/' or '\\'".into());
+    }
+    if id.chars().any(char::is_whitespace) {
+        return Some("must not contain whitespace".into());
+    }
+    None
+}
+
 /// Checks that an image path is relative and stays inside the episode folder by its text
 /// (links are checked by the importer against the file system).
 pub(crate) fn check_relative(rel: &str) -> Result<(), String> {
@@ -265,10 +336,12 @@ pub fn parse_run_json(text: &str) -> Result<RunMeta, Vec<Problem>> {
             ),
         },
     }
+    let dataset = optional_string(&obj, "dataset", "", &mut p);
+    let notes = optional_string(&obj, "notes", "", &mut p);
     let meta = RunMeta {
         source: optional_string(&obj, "source", "", &mut p),
-        dataset: optional_string(&obj, "dataset", "", &mut p),
-        notes: optional_string(&obj, "notes", "", &mut p),
+        dataset: bounded(dataset, "dataset", MAX_DATASET_CHARS, "a dataset name has", &mut p),
+        notes: bounded(notes, "notes", MAX_NOTES_CHARS, "notes have", &mut p),
     };
     if p.list.is_empty() {
         Ok(meta)
@@ -284,7 +357,15 @@ pub fn parse_episode(folder: &str, text: &str) -> Result<Episode, Vec<Problem>> 
     let Some(obj) = parse_json(text, &mut p) else {
         return Err(p.list);
     };
-    let episode_id = required_string(&obj, "episode_id", "", &mut p);
+    let episode_id = required_string(&obj, "episode_id", "", &mut p).filter(|id| {
+        match episode_id_problem(id) {
+            Some(m) => {
+                p.add("episode_id", m);
+                false
+            }
+            None => true,
+        }
+    });
     if let Some(id) = &episode_id {
         if id != folder {
             p.add(
@@ -294,9 +375,13 @@ pub fn parse_episode(folder: &str, text: &str) -> Result<Episode, Vec<Problem>> 
         }
     }
     let question = required_string(&obj, "question", "", &mut p);
+    let question = bounded(question, "question", MAX_QUESTION_CHARS, "a question has", &mut p);
     let scene_id = optional_string(&obj, "scene_id", "", &mut p);
+    let scene_id = bounded(scene_id, "scene_id", MAX_SCENE_ID_CHARS, "a scene id has", &mut p);
     let answer = optional_string(&obj, "answer", "", &mut p);
+    let answer = bounded(answer, "answer", MAX_ANSWER_CHARS, "an answer has", &mut p);
     let category = optional_string(&obj, "category", "", &mut p);
+    let category = bounded(category, "category", MAX_CATEGORY_CHARS, "a category has", &mut p);
     // The overall row of the evaluation tables is named `all`: a category of that name would
     // be indistinguishable from it.
     if category.as_deref() == Some(crate::calib::eval::ALL) {
@@ -620,17 +705,12 @@ fn parse_frontier(
         return (None, None);
     };
     let before = p.list.len();
-    let id = required_string(obj, "id", path, p).filter(|id| {
-        let n = id.chars().count();
-        if n > MAX_ID_CHARS {
-            p.add(
-                &join(path, "id"),
-                format!(
-                    "is {n} characters long; an id has at most {MAX_ID_CHARS} (the letters shown to the VLM)"
-                ),
-            );
+    let id = required_string(obj, "id", path, p).filter(|id| match frontier_id_problem(id) {
+        Some(m) => {
+            p.add(&join(path, "id"), m);
+            false
         }
-        n <= MAX_ID_CHARS
+        None => true,
     });
     if let Some(id) = &id {
         if ids.contains_key(id) {

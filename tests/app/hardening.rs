@@ -426,3 +426,48 @@ async fn a_logged_map_image_without_a_grid_is_never_shown() {
     assert_eq!(st, StatusCode::OK);
     assert!(!html.contains(&logged));
 }
+
+/// An import names the file and the JSON path of every text field out of bounds (the run
+/// format's own tests hold each rule): nothing of the run is stored.
+#[tokio::test]
+async fn an_import_refuses_unbounded_text_naming_file_and_field() {
+    let t = crate::helpers::fresh_data().await;
+    let run = t.dir.path().join("run");
+    let ep = run.join("episodes/ep1");
+    std::fs::create_dir_all(&ep).unwrap();
+    std::fs::write(
+        run.join("run.json"),
+        json!({"format": "ptp-run", "version": 1, "dataset": "d".repeat(300)}).to_string(),
+    )
+    .unwrap();
+    std::fs::write(
+        ep.join("a.png"),
+        crate::helpers::encoded(&image::RgbImage::new(8, 8), image::ImageFormat::Png),
+    )
+    .unwrap();
+    let episode = json!({"episode_id": "ep1", "question": "q".repeat(5000),
+        "steps": [{"step": 0, "frontiers": [
+            {"id": "../x", "image": "a.png", "logit": 1.0},
+            {"id": " A", "image": "a.png", "logit": 0.5},
+            {"id": "A\u{0}", "image": "a.png", "logit": 0.2}]}]});
+    std::fs::write(ep.join("episode.json"), episode.to_string()).unwrap();
+    let e = ptp_calib::ingest::import_run(&t.store, &run, &ptp_calib::ingest::Options::default())
+        .await
+        .unwrap_err();
+    let text = format!("{e:#}");
+    for want in [
+        "run.json: dataset: is 300 characters long; a dataset name has at most 256",
+        "episodes/ep1/episode.json: question: is 5000 characters long; a question has at most 4096",
+        "episodes/ep1/episode.json: steps[0].frontiers[0].id: must not contain '/' or '\\'",
+        "episodes/ep1/episode.json: steps[0].frontiers[1].id: must not contain whitespace",
+        "episodes/ep1/episode.json: steps[0].frontiers[2].id: contains a control character (U+0000)",
+    ] {
+        assert!(text.contains(want), "{want}\nnot in:\n{text}");
+    }
+    let episodes: i64 = t
+        .store
+        .raw_scalar("SELECT count(*) FROM episodes", ())
+        .await
+        .unwrap();
+    assert_eq!(episodes, 0);
+}

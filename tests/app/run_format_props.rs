@@ -1,8 +1,8 @@
 //! Property tests of the run-format reader (`parse_episode`, `parse_run_json`), the parser that
 //! takes a lab's files: arbitrary text and JSON-shaped documents never panic, every refusal
 //! names its file and a JSON path that exists in the document (all but its last segment, which
-//! may be the missing field), and a single bad value planted in a valid episode is refused at
-//! exactly its path.
+//! may be the missing field), a single bad value planted in a valid episode is refused at
+//! exactly its path, and episode and frontier ids are admitted exactly by their rules.
 
 use proptest::prelude::*;
 use ptp_calib::run_format::{Problem, parse_episode, parse_run_json};
@@ -190,8 +190,80 @@ fn planted() -> impl Strategy<Value = (Value, String)> {
         })
 }
 
+/// Strings of the characters the id rules are about: letters, digits, `.`, `/`, `\`, spaces of
+/// several kinds, control and direction-changing characters, a non-ASCII letter.
+fn id_like(max: usize) -> impl Strategy<Value = String> {
+    let pool: Vec<char> = vec![
+        'A', 'b', 'Z', '7', '-', '_', '.', '/', '\\', ' ', '\t', '\u{a0}', '\u{0}', '\u{7}',
+        '\u{202e}', '\u{2066}', '\u{200f}', 'é', '字',
+    ];
+    prop::collection::vec(prop::sample::select(pool), 0..=max)
+        .prop_map(|cs| cs.into_iter().collect())
+}
+
+fn direction_changing(c: char) -> bool {
+    matches!(c, '\u{200E}' | '\u{200F}' | '\u{202A}'..='\u{202E}' | '\u{2066}'..='\u{2069}')
+}
+
+/// The frontier id rule, written out independently of the reader.
+fn frontier_id_ok(s: &str) -> bool {
+    (1..=16).contains(&s.chars().count())
+        && !s.chars().any(|c| {
+            c.is_whitespace() || c.is_control() || direction_changing(c) || c == '/' || c == '\\'
+        })
+}
+
+/// The episode id rule, written out independently of the reader.
+fn episode_id_ok(s: &str) -> bool {
+    (1..=128).contains(&s.chars().count())
+        && s.trim() == s
+        && s != "."
+        && s != ".."
+        && !s
+            .chars()
+            .any(|c| c.is_control() || direction_changing(c) || c == '/' || c == '\\')
+}
+
 proptest! {
     #![proptest_config(ProptestConfig { cases: 2000, ..ProptestConfig::default() })]
+
+    /// Any frontier id is accepted exactly when the rule admits it, and otherwise refused with
+    /// one problem, at the id.
+    #[test]
+    fn frontier_ids_are_bounded_at_their_path(id in id_like(20)) {
+        let mut doc = valid_episode(1, 1);
+        doc["steps"][0]["frontiers"][0]["id"] = json!(id);
+        match parse_episode("e1", &doc.to_string()) {
+            Ok(e) => {
+                prop_assert!(frontier_id_ok(&id), "{:?} accepted", id);
+                prop_assert_eq!(&e.steps[0].frontiers[0].id, &id);
+            }
+            Err(problems) => {
+                prop_assert!(!frontier_id_ok(&id), "{:?} refused: {:?}", id, problems);
+                prop_assert_eq!(problems.len(), 1, "{:?}", problems);
+                prop_assert_eq!(&problems[0].path, "steps[0].frontiers[0].id");
+            }
+        }
+    }
+
+    /// Any episode id (its folder named alike) is accepted exactly when the rule admits it, and
+    /// otherwise refused with one problem, at `episode_id`.
+    #[test]
+    fn episode_ids_are_bounded_at_their_path(id in id_like(130)) {
+        let mut doc = valid_episode(1, 1);
+        doc["episode_id"] = json!(id);
+        match parse_episode(&id, &doc.to_string()) {
+            Ok(e) => {
+                prop_assert!(episode_id_ok(&id), "{:?} accepted", id);
+                prop_assert_eq!(&e.episode_id, &id);
+            }
+            Err(problems) => {
+                prop_assert!(!episode_id_ok(&id), "{:?} refused: {:?}", id, problems);
+                prop_assert_eq!(problems.len(), 1, "{:?}", problems);
+                prop_assert_eq!(&problems[0].path, "episode_id");
+            }
+        }
+    }
 
     #[test]
     fn arbitrary_text_never_panics_and_names_the_file(s in "\\PC{0,300}") {
