@@ -227,6 +227,10 @@ pub enum BenchCmd {
         /// run out of steps).
         #[arg(long, default_value_t = 32_000)]
         steps: u32,
+        /// Also run this many clients fetching two of the largest occupancy grids (4,096²) all
+        /// through the load: the grid-load mode (its targets: PUT p99, peak memory).
+        #[arg(long, default_value_t = 0, value_parser = clap::value_parser!(u32).range(0..=1024))]
+        grid_clients: u32,
         /// Report the targets without failing when one is missed (smoke runs, debug builds).
         #[arg(long)]
         ignore_targets: bool,

@@ -12,6 +12,12 @@
 //!    (the HTML page) → `PUT /api/steps/{id}/labels`, and prints p50/p99 latencies and PUTs/s;
 //! 3. checks every acknowledged PUT is in the database exactly as acknowledged, that no step has
 //!    more annotators than it needs, and `PRAGMA integrity_check`.
+//!
+//! With `--grid-clients N` (the grid-load mode), two steps logging the largest occupancy grid an
+//! import accepts (4,096² cells, [`largest_grid_png`]) are imported too, and N more clients
+//! fetch their coloured grids (`GET /grids/{sha}`) in a loop all through the load: the targets
+//! are then the annotators' label-PUT p99 and the process's peak resident memory (server and
+//! clients, one process).
 
 use crate::store::audit::{Acked, Audit};
 use crate::store::synth::{self, SynthSpec};
@@ -47,8 +53,132 @@ struct ClientStats {
     ran_out: bool,
 }
 
+/// Side of the largest occupancy grid an import accepts.
+const GRID_SIDE: usize = crate::run_format::limits::MAX_GRID_SIDE;
+
+/// Peak resident memory allowed in the grid-load mode.
+const GRID_RSS_LIMIT: u64 = 300 << 20;
+
+/// The largest occupancy grid an import accepts (4,096² cells) as an 8-bit grey PNG: unknown all
+/// round, a large explored block of free cells with a wall every 60 rows and 1 % occupied
+/// speckle (`seed` varies it), so its coloured PNG is as large as a real one gets.
+pub fn largest_grid_png(seed: u64) -> Vec<u8> {
+    use image::ImageEncoder;
+    let n = GRID_SIDE;
+    let mut px = vec![127u8; n * n];
+    let mut x = seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) | 1;
+    for r in n / 8..n * 7 / 8 {
+        let wall = (r - n / 8) % 60 < 2;
+        for cell in &mut px[r * n + n / 10..r * n + n * 9 / 10] {
+            x ^= x << 13;
+            x ^= x >> 7;
+            x ^= x << 17;
+            *cell = if wall || x % 100 == 0 { 0 } else { 255 };
+        }
+    }
+    let mut out = Vec::new();
+    image::codecs::png::PngEncoder::new_with_quality(
+        &mut out,
+        image::codecs::png::CompressionType::Fast,
+        image::codecs::png::FilterType::Sub,
+    )
+    .write_image(&px, n as u32, n as u32, image::ExtendedColorType::L8)
+    .expect("encoding a PNG into memory cannot fail");
+    out
+}
+
+/// Writes a run of one episode whose two steps log [`largest_grid_png`] grids into `root`.
+pub fn write_grid_run(root: &std::path::Path) -> anyhow::Result<()> {
+    let ep = root.join("episodes/grid-ep");
+    std::fs::create_dir_all(ep.join("maps"))?;
+    std::fs::write(
+        root.join("run.json"),
+        r#"{"format": "ptp-run", "version": 1}"#,
+    )?;
+    let mut card = Vec::new();
+    image::RgbImage::from_pixel(64, 48, image::Rgb([9, 99, 199]))
+        .write_to(&mut std::io::Cursor::new(&mut card), image::ImageFormat::Png)?;
+    std::fs::write(ep.join("a.png"), card)?;
+    let mut steps = Vec::new();
+    for i in 0..2u64 {
+        std::fs::write(ep.join(format!("maps/{i}.png")), largest_grid_png(i + 1))?;
+        steps.push(serde_json::json!({
+            "step": i,
+            "agent": [1000, 1000 + i],
+            "occupancy": {"image": format!("maps/{i}.png"), "resolution_m": 0.05},
+            "frontiers": [
+                {"id": "A", "image": "a.png", "logit": 1.0, "cell": [1200, 1300]},
+                {"id": "B", "image": "a.png", "logit": 0.5, "cell": [2000, 2000]}
+            ]
+        }));
+    }
+    let episode = serde_json::json!({"episode_id": "grid-ep", "question": "Where is the sink?", "steps": steps});
+    std::fs::write(ep.join("episode.json"), episode.to_string())?;
+    Ok(())
+}
+
+/// This process's `VmHWM` (peak resident memory) in bytes, and a way to reset it first
+/// (`/proc/self/clear_refs`, Linux); `None` where it cannot be read.
+fn peak_rss() -> Option<u64> {
+    let status = std::fs::read_to_string("/proc/self/status").ok()?;
+    let kib: u64 = status
+        .lines()
+        .find_map(|l| l.strip_prefix("VmHWM:"))?
+        .trim()
+        .trim_end_matches("kB")
+        .trim()
+        .parse()
+        .ok()?;
+    Some(kib * 1024)
+}
+
+/// What the grid clients measured.
+#[derive(Default)]
+struct GridStats {
+    gets: Vec<Duration>,
+    bytes: usize,
+    errors: u64,
+}
+
+/// Fetches `urls` in turn until `deadline`: the grid-load mode's client.
+async fn grid_client(
+    http: reqwest::Client,
+    base: String,
+    token: String,
+    urls: Vec<String>,
+    deadline: Instant,
+) -> anyhow::Result<GridStats> {
+    let mut s = GridStats::default();
+    let mut i = 0;
+    while Instant::now() < deadline {
+        let t = Instant::now();
+        let r = http
+            .get(format!("{base}{}", urls[i % urls.len()]))
+            .bearer_auth(&token)
+            .send()
+            .await?;
+        let ok = r.status().is_success();
+        let n = r.bytes().await?.len();
+        if ok {
+            s.gets.push(t.elapsed());
+            s.bytes = s.bytes.max(n);
+        } else {
+            s.errors += 1;
+        }
+        i += 1;
+    }
+    Ok(s)
+}
+
 /// Runs the benchmark and prints its figures; with `enforce`, fails when a target is missed.
-pub async fn run(clients: u32, seconds: u64, steps: u32, enforce: bool) -> anyhow::Result<()> {
+/// `grid_clients` > 0 runs the grid-load mode (see the module docs).
+pub async fn run(
+    clients: u32,
+    seconds: u64,
+    steps: u32,
+    grid_clients: u32,
+    enforce: bool,
+) -> anyhow::Result<()> {
     if clients == 0 || steps == 0 {
         bail!("--clients and --steps must be at least 1");
     }
@@ -72,6 +202,25 @@ pub async fn run(clients: u32, seconds: u64, steps: u32, enforce: bool) -> anyho
         "synthetic store: {steps} steps x {FRONTIERS} frontiers in {:.1}s",
         t.elapsed().as_secs_f64()
     );
+    // The grid-load mode's two steps with the largest grid, imported after the synthetic ones.
+    let mut grid_urls = Vec::new();
+    if grid_clients > 0 {
+        let t = Instant::now();
+        let run = root.path().join("grid-run");
+        write_grid_run(&run)?;
+        crate::ingest::import_run(&store, &run, &crate::ingest::Options::default()).await?;
+        for id in i64::from(steps) + 1..=i64::from(steps) + 2 {
+            let images = store.step_images(id).await?;
+            let sha = images
+                .and_then(|i| i.grid_sha256)
+                .with_context(|| format!("step {id} of the grid run has no grid"))?;
+            grid_urls.push(format!("/grids/{sha}"));
+        }
+        eprintln!(
+            "grid run: 2 steps with {GRID_SIDE}² grids imported in {:.1}s",
+            t.elapsed().as_secs_f64()
+        );
+    }
     let state = AppState::new(store.clone(), WebConfig::per_step(PER_STEP));
     let app = web::router(state);
 
@@ -169,11 +318,33 @@ pub async fn run(clients: u32, seconds: u64, steps: u32, enforce: bool) -> anyho
     }
     let (first_id, first_cookie) = (accounts_[0].0, accounts_[0].2.clone());
     let http = reqwest::Client::builder()
-        .pool_max_idle_per_host(clients as usize * 2)
+        .pool_max_idle_per_host((clients + grid_clients) as usize * 2)
         .build()?;
+    let viewer = if grid_clients > 0 {
+        Some(annotator(&store, "grid-viewer").await?.1)
+    } else {
+        None
+    };
+    // The peak from here on: the load, not the set-up (Linux: writing 5 resets `VmHWM`).
+    let _ = std::fs::write("/proc/self/clear_refs", "5");
     let batches_before = store.group_commits();
     let start = Instant::now();
     let deadline = start + Duration::from_secs(seconds);
+    let mut grid_tasks = Vec::new();
+    if let Some(token) = &viewer {
+        for i in 0..grid_clients as usize {
+            let mut urls = grid_urls.clone();
+            let turn = i % urls.len();
+            urls.rotate_left(turn);
+            grid_tasks.push(tokio::spawn(grid_client(
+                http.clone(),
+                base.clone(),
+                token.clone(),
+                urls,
+                deadline,
+            )));
+        }
+    }
     let mut tasks = Vec::new();
     for (i, (id, token, cookie)) in accounts_.into_iter().enumerate() {
         let http = http.clone();
@@ -192,6 +363,14 @@ pub async fn run(clients: u32, seconds: u64, steps: u32, enforce: bool) -> anyho
         all.errors += s.errors;
         all.ran_out |= s.ran_out;
     }
+    let mut grids = GridStats::default();
+    for t in grid_tasks {
+        let s = t.await??;
+        grids.gets.extend(s.gets);
+        grids.bytes = grids.bytes.max(s.bytes);
+        grids.errors += s.errors;
+    }
+    let peak = peak_rss();
     let elapsed = start.elapsed().as_secs_f64();
     let _ = stop_server.send(());
     let _ = server.await;
@@ -219,6 +398,23 @@ pub async fn run(clients: u32, seconds: u64, steps: u32, enforce: bool) -> anyho
         all.acks.len(),
         all.errors
     );
+    if grid_clients > 0 {
+        grids.gets.sort();
+        println!(
+            "  {grid_clients} grid clients on two {GRID_SIDE}² grids (GET /grids/{{sha}}, {} KiB each): n={} p50 {:.2} ms p99 {:.2} ms, {} errors",
+            grids.bytes / 1024,
+            grids.gets.len(),
+            percentile_ms(&grids.gets, 50.0),
+            percentile_ms(&grids.gets, 99.0),
+            grids.errors
+        );
+    }
+    if let Some(p) = peak {
+        println!(
+            "  peak resident memory during the load: {} MiB (server and clients, one process)",
+            p >> 20
+        );
+    }
     let batches = store.group_commits() - batches_before;
     println!(
         "  group commits: {batches} ({:.1} writes each on average: nexts and label saves)",
@@ -267,12 +463,25 @@ pub async fn run(clients: u32, seconds: u64, steps: u32, enforce: bool) -> anyho
     if all.ran_out {
         bail!("the store ran out of steps before the time was up: raise --steps");
     }
-    if lost + dup + over > 0 || integrity != "ok" || all.errors > 0 {
+    if lost + dup + over > 0 || integrity != "ok" || all.errors > 0 || grids.errors > 0 {
         bail!("verification failed");
     }
-    // The web app's targets (32 annotators for 30 s on this 2-core machine).
     let rate = all.acks.len() as f64 / elapsed;
-    let targets = [
+    let targets: Vec<(&str, bool)> = if grid_clients > 0 {
+        // The grid-load mode's targets: the annotators keep saving quickly, memory stays bounded.
+        vec![
+            (
+                "label PUT p99 < 50 ms with the grid clients",
+                percentile_ms(&all.put, 99.0) < 50.0,
+            ),
+            (
+                "peak resident memory < 300 MB with the grid clients",
+                peak.is_some_and(|p| p < GRID_RSS_LIMIT),
+            ),
+        ]
+    } else {
+        // The web app's targets (32 annotators for 30 s on this 2-core machine).
+        vec![
         (
             "step page server time median <= 5 ms (cold, warm and with history)",
             [&cold, &page_times, &history]
@@ -292,7 +501,8 @@ pub async fn run(clients: u32, seconds: u64, steps: u32, enforce: bool) -> anyho
             ">= 1,400 label PUTs/s with PUT p99 <= 25 ms (issue 11)",
             rate >= 1400.0 && percentile_ms(&all.put, 99.0) <= 25.0,
         ),
-    ];
+        ]
+    };
     let missed: Vec<&str> = targets.iter().filter(|t| !t.1).map(|t| t.0).collect();
     for (what, met) in &targets {
         println!("  target {what}: {}", if *met { "met" } else { "MISSED" });

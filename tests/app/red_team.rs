@@ -11,74 +11,11 @@ use crate::reliability::{
     record, session_cookie, synthetic_store,
 };
 use std::io::{BufRead, BufReader, Write};
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use std::process::{Command, Stdio};
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, AtomicU64, AtomicUsize, Ordering};
 use std::time::{Duration, Instant};
-
-/// Side of the largest occupancy grid an import accepts.
-const SIDE: usize = 4096;
-
-/// A `SIDE`² occupancy PNG (8-bit grey): unknown all round, a large explored block of free cells
-/// with a wall every 60 rows and 1 % occupied speckle, varied by `seed`.
-fn big_grid_png(seed: u64) -> Vec<u8> {
-    use image::ImageEncoder;
-    let mut px = vec![127u8; SIDE * SIDE];
-    let mut x = seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) | 1;
-    for r in 500..3600 {
-        let row = &mut px[r * SIDE..(r + 1) * SIDE];
-        let wall = (r - 500) % 60 < 2;
-        for cell in &mut row[400..3700] {
-            x ^= x << 13;
-            x ^= x >> 7;
-            x ^= x << 17;
-            *cell = if wall || x % 100 == 0 { 0 } else { 255 };
-        }
-    }
-    let mut out = Vec::new();
-    image::codecs::png::PngEncoder::new_with_quality(
-        &mut out,
-        image::codecs::png::CompressionType::Fast,
-        image::codecs::png::FilterType::Sub,
-    )
-    .write_image(&px, SIDE as u32, SIDE as u32, image::ExtendedColorType::L8)
-    .unwrap();
-    out
-}
-
-/// A run of one episode whose steps each log one of `grids` as their occupancy image.
-fn grid_run(root: &Path, grids: &[Vec<u8>]) -> PathBuf {
-    let ep = root.join("episodes/ep1");
-    std::fs::create_dir_all(ep.join("maps")).unwrap();
-    std::fs::write(
-        root.join("run.json"),
-        r#"{"format": "ptp-run", "version": 1}"#,
-    )
-    .unwrap();
-    let card = image::RgbImage::from_pixel(64, 48, image::Rgb([9, 99, 199]));
-    std::fs::write(
-        ep.join("a.png"),
-        crate::helpers::encoded(&card, image::ImageFormat::Png),
-    )
-    .unwrap();
-    let mut steps = Vec::new();
-    for (i, g) in grids.iter().enumerate() {
-        std::fs::write(ep.join(format!("maps/{i}.png")), g).unwrap();
-        steps.push(serde_json::json!({
-            "step": i,
-            "agent": [1000, 1000 + i],
-            "occupancy": {"image": format!("maps/{i}.png"), "resolution_m": 0.05},
-            "frontiers": [
-                {"id": "A", "image": "a.png", "logit": 1.0, "cell": [1200, 1300]},
-                {"id": "B", "image": "a.png", "logit": 0.5, "cell": [2000, 2000]}
-            ]
-        }));
-    }
-    let episode = serde_json::json!({"episode_id": "ep1", "question": "Where is the sink?", "steps": steps});
-    std::fs::write(ep.join("episode.json"), episode.to_string()).unwrap();
-    root.to_path_buf()
-}
 
 /// A process's resident set size now, in bytes (`VmRSS`).
 fn rss_bytes(pid: u32) -> u64 {
@@ -171,7 +108,9 @@ const GRID_RSS_LIMIT: u64 = 300 * MIB;
 async fn forty_eight_clients_on_the_largest_grid_leave_memory_bounded() {
     let dir = tempfile::tempdir().unwrap();
     let data = dir.path().join("data");
-    let run = grid_run(&dir.path().join("run"), &[big_grid_png(1), big_grid_png(2)]);
+    // Two steps, each with a 4096² grid (the import limit), as the grid-load bench imports them.
+    let run = dir.path().join("run");
+    ptp_calib::commands::bench_serve::write_grid_run(&run).unwrap();
     ptp_ok(&data, &["import".as_ref(), run.as_os_str()]);
     let ana = add_account(&data, "ana", "annotator");
     let server = Server::start(&data, &[]);
