@@ -850,7 +850,9 @@ mod tests {
         assert!(stale(std::process::id(), long_ago));
         let dir = tempfile::tempdir().unwrap();
         let dead = dir.path().join(".x.partial-4194305");
-        let mine = dir.path().join(format!(".y.partial-{}", std::process::id()));
+        let mine = dir
+            .path()
+            .join(format!(".y.partial-{}", std::process::id()));
         let file = dir.path().join(".z.partial-4194305");
         std::fs::create_dir_all(dead.join("inner")).unwrap();
         std::fs::create_dir_all(&mine).unwrap();

@@ -96,8 +96,10 @@ pub fn write_grid_run(root: &std::path::Path) -> anyhow::Result<()> {
         r#"{"format": "ptp-run", "version": 1}"#,
     )?;
     let mut card = Vec::new();
-    image::RgbImage::from_pixel(64, 48, image::Rgb([9, 99, 199]))
-        .write_to(&mut std::io::Cursor::new(&mut card), image::ImageFormat::Png)?;
+    image::RgbImage::from_pixel(64, 48, image::Rgb([9, 99, 199])).write_to(
+        &mut std::io::Cursor::new(&mut card),
+        image::ImageFormat::Png,
+    )?;
     std::fs::write(ep.join("a.png"), card)?;
     let mut steps = Vec::new();
     for i in 0..2u64 {
@@ -482,25 +484,25 @@ pub async fn run(
     } else {
         // The web app's targets (32 annotators for 30 s on this 2-core machine).
         vec![
-        (
-            "step page server time median <= 5 ms (cold, warm and with history)",
-            [&cold, &page_times, &history]
-                .iter()
-                .all(|t| percentile_ms(t, 50.0) <= 5.0),
-        ),
-        (
-            "step page p99 < 50 ms under load",
-            percentile_ms(&all.page, 99.0) < 50.0,
-        ),
-        (
-            "label PUT p99 < 50 ms under load",
-            percentile_ms(&all.put, 99.0) < 50.0,
-        ),
-        (">= 500 label PUTs/s", rate >= 500.0),
-        (
-            ">= 1,400 label PUTs/s with PUT p99 <= 25 ms (issue 11)",
-            rate >= 1400.0 && percentile_ms(&all.put, 99.0) <= 25.0,
-        ),
+            (
+                "step page server time median <= 5 ms (cold, warm and with history)",
+                [&cold, &page_times, &history]
+                    .iter()
+                    .all(|t| percentile_ms(t, 50.0) <= 5.0),
+            ),
+            (
+                "step page p99 < 50 ms under load",
+                percentile_ms(&all.page, 99.0) < 50.0,
+            ),
+            (
+                "label PUT p99 < 50 ms under load",
+                percentile_ms(&all.put, 99.0) < 50.0,
+            ),
+            (">= 500 label PUTs/s", rate >= 500.0),
+            (
+                ">= 1,400 label PUTs/s with PUT p99 <= 25 ms (issue 11)",
+                rate >= 1400.0 && percentile_ms(&all.put, 99.0) <= 25.0,
+            ),
         ]
     };
     let missed: Vec<&str> = targets.iter().filter(|t| !t.1).map(|t| t.0).collect();

@@ -157,9 +157,9 @@ pub fn colour<R: BufRead + Seek>(
     };
     if interlaced {
         // Adam7 rows come pass by pass: decode the whole grid (one byte a cell) first.
-        let size = reader.output_buffer_size().ok_or_else(|| {
-            ColourError::NotAGrid("is too large to decode".to_string())
-        })?;
+        let size = reader
+            .output_buffer_size()
+            .ok_or_else(|| ColourError::NotAGrid("is too large to decode".to_string()))?;
         let mut whole = vec![0u8; size];
         reader.next_frame(&mut whole).map_err(bad)?;
         for (r, row) in whole.chunks_exact(w as usize).take(h as usize).enumerate() {
@@ -179,10 +179,7 @@ pub fn colour<R: BufRead + Seek>(
     }
     stream.finish().map_err(encoding)?;
     writer.finish().map_err(encoding)?;
-    Ok(Coloured {
-        png: out,
-        explored,
-    })
+    Ok(Coloured { png: out, explored })
 }
 
 #[cfg(test)]
@@ -259,7 +256,10 @@ mod tests {
         assert_eq!(decoded(&c.png), want);
         let interlaced = adam7_grey_png(w, h, &px);
         assert_eq!(
-            image::load_from_memory(&interlaced).unwrap().to_luma8().into_raw(),
+            image::load_from_memory(&interlaced)
+                .unwrap()
+                .to_luma8()
+                .into_raw(),
             px,
             "the hand-made interlaced PNG decodes"
         );
@@ -277,7 +277,9 @@ mod tests {
         let c = colour(std::io::Cursor::new(&one_bit), 4096, &never()).unwrap();
         assert_eq!(
             decoded(&c.png),
-            [FREE, OCCUPIED, FREE, OCCUPIED, OCCUPIED, OCCUPIED, OCCUPIED, OCCUPIED]
+            [
+                FREE, OCCUPIED, FREE, OCCUPIED, OCCUPIED, OCCUPIED, OCCUPIED, OCCUPIED
+            ]
         );
     }
 
@@ -289,7 +291,11 @@ mod tests {
             for &b in bytes {
                 c ^= u32::from(b);
                 for _ in 0..8 {
-                    c = if c & 1 == 1 { 0xEDB8_8320 ^ (c >> 1) } else { c >> 1 };
+                    c = if c & 1 == 1 {
+                        0xEDB8_8320 ^ (c >> 1)
+                    } else {
+                        c >> 1
+                    };
                 }
             }
             !c

@@ -3,8 +3,8 @@
 use super::json::{self, NONFINITE};
 use super::limits::{
     self, MAX_ANSWER_CHARS, MAX_CATEGORY_CHARS, MAX_DATASET_CHARS, MAX_EPISODE_ID_CHARS,
-    MAX_FRONTIERS, MAX_GRID_SIDE, MAX_ID_CHARS, MAX_KEY_CHARS, MAX_NOTES_CHARS,
-    MAX_QUESTION_CHARS, MAX_RESOLUTION_M, MAX_SCENE_ID_CHARS, MAX_TRAJECTORY_POINTS,
+    MAX_FRONTIERS, MAX_GRID_SIDE, MAX_ID_CHARS, MAX_KEY_CHARS, MAX_NOTES_CHARS, MAX_QUESTION_CHARS,
+    MAX_RESOLUTION_M, MAX_SCENE_ID_CHARS, MAX_TRAJECTORY_POINTS,
 };
 use super::{
     Episode, FORMAT_TAG, FORMAT_VERSION, Frontier, ImageRef, Key, Occupancy, Problem, RunMeta,
@@ -198,7 +198,10 @@ fn bounded(
     let n = s.chars().take(max + 1).count();
     if n > max {
         let n = s.chars().count();
-        p.add(path, format!("is {n} characters long; {subject} at most {max}"));
+        p.add(
+            path,
+            format!("is {n} characters long; {subject} at most {max}"),
+        );
         return None;
     }
     Some(s)
@@ -340,7 +343,13 @@ pub fn parse_run_json(text: &str) -> Result<RunMeta, Vec<Problem>> {
     let notes = optional_string(&obj, "notes", "", &mut p);
     let meta = RunMeta {
         source: optional_string(&obj, "source", "", &mut p),
-        dataset: bounded(dataset, "dataset", MAX_DATASET_CHARS, "a dataset name has", &mut p),
+        dataset: bounded(
+            dataset,
+            "dataset",
+            MAX_DATASET_CHARS,
+            "a dataset name has",
+            &mut p,
+        ),
         notes: bounded(notes, "notes", MAX_NOTES_CHARS, "notes have", &mut p),
     };
     if p.list.is_empty() {
@@ -357,15 +366,14 @@ pub fn parse_episode(folder: &str, text: &str) -> Result<Episode, Vec<Problem>> 
     let Some(obj) = parse_json(text, &mut p) else {
         return Err(p.list);
     };
-    let episode_id = required_string(&obj, "episode_id", "", &mut p).filter(|id| {
-        match episode_id_problem(id) {
+    let episode_id =
+        required_string(&obj, "episode_id", "", &mut p).filter(|id| match episode_id_problem(id) {
             Some(m) => {
                 p.add("episode_id", m);
                 false
             }
             None => true,
-        }
-    });
+        });
     if let Some(id) = &episode_id {
         if id != folder {
             p.add(
@@ -375,13 +383,31 @@ pub fn parse_episode(folder: &str, text: &str) -> Result<Episode, Vec<Problem>> 
         }
     }
     let question = required_string(&obj, "question", "", &mut p);
-    let question = bounded(question, "question", MAX_QUESTION_CHARS, "a question has", &mut p);
+    let question = bounded(
+        question,
+        "question",
+        MAX_QUESTION_CHARS,
+        "a question has",
+        &mut p,
+    );
     let scene_id = optional_string(&obj, "scene_id", "", &mut p);
-    let scene_id = bounded(scene_id, "scene_id", MAX_SCENE_ID_CHARS, "a scene id has", &mut p);
+    let scene_id = bounded(
+        scene_id,
+        "scene_id",
+        MAX_SCENE_ID_CHARS,
+        "a scene id has",
+        &mut p,
+    );
     let answer = optional_string(&obj, "answer", "", &mut p);
     let answer = bounded(answer, "answer", MAX_ANSWER_CHARS, "an answer has", &mut p);
     let category = optional_string(&obj, "category", "", &mut p);
-    let category = bounded(category, "category", MAX_CATEGORY_CHARS, "a category has", &mut p);
+    let category = bounded(
+        category,
+        "category",
+        MAX_CATEGORY_CHARS,
+        "a category has",
+        &mut p,
+    );
     // The overall row of the evaluation tables is named `all`: a category of that name would
     // be indistinguishable from it.
     if category.as_deref() == Some(crate::calib::eval::ALL) {
@@ -1143,7 +1169,11 @@ mod tests {
             ("a\t", "contains a control character (U+0009)"),
             ("a ", "must not start or end with whitespace"),
         ] {
-            assert_eq!(one(id, none.clone(), "A"), format!("episode_id: {why}"), "{id:?}");
+            assert_eq!(
+                one(id, none.clone(), "A"),
+                format!("episode_id: {why}"),
+                "{id:?}"
+            );
         }
         let fid = "steps[0].frontiers[0].id";
         for (id, why) in [
@@ -1155,7 +1185,11 @@ mod tests {
             ("A\u{00A0}", "must not contain whitespace"),
             ("A\u{202E}", "contains a control character (U+202E)"),
         ] {
-            assert_eq!(one("e", none.clone(), id), format!("{fid}: {why}"), "{id:?}");
+            assert_eq!(
+                one("e", none.clone(), id),
+                format!("{fid}: {why}"),
+                "{id:?}"
+            );
         }
         for (field, max, what) in [
             ("question", 4096, "a question"),
@@ -1184,9 +1218,9 @@ mod tests {
         );
         let run = |k: &str, n: usize| {
             let v = serde_json::json!({"format": "ptp-run", "version": 1, k: "d".repeat(n)});
-            parse_run_json(&v.to_string()).map(|_| ()).map_err(|e| {
-                e.iter().map(|p| p.to_string()).collect::<Vec<_>>()
-            })
+            parse_run_json(&v.to_string())
+                .map(|_| ())
+                .map_err(|e| e.iter().map(|p| p.to_string()).collect::<Vec<_>>())
         };
         assert!(run("dataset", 256).is_ok() && run("notes", 65_536).is_ok());
         assert_eq!(

@@ -418,12 +418,18 @@ mod tests {
     fn origin_check() {
         let host = (header::HOST, "127.0.0.1:8080");
         let same = |h: &[(header::HeaderName, &str)]| same_origin(&headers(h), None);
-        assert!(same(&[host.clone(), (header::ORIGIN, "http://127.0.0.1:8080")]));
+        assert!(same(&[
+            host.clone(),
+            (header::ORIGIN, "http://127.0.0.1:8080")
+        ]));
         assert!(same(&[
             host.clone(),
             (header::REFERER, "http://127.0.0.1:8080/steps/3")
         ]));
-        assert!(!same(&[host.clone(), (header::ORIGIN, "http://evil.example")]));
+        assert!(!same(&[
+            host.clone(),
+            (header::ORIGIN, "http://evil.example")
+        ]));
         assert!(!same(&[
             host.clone(),
             (header::ORIGIN, "http://127.0.0.1:8080.evil.example")
@@ -433,13 +439,22 @@ mod tests {
         // With a public origin (behind a proxy), only it counts: not the Host.
         let public = PublicOrigin::of_url("https://calib.example.org").unwrap();
         let behind = |h: &[(header::HeaderName, &str)]| same_origin(&headers(h), Some(&public));
-        assert!(behind(&[host.clone(), (header::ORIGIN, "https://calib.example.org")]));
+        assert!(behind(&[
+            host.clone(),
+            (header::ORIGIN, "https://calib.example.org")
+        ]));
         assert!(behind(&[
             host.clone(),
             (header::REFERER, "https://calib.example.org/steps/3")
         ]));
-        assert!(!behind(&[host.clone(), (header::ORIGIN, "http://127.0.0.1:8080")]));
-        assert!(!behind(&[host.clone(), (header::ORIGIN, "http://calib.example.org")]));
+        assert!(!behind(&[
+            host.clone(),
+            (header::ORIGIN, "http://127.0.0.1:8080")
+        ]));
+        assert!(!behind(&[
+            host.clone(),
+            (header::ORIGIN, "http://calib.example.org")
+        ]));
         assert!(!behind(&[host]));
     }
 

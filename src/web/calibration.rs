@@ -280,7 +280,8 @@ async fn calibration_page(
     let user = user.into_account();
     let policy = parse_policy(q.policy.as_deref())?;
     let target = parse_target(q.target.as_deref())?;
-    let page = CalibrationPage::new(&state, user, policy, target, state.config().exports.clone()).await?;
+    let page =
+        CalibrationPage::new(&state, user, policy, target, state.config().exports.clone()).await?;
     Ok(page.into_response())
 }
 

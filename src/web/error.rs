@@ -19,8 +19,7 @@ use serde::Serialize;
 pub const NOT_OPEN: &str = "this step is not open to you: your next step is at / (GET /api/next)";
 
 /// The refusal of a step prefetched behind the one on the annotator's screen.
-pub const WAITING: &str =
-    "this step comes after the one you are on: save or skip that one first";
+pub const WAITING: &str = "this step comes after the one you are on: save or skip that one first";
 
 /// A handler failure.
 #[derive(Debug, thiserror::Error)]

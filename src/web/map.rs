@@ -276,7 +276,9 @@ pub async fn grid_png(
     axum::extract::Path(sha): axum::extract::Path<String>,
 ) -> Result<axum::response::Response, super::AppError> {
     use axum::response::IntoResponse;
-    if !super::assets::valid_sha(&sha) || state.store().image_mime(&sha).await?.as_deref() != Some("image/png") {
+    if !super::assets::valid_sha(&sha)
+        || state.store().image_mime(&sha).await?.as_deref() != Some("image/png")
+    {
         return Err(super::AppError::NotFound);
     }
     let grid = match state.grids().get(&sha, state.data().image_path(&sha)).await {
@@ -619,7 +621,10 @@ mod tests {
             cache.get("big", path.clone()),
         )
         .await;
-        assert!(gone.is_err(), "a 4096² grid coloured in 20 ms: make the test bigger");
+        assert!(
+            gone.is_err(),
+            "a 4096² grid coloured in 20 ms: make the test bigger"
+        );
         let t = std::time::Instant::now();
         while cache.stats().cancelled.load(Ordering::Relaxed) == 0 {
             assert!(t.elapsed().as_secs() < 30, "the colouring ran on");
@@ -658,9 +663,17 @@ mod tests {
         let started = cache.stats().started.load(Ordering::Relaxed);
         cache.get("0", paths[0].clone()).await.unwrap();
         cache.get("2", paths[2].clone()).await.unwrap();
-        assert_eq!(cache.stats().started.load(Ordering::Relaxed), started, "0 and 2 kept");
+        assert_eq!(
+            cache.stats().started.load(Ordering::Relaxed),
+            started,
+            "0 and 2 kept"
+        );
         cache.get("1", paths[1].clone()).await.unwrap();
-        assert_eq!(cache.stats().started.load(Ordering::Relaxed), started + 1, "1 went first");
+        assert_eq!(
+            cache.stats().started.load(Ordering::Relaxed),
+            started + 1,
+            "1 went first"
+        );
         // A grid larger than the whole budget is served, not kept.
         let tiny = GridCache::new(8);
         assert!(tiny.get("3", paths[3].clone()).await.is_ok());

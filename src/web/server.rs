@@ -164,7 +164,11 @@ impl Registry {
     /// Admits a new connection within `limits`, making an untrusted idle connection give way
     /// when a bound would be passed (see the module docs).
     fn admit(&mut self, limits: &Limits) -> Admission {
-        let live = || self.open.values().filter(|a| !a.evicted.load(Ordering::Relaxed));
+        let live = || {
+            self.open
+                .values()
+                .filter(|a| !a.evicted.load(Ordering::Relaxed))
+        };
         let total = live().count();
         let untrusted = live()
             .filter(|a| !a.trusted.load(Ordering::Relaxed))
@@ -453,7 +457,10 @@ impl AsyncWrite for Watched {
                 _ => Poll::Ready(Ok(total)),
             };
         }
-        let first = bufs.iter().find(|b| !b.is_empty()).map_or(&[][..], |b| &b[..]);
+        let first = bufs
+            .iter()
+            .find(|b| !b.is_empty())
+            .map_or(&[][..], |b| &b[..]);
         if let Some(status) = self.hypers_own(first) {
             return self.replace(cx, status, total);
         }
@@ -499,7 +506,10 @@ fn shaped_refusal(status: StatusCode, head: &[u8]) -> Vec<u8> {
     let mut headers = HeaderMap::new();
     for l in lines {
         if let Some((k, v)) = l.split_once(':') {
-            if let (Ok(k), Ok(v)) = (HeaderName::try_from(k.trim()), HeaderValue::try_from(v.trim())) {
+            if let (Ok(k), Ok(v)) = (
+                HeaderName::try_from(k.trim()),
+                HeaderValue::try_from(v.trim()),
+            ) {
                 headers.append(k, v);
             }
         }

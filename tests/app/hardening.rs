@@ -53,10 +53,7 @@ async fn a_prefetched_step_opens_only_once_the_current_one_is_saved_or_skipped()
             .api("GET", &format!("/api/steps/{s2}"), &ana, None)
             .await;
         assert_eq!(st, StatusCode::CONFLICT, "{v}");
-        assert!(
-            v["error"].as_str().unwrap().contains("save or skip"),
-            "{v}"
-        );
+        assert!(v["error"].as_str().unwrap().contains("save or skip"), "{v}");
         assert!(v.get("frontiers").is_none() && v.get("question").is_none());
         let (st, html) = app.page(&format!("/steps/{s2}"), &ana).await;
         assert_eq!(st, StatusCode::CONFLICT);
@@ -68,9 +65,16 @@ async fn a_prefetched_step_opens_only_once_the_current_one_is_saved_or_skipped()
         assert_eq!(app.page("/", &ana).await.1, format!("/steps/{s1}"));
         assert_eq!(app.next(&ana).await, Some(s1));
     }
-    assert_eq!(shown_count(&app, &ana, s2).await, 0, "nothing of s2 was shown");
+    assert_eq!(
+        shown_count(&app, &ana, s2).await,
+        0,
+        "nothing of s2 was shown"
+    );
     // The step on screen opens as before; its save records no later step seen, truthfully.
-    assert_eq!(app.page(&format!("/steps/{s1}"), &ana).await.0, StatusCode::OK);
+    assert_eq!(
+        app.page(&format!("/steps/{s1}"), &ana).await.0,
+        StatusCode::OK
+    );
     let (st, v) = app.put(&ana, s1, &["B"], None).await;
     assert_eq!(st, StatusCode::OK, "{v}");
     assert_eq!(
@@ -83,14 +87,25 @@ async fn a_prefetched_step_opens_only_once_the_current_one_is_saved_or_skipped()
         .api("GET", &format!("/api/steps/{s2}"), &ana, None)
         .await;
     assert_eq!(st, StatusCode::OK, "{v}");
-    assert_eq!(app.page(&format!("/steps/{s2}"), &ana).await.0, StatusCode::OK);
+    assert_eq!(
+        app.page(&format!("/steps/{s2}"), &ana).await.0,
+        StatusCode::OK
+    );
     assert_eq!(heartbeat(&app, &ana, s2).await, StatusCode::OK);
     // Skipping the step on screen opens the prefetched one too.
     let s3 = prefetched(&app, &ana, s2).await;
-    assert_eq!(app.page(&format!("/steps/{s3}"), &ana).await.0, StatusCode::CONFLICT);
-    let (st, _, body) = app.script_form(&format!("/steps/{s2}"), &ana, "then=skip").await;
+    assert_eq!(
+        app.page(&format!("/steps/{s3}"), &ana).await.0,
+        StatusCode::CONFLICT
+    );
+    let (st, _, body) = app
+        .script_form(&format!("/steps/{s2}"), &ana, "then=skip")
+        .await;
     assert_eq!(st, StatusCode::OK, "{body}");
-    assert_eq!(app.page(&format!("/steps/{s3}"), &ana).await.0, StatusCode::OK);
+    assert_eq!(
+        app.page(&format!("/steps/{s3}"), &ana).await.0,
+        StatusCode::OK
+    );
     // Going back to a step saved earlier is allowed while another is on screen, and a change
     // there is recorded as made after a later step was seen.
     let (st, v) = app.put(&ana, s1, &["A"], None).await;
@@ -113,9 +128,7 @@ async fn saves_and_skips_need_a_step_the_queue_gave() {
     // Step 8 closes the first episode of eight.
     let (st, v) = app.put(&ana, 8, &["A"], None).await;
     assert_eq!(st, StatusCode::CONFLICT, "{v}");
-    let (st, _, body) = app
-        .form("/steps/8", &ana, "bad=A&then=next", ORIGIN)
-        .await;
+    let (st, _, body) = app.form("/steps/8", &ana, "bad=A&then=next", ORIGIN).await;
     assert_eq!(st, StatusCode::CONFLICT, "{body}");
     for skip in ["then=skip", "bad=A&then=skip"] {
         let (st, _, body) = app.script_form("/steps/8", &ana, skip).await;
@@ -123,7 +136,13 @@ async fn saves_and_skips_need_a_step_the_queue_gave() {
         let (st, _, body) = app.form("/steps/9", &ana, skip, ORIGIN).await;
         assert_eq!(st, StatusCode::CONFLICT, "{body}");
     }
-    for table in ["labels", "step_work", "step_skips", "step_notes", "label_history"] {
+    for table in [
+        "labels",
+        "step_work",
+        "step_skips",
+        "step_notes",
+        "label_history",
+    ] {
         let n: i64 = app
             .t
             .store
@@ -283,9 +302,7 @@ async fn pages_and_answers_with_user_data_are_never_stored() {
         checked.push(what);
     }
     // Content-addressed images keep their long cache.
-    let (_, v) = app
-        .api("GET", &format!("/api/steps/{s}"), &ana, None)
-        .await;
+    let (_, v) = app.api("GET", &format!("/api/steps/{s}"), &ana, None).await;
     let img = v["frontiers"][0]["image_url"].as_str().unwrap().to_string();
     let (st, h, _) = app.send(cookie_get(img, &ana)).await;
     assert_eq!(st, StatusCode::OK);
@@ -352,7 +369,10 @@ async fn user_text_is_isolated_from_the_line_around_it() {
     let (_, html) = app.page(&format!("/steps/{s}"), &ana).await;
     let field = &html[html.find("id=\"note\"").expect("the note field")..];
     let field = &field[..field.find('>').unwrap()];
-    assert!(field.contains("dir=\"auto\"") && field.contains("\u{202E}"), "{field}");
+    assert!(
+        field.contains("dir=\"auto\"") && field.contains("\u{202E}"),
+        "{field}"
+    );
     let (_, html) = app.page("/mine", &ana).await;
     seen += isolated(&html, "\u{202E}dab si A");
     // A flag reason on the admin's progress page.
@@ -372,7 +392,11 @@ async fn a_logged_map_image_without_a_grid_is_never_shown() {
     let run = t.dir.path().join("run");
     let ep = run.join("episodes/ep1");
     std::fs::create_dir_all(ep.join("visualization")).unwrap();
-    std::fs::write(run.join("run.json"), r#"{"format": "ptp-run", "version": 1}"#).unwrap();
+    std::fs::write(
+        run.join("run.json"),
+        r#"{"format": "ptp-run", "version": 1}"#,
+    )
+    .unwrap();
     let png = |rgb: [u8; 3]| {
         crate::helpers::encoded(
             &image::RgbImage::from_pixel(40, 30, image::Rgb(rgb)),

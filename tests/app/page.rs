@@ -596,7 +596,10 @@ async fn the_calibration_page_draws_the_live_ecdf_and_downloads_the_export_as_on
     )
     .await
     .unwrap();
-    let router = ptp_calib::web::router(ptp_calib::web::AppState::new(t.store.clone(), ptp_calib::web::WebConfig::default()));
+    let router = ptp_calib::web::router(ptp_calib::web::AppState::new(
+        t.store.clone(),
+        ptp_calib::web::WebConfig::default(),
+    ));
     let app = App { t, router };
     let admin = app.user("root", Role::Admin).await;
     let ana = app.user("ann", Role::Annotator).await;

@@ -210,7 +210,10 @@ async fn forty_eight_clients_on_the_largest_grid_leave_memory_bounded() {
     while Instant::now() < stop && !watch.over() {
         let t = Instant::now();
         let r = http
-            .put(format!("{base}/api/steps/{}/labels", steps[saves.len() % 2]))
+            .put(format!(
+                "{base}/api/steps/{}/labels",
+                steps[saves.len() % 2]
+            ))
             .bearer_auth(&ana)
             .json(&serde_json::json!({"bad": if saves.len() % 4 < 2 { vec!["B"] } else { vec![] }}))
             .send()
@@ -248,7 +251,10 @@ async fn forty_eight_clients_on_the_largest_grid_leave_memory_bounded() {
         hwm / MIB
     );
     assert_eq!(sizes.len(), 2, "each grid is always the same bytes");
-    assert!(served.load(Ordering::Relaxed) >= 48, "the grids were served");
+    assert!(
+        served.load(Ordering::Relaxed) >= 48,
+        "the grids were served"
+    );
     assert!(saves.len() >= 5, "only {} saves in 6 s", saves.len());
     assert!(
         cpu_after_drop < Duration::from_millis(600),
@@ -372,7 +378,10 @@ async fn idle_reconnecting_connections_do_not_lock_out_signed_in_annotators() {
         &kept_failures[..kept_failures.len().min(5)],
         &fresh_failures[..fresh_failures.len().min(5)]
     );
-    assert!(kept_saves >= 10 && fresh_saves >= 10, "{kept_saves} / {fresh_saves}");
+    assert!(
+        kept_saves >= 10 && fresh_saves >= 10,
+        "{kept_saves} / {fresh_saves}"
+    );
     assert!(attack >= 300, "the attack ran: {attack} connections");
 }
 
@@ -466,7 +475,11 @@ async fn origin_is_checked_against_the_base_url_and_host_is_validated() {
     // The page routes answer it as the error page.
     let (status, head, body) = raw("GET /login HTTP/1.1\r\n\r\n".to_string());
     assert_eq!(status, 400);
-    assert!(head.to_ascii_lowercase().contains("content-type: text/html"), "{head}");
+    assert!(
+        head.to_ascii_lowercase()
+            .contains("content-type: text/html"),
+        "{head}"
+    );
     assert!(body.contains("Host"), "{body}");
     // HTTP/1.0 has no Host requirement; IPv6 and ports are host names.
     for request in [
@@ -507,7 +520,10 @@ async fn refusals_below_the_app_carry_the_error_shape() {
         r.extend_from_slice(b"\r\n");
         r
     };
-    let long_uri = format!("GET /steps/{} HTTP/1.1\r\nHost: x\r\n\r\n", "9".repeat(70_000));
+    let long_uri = format!(
+        "GET /steps/{} HTTP/1.1\r\nHost: x\r\n\r\n",
+        "9".repeat(70_000)
+    );
     let mut seen = Vec::new();
     for (what, request, status, json) in [
         ("too many headers", many_headers, 431, true),
@@ -528,9 +544,15 @@ async fn refusals_below_the_app_carry_the_error_shape() {
         let (got, head, body) = raw(request);
         assert_eq!(got, status, "{what}: {head}");
         let lower = head.to_ascii_lowercase();
-        assert!(lower.contains("x-content-type-options: nosniff"), "{what}: {head}");
+        assert!(
+            lower.contains("x-content-type-options: nosniff"),
+            "{what}: {head}"
+        );
         if json {
-            assert!(lower.contains("content-type: application/json"), "{what}: {head}");
+            assert!(
+                lower.contains("content-type: application/json"),
+                "{what}: {head}"
+            );
             let v: serde_json::Value = serde_json::from_str(&body)
                 .unwrap_or_else(|_| panic!("{what}: not the error shape: {body:?}"));
             let e = v["error"].as_str().unwrap();
@@ -538,7 +560,10 @@ async fn refusals_below_the_app_carry_the_error_shape() {
             seen.push(format!("{status} {e:?}"));
         } else {
             assert!(lower.contains("content-type: text/html"), "{what}: {head}");
-            assert!(body.contains(&format!("<h1>{status}</h1>")), "{what}: {body}");
+            assert!(
+                body.contains(&format!("<h1>{status}</h1>")),
+                "{what}: {body}"
+            );
             seen.push(format!("{status} page"));
         }
     }
@@ -647,7 +672,10 @@ async fn a_second_server_on_one_data_folder_is_refused() {
         err.contains("another `ptp-calib serve` is running") && err.contains("serve.lock"),
         "{err}"
     );
-    assert!(!out.contains("login?token="), "the second server printed links: {out}");
+    assert!(
+        !out.contains("login?token="),
+        "the second server printed links: {out}"
+    );
     // The first server's demo link still works.
     assert_eq!(progress(ana).await, 200);
     let _ = first.kill();
@@ -704,15 +732,15 @@ async fn stale_partial_export_folders_are_cleaned_and_live_ones_kept() {
     assert!(live.exists(), "a live export's partial folder was removed");
     // The server cleans its exports folder when it starts.
     let old = stale("at-start");
-    let server = Server::start(
-        data.root(),
-        &["--exports", exports.to_str().unwrap()],
-    );
+    let server = Server::start(data.root(), &["--exports", exports.to_str().unwrap()]);
     let deadline = Instant::now() + Duration::from_secs(10);
     while old.exists() && Instant::now() < deadline {
         std::thread::sleep(Duration::from_millis(20));
     }
-    assert!(!old.exists(), "the server left a stale partial folder at start");
+    assert!(
+        !old.exists(),
+        "the server left a stale partial folder at start"
+    );
     assert!(live.exists());
     // A folder whose PID is alive but belongs to a process started after the folder was last
     // written (the PID was reused): stale too.
@@ -734,7 +762,10 @@ async fn stale_partial_export_folders_are_cleaned_and_live_ones_kept() {
             second.as_os_str(),
         ],
     );
-    assert!(!reused.exists(), "a folder older than its PID's process was left");
+    assert!(
+        !reused.exists(),
+        "a folder older than its PID's process was left"
+    );
     assert!(live.exists());
     server.kill();
     let _ = live_proc.kill();

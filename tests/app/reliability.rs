@@ -1631,9 +1631,8 @@ async fn connections_beyond_the_cap_get_a_clear_503() {
     let ana = add_account(data.root(), "ana", "annotator");
     let server = Server::start(data.root(), &["--max-connections", "4"]);
     let get = b"GET /login HTTP/1.1\r\nHost: x\r\n\r\n";
-    let signed_in = format!(
-        "GET /api/progress HTTP/1.1\r\nHost: x\r\nAuthorization: Bearer {ana}\r\n\r\n"
-    );
+    let signed_in =
+        format!("GET /api/progress HTTP/1.1\r\nHost: x\r\nAuthorization: Bearer {ana}\r\n\r\n");
     // Three signed-in connections and one anonymous one fill the cap.
     let mut held: Vec<std::net::TcpStream> = (0..3)
         .map(|_| {

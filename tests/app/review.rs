@@ -3,9 +3,9 @@
 //! admin calibration page (export folder, a second export refused, DKW figures).
 
 use crate::helpers::{TestData, fresh_data, serve_loopback, signed_in};
+use axum::Router;
 use axum::body::Body;
 use axum::http::{HeaderMap, Request, StatusCode, header};
-use axum::Router;
 use ptp_calib::calib::agreement::{AgreementOptions, agreement, disagreements};
 use ptp_calib::calib::ecdf::{dkw_epsilon, dkw_n_for};
 use ptp_calib::calib::policy::Policy;
