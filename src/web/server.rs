@@ -874,6 +874,182 @@ mod tests {
         assert!(note.unwrap().contains("lowered"));
     }
 
+    /// A request whose client goes away is dropped, with everything it was waiting for (a
+    /// grid's colouring, say): the server does not work on for nobody.
+    #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+    async fn a_request_whose_client_leaves_is_dropped() {
+        use std::io::Write;
+        struct Flag(Arc<AtomicBool>);
+        impl Drop for Flag {
+            fn drop(&mut self) {
+                self.0.store(true, Ordering::Relaxed);
+            }
+        }
+        let (started, dropped) = (
+            Arc::new(AtomicBool::new(false)),
+            Arc::new(AtomicBool::new(false)),
+        );
+        let (s2, d2) = (started.clone(), dropped.clone());
+        let app = Router::new().route(
+            "/slow",
+            axum::routing::get(move || {
+                let (s2, d2) = (s2.clone(), d2.clone());
+                async move {
+                    let _flag = Flag(d2);
+                    s2.store(true, Ordering::Relaxed);
+                    std::future::pending::<()>().await;
+                }
+            }),
+        );
+        let listener = TcpListener::bind("127.0.0.1:0").await.unwrap();
+        let addr = listener.local_addr().unwrap();
+        let (stop, stopped) = tokio::sync::oneshot::channel::<()>();
+        let server = tokio::spawn(serve(listener, app, Limits::default(), async move {
+            let _ = stopped.await;
+        }));
+        let client = std::thread::spawn(move || {
+            let mut s = std::net::TcpStream::connect(addr).unwrap();
+            s.write_all(b"GET /slow HTTP/1.1\r\nHost: x\r\n\r\n")
+                .unwrap();
+            s
+        });
+        let t = std::time::Instant::now();
+        while !started.load(Ordering::Relaxed) {
+            assert!(
+                t.elapsed() < Duration::from_secs(10),
+                "the handler never ran"
+            );
+            tokio::time::sleep(Duration::from_millis(5)).await;
+        }
+        assert!(!dropped.load(Ordering::Relaxed));
+        drop(client.join().unwrap());
+        let t = std::time::Instant::now();
+        while !dropped.load(Ordering::Relaxed) {
+            assert!(
+                t.elapsed() < Duration::from_secs(5),
+                "the handler ran on after its client left"
+            );
+            tokio::time::sleep(Duration::from_millis(5)).await;
+        }
+        let _ = stop.send(());
+        let _ = server.await;
+    }
+
+    /// Who gives way at the cap: an untrusted idle connection, the oldest silent one first;
+    /// never a trusted one or one handling a request.
+    #[test]
+    fn untrusted_idle_connections_give_way_silent_first() {
+        let limits = Limits {
+            max_connections: 4,
+            ..Limits::default()
+        };
+        assert_eq!(limits.max_untrusted(), 3);
+        let mut r = Registry::default();
+        let conn = |r: &mut Registry, seq: u64, spoke: bool, trusted: bool, busy: bool| {
+            let a = Arc::new(Activity::new(seq));
+            a.spoke.store(spoke, Ordering::Relaxed);
+            a.trusted.store(trusted, Ordering::Relaxed);
+            a.in_flight.store(usize::from(busy), Ordering::Relaxed);
+            r.open.insert(seq, a.clone());
+            a
+        };
+        let spoke = conn(&mut r, 2, true, false, false);
+        let silent = conn(&mut r, 3, false, false, false);
+        let later = conn(&mut r, 8, true, false, false);
+        // Three untrusted is their bound (below the cap): a new one makes the silent one give
+        // way, although it is not the oldest.
+        assert!(matches!(r.admit(&limits), Admission::Serve));
+        assert!(silent.evicted.load(Ordering::Relaxed));
+        assert!(!spoke.evicted.load(Ordering::Relaxed) && !later.evicted.load(Ordering::Relaxed));
+        r.open.remove(&3);
+        let trusted = conn(&mut r, 1, true, true, false);
+        let busy = conn(&mut r, 4, true, false, true);
+        // At the cap (4 live): the oldest idle untrusted one gives way, never the busy one or
+        // the trusted one.
+        assert!(matches!(r.admit(&limits), Admission::Serve));
+        assert!(spoke.evicted.load(Ordering::Relaxed));
+        assert!(!busy.evicted.load(Ordering::Relaxed) && !trusted.evicted.load(Ordering::Relaxed));
+        r.open.remove(&2);
+        r.open.remove(&8);
+        conn(&mut r, 6, true, true, false);
+        conn(&mut r, 7, true, true, false);
+        // Three trusted and one busy at the cap: nobody can give way.
+        assert!(matches!(r.admit(&limits), Admission::Refuse));
+        assert!(!trusted.evicted.load(Ordering::Relaxed) && !busy.evicted.load(Ordering::Relaxed));
+        // Below the cap and the untrusted bound, anyone is served.
+        r.open.remove(&6);
+        assert!(matches!(r.admit(&limits), Admission::Serve));
+    }
+
+    #[test]
+    fn hosts_and_their_problems() {
+        use axum::http::Version;
+        let h = |vals: &[&str]| {
+            let mut m = HeaderMap::new();
+            for v in vals {
+                m.append(header::HOST, HeaderValue::from_str(v).unwrap());
+            }
+            m
+        };
+        assert_eq!(
+            host_problem(Version::HTTP_11, &h(&["127.0.0.1:8080"])),
+            None
+        );
+        assert_eq!(host_problem(Version::HTTP_11, &h(&["[::1]:80"])), None);
+        assert_eq!(host_problem(Version::HTTP_10, &h(&[])), None);
+        assert!(
+            host_problem(Version::HTTP_11, &h(&[]))
+                .unwrap()
+                .contains("must carry")
+        );
+        assert!(
+            host_problem(Version::HTTP_10, &h(&["a b"]))
+                .unwrap()
+                .contains("not a host")
+        );
+        assert!(
+            host_problem(Version::HTTP_11, &h(&["a", "b"]))
+                .unwrap()
+                .contains("this one 2")
+        );
+    }
+
+    #[test]
+    fn a_refusal_hyper_makes_is_shaped_as_the_request_would_be() {
+        let api = shaped_refusal(
+            StatusCode::REQUEST_HEADER_FIELDS_TOO_LARGE,
+            b"GET /api/next HTTP/1.1\r\nHost: x\r\nX-1: y",
+        );
+        let text = String::from_utf8(api).unwrap();
+        assert!(
+            text.starts_with("HTTP/1.1 431 Request Header Fields Too Large\r\n"),
+            "{text}"
+        );
+        assert!(
+            text.contains("content-type: application/json\r\n"),
+            "{text}"
+        );
+        assert!(text.contains("cache-control: no-store\r\n"), "{text}");
+        let body = &text[text.find("\r\n\r\n").unwrap() + 4..];
+        let v: serde_json::Value = serde_json::from_str(body).unwrap();
+        assert!(v["error"].as_str().unwrap().contains("too large"), "{v}");
+        assert!(text.contains(&format!("content-length: {}\r\n", body.len())));
+        // A script asking for JSON on a page route gets JSON; a page, the error page.
+        let script = String::from_utf8(shaped_refusal(
+            StatusCode::BAD_REQUEST,
+            b"POST /steps/3 HTTP/1.1\r\nAccept: application/json\r\n",
+        ))
+        .unwrap();
+        assert!(
+            script.contains("content-type: application/json"),
+            "{script}"
+        );
+        let page =
+            String::from_utf8(shaped_refusal(StatusCode::URI_TOO_LONG, b"GET /steps/99")).unwrap();
+        assert!(page.contains("content-type: text/html"), "{page}");
+        assert!(page.contains("<h1>414</h1>"), "{page}");
+    }
+
     #[test]
     fn the_503_is_the_app_error_body() {
         let r = over_capacity(7);
