@@ -112,22 +112,14 @@ impl ServeLock {
         std::fs::create_dir_all(data.root())
             .with_context(|| format!("cannot create {}", data.root().display()))?;
         let path = data.root().join("serve.lock");
-        let file = std::fs::OpenOptions::new()
-            .create(true)
-            .truncate(false)
-            .write(true)
-            .open(&path)
-            .with_context(|| format!("cannot open {}", path.display()))?;
-        if !crate::ingest::flock(&file, false)
-            .with_context(|| format!("cannot lock {}", path.display()))?
-        {
+        let Ok(file) = crate::ingest::try_lock(&path)? else {
             anyhow::bail!(
                 "another `ptp-calib serve` is running on {} (it holds {}); stop it first, or \
                  serve another --data folder",
                 data.root().display(),
                 path.display()
             );
-        }
+        };
         Ok(ServeLock { _file: file })
     }
 }

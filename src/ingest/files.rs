@@ -50,24 +50,40 @@ impl ImportLock {
     /// Waits for the lock (blocking: call it off the async workers).
     pub(super) fn acquire(data: &DataDir) -> anyhow::Result<Self> {
         let path = data.root().join("import.lock");
-        let file = std::fs::OpenOptions::new()
-            .create(true)
-            .truncate(false)
-            .write(true)
-            .open(&path)
-            .with_context(|| format!("cannot open {}", path.display()))?;
-        if !flock(&file, false).with_context(|| format!("cannot lock {}", path.display()))? {
-            tracing::warn!("another import is writing to this data folder; waiting for it");
-            flock(&file, true).with_context(|| format!("cannot lock {}", path.display()))?;
-        }
+        let file = match try_lock(&path)? {
+            Ok(held) => held,
+            Err(file) => {
+                tracing::warn!("another import is writing to this data folder; waiting for it");
+                flock(&file, true).with_context(|| format!("cannot lock {}", path.display()))?;
+                file
+            }
+        };
         Ok(ImportLock { _file: file })
     }
+}
+
+/// Opens (creating it) the lock file at `path` and takes its exclusive lock if it is free:
+/// `Ok(file)` holding it (until the file is closed), `Err(file)` when another holder has it.
+pub(crate) fn try_lock(path: &Path) -> anyhow::Result<Result<std::fs::File, std::fs::File>> {
+    let file = std::fs::OpenOptions::new()
+        .create(true)
+        .truncate(false)
+        .write(true)
+        .open(path)
+        .with_context(|| format!("cannot open {}", path.display()))?;
+    Ok(
+        if flock(&file, false).with_context(|| format!("cannot lock {}", path.display()))? {
+            Ok(file)
+        } else {
+            Err(file)
+        },
+    )
 }
 
 /// An exclusive `flock(2)` on `file`, released when the file is closed; false when `wait` is
 /// false and another process (or import) holds it.
 #[cfg(unix)]
-pub(crate) fn flock(file: &std::fs::File, wait: bool) -> std::io::Result<bool> {
+fn flock(file: &std::fs::File, wait: bool) -> std::io::Result<bool> {
     use std::os::fd::AsRawFd;
     let op = libc::LOCK_EX | if wait { 0 } else { libc::LOCK_NB };
     loop {
@@ -87,7 +103,7 @@ pub(crate) fn flock(file: &std::fs::File, wait: bool) -> std::io::Result<bool> {
 
 /// Elsewhere imports are not serialised across processes (ptp-calib targets Unix).
 #[cfg(not(unix))]
-pub(crate) fn flock(_file: &std::fs::File, _wait: bool) -> std::io::Result<bool> {
+fn flock(_file: &std::fs::File, _wait: bool) -> std::io::Result<bool> {
     Ok(true)
 }
 

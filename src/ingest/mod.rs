@@ -30,7 +30,7 @@ mod folder;
 mod steps;
 
 /// The exclusive file lock imports take turns on (`serve` holds one too).
-pub(crate) use files::flock;
+pub(crate) use files::try_lock;
 
 use crate::provenance::Clock;
 use crate::run_format::{Occupancy, Problem, RunErrors};

@@ -165,25 +165,21 @@ async fn saves_and_skips_need_a_step_the_queue_gave() {
     assert_eq!(app.put(&ana, s, &["A"], None).await.0, StatusCode::OK);
     assert_eq!(app.put(&ana, s, &[], None).await.0, StatusCode::OK);
     // A step given before whose lease lapsed still saves (and skips).
+    let lapse = || async {
+        app.t
+            .store
+            .raw_execute(
+                "UPDATE step_leases SET expires_at_ms = 1 WHERE annotator_id = ?",
+                (ana.id,),
+            )
+            .await
+            .unwrap()
+    };
     let s = app.next(&ana).await.unwrap();
-    app.t
-        .store
-        .raw_execute(
-            "UPDATE step_leases SET expires_at_ms = 1 WHERE annotator_id = ?",
-            (ana.id,),
-        )
-        .await
-        .unwrap();
+    lapse().await;
     assert_eq!(app.put(&ana, s, &["C"], None).await.0, StatusCode::OK);
     let s = app.next(&ana).await.unwrap();
-    app.t
-        .store
-        .raw_execute(
-            "UPDATE step_leases SET expires_at_ms = 1 WHERE annotator_id = ?",
-            (ana.id,),
-        )
-        .await
-        .unwrap();
+    lapse().await;
     let (st, _, body) = app
         .script_form(&format!("/steps/{s}"), &ana, "then=skip")
         .await;

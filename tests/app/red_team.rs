@@ -7,8 +7,8 @@
 //! `target/ptp-reliability.txt`.
 
 use crate::reliability::{
-    Server, add_account, client, closed_after, connect, labelled_store, ptp_ok, read_response,
-    record, session_cookie, synthetic_store,
+    Server, add_account, client, closed_after, connect, labelled_store, login_from, ptp_ok,
+    read_response, record, session_cookie, synthetic_store,
 };
 use std::io::{BufRead, BufReader, Write};
 use std::path::Path;
@@ -396,22 +396,7 @@ async fn origin_is_checked_against_the_base_url_and_host_is_validated() {
     let ana = add_account(data.root(), "ana", "annotator");
     let server = Server::start(data.root(), &["--base-url", "https://calib.example.org/"]);
     let base = server.base.clone();
-    let login = |origin: &'static str| {
-        let (base, ana) = (base.clone(), ana.clone());
-        async move {
-            reqwest::Client::builder()
-                .redirect(reqwest::redirect::Policy::none())
-                .build()
-                .unwrap()
-                .post(format!("{base}/login"))
-                .header("origin", origin)
-                .header("content-type", "application/x-www-form-urlencoded")
-                .body(format!("token={ana}"))
-                .send()
-                .await
-                .unwrap()
-        }
-    };
+    let login = |origin: &'static str| login_from(&base, origin, &ana);
     // Through the proxy: Host is the server's own address, Origin the public one.
     let r = login("https://calib.example.org").await;
     assert_eq!(r.status(), 303, "{:?}", r.text().await);
@@ -429,19 +414,7 @@ async fn origin_is_checked_against_the_base_url_and_host_is_validated() {
         let r = login(other).await;
         assert_eq!(r.status(), 403, "{other}");
     }
-    let own = base.clone();
-    let r = reqwest::Client::builder()
-        .redirect(reqwest::redirect::Policy::none())
-        .build()
-        .unwrap()
-        .post(format!("{base}/login"))
-        .header("origin", own)
-        .header("content-type", "application/x-www-form-urlencoded")
-        .body(format!("token={ana}"))
-        .send()
-        .await
-        .unwrap();
-    assert_eq!(r.status(), 403);
+    assert_eq!(login_from(&base, &base, &ana).await.status(), 403);
 
     // Host: required on HTTP/1.1, once, and a host name.
     let raw = |request: String| {
@@ -716,17 +689,14 @@ async fn stale_partial_export_folders_are_cleaned_and_live_ones_kept() {
     let live = exports.join(format!(".running.partial-{}", live_proc.id()));
     std::fs::create_dir_all(&live).unwrap();
     let old = stale("killed");
+    let export_to = |out: &Path| {
+        let args = ["export", "--policy", "either", "--out"].map(std::ffi::OsStr::new);
+        let mut args = args.to_vec();
+        args.push(out.as_os_str());
+        ptp_ok(data.root(), &args);
+    };
     let out = exports.join("first");
-    ptp_ok(
-        data.root(),
-        &[
-            "export".as_ref(),
-            "--policy".as_ref(),
-            "either".as_ref(),
-            "--out".as_ref(),
-            out.as_os_str(),
-        ],
-    );
+    export_to(&out);
     assert!(out.join("ecdf.json").exists());
     assert!(!old.exists(), "a dead process's partial folder was left");
     assert!(live.exists(), "a live export's partial folder was removed");
@@ -751,17 +721,7 @@ async fn stale_partial_export_folders_are_cleaned_and_live_ones_kept() {
     file.set_modified(std::time::SystemTime::now() - Duration::from_secs(3600))
         .unwrap();
     drop(file);
-    let second = exports.join("second");
-    ptp_ok(
-        data.root(),
-        &[
-            "export".as_ref(),
-            "--policy".as_ref(),
-            "either".as_ref(),
-            "--out".as_ref(),
-            second.as_os_str(),
-        ],
-    );
+    export_to(&exports.join("second"));
     assert!(
         !reused.exists(),
         "a folder older than its PID's process was left"

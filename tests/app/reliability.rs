@@ -1240,20 +1240,25 @@ pub(crate) async fn labelled_store(steps: u32) -> (tempfile::TempDir, DataDir) {
     (t.dir, t.data)
 }
 
-/// A browser session of the token's account, as its login link's confirm button opens it: the
-/// `Cookie` header value.
-pub(crate) async fn session_cookie(base: &str, token: &str) -> String {
-    let r = reqwest::Client::builder()
+/// The login link's confirm button: `POST /login` with the token, from `origin`.
+pub(crate) async fn login_from(base: &str, origin: &str, token: &str) -> reqwest::Response {
+    reqwest::Client::builder()
         .redirect(reqwest::redirect::Policy::none())
         .build()
         .unwrap()
         .post(format!("{base}/login"))
-        .header("origin", base)
+        .header("origin", origin)
         .header("content-type", "application/x-www-form-urlencoded")
         .body(format!("token={token}"))
         .send()
         .await
-        .unwrap();
+        .unwrap()
+}
+
+/// A browser session of the token's account, as its login link's confirm button opens it: the
+/// `Cookie` header value.
+pub(crate) async fn session_cookie(base: &str, token: &str) -> String {
+    let r = login_from(base, base, token).await;
     assert_eq!(r.status(), 303);
     r.headers()["set-cookie"]
         .to_str()
