@@ -491,3 +491,86 @@ async fn an_import_refuses_unbounded_text_naming_file_and_field() {
         .unwrap();
     assert_eq!(episodes, 0);
 }
+
+/// The prefetch names the next step's own grid and snapshots — not the current step's, and not
+/// without the grid (a synthetic store, where every frontier shares one image and no step has a
+/// grid, could not tell). Mutations it catches: building the list from the step on screen, or
+/// leaving out the grid.
+#[tokio::test]
+async fn the_prefetch_names_the_next_steps_own_grid_and_snapshots() {
+    use sha2::{Digest, Sha256};
+    let t = crate::helpers::fresh_data().await;
+    let run = t.dir.path().join("run");
+    let ep = run.join("episodes/ep1");
+    std::fs::create_dir_all(&ep).unwrap();
+    std::fs::write(
+        run.join("run.json"),
+        r#"{"format": "ptp-run", "version": 1}"#,
+    )
+    .unwrap();
+    let mut shas = Vec::new();
+    let mut steps = Vec::new();
+    for s in 0..2u8 {
+        let mut mine = Vec::new();
+        for (i, letter) in ["A", "B"].iter().enumerate() {
+            let png = crate::helpers::encoded(
+                &image::RgbImage::from_pixel(40, 30, image::Rgb([s * 100, i as u8 * 50, 7])),
+                image::ImageFormat::Png,
+            );
+            mine.push(hex::encode(Sha256::digest(&png)));
+            std::fs::write(ep.join(format!("{letter}{s}.png")), png).unwrap();
+        }
+        shas.push(mine);
+        let rows: Vec<String> = (0..6)
+            .map(|r| {
+                if r == usize::from(s) + 1 {
+                    "#####".into()
+                } else {
+                    ".....".into()
+                }
+            })
+            .collect();
+        steps.push(json!({"step": s, "agent": [0, 0],
+            "occupancy": {"rows": rows, "resolution_m": 0.1},
+            "frontiers": [{"id": "A", "image": format!("A{s}.png"), "logit": 2.0, "cell": [4, 1]},
+                          {"id": "B", "image": format!("B{s}.png"), "logit": 1.0, "cell": [5, 3]}]}));
+    }
+    std::fs::write(
+        ep.join("episode.json"),
+        json!({"episode_id": "ep1", "question": "Where is the sink?", "steps": steps}).to_string(),
+    )
+    .unwrap();
+    ptp_calib::ingest::import_run(&t.store, &run, &ptp_calib::ingest::Options::default())
+        .await
+        .unwrap();
+    let grids: Vec<String> = t
+        .store
+        .raw_column("SELECT occupancy_sha256 FROM steps ORDER BY step", ())
+        .await
+        .unwrap();
+    assert_ne!(grids[0], grids[1]);
+    let router = ptp_calib::web::router(crate::web::state(&t, 2));
+    let app = App { t, router };
+    let ana = app.user("ana", Role::Annotator).await;
+    let s0 = app.next(&ana).await.unwrap();
+    let (st, body) = app.page(&format!("/steps/{s0}/prefetch"), &ana).await;
+    assert_eq!(st, StatusCode::OK, "{body}");
+    let v: Value = serde_json::from_str(&body).unwrap();
+    let urls: Vec<&str> = v["urls"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|u| u.as_str().unwrap())
+        .collect();
+    let want = [
+        format!("/grids/{}", grids[1]),
+        format!("/images/{}", shas[1][0]),
+        format!("/images/{}", shas[1][1]),
+    ];
+    assert_eq!(urls, want.iter().map(String::as_str).collect::<Vec<_>>());
+    // And each of them is served.
+    for u in want {
+        let (st, _) = app.page(&u, &ana).await;
+        assert_eq!(st, StatusCode::OK, "{u}");
+    }
+}
