@@ -127,11 +127,17 @@ async fn a_save_while_the_server_is_down_is_sent_when_it_returns_and_html_stays_
 
     // A flag reason with markup, seen by the admin on the progress page: text, not HTML.
     let http = reqwest::Client::new();
-    let step_id: i64 = t
-        .store
-        .raw_scalar("SELECT id FROM steps ORDER BY id DESC LIMIT 1", ())
+    // A step the queue gives her (saves follow the queue).
+    let next: serde_json::Value = http
+        .get(format!("{base}/api/next"))
+        .bearer_auth(&token)
+        .send()
+        .await
+        .unwrap()
+        .json()
         .await
         .unwrap();
+    let step_id = next["step_id"].as_i64().expect("a step for ana");
     let r = http
         .put(format!("{base}/api/steps/{step_id}/labels"))
         .bearer_auth(&token)
