@@ -157,7 +157,8 @@ impl GridCache {
         self.held.lock().unwrap_or_else(|p| p.into_inner())
     }
 
-    fn cached(&self, sha: &str) -> Option<ColouredGrid> {
+    /// The coloured grid of `sha` if the cache holds it (marked as just used).
+    pub fn cached(&self, sha: &str) -> Option<ColouredGrid> {
         let mut h = self.lock();
         h.tick += 1;
         let tick = h.tick;
@@ -276,12 +277,19 @@ pub async fn grid_png(
     axum::extract::Path(sha): axum::extract::Path<String>,
 ) -> Result<axum::response::Response, super::AppError> {
     use axum::response::IntoResponse;
-    if !super::assets::valid_sha(&sha)
-        || state.store().image_mime(&sha).await?.as_deref() != Some("image/png")
-    {
+    if !super::assets::valid_sha(&sha) {
         return Err(super::AppError::NotFound);
     }
-    let grid = match state.grids().get(&sha, state.data().image_path(&sha)).await {
+    // A grid coloured before is served from the cache; another hash must name a stored PNG.
+    let cached = state.grids().cached(&sha);
+    if cached.is_none() && state.store().image_mime(&sha).await?.as_deref() != Some("image/png") {
+        return Err(super::AppError::NotFound);
+    }
+    let grid = match cached {
+        Some(g) => Ok(g),
+        None => state.grids().get(&sha, state.data().image_path(&sha)).await,
+    };
+    let grid = match grid {
         Ok(g) => g,
         Err(GridError::NotAGrid(_)) => return Err(super::AppError::NotFound),
         Err(e @ GridError::Failed(_)) => return Err(super::AppError::Internal(e.into())),
