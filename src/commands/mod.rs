@@ -169,6 +169,7 @@ async fn run_async(command: Command, ctx: Ctx) -> anyhow::Result<()> {
             clients,
             seconds,
             steps,
+            grid_clients,
             ignore_targets,
             with_import,
         }) => {
@@ -176,6 +177,7 @@ async fn run_async(command: Command, ctx: Ctx) -> anyhow::Result<()> {
                 clients,
                 seconds,
                 steps,
+                grid_clients,
                 with_import,
             };
             bench::serve::run(&load, !ignore_targets).await

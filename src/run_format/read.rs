@@ -2,8 +2,9 @@
 
 use super::json::{self, NONFINITE};
 use super::limits::{
-    MAX_FRONTIERS, MAX_GRID_SIDE, MAX_ID_CHARS, MAX_KEY_CHARS, MAX_RESOLUTION_M,
-    MAX_TRAJECTORY_POINTS,
+    self, MAX_ANSWER_CHARS, MAX_CATEGORY_CHARS, MAX_DATASET_CHARS, MAX_EPISODE_ID_CHARS,
+    MAX_FRONTIERS, MAX_GRID_SIDE, MAX_ID_CHARS, MAX_KEY_CHARS, MAX_NOTES_CHARS, MAX_QUESTION_CHARS,
+    MAX_RESOLUTION_M, MAX_SCENE_ID_CHARS, MAX_TRAJECTORY_POINTS,
 };
 use super::{
     Episode, FORMAT_TAG, FORMAT_VERSION, Frontier, ImageRef, Key, Occupancy, Problem, RunMeta,
@@ -183,6 +184,79 @@ fn required_string(
     }
 }
 
+/// `s` when it has at most `max` characters; else a problem at `path` ("is N characters long;
+/// {subject} at most MAX", e.g. subject "a question has").
+fn bounded(
+    s: Option<String>,
+    path: &str,
+    max: usize,
+    subject: &str,
+    p: &mut Problems,
+) -> Option<String> {
+    let s = s?;
+    // Counting stops past the bound: a ten-million-character field costs no more than that.
+    let n = s.chars().take(max + 1).count();
+    if n > max {
+        let n = s.chars().count();
+        p.add(
+            path,
+            format!("is {n} characters long; {subject} at most {max}"),
+        );
+        return None;
+    }
+    Some(s)
+}
+
+/// The first control or direction-changing character of `s`, as a problem.
+fn control_in(s: &str) -> Option<String> {
+    s.chars()
+        .find(|&c| limits::is_control(c))
+        .map(|c| format!("contains a control character (U+{:04X})", c as u32))
+}
+
+/// Why an `episode_id` cannot name a folder (see [`MAX_EPISODE_ID_CHARS`]).
+fn episode_id_problem(id: &str) -> Option<String> {
+    let n = id.chars().count();
+    if n > MAX_EPISODE_ID_CHARS {
+        return Some(format!(
+            "is {n} characters long; an episode id has at most {MAX_EPISODE_ID_CHARS}"
+        ));
+    }
+    if let Some(m) = control_in(id) {
+        return Some(m);
+    }
+    if id.contains(['/', '\\']) {
+        return Some("must not contain '/' or '\\' (it names a folder)".into());
+    }
+    if id == "." || id == ".." {
+        return Some("must not be \".\" or \"..\"".into());
+    }
+    if id.trim() != id {
+        return Some("must not start or end with whitespace".into());
+    }
+    None
+}
+
+/// Why a frontier `id` cannot be the letters on a card (see [`MAX_ID_CHARS`]).
+fn frontier_id_problem(id: &str) -> Option<String> {
+    let n = id.chars().count();
+    if n > MAX_ID_CHARS {
+        return Some(format!(
+            "is {n} characters long; an id has at most {MAX_ID_CHARS} (the letters shown to the VLM)"
+        ));
+    }
+    if let Some(m) = control_in(id) {
+        return Some(m);
+    }
+    if id.contains(['/', '\\']) {
+        return Some("must not contain '/' or '\\'".into());
+    }
+    if id.chars().any(char::is_whitespace) {
+        return Some("must not contain whitespace".into());
+    }
+    None
+}
+
 /// Checks that an image path is relative and stays inside the episode folder by its text
 /// (links are checked by the importer against the file system).
 pub(crate) fn check_relative(rel: &str) -> Result<(), String> {
@@ -265,10 +339,18 @@ pub fn parse_run_json(text: &str) -> Result<RunMeta, Vec<Problem>> {
             ),
         },
     }
+    let dataset = optional_string(&obj, "dataset", "", &mut p);
+    let notes = optional_string(&obj, "notes", "", &mut p);
     let meta = RunMeta {
         source: optional_string(&obj, "source", "", &mut p),
-        dataset: optional_string(&obj, "dataset", "", &mut p),
-        notes: optional_string(&obj, "notes", "", &mut p),
+        dataset: bounded(
+            dataset,
+            "dataset",
+            MAX_DATASET_CHARS,
+            "a dataset name has",
+            &mut p,
+        ),
+        notes: bounded(notes, "notes", MAX_NOTES_CHARS, "notes have", &mut p),
     };
     if p.list.is_empty() {
         Ok(meta)
@@ -284,7 +366,14 @@ pub fn parse_episode(folder: &str, text: &str) -> Result<Episode, Vec<Problem>> 
     let Some(obj) = parse_json(text, &mut p) else {
         return Err(p.list);
     };
-    let episode_id = required_string(&obj, "episode_id", "", &mut p);
+    let episode_id =
+        required_string(&obj, "episode_id", "", &mut p).filter(|id| match episode_id_problem(id) {
+            Some(m) => {
+                p.add("episode_id", m);
+                false
+            }
+            None => true,
+        });
     if let Some(id) = &episode_id {
         if id != folder {
             p.add(
@@ -294,9 +383,31 @@ pub fn parse_episode(folder: &str, text: &str) -> Result<Episode, Vec<Problem>> 
         }
     }
     let question = required_string(&obj, "question", "", &mut p);
+    let question = bounded(
+        question,
+        "question",
+        MAX_QUESTION_CHARS,
+        "a question has",
+        &mut p,
+    );
     let scene_id = optional_string(&obj, "scene_id", "", &mut p);
+    let scene_id = bounded(
+        scene_id,
+        "scene_id",
+        MAX_SCENE_ID_CHARS,
+        "a scene id has",
+        &mut p,
+    );
     let answer = optional_string(&obj, "answer", "", &mut p);
+    let answer = bounded(answer, "answer", MAX_ANSWER_CHARS, "an answer has", &mut p);
     let category = optional_string(&obj, "category", "", &mut p);
+    let category = bounded(
+        category,
+        "category",
+        MAX_CATEGORY_CHARS,
+        "a category has",
+        &mut p,
+    );
     // The overall row of the evaluation tables is named `all`: a category of that name would
     // be indistinguishable from it.
     if category.as_deref() == Some(crate::calib::eval::ALL) {
@@ -620,17 +731,12 @@ fn parse_frontier(
         return (None, None);
     };
     let before = p.list.len();
-    let id = required_string(obj, "id", path, p).filter(|id| {
-        let n = id.chars().count();
-        if n > MAX_ID_CHARS {
-            p.add(
-                &join(path, "id"),
-                format!(
-                    "is {n} characters long; an id has at most {MAX_ID_CHARS} (the letters shown to the VLM)"
-                ),
-            );
+    let id = required_string(obj, "id", path, p).filter(|id| match frontier_id_problem(id) {
+        Some(m) => {
+            p.add(&join(path, "id"), m);
+            false
         }
-        n <= MAX_ID_CHARS
+        None => true,
     });
     if let Some(id) = &id {
         if ids.contains_key(id) {
@@ -1013,6 +1119,117 @@ mod tests {
                 "steps[0].occupancy.resolution_m: must be at most 100 metres per cell, got 1000",
                 "steps[0].occupancy.rows[0]: has 4097 cells; a grid row has at most 4096",
             ]
+        );
+    }
+
+    /// The problems of an episode with `episode_id` (its folder of the same name), the text
+    /// fields `extra` and one frontier of id `id`.
+    fn text_errs(episode_id: &str, extra: serde_json::Value, id: &str) -> Vec<String> {
+        let mut v = serde_json::json!({
+            "episode_id": episode_id, "question": "Where is the sink?",
+            "steps": [{"step": 0, "frontiers": [{"id": id, "image": "a.png", "logit": 1}]}]
+        });
+        for (k, x) in extra.as_object().unwrap() {
+            v[k] = x.clone();
+        }
+        match parse_episode(episode_id, &v.to_string()) {
+            Ok(_) => Vec::new(),
+            Err(e) => e
+                .into_iter()
+                .map(|p| format!("{}: {}", p.path, p.message))
+                .collect(),
+        }
+    }
+
+    /// Episode ids name folders and frontier ids are letters on a map: both were taken with NUL,
+    /// `/`, `../x` and leading spaces (" A" beside "A"), and a question of ten million
+    /// characters was stored whole. Every text field is bounded, each refusal naming its field.
+    #[test]
+    fn text_fields_are_bounded_with_the_field_named() {
+        let none = serde_json::json!({});
+        assert!(text_errs("ep-1", none.clone(), "A").is_empty());
+        assert!(text_errs(&"e".repeat(128), none.clone(), &"W".repeat(16)).is_empty());
+        let one = |id: &str, extra: serde_json::Value, fid: &str| {
+            let e = text_errs(id, extra, fid);
+            assert_eq!(e.len(), 1, "{e:?}");
+            e.into_iter().next().unwrap()
+        };
+        assert_eq!(
+            one(&"e".repeat(129), none.clone(), "A"),
+            "episode_id: is 129 characters long; an episode id has at most 128"
+        );
+        for (id, why) in [
+            ("a\u{0}b", "contains a control character (U+0000)"),
+            ("a\u{7}", "contains a control character (U+0007)"),
+            ("a/b", "must not contain '/' or '\\' (it names a folder)"),
+            ("a\\b", "must not contain '/' or '\\' (it names a folder)"),
+            (".", "must not be \".\" or \"..\""),
+            ("..", "must not be \".\" or \"..\""),
+            (" a", "must not start or end with whitespace"),
+            ("a\t", "contains a control character (U+0009)"),
+            ("a ", "must not start or end with whitespace"),
+        ] {
+            assert_eq!(
+                one(id, none.clone(), "A"),
+                format!("episode_id: {why}"),
+                "{id:?}"
+            );
+        }
+        let fid = "steps[0].frontiers[0].id";
+        for (id, why) in [
+            ("A\u{0}", "contains a control character (U+0000)"),
+            ("../x", "must not contain '/' or '\\'"),
+            ("a\\b", "must not contain '/' or '\\'"),
+            (" A", "must not contain whitespace"),
+            ("A B", "must not contain whitespace"),
+            ("A\u{00A0}", "must not contain whitespace"),
+            ("A\u{202E}", "contains a control character (U+202E)"),
+        ] {
+            assert_eq!(
+                one("e", none.clone(), id),
+                format!("{fid}: {why}"),
+                "{id:?}"
+            );
+        }
+        for (field, max, what) in [
+            ("question", 4096, "a question"),
+            ("answer", 4096, "an answer"),
+            ("category", 128, "a category"),
+            ("scene_id", 256, "a scene id"),
+        ] {
+            let ok = serde_json::json!({ field: "q".repeat(max) });
+            assert!(text_errs("e", ok, "A").is_empty(), "{field} at {max}");
+            let long = serde_json::json!({ field: "q".repeat(max + 1) });
+            assert_eq!(
+                one("e", long, "A"),
+                format!(
+                    "{field}: is {} characters long; {what} has at most {max}",
+                    max + 1
+                )
+            );
+        }
+        // Characters, not bytes: 4,096 two-byte characters are a question.
+        let wide = serde_json::json!({"question": "é".repeat(4096)});
+        assert!(text_errs("e", wide, "A").is_empty());
+        let ten_million = serde_json::json!({"question": "q".repeat(10_000_000)});
+        assert_eq!(
+            one("e", ten_million, "A"),
+            "question: is 10000000 characters long; a question has at most 4096"
+        );
+        let run = |k: &str, n: usize| {
+            let v = serde_json::json!({"format": "ptp-run", "version": 1, k: "d".repeat(n)});
+            parse_run_json(&v.to_string())
+                .map(|_| ())
+                .map_err(|e| e.iter().map(|p| p.to_string()).collect::<Vec<_>>())
+        };
+        assert!(run("dataset", 256).is_ok() && run("notes", 65_536).is_ok());
+        assert_eq!(
+            run("dataset", 257).unwrap_err(),
+            ["run.json: dataset: is 257 characters long; a dataset name has at most 256"]
+        );
+        assert_eq!(
+            run("notes", 65_537).unwrap_err(),
+            ["run.json: notes: is 65537 characters long; notes have at most 65536"]
         );
     }
 

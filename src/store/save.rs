@@ -41,6 +41,13 @@ pub enum SaveError {
     /// The step has every annotator it needs, and this one is not among them.
     #[error("this step already has all the annotators it needs")]
     Full,
+    /// The queue never gave this step to the annotator (and it is not leased to them).
+    #[error("this step was not given to this annotator")]
+    NotGiven,
+    /// The step was prefetched behind the one on the annotator's screen: it is saved only
+    /// once that one is saved or skipped.
+    #[error("this step waits behind the one on the annotator's screen")]
+    Waiting,
     /// A listed letter is not a frontier of the step.
     #[error("step has no frontier {0:?}")]
     UnknownFrontier(String),
@@ -140,10 +147,13 @@ pub(super) fn save_in(c: &Connection, req: &SaveRequest, now: i64) -> Result<Sav
     if note.is_some_and(|n| n.chars().count() > MAX_NOTE_CHARS) {
         return Err(SaveError::NoteTooLong);
     }
-    match queue::access(c, step_id, annotator, per_step, now)? {
+    // The rule of opening a step: given before (or leased), not waiting behind another.
+    match queue::open_in(c, step_id, annotator, per_step, now)? {
         Access::Missing => return Err(SaveError::Missing),
         Access::Full => return Err(SaveError::Full),
-        Access::Mine | Access::Leased | Access::Free => {}
+        Access::Free => return Err(SaveError::NotGiven),
+        Access::Waiting => return Err(SaveError::Waiting),
+        Access::Mine | Access::Leased => {}
     }
     let current: Vec<(i64, String, Option<Label>, Option<bool>)> = c
         .prepare_cached(

@@ -415,6 +415,17 @@ fn my_history(c: &Connection, step_id: i64, annotator: i64) -> rusqlite::Result<
     Ok(rows.into_iter().map(|(_, _, r)| r).collect())
 }
 
+/// The images of a step's page ([`Store::step_images`]).
+#[derive(Debug, Clone)]
+pub struct StepImages {
+    /// The occupancy grid (the page draws its map from it).
+    pub grid_sha256: Option<String>,
+    /// The map rendered at import.
+    pub map_sha256: Option<String>,
+    /// The frontiers' snapshots, in card order.
+    pub frontiers: Vec<String>,
+}
+
 /// Everything the step page shows, read in one snapshot.
 #[derive(Debug, Clone)]
 pub struct StepBundle {
@@ -431,7 +442,8 @@ pub struct StepBundle {
 /// The step page and the JSON API's view of a step (all on the engine).
 impl Store {
     /// Opens a step for an annotator (the step page or `GET /api/steps/{id}`) and, when they may
-    /// work on it, loads what `load` reads of it. In the common case (their own step, or one
+    /// work on it, loads what `load` reads of it; a leased step's view served for the first
+    /// time is recorded as shown. In the common case (their own step, or one
     /// `next` leased them) the check and the load are one read, one snapshot; a step with a free
     /// slot that the queue gave them before, whose lease lapsed, is leased again through the
     /// group commit first ([`queue::open_in`]), and one it did not give them is not loaded.
@@ -444,14 +456,20 @@ impl Store {
     ) -> Result<(Access, Option<T>), StoreError> {
         let now = super::now_ms();
         let first = load.clone();
-        let (a, loaded) = self.read_inline(move |c| {
+        let (a, loaded, shown) = self.read_inline(move |c| {
             let a = queue::access(c, step_id, annotator, per_step, now)?;
             let loaded = match a {
                 Access::Mine | Access::Leased => first(c)?,
-                Access::Free | Access::Full | Access::Missing => None,
+                Access::Free | Access::Waiting | Access::Full | Access::Missing => None,
             };
-            Ok((a, loaded))
+            let shown = a != Access::Leased || queue::given_before(c, step_id, annotator)?;
+            Ok((a, loaded, shown))
         })?;
+        if !shown {
+            // Its view is served now: that is a showing (what "seen a later step" looks up).
+            self.write_soft(move |c, now| queue::mark_seen(c, step_id, annotator, now))
+                .await?;
+        }
         if a != Access::Free {
             return Ok((a, loaded));
         }
@@ -460,7 +478,7 @@ impl Store {
             .await?;
         let loaded = match a {
             Access::Mine | Access::Leased => self.read(load).await?,
-            Access::Free | Access::Full | Access::Missing => None,
+            Access::Free | Access::Waiting | Access::Full | Access::Missing => None,
         };
         Ok((a, loaded))
     }
@@ -511,6 +529,36 @@ impl Store {
     ) -> Result<(Access, Option<AnnotatorView>), StoreError> {
         self.open_and_load(step_id, annotator, per_step, move |c| {
             annotator_view(c, step_id, annotator)
+        })
+        .await
+    }
+
+    /// The images a step's page shows, by hash — its occupancy grid when it has one, else its
+    /// rendered map, then its frontiers' snapshots in card order — and nothing else of it: what
+    /// the page prefetches for the step after the one on screen, whose view is not served yet.
+    pub async fn step_images(&self, step_id: i64) -> Result<Option<StepImages>, StoreError> {
+        self.read(move |c| {
+            let Some((grid, map)) = c
+                .prepare_cached(
+                    "SELECT CASE WHEN s.resolution_m IS NOT NULL THEN s.occupancy_sha256 END, \
+                       s.map_sha256 FROM steps s WHERE s.id = ?",
+                )?
+                .query_row([step_id], |r| Ok((r.get(0)?, r.get(1)?)))
+                .optional()?
+            else {
+                return Ok(None);
+            };
+            let frontiers = c
+                .prepare_cached(
+                    "SELECT image_sha256 FROM frontiers WHERE step_id = ? ORDER BY position",
+                )?
+                .query_map([step_id], |r| r.get(0))?
+                .collect::<rusqlite::Result<_>>()?;
+            Ok(Some(StepImages {
+                grid_sha256: grid,
+                map_sha256: map,
+                frontiers,
+            }))
         })
         .await
     }

@@ -222,17 +222,13 @@ pub fn short_episode(id: &str) -> String {
 }
 
 /// 404 for no such step, 409 when it has all the annotators it needs or the queue did not give
-/// it to this annotator: why an annotator may not open a step (the step page and
-/// `GET /api/steps/{id}` both answer so).
+/// it to this annotator (one wording for both: it must not tell her others' progress): why an
+/// annotator may not open a step (the step page and `GET /api/steps/{id}` both answer so).
 pub(super) fn refuse(access: Access) -> Result<(), AppError> {
     match access {
         Access::Missing => Err(AppError::NotFound),
-        Access::Full => Err(AppError::Conflict(
-            "this step already has all the annotators it needs".into(),
-        )),
-        Access::Free => Err(AppError::Conflict(
-            "this step was not given to you: your next step is at / (GET /api/next)".into(),
-        )),
+        Access::Full | Access::Free => Err(AppError::Conflict(super::error::NOT_OPEN.into())),
+        Access::Waiting => Err(AppError::Conflict(super::error::WAITING.into())),
         Access::Mine | Access::Leased => Ok(()),
     }
 }
@@ -253,18 +249,17 @@ async fn step_page(
     let view = page.view;
     let map = match &view.grid {
         Some(g) => {
-            let explored =
-                map::explored_cached(&g.sha256, state.data().image_path(&g.sha256)).await;
+            let explored = state
+                .grids()
+                .explored(&g.sha256, state.data().image_path(&g.sha256))
+                .await;
             Some(map::layout(g, &view.frontiers, explored))
         }
         None => None,
     };
-    // Without a grid, the logger's own map image (or the one rendered at import).
-    let map_url = view
-        .header
-        .map_sha256
-        .as_ref()
-        .map(|s| format!("/images/{s}"));
+    // Without a grid, the map rendered at import, if any; a logged `map_image` never (3D-Mem's
+    // own map can mark the frontier the VLM picked).
+    let map_url = view.header.map_sha256.as_ref().map(|s| format!("/images/{s}"));
     let page = StepPage {
         cards: cards(&view),
         map,
@@ -405,8 +400,9 @@ async fn heartbeat(
 }
 
 /// `GET /steps/{step_id}/prefetch`: the step the annotator gets after this one, leased to them
-/// (see [`crate::store::Store::next_after`]), and its image URLs, so the script can load it
-/// (hidden) while they work; it shows it only once this step is saved.
+/// (see [`crate::store::Store::next_after`]), and its image URLs, so the script can load them
+/// (hidden) while they work. The step's own page and view are served only once this step is
+/// saved or skipped ([`Access::Waiting`]).
 #[derive(Serialize)]
 struct Prefetch {
     step_id: Option<i64>,
@@ -426,17 +422,13 @@ async fn prefetch(
         .await?;
     let mut urls = Vec::new();
     if let Some(next) = next {
-        let (_, view) = state
-            .store()
-            .open_step_view(next, me, state.per_step())
-            .await?;
-        if let Some(view) = view {
-            match (&view.grid, &view.header.map_sha256) {
-                (Some(g), _) => urls.push(format!("/grids/{}", g.sha256)),
+        if let Some(images) = state.store().step_images(next).await? {
+            match (&images.grid_sha256, &images.map_sha256) {
+                (Some(g), _) => urls.push(format!("/grids/{g}")),
                 (None, Some(m)) => urls.push(format!("/images/{m}")),
                 (None, None) => {}
             }
-            urls.extend(cards(&view).into_iter().map(|c| c.image_url));
+            urls.extend(images.frontiers.iter().map(|s| format!("/images/{s}")));
         }
     }
     Ok(AppJson(Prefetch {

@@ -6,7 +6,7 @@ use crate::helpers::unlabelled_store;
 use fantoccini::Client;
 use fantoccini::key::Key;
 use ptp_calib::store::Role;
-use ptp_calib::web::{self, AppState};
+use ptp_calib::web::{self, AppState, WebConfig};
 use serde_json::Value;
 use std::net::SocketAddr;
 
@@ -73,7 +73,7 @@ async fn a_save_while_the_server_is_down_is_sent_when_it_returns_and_html_stays_
         l.local_addr().unwrap()
     };
     let base = format!("http://{addr}");
-    let state = AppState::new(t.store.clone(), 2, None);
+    let state = AppState::new(t.store.clone(), WebConfig::default());
     let (stop, handle) = serve(state.clone(), addr).await;
 
     let c = driver.session("offline").await;
@@ -127,11 +127,17 @@ async fn a_save_while_the_server_is_down_is_sent_when_it_returns_and_html_stays_
 
     // A flag reason with markup, seen by the admin on the progress page: text, not HTML.
     let http = reqwest::Client::new();
-    let step_id: i64 = t
-        .store
-        .raw_scalar("SELECT id FROM steps ORDER BY id DESC LIMIT 1", ())
+    // A step the queue gives her (saves follow the queue).
+    let next: serde_json::Value = http
+        .get(format!("{base}/api/next"))
+        .bearer_auth(&token)
+        .send()
+        .await
+        .unwrap()
+        .json()
         .await
         .unwrap();
+    let step_id = next["step_id"].as_i64().expect("a step for ana");
     let r = http
         .put(format!("{base}/api/steps/{step_id}/labels"))
         .bearer_auth(&token)
@@ -182,7 +188,7 @@ async fn a_change_made_while_a_save_is_retrying_is_saved_too() {
         let l = std::net::TcpListener::bind("127.0.0.1:0").unwrap();
         l.local_addr().unwrap()
     };
-    let state = AppState::new(t.store.clone(), 2, None);
+    let state = AppState::new(t.store.clone(), WebConfig::default());
     let (stop, handle) = serve(state.clone(), addr).await;
 
     let c = driver.session("lost-change").await;

@@ -51,7 +51,7 @@ async fn walking_ids_leases_nothing_and_leaves_every_step_for_a_third_annotator(
         for id in 1..=16 {
             let (s, v) = app.api("GET", &format!("/api/steps/{id}"), u, None).await;
             assert_eq!(s, StatusCode::CONFLICT, "{v}");
-            assert!(v.to_string().contains("not given to you"), "{v}");
+            assert!(v.to_string().contains("not open to you"), "{v}");
             assert_eq!(
                 app.page(&format!("/steps/{id}"), u).await.0,
                 StatusCode::CONFLICT
@@ -661,7 +661,10 @@ async fn the_calibration_page_draws_the_live_ecdf_and_downloads_the_export_as_on
     )
     .await
     .unwrap();
-    let router = ptp_calib::web::router(ptp_calib::web::AppState::new(t.store.clone(), 2, None));
+    let router = ptp_calib::web::router(ptp_calib::web::AppState::new(
+        t.store.clone(),
+        ptp_calib::web::WebConfig::default(),
+    ));
     let app = App { t, router };
     let admin = app.user("root", Role::Admin).await;
     let ana = app.user("ann", Role::Annotator).await;
@@ -836,11 +839,11 @@ async fn my_progress_and_my_recent_steps_say_what_i_did() {
         "{one}"
     );
     assert!(
-        one.contains("flagged: broken images") && one.contains("no bad frontiers"),
+        one.contains("flagged: <bdi>broken images</bdi>") && one.contains("no bad frontiers"),
         "{one}"
     );
     let two = item(s2);
-    for want in ["bad: A, C", "unsure: C", "note: dim"] {
+    for want in ["bad: A, C", "unsure: C", "note: <bdi>dim</bdi>"] {
         assert!(two.contains(want), "{want}: {two}");
     }
     assert!(!two.contains("flagged"));
@@ -937,6 +940,15 @@ async fn an_annotator_far_ahead_still_gets_every_step() {
         .await
         .unwrap();
     assert!(!anas.contains(&last));
+    // Saves follow the queue: the step was handed to ben (a work row, as `next` writes it).
+    app.t
+        .store
+        .raw_execute(
+            "INSERT INTO step_work (step_id, annotator_id, opened_at_ms) VALUES (?, ?, 0)",
+            (last, ben.id),
+        )
+        .await
+        .unwrap();
     app.t
         .store
         .save_labels(SaveRequest {

@@ -1288,7 +1288,7 @@ fn hostile_runs_are_refused_by_the_import_limits_with_bounded_memory() {
 // Issue 13 #1 and #5: no request can stall the server.
 
 /// A labelled synthetic store in a fresh folder, closed again so a server process can own it.
-async fn labelled_store(steps: u32) -> (tempfile::TempDir, DataDir) {
+pub(crate) async fn labelled_store(steps: u32) -> (tempfile::TempDir, DataDir) {
     let t = fresh_data().await;
     let spec = synth::SynthSpec {
         steps,
@@ -1302,20 +1302,25 @@ async fn labelled_store(steps: u32) -> (tempfile::TempDir, DataDir) {
     (t.dir, t.data)
 }
 
-/// A browser session of the token's account, as its login link's confirm button opens it: the
-/// `Cookie` header value.
-async fn session_cookie(base: &str, token: &str) -> String {
-    let r = reqwest::Client::builder()
+/// The login link's confirm button: `POST /login` with the token, from `origin`.
+pub(crate) async fn login_from(base: &str, origin: &str, token: &str) -> reqwest::Response {
+    reqwest::Client::builder()
         .redirect(reqwest::redirect::Policy::none())
         .build()
         .unwrap()
         .post(format!("{base}/login"))
-        .header("origin", base)
+        .header("origin", origin)
         .header("content-type", "application/x-www-form-urlencoded")
         .body(format!("token={token}"))
         .send()
         .await
-        .unwrap();
+        .unwrap()
+}
+
+/// A browser session of the token's account, as its login link's confirm button opens it: the
+/// `Cookie` header value.
+pub(crate) async fn session_cookie(base: &str, token: &str) -> String {
+    let r = login_from(base, base, token).await;
     assert_eq!(r.status(), 303);
     r.headers()["set-cookie"]
         .to_str()
@@ -1470,7 +1475,7 @@ pub(crate) fn read_response(sock: &mut std::net::TcpStream) -> (u16, String, Str
 
 /// Waits until the server closes `sock` (EOF or reset), for at most `limit`: how long it took
 /// from `since`, `None` if it stayed open.
-fn closed_after(
+pub(crate) fn closed_after(
     sock: &mut std::net::TcpStream,
     since: Instant,
     limit: Duration,
@@ -1654,21 +1659,40 @@ async fn slow_and_idle_connections_are_closed_after_their_timeouts() {
 }
 
 /// Issue 13 #5: beyond `--max-connections` a connection gets a clear 503 (the app's JSON error
-/// body, `Retry-After`) instead of a file descriptor; a freed slot serves again.
+/// body, `Retry-After`) instead of a file descriptor when every connection is signed in; a
+/// connection that is not (it sent no valid session or token) gives way to a new one instead;
+/// a freed slot serves again.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn connections_beyond_the_cap_get_a_clear_503() {
     use std::io::Write;
     let (_dir, data) = synthetic_store(4, 3).await;
+    let ana = add_account(data.root(), "ana", "annotator");
     let server = Server::start(data.root(), &["--max-connections", "4"]);
     let get = b"GET /login HTTP/1.1\r\nHost: x\r\n\r\n";
-    let mut held: Vec<std::net::TcpStream> = (0..4)
+    let signed_in =
+        format!("GET /api/progress HTTP/1.1\r\nHost: x\r\nAuthorization: Bearer {ana}\r\n\r\n");
+    // Three signed-in connections and one anonymous one fill the cap.
+    let mut held: Vec<std::net::TcpStream> = (0..3)
         .map(|_| {
             let mut s = connect(&server.base);
-            s.write_all(get).unwrap();
+            s.write_all(signed_in.as_bytes()).unwrap();
             assert_eq!(read_response(&mut s).0, 200);
             s
         })
         .collect();
+    let mut anonymous = connect(&server.base);
+    anonymous.write_all(get).unwrap();
+    assert_eq!(read_response(&mut anonymous).0, 200);
+    // A new connection: the anonymous one gives way.
+    let mut newcomer = connect(&server.base);
+    newcomer.write_all(signed_in.as_bytes()).unwrap();
+    assert_eq!(read_response(&mut newcomer).0, 200);
+    assert!(
+        closed_after(&mut anonymous, Instant::now(), Duration::from_secs(5)).is_some(),
+        "the anonymous connection was kept at the cap"
+    );
+    held.push(newcomer);
+    // Every slot signed in: the next ones get 503.
     let mut refused = Vec::new();
     for _ in 0..3 {
         let mut s = connect(&server.base);
@@ -1691,24 +1715,25 @@ async fn connections_beyond_the_cap_get_a_clear_503() {
         refused.push(v["error"].as_str().unwrap().to_string());
     }
     // The held connections still work, and a freed slot is served again.
-    held[0].write_all(get).unwrap();
-    assert_eq!(read_response(&mut held[0]).0, 200);
+    for s in &mut held {
+        s.write_all(signed_in.as_bytes()).unwrap();
+        assert_eq!(read_response(s).0, 200);
+    }
     drop(held.pop());
     let deadline = Instant::now() + Duration::from_secs(5);
-    let served = loop {
+    loop {
         let mut s = connect(&server.base);
         s.write_all(get).unwrap();
         let (status, _, _) = read_response(&mut s);
         if status == 200 {
-            break Instant::now();
+            break;
         }
         assert!(Instant::now() < deadline, "the freed slot was never served");
         tokio::time::sleep(Duration::from_millis(50)).await;
-    };
-    let _ = served;
+    }
     server.kill();
     record(&format!(
-        "reliability: connection cap 4: 4 held, 3 more answered 503 {:?} with Retry-After and closed, a freed slot served again",
+        "reliability: connection cap 4: an anonymous connection gave way to a new one; with 4 signed-in connections held, 3 more answered 503 {:?} with Retry-After and closed, a freed slot served again",
         refused[0]
     ));
 }

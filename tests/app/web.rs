@@ -8,7 +8,7 @@ use axum::http::{Request, StatusCode, header};
 use ptp_calib::calib::ecdf::Ecdf;
 use ptp_calib::store::Role;
 use ptp_calib::store::synth::{SynthSpec, generate};
-use ptp_calib::web::{self, AppState};
+use ptp_calib::web::{self, AppState, WebConfig};
 use serde_json::{Value, json};
 use sha2::{Digest, Sha256};
 use tower::ServiceExt;
@@ -24,10 +24,22 @@ pub struct User {
     pub cookie: String,
 }
 
+/// The app's state over a test store, `per_step` annotators per step.
+pub fn state(t: &TestData, per_step: u32) -> AppState {
+    AppState::new(t.store.clone(), WebConfig::per_step(per_step))
+}
+
 /// A store of `steps` synthetic steps with 3 frontiers each and no labels.
 pub async fn app_with(steps: u32, per_step: u32, ecdf: Option<Ecdf>) -> App {
     let t = unlabelled_store(steps, 3, 3).await;
-    let router = web::router(AppState::new(t.store.clone(), per_step, ecdf));
+    let router = web::router(AppState::new(
+        t.store.clone(),
+        WebConfig {
+            per_step,
+            ecdf,
+            ..WebConfig::default()
+        },
+    ));
     App { t, router }
 }
 
@@ -780,7 +792,9 @@ async fn queue_fills_started_steps_first_and_never_over_per_step() {
         .count("SELECT count(*) FROM (SELECT f.step_id FROM labels l JOIN frontiers f ON f.id = l.frontier_id GROUP BY f.step_id HAVING count(DISTINCT l.annotator_id) > 2)")
         .await;
     assert_eq!(over, 0);
-    let (_, v) = app.api("GET", "/api/progress", &ana, None).await;
+    // The overall fill is a reviewer's or an admin's to see (an annotator gets her own counts).
+    let root = app.user("root", Role::Admin).await;
+    let (_, v) = app.api("GET", "/api/progress", &root, None).await;
     assert_eq!(v["overall"]["steps"], 4);
     assert_eq!(v["overall"]["steps_done"], 4);
     assert_eq!(v["overall"]["steps_untouched"], 0);
@@ -1452,7 +1466,7 @@ async fn queue_counts_labels_from_any_writer() {
         (counts.steps, counts.steps_done, counts.steps_partial),
         (10, 10, 0)
     );
-    let router = web::router(AppState::new(t.store.clone(), 2, None));
+    let router = web::router(AppState::new(t.store.clone(), WebConfig::default()));
     let app = App { t, router };
     let carl = app.user("carl", Role::Annotator).await;
     assert_eq!(
@@ -1526,7 +1540,13 @@ async fn cookies_are_secure_when_served_over_https() {
         .create_account("ana", Role::Annotator)
         .await
         .unwrap();
-    let state = AppState::new(t.store.clone(), 2, None).with_secure_cookies(true);
+    let state = AppState::new(
+        t.store.clone(),
+        WebConfig {
+            secure_cookies: true,
+            ..WebConfig::default()
+        },
+    );
     let app = App {
         t,
         router: web::router(state),
@@ -1589,6 +1609,7 @@ async fn every_request_runs_in_a_span_with_method_route_status_and_latency() {
         .with_ansi(false)
         .finish();
     let _guard = tracing::subscriber::set_default(subscriber);
+    assert_eq!(app.next(&ana).await, Some(1));
     assert_eq!(app.put(&ana, 1, &["A"], None).await.0, StatusCode::OK);
     // A 500: its error line carries the span, so the log names the route that failed.
     break_the_progress_counts(&app).await;
@@ -1597,7 +1618,7 @@ async fn every_request_runs_in_a_span_with_method_route_status_and_latency() {
     let text = String::from_utf8(logs.0.lock().unwrap().clone()).unwrap();
     let put = text
         .lines()
-        .find(|l| l.contains("answered"))
+        .find(|l| l.contains("answered") && l.contains("method=PUT"))
         .unwrap_or_else(|| panic!("no response event in:\n{text}"));
     assert!(
         put.contains(r#"request{method=PUT path="/api/steps/{step_id}/labels""#),
