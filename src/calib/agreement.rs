@@ -367,12 +367,15 @@ pub struct Figures {
     pub cohen_kappa: Option<f64>,
     /// Why κ is null.
     pub cohen_kappa_reason: Option<&'static str>,
+    /// Bootstrap 95 % percentile interval of κ over whole steps (as the top-level one), null
+    /// when κ is undefined or the bootstrap is off.
+    pub cohen_kappa_ci95: Option<[f64; 2]>,
     /// The counts, the first annotator's label first.
     pub confusion: Confusion,
 }
 
 impl Figures {
-    /// The figures of a confusion matrix.
+    /// The figures of a confusion matrix (without an interval).
     pub fn of(c: Confusion) -> Self {
         let (cohen_kappa, cohen_kappa_reason) = kappa_parts(&c);
         Figures {
@@ -381,9 +384,62 @@ impl Figures {
             prevalence_bad: c.prevalence_bad(),
             cohen_kappa,
             cohen_kappa_reason,
+            cohen_kappa_ci95: None,
             confusion: c,
         }
     }
+
+    /// The figures of the steps' confusions `units` summed, with κ's bootstrap interval over
+    /// them.
+    fn of_units(units: &[Confusion], opts: &AgreementOptions) -> Self {
+        let mut sum = Confusion::default();
+        for u in units {
+            sum.merge(u);
+        }
+        let mut f = Figures::of(sum);
+        if f.cohen_kappa.is_some() {
+            f.cohen_kappa_ci95 = bootstrap_kappa(units, opts).0;
+        }
+        f
+    }
+}
+
+/// One annotator against the adjudication: how often a decision on a frontier they labelled
+/// took their side, and their labels against the adjudicated labels (the decision where there
+/// is one, else the unanimous label of two or more annotators, as the `adjudicated` policy).
+///
+/// ```
+/// use ptp_calib::calib::agreement::{agreement, AgreementOptions};
+/// use ptp_calib::calib::labelled::{FrontierRecord, StepRecord};
+/// use ptp_calib::calib::policy::Label::{self, *};
+/// let f = |a: Label, b: Label, d: Option<Label>| FrontierRecord {
+///     frontier_id: 0, letter: "A".into(), score: 0.5, distance_m: None,
+///     labels: vec![("ana".into(), a), ("ben".into(), b)], adjudication: d,
+/// };
+/// let step = StepRecord { step_id: 1, run: "r".into(), episode_id: "e".into(), step: 0,
+///     category: None, flagged: false, set_aside: false,
+///     frontiers: vec![f(Bad, NotBad, Some(Bad)), f(Bad, Bad, None), f(NotBad, Bad, None)] };
+/// let r = agreement(&[step], &AgreementOptions { seed: 0, bootstrap: 0 });
+/// let ana = &r.versus_adjudicated[0];
+/// assert_eq!((ana.annotator.as_str(), ana.decided, ana.upheld), ("ana", 1, 1));
+/// // The third frontier has no adjudicated label: two items, both agreeing.
+/// assert_eq!((ana.figures.items, ana.figures.percent_agreement), (2, Some(1.0)));
+/// assert_eq!(r.versus_adjudicated[1].upheld, 0);
+/// ```
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct VersusAdjudicated {
+    /// The annotator.
+    pub annotator: String,
+    /// Frontiers they labelled that an adjudicator decided.
+    pub decided: u64,
+    /// Of those, how many decisions are their label.
+    pub upheld: u64,
+    /// `upheld / decided`, null without a decision.
+    pub upheld_share: Option<f64>,
+    /// Their labels (first) against the adjudicated labels, over the frontiers they labelled
+    /// that have one (serialised inline).
+    #[serde(flatten)]
+    pub figures: Figures,
 }
 
 /// The full agreement report, serialised as SPEC section 7's JSON (with extra fields).
@@ -437,8 +493,10 @@ pub struct Agreement {
     /// Every pair of annotators, by names.
     pub pairs: Vec<PairAgreement>,
     /// The top pair per category (frontiers of episodes without a category are counted only at
-    /// the top level).
+    /// the top level), each with its κ interval.
     pub by_category: BTreeMap<String, Figures>,
+    /// Every annotator against the adjudication, by name.
+    pub versus_adjudicated: Vec<VersusAdjudicated>,
 }
 
 fn kappa_parts(c: &Confusion) -> (Option<f64>, Option<&'static str>) {
@@ -512,7 +570,7 @@ pub fn agreement(steps: &[StepRecord], opts: &AgreementOptions) -> Agreement {
     let counted: Vec<&StepRecord> = steps.iter().filter(|s| !s.left_out()).collect();
     let names = Names::of(&counted);
     let tally = Tally::of(&counted, &names);
-    let pairs = tally.pairs(&names);
+    let pairs = tally.pairs(&names, opts);
     let top = tally.top_pair();
     let (annotators, confusion, cohen_kappa, cohen_kappa_reason, per_step) = match top {
         Some((a, b)) => {
@@ -565,9 +623,59 @@ pub fn agreement(steps: &[StepRecord], opts: &AgreementOptions) -> Agreement {
         by_category: per_step
             .categories
             .into_iter()
-            .map(|(cat, c)| (cat, Figures::of(c)))
+            .map(|(cat, units)| (cat, Figures::of_units(&units, opts)))
             .collect(),
+        versus_adjudicated: versus_adjudicated(&counted, &names, opts),
     }
+}
+
+/// [`VersusAdjudicated`] for every annotator of `names`.
+fn versus_adjudicated(
+    steps: &[&StepRecord],
+    names: &Names,
+    opts: &AgreementOptions,
+) -> Vec<VersusAdjudicated> {
+    let k = names.list.len();
+    let (mut decided, mut upheld) = (vec![0u64; k], vec![0u64; k]);
+    let mut units: Vec<Vec<Confusion>> = vec![Vec::new(); k];
+    let mut step_conf = vec![Confusion::default(); k];
+    let mut labels: Vec<Label> = Vec::new();
+    for s in steps {
+        for f in &s.frontiers {
+            labels.clear();
+            labels.extend(f.labels.iter().map(|(_, l)| *l));
+            let reference = super::policy::Policy::Adjudicated.final_label(&labels, f.adjudication);
+            let mut seen: Vec<usize> = Vec::with_capacity(f.labels.len());
+            for (n, l) in &f.labels {
+                let i = names.index[n.as_str()];
+                if seen.contains(&i) {
+                    continue; // a repeated name counts once, the first label
+                }
+                seen.push(i);
+                if let Some(d) = f.adjudication {
+                    decided[i] += 1;
+                    upheld[i] += u64::from(d == *l);
+                }
+                if let Some(r) = reference {
+                    step_conf[i].add(*l, r);
+                }
+            }
+        }
+        for (i, c) in step_conf.iter_mut().enumerate() {
+            if c.items() > 0 {
+                units[i].push(std::mem::take(c));
+            }
+        }
+    }
+    (0..k)
+        .map(|i| VersusAdjudicated {
+            annotator: names.list[i].to_string(),
+            decided: decided[i],
+            upheld: upheld[i],
+            upheld_share: (decided[i] > 0).then(|| upheld[i] as f64 / decided[i] as f64),
+            figures: Figures::of_units(&units[i], opts),
+        })
+        .collect()
 }
 
 /// The annotators with labels in the counted steps, by name, as dense indices.
@@ -599,6 +707,9 @@ struct Tally {
     k: usize,
     /// Row-major `k × k`, the upper triangle used (`[i * k + j]`, `i < j`).
     pair_conf: Vec<Confusion>,
+    /// Per pair (same index), its confusion in each step where it shares an item, in step
+    /// order: the units of its bootstrap.
+    pair_units: HashMap<usize, Vec<Confusion>>,
     alpha: AlphaAcc,
     /// Labels of α's pairable units, per value.
     totals: [u64; 2],
@@ -612,6 +723,7 @@ impl Tally {
         let mut t = Tally {
             k,
             pair_conf: vec![Confusion::default(); k * k],
+            pair_units: HashMap::new(),
             alpha: AlphaAcc::default(),
             totals: [0, 0],
             alpha_units: 0,
@@ -620,19 +732,39 @@ impl Tally {
         // indices are set, kept between frontiers to avoid an allocation each.
         let mut row: Vec<Option<Label>> = vec![None; k];
         let mut touched: Vec<usize> = Vec::new();
-        for f in steps.iter().flat_map(|s| &s.frontiers) {
-            for i in touched.drain(..) {
-                row[i] = None;
-            }
-            for (n, l) in &f.labels {
-                let i = names.index[n.as_str()];
-                if row[i].is_none() {
-                    row[i] = Some(*l);
-                    touched.push(i);
+        // This step's confusion per pair (a step has few annotators: a short list).
+        let mut local: Vec<(usize, Confusion)> = Vec::new();
+        for s in steps {
+            for f in &s.frontiers {
+                for i in touched.drain(..) {
+                    row[i] = None;
+                }
+                for (n, l) in &f.labels {
+                    let i = names.index[n.as_str()];
+                    if row[i].is_none() {
+                        row[i] = Some(*l);
+                        touched.push(i);
+                    }
+                }
+                touched.sort_unstable();
+                t.frontier(&row, &touched);
+                for (x, &i) in touched.iter().enumerate() {
+                    for &j in &touched[x + 1..] {
+                        let key = i * k + j;
+                        let at = match local.iter().position(|(p, _)| *p == key) {
+                            Some(at) => at,
+                            None => {
+                                local.push((key, Confusion::default()));
+                                local.len() - 1
+                            }
+                        };
+                        local[at].1.add(row[i].expect("set"), row[j].expect("set"));
+                    }
                 }
             }
-            touched.sort_unstable();
-            t.frontier(&row, &touched);
+            for (key, c) in local.drain(..) {
+                t.pair_units.entry(key).or_default().push(c);
+            }
         }
         t
     }
@@ -661,15 +793,21 @@ impl Tally {
         self.pair_conf[i * self.k + j]
     }
 
-    /// Every pair, by names.
-    fn pairs(&self, names: &Names) -> Vec<PairAgreement> {
+    /// Every pair, by names, with its κ interval.
+    fn pairs(&self, names: &Names, opts: &AgreementOptions) -> Vec<PairAgreement> {
         let mut out = Vec::new();
         for i in 0..self.k {
             for j in i + 1..self.k {
+                let mut figures = Figures::of(self.pair(i, j));
+                if figures.cohen_kappa.is_some() {
+                    let units = self.pair_units.get(&(i * self.k + j));
+                    figures.cohen_kappa_ci95 =
+                        bootstrap_kappa(units.map_or(&[][..], Vec::as_slice), opts).0;
+                }
                 out.push(PairAgreement {
                     a: names.list[i].to_string(),
                     b: names.list[j].to_string(),
-                    figures: Figures::of(self.pair(i, j)),
+                    figures,
                 });
             }
         }
@@ -699,7 +837,8 @@ impl Tally {
 #[derive(Default)]
 struct PerStep {
     units: Vec<Confusion>,
-    categories: BTreeMap<String, Confusion>,
+    /// Per category, the units of its steps.
+    categories: BTreeMap<String, Vec<Confusion>>,
 }
 
 impl PerStep {
@@ -716,7 +855,7 @@ impl PerStep {
             if c.items() > 0 {
                 out.units.push(c);
                 if let Some(cat) = &s.category {
-                    out.categories.entry(cat.clone()).or_default().merge(&c);
+                    out.categories.entry(cat.clone()).or_default().push(c);
                 }
             }
         }
@@ -1181,5 +1320,183 @@ mod tests {
         assert_eq!(r.cohen_kappa, Some(0.0));
         // Resamples are {agree, agree} κ = 1, {differ, differ} κ = −1, or mixed κ = 0.
         assert_eq!(r.cohen_kappa_ci95, Some([-1.0, 1.0]));
+    }
+
+    #[test]
+    fn every_pair_and_category_has_the_intervals_of_its_own_steps() {
+        // Category x: 40 steps where ana and ben mostly agree; y: 40 where they mostly differ.
+        let mut steps = Vec::new();
+        for i in 0..80i64 {
+            let cat = if i < 40 { "x" } else { "y" };
+            let frontiers: Vec<Vec<(&str, Label)>> = (0..4)
+                .map(|j| {
+                    let l = if (i + j) % 3 == 0 { Bad } else { NotBad };
+                    let flip = if i < 40 { (i + j) % 9 == 0 } else { (i + j) % 2 == 0 };
+                    vec![("ana", l), ("ben", if flip { l.inverted() } else { l })]
+                })
+                .collect();
+            steps.push(step(i + 1, Some(cat), frontiers));
+        }
+        let opts = AgreementOptions {
+            seed: 7,
+            bootstrap: 300,
+        };
+        let r = agreement(&steps, &opts);
+        // The only pair's interval is the top-level one.
+        assert_eq!(r.pairs[0].figures.cohen_kappa_ci95, r.cohen_kappa_ci95);
+        for cat in ["x", "y"] {
+            let c = &r.by_category[cat];
+            let [lo, hi] = c.cohen_kappa_ci95.unwrap();
+            let k = c.cohen_kappa.unwrap();
+            assert!(lo <= k && k <= hi, "{cat}: {lo} {k} {hi}");
+            // The same as the figures of that category's steps alone.
+            let alone: Vec<StepRecord> = steps
+                .iter()
+                .filter(|s| s.category.as_deref() == Some(cat))
+                .cloned()
+                .collect();
+            assert_eq!(
+                agreement(&alone, &opts).cohen_kappa_ci95,
+                c.cohen_kappa_ci95,
+                "{cat}"
+            );
+        }
+        let (x, y) = (&r.by_category["x"], &r.by_category["y"]);
+        assert!(x.cohen_kappa_ci95.unwrap()[0] > y.cohen_kappa_ci95.unwrap()[1]);
+        // Without a bootstrap, no interval anywhere.
+        let r = agreement(&steps, &no_boot());
+        assert_eq!(r.by_category["x"].cohen_kappa_ci95, None);
+        assert_eq!(r.pairs[0].figures.cohen_kappa_ci95, None);
+        // An undefined κ has no interval.
+        let r = agreement(&pair_steps(&[Bad; 6], &[Bad; 6]), &opts);
+        assert_eq!(r.pairs[0].figures.cohen_kappa_ci95, None);
+    }
+
+    #[test]
+    fn three_pairs_each_with_an_interval_over_the_steps_they_share() {
+        let mut steps = Vec::new();
+        for i in 0..30i64 {
+            let l = if i % 2 == 0 { Bad } else { NotBad };
+            steps.push(step(
+                i + 1,
+                None,
+                vec![
+                    vec![("ana", l), ("ben", l), ("cy", if i % 5 == 0 { l.inverted() } else { l })],
+                    vec![("ana", l.inverted()), ("ben", if i % 3 == 0 { l } else { l.inverted() })],
+                ],
+            ));
+        }
+        let opts = AgreementOptions {
+            seed: 3,
+            bootstrap: 200,
+        };
+        let r = agreement(&steps, &opts);
+        for p in &r.pairs {
+            let two: Vec<StepRecord> = steps
+                .iter()
+                .map(|s| StepRecord {
+                    frontiers: s
+                        .frontiers
+                        .iter()
+                        .map(|f| FrontierRecord {
+                            labels: f
+                                .labels
+                                .iter()
+                                .filter(|(n, _)| *n == p.a || *n == p.b)
+                                .cloned()
+                                .collect(),
+                            ..f.clone()
+                        })
+                        .collect(),
+                    ..s.clone()
+                })
+                .collect();
+            let alone = agreement(&two, &opts);
+            assert_eq!(alone.annotators, [p.a.clone(), p.b.clone()]);
+            assert_eq!(
+                p.figures.cohen_kappa_ci95, alone.cohen_kappa_ci95,
+                "{} – {}",
+                p.a, p.b
+            );
+            assert!(p.figures.cohen_kappa_ci95.is_some());
+        }
+    }
+
+    #[test]
+    fn versus_adjudicated_counts_decisions_and_the_adjudicated_labels() {
+        let f = |labels: Vec<(&str, Label)>, d: Option<Label>| FrontierRecord {
+            frontier_id: 0,
+            letter: "A".into(),
+            score: 0.5,
+            distance_m: None,
+            labels: labels
+                .into_iter()
+                .map(|(n, l)| (n.to_string(), l))
+                .collect(),
+            adjudication: d,
+        };
+        let mk = |id: i64, flagged: bool, frontiers: Vec<FrontierRecord>| StepRecord {
+            step_id: id,
+            run: "r".into(),
+            episode_id: "e".into(),
+            step: id,
+            category: None,
+            flagged,
+            set_aside: false,
+            frontiers,
+        };
+        let steps = vec![
+            mk(
+                1,
+                false,
+                vec![
+                    // Disputed, decided for ana.
+                    f(vec![("ana", Bad), ("ben", NotBad)], Some(Bad)),
+                    // Disputed, decided for ben.
+                    f(vec![("ana", Bad), ("ben", NotBad)], Some(NotBad)),
+                    // Unanimous, not decided: the adjudicated label is theirs.
+                    f(vec![("ana", NotBad), ("ben", NotBad)], None),
+                    // Disputed, undecided: no adjudicated label.
+                    f(vec![("ana", NotBad), ("ben", Bad)], None),
+                    // ana alone: no adjudicated label.
+                    f(vec![("ana", Bad)], None),
+                ],
+            ),
+            // Flagged: left out.
+            mk(2, true, vec![f(vec![("ana", Bad), ("ben", NotBad)], Some(NotBad))]),
+        ];
+        let r = agreement(&steps, &no_boot());
+        let by: HashMap<&str, &VersusAdjudicated> = r
+            .versus_adjudicated
+            .iter()
+            .map(|v| (v.annotator.as_str(), v))
+            .collect();
+        let (ana, ben) = (by["ana"], by["ben"]);
+        assert_eq!((ana.decided, ana.upheld, ana.upheld_share), (2, 1, Some(0.5)));
+        assert_eq!((ben.decided, ben.upheld), (2, 1));
+        assert_eq!(ana.figures.items, 3);
+        // ana's label first: bad/bad, bad/not bad, not bad/not bad.
+        assert_eq!(
+            ana.figures.confusion,
+            Confusion {
+                bad_bad: 1,
+                bad_not_bad: 1,
+                not_bad_bad: 0,
+                not_bad_not_bad: 1
+            }
+        );
+        assert_eq!(
+            ben.figures.confusion,
+            Confusion {
+                bad_bad: 0,
+                bad_not_bad: 0,
+                not_bad_bad: 1,
+                not_bad_not_bad: 2
+            }
+        );
+        // No decision at all: no share.
+        let r = agreement(&pair_steps(&[Bad, NotBad], &[Bad, Bad]), &no_boot());
+        assert!(r.versus_adjudicated.iter().all(|v| v.upheld_share.is_none()));
+        assert_eq!(r.versus_adjudicated[0].figures.items, 1);
     }
 }

@@ -1,5 +1,6 @@
 //! The pure core of Prune-Then-Plan: step scores, the bad-pool ECDF, Holm step-down, the
-//! occupancy grid with its geodesic search, and one pruning step. No I/O, no async.
+//! occupancy grid with its geodesic search, and one pruning step; and the figures the review
+//! pages show (agreement, drift, the labelling pace, score distributions). No I/O, no async.
 //!
 //! ```
 //! use ptp_calib::calib::{ecdf::Ecdf, holm::{Alpha, OnEmpty}, prune::prune_step, score::Signal};
@@ -13,6 +14,7 @@
 #![deny(missing_docs)]
 
 pub mod agreement;
+pub mod distribution;
 pub mod drift;
 pub mod ecdf;
 pub mod eval;
@@ -22,3 +24,4 @@ pub mod labelled;
 pub mod policy;
 pub mod prune;
 pub mod score;
+pub mod throughput;

@@ -33,6 +33,7 @@ pub mod notes;
 pub mod queue;
 #[doc(hidden)]
 pub mod raw;
+pub mod review;
 mod sql_types;
 pub mod status;
 pub mod synth;
