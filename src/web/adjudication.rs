@@ -2,14 +2,20 @@
 //! frontiers, and the step view with every annotator's label and the decision form.
 //!
 //! - `GET /adjudicate[?all=1]` — steps with undecided disputed frontiers (`all`: decided too).
-//! - `GET /adjudicate/steps/{step_id}` — question, map, snapshots and every annotator's label
-//!   with their name (the only page that shows one person's labels to another), with a form;
-//!   409 until the step has all the annotators it needs (`serve --per-step`).
+//! - `GET /adjudicate/steps/{step_id}` — question, the step page's map (cropped grid, legend,
+//!   letter badges), the snapshots in a grid and on each every annotator's label with their name
+//!   (the only page that shows one person's labels to another), with a form; 409 until the step
+//!   has all the annotators it needs (`serve --per-step`).
 //! - `POST /adjudicate/steps/{step_id}` — `label-<frontier_id>=bad|not_bad` and
-//!   `note-<frontier_id>=...` for each decided frontier, saved in one transaction with history.
+//!   `note-<frontier_id>=...` for each decided frontier, saved in one transaction with history;
+//!   `then=next` goes on to the next step of the queue. A plain form gets a redirect; the page's
+//!   script (`Accept: application/json`) gets `{"changed", "next"}` and shows the next step
+//!   itself (prefetched while the adjudicator works).
 
-use super::auth::{Reviewer, SameOrigin};
-use super::error::{AppError, PageError};
+use super::annotate::short_episode;
+use super::auth::{self, Reviewer, SameOrigin};
+use super::error::{AppError, AppJson, PageError, wants_json};
+use super::map::{self, MapView};
 use super::{AppState, truthy};
 use crate::calib::policy::Label;
 use crate::store::Account;
@@ -18,11 +24,11 @@ use crate::store::notes::AnnotatorNote;
 use askama::Template;
 use askama_web::WebTemplate;
 use axum::extract::{Path, Query, State};
-use axum::http::header;
+use axum::http::{HeaderMap, header};
 use axum::response::{IntoResponse, Redirect, Response};
 use axum::routing::get;
 use axum::{Form, Router};
-use serde::Deserialize;
+use serde::{Deserialize, Serialize};
 use std::collections::{HashMap, HashSet};
 
 /// Routes of this area.
@@ -60,6 +66,18 @@ async fn queue_page(
     Ok(QueuePage { user, items, all }.into_response())
 }
 
+/// What one annotator said about a frontier, as its card shows it.
+pub struct Said {
+    /// The annotator.
+    pub name: String,
+    /// `bad`, `not bad` or `–` (no label).
+    pub label: &'static str,
+    /// CSS class of the label (`is-bad`, `is-ok` or empty).
+    pub class: &'static str,
+    /// They marked it unsure.
+    pub unsure: bool,
+}
+
 /// One frontier of the adjudication form.
 pub struct FrontierCard {
     /// Database id (the form's field suffix).
@@ -68,10 +86,8 @@ pub struct FrontierCard {
     pub letter: String,
     /// Full image URL.
     pub image_url: String,
-    /// Each annotator's label, aligned with the step's annotators: `bad`, `not bad` or `–`.
-    pub labels: Vec<(String, &'static str)>,
-    /// Whether each of those annotators marked their label unsure (same order).
-    pub unsure: Vec<bool>,
+    /// Each annotator's label, by name (the step's annotators, in order).
+    pub said: Vec<Said>,
     /// Annotators disagree.
     pub disputed: bool,
     /// Current decision (`bad` / `not_bad`).
@@ -87,7 +103,10 @@ pub struct FrontierCard {
 struct StepPage {
     user: Account,
     view: StepView,
+    map: Option<MapView>,
     map_url: Option<String>,
+    position: (i64, i64),
+    episode: String,
     cards: Vec<FrontierCard>,
     disputed: usize,
     decided: usize,
@@ -98,11 +117,28 @@ struct StepPage {
     has_notes: bool,
 }
 
-fn label_text(l: Option<Label>) -> &'static str {
+impl StepPage {
+    /// A map badge's classes: disputed frontiers stand out.
+    fn marker_class(&self, letter: &str) -> &'static str {
+        if self.cards.iter().any(|c| c.letter == letter && c.disputed) {
+            " disputed"
+        } else {
+            ""
+        }
+    }
+    fn marker_legend(&self) -> &'static str {
+        "frontier (click: select its card)"
+    }
+    fn legend_extra(&self) -> [(&'static str, &'static str); 1] {
+        [("disputed", "disputed frontier")]
+    }
+}
+
+fn label_text(l: Option<Label>) -> (&'static str, &'static str) {
     match l {
-        Some(Label::Bad) => "bad",
-        Some(Label::NotBad) => "not bad",
-        None => "–",
+        Some(Label::Bad) => ("bad", "is-bad"),
+        Some(Label::NotBad) => ("not bad", "is-ok"),
+        None => ("–", ""),
     }
 }
 
@@ -145,6 +181,50 @@ async fn next_in_queue(state: &AppState, current: i64) -> Result<Option<i64>, Ap
         .find(|s| *s != current))
 }
 
+fn cards_of(view: &StepView, notes: &[AnnotatorNote]) -> Vec<FrontierCard> {
+    let unsure_of = |name: &str, letter: &str| {
+        notes
+            .iter()
+            .any(|n| n.name == name && n.unsure.iter().any(|l| l == letter))
+    };
+    view.frontiers
+        .iter()
+        .map(|f| FrontierCard {
+            id: f.frontier_id,
+            letter: f.letter.clone(),
+            image_url: format!("/images/{}", f.image_sha256),
+            said: view
+                .annotators
+                .iter()
+                .zip(&f.labels)
+                .map(|(n, l)| {
+                    let (label, class) = label_text(*l);
+                    Said {
+                        name: n.clone(),
+                        label,
+                        class,
+                        unsure: unsure_of(n, &f.letter),
+                    }
+                })
+                .collect(),
+            disputed: f.disputed,
+            decision: f.decision.as_ref().map(|d| d.label.as_str()),
+            decided_by: f.decision.as_ref().map(|d| {
+                format!(
+                    "{} at {}",
+                    d.adjudicator,
+                    crate::provenance::utc_display(d.decided_at_ms)
+                )
+            }),
+            note: f
+                .decision
+                .as_ref()
+                .and_then(|d| d.note.clone())
+                .unwrap_or_default(),
+        })
+        .collect()
+}
+
 async fn adjudicate_page(
     State(state): State<AppState>,
     user: Reviewer,
@@ -154,45 +234,21 @@ async fn adjudicate_page(
     let user = user.into_account();
     let view = view_of(&state, step_id).await?;
     let notes = state.store().step_notes(step_id).await?;
-    let unsure_of = |name: &str, letter: &str| {
-        notes
-            .iter()
-            .any(|n| n.name == name && n.unsure.iter().any(|l| l == letter))
+    let step_map = state
+        .store()
+        .step_map(step_id)
+        .await?
+        .ok_or(AppError::NotFound)?;
+    // The step page's map: the grid cropped to the explored area, badges in the cards' style.
+    let map = match &step_map.grid {
+        Some(g) => {
+            let explored =
+                map::explored_cached(&g.sha256, state.data().image_path(&g.sha256)).await;
+            Some(map::layout(g, &step_map.frontiers, explored))
+        }
+        None => None,
     };
-    let cards: Vec<FrontierCard> = view
-        .frontiers
-        .iter()
-        .map(|f| FrontierCard {
-            id: f.frontier_id,
-            letter: f.letter.clone(),
-            image_url: format!("/images/{}", f.image_sha256),
-            labels: view
-                .annotators
-                .iter()
-                .zip(&f.labels)
-                .map(|(n, l)| (n.clone(), label_text(*l)))
-                .collect(),
-            unsure: view
-                .annotators
-                .iter()
-                .map(|n| unsure_of(n, &f.letter))
-                .collect(),
-            disputed: f.disputed,
-            decision: f.decision.as_ref().map(|d| d.label.as_str()),
-            decided_by: f.decision.as_ref().map(|d| {
-                format!(
-                    "{} at {}",
-                    d.adjudicator,
-                    crate::provenance::rfc3339_millis(d.decided_at_ms)
-                )
-            }),
-            note: f
-                .decision
-                .as_ref()
-                .and_then(|d| d.note.clone())
-                .unwrap_or_default(),
-        })
-        .collect();
+    let cards = cards_of(&view, &notes);
     let disputed = cards.iter().filter(|c| c.disputed).count();
     let decided = cards
         .iter()
@@ -203,7 +259,11 @@ async fn adjudicate_page(
         [(header::CACHE_CONTROL, "no-store")],
         StepPage {
             user,
+            map,
+            // Without a grid, the logger's own map image (or the one rendered at import).
             map_url: view.map_sha256.as_ref().map(|s| format!("/images/{s}")),
+            position: step_map.position,
+            episode: short_episode(&view.episode_id),
             view,
             cards,
             disputed,
@@ -264,34 +324,52 @@ fn parse_decisions(
         .collect())
 }
 
+/// What the page's script gets back from a save.
+#[derive(Serialize)]
+struct SavedJson {
+    /// Decisions changed by this save.
+    changed: usize,
+    /// Where "Save & next" goes: the next step of the queue, or the queue when none is left.
+    next: String,
+}
+
 async fn adjudicate_post(
     _: SameOrigin,
     State(state): State<AppState>,
-    user: Reviewer,
+    user: Reviewer<auth::Form>,
     Path(step_id): Path<i64>,
+    headers: HeaderMap,
     Form(fields): Form<Vec<(String, String)>>,
-) -> Result<Response, PageError> {
+) -> Response {
+    let json = wants_json(&headers);
     let user = user.into_account();
-    let view = view_of(&state, step_id).await?;
-    let ids: HashSet<i64> = view.frontiers.iter().map(|f| f.frontier_id).collect();
-    let decisions = parse_decisions(&fields, &ids)?;
-    if decisions.is_empty() {
-        return Err(AppError::Unprocessable {
-            field: "label".into(),
-            message: "nothing to save: choose bad or not bad for a disputed frontier".into(),
+    let result = async {
+        let view = view_of(&state, step_id).await?;
+        let ids: HashSet<i64> = view.frontiers.iter().map(|f| f.frontier_id).collect();
+        let decisions = parse_decisions(&fields, &ids)?;
+        if decisions.is_empty() {
+            return Err(AppError::Unprocessable {
+                field: "label".into(),
+                message: "nothing to save: choose bad or not bad for a disputed frontier".into(),
+            });
         }
-        .into());
-    }
-    let changed = state.store().decide_all(user.id, decisions).await?;
-    let then_next = fields.iter().any(|(k, v)| k == "then" && v == "next");
-    if then_next {
-        let to = match next_in_queue(&state, step_id).await? {
+        let changed = state.store().decide_all(user.id, decisions).await?;
+        let next = match next_in_queue(&state, step_id).await? {
             Some(s) => format!("/adjudicate/steps/{s}"),
             None => "/adjudicate".to_string(),
         };
-        return Ok(Redirect::to(&to).into_response());
+        Ok::<_, AppError>((changed, next))
     }
-    Ok(Redirect::to(&format!("/adjudicate/steps/{step_id}?saved={changed}")).into_response())
+    .await;
+    let then_next = fields.iter().any(|(k, v)| k == "then" && v == "next");
+    match result {
+        Ok((changed, next)) if json => AppJson(SavedJson { changed, next }).into_response(),
+        Ok((_, next)) if then_next => Redirect::to(&next).into_response(),
+        Ok((changed, _)) => {
+            Redirect::to(&format!("/adjudicate/steps/{step_id}?saved={changed}")).into_response()
+        }
+        Err(e) => super::error::shaped(e, json),
+    }
 }
 
 #[cfg(test)]
