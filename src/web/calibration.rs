@@ -1,8 +1,12 @@
 //! The admin calibration page: pool size N, ε = √(ln(2/0.05)/2N) and the bad labels still
-//! needed to reach a target ε, with one-click export.
+//! needed to reach a target ε, the pool's ECDF, the score histograms of bad and not-bad
+//! frontiers, with one-click export. Admins only: scores never reach an annotator (nor an
+//! adjudicator).
 //!
 //! - `GET /calibration[?policy=P&target=E]` — the page; `GET /calibration/precision` the same
 //!   figures as JSON (the page refreshes them live).
+//! - `GET /calibration/ecdf.svg?policy=P`, `GET /calibration/ecdf.json?policy=P` — the pool's
+//!   ECDF drawn, and the ECDF artifact alone (the export's `ecdf.json`) as a download.
 //! - `POST /calibration/export` — writes `<exports>/<name>` through [`export::export`], the same
 //!   path as `ptp-calib export`.
 //!
@@ -14,6 +18,7 @@ use super::agreement::Figure;
 use super::auth::{Admin, Page, SameOrigin, Script};
 use super::error::{AppError, AppJson, PageError};
 use super::{AppState, truthy};
+use crate::calib::distribution::{ScoreHistograms, score_histograms};
 use crate::calib::policy::Policy;
 use crate::export::{self, DEFAULT_TARGET_EPSILON, ExportError, Precision};
 use crate::store::Account;
@@ -41,6 +46,7 @@ pub fn router() -> Router<AppState> {
         .route("/calibration/precision", get(precision_json))
         .route("/calibration/export", post(export_post))
         .route("/calibration/ecdf.svg", get(ecdf_svg))
+        .route("/calibration/ecdf.json", get(ecdf_json))
         .route("/calibration/export.tar", get(export_tar))
 }
 
@@ -82,6 +88,174 @@ async fn ecdf_svg(
         svg,
     )
         .into_response())
+}
+
+/// `GET /calibration/ecdf.json?policy=P`: the ECDF artifact of the pool as it is now (the
+/// export's `ecdf.json`, byte for byte), as a download; 422 when the pool is empty.
+async fn ecdf_json(
+    State(state): State<AppState>,
+    _: Admin<Page>,
+    Query(q): Query<PrecisionQuery>,
+) -> Result<Response, PageError> {
+    let policy = parse_policy(q.policy.as_deref())?;
+    let export = build_export(&state, policy, false).await?;
+    let json = export
+        .files
+        .into_iter()
+        .find(|(n, _)| n == "ecdf.json")
+        .map(|(_, b)| b)
+        .ok_or_else(|| AppError::Internal(anyhow::anyhow!("the export has no ecdf.json")))?;
+    Ok((
+        [
+            (header::CONTENT_TYPE, "application/json".to_string()),
+            (
+                header::CONTENT_DISPOSITION,
+                format!("attachment; filename=\"ecdf-{policy}.json\""),
+            ),
+            (header::CACHE_CONTROL, "no-store".to_string()),
+        ],
+        json,
+    )
+        .into_response())
+}
+
+/// One bar of a score histogram, in the chart's units (see [`ScoreChart`]).
+pub struct Bar {
+    /// Left edge.
+    pub x: f64,
+    /// Top.
+    pub y: f64,
+    /// Width.
+    pub w: f64,
+    /// Height.
+    pub h: f64,
+    /// The count.
+    pub count: u64,
+    /// The bin, e.g. `0.01–0.018`.
+    pub range: String,
+}
+
+/// One histogram (bad, or not bad) of the chart.
+pub struct Panel {
+    /// `bad` or `not bad`.
+    pub name: &'static str,
+    /// CSS class of its bars.
+    pub class: &'static str,
+    /// The bins' bars, lowest score first.
+    pub bars: Vec<Bar>,
+    /// The argmax bar (s = 1), drawn apart at the right.
+    pub argmax: Bar,
+    /// The tallest count (the bars' scale).
+    pub top: u64,
+    /// Frontiers with s < 1.
+    pub total: u64,
+    /// Their median score, formatted.
+    pub median: String,
+    /// What the picture says, for a screen reader.
+    pub label: String,
+}
+
+/// The calibration page's score histograms: two panels over the same log-scale bins, in a
+/// `0 0 600 130` box each (bins from x = 50 to 530, the argmax bar at 550–590, bars from
+/// y = 10 down to 100, tick labels below).
+pub struct ScoreChart {
+    /// Bad, then not bad.
+    pub panels: [Panel; 2],
+    /// Tick marks: x and label (`0.001`, `0.01`, …).
+    pub ticks: Vec<(f64, String)>,
+    /// Every bin with both counts (the table beside the picture).
+    pub rows: Vec<(String, u64, u64)>,
+}
+
+fn short_number(v: f64) -> String {
+    if v >= 0.01 {
+        let s = format!("{v:.3}");
+        s.trim_end_matches('0').trim_end_matches('.').to_string()
+    } else {
+        format!("{v:.0e}")
+    }
+}
+
+impl ScoreChart {
+    /// Lays out the histograms.
+    pub fn of(h: &ScoreHistograms) -> Self {
+        let edges = h.edges();
+        let bins = h.bad.len().max(1);
+        let (x0, x1, y0, y1) = (50.0, 530.0, 10.0, 100.0);
+        let w = (x1 - x0) / bins as f64;
+        let ranges: Vec<String> = edges
+            .windows(2)
+            .map(|e| format!("{}–{}", short_number(e[0]), short_number(e[1])))
+            .collect();
+        let panel = |name, class, counts: &[u64], argmax: u64, median: Option<f64>| {
+            let top = counts.iter().copied().chain([argmax]).max().unwrap_or(0).max(1);
+            let height = |c: u64| (c as f64 / top as f64) * (y1 - y0);
+            let bars = counts
+                .iter()
+                .zip(&ranges)
+                .enumerate()
+                .map(|(i, (&c, r))| Bar {
+                    x: x0 + i as f64 * w,
+                    y: y1 - height(c),
+                    w: (w - 1.0).max(0.5),
+                    h: height(c),
+                    count: c,
+                    range: r.clone(),
+                })
+                .collect();
+            let total: u64 = counts.iter().sum();
+            Panel {
+                name,
+                class,
+                bars,
+                argmax: Bar {
+                    x: 550.0,
+                    y: y1 - height(argmax),
+                    w: 40.0,
+                    h: height(argmax),
+                    count: argmax,
+                    range: "1 (argmax)".into(),
+                },
+                top,
+                total,
+                median: median.map_or("–".into(), |m| format!("{m:.4}")),
+                label: format!(
+                    "{name} frontiers: {total} with a score below 1, median {}; {argmax} with                      score 1 (their step's argmax)",
+                    median.map_or("–".into(), |m| format!("{m:.4}"))
+                ),
+            }
+        };
+        let ticks = (0..=h.lowest_decade.unsigned_abs())
+            .map(|k| {
+                let x = x0 + (k as usize * crate::calib::distribution::PER_DECADE) as f64 * w;
+                (x, short_number(10f64.powi(h.lowest_decade + k as i32)))
+            })
+            .collect();
+        ScoreChart {
+            panels: [
+                panel("bad", "bad", &h.bad, h.bad_argmax, h.bad_median),
+                panel(
+                    "not bad",
+                    "not-bad",
+                    &h.not_bad,
+                    h.not_bad_argmax,
+                    h.not_bad_median,
+                ),
+            ],
+            ticks,
+            rows: ranges
+                .into_iter()
+                .zip(h.bad.iter().zip(&h.not_bad))
+                .map(|(r, (b, n))| (r, *b, *n))
+                .chain([("1 (argmax)".to_string(), h.bad_argmax, h.not_bad_argmax)])
+                .collect(),
+        }
+    }
+
+    /// A number as the SVG gets it.
+    pub fn n(&self, v: &f64) -> String {
+        format!("{v:.2}")
+    }
 }
 
 #[derive(Deserialize)]
@@ -165,6 +339,7 @@ struct CalibrationPage {
     by_category: bool,
     error: Option<String>,
     manifest: Option<(String, String)>,
+    chart: ScoreChart,
 }
 
 #[derive(Deserialize)]
@@ -258,10 +433,21 @@ impl CalibrationPage {
         target: f64,
         dir: PathBuf,
     ) -> Result<Self, AppError> {
-        let precision = {
+        let (precision, histograms) = {
             let _turn = state.whole_store_turn().await;
-            export::store_precision(state.store(), policy, target).await?
+            let steps = state.store().load_dataset().await?;
+            tokio::task::spawn_blocking(move || {
+                (
+                    export::policy_precision(&steps, policy, target),
+                    score_histograms(&steps, policy),
+                )
+            })
+            .await
+            .map_err(super::error::join_error)?
         };
+        let precision = precision.ok_or_else(|| {
+            AppError::Internal(anyhow::anyhow!("target ε must be in (0, 1], got {target}"))
+        })?;
         Ok(CalibrationPage {
             user,
             policies: Policy::ALL,
@@ -284,6 +470,7 @@ impl CalibrationPage {
             by_category: false,
             error: None,
             manifest: None,
+            chart: ScoreChart::of(&histograms),
         })
     }
 }
