@@ -802,7 +802,7 @@ async fn abuse_over_loopback() {
         .await
         .unwrap();
     assert_eq!(r.status(), 409);
-    assert!(!r.text().await.unwrap().contains("<th>ana</th>"));
+    assert!(!r.text().await.unwrap().contains("data-annotator"));
     for (method, path) in [("GET", "/api/next"), ("GET", "/api/steps/4")] {
         tried += 1;
         let r = http

@@ -124,6 +124,13 @@ impl App {
     }
 }
 
+/// Whether a card of the adjudication page names `who` beside their label.
+fn said_by(body: &str, who: &str) -> bool {
+    body.contains(&format!(
+        "<tr data-annotator=\"{who}\"><th scope=\"row\"><bdi>{who}</bdi></th>"
+    ))
+}
+
 /// `<tag id="ID" data-value="V"` → V.
 fn data_value(body: &str, id: &str) -> String {
     let at = body
@@ -274,7 +281,7 @@ async fn agreement_page_shows_the_cores_figures() {
             format!("95 % interval [{lo:.3}, {hi:.3}]")
         );
         assert_eq!(text_of(&body, "items"), report.items.to_string());
-        assert_eq!(text_of(&body, "flagged"), "1");
+        assert_eq!(text_of(&body, "flagged").trim(), "1");
         assert_eq!(text_of(&body, "pair"), "ana – ben");
         assert_eq!(
             text_of(&body, "bad-bad"),
@@ -402,7 +409,7 @@ async fn adjudication_waits_for_all_the_step_annotators() {
     assert!(body.contains("href=\"/adjudicate/steps/1\""), "{body}");
     let (s, body) = app.page("/adjudicate/steps/1", &judge).await;
     assert_eq!(s, StatusCode::OK);
-    assert!(body.contains("<th>ana</th>") && body.contains("<th>ben</th>"));
+    assert!(said_by(&body, "ana") && said_by(&body, "ben"));
 
     // Where a step needs three annotators, two are not enough.
     let three = web::router(AppState::new(app.t.store.clone(), 3, None));
@@ -458,7 +465,7 @@ async fn adjudication_queue_view_and_decisions() {
     let path = format!("/adjudicate/steps/{}", d.step_id);
     let (s, body) = app.page(&path, &judge).await;
     assert_eq!(s, StatusCode::OK);
-    assert!(body.contains("<th>ana</th>") && body.contains("<th>ben</th>"));
+    assert!(said_by(&body, "ana") && said_by(&body, "ben"));
     assert!(body.contains(&format!("name=\"label-{}\"", d.frontier_id)));
     assert!(!body.contains("<script>alert(1)"));
     if let Some(a) = agreed {
@@ -517,7 +524,7 @@ async fn adjudication_queue_view_and_decisions() {
     assert!(!body.contains("<script>alert(2)"));
     assert!(body.contains("&#60;script&#62;alert(2)&#60;/script&#62;"));
     assert!(body.contains("saved ✓"));
-    assert!(body.contains("decided by judge"));
+    assert!(body.contains("decided by <bdi>judge at "));
 
     // A frontier the annotators agree on: 409, nothing written.
     if let Some(a) = agreed {
@@ -758,6 +765,428 @@ async fn calibration_figures_match_dkw() {
     }
     let (s, _) = app.page("/calibration?policy=most", &admin).await;
     assert_eq!(s, StatusCode::UNPROCESSABLE_ENTITY);
+}
+
+/// The cell of class `class` in the table row that starts with `row` (up to `</tr>`).
+fn cell_in_row(body: &str, row: &str, class: &str) -> String {
+    let at = body
+        .find(row)
+        .unwrap_or_else(|| panic!("no row {row:?} in the page"));
+    let tr = &body[at..at + body[at..].find("</tr>").unwrap()];
+    let c = tr
+        .find(&format!("class=\"{class}\""))
+        .unwrap_or_else(|| panic!("no .{class} in {tr}"));
+    let start = c + tr[c..].find('>').unwrap() + 1;
+    tr[start..start + tr[start..].find("</td>").unwrap()].to_string()
+}
+
+/// Sets when `who` first saved `step` and how long it took them.
+async fn set_work(app: &App, step: i64, who: i64, at_ms: i64, seconds: f64) {
+    app.t
+        .store
+        .raw_execute(
+            "UPDATE step_work SET first_saved_at_ms = ?, last_saved_at_ms = ?, seconds_spent = ? \
+             WHERE step_id = ? AND annotator_id = ?",
+            (at_ms, at_ms, seconds, step, who),
+        )
+        .await
+        .unwrap();
+}
+
+async fn save(app: &App, step: i64, who: i64, bad: &[&str]) {
+    use ptp_calib::store::annotate::{SaveRequest, Source};
+    app.t
+        .store
+        .save_labels(SaveRequest {
+            step_id: step,
+            annotator: who,
+            per_step: 2,
+            bad: bad.iter().map(|s| s.to_string()).collect(),
+            unsure: Vec::new(),
+            step_unsure: false,
+            note: None,
+            flag: None,
+            source: Source::Web,
+        })
+        .await
+        .unwrap();
+}
+
+#[tokio::test]
+async fn progress_shows_steps_per_hour_time_per_step_days_and_the_expected_finish() {
+    use ptp_calib::calib::throughput::{DAY_MS, day_text};
+    let app = app(12, false).await;
+    let admin = app.user("root", Role::Admin).await;
+    let ana = app.user("ana", Role::Annotator).await;
+    let ben = app.user("ben", Role::Annotator).await;
+    let (_, body) = app.page("/progress", &admin).await;
+    assert!(
+        text_of(&body, "forecast").contains("No step is finished yet"),
+        "{body}"
+    );
+    let today = ptp_calib::provenance::now_ms().div_euclid(DAY_MS);
+    let yesterday = (today - 1) * DAY_MS + 3_600_000;
+    // ana, yesterday: 30, 60 and 90 s, and a step left open for two hours; ben, today: 20, 40 s.
+    for (step, secs) in [(1, 30.0), (2, 60.0), (3, 90.0), (4, 7200.0)] {
+        save(&app, step, ana.id, &["A"]).await;
+        set_work(&app, step, ana.id, yesterday + step * 1000, secs).await;
+    }
+    for (step, secs) in [(1, 20.0), (2, 40.0)] {
+        save(&app, step, ben.id, &[]).await;
+        set_work(&app, step, ben.id, today * DAY_MS + step * 1000, secs).await;
+    }
+    let (s, body) = app.page("/progress", &admin).await;
+    assert_eq!(s, StatusCode::OK);
+    // Steps (not the 4 frontier labels of each) per hour of capped time: 4 steps in
+    // 30 + 60 + 90 + 600 s; ben 2 in 60 s; everyone 6 in 840 s.
+    let ana_row = "<tr data-annotator=\"ana\"";
+    let ben_row = "<tr data-annotator=\"ben\"";
+    assert_eq!(cell_in_row(&body, ana_row, "per-hour"), "18.5");
+    assert_eq!(cell_in_row(&body, ben_row, "per-hour"), "120.0");
+    assert_eq!(cell_in_row(&body, ana_row, "median"), "75.0");
+    assert_eq!(cell_in_row(&body, ben_row, "median"), "30.0");
+    assert_eq!(text_of(&body, "overall-per-hour"), "25.7");
+    assert_eq!(text_of(&body, "overall-median"), "50.0");
+    assert!(
+        cell_in_row(&body, ana_row, "histogram").contains(
+            "aria-label=\"time per step: &#60;5 s: 0, 5–10 s: 0, 10–20 s: 0, 20–30 s: 0, \
+             30 s–1 min: 1, 1–2 min: 2, 2–5 min: 0, ≥5 min: 1\""
+        ),
+        "{}",
+        cell_in_row(&body, ana_row, "histogram")
+    );
+    // Per day, newest first.
+    let y = day_text(today - 1);
+    let t = day_text(today);
+    assert_eq!(cell_in_row(&body, &format!("<tr data-day=\"{y}\""), "day-steps"), "4");
+    assert_eq!(cell_in_row(&body, &format!("<tr data-day=\"{t}\""), "day-steps"), "2");
+    assert!(body.find(&format!("data-day=\"{t}\"")) < body.find(&format!("data-day=\"{y}\"")));
+    // 24 steps of work, 6 done: 18 left at 3 a day (6 steps over the 2 days since labelling
+    // began) is 6 more days.
+    let f = text_of(&body, "forecast");
+    assert!(f.starts_with("18 steps of work left (each step needs 2 annotators)"), "{f}");
+    assert!(f.contains("the last 2 days (3.0 steps a day), about 6.0 days more"), "{f}");
+    assert_eq!(text_of(&body, "finish-date"), day_text(today + 6));
+}
+
+#[tokio::test]
+async fn agreement_page_has_intervals_the_adjudication_days_and_who_said_what() {
+    use ptp_calib::calib::drift::drift_by_day;
+    use ptp_calib::calib::throughput::{DAY_MS, day_text};
+    use ptp_calib::store::adjudication::Decision;
+    let app = app(40, true).await;
+    let judge = app.user("judge", Role::Adjudicator).await;
+    let steps = app.t.store.load_dataset().await.unwrap();
+    let dis = disagreements(&steps);
+    // Three decisions: bad each time.
+    app.t
+        .store
+        .decide_all(
+            judge.id,
+            dis.iter()
+                .take(3)
+                .map(|d| Decision {
+                    frontier_id: d.frontier_id,
+                    label: ptp_calib::calib::policy::Label::Bad,
+                    note: None,
+                })
+                .collect(),
+        )
+        .await
+        .unwrap();
+    // ana's first 10 steps the day before yesterday, the next 10 yesterday.
+    let today = ptp_calib::provenance::now_ms().div_euclid(DAY_MS);
+    for step in 1..=20i64 {
+        let day = if step <= 10 { today - 2 } else { today - 1 };
+        app.t
+            .store
+            .raw_execute(
+                "INSERT INTO step_work (step_id, annotator_id, opened_at_ms, first_saved_at_ms, \
+                 last_saved_at_ms, seconds_spent) \
+                 SELECT ?1, id, ?2, ?2, ?2, 12.0 FROM annotators WHERE name = 'ana'",
+                (step, day * DAY_MS + step * 1000),
+            )
+            .await
+            .unwrap();
+    }
+    let steps = app.t.store.load_dataset().await.unwrap();
+    let report = agreement(&steps, &AgreementOptions::default());
+    let (s, body) = app.page("/agreement", &judge).await;
+    assert_eq!(s, StatusCode::OK);
+    // Every category's κ interval.
+    assert!(!report.by_category.is_empty());
+    for (name, c) in &report.by_category {
+        let [lo, hi] = c.cohen_kappa_ci95.expect("an interval");
+        assert_eq!(
+            cell_in_row(&body, &format!("<tr><td>{name}</td>"), "kappa-ci"),
+            format!("[{lo:.3}, {hi:.3}]"),
+            "{name}"
+        );
+    }
+    let p = &report.pairs[0];
+    let [lo, hi] = p.figures.cohen_kappa_ci95.unwrap();
+    assert_eq!(
+        cell_in_row(&body, &format!("<tr><td>{} – {}</td>", p.a, p.b), "kappa-ci"),
+        format!("[{lo:.3}, {hi:.3}]")
+    );
+    // Each annotator against the adjudication.
+    let decided: u64 = report.versus_adjudicated.iter().map(|v| v.decided).sum();
+    assert_eq!(decided, 6, "three decisions, each on a frontier both labelled");
+    for v in &report.versus_adjudicated {
+        let row = format!("<tr data-annotator=\"{}\"><td><bdi>", v.annotator);
+        let versus = &body[body.find("id=\"versus\"").unwrap()..];
+        assert_eq!(cell_in_row(versus, &row, "decided"), v.decided.to_string());
+        assert!(
+            cell_in_row(versus, &row, "upheld").starts_with(&v.upheld.to_string()),
+            "{}",
+            v.annotator
+        );
+        assert_eq!(cell_in_row(versus, &row, "items"), v.figures.items.to_string());
+    }
+    // Agreement by day: ana's two days.
+    let work = app.t.store.work_log().await.unwrap();
+    let days = drift_by_day(&steps, &work);
+    assert_eq!(days.len(), 2);
+    for d in &days {
+        let at = body
+            .find(&format!(
+                "data-annotator=\"ana\" data-day=\"{}\"",
+                day_text(d.day)
+            ))
+            .unwrap();
+        let row = &body[at..at + body[at..].find("</tr>").unwrap()];
+        assert!(row.contains("<td>10</td>"), "{row}");
+        assert!(
+            row.contains(&format!("data-value=\"{}\"", d.agreement.unwrap())),
+            "{row}"
+        );
+    }
+    // Who said what in each disagreement.
+    for d in dis.iter().take(5) {
+        let said: Vec<String> = d
+            .labels
+            .iter()
+            .map(|(n, l)| {
+                let (text, class) = if l.is_bad() {
+                    ("bad", "is-bad")
+                } else {
+                    ("not bad", "is-ok")
+                };
+                format!(
+                    "<span class=\"who\" data-annotator=\"{n}\"><bdi>{n}</bdi>: <span class=\"{class}\">{text}</span></span>"
+                )
+            })
+            .collect();
+        assert!(body.contains(&said.join(" · ")), "{said:?}");
+    }
+    assert!(!body.contains("<td>2</td><td>open"), "no bare count of annotators");
+}
+
+#[tokio::test]
+async fn agreement_downloads_as_json_and_csv_for_reviewers_only() {
+    use ptp_calib::web::agreement::CSV_HEADER;
+    let app = app(24, true).await;
+    let judge = app.user("judge", Role::Adjudicator).await;
+    let ann = app.user("ann", Role::Annotator).await;
+    let steps = app.t.store.load_dataset().await.unwrap();
+    let report = agreement(&steps, &AgreementOptions::default());
+    let (s, h, body) = app.get("/agreement.json", Some(&judge)).await;
+    assert_eq!(s, StatusCode::OK);
+    assert_eq!(
+        h[header::CONTENT_DISPOSITION],
+        "attachment; filename=\"agreement.json\""
+    );
+    let got: serde_json::Value = serde_json::from_str(&body).unwrap();
+    assert_eq!(got, serde_json::to_value(&report).unwrap());
+    let (s, h, body) = app.get("/agreement.csv", Some(&judge)).await;
+    assert_eq!(s, StatusCode::OK);
+    assert!(h[header::CONTENT_TYPE].to_str().unwrap().starts_with("text/csv"));
+    let mut r = csv::Reader::from_reader(body.as_bytes());
+    assert_eq!(r.headers().unwrap(), CSV_HEADER.as_slice());
+    let rows: Vec<csv::StringRecord> = r.records().map(Result::unwrap).collect();
+    assert_eq!(
+        rows.len(),
+        1 + report.pairs.len() + report.by_category.len() + report.versus_adjudicated.len()
+    );
+    assert_eq!(&rows[0][0], "top");
+    assert_eq!(&rows[0][1], "ana – ben");
+    assert_eq!(rows[0][2].parse::<u64>().unwrap(), report.items);
+    assert_eq!(
+        rows[0][5].parse::<f64>().unwrap(),
+        report.cohen_kappa.unwrap()
+    );
+    let [lo, hi] = report.cohen_kappa_ci95.unwrap();
+    assert_eq!(rows[0][6].parse::<f64>().unwrap(), lo);
+    assert_eq!(rows[0][7].parse::<f64>().unwrap(), hi);
+    assert_eq!(
+        rows[0][9].parse::<u64>().unwrap(),
+        report.confusion.bad_bad
+    );
+    let cats: Vec<&str> = rows.iter().filter(|r| &r[0] == "category").map(|r| &r[1]).collect();
+    assert_eq!(
+        cats,
+        report.by_category.keys().map(String::as_str).collect::<Vec<_>>()
+    );
+    for (row, (_, c)) in rows
+        .iter()
+        .filter(|r| &r[0] == "category")
+        .zip(&report.by_category)
+    {
+        assert_eq!(row[6].parse::<f64>().ok(), c.cohen_kappa_ci95.map(|x| x[0]));
+    }
+    // The page links both; annotators get neither, a browser without a session the login.
+    let (_, page) = app.page("/agreement", &judge).await;
+    assert!(page.contains("href=\"/agreement.json\"") && page.contains("href=\"/agreement.csv\""));
+    for path in ["/agreement.json", "/agreement.csv"] {
+        let (s, _, b) = app.get(path, Some(&ann)).await;
+        assert_eq!(s, StatusCode::FORBIDDEN, "{path}");
+        assert!(!b.contains("cohen_kappa"), "{path}");
+        let (s, h, _) = app.get(path, None).await;
+        assert!(s.is_redirection(), "{path}");
+        assert_eq!(h[header::LOCATION], "/login");
+    }
+}
+
+#[tokio::test]
+async fn calibration_shows_score_histograms_and_gives_the_ecdf_alone_to_admins_only() {
+    use ptp_calib::calib::distribution::score_histograms;
+    use ptp_calib::calib::ecdf::Ecdf;
+    let app = app(40, true).await;
+    let admin = app.user("root", Role::Admin).await;
+    let judge = app.user("judge", Role::Adjudicator).await;
+    let ann = app.user("ann", Role::Annotator).await;
+    let steps = app.t.store.load_dataset().await.unwrap();
+    for (policy, name) in [(Policy::Both, "both"), (Policy::Either, "either")] {
+        let (s, h, body) = app
+            .get(&format!("/calibration/ecdf.json?policy={name}"), Some(&admin))
+            .await;
+        assert_eq!(s, StatusCode::OK, "{body}");
+        assert_eq!(
+            h[header::CONTENT_DISPOSITION],
+            format!("attachment; filename=\"ecdf-{name}.json\"")
+        );
+        // The export's ecdf.json: the same pool, loadable as the agent loads it.
+        let (ecdf, artifact) = Ecdf::from_artifact_json(&body).unwrap();
+        let export = ptp_calib::export::build_now(&steps, policy, false).unwrap();
+        let (_, want) = export.files.iter().find(|(n, _)| n == "ecdf.json").unwrap();
+        let (want_ecdf, _) = Ecdf::from_artifact_json(std::str::from_utf8(want).unwrap()).unwrap();
+        assert_eq!(ecdf.scores(), want_ecdf.scores());
+        assert_eq!(artifact.source["policy"], name);
+        // The histograms: the same counts as the core's, bad and not bad, argmax last.
+        let hist = score_histograms(&steps, policy);
+        let (_, page) = app
+            .page(&format!("/calibration?policy={name}"), &admin)
+            .await;
+        let counts = |class: &str| -> Vec<u64> {
+            page.match_indices(&format!("<td class=\"{class}\">"))
+                .map(|(i, m)| {
+                    let rest = &page[i + m.len()..];
+                    rest[..rest.find('<').unwrap()].parse().unwrap()
+                })
+                .collect()
+        };
+        let mut bad = hist.bad.clone();
+        bad.push(hist.bad_argmax);
+        let mut not_bad = hist.not_bad.clone();
+        not_bad.push(hist.not_bad_argmax);
+        assert_eq!(counts("bad-count"), bad, "{name}");
+        assert_eq!(counts("not-bad-count"), not_bad, "{name}");
+        assert!(bad.iter().sum::<u64>() > 0 && not_bad.iter().sum::<u64>() > 0);
+        assert!(page.contains("id=\"hist-bad\"") && page.contains("id=\"hist-not-bad\""));
+        assert!(page.contains(&format!("href=\"/calibration/ecdf.json?policy={name}\"")));
+    }
+    // Scores never reach an annotator, nor an adjudicator: every calibration route is refused
+    // and says nothing of the pool.
+    let pooled = format!(
+        "{}",
+        steps
+            .iter()
+            .flat_map(|s| &s.frontiers)
+            .find(|f| f.score < 1.0)
+            .unwrap()
+            .score
+    );
+    for u in [&ann, &judge] {
+        for path in [
+            "/calibration",
+            "/calibration/ecdf.json?policy=both",
+            "/calibration/ecdf.svg?policy=both",
+            "/calibration/precision",
+            "/calibration/export.tar?name=x",
+        ] {
+            let (s, _, b) = app.get(path, Some(u)).await;
+            assert_eq!(s, StatusCode::FORBIDDEN, "{path}");
+            for secret in ["ptp-ecdf", "hist-bad", "bad-count", pooled.as_str()] {
+                assert!(!b.contains(secret), "{path} shows {secret}");
+            }
+        }
+    }
+    // An empty pool has no ECDF: 422 naming the policy.
+    let empty = self::app(4, false).await;
+    let root = empty.user("root", Role::Admin).await;
+    let (s, _, b) = empty
+        .get("/calibration/ecdf.json?policy=both", Some(&root))
+        .await;
+    assert_eq!(s, StatusCode::UNPROCESSABLE_ENTITY, "{b}");
+    assert!(b.contains("empty"), "{b}");
+}
+
+#[tokio::test]
+async fn adjudication_page_draws_the_step_map_and_answers_the_script_in_json() {
+    let app = app(6, false).await;
+    crate::browser_page::with_maps(&app.t).await;
+    let judge = app.user("judge", Role::Adjudicator).await;
+    let ana = app.user("ana", Role::Annotator).await;
+    let ben = app.user("ben", Role::Annotator).await;
+    for step in [1, 2] {
+        save(&app, step, ana.id, &["A", "C"]).await;
+        save(&app, step, ben.id, &["A", "B"]).await;
+    }
+    let (s, body) = app.page("/adjudicate/steps/1", &judge).await;
+    assert_eq!(s, StatusCode::OK);
+    // The step page's map: the cropped SVG over the coloured grid, badges, the legend; never
+    // the logger's raw map image.
+    assert!(body.contains("<svg class=\"map-svg\" id=\"map\""), "{body}");
+    assert!(body.contains("href=\"/grids/"));
+    assert!(body.contains("id=\"legend\""));
+    assert!(!body.contains("<img class=\"map-img\""));
+    for (letter, disputed) in [("A", false), ("B", true), ("C", true), ("D", false)] {
+        let class = if disputed { "marker disputed" } else { "marker" };
+        assert!(
+            body.contains(&format!("<g class=\"{class}\" id=\"marker-{letter}\"")),
+            "{letter}"
+        );
+    }
+    // One numbering, from 1, and a short episode label.
+    assert!(body.contains("step 1 of "), "{body}");
+    assert!(said_by(&body, "ana") && said_by(&body, "ben"));
+    // The script's save: JSON, never a redirect.
+    let b = app.frontier(1, "B").await;
+    let form = format!("label-{b}=bad&then=next");
+    let json = |cookie: Option<&str>, body: String| {
+        let mut req = Request::post("/adjudicate/steps/1")
+            .header(header::HOST, HOST)
+            .header(header::ORIGIN, ORIGIN)
+            .header(header::ACCEPT, "application/json")
+            .header(header::CONTENT_TYPE, "application/x-www-form-urlencoded");
+        if let Some(c) = cookie {
+            req = req.header(header::COOKIE, c);
+        }
+        req.body(Body::from(body)).unwrap()
+    };
+    let (s, _, answer) = app.send(json(Some(&judge.cookie), form.clone())).await;
+    assert_eq!(s, StatusCode::OK, "{answer}");
+    let v: serde_json::Value = serde_json::from_str(&answer).unwrap();
+    assert_eq!(v, serde_json::json!({"changed": 1, "next": "/adjudicate/steps/2"}));
+    // Nothing chosen: 422 naming the field; no session: 401, in the same shape.
+    let (s, _, answer) = app.send(json(Some(&judge.cookie), "then=next".into())).await;
+    assert_eq!(s, StatusCode::UNPROCESSABLE_ENTITY);
+    let v: serde_json::Value = serde_json::from_str(&answer).unwrap();
+    assert_eq!(v["field"], "label");
+    let (s, h, answer) = app.send(json(None, form)).await;
+    assert_eq!(s, StatusCode::UNAUTHORIZED, "{answer}");
+    assert!(h.get(header::LOCATION).is_none());
+    assert!(serde_json::from_str::<serde_json::Value>(&answer).unwrap()["error"].is_string());
 }
 
 // ---------------------------------------------------------------------------------------------
