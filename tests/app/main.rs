@@ -6,6 +6,7 @@ mod browser_a11y;
 mod browser_flags;
 mod browser_offline;
 mod browser_page;
+mod browser_review;
 mod browser_screen;
 mod browser_session;
 mod concurrency;
