@@ -1,7 +1,8 @@
-//! The annotator's page in a real browser (issue 15): Enter → next step painted, over 50 steps
-//! of the demo dataset in headless chromium (chromium and chromedriver from `PATH`).
+//! The labelling pages in a real browser, in headless chromium (chromium and chromedriver from
+//! `PATH`): the annotator's page (Enter → next step painted, over 50 steps of the demo) and the
+//! adjudicator's (Save & next → next disputed step painted, over the demo's disputed steps).
 //!
-//! `cargo bench --bench page [-- --steps 50 --ignore-targets]`
+//! `cargo bench --bench page [-- --steps 50 --disputed 90 --only step|adjudication --ignore-targets]`
 //!
 //! The server runs in this process on loopback (release build, the demo's 96 steps in a fresh
 //! data folder); one annotator labels by keyboard: it waits until the page takes Enter (images
@@ -11,6 +12,12 @@
 //! waits for: the save's round trip (the next step is shown only once the save is durable) plus
 //! the client-side swap. Targets: median ≤ 50 ms, max ≤ 100 ms; the run exits non-zero when one
 //! is missed (unless `--ignore-targets`).
+//!
+//! The adjudication bench: the demo labelled by two annotators who disagree on one frontier of
+//! every other step; an adjudicator at 1440 × 900 presses `1` (bad) on the disputed frontier and
+//! Enter. The page records Enter's keydown and the next disputed step painted (every picture
+//! decoded, then two frames): the save's round trip plus the swap of the prefetched next step.
+//! Same targets.
 
 use fantoccini::actions::{InputSource, KeyAction, KeyActions};
 use fantoccini::key::Key;
@@ -56,43 +63,41 @@ async fn until(c: &Client, what: &str, script: &str) {
 }
 
 fn percentile(sorted: &[f64], p: f64) -> f64 {
+    if sorted.is_empty() {
+        return f64::NAN;
+    }
     let i = ((sorted.len() - 1) as f64 * p).round() as usize;
     sorted[i]
 }
 
-#[tokio::main(flavor = "multi_thread", worker_threads = 2)]
-async fn main() -> anyhow::Result<()> {
-    // `cargo bench` passes `--bench`; anything else of ours is read by name.
-    let steps: usize = arg("--steps")
-        .and_then(|s| s.parse().ok())
-        .unwrap_or(50)
-        .clamp(1, 90);
-    let ignore_targets = std::env::args().any(|a| a == "--ignore-targets");
+/// A headless chromium at 1440 × 900 behind its own chromedriver (killed on drop).
+struct Browser {
+    driver: std::process::Child,
+    client: Client,
+}
+
+impl Drop for Browser {
+    fn drop(&mut self) {
+        let _ = self.driver.kill();
+        let _ = self.driver.wait();
+    }
+}
+
+async fn browser(profile: &std::path::Path) -> anyhow::Result<Browser> {
     let (Some(chromium), Some(chromedriver)) = (
         find_exe(&["chromium", "chromium-browser", "google-chrome"]),
         find_exe(&["chromedriver"]),
     ) else {
         anyhow::bail!("bench page needs chromium and chromedriver on PATH");
     };
-
-    let dir = tempfile::tempdir()?;
-    let store = Store::open(&DataDir::new(dir.path().join("ptp-data"))).await?;
-    ptp_calib::commands::serve::prepare_demo(&store).await?;
-    let token = store.create_account("bench", Role::Annotator).await?;
-    let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await?;
-    let base = format!("http://{}", listener.local_addr()?);
-    let app = web::router(AppState::new(store.clone(), 2, None));
-    let server = tokio::spawn(async move { axum::serve(listener, app).await });
-
     let port = std::net::TcpListener::bind("127.0.0.1:0")?
         .local_addr()?
         .port();
-    let mut driver = Command::new(chromedriver)
+    let driver = Command::new(chromedriver)
         .arg(format!("--port={port}"))
         .stdout(Stdio::null())
         .stderr(Stdio::null())
         .spawn()?;
-    let profile = dir.path().join("profile");
     let caps: serde_json::Map<String, Value> = serde_json::from_value(json!({
         "goog:chromeOptions": {
             "binary": chromium,
@@ -103,7 +108,7 @@ async fn main() -> anyhow::Result<()> {
         }
     }))?;
     let start = Instant::now();
-    let c = loop {
+    let client = loop {
         match ClientBuilder::new(hyper_util::client::legacy::connect::HttpConnector::new())
             .capabilities(caps.clone())
             .connect(&format!("http://127.0.0.1:{port}"))
@@ -116,18 +121,78 @@ async fn main() -> anyhow::Result<()> {
             Err(e) => anyhow::bail!("cannot start chromium: {e}"),
         }
     };
-    // The login link shows a confirm page; its "Sign in" button's POST starts the session.
+    Ok(Browser { driver, client })
+}
+
+/// The demo in a fresh data folder, served in this process on loopback.
+async fn demo_server(
+    dir: &std::path::Path,
+) -> anyhow::Result<(Store, String, tokio::task::JoinHandle<std::io::Result<()>>)> {
+    let store = Store::open(&DataDir::new(dir.join("ptp-data"))).await?;
+    ptp_calib::commands::serve::prepare_demo(&store).await?;
+    let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await?;
+    let base = format!("http://{}", listener.local_addr()?);
+    let app = web::router(AppState::new(store.clone(), 2, None));
+    let server = tokio::spawn(async move { axum::serve(listener, app).await });
+    Ok((store, base, server))
+}
+
+/// Signs in with a login link: its confirm page's "Sign in" button starts the session.
+async fn sign_in(c: &Client, base: &str, token: &str) -> anyhow::Result<()> {
     c.goto(&format!("{base}/login?token={token}")).await?;
     // The guidelines open by themselves on a first visit only: this annotator has seen them.
-    js(&c, "localStorage.setItem('ptp.guide', 'seen'); return true").await;
+    js(c, "localStorage.setItem('ptp.guide', 'seen'); return true").await;
     c.wait()
         .at_most(Duration::from_secs(20))
         .for_element(fantoccini::Locator::Id("sign-in"))
         .await?
         .click()
         .await?;
+    Ok(())
+}
+
+/// Presses `keys` (one down and up each).
+async fn keys(c: &Client, keys: &[char]) -> anyhow::Result<()> {
+    let mut a = KeyActions::new("keyboard".into());
+    for &k in keys {
+        a = a
+            .then(KeyAction::Down { value: k })
+            .then(KeyAction::Up { value: k });
+    }
+    c.perform_actions(a).await?;
+    Ok(())
+}
+
+/// Sorted spans `to − from` of the recorded paints.
+fn spans(paints: &Value, from: &str, to: &str) -> Vec<f64> {
+    let mut v: Vec<f64> = paints
+        .as_array()
+        .map(|a| {
+            a.iter()
+                .filter_map(|p| Some(p[to].as_f64()? - p[from].as_f64()?))
+                .collect()
+        })
+        .unwrap_or_default();
+    v.sort_by(f64::total_cmp);
+    v
+}
+
+/// The verdict of one bench: its median and max against the targets.
+fn verdict(ms: &[f64]) -> (f64, f64, f64, bool) {
+    let (median, p90, max) = (percentile(ms, 0.5), percentile(ms, 0.9), ms[ms.len() - 1]);
+    (median, p90, max, median <= MEDIAN_TARGET_MS && max <= MAX_TARGET_MS)
+}
+
+/// The annotator's page: Enter → next step painted over `steps` steps.
+async fn bench_step(steps: usize) -> anyhow::Result<bool> {
+    let dir = tempfile::tempdir()?;
+    let (store, base, server) = demo_server(dir.path()).await?;
+    let token = store.create_account("bench", Role::Annotator).await?;
+    let b = browser(&dir.path().join("profile")).await?;
+    let c = &b.client;
+    sign_in(c, &base, &token).await?;
     until(
-        &c,
+        c,
         "the first step",
         "return location.pathname.startsWith('/steps/')",
     )
@@ -136,22 +201,17 @@ async fn main() -> anyhow::Result<()> {
     let ready = "var m = document.getElementById('step'); return !!(m && m.dataset.ready)";
     let mut full_loads = 0;
     for i in 0..steps {
-        until(&c, "the step to take Enter", ready).await;
-        let here = js(&c, "return document.getElementById('step').dataset.step").await;
-        let mut keys = KeyActions::new("keyboard".into());
-        if i % 3 == 1 {
-            keys = keys
-                .then(KeyAction::Down { value: 'a' })
-                .then(KeyAction::Up { value: 'a' });
-        }
+        until(c, "the step to take Enter", ready).await;
+        let here = js(c, "return document.getElementById('step').dataset.step").await;
         let enter: char = Key::Enter.into();
-        keys = keys
-            .then(KeyAction::Down { value: enter })
-            .then(KeyAction::Up { value: enter });
-        c.perform_actions(keys).await?;
+        if i % 3 == 1 {
+            keys(c, &['a', enter]).await?;
+        } else {
+            keys(c, &[enter]).await?;
+        }
         let recorded = i + 1;
         until(
-            &c,
+            c,
             "the next step painted",
             &format!(
                 "var p = JSON.parse(sessionStorage.getItem('ptp.paints') || '[]'); \
@@ -159,39 +219,25 @@ async fn main() -> anyhow::Result<()> {
             ),
         )
         .await;
-        if js(&c, "return window.ptpBenchMark === undefined").await == Value::Bool(true) {
+        if js(c, "return window.ptpBenchMark === undefined").await == Value::Bool(true) {
             // A page load (no prefetched step) rather than a swap: counted apart.
             full_loads += usize::from(i > 0);
-            js(&c, "window.ptpBenchMark = 1; return true").await;
+            js(c, "window.ptpBenchMark = 1; return true").await;
         }
     }
     let paints = js(
-        &c,
+        c,
         "return JSON.parse(sessionStorage.getItem('ptp.paints') || '[]')",
     )
     .await;
-    let span = |from: &str, to: &str| -> Vec<f64> {
-        let mut v: Vec<f64> = paints
-            .as_array()
-            .map(|a| {
-                a.iter()
-                    .filter_map(|p| Some(p[to].as_f64()? - p[from].as_f64()?))
-                    .collect()
-            })
-            .unwrap_or_default();
-        v.sort_by(f64::total_cmp);
-        v
-    };
-    let ms = span("enter", "painted");
+    let ms = spans(&paints, "enter", "painted");
     let (save, swap, decode, paint) = (
-        span("enter", "saved"),
-        span("saved", "swapped"),
-        span("swapped", "decoded"),
-        span("decoded", "painted"),
+        spans(&paints, "enter", "saved"),
+        spans(&paints, "saved", "swapped"),
+        spans(&paints, "swapped", "decoded"),
+        spans(&paints, "decoded", "painted"),
     );
-    c.close().await.ok();
-    let _ = driver.kill();
-    let _ = driver.wait();
+    drop(b);
     server.abort();
 
     let labelled: i64 = store
@@ -205,7 +251,7 @@ async fn main() -> anyhow::Result<()> {
         "{} paints recorded for {steps} steps",
         ms.len()
     );
-    let (median, p90, max) = (percentile(&ms, 0.5), percentile(&ms, 0.9), ms[ms.len() - 1]);
+    let (median, p90, max, met) = verdict(&ms);
     println!(
         "bench page: Enter → next step painted over {steps} steps of the demo (headless chromium, \
          1440×900, server in process): median {median:.1} ms, p90 {p90:.1} ms, max {max:.1} ms \
@@ -222,7 +268,156 @@ async fn main() -> anyhow::Result<()> {
         labelled == steps as i64,
         "{labelled} steps stored for {steps} Enters"
     );
-    if !ignore_targets && (median > MEDIAN_TARGET_MS || max > MAX_TARGET_MS) {
+    Ok(met)
+}
+
+/// The demo labelled by ana and ben, who disagree on one frontier of every other step; the
+/// number of disputed steps.
+async fn label_with_disputes(store: &Store) -> anyhow::Result<usize> {
+    use ptp_calib::store::annotate::{SaveRequest, Source};
+    let frontiers: Vec<(i64, String, i64)> = store
+        .raw_rows(
+            "SELECT step_id, letter, position FROM frontiers ORDER BY step_id, position",
+            (),
+        )
+        .await?;
+    let mut disputed = 0;
+    for name in ["ana", "ben"] {
+        store.create_account(name, Role::Annotator).await?;
+        let who: i64 = store
+            .raw_scalar("SELECT id FROM annotators WHERE name = ?", (name,))
+            .await?;
+        for step in frontiers.chunk_by(|a, b| a.0 == b.0) {
+            let id = step[0].0;
+            let differ = id % 2 == 0 && step.len() > 1;
+            disputed += usize::from(name == "ana" && differ);
+            let bad = step
+                .iter()
+                .filter(|(_, _, pos)| {
+                    let ana = (id + pos) % 3 == 0;
+                    if name == "ben" && differ && *pos == 1 { !ana } else { ana }
+                })
+                .map(|(_, letter, _)| letter.clone())
+                .collect();
+            store
+                .save_labels(SaveRequest {
+                    step_id: id,
+                    annotator: who,
+                    per_step: 2,
+                    bad,
+                    unsure: Vec::new(),
+                    step_unsure: false,
+                    note: None,
+                    flag: None,
+                    source: Source::Web,
+                })
+                .await?;
+        }
+    }
+    Ok(disputed)
+}
+
+/// The adjudicator's page: Save & next → next disputed step painted over `wanted` steps (at
+/// most one fewer than the demo's disputed steps: the last one leads to the queue).
+async fn bench_adjudication(wanted: usize) -> anyhow::Result<bool> {
+    let dir = tempfile::tempdir()?;
+    let (store, base, server) = demo_server(dir.path()).await?;
+    let disputed = label_with_disputes(&store).await?;
+    let steps = wanted.min(disputed.saturating_sub(1)).max(1);
+    let token = store.create_account("judge", Role::Adjudicator).await?;
+    let b = browser(&dir.path().join("profile")).await?;
+    let c = &b.client;
+    sign_in(c, &base, &token).await?;
+    until(c, "the queue", "return location.pathname === '/adjudicate'").await;
+    c.goto(&format!("{base}/adjudicate")).await?;
+    c.wait()
+        .at_most(Duration::from_secs(20))
+        .for_element(fantoccini::Locator::Id("first"))
+        .await?
+        .click()
+        .await?;
+    let ready = "var m = document.getElementById('adjudicate'); return !!(m && m.dataset.ready)";
+    for i in 0..steps {
+        until(c, "the disputed step painted", ready).await;
+        let here = js(c, "return document.getElementById('adjudicate').dataset.step").await;
+        keys(c, &['1', Key::Enter.into()]).await?;
+        let recorded = i + 1;
+        until(
+            c,
+            "the next disputed step painted",
+            &format!(
+                "var p = JSON.parse(sessionStorage.getItem('ptp.adj.paints') || '[]');                  return p.length >= {recorded} && p[p.length - 1].step !== {here};"
+            ),
+        )
+        .await;
+    }
+    let paints = js(
+        c,
+        "return JSON.parse(sessionStorage.getItem('ptp.adj.paints') || '[]')",
+    )
+    .await;
+    drop(b);
+    server.abort();
+    let ms = spans(&paints, "enter", "painted");
+    let (save, swap, decode, paint) = (
+        spans(&paints, "enter", "saved"),
+        spans(&paints, "saved", "swapped"),
+        spans(&paints, "swapped", "decoded"),
+        spans(&paints, "decoded", "painted"),
+    );
+    let loads = paints
+        .as_array()
+        .map_or(0, |a| a.iter().filter(|p| p["swap"] != true).count());
+    let decided: i64 = store
+        .raw_scalar("SELECT count(*) FROM adjudications", ())
+        .await?;
+    anyhow::ensure!(
+        ms.len() == steps,
+        "{} paints recorded for {steps} steps",
+        ms.len()
+    );
+    let (median, p90, max, met) = verdict(&ms);
+    println!(
+        "bench page (adjudication): Save & next → next disputed step painted over {steps} of the \
+         demo's {disputed} disputed steps (headless chromium, 1440×900, server in process): \
+         median {median:.1} ms, p90 {p90:.1} ms, max {max:.1} ms (targets: median ≤ \
+         {MEDIAN_TARGET_MS} ms, max ≤ {MAX_TARGET_MS} ms); {loads} page loads instead of a swap, \
+         {decided} decisions stored; medians of its parts: Enter → save answered {:.1} ms, → next \
+         step in the document {:.1} ms, → its pictures decoded {:.1} ms, → two frames painted \
+         {:.1} ms",
+        percentile(&save, 0.5),
+        percentile(&swap, 0.5),
+        percentile(&decode, 0.5),
+        percentile(&paint, 0.5),
+    );
+    anyhow::ensure!(
+        decided == steps as i64,
+        "{decided} decisions stored for {steps} Enters"
+    );
+    Ok(met)
+}
+
+#[tokio::main(flavor = "multi_thread", worker_threads = 2)]
+async fn main() -> anyhow::Result<()> {
+    // `cargo bench` passes `--bench`; anything else of ours is read by name.
+    let steps: usize = arg("--steps")
+        .and_then(|s| s.parse().ok())
+        .unwrap_or(50)
+        .clamp(1, 90);
+    let disputed: usize = arg("--disputed")
+        .and_then(|s| s.parse().ok())
+        .unwrap_or(90)
+        .clamp(1, 90);
+    let only = arg("--only");
+    let ignore_targets = std::env::args().any(|a| a == "--ignore-targets");
+    let mut met = true;
+    if only.as_deref().is_none_or(|o| o == "step") {
+        met &= bench_step(steps).await?;
+    }
+    if only.as_deref().is_none_or(|o| o == "adjudication") {
+        met &= bench_adjudication(disputed).await?;
+    }
+    if !ignore_targets && !met {
         anyhow::bail!("target missed");
     }
     Ok(())

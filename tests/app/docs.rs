@@ -906,6 +906,7 @@ async fn check_example(
         "pool.csv" => csv_header(&fx.pool_header),
         "excluded.csv" => csv_header(&fx.excluded_header),
         "adjudications.csv" => csv_header(&fx.adjudications_header),
+        "agreement.csv" => csv_header(&ptp_calib::web::agreement::CSV_HEADER.join(",")),
         "import.json" => same_shape(&parse()?, &fx.import, &[]),
         "status.json" => same_shape(&parse()?, &fx.status, &[]),
         "agreement.json" => same_shape(&parse()?, &fx.agreement, &["by_category"]),
