@@ -180,7 +180,12 @@ fn spans(paints: &Value, from: &str, to: &str) -> Vec<f64> {
 /// The verdict of one bench: its median and max against the targets.
 fn verdict(ms: &[f64]) -> (f64, f64, f64, bool) {
     let (median, p90, max) = (percentile(ms, 0.5), percentile(ms, 0.9), ms[ms.len() - 1]);
-    (median, p90, max, median <= MEDIAN_TARGET_MS && max <= MAX_TARGET_MS)
+    (
+        median,
+        p90,
+        max,
+        median <= MEDIAN_TARGET_MS && max <= MAX_TARGET_MS,
+    )
 }
 
 /// The annotator's page: Enter → next step painted over `steps` steps.
@@ -295,7 +300,11 @@ async fn label_with_disputes(store: &Store) -> anyhow::Result<usize> {
                 .iter()
                 .filter(|(_, _, pos)| {
                     let ana = (id + pos) % 3 == 0;
-                    if name == "ben" && differ && *pos == 1 { !ana } else { ana }
+                    if name == "ben" && differ && *pos == 1 {
+                        !ana
+                    } else {
+                        ana
+                    }
                 })
                 .map(|(_, letter, _)| letter.clone())
                 .collect();
@@ -339,7 +348,11 @@ async fn bench_adjudication(wanted: usize) -> anyhow::Result<bool> {
     let ready = "var m = document.getElementById('adjudicate'); return !!(m && m.dataset.ready)";
     for i in 0..steps {
         until(c, "the disputed step painted", ready).await;
-        let here = js(c, "return document.getElementById('adjudicate').dataset.step").await;
+        let here = js(
+            c,
+            "return document.getElementById('adjudicate').dataset.step",
+        )
+        .await;
         keys(c, &['1', Key::Enter.into()]).await?;
         let recorded = i + 1;
         until(

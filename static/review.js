@@ -72,7 +72,12 @@
     adj = me;
     main.dataset.live = "1";
     if (me.disputed.length) adjSelect(0, false);
-    if (carry) document.getElementById("question").focus({ preventScroll: true });
+    if (carry) {
+      // The new question, announced: the focus on it (screen readers read it).
+      document.getElementById("question").focus({ preventScroll: true });
+      var n = carry.changed;
+      adjStatus("saved", "previous step saved ✓ (" + n + " decision" + (n === 1 ? "" : "s") + " changed)");
+    }
     var enterAt = carry ? carry.enterAt : null;
     if (!carry) {
       try { enterAt = Number(sessionStorage.getItem("ptp.adj.enterAt")) || null; sessionStorage.removeItem("ptp.adj.enterAt"); } catch (e) { /* storage off */ }
@@ -168,7 +173,7 @@
         document.title = d.title;
         history.pushState({ adjudicate: 1 }, "", next);
         window.scrollTo(0, 0);
-        adjInit({ enterAt: enterAt, savedAt: savedAt, swappedAt: now() });
+        adjInit({ enterAt: enterAt, savedAt: savedAt, swappedAt: now(), changed: a.j.changed });
       });
     }).catch(function () {
       if (adj !== me) return;

@@ -1331,7 +1331,11 @@ mod tests {
             let frontiers: Vec<Vec<(&str, Label)>> = (0..4)
                 .map(|j| {
                     let l = if (i + j) % 3 == 0 { Bad } else { NotBad };
-                    let flip = if i < 40 { (i + j) % 9 == 0 } else { (i + j) % 2 == 0 };
+                    let flip = if i < 40 {
+                        (i + j) % 9 == 0
+                    } else {
+                        (i + j) % 2 == 0
+                    };
                     vec![("ana", l), ("ben", if flip { l.inverted() } else { l })]
                 })
                 .collect();
@@ -1381,8 +1385,15 @@ mod tests {
                 i + 1,
                 None,
                 vec![
-                    vec![("ana", l), ("ben", l), ("cy", if i % 5 == 0 { l.inverted() } else { l })],
-                    vec![("ana", l.inverted()), ("ben", if i % 3 == 0 { l } else { l.inverted() })],
+                    vec![
+                        ("ana", l),
+                        ("ben", l),
+                        ("cy", if i % 5 == 0 { l.inverted() } else { l }),
+                    ],
+                    vec![
+                        ("ana", l.inverted()),
+                        ("ben", if i % 3 == 0 { l } else { l.inverted() }),
+                    ],
                 ],
             ));
         }
@@ -1463,7 +1474,11 @@ mod tests {
                 ],
             ),
             // Flagged: left out.
-            mk(2, true, vec![f(vec![("ana", Bad), ("ben", NotBad)], Some(NotBad))]),
+            mk(
+                2,
+                true,
+                vec![f(vec![("ana", Bad), ("ben", NotBad)], Some(NotBad))],
+            ),
         ];
         let r = agreement(&steps, &no_boot());
         let by: HashMap<&str, &VersusAdjudicated> = r
@@ -1472,7 +1487,10 @@ mod tests {
             .map(|v| (v.annotator.as_str(), v))
             .collect();
         let (ana, ben) = (by["ana"], by["ben"]);
-        assert_eq!((ana.decided, ana.upheld, ana.upheld_share), (2, 1, Some(0.5)));
+        assert_eq!(
+            (ana.decided, ana.upheld, ana.upheld_share),
+            (2, 1, Some(0.5))
+        );
         assert_eq!((ben.decided, ben.upheld), (2, 1));
         assert_eq!(ana.figures.items, 3);
         // ana's label first: bad/bad, bad/not bad, not bad/not bad.
@@ -1496,7 +1514,11 @@ mod tests {
         );
         // No decision at all: no share.
         let r = agreement(&pair_steps(&[Bad, NotBad], &[Bad, Bad]), &no_boot());
-        assert!(r.versus_adjudicated.iter().all(|v| v.upheld_share.is_none()));
+        assert!(
+            r.versus_adjudicated
+                .iter()
+                .all(|v| v.upheld_share.is_none())
+        );
         assert_eq!(r.versus_adjudicated[0].figures.items, 1);
     }
 }

@@ -194,13 +194,20 @@ mod tests {
         let either = score_histograms(std::slice::from_ref(&s), Policy::Either);
         assert_eq!(either.bad.iter().sum::<u64>(), 4);
         let adjudicated = score_histograms(&[s], Policy::Adjudicated);
-        assert_eq!(adjudicated.bad.iter().sum::<u64>() + adjudicated.not_bad.iter().sum::<u64>(), 4);
+        assert_eq!(
+            adjudicated.bad.iter().sum::<u64>() + adjudicated.not_bad.iter().sum::<u64>(),
+            4
+        );
     }
 
     #[test]
     fn tiny_scores_share_the_first_bin() {
         let s = step(
-            vec![f(f64::MIN_POSITIVE, Bad, Bad), f(1e-9, Bad, Bad), f(5e-9, Bad, Bad)],
+            vec![
+                f(f64::MIN_POSITIVE, Bad, Bad),
+                f(1e-9, Bad, Bad),
+                f(5e-9, Bad, Bad),
+            ],
             false,
         );
         let h = score_histograms(&[s], Policy::Both);

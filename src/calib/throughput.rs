@@ -283,7 +283,10 @@ mod tests {
         );
         // Nothing to do is done today.
         let t = throughput(&[], 0, 5 * DAY_MS);
-        assert_eq!((t.forecast.days_left, t.forecast.finish_day), (Some(0.0), Some(5)));
+        assert_eq!(
+            (t.forecast.days_left, t.forecast.finish_day),
+            (Some(0.0), Some(5))
+        );
     }
 
     #[test]
@@ -310,11 +313,22 @@ mod tests {
 
     #[test]
     fn histogram_bins_and_their_labels() {
-        let h = Histogram::of(&[0.0, 4.99, 5.0, 9.0, 10.0, 59.0, 60.0, 119.0, 299.0, 300.0, 1e9]);
+        let h = Histogram::of(&[
+            0.0, 4.99, 5.0, 9.0, 10.0, 59.0, 60.0, 119.0, 299.0, 300.0, 1e9,
+        ]);
         assert_eq!(h.counts, vec![2, 2, 1, 0, 1, 2, 1, 2]);
         assert_eq!(
             Histogram::labels(),
-            ["<5 s", "5–10 s", "10–20 s", "20–30 s", "30 s–1 min", "1–2 min", "2–5 min", "≥5 min"]
+            [
+                "<5 s",
+                "5–10 s",
+                "10–20 s",
+                "20–30 s",
+                "30 s–1 min",
+                "1–2 min",
+                "2–5 min",
+                "≥5 min"
+            ]
         );
         assert_eq!(Histogram::labels().len(), h.counts.len());
     }

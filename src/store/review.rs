@@ -7,6 +7,7 @@ use super::annotate::{Continuity, FrontierView, GridView};
 use super::{Store, StoreError};
 use crate::calib::throughput::WorkRecord;
 use rusqlite::{Connection, OptionalExtension};
+use std::collections::HashMap;
 
 /// Every step an annotator finished, by name then first save.
 fn work_log(c: &Connection) -> rusqlite::Result<Vec<WorkRecord>> {
@@ -121,8 +122,22 @@ fn step_map(c: &Connection, step_id: i64) -> rusqlite::Result<Option<StepMap>> {
     }))
 }
 
+/// Every step's place in its episode: step id → (t, T), step t of T (1-based, by step number).
+fn step_positions(c: &Connection) -> rusqlite::Result<HashMap<i64, (i64, i64)>> {
+    c.prepare_cached(
+        "SELECT id, row_number() OVER (PARTITION BY episode_id ORDER BY step),            count(*) OVER (PARTITION BY episode_id) FROM steps",
+    )?
+    .query_map([], |r| Ok((r.get(0)?, (r.get(1)?, r.get(2)?))))?
+    .collect()
+}
+
 /// The reviewers' reads.
 impl Store {
+    /// Every step's place in its episode (step t of T, from 1), as the pages number steps.
+    pub async fn step_positions(&self) -> Result<HashMap<i64, (i64, i64)>, StoreError> {
+        self.read(step_positions).await
+    }
+
     /// Every step each annotator finished, with when they first saved it and how long it took
     /// them: by name, then first save.
     pub async fn work_log(&self) -> Result<Vec<WorkRecord>, StoreError> {

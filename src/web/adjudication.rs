@@ -44,7 +44,20 @@ pub fn router() -> Router<AppState> {
 struct QueuePage {
     user: Account,
     items: Vec<QueueItem>,
+    positions: HashMap<i64, (i64, i64)>,
     all: bool,
+}
+
+impl QueuePage {
+    fn short(&self, id: &str) -> String {
+        short_episode(id)
+    }
+    /// `3 of 8`: the step's place in its episode, as every page numbers steps.
+    fn position(&self, step_id: &i64) -> String {
+        self.positions
+            .get(step_id)
+            .map_or("–".into(), |(t, n)| format!("{t} of {n}"))
+    }
 }
 
 #[derive(Deserialize)]
@@ -63,7 +76,14 @@ async fn queue_page(
         .store()
         .adjudication_queue(all, state.per_step())
         .await?;
-    Ok(QueuePage { user, items, all }.into_response())
+    let positions = state.store().step_positions().await?;
+    Ok(QueuePage {
+        user,
+        items,
+        positions,
+        all,
+    }
+    .into_response())
 }
 
 /// What one annotator said about a frontier, as its card shows it.

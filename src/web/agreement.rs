@@ -17,8 +17,8 @@ use super::error::{AppError, PageError};
 use crate::calib::agreement::{
     Agreement, AgreementOptions, Confusion, Figures, agreement, disagreements,
 };
-use crate::calib::policy::Label;
 use crate::calib::drift;
+use crate::calib::policy::Label;
 use crate::store::Account;
 use crate::store::notes::AnnotatorExtras;
 use askama::Template;
@@ -165,8 +165,8 @@ pub struct DisagreementRow {
     pub episode: String,
     /// The full episode id.
     pub episode_id: String,
-    /// Step number.
-    pub step: i64,
+    /// The step's place in its episode: `3 of 8`.
+    pub step: String,
     /// The frontier's letter.
     pub frontier: String,
     /// The category.
@@ -270,23 +270,16 @@ fn download(body: Vec<u8>, mime: &'static str, name: &'static str) -> Response {
 }
 
 /// `GET /agreement.json`: the report, exactly as `ptp-calib agreement --json` prints it.
-async fn agreement_json(
-    State(state): State<AppState>,
-    _: Reviewer,
-) -> Result<Response, PageError> {
+async fn agreement_json(State(state): State<AppState>, _: Reviewer) -> Result<Response, PageError> {
     let report = report_now(&state).await?;
-    let mut body =
-        serde_json::to_vec_pretty(&report).map_err(|e| AppError::Internal(e.into()))?;
+    let mut body = serde_json::to_vec_pretty(&report).map_err(|e| AppError::Internal(e.into()))?;
     body.push(b'\n');
     Ok(download(body, "application/json", "agreement.json"))
 }
 
 /// `GET /agreement.csv`: the report's κ tables, one row per figure set (docs: the agreement
 /// CSV).
-async fn agreement_csv(
-    State(state): State<AppState>,
-    _: Reviewer,
-) -> Result<Response, PageError> {
+async fn agreement_csv(State(state): State<AppState>, _: Reviewer) -> Result<Response, PageError> {
     let report = report_now(&state).await?;
     let body = agreement_csv_of(&report).map_err(|e| AppError::Internal(e.into()))?;
     Ok(download(body, "text/csv; charset=utf-8", "agreement.csv"))
@@ -360,6 +353,7 @@ async fn agreement_page(
     let extras = state.store().annotator_extras().await?;
     let order = state.store().work_order().await?;
     let work = state.store().work_log().await?;
+    let positions = state.store().step_positions().await?;
     let (report, disagreements, drift, days) = tokio::task::spawn_blocking(move || {
         let report = agreement(&steps, &AgreementOptions::default());
         let drift = drift::drift(&steps, &order, drift::BLOCK);
@@ -422,7 +416,9 @@ async fn agreement_page(
         .map(|d| DisagreementRow {
             step_id: d.step_id,
             episode: super::annotate::short_episode(&d.episode_id),
-            step: d.step,
+            step: positions
+                .get(&d.step_id)
+                .map_or_else(|| d.step.to_string(), |(t, n)| format!("{t} of {n}")),
             frontier: d.frontier,
             category: d.category,
             said: d

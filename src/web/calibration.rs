@@ -188,7 +188,13 @@ impl ScoreChart {
             .map(|e| format!("{}–{}", short_number(e[0]), short_number(e[1])))
             .collect();
         let panel = |name, class, counts: &[u64], argmax: u64, median: Option<f64>| {
-            let top = counts.iter().copied().chain([argmax]).max().unwrap_or(0).max(1);
+            let top = counts
+                .iter()
+                .copied()
+                .chain([argmax])
+                .max()
+                .unwrap_or(0)
+                .max(1);
             let height = |c: u64| (c as f64 / top as f64) * (y1 - y0);
             let bars = counts
                 .iter()

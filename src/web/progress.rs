@@ -256,7 +256,11 @@ mod tests {
         assert_eq!(b.bars.len(), 8);
         assert_eq!((b.bars[1].3, b.bars[2].3, b.bars[0].3), (28, 14, 0));
         assert_eq!(b.bars[7].3, 7);
-        assert!(b.label.starts_with("<5 s: 0, 5–10 s: 4, 10–20 s: 2"), "{}", b.label);
+        assert!(
+            b.label.starts_with("<5 s: 0, 5–10 s: 4, 10–20 s: 2"),
+            "{}",
+            b.label
+        );
         assert!(b.label.ends_with("≥5 min: 1"));
     }
 }

@@ -65,7 +65,11 @@ async fn disputed(steps: u32, frontiers: u32, seed: u64, ana: &[&str], ben: &[&s
                     annotator: who,
                     per_step: 2,
                     bad: bad.iter().map(|s| s.to_string()).collect(),
-                    unsure: if name == "ana" { vec!["B".into()] } else { vec![] },
+                    unsure: if name == "ana" {
+                        vec!["B".into()]
+                    } else {
+                        vec![]
+                    },
                     step_unsure: false,
                     note: (name == "ben").then(|| "the door on the left is open".to_string()),
                     flag: None,
@@ -90,7 +94,10 @@ async fn judge(driver: &Driver, t: &TestData, base: &str, name: &str, w: u32, h:
         .unwrap();
     let c = driver.session_sized(name, w, h).await;
     sign_in(&c, &format!("{base}/login?token={token}")).await;
-    wait(&c, "the adjudicator's landing page", |s| s["path"] == "/adjudicate").await;
+    wait(&c, "the adjudicator's landing page", |s| {
+        s["path"] == "/adjudicate"
+    })
+    .await;
     c
 }
 
@@ -185,13 +192,20 @@ async fn the_adjudication_page_draws_the_step_map_and_fits_eight_cards_on_one_sc
         let (vw, vh) = (r["vw"].as_f64().unwrap(), r["vh"].as_f64().unwrap());
         let inside = |b: &Value| {
             let f = |k: &str| b[k].as_f64().unwrap_or(f64::NAN);
-            f("top") >= -0.5 && f("bottom") <= vh + 0.5 && f("left") >= -0.5 && f("right") <= vw + 0.5
+            f("top") >= -0.5
+                && f("bottom") <= vh + 0.5
+                && f("left") >= -0.5
+                && f("right") <= vw + 0.5
         };
         if w >= 1280 {
             // One screen: nothing to scroll, every part inside it.
             assert!(r["scroll_h"].as_f64().unwrap() <= vh + 1.0, "{name}: {r}");
             for k in ["map", "legend", "save", "status", "question"] {
-                assert!(inside(&r[k]), "{name}: {k} is off the first screen: {}", r[k]);
+                assert!(
+                    inside(&r[k]),
+                    "{name}: {k} is off the first screen: {}",
+                    r[k]
+                );
             }
             for (i, b) in r["cards"].as_array().unwrap().iter().enumerate() {
                 assert!(inside(b), "{name}: card {i} off the first screen: {b}");
@@ -211,7 +225,10 @@ async fn the_adjudication_page_draws_the_step_map_and_fits_eight_cards_on_one_sc
         } else {
             // A phone: the cards first, the map after them; radios at least 24 px.
             let first_card = r["cards"][0]["top"].as_f64().unwrap();
-            assert!(first_card < r["map"]["top"].as_f64().unwrap(), "{name}: {r}");
+            assert!(
+                first_card < r["map"]["top"].as_f64().unwrap(),
+                "{name}: {r}"
+            );
             for b in r["radios"].as_array().unwrap() {
                 let s = b["right"].as_f64().unwrap() - b["left"].as_f64().unwrap();
                 assert!(s >= 24.0, "{name}: a {s} px radio");
@@ -246,7 +263,11 @@ async fn adjudication_keys_scroll_the_card_leave_links_and_radios_alone_and_swap
     let visible = "var c = document.getElementById('frontier-L').getBoundingClientRect(); \
                    var box = document.getElementById('cards').getBoundingClientRect(); \
                    return c.top >= box.top - 1 && c.bottom <= box.bottom + 1 && c.bottom <= innerHeight;";
-    assert_eq!(c.execute(visible, vec![]).await.unwrap(), false, "L starts out of view");
+    assert_eq!(
+        c.execute(visible, vec![]).await.unwrap(),
+        false,
+        "L starts out of view"
+    );
     press(&c, &['l']).await;
     wait(&c, "L selected", |s| s["current"] == "L").await;
     poll(
@@ -262,9 +283,12 @@ async fn adjudication_keys_scroll_the_card_leave_links_and_radios_alone_and_swap
     // and nothing is saved (the choice made before stays unsaved).
     press(&c, &['a', '1']).await;
     wait(&c, "A chosen bad", |s| s["checked"] == json!(["A=bad"])).await;
-    c.execute("document.querySelector('nav a[href=\"/adjudicate\"]').focus();", vec![])
-        .await
-        .unwrap();
+    c.execute(
+        "document.querySelector('nav a[href=\"/adjudicate\"]').focus();",
+        vec![],
+    )
+    .await
+    .unwrap();
     press(&c, &[Key::Enter.into()]).await;
     wait(&c, "the queue", |s| s["path"] == "/adjudicate").await;
     assert!(adjudications(&t).await.is_empty(), "Enter on a link saved");
@@ -285,8 +309,14 @@ async fn adjudication_keys_scroll_the_card_leave_links_and_radios_alone_and_swap
     })
     .await;
     press(&c, &[Key::Right.into()]).await;
-    let s = wait(&c, "B's radio moved", |s| s["checked"] == json!(["B=not_bad"])).await;
-    assert_eq!(s["current"], "B", "an arrow on a radio moved the card selection");
+    let s = wait(&c, "B's radio moved", |s| {
+        s["checked"] == json!(["B=not_bad"])
+    })
+    .await;
+    assert_eq!(
+        s["current"], "B",
+        "an arrow on a radio moved the card selection"
+    );
 
     // Enter on the focused Save button saves and stays (not "Save & next").
     c.execute("document.getElementById('save').focus();", vec![])
@@ -311,7 +341,10 @@ async fn adjudication_keys_scroll_the_card_leave_links_and_radios_alone_and_swap
     })
     .await;
     assert_ne!(s["step"], step.to_string());
-    assert_eq!(s["path"], format!("/adjudicate/steps/{}", s["step"].as_str().unwrap()));
+    assert_eq!(
+        s["path"],
+        format!("/adjudicate/steps/{}", s["step"].as_str().unwrap())
+    );
     assert_eq!(s["marker"], "kept", "a page load instead of a swap");
     assert_eq!(s["focus"], "question");
     assert_eq!(s["checked"], json!([]));

@@ -858,14 +858,26 @@ async fn progress_shows_steps_per_hour_time_per_step_days_and_the_expected_finis
     // Per day, newest first.
     let y = day_text(today - 1);
     let t = day_text(today);
-    assert_eq!(cell_in_row(&body, &format!("<tr data-day=\"{y}\""), "day-steps"), "4");
-    assert_eq!(cell_in_row(&body, &format!("<tr data-day=\"{t}\""), "day-steps"), "2");
+    assert_eq!(
+        cell_in_row(&body, &format!("<tr data-day=\"{y}\""), "day-steps"),
+        "4"
+    );
+    assert_eq!(
+        cell_in_row(&body, &format!("<tr data-day=\"{t}\""), "day-steps"),
+        "2"
+    );
     assert!(body.find(&format!("data-day=\"{t}\"")) < body.find(&format!("data-day=\"{y}\"")));
     // 24 steps of work, 6 done: 18 left at 3 a day (6 steps over the 2 days since labelling
     // began) is 6 more days.
     let f = text_of(&body, "forecast");
-    assert!(f.starts_with("18 steps of work left (each step needs 2 annotators)"), "{f}");
-    assert!(f.contains("the last 2 days (3.0 steps a day), about 6.0 days more"), "{f}");
+    assert!(
+        f.starts_with("18 steps of work left (each step needs 2 annotators)"),
+        "{f}"
+    );
+    assert!(
+        f.contains("the last 2 days (3.0 steps a day), about 6.0 days more"),
+        "{f}"
+    );
     assert_eq!(text_of(&body, "finish-date"), day_text(today + 6));
 }
 
@@ -926,12 +938,19 @@ async fn agreement_page_has_intervals_the_adjudication_days_and_who_said_what() 
     let p = &report.pairs[0];
     let [lo, hi] = p.figures.cohen_kappa_ci95.unwrap();
     assert_eq!(
-        cell_in_row(&body, &format!("<tr><td>{} – {}</td>", p.a, p.b), "kappa-ci"),
+        cell_in_row(
+            &body,
+            &format!("<tr><td>{} – {}</td>", p.a, p.b),
+            "kappa-ci"
+        ),
         format!("[{lo:.3}, {hi:.3}]")
     );
     // Each annotator against the adjudication.
     let decided: u64 = report.versus_adjudicated.iter().map(|v| v.decided).sum();
-    assert_eq!(decided, 6, "three decisions, each on a frontier both labelled");
+    assert_eq!(
+        decided, 6,
+        "three decisions, each on a frontier both labelled"
+    );
     for v in &report.versus_adjudicated {
         let row = format!("<tr data-annotator=\"{}\"><td><bdi>", v.annotator);
         let versus = &body[body.find("id=\"versus\"").unwrap()..];
@@ -941,7 +960,10 @@ async fn agreement_page_has_intervals_the_adjudication_days_and_who_said_what() 
             "{}",
             v.annotator
         );
-        assert_eq!(cell_in_row(versus, &row, "items"), v.figures.items.to_string());
+        assert_eq!(
+            cell_in_row(versus, &row, "items"),
+            v.figures.items.to_string()
+        );
     }
     // Agreement by day: ana's two days.
     let work = app.t.store.work_log().await.unwrap();
@@ -979,7 +1001,10 @@ async fn agreement_page_has_intervals_the_adjudication_days_and_who_said_what() 
             .collect();
         assert!(body.contains(&said.join(" · ")), "{said:?}");
     }
-    assert!(!body.contains("<td>2</td><td>open"), "no bare count of annotators");
+    assert!(
+        !body.contains("<td>2</td><td>open"),
+        "no bare count of annotators"
+    );
 }
 
 #[tokio::test]
@@ -1000,7 +1025,12 @@ async fn agreement_downloads_as_json_and_csv_for_reviewers_only() {
     assert_eq!(got, serde_json::to_value(&report).unwrap());
     let (s, h, body) = app.get("/agreement.csv", Some(&judge)).await;
     assert_eq!(s, StatusCode::OK);
-    assert!(h[header::CONTENT_TYPE].to_str().unwrap().starts_with("text/csv"));
+    assert!(
+        h[header::CONTENT_TYPE]
+            .to_str()
+            .unwrap()
+            .starts_with("text/csv")
+    );
     let mut r = csv::Reader::from_reader(body.as_bytes());
     assert_eq!(r.headers().unwrap(), CSV_HEADER.as_slice());
     let rows: Vec<csv::StringRecord> = r.records().map(Result::unwrap).collect();
@@ -1018,14 +1048,19 @@ async fn agreement_downloads_as_json_and_csv_for_reviewers_only() {
     let [lo, hi] = report.cohen_kappa_ci95.unwrap();
     assert_eq!(rows[0][6].parse::<f64>().unwrap(), lo);
     assert_eq!(rows[0][7].parse::<f64>().unwrap(), hi);
-    assert_eq!(
-        rows[0][9].parse::<u64>().unwrap(),
-        report.confusion.bad_bad
-    );
-    let cats: Vec<&str> = rows.iter().filter(|r| &r[0] == "category").map(|r| &r[1]).collect();
+    assert_eq!(rows[0][9].parse::<u64>().unwrap(), report.confusion.bad_bad);
+    let cats: Vec<&str> = rows
+        .iter()
+        .filter(|r| &r[0] == "category")
+        .map(|r| &r[1])
+        .collect();
     assert_eq!(
         cats,
-        report.by_category.keys().map(String::as_str).collect::<Vec<_>>()
+        report
+            .by_category
+            .keys()
+            .map(String::as_str)
+            .collect::<Vec<_>>()
     );
     for (row, (_, c)) in rows
         .iter()
@@ -1058,7 +1093,10 @@ async fn calibration_shows_score_histograms_and_gives_the_ecdf_alone_to_admins_o
     let steps = app.t.store.load_dataset().await.unwrap();
     for (policy, name) in [(Policy::Both, "both"), (Policy::Either, "either")] {
         let (s, h, body) = app
-            .get(&format!("/calibration/ecdf.json?policy={name}"), Some(&admin))
+            .get(
+                &format!("/calibration/ecdf.json?policy={name}"),
+                Some(&admin),
+            )
             .await;
         assert_eq!(s, StatusCode::OK, "{body}");
         assert_eq!(
@@ -1151,7 +1189,11 @@ async fn adjudication_page_draws_the_step_map_and_answers_the_script_in_json() {
     assert!(body.contains("id=\"legend\""));
     assert!(!body.contains("<img class=\"map-img\""));
     for (letter, disputed) in [("A", false), ("B", true), ("C", true), ("D", false)] {
-        let class = if disputed { "marker disputed" } else { "marker" };
+        let class = if disputed {
+            "marker disputed"
+        } else {
+            "marker"
+        };
         assert!(
             body.contains(&format!("<g class=\"{class}\" id=\"marker-{letter}\"")),
             "{letter}"
@@ -1177,9 +1219,14 @@ async fn adjudication_page_draws_the_step_map_and_answers_the_script_in_json() {
     let (s, _, answer) = app.send(json(Some(&judge.cookie), form.clone())).await;
     assert_eq!(s, StatusCode::OK, "{answer}");
     let v: serde_json::Value = serde_json::from_str(&answer).unwrap();
-    assert_eq!(v, serde_json::json!({"changed": 1, "next": "/adjudicate/steps/2"}));
+    assert_eq!(
+        v,
+        serde_json::json!({"changed": 1, "next": "/adjudicate/steps/2"})
+    );
     // Nothing chosen: 422 naming the field; no session: 401, in the same shape.
-    let (s, _, answer) = app.send(json(Some(&judge.cookie), "then=next".into())).await;
+    let (s, _, answer) = app
+        .send(json(Some(&judge.cookie), "then=next".into()))
+        .await;
     assert_eq!(s, StatusCode::UNPROCESSABLE_ENTITY);
     let v: serde_json::Value = serde_json::from_str(&answer).unwrap();
     assert_eq!(v["field"], "label");
