@@ -382,7 +382,11 @@ async fn the_adjudication_agreement_calibration_and_progress_pages_pass_axe() {
     assert_axe_clean(&c, "adjudication page").await;
     // A decision, so the agreement page has one to compare annotators against.
     press(&c, &['1', '2', Key::Enter.into()]).await;
-    wait(&c, "the next step", |s| s["step"] != step.to_string()).await;
+    let first = step.to_string();
+    wait(&c, "the next step", |s| {
+        s["step"].as_str().is_some_and(|x| x != first)
+    })
+    .await;
     c.goto(&format!("{base}/adjudicate")).await.unwrap();
     wait(&c, "the queue", |s| s["path"] == "/adjudicate").await;
     assert_axe_clean(&c, "adjudication queue").await;
