@@ -8,7 +8,7 @@
 //! the same pass. A caller that no longer wants the answer raises `cancel`, and the work stops
 //! at the next row.
 
-use crate::calib::grid::Cell;
+use crate::calib::grid::CellKind as Cell;
 use std::io::{BufRead, Seek};
 use std::sync::atomic::{AtomicBool, Ordering};
 

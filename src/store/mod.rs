@@ -32,6 +32,7 @@ pub mod queue;
 #[cfg(any(test, feature = "test-support"))]
 pub mod raw;
 pub mod save;
+pub mod review;
 mod sql_types;
 pub mod status;
 pub mod step_view;

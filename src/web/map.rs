@@ -553,7 +553,7 @@ pub fn layout(grid: &GridView, frontiers: &[FrontierView], explored: Option<Exte
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::store::annotate::Continuity;
+    use crate::store::step_view::Continuity;
 
     fn frontier(letter: &str, cell: Option<(i64, i64)>) -> FrontierView {
         FrontierView {

@@ -13,7 +13,7 @@ use crate::helpers::{serve_loopback, unlabelled_store};
 use fantoccini::Client;
 use fantoccini::key::Key;
 use ptp_calib::store::Role;
-use ptp_calib::web::{self, AppState};
+use ptp_calib::web::{self, AppState, WebConfig};
 use serde_json::{Value, json};
 use std::path::PathBuf;
 
@@ -123,7 +123,7 @@ pub(crate) async fn axe_violations(c: &Client, page_name: &str) -> Option<Vec<Va
 async fn the_axe_check_finds_what_is_wrong() {
     let driver = driver();
     let t = unlabelled_store(1, 2, 30).await;
-    let (base, server) = serve_loopback(web::router(AppState::new(t.store.clone(), 2, None))).await;
+    let (base, server) = serve_loopback(web::router(AppState::new(t.store.clone(), WebConfig::per_step(2)))).await;
     let c = driver.session("axe-self-test").await;
     c.goto(&format!("{base}/login")).await.unwrap();
     assert_eq!(
@@ -174,7 +174,7 @@ async fn the_step_page_login_progress_and_flags_pass_axe_and_say_what_each_contr
     let driver = driver();
     let t = unlabelled_store(4, 4, 31).await;
     crate::browser_page::with_maps(&t).await;
-    let app = web::router(AppState::new(t.store.clone(), 2, None));
+    let app = web::router(AppState::new(t.store.clone(), WebConfig::per_step(2)));
     let (base, server) = serve_loopback(app).await;
     let token = t
         .store

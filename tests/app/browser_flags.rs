@@ -9,7 +9,7 @@ use fantoccini::actions::{InputSource, KeyAction, KeyActions};
 use fantoccini::key::Key;
 use fantoccini::{Client, Locator};
 use ptp_calib::store::Role;
-use ptp_calib::web::{self, AppState};
+use ptp_calib::web::{self, AppState, WebConfig};
 use serde_json::Value;
 
 async fn page(c: &Client) -> Value {
@@ -49,7 +49,7 @@ async fn typed(c: &Client, text: &str) {
 async fn a_flag_needs_its_own_confirmation_and_a_reviewer_resolves_it() {
     let driver = driver();
     let t = unlabelled_store(4, 3, 51).await;
-    let app = web::router(AppState::new(t.store.clone(), 2, None));
+    let app = web::router(AppState::new(t.store.clone(), WebConfig::per_step(2)));
     let (base, server) = serve_loopback(app).await;
     let ana = t
         .store

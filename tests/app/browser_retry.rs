@@ -16,7 +16,7 @@ use axum::response::{IntoResponse, Response};
 use fantoccini::Client;
 use fantoccini::key::Key;
 use ptp_calib::store::Role;
-use ptp_calib::web::{self, AppState};
+use ptp_calib::web::{self, AppState, WebConfig};
 use serde_json::Value;
 use std::collections::VecDeque;
 use std::sync::{Arc, Mutex};
@@ -86,7 +86,7 @@ async fn signed_in_page(
     let script = Shared::default();
     let layer_script = script.clone();
     let app =
-        web::router(AppState::new(t.store.clone(), 2, None)).layer(axum::middleware::from_fn(
+        web::router(AppState::new(t.store.clone(), WebConfig::per_step(2))).layer(axum::middleware::from_fn(
             move |req: Request<Body>, next: Next| refusing(layer_script.clone(), req, next),
         ));
     let (base, _server) = crate::helpers::serve_loopback(app).await;

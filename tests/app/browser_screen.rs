@@ -13,7 +13,7 @@ use crate::helpers::{TestData, serve_loopback, unlabelled_store};
 use fantoccini::Client;
 use fantoccini::key::Key;
 use ptp_calib::store::Role;
-use ptp_calib::web::{self, AppState};
+use ptp_calib::web::{self, AppState, WebConfig};
 use serde_json::{Value, json};
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -83,7 +83,7 @@ async fn start(
     per_step: u32,
     stall: Option<Arc<AtomicBool>>,
 ) -> (String, tokio::task::JoinHandle<std::io::Result<()>>) {
-    let mut app = web::router(AppState::new(t.store.clone(), per_step, None));
+    let mut app = web::router(AppState::new(t.store.clone(), WebConfig::per_step(per_step)));
     if let Some(flag) = stall {
         // A server that stalls step saves while the flag is up (a slow disk, a lock).
         app = app.layer(axum::middleware::from_fn(

@@ -9,7 +9,7 @@ use fantoccini::Client;
 use fantoccini::actions::{InputSource, KeyAction, KeyActions};
 use fantoccini::key::Key;
 use ptp_calib::store::Role;
-use ptp_calib::web::{self, AppState};
+use ptp_calib::web::{self, AppState, WebConfig};
 use serde_json::Value;
 use std::time::{Duration, Instant};
 
@@ -42,7 +42,7 @@ async fn wait(c: &Client, what: &str, ok: impl Fn(&Value) -> bool) -> Value {
 async fn a_save_after_the_session_ended_keeps_the_marks_and_lands_after_signing_in_again() {
     let driver = driver();
     let t = unlabelled_store(3, 3, 23).await;
-    let app = web::router(AppState::new(t.store.clone(), 2, None));
+    let app = web::router(AppState::new(t.store.clone(), WebConfig::per_step(2)));
     let (base, server) = serve_loopback(app).await;
     let token = t
         .store

@@ -14,7 +14,7 @@ use clap::Parser;
 use ptp_calib::commands::{Cli, Command};
 use ptp_calib::store::synth::{SynthSpec, generate};
 use ptp_calib::store::{DataDir, Role, Store};
-use ptp_calib::web::{self, AppState};
+use ptp_calib::web::{self, AppState, WebConfig};
 use std::collections::BTreeSet;
 use std::io::{Read, Write};
 use std::sync::Arc;
@@ -393,7 +393,7 @@ async fn review_app(steps: u32) -> (crate::helpers::TestData, AppState, axum::Ro
     )
     .await
     .unwrap();
-    let state = AppState::new(t.store.clone(), 2, None);
+    let state = AppState::new(t.store.clone(), WebConfig::per_step(2));
     let router = web::router(state.clone());
     let (_, _, cookie) = signed_in(&t.store, "root", Role::Admin).await;
     (t, state, router, cookie)

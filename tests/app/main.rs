@@ -7,6 +7,7 @@ mod browser_flags;
 mod browser_offline;
 mod browser_page;
 mod browser_retry;
+mod browser_review;
 mod browser_screen;
 mod browser_session;
 mod claims;

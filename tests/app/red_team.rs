@@ -110,7 +110,7 @@ async fn forty_eight_clients_on_the_largest_grid_leave_memory_bounded() {
     let data = dir.path().join("data");
     // Two steps, each with a 4096² grid (the import limit), as the grid-load bench imports them.
     let run = dir.path().join("run");
-    ptp_calib::commands::bench_serve::write_grid_run(&run).unwrap();
+    ptp_calib::commands::bench::serve::write_grid_run(&run).unwrap();
     ptp_ok(&data, &["import".as_ref(), run.as_os_str()]);
     let ana = add_account(&data, "ana", "annotator");
     let server = Server::start(&data, &[]);

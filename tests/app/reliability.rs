@@ -800,7 +800,7 @@ async fn abuse_over_loopback() {
         .await
         .unwrap();
     assert_eq!(r.status(), 409);
-    assert!(!r.text().await.unwrap().contains("<th>ana</th>"));
+    assert!(!r.text().await.unwrap().contains("data-annotator"));
     for (method, path) in [("GET", "/api/next"), ("GET", "/api/steps/4")] {
         hostile.push("an adjudicator on a labelling route");
         let r = http

@@ -16,7 +16,7 @@
 use super::serve::percentile_ms;
 use crate::store::synth::{self, SynthSpec};
 use crate::store::{DataDir, Role, Store};
-use crate::web::{self, AppState};
+use crate::web::{self, AppState, WebConfig};
 use anyhow::{Context, bail};
 use std::time::{Duration, Instant};
 
@@ -86,7 +86,7 @@ pub async fn run(steps: u32, seconds: u64, enforce: bool) -> anyhow::Result<()> 
     let (stop_server, stopped) = tokio::sync::oneshot::channel::<()>();
     let server = tokio::spawn(web::server::serve(
         listener,
-        web::router(AppState::new(store.clone(), 2, None)),
+        web::router(AppState::new(store.clone(), WebConfig::per_step(2))),
         web::server::Limits::default(),
         async move {
             let _ = stopped.await;
