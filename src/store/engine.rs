@@ -103,6 +103,8 @@ struct EngineInner {
     readers: Mutex<Vec<Connection>>,
     read_slots: Semaphore,
     batches: Arc<AtomicU64>,
+    /// Reads run on the blocking pool ([`Engine::read`]) so far.
+    pool_reads: AtomicU64,
 }
 
 impl EngineInner {
@@ -191,6 +193,7 @@ impl Engine {
                 readers: Mutex::new(Vec::new()),
                 read_slots: Semaphore::new(READERS),
                 batches,
+                pool_reads: AtomicU64::new(0),
             }),
         })
     }
@@ -262,9 +265,12 @@ impl Engine {
             .await
             .map_err(|_| E::from(StoreError(Kind::Stopped)))?;
         let inner = self.inner.clone();
-        tokio::task::spawn_blocking(move || inner.read_now(f))
-            .await
-            .unwrap_or_else(|_| Err(E::from(StoreError(Kind::ReadFailed))))
+        tokio::task::spawn_blocking(move || {
+            inner.pool_reads.fetch_add(1, Ordering::Relaxed);
+            inner.read_now(f)
+        })
+        .await
+        .unwrap_or_else(|_| Err(E::from(StoreError(Kind::ReadFailed))))
     }
 
     /// Runs `f` on a read connection, in one read transaction, on the calling thread: for the
@@ -287,6 +293,11 @@ impl Engine {
     /// Group commits run so far (for benchmarks and tests).
     pub(super) fn batches(&self) -> u64 {
         self.inner.batches.load(Ordering::Relaxed)
+    }
+
+    /// Reads run on the blocking pool so far, off the calling thread (for tests).
+    pub(super) fn pool_reads(&self) -> u64 {
+        self.inner.pool_reads.load(Ordering::Relaxed)
     }
 }
 

@@ -255,6 +255,12 @@ impl Store {
         self.inner.engine.batches()
     }
 
+    /// Reads the engine has run on its read pool so far, off the calling thread (for tests: a
+    /// request's own reads run inline, on the request's thread, and do not count).
+    pub fn pool_reads(&self) -> u64 {
+        self.inner.engine.pool_reads()
+    }
+
     /// True when no run has been imported yet.
     pub async fn has_no_runs(&self) -> Result<bool, StoreError> {
         let n: i64 = sqlx::query_scalar("SELECT COUNT(*) FROM runs")

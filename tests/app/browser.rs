@@ -89,13 +89,20 @@ impl Driver {
 
     /// A new browser session; `javascript: false` turns page scripts off (content setting).
     pub(crate) async fn session_with(&self, name: &str, javascript: bool) -> Client {
-        self.session_full(name, javascript, None).await
+        self.session_full(name, javascript, None, false).await
+    }
+
+    /// A new browser session whose commands do not wait for a page's pictures: navigation
+    /// ends at `DOMContentLoaded` (page load strategy "eager"), so a test can read a page whose
+    /// pictures the server holds back.
+    pub(crate) async fn session_eager(&self, name: &str) -> Client {
+        self.session_full(name, true, None, true).await
     }
 
     /// A new browser session whose viewport is `width` × `height` CSS pixels (a phone's when
     /// narrow: device metrics emulated).
     pub(crate) async fn session_sized(&self, name: &str, width: u32, height: u32) -> Client {
-        self.session_full(name, true, Some((width, height, 1.0)))
+        self.session_full(name, true, Some((width, height, 1.0)), false)
             .await
     }
 
@@ -108,7 +115,7 @@ impl Driver {
         height: u32,
         scale: f64,
     ) -> Client {
-        self.session_full(name, true, Some((width, height, scale)))
+        self.session_full(name, true, Some((width, height, scale)), false)
             .await
     }
 
@@ -117,10 +124,14 @@ impl Driver {
         name: &str,
         javascript: bool,
         size: Option<(u32, u32, f64)>,
+        eager: bool,
     ) -> Client {
         let profile = self._profiles.path().join(name);
         std::fs::create_dir_all(&profile).unwrap();
         let mut caps = serde_json::Map::new();
+        if eager {
+            caps.insert("pageLoadStrategy".into(), json!("eager"));
+        }
         caps.insert(
             "goog:chromeOptions".into(),
             json!({

@@ -11,6 +11,8 @@ use fantoccini::key::Key;
 use ptp_calib::store::{Role, Store};
 use ptp_calib::web::{self, AppState};
 use serde_json::{Value, json};
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
 /// The step page as the tests read it; `ready` is `guarded` until the page takes Enter.
@@ -133,6 +135,32 @@ async fn keys(c: &Client, actions: Vec<KeyAction>) {
     c.perform_actions(a).await.unwrap();
 }
 
+/// Dispatches `n` auto-repeat keydowns of Enter (`repeat: true`, as a held key sends them) at
+/// the focused element, and answers the status line as it reads right after each one (a taken
+/// Enter says "saving…" at once, before anything is sent).
+async fn repeat_enters(c: &Client, n: u32) -> Vec<String> {
+    let v = c
+        .execute(
+            "var seen = []; \
+             for (var i = 0; i < arguments[0]; i++) { \
+               (document.activeElement || document.body).dispatchEvent(new KeyboardEvent('keydown', \
+                 { key: 'Enter', code: 'Enter', repeat: true, bubbles: true, cancelable: true })); \
+               seen.push(document.getElementById('status').textContent); } \
+             return seen;",
+            vec![json!(n)],
+        )
+        .await
+        .unwrap();
+    serde_json::from_value(v).unwrap()
+}
+
+/// A held Enter saves one step: the key goes down (saved, the next step comes), and while it
+/// stays down the browser repeats it. The repeats are dispatched explicitly once the next step
+/// has been swapped in and its guard has lifted (`data-ready`), so only the `repeat` check
+/// stands between them and a second save, whatever the machine's speed.
+///
+/// Mutation: the Enter branch's `if (e.repeat) return;` removed from `static/app.js` — the
+/// first repeat is taken ("saving…") and step 2 is saved without a key press; fails.
 #[cfg_attr(
     ptp_no_browser,
     ignore = "needs chromium and chromedriver (apt-get install chromium chromium-driver)"
@@ -143,8 +171,7 @@ async fn a_held_enter_saves_one_step_at_most() {
     let t = unlabelled_store(8, 3, 11).await;
     let (c, _, first, server) = start(&driver, &t.store, "ana").await;
     let first = step_id(&first);
-    // Enter goes down and stays down: the browser repeats it (20 repeats over a second, as a
-    // held key does), then it comes up.
+    // Enter goes down and stays down: the first step is saved and the next one comes.
     keys(
         &c,
         vec![KeyAction::Down {
@@ -152,16 +179,18 @@ async fn a_held_enter_saves_one_step_at_most() {
         }],
     )
     .await;
-    for _ in 0..20 {
-        c.execute(
-            "document.dispatchEvent(new KeyboardEvent('keydown', \
-               { key: 'Enter', code: 'Enter', repeat: true, bubbles: true }));",
-            vec![],
-        )
-        .await
-        .unwrap();
-        tokio::time::sleep(Duration::from_millis(50)).await;
-    }
+    let s = wait(&c, "the next step, taking Enter", |s| {
+        step_id(s) != first && s["ready"] == "complete"
+    })
+    .await;
+    let second = step_id(&s);
+    assert_eq!(s["status"], "step 1 saved ✓", "steps are numbered from 1");
+    // The key is still down: the browser's repeats reach a page that takes Enter. None is.
+    let seen = repeat_enters(&c, 20).await;
+    assert!(
+        seen.iter().all(|st| st == "step 1 saved ✓"),
+        "a repeat of the held Enter was taken: {seen:?}"
+    );
     keys(
         &c,
         vec![KeyAction::Up {
@@ -169,18 +198,20 @@ async fn a_held_enter_saves_one_step_at_most() {
         }],
     )
     .await;
-    let s = wait(&c, "the next step", |s| {
-        step_id(s) != first && s["ready"] == "complete"
+    let s = page(&c).await;
+    assert_eq!(step_id(&s), second, "the repeats moved on: {s}");
+    assert_eq!(labelled_steps(&t.store, "ana").await, vec![first]);
+    // A new press is taken: step 2 saved, and nothing else was (a repeat's save would have
+    // moved the page on, and this press would have saved a third step).
+    press(&c, &[Key::Enter.into()]).await;
+    let s = wait(&c, "the third step", |s| {
+        step_id(s) != second && s["ready"] == "complete"
     })
     .await;
-    // Give any stray save time to land before counting.
-    tokio::time::sleep(Duration::from_millis(600)).await;
-    assert_eq!(
-        labelled_steps(&t.store, "ana").await,
-        vec![first],
-        "one step saved: {s}"
-    );
-    assert_eq!(s["status"], "step 1 saved ✓", "steps are numbered from 1");
+    assert_eq!(s["status"], "step 2 saved ✓");
+    let mut both = vec![first, second];
+    both.sort();
+    assert_eq!(labelled_steps(&t.store, "ana").await, both);
     c.close().await.ok();
     server.abort();
 }
@@ -550,9 +581,6 @@ async fn the_client_side_swap_keeps_back_and_reload_right() {
     .await;
     press(&c, &['b']).await;
     wait(&c, "B marked", |s| s["checked"] == json!(["B"])).await;
-    c.execute("window.onbeforeunload = null;", vec![])
-        .await
-        .ok();
     // Save it, reload, and the page shows what was saved.
     press(&c, &[Key::Enter.into()]).await;
     let s = wait(&c, "the third step", |s| {
@@ -576,6 +604,288 @@ async fn the_client_side_swap_keeps_back_and_reload_right() {
         );
         tokio::time::sleep(Duration::from_millis(50)).await;
     }
+    c.close().await.ok();
+    server.abort();
+}
+
+/// A test server's hand on the page's requests: pictures (`/images/…`) and step saves
+/// (`POST /steps/{id}`) wait while their flag is up, and the step pages it serves are noted.
+#[derive(Default)]
+struct Gate {
+    pictures_held: AtomicBool,
+    saves_held: AtomicBool,
+    pages: Mutex<Vec<String>>,
+}
+
+impl Gate {
+    fn pages(&self) -> Vec<String> {
+        self.pages.lock().unwrap().clone()
+    }
+}
+
+/// A server on `store` behind `gate`, and a signed-in browser on its way to the first step
+/// (not waited for: the pictures may be held).
+async fn start_gated(
+    driver: &Driver,
+    store: &Store,
+    name: &str,
+    gate: Arc<Gate>,
+) -> (Client, tokio::task::JoinHandle<std::io::Result<()>>) {
+    let app = web::router(AppState::new(store.clone(), 2, None)).layer(axum::middleware::from_fn(
+        move |req: axum::extract::Request, next: axum::middleware::Next| {
+            let gate = gate.clone();
+            async move {
+                let path = req.uri().path().to_string();
+                let get = req.method() == axum::http::Method::GET;
+                let step = path.starts_with("/steps/");
+                if get && step && !path.ends_with("/prefetch") {
+                    gate.pages.lock().unwrap().push(path.clone());
+                }
+                let held = if get && path.starts_with("/images/") {
+                    &gate.pictures_held
+                } else if !get && step && !path.ends_with("/lease") {
+                    &gate.saves_held
+                } else {
+                    return next.run(req).await;
+                };
+                while held.load(Ordering::SeqCst) {
+                    tokio::time::sleep(Duration::from_millis(20)).await;
+                }
+                next.run(req).await
+            }
+        },
+    ));
+    let (base, server) = serve_loopback(app).await;
+    let token = store.create_account(name, Role::Annotator).await.unwrap();
+    let c = driver.session_eager(name).await;
+    crate::browser::sign_in(&c, &format!("{base}/login?token={token}")).await;
+    (c, server)
+}
+
+/// The step page as the guard tests read it, ready or not: whether the script runs it (`live`)
+/// and whether it takes Enter (`taking`).
+async fn guard_state(c: &Client) -> Value {
+    c.execute(
+        "var m = document.getElementById('step'); var s = document.getElementById('status'); \
+         return { ready: 'complete', step: m ? m.dataset.step : null, live: !!(m && m.dataset.live), \
+           taking: !!(m && m.dataset.ready), status: s ? s.textContent : null, \
+           pictures: Array.prototype.map.call(document.querySelectorAll('#cards img'), function (i) { return i.complete; }) };",
+        vec![],
+    )
+    .await
+    .unwrap_or(Value::Null)
+}
+
+/// Enter waits until the step's pictures are painted and 250 ms have passed since the step
+/// appeared; an earlier Enter is dropped with a sign in the status line, a later one is taken.
+/// Both halves are driven by the page's state, not by sleeps: the first step's pictures are
+/// held by the server (its Enter must wait however long that takes), and the second step is
+/// watched from the moment it is swapped in — an Enter the moment it appears and one every
+/// frame for its first 240 ms (timed from `history.pushState`, which the swap calls before the
+/// step's clock starts) are all dropped, and `data-ready` (the guard lifting) comes at 250 ms
+/// or later.
+///
+/// Mutations in `static/app.js`, each failing here: `ready()` answering true (the Enter at the
+/// swap is taken: "saving…"); `GUARD_MS = 0` (the guard lifts when painted, some 30 ms in: an
+/// Enter inside the 240 ms is taken and `data-ready` comes before 250 ms); the pictures left out
+/// of the wait (`pics = []`: the first step takes Enter with its pictures still held).
+#[cfg_attr(
+    ptp_no_browser,
+    ignore = "needs chromium and chromedriver (apt-get install chromium chromium-driver)"
+)]
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn enter_waits_for_the_painted_step_plus_250_ms_and_an_early_one_is_dropped_with_a_sign() {
+    let Some(driver) = driver() else { return };
+    let t = unlabelled_store(4, 3, 18).await;
+    with_maps(&t).await;
+    let gate = Arc::new(Gate::default());
+    gate.pictures_held.store(true, Ordering::SeqCst);
+    let (c, server) = start_gated(&driver, &t.store, "ana", gate.clone()).await;
+    // The first step is on screen, its pictures still on their way.
+    let s = poll(
+        "the first step, running",
+        || guard_state(&c),
+        |s| s["live"] == true,
+    )
+    .await;
+    let first = step_id(&s);
+    let early = c
+        .execute_async(
+            "var done = arguments[arguments.length - 1]; var m = document.getElementById('step'); \
+             setTimeout(function () { \
+               var before = !!m.dataset.ready; \
+               (document.activeElement || document.body).dispatchEvent(new KeyboardEvent('keydown', \
+                 { key: 'Enter', code: 'Enter', bubbles: true, cancelable: true })); \
+               done({ taking: before, status: document.getElementById('status').textContent, \
+                 pictures: Array.prototype.map.call(document.querySelectorAll('#cards img'), function (i) { return i.complete; }) }); \
+             }, 400);",
+            vec![],
+        )
+        .await
+        .unwrap();
+    assert!(
+        early["pictures"]
+            .as_array()
+            .unwrap()
+            .contains(&json!(false)),
+        "the pictures were held: {early}"
+    );
+    assert_eq!(
+        early["taking"], false,
+        "Enter taken with the pictures unpainted: {early}"
+    );
+    assert!(
+        early["status"]
+            .as_str()
+            .unwrap()
+            .starts_with("Enter not taken"),
+        "{early}"
+    );
+    // The pictures arrive: the guard lifts, and the next step's page is fetched ahead.
+    gate.pictures_held.store(false, Ordering::SeqCst);
+    wait(&c, "the first step taking Enter", |s| step_id(s) == first).await;
+    let started = Instant::now();
+    while !gate.pages().iter().any(|p| *p != format!("/steps/{first}")) {
+        assert!(
+            started.elapsed() < TIMEOUT,
+            "no prefetch: {:?}",
+            gate.pages()
+        );
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
+    assert!(labelled_steps(&t.store, "ana").await.is_empty());
+    // Enter on the first step is taken; the second is watched from the moment it appears.
+    let watched = c
+        .execute_async(
+            "var done = arguments[arguments.length - 1]; \
+             var from = document.getElementById('step').dataset.step; \
+             var t0 = null, log = [], finished = false; \
+             var push = history.pushState; \
+             history.pushState = function () { t0 = performance.now(); history.pushState = push; return push.apply(history, arguments); }; \
+             var status = function () { return document.getElementById('status').textContent; }; \
+             var enter = function () { (document.activeElement || document.body).dispatchEvent(new KeyboardEvent('keydown', \
+               { key: 'Enter', code: 'Enter', bubbles: true, cancelable: true })); }; \
+             var fresh = function () { var m = document.getElementById('step'); \
+               return m && m.dataset.step !== from && m.dataset.live ? m : null; }; \
+             var early = function () { var m = fresh(); \
+               if (finished || !m || m.dataset.ready || t0 === null) return; \
+               var at = performance.now() - t0; if (at >= 240) return; \
+               enter(); log.push({ at: at, status: status(), step: document.getElementById('step').dataset.step }); }; \
+             var frame = function () { if (finished) return; early(); requestAnimationFrame(frame); }; \
+             var o = new MutationObserver(function () { var m = fresh(); if (!m || finished) return; \
+               if (m.dataset.ready) { finished = true; o.disconnect(); \
+                 done({ from: from, to: m.dataset.step, ready_at: t0 === null ? null : performance.now() - t0, log: log }); return; } \
+               if (!log.length) { early(); requestAnimationFrame(frame); } }); \
+             o.observe(document.body, { subtree: true, childList: true, attributes: true, attributeFilter: ['data-live', 'data-ready'] }); \
+             enter();",
+            vec![],
+        )
+        .await
+        .unwrap();
+    let log = watched["log"].as_array().unwrap();
+    assert!(
+        !log.is_empty(),
+        "no Enter reached the new step early: {watched}"
+    );
+    assert_eq!(
+        log[0]["at"].as_f64().map(|a| a < 100.0),
+        Some(true),
+        "{watched}"
+    );
+    for e in log {
+        assert!(
+            e["status"].as_str().unwrap().starts_with("Enter not taken"),
+            "an Enter {} ms after the step appeared was taken: {watched}",
+            e["at"]
+        );
+        assert_eq!(e["step"], watched["to"], "{watched}");
+    }
+    let ready_at = watched["ready_at"].as_f64().unwrap();
+    assert!(ready_at >= 250.0, "the guard lifted {ready_at} ms in");
+    let second = watched["to"].as_str().unwrap().parse::<i64>().unwrap();
+    assert_eq!(labelled_steps(&t.store, "ana").await, vec![first]);
+    // Once it lifts, Enter is taken.
+    press(&c, &[Key::Enter.into()]).await;
+    let s = wait(&c, "the third step", |s| {
+        step_id(s) != second && step_id(s) != first
+    })
+    .await;
+    assert_eq!(s["status"], "step 2 saved ✓");
+    let mut both = vec![first, second];
+    both.sort();
+    assert_eq!(labelled_steps(&t.store, "ana").await, both);
+    c.close().await.ok();
+    server.abort();
+}
+
+/// Leaving the page (closing the tab, a link, a reload) as the page's `beforeunload` listener
+/// answers it: `defaultPrevented` is the browser's "leave this page?" prompt. The event is
+/// dispatched for real (a listener, so `window.onbeforeunload` says nothing about it). Warned:
+/// unsaved marks (and they are kept for the step's return), a save under way; not warned: a
+/// fresh step, marks toggled back, a saved step, the next step after a save.
+///
+/// Mutations in `static/app.js`, each failing here: the listener's `e.preventDefault();
+/// e.returnValue = "";` removed (no warning with unsaved marks); its condition reduced to
+/// `page` (a saved step warns) or to `dirty()` (a save under way does not warn).
+#[cfg_attr(
+    ptp_no_browser,
+    ignore = "needs chromium and chromedriver (apt-get install chromium chromium-driver)"
+)]
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn leaving_warns_only_while_the_step_has_unsaved_marks_or_a_save_under_way() {
+    let Some(driver) = driver() else { return };
+    let t = unlabelled_store(3, 3, 19).await;
+    let gate = Arc::new(Gate::default());
+    let (c, server) = start_gated(&driver, &t.store, "ana", gate.clone()).await;
+    let leave = || async {
+        c.execute(
+            "var e = new Event('beforeunload', { cancelable: true }); window.dispatchEvent(e); \
+             return { warned: e.defaultPrevented, \
+               kept: Object.keys(sessionStorage).filter(function (k) { return k.indexOf('ptp.kept.') === 0; }).length, \
+               status: document.getElementById('status').textContent };",
+            vec![],
+        )
+        .await
+        .unwrap()
+    };
+    let s = wait(&c, "the first step", |s| step_id(s) > 0).await;
+    let first = step_id(&s);
+    assert_eq!(leave().await["warned"], false, "a fresh step warned");
+    press(&c, &['a']).await;
+    wait(&c, "A marked", |s| s["checked"] == json!(["A"])).await;
+    let l = leave().await;
+    assert_eq!((&l["warned"], &l["kept"]), (&json!(true), &json!(1)), "{l}");
+    press(&c, &['a']).await;
+    wait(&c, "A unmarked", |s| s["checked"] == json!([])).await;
+    assert_eq!(leave().await["warned"], false, "marks toggled back warned");
+    // Saved and staying (Enter on the focused Save button): nothing to lose.
+    press(&c, &['b']).await;
+    wait(&c, "B marked", |s| s["checked"] == json!(["B"])).await;
+    assert_eq!(leave().await["warned"], true);
+    c.execute("document.getElementById('save').focus();", vec![])
+        .await
+        .unwrap();
+    press(&c, &[Key::Enter.into()]).await;
+    wait(&c, "saved, staying", |s| s["status"] == "saved ✓").await;
+    let l = leave().await;
+    assert_eq!(
+        (&l["warned"], &l["kept"]),
+        (&json!(false), &json!(0)),
+        "{l}"
+    );
+    // A save under way warns until the server has answered (here with nothing unsaved: Enter
+    // on the saved step), and the next step does not.
+    gate.saves_held.store(true, Ordering::SeqCst);
+    c.execute("document.getElementById('question').focus();", vec![])
+        .await
+        .unwrap();
+    press(&c, &[Key::Enter.into()]).await;
+    wait(&c, "the save under way", |s| s["status"] == "saving…").await;
+    assert_eq!(leave().await["warned"], true, "a save under way");
+    gate.saves_held.store(false, Ordering::SeqCst);
+    let s = wait(&c, "the next step", |s| step_id(s) != first).await;
+    assert_eq!(s["status"], "step 1 saved ✓");
+    assert_eq!(leave().await["warned"], false, "the next step warned");
     c.close().await.ok();
     server.abort();
 }

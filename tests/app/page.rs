@@ -970,12 +970,20 @@ async fn an_annotator_far_ahead_still_gets_every_step() {
 }
 
 /// The step page's progress for an annotator whose count walks more steps than an inline read
-/// should (an annotator far ahead: thousands of finished, partly filled steps) comes from the
-/// read pool and is the same figure.
+/// should (an annotator far ahead: thousands of finished, partly filled steps) is counted on the
+/// engine's read pool, off the request's thread, and is the same figure. "Off the request
+/// thread" is measured: a step page's own reads run inline on the request's thread (a near
+/// annotator's page runs nothing on the pool), and the far-ahead page runs exactly one read on
+/// the pool — the walk.
+///
+/// Mutation: the walk moved onto the request thread — `INLINE_PROGRESS_WALK` raised to
+/// `i64::MAX` (the inline read walks everything), or `page.mine` counted through `read_inline`
+/// instead of `Store::my_progress` — leaves the pool untouched and fails the second count.
 #[tokio::test]
 async fn my_progress_of_an_annotator_far_ahead_is_counted_off_the_request_thread() {
     let app = app_with(2_200, 2, None).await;
     let ana = app.user("ana", Role::Annotator).await;
+    let ben = app.user("ben", Role::Annotator).await;
     // 2,100 finished steps of ana's, written in one statement (the triggers keep the counts).
     app.t
         .store
@@ -986,8 +994,23 @@ async fn my_progress_of_an_annotator_far_ahead_is_counted_off_the_request_thread
         )
         .await
         .unwrap();
+    let store = &app.t.store;
+    // ben, near (nothing labelled): his page is read inline, nothing on the pool.
+    let b = app.next(&ben).await.unwrap();
+    let before = store.pool_reads();
+    let (st, html) = app.page(&format!("/steps/{b}"), &ben).await;
+    assert_eq!(st, StatusCode::OK);
+    assert!(html.contains("<span id=\"my-done\">0</span>"), "{html}");
+    assert_eq!(
+        store.pool_reads() - before,
+        0,
+        "a near annotator's step page runs no read on the pool"
+    );
+    // ana, far ahead: the same page, and one read on the pool for her count.
     let s = app.next(&ana).await.unwrap();
+    let before = store.pool_reads();
     let (st, html) = app.page(&format!("/steps/{s}"), &ana).await;
+    let on_the_pool = store.pool_reads() - before;
     assert_eq!(st, StatusCode::OK);
     assert!(
         html.contains(
@@ -995,6 +1018,10 @@ async fn my_progress_of_an_annotator_far_ahead_is_counted_off_the_request_thread
         ),
         "{}",
         &html[html.find("my-done").unwrap_or(0)..][..200]
+    );
+    assert_eq!(
+        on_the_pool, 1,
+        "the far-ahead count runs on the read pool, not on the request's thread"
     );
 }
 
