@@ -685,10 +685,11 @@ async fn guard_state(c: &Client) -> Value {
 /// step's clock starts) are all dropped, and `data-ready` (the guard lifting) comes at 250 ms
 /// or later.
 ///
-/// Mutations in `static/app.js`, each failing here: `ready()` answering true (the Enter at the
-/// swap is taken: "saving…"); `GUARD_MS = 0` (the guard lifts when painted, some 30 ms in: an
-/// Enter inside the 240 ms is taken and `data-ready` comes before 250 ms); the pictures left out
-/// of the wait (`pics = []`: the first step takes Enter with its pictures still held).
+/// Mutations in `static/app.js`, each failing here: `ready()` answering true (the first step's
+/// Enter, its pictures still held, is taken: "saving…"); `GUARD_MS = 0` (the guard lifts once
+/// the step is painted, some 35 ms in, and the next Enter inside the 240 ms is taken); the
+/// pictures left out of the wait (`pics = []`: the first step takes Enter with its pictures
+/// still held).
 #[cfg_attr(
     ptp_no_browser,
     ignore = "needs chromium and chromedriver (apt-get install chromium chromium-driver)"
@@ -759,23 +760,24 @@ async fn enter_waits_for_the_painted_step_plus_250_ms_and_an_early_one_is_droppe
         .execute_async(
             "var done = arguments[arguments.length - 1]; \
              var from = document.getElementById('step').dataset.step; \
-             var t0 = null, log = [], finished = false; \
+             var t0 = null, log = [], finished = false, watched = null, readyAt = null; \
              var push = history.pushState; \
              history.pushState = function () { t0 = performance.now(); history.pushState = push; return push.apply(history, arguments); }; \
              var status = function () { return document.getElementById('status').textContent; }; \
              var enter = function () { (document.activeElement || document.body).dispatchEvent(new KeyboardEvent('keydown', \
                { key: 'Enter', code: 'Enter', bubbles: true, cancelable: true })); }; \
-             var fresh = function () { var m = document.getElementById('step'); \
-               return m && m.dataset.step !== from && m.dataset.live ? m : null; }; \
-             var early = function () { var m = fresh(); \
-               if (finished || !m || m.dataset.ready || t0 === null) return; \
-               var at = performance.now() - t0; if (at >= 240) return; \
-               enter(); log.push({ at: at, status: status(), step: document.getElementById('step').dataset.step }); }; \
-             var frame = function () { if (finished) return; early(); requestAnimationFrame(frame); }; \
-             var o = new MutationObserver(function () { var m = fresh(); if (!m || finished) return; \
-               if (m.dataset.ready) { finished = true; o.disconnect(); \
-                 done({ from: from, to: m.dataset.step, ready_at: t0 === null ? null : performance.now() - t0, log: log }); return; } \
-               if (!log.length) { early(); requestAnimationFrame(frame); } }); \
+             var finish = function () { finished = true; o.disconnect(); \
+               done({ from: from, to: watched, ready_at: readyAt, log: log }); }; \
+             var tick = function () { if (finished) return; \
+               var m = document.getElementById('step'); var at = performance.now() - t0; \
+               if (!m || m.dataset.step !== watched) return finish(); \
+               if (at < 240) { enter(); log.push({ at: at, status: status(), step: document.getElementById('step').dataset.step }); } \
+               else if (readyAt !== null) return finish(); \
+               requestAnimationFrame(tick); }; \
+             var o = new MutationObserver(function () { if (finished) return; \
+               var m = document.getElementById('step'); \
+               if (watched === null && t0 !== null && m && m.dataset.step !== from && m.dataset.live) { watched = m.dataset.step; tick(); } \
+               if (watched !== null && readyAt === null && m && m.dataset.step === watched && m.dataset.ready) readyAt = performance.now() - t0; }); \
              o.observe(document.body, { subtree: true, childList: true, attributes: true, attributeFilter: ['data-live', 'data-ready'] }); \
              enter();",
             vec![],
