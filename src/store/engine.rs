@@ -112,6 +112,8 @@ struct EngineInner {
     readers: Mutex<Vec<Connection>>,
     read_slots: Semaphore,
     batches: Arc<AtomicU64>,
+    /// Reads run on the blocking pool ([`Engine::read`]) so far.
+    pool_reads: AtomicU64,
 }
 
 impl EngineInner {
@@ -223,6 +225,7 @@ impl Engine {
                 readers: Mutex::new(Vec::new()),
                 read_slots: Semaphore::new(READERS),
                 batches,
+                pool_reads: AtomicU64::new(0),
             }),
         })
     }
@@ -287,7 +290,11 @@ impl Engine {
         E: From<StoreError> + Send + 'static,
         F: FnOnce(&Connection) -> Result<T, E> + Send + 'static,
     {
-        self.blocking(move |inner| inner.read_now(f)).await
+        self.blocking(move |inner| {
+            inner.pool_reads.fetch_add(1, Ordering::Relaxed);
+            inner.read_now(f)
+        })
+        .await
     }
 
     /// Runs `f` with the engine on the blocking pool, holding one of the read slots.
@@ -362,6 +369,11 @@ impl Engine {
     /// Group commits run so far (for benchmarks and tests).
     pub(super) fn batches(&self) -> u64 {
         self.inner.batches.load(Ordering::Relaxed)
+    }
+
+    /// Reads run on the blocking pool so far, off the calling thread (for tests).
+    pub(super) fn pool_reads(&self) -> u64 {
+        self.inner.pool_reads.load(Ordering::Relaxed)
     }
 }
 

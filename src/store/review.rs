@@ -3,7 +3,7 @@
 //! adjudication page draws its map from. Reviewers and admins only: nothing here is shown to an
 //! annotator.
 
-use super::annotate::{Continuity, FrontierView, GridView};
+use super::step_view::{Continuity, FrontierView, GridView};
 use super::{Store, StoreError};
 use crate::calib::throughput::WorkRecord;
 use rusqlite::{Connection, OptionalExtension};

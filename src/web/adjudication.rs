@@ -201,7 +201,7 @@ async fn next_in_queue(state: &AppState, current: i64) -> Result<Option<i64>, Ap
         .find(|s| *s != current))
 }
 
-fn cards_of(view: &StepView, notes: &[AnnotatorNote]) -> Vec<FrontierCard> {
+fn cards_of(view: &AdjudicatorView, notes: &[AnnotatorNote]) -> Vec<FrontierCard> {
     let unsure_of = |name: &str, letter: &str| {
         notes
             .iter()
