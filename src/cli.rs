@@ -10,6 +10,7 @@ use std::path::PathBuf;
 pub use crate::commands::adjudications::AdjudicationsCmd;
 pub use crate::commands::agreement::AgreementArgs;
 pub use crate::commands::annotators::AnnotatorsCmd;
+pub use crate::commands::compare::CompareArgs;
 pub use crate::commands::export::ExportArgs;
 pub use crate::commands::labels::LabelsCmd;
 pub use crate::commands::maintenance::{BackupArgs, CheckArgs, RestoreArgs};
@@ -64,6 +65,8 @@ pub enum Command {
     SweepAlpha(SweepArgs),
     /// Label-noise ablation: invert a share of labels and measure what changes.
     AblateNoise(AblateArgs),
+    /// Closed loop: path, curvature, coverage and stability of run folders, one per planner.
+    CompareRuns(CompareArgs),
     /// Consistent copy of the database and image store, safe while the server runs.
     Backup(BackupArgs),
     /// Restore a backup into an empty data folder.

@@ -13,6 +13,7 @@
 #![deny(missing_docs)]
 
 pub mod agreement;
+pub mod closed_loop;
 pub mod drift;
 pub mod ecdf;
 pub mod eval;

@@ -14,6 +14,7 @@ pub mod bench_import;
 pub mod bench_prune;
 pub mod bench_replay;
 pub mod bench_serve;
+pub mod compare;
 pub mod demo;
 pub mod ecdf;
 pub mod evaluation;
@@ -82,6 +83,7 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
     };
     match cli.command {
         Command::Prune(args) => prune::run(&args),
+        Command::CompareRuns(args) => compare::run(&args),
         Command::Ecdf(EcdfCmd::Build { scores, out }) => ecdf::build(&scores, &out),
         Command::Bench(BenchCmd::Prune { lines }) => bench_prune::run(lines),
         other => {
@@ -129,7 +131,10 @@ async fn run_async(command: Command, ctx: Ctx) -> anyhow::Result<()> {
         Command::Status(args) => status::run(&args, &ctx).await,
         Command::Demo(args) => demo::run(&args),
         Command::Bench(BenchCmd::Import { episodes }) => bench_import::run(episodes).await,
-        Command::Prune(_) | Command::Ecdf(_) | Command::Bench(BenchCmd::Prune { .. }) => {
+        Command::Prune(_)
+        | Command::Ecdf(_)
+        | Command::CompareRuns(_)
+        | Command::Bench(BenchCmd::Prune { .. }) => {
             unreachable!("pure commands run in `run`, without a runtime")
         }
     }

@@ -615,6 +615,7 @@ fn write_episode(
         question: q.question.clone(),
         answer: Some(q.answer.clone()),
         category: Some(q.category.clone()),
+        scene_area_m2: None,
         steps,
     };
     let mut json = serde_json::to_vec_pretty(&ep)?;

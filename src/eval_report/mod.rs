@@ -1,8 +1,8 @@
 //! The files of the offline evaluations (SPEC sections 9 and 12): `results.csv`,
 //! `summary.json`, `report.md` and the SVG plots, built as bytes from the core's results (no
 //! clock, no randomness: the same inputs give the same bytes) and written into `--out`
-//! atomically. [`replay`] writes `replay` and `sweep-alpha`, [`ablate`] `ablate-noise`, [`plot`]
-//! draws.
+//! atomically. [`replay`] writes `replay` and `sweep-alpha`, [`ablate`] `ablate-noise`,
+//! [`compare`] `compare-runs`, [`plot`] draws.
 
 use crate::atomic::AtomicDir;
 use crate::calib::eval::{DataCounts, Estimate, Metric, Prepared, Summary, labels_sha256};
@@ -14,6 +14,7 @@ use serde_json::{Value, json};
 use std::path::{Path, PathBuf};
 
 pub mod ablate;
+pub mod compare;
 pub mod plot;
 pub mod replay;
 

@@ -4,6 +4,7 @@
 //! legends appear as `<text>`).
 
 use super::{ABLATE_METRICS, TABLE_METRICS, metric_pos};
+use crate::calib::closed_loop::{Comparison, CoverageUnit};
 use crate::calib::eval::{Ablation, Figure, Planner, PlannerMetric, Prepared, Replay};
 use plotters::prelude::*;
 
@@ -132,7 +133,8 @@ fn line_panels(
     panels: &[Panel],
     legend: &[(String, RGBColor)],
 ) -> anyhow::Result<String> {
-    let cols = 2;
+    // One panel takes the whole width; more go two to a row.
+    let cols = panels.len().clamp(1, 2);
     let rows = panels.len().div_ceil(cols);
     let head_h = legend_height(legend);
     let h = head_h + rows as u32 * PANEL_H;
@@ -355,6 +357,51 @@ pub fn ablate_svg(a: &Ablation) -> anyhow::Result<String> {
         &xs,
         &panels,
         &[("all categories".to_string(), color(0))],
+    )
+}
+
+/// `compare-runs`' coverage figure: each run's mean coverage c(t) against the step t, one panel
+/// per coverage unit in use (m² seen, or the fraction of `scene_area_m2`), the first run (the
+/// baseline) in black.
+pub fn coverage_svg(c: &Comparison) -> anyhow::Result<String> {
+    let xs: Vec<f64> = (0..c.budget).map(|t| t as f64).collect();
+    let mut panels = Vec::new();
+    for unit in [CoverageUnit::SquareMetres, CoverageUnit::Fraction] {
+        let series: Vec<Series> = c
+            .runs
+            .iter()
+            .enumerate()
+            .filter(|(_, r)| r.unit == unit)
+            .map(|(i, r)| Series {
+                color: color(i),
+                width: 2,
+                points: r.mean_curve.iter().map(|v| Some((*v, *v, *v))).collect(),
+                band: false,
+                dashed: false,
+            })
+            .collect();
+        if !series.is_empty() {
+            panels.push(Panel {
+                title: format!("mean coverage ({})", unit.label()),
+                series,
+            });
+        }
+    }
+    let legend: Vec<(String, RGBColor)> = c
+        .runs
+        .iter()
+        .enumerate()
+        .map(|(i, r)| (r.name.clone(), color(i)))
+        .collect();
+    line_panels(
+        &format!(
+            "Scene coverage against steps, mean over episodes (budget {} steps)",
+            c.budget
+        ),
+        "step t (position in the episode)",
+        &xs,
+        &panels,
+        &legend,
     )
 }
 

@@ -75,7 +75,7 @@ pub(super) fn read(
 }
 
 /// `run.json`'s meaning and the hash of its bytes (empty when it cannot be read).
-fn read_run_json(root: &Path, problems: &mut Vec<Problem>) -> (RunMeta, String) {
+pub(super) fn read_run_json(root: &Path, problems: &mut Vec<Problem>) -> (RunMeta, String) {
     match read_json_file(root, root, "run.json", MAX_RUN_JSON_BYTES, "a run.json") {
         Ok(bytes) => {
             let sha = super::sha256_hex(&bytes);
@@ -109,7 +109,10 @@ fn read_run_json(root: &Path, problems: &mut Vec<Problem>) -> (RunMeta, String) 
 }
 
 /// The episode folders, sorted by name for a deterministic order.
-fn episode_folders(root: &Path, problems: &mut Vec<Problem>) -> anyhow::Result<Vec<String>> {
+pub(super) fn episode_folders(
+    root: &Path,
+    problems: &mut Vec<Problem>,
+) -> anyhow::Result<Vec<String>> {
     let mut folders: Vec<String> = Vec::new();
     match std::fs::read_dir(root.join("episodes")) {
         Ok(rd) => {
@@ -154,7 +157,11 @@ fn episode_folders(root: &Path, problems: &mut Vec<Problem>) -> anyhow::Result<V
     Ok(folders)
 }
 
-fn read_episode(root: &Path, folder: &str, budget: &Budget) -> Result<Episode, Vec<Problem>> {
+pub(super) fn read_episode(
+    root: &Path,
+    folder: &str,
+    budget: &Budget,
+) -> Result<Episode, Vec<Problem>> {
     let file = format!("episodes/{folder}/episode.json");
     let dir = root.join("episodes").join(folder);
     let size = std::fs::metadata(dir.join("episode.json")).map_or(0, |m| m.len());

@@ -28,6 +28,7 @@ mod decode;
 mod files;
 mod folder;
 mod steps;
+pub mod walk;
 
 use crate::provenance::Clock;
 use crate::run_format::{Occupancy, Problem, RunErrors};

@@ -52,7 +52,7 @@ pub(super) struct StepRefs {
     pub(super) frontiers: Vec<Option<usize>>,
 }
 
-fn outside(cell: (usize, usize), (rows, cols): (usize, usize)) -> Option<String> {
+pub(super) fn outside(cell: (usize, usize), (rows, cols): (usize, usize)) -> Option<String> {
     (cell.0 >= rows || cell.1 >= cols).then(|| {
         format!(
             "[{}, {}] is outside the occupancy grid ({rows} rows × {cols} cols)",

@@ -124,6 +124,8 @@ pub struct Episode {
     pub answer: Option<String>,
     /// The question category.
     pub category: Option<String>,
+    /// The scene's floor area in m² (> 0), when logged: coverage is then a fraction of it.
+    pub scene_area_m2: Option<f64>,
     /// The steps, in file order.
     pub steps: Vec<Step>,
 }

@@ -297,6 +297,11 @@ pub fn parse_episode(folder: &str, text: &str) -> Result<Episode, Vec<Problem>> 
     let scene_id = optional_string(&obj, "scene_id", "", &mut p);
     let answer = optional_string(&obj, "answer", "", &mut p);
     let category = optional_string(&obj, "category", "", &mut p);
+    // The scene's floor area, the denominator of coverage as a fraction (compare-runs).
+    let scene_area_m2 = match obj.get("scene_area_m2") {
+        None | Some(Value::Null) => None,
+        Some(v) => number_in(v, "scene_area_m2", &mut p, |a| a > 0.0, "> 0 square metres"),
+    };
     // The overall row of the evaluation tables is named `all`: a category of that name would
     // be indistinguishable from it.
     if category.as_deref() == Some(crate::calib::eval::ALL) {
@@ -334,6 +339,7 @@ pub fn parse_episode(folder: &str, text: &str) -> Result<Episode, Vec<Problem>> 
         question: question.unwrap_or_default(),
         answer,
         category,
+        scene_area_m2,
         steps,
     })
 }
@@ -862,6 +868,36 @@ mod tests {
         );
         let ok = text.replace(r#""all""#, r#""All rooms""#);
         assert!(parse_episode("e", &ok).is_ok());
+    }
+
+    #[test]
+    fn scene_area_is_optional_and_positive() {
+        let text = |area: &str| {
+            format!(
+                r#"{{"episode_id": "e", "question": "q?", "scene_area_m2": {area},
+                "steps": [{{"step": 0, "frontiers": [{{"id":"A","image":"a.png","logit":1}}]}}]}}"#
+            )
+        };
+        assert_eq!(
+            parse_episode("e", &text("82.5")).unwrap().scene_area_m2,
+            Some(82.5)
+        );
+        assert_eq!(
+            parse_episode("e", &text("null")).unwrap().scene_area_m2,
+            None
+        );
+        assert_eq!(
+            errs(&text("0")),
+            ["scene_area_m2: must be > 0 square metres, got 0"]
+        );
+        assert_eq!(
+            errs(&text("\"big\"")),
+            ["scene_area_m2: must be a number, got a string"]
+        );
+        assert_eq!(
+            errs(&text("NaN")),
+            ["scene_area_m2: must be a finite number, got NaN"]
+        );
     }
 
     #[test]

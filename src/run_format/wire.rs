@@ -37,6 +37,9 @@ pub struct EpisodeFile {
     /// The category.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub category: Option<String>,
+    /// The scene's floor area in m² (> 0), the denominator of coverage as a fraction.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub scene_area_m2: Option<f64>,
     /// The steps.
     pub steps: Vec<StepFile>,
 }

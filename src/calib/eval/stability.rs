@@ -149,6 +149,45 @@ pub fn angle_deg(u: [i64; 2], v: [i64; 2]) -> Option<f64> {
     })
 }
 
+/// The switch rule for a pair of consecutive steps with non-null choices: `m` is the frontier of
+/// the second step that the first step's choice matches, `c2` the second step's choice. A switch
+/// when `c2 ≠ m`; `None` (the pair does not count) when the first choice has no match.
+///
+/// ```
+/// use ptp_calib::calib::eval::stability::switch;
+/// assert_eq!(switch(Some(2), 2), Some(false));
+/// assert_eq!(switch(Some(2), 0), Some(true));
+/// assert_eq!(switch(None, 0), None);
+/// ```
+pub fn switch(m: Option<usize>, c2: usize) -> Option<bool> {
+    m.map(|m| c2 != m)
+}
+
+/// The A → B → A rule for a triple of consecutive steps with non-null choices `c0`, `c1`, `c2`:
+/// `next0(i)` is the frontier of the second step that frontier `i` of the first matches, `next1`
+/// the same from the second step to the third. With m′ = next0(c0) and m″ = next1(m′) both
+/// defined, an oscillation when `c1 ≠ m′` and `c2 = m″`; otherwise the triple does not count.
+///
+/// ```
+/// use ptp_calib::calib::eval::stability::oscillation;
+/// let same = |i: usize| Some(i); // every frontier matches the one at its own position
+/// assert_eq!(oscillation(0, 1, 0, same, same), Some(true)); // A → B → A
+/// assert_eq!(oscillation(0, 0, 0, same, same), Some(false)); // stayed
+/// assert_eq!(oscillation(0, 1, 2, same, same), Some(false)); // A → B → C
+/// assert_eq!(oscillation(0, 1, 0, |_| None, same), None); // A left the map
+/// ```
+pub fn oscillation(
+    c0: usize,
+    c1: usize,
+    c2: usize,
+    next0: impl Fn(usize) -> Option<usize>,
+    next1: impl Fn(usize) -> Option<usize>,
+) -> Option<bool> {
+    let m1 = next0(c0)?;
+    let m2 = next1(m1)?;
+    Some(c1 != m1 && c2 == m2)
+}
+
 fn minus(a: Cell, b: Cell) -> [i64; 2] {
     // Logged cells are bounded by any real grid; saturate rather than overflow on junk.
     [a[0].saturating_sub(b[0]), a[1].saturating_sub(b[1])]
@@ -178,7 +217,7 @@ pub(super) fn fill(p: &Prepared, records: &mut [StepJudgement], rec_of_pos: &[Op
             let c2 = ps.choice;
             if let (Some(q), Some(c2)) = (prev, c2) {
                 if let Some(c1) = records[q].planners[k].choice {
-                    ps.switch = next_of(records, q, c1).map(|m| c2 != m);
+                    ps.switch = switch(next_of(records, q, c1), c2);
                 }
             }
             if let (Some(q1), Some(q0), Some(c2)) = (prev, prev2, c2) {
@@ -187,11 +226,13 @@ pub(super) fn fill(p: &Prepared, records: &mut [StepJudgement], rec_of_pos: &[Op
                     records[q1].planners[k].choice,
                 );
                 if let (Some(c0), Some(c1)) = (c0, c1) {
-                    let m1 = next_of(records, q0, c0);
-                    let m2 = m1.and_then(|m1| next_of(records, q1, m1));
-                    if let (Some(m1), Some(m2)) = (m1, m2) {
-                        ps.oscillation = Some(c1 != m1 && c2 == m2);
-                    }
+                    ps.oscillation = oscillation(
+                        c0,
+                        c1,
+                        c2,
+                        |c| next_of(records, q0, c),
+                        |m| next_of(records, q1, m),
+                    );
                 }
             }
             if let (Some(d), Some(a), Some(c2)) = (moved, agent, c2) {
