@@ -11,6 +11,8 @@ pub use crate::commands::adjudications::AdjudicationsCmd;
 pub use crate::commands::agreement::AgreementArgs;
 pub use crate::commands::annotators::AnnotatorsCmd;
 pub use crate::commands::compare::CompareArgs;
+pub use crate::commands::demo::DemoArgs;
+pub use crate::commands::demo_labels::DemoLabelsArgs;
 pub use crate::commands::export::ExportArgs;
 pub use crate::commands::labels::LabelsCmd;
 pub use crate::commands::maintenance::{BackupArgs, CheckArgs, RestoreArgs};
@@ -39,6 +41,8 @@ pub enum Command {
     Status(StatusArgs),
     /// Write a realistic demo run folder (OpenEQA questions, generated houses).
     Demo(DemoArgs),
+    /// Labels CSV for a demo run from its ground truth, by simulated annotators.
+    DemoLabels(DemoLabelsArgs),
     /// Start the annotation web app and JSON API.
     Serve(ServeArgs),
     /// Manage annotator, adjudicator and admin accounts.
@@ -90,20 +94,6 @@ pub struct ImportArgs {
     /// geodesic rule) and rewrite the computed ones that changed; labels are kept.
     #[arg(long)]
     pub recompute_distances: bool,
-}
-
-/// `demo --out RUN`.
-#[derive(Debug, Args)]
-pub struct DemoArgs {
-    /// Folder to write the run into (must not exist or be empty).
-    #[arg(long)]
-    pub out: PathBuf,
-    /// Number of episodes.
-    #[arg(long, default_value_t = 12)]
-    pub episodes: u32,
-    /// Seed of the generator: the same seed writes the same files.
-    #[arg(long, default_value_t = 7)]
-    pub seed: u64,
 }
 
 /// `ecdf ...`.

@@ -61,6 +61,7 @@ async fn bench(tmp: &Path, episodes: u32) -> anyhow::Result<()> {
         steps: 8,
         frontiers: 6,
         snapshot: (640, 640),
+        ..DemoOptions::default()
     };
     eprintln!(
         "generating a demo run: {episodes} episodes x {} steps x {} frontiers, 640x640 snapshots ...",

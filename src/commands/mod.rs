@@ -16,6 +16,7 @@ pub mod bench_replay;
 pub mod bench_serve;
 pub mod compare;
 pub mod demo;
+pub mod demo_labels;
 pub mod ecdf;
 pub mod evaluation;
 pub mod export;
@@ -84,6 +85,7 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
     match cli.command {
         Command::Prune(args) => prune::run(&args),
         Command::CompareRuns(args) => compare::run(&args),
+        Command::DemoLabels(args) => demo_labels::run(&args),
         Command::Ecdf(EcdfCmd::Build { scores, out }) => ecdf::build(&scores, &out),
         Command::Bench(BenchCmd::Prune { lines }) => bench_prune::run(lines),
         other => {
@@ -134,6 +136,7 @@ async fn run_async(command: Command, ctx: Ctx) -> anyhow::Result<()> {
         Command::Prune(_)
         | Command::Ecdf(_)
         | Command::CompareRuns(_)
+        | Command::DemoLabels(_)
         | Command::Bench(BenchCmd::Prune { .. }) => {
             unreachable!("pure commands run in `run`, without a runtime")
         }

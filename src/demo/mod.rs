@@ -6,17 +6,23 @@
 //! step the frontiers are the clusters of seen free cells next to unseen ones; each gets a
 //! snapshot of the room that lies beyond it; a simulated VLM gives every frontier a logit that
 //! is higher when that room is the question's room, plus noise; the agent walks towards the
-//! VLM's favourite and the map grows. A frontier that did not move keeps its snapshot file, as
-//! in 3D-Mem, so the import's de-duplication is exercised.
+//! frontier its [`Planner`] picks on the step as logged — the VLM's favourite (the default),
+//! Prune-Then-Plan's choice, or the closest frontier — and the map grows. A frontier that did
+//! not move keeps its snapshot file, as in 3D-Mem, so the import's de-duplication is exercised.
 //!
 //! The same seed writes byte-identical files: one ChaCha stream per episode, no clocks, sorted
 //! iteration only.
 
 pub mod house;
+pub mod labels;
 pub mod snapshot;
 
 use crate::atomic::AtomicDir;
+use crate::calib::ecdf::Ecdf;
 use crate::calib::grid::{Cell, Grid};
+use crate::calib::holm::{Alpha, OnEmpty};
+use crate::calib::prune::{choose, prune_step};
+use crate::calib::score::{Signal, step_scores};
 use crate::images;
 use crate::run_format::Key;
 use crate::run_format::wire::{EpisodeFile, FrontierFile, OccupancyFile, RunFile, StepFile};
@@ -57,6 +63,74 @@ pub fn questions() -> Vec<Question> {
     serde_json::from_str(QUESTIONS_JSON).expect("the shipped question file is valid")
 }
 
+/// How the simulated agent picks the frontier it walks to, on the step exactly as it is logged
+/// (its logits, the frontiers' cells, its occupancy grid and the agent's cell).
+#[derive(Debug, Clone, Default)]
+pub enum Planner {
+    /// The simulated VLM's favourite: the highest logit (the first of equal ones).
+    #[default]
+    Vlm,
+    /// Prune-Then-Plan: the core's `prune` at α with this ECDF (nothing rejected keeps every
+    /// frontier), then the closest kept frontier.
+    Ptp {
+        /// The bad pool.
+        ecdf: Ecdf,
+        /// The family-wise level.
+        alpha: Alpha,
+        /// SHA-256 of the ECDF file, recorded in `run.json`'s notes.
+        ecdf_sha256: String,
+    },
+    /// The closest frontier (every frontier kept; ties to the higher score, then the earlier).
+    Closest,
+}
+
+impl Planner {
+    /// `vlm`, `ptp` or `closest`.
+    pub fn name(&self) -> &'static str {
+        match self {
+            Planner::Vlm => "vlm",
+            Planner::Ptp { .. } => "ptp",
+            Planner::Closest => "closest",
+        }
+    }
+
+    /// The frontier (index) to walk to at a step: `best` is the VLM's favourite, `logits` and
+    /// `cells` the frontiers' as logged, `grid` the step's occupancy grid, `agent` its cell.
+    /// `None` when no frontier the planner keeps is reachable.
+    fn pick(
+        &self,
+        best: usize,
+        logits: &[f64],
+        cells: &[(usize, usize)],
+        grid: &Grid,
+        agent: (usize, usize),
+    ) -> anyhow::Result<Option<usize>> {
+        if let Planner::Vlm = self {
+            return Ok(Some(best));
+        }
+        // The distances `prune` computes for this step: the geodesic on the logged grid with
+        // the boundary rule.
+        let field = grid.geodesic_from(agent);
+        let distances: Vec<Option<f64>> = cells
+            .iter()
+            .map(|c| field.as_ref().and_then(|f| f.frontier_distance_m(*c)))
+            .collect();
+        let signal = Signal::Logits(logits);
+        Ok(match self {
+            Planner::Vlm => Some(best),
+            Planner::Closest => {
+                let scores = step_scores(signal).map_err(|e| anyhow::anyhow!("{e}"))?;
+                choose(&vec![true; logits.len()], &scores, &distances)
+            }
+            Planner::Ptp { ecdf, alpha, .. } => {
+                prune_step(ecdf, signal, &distances, *alpha, OnEmpty::KeepAll)
+                    .map_err(|e| anyhow::anyhow!("{e}"))?
+                    .chosen
+            }
+        })
+    }
+}
+
 /// What to generate.
 #[derive(Debug, Clone)]
 pub struct DemoOptions {
@@ -70,6 +144,8 @@ pub struct DemoOptions {
     pub frontiers: u32,
     /// Snapshot size in pixels (width, height).
     pub snapshot: (u32, u32),
+    /// How the agent picks where to go.
+    pub planner: Planner,
 }
 
 impl Default for DemoOptions {
@@ -80,6 +156,7 @@ impl Default for DemoOptions {
             steps: 8,
             frontiers: 6,
             snapshot: (480, 360),
+            planner: Planner::Vlm,
         }
     }
 }
@@ -129,10 +206,24 @@ pub fn write_demo_with(out: &Path, opts: &DemoOptions) -> anyhow::Result<()> {
         version: crate::run_format::FORMAT_VERSION,
         source: Some("ptp-calib demo".into()),
         dataset: Some("OpenEQA A-EQA questions (MIT, Meta Platforms) in generated houses".into()),
-        notes: Some(format!(
-            "ptp-calib demo --episodes {} --seed {}: synthetic houses, snapshots and VLM logits",
-            opts.episodes, opts.seed
-        )),
+        notes: Some(match &opts.planner {
+            Planner::Vlm => format!(
+                "ptp-calib demo --episodes {} --seed {}: synthetic houses, snapshots and VLM logits",
+                opts.episodes, opts.seed
+            ),
+            Planner::Closest => format!(
+                "ptp-calib demo --episodes {} --seed {} --planner closest: synthetic houses, snapshots and VLM logits; the agent walks to the closest frontier",
+                opts.episodes, opts.seed
+            ),
+            Planner::Ptp {
+                alpha, ecdf_sha256, ..
+            } => format!(
+                "ptp-calib demo --episodes {} --seed {} --planner ptp --alpha {} (ECDF sha256 {ecdf_sha256}): synthetic houses, snapshots and VLM logits; the agent walks to the closest frontier Prune-Then-Plan keeps",
+                opts.episodes,
+                opts.seed,
+                alpha.get()
+            ),
+        }),
     };
     let mut run_json = serde_json::to_vec_pretty(&run)?;
     run_json.push(b'\n');
@@ -571,6 +662,9 @@ fn write_episode(
         let grid = Grid::new(house.rows, house.cols, cells, RESOLUTION_M).expect("valid grid");
         let map = format!("maps/{t}.png");
         std::fs::write(dir.join(&map), images::grid_to_png(&grid))?;
+        let logits: Vec<f64> = files.iter().filter_map(|f| f.logit).collect();
+        let cells: Vec<(usize, usize)> = picks.iter().map(|p| p.cell).collect();
+        let choice = opts.planner.pick(best.1, &logits, &cells, &grid, agent)?;
         steps.push(StepFile {
             step: t,
             agent: Some([agent.0, agent.1]),
@@ -583,11 +677,15 @@ fn write_episode(
             }),
             map_image: None,
             frontiers: files,
-            // The agent walks towards the VLM's favourite (below).
-            chosen: Some(Some(letters[best.1].clone())),
+            // The agent walks towards the planner's choice (below); null: nothing it keeps is
+            // reachable, and the agent stops.
+            chosen: Some(choice.map(|k| letters[k].clone())),
         });
-        // Walk towards the VLM's favourite, up to 14 cells, looking around on the way.
-        let goal = picks[best.1].cell;
+        let Some(choice) = choice else {
+            break;
+        };
+        // Walk towards the planner's choice, up to 14 cells, looking around on the way.
+        let goal = picks[choice].cell;
         let Some(path) = path_to(&house, &known, agent, goal) else {
             break;
         };

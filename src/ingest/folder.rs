@@ -17,7 +17,7 @@ const PARSE_MEMORY_FACTOR: u64 = 8;
 /// The bytes of a JSON file of the run, as image links are treated: the file (or the link it
 /// is) must lie inside the run folder, and be at most `max` bytes. Errors complete a sentence
 /// whose subject is the file.
-fn read_json_file(
+pub(super) fn read_json_file(
     root: &Path,
     dir: &Path,
     name: &str,

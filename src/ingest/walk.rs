@@ -15,7 +15,9 @@ use super::folder;
 use super::steps::outside;
 use crate::calib::grid::Grid;
 use crate::images;
-use crate::run_format::limits::{MAX_GRID_SIDE, MAX_IMAGE_BYTES, MAX_IMAGE_SIDE, mib};
+use crate::run_format::limits::{
+    MAX_EPISODE_JSON_BYTES, MAX_GRID_SIDE, MAX_IMAGE_BYTES, MAX_IMAGE_SIDE, mib,
+};
 use crate::run_format::{Episode, ImageRef, Occupancy, Problem, RunMeta, Step};
 use anyhow::Context;
 use std::borrow::Cow;
@@ -140,6 +142,21 @@ impl RunReader {
     /// Reads and checks one `episode.json` (the JSON checks of the run format).
     pub fn episode(&self, folder: &str) -> Result<Episode, Vec<Problem>> {
         folder::read_episode(&self.root, folder, &self.budget)
+    }
+
+    /// The bytes of a JSON file `name` beside `episode.json` in an episode folder (e.g. the
+    /// demo's ground truth), read as `episode.json` is: inside the run folder, within its size
+    /// limit.
+    pub fn episode_file(&self, folder: &str, name: &str) -> Result<Vec<u8>, Problem> {
+        let dir = self.root.join("episodes").join(folder);
+        folder::read_json_file(
+            &self.root,
+            &dir,
+            name,
+            MAX_EPISODE_JSON_BYTES,
+            "a JSON file",
+        )
+        .map_err(|m| Problem::at(format!("episodes/{folder}/{name}"), "", m))
     }
 
     /// The file an image path of `ep` names, resolved inside the run folder as `import` does.
