@@ -239,6 +239,8 @@ pub enum BenchCmd {
         #[arg(long)]
         ignore_targets: bool,
     },
+    /// `compare-runs` over two generated runs (time, peak RSS) and the demo with each planner.
+    Compare(crate::commands::bench_compare::BenchCompareArgs),
     /// The noise ablation on generated labels.
     Ablate {
         /// Repetitions per level.

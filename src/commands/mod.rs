@@ -9,6 +9,7 @@ pub mod adjudications;
 pub mod agreement;
 pub mod annotators;
 pub mod bench_ablate;
+pub mod bench_compare;
 pub mod bench_export;
 pub mod bench_import;
 pub mod bench_prune;
@@ -86,6 +87,7 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Prune(args) => prune::run(&args),
         Command::CompareRuns(args) => compare::run(&args),
         Command::DemoLabels(args) => demo_labels::run(&args),
+        Command::Bench(BenchCmd::Compare(args)) => bench_compare::run(&args),
         Command::Ecdf(EcdfCmd::Build { scores, out }) => ecdf::build(&scores, &out),
         Command::Bench(BenchCmd::Prune { lines }) => bench_prune::run(lines),
         other => {
@@ -137,6 +139,7 @@ async fn run_async(command: Command, ctx: Ctx) -> anyhow::Result<()> {
         | Command::Ecdf(_)
         | Command::CompareRuns(_)
         | Command::DemoLabels(_)
+        | Command::Bench(BenchCmd::Compare(_))
         | Command::Bench(BenchCmd::Prune { .. }) => {
             unreachable!("pure commands run in `run`, without a runtime")
         }

@@ -131,6 +131,30 @@ pub fn truth(reader: &RunReader) -> anyhow::Result<Vec<Truth>> {
     Ok(out)
 }
 
+/// The scores (s < 1) of a demo run's truly bad frontiers: the pool two annotators who never
+/// err would give `export` (the argmax frontiers, s = 1, are left out as the method says).
+pub fn truth_scores(reader: &RunReader) -> anyhow::Result<Vec<f64>> {
+    let truth = truth(reader)?;
+    let mut t = truth.iter();
+    let mut scores = Vec::new();
+    for folder in reader.episodes() {
+        let ep = reader.episode(folder).map_err(|p| reader.refuse(p))?;
+        let mut steps: Vec<&crate::run_format::Step> = ep.steps.iter().collect();
+        steps.sort_by_key(|s| s.step);
+        for st in steps {
+            for f in &st.frontiers {
+                let tr = t
+                    .next()
+                    .ok_or_else(|| anyhow::anyhow!("the ground truth and the run disagree"))?;
+                if tr.bad && f.score < 1.0 {
+                    scores.push(f.score);
+                }
+            }
+        }
+    }
+    Ok(scores)
+}
+
 /// The stream of annotator `a`'s inversions.
 fn stream(seed: u64, a: usize) -> ChaCha8Rng {
     let mut h = Sha256::new();

@@ -235,11 +235,7 @@ impl RunReader {
                 match result {
                     Ok(sha) => sha,
                     Err(m) => {
-                        problems.push(Problem::at(
-                            ep.file.clone(),
-                            r.json_path.clone(),
-                            format!("{:?}: {m}", r.rel),
-                        ));
+                        problems.push(Problem::at(ep.file.clone(), r.json_path.clone(), m));
                         None
                     }
                 }
@@ -285,8 +281,7 @@ impl RunReader {
     }
 
     /// A snapshot or map file: inside the run folder, within the size limits, a PNG or JPEG
-    /// header; with `hash`, the SHA-256 of its bytes. Errors complete a sentence whose subject
-    /// is the path.
+    /// header; with `hash`, the SHA-256 of its bytes. Errors are worded as `import` words them.
     fn check_image(
         &self,
         ep: &Episode,
@@ -294,23 +289,30 @@ impl RunReader {
         hash: bool,
     ) -> Result<Option<String>, String> {
         let dir = self.root.join("episodes").join(&ep.episode_id);
-        let file = resolve_path(&self.root, &dir, &r.rel)?;
-        let size = std::fs::metadata(&file)
-            .map_err(|e| format!("cannot be read: {e}"))?
-            .len();
-        if size > MAX_IMAGE_BYTES {
-            return Err(format!(
-                "is {}; an image file has at most {}",
-                mib(size),
-                mib(MAX_IMAGE_BYTES)
-            ));
-        }
-        let head = images::file_header(&file)?;
-        images::within(&head, MAX_IMAGE_SIDE, "an image")?;
-        if !hash {
-            return Ok(None);
-        }
-        let bytes = read_bounded(&file, MAX_IMAGE_BYTES, "an image file")?;
-        Ok(Some(super::sha256_hex(&bytes)))
+        let file =
+            resolve_path(&self.root, &dir, &r.rel).map_err(|m| format!("{:?} {m}", r.rel))?;
+        check_file(&file, hash).map_err(|m| format!("{:?}: {m}", r.rel))
     }
+}
+
+/// A resolved snapshot or map file checked (see [`RunReader::check_image`]); errors complete a
+/// sentence whose subject is the file.
+fn check_file(file: &Path, hash: bool) -> Result<Option<String>, String> {
+    let size = std::fs::metadata(file)
+        .map_err(|e| format!("cannot be read: {e}"))?
+        .len();
+    if size > MAX_IMAGE_BYTES {
+        return Err(format!(
+            "is {}; an image file has at most {}",
+            mib(size),
+            mib(MAX_IMAGE_BYTES)
+        ));
+    }
+    let head = images::file_header(file)?;
+    images::within(&head, MAX_IMAGE_SIDE, "an image")?;
+    if !hash {
+        return Ok(None);
+    }
+    let bytes = read_bounded(file, MAX_IMAGE_BYTES, "an image file")?;
+    Ok(Some(super::sha256_hex(&bytes)))
 }

@@ -4,6 +4,7 @@ mod agreement;
 mod browser;
 mod browser_offline;
 mod browser_page;
+mod closed_loop;
 mod concurrency;
 mod demo;
 mod eval;
