@@ -986,7 +986,9 @@ mod tests {
         let all = &c.runs[0].rows[0];
         assert_eq!(all.get(Figure::SwitchRate), Estimate::default());
         assert_eq!(all.get(Figure::AnsweredRate).value, None);
-        assert_eq!(all.get(Figure::Curvature).value, Some(0.0));
+        // One move: no turning angle; three cells in a line: 0°.
+        assert_eq!(all.get(Figure::Curvature).value, None);
+        assert_eq!(c.runs[1].rows[0].get(Figure::Curvature).value, Some(0.0));
         let p = &c.paired[0];
         assert_eq!(p.episodes, 1);
         assert_eq!(p.figures[0].1.mean, Some(1.0)); // one more step
