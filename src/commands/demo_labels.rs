@@ -23,9 +23,10 @@ fn noise(s: &str) -> Result<f64, String> {
 pub struct DemoLabelsArgs {
     /// A run folder written by `ptp-calib demo` (any planner).
     pub run: PathBuf,
-    /// Share of each annotator's labels inverted, in [0, 1] (round(X · n) of their n labels).
-    #[arg(long, value_parser = noise)]
-    pub noise: f64,
+    /// Share of each annotator's labels inverted, in [0, 1] (round(X · n) of their n labels):
+    /// one level for all, or comma-separated, one per annotator.
+    #[arg(long, value_parser = noise, value_delimiter = ',', required = true)]
+    pub noise: Vec<f64>,
     /// Seed of the inversions: the same run, noise and seed write the same file.
     #[arg(long, default_value_t = 1)]
     pub seed: u64,
@@ -53,18 +54,27 @@ pub fn run(args: &DemoLabelsArgs) -> anyhow::Result<()> {
     }
     let reader = RunReader::open(&args.run)?;
     let truth = truth(&reader)?;
-    let csv = labels_csv(&truth, &args.annotators, args.noise, args.seed)?;
+    let csv = labels_csv(&truth, &args.annotators, &args.noise, args.seed)?;
     crate::atomic::write_file(&args.out, &csv)?;
     let bad = truth.iter().filter(|t| t.bad).count();
-    let inverted = crate::calib::eval::n_inverted(args.noise, truth.len());
+    let who: Vec<String> = args
+        .annotators
+        .iter()
+        .enumerate()
+        .map(|(a, name)| {
+            let x = args.noise[a.min(args.noise.len() - 1)];
+            format!(
+                "{name} inverts {} (noise {x})",
+                crate::calib::eval::n_inverted(x, truth.len())
+            )
+        })
+        .collect();
     eprintln!(
-        "wrote {}: {} frontiers ({bad} truly bad), {} annotators ({}) each inverting {inverted} of their {} labels (noise {}, seed {}); import it with: ptp-calib labels import {} (after ptp-calib annotators add NAME --role annotator for each)",
+        "wrote {}: {} frontiers ({bad} truly bad) labelled by each of {} annotators; {} (seed {}); import it with: ptp-calib labels import {} (after ptp-calib annotators add NAME --role annotator for each)",
         args.out.display(),
         truth.len(),
         args.annotators.len(),
-        args.annotators.join(", "),
-        truth.len(),
-        args.noise,
+        who.join(", "),
         args.seed,
         args.out.display()
     );

@@ -6,9 +6,10 @@
 //! - **Truly bad**: the room beyond the frontier is not the question's room, and the frontier
 //!   is not the only way on (its step has another frontier: a step's only frontier is where
 //!   the agent must go, whatever lies beyond it).
-//! - **Noise**: annotator a (in the order given) inverts exactly `round(X · n)` of their n
+//! - **Noise**: annotator a (in the order given) inverts exactly `round(X_a · n)` of their n
 //!   labels (half away from zero), drawn uniformly without replacement from their own ChaCha8
 //!   stream seeded with `SHA-256("ptp-demo-labels" ‖ seed ‖ a)`, independently of the others.
+//!   X_a is one level for every annotator, or one level per annotator.
 //!
 //! The labels CSV has one row per annotator per frontier, episodes by id, steps in step order,
 //! frontiers in their order, annotators in the order given: the same run, noise and seed write
@@ -188,19 +189,28 @@ pub fn inverted(n: usize, noise: f64, seed: u64, a: usize) -> Vec<bool> {
     flips
 }
 
-/// The labels CSV of `annotators` for `truth` at noise `noise` (in [0, 1]).
+/// The labels CSV of `annotators` for `truth`; `noise` holds one level in [0, 1] for every
+/// annotator, or one per annotator.
 pub fn labels_csv(
     truth: &[Truth],
     annotators: &[String],
-    noise: f64,
+    noise: &[f64],
     seed: u64,
 ) -> anyhow::Result<Vec<u8>> {
     anyhow::ensure!(
-        noise.is_finite() && (0.0..=1.0).contains(&noise),
-        "--noise must be in [0, 1], got {noise}"
+        noise.len() == 1 || noise.len() == annotators.len(),
+        "--noise gives {} levels for {} annotators; give one for all, or one each",
+        noise.len(),
+        annotators.len()
     );
+    for x in noise {
+        anyhow::ensure!(
+            x.is_finite() && (0.0..=1.0).contains(x),
+            "--noise must be in [0, 1], got {x}"
+        );
+    }
     let flips: Vec<Vec<bool>> = (0..annotators.len())
-        .map(|a| inverted(truth.len(), noise, seed, a))
+        .map(|a| inverted(truth.len(), noise[a.min(noise.len() - 1)], seed, a))
         .collect();
     let mut w = csv::Writer::from_writer(Vec::new());
     w.write_record(crate::store::labels_csv::HEADER)?;

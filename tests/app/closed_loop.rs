@@ -348,6 +348,30 @@ async fn demo_labels_are_the_ground_truth_with_seeded_inversions() {
         std::fs::read(tmp.path().join("noisy.csv")).unwrap()
     );
     assert_ne!(labels("0.1", "2", &tmp.path().join("other.csv")), noisy);
+    // One level per annotator: ana never errs, ben inverts a fifth.
+    let each = labels("0,0.2", "1", &tmp.path().join("each.csv"));
+    let wrong_of = |who: &str| {
+        each.iter()
+            .filter(|(e, s, f, a, l)| {
+                a == who && truth[&(e.clone(), *s, f.clone())] != (l == "bad")
+            })
+            .count()
+    };
+    assert_eq!(wrong_of("ana"), 0);
+    assert_eq!(wrong_of("ben"), (0.2 * truth.len() as f64).round() as usize);
+    let (code, _, err) = run_bin(
+        &[
+            "demo-labels",
+            run.to_str().unwrap(),
+            "--noise",
+            "0.1,0.2,0.3",
+            "--out",
+            "x.csv",
+        ],
+        None,
+    );
+    assert_ne!(code, 0);
+    assert!(err.contains("3 levels for 2 annotators"), "{err}");
     // A bad noise is refused by name.
     let (code, _, err) = run_bin(
         &[
