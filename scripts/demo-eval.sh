@@ -1,20 +1,20 @@
 #!/usr/bin/env bash
 # The README's worked evaluation example on the demo dataset: a 40-episode demo run, two
-# simulated annotators (scripts/simulate_annotators.py), then agreement, export, replay,
+# simulated annotators (`ptp-calib demo-labels`: ana inverts 8 % of her labels of the demo's
+# ground truth, ben 12 %), then agreement, export, replay,
 # sweep-alpha and ablate-noise. Everything goes under OUT (default ./demo-eval). The replay prints
 # its metrics, planners and validity tables (SPEC sections 9 and 12); the sweep its metrics and
 # its validity and stability against α; each OUT/<command>/report.md has them all.
 set -euo pipefail
 out=${1:-demo-eval}
 bin=${PTP_BIN:-target/release/ptp-calib}
-here=$(cd "$(dirname "${BASH_SOURCE[0]}")" && pwd)
 rm -rf "$out"
 mkdir -p "$out"
 data="$out/data"
 "$bin" demo --out "$out/run" --episodes 40 --seed 7
 "$bin" --data "$data" import "$out/run"
 for a in ana ben; do "$bin" --data "$data" annotators add "$a" --role annotator > /dev/null; done
-python3 "$here/simulate_annotators.py" "$out/run" --seed 1 > "$out/labels.csv"
+"$bin" demo-labels "$out/run" --noise 0.08,0.12 --seed 1 --out "$out/labels.csv"
 "$bin" --data "$data" labels import "$out/labels.csv"
 "$bin" --data "$data" agreement
 "$bin" --data "$data" export --policy both --out "$out/export"

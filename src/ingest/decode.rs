@@ -64,18 +64,11 @@ pub(super) fn read_bounded(path: &Path, max: u64, what: &str) -> Result<Vec<u8>,
     Ok(bytes)
 }
 
-/// Runs job `i`; errors complete a sentence whose subject is the image's path.
-pub(super) fn process_image(
-    i: usize,
-    job: &ImgJob,
-    known: &HashSet<String>,
-    staging: &Path,
-    syncer: &Syncer,
-    budget: &Budget,
-) -> Result<ImgDone, String> {
-    // Sizes first, from the file's length and the image's header: nothing large is read or
-    // decoded for an image over the limits.
-    let size = std::fs::metadata(&job.path)
+/// An image file's size and header, checked against the limits before anything large is read
+/// or decoded (a grid's side against the grid limit, a picture's against the image limit);
+/// errors complete a sentence whose subject is the image's path.
+pub(super) fn checked_head(path: &Path, grid: bool) -> Result<(u64, ImageInfo), String> {
+    let size = std::fs::metadata(path)
         .map_err(|e| format!("cannot be read: {e}"))?
         .len();
     if size > MAX_IMAGE_BYTES {
@@ -85,12 +78,25 @@ pub(super) fn process_image(
             mib(MAX_IMAGE_BYTES)
         ));
     }
-    let head = images::file_header(&job.path)?;
-    if job.grid {
+    let head = images::file_header(path)?;
+    if grid {
         images::within(&head, MAX_GRID_SIDE as u32, "an occupancy grid")?;
     } else {
         images::within(&head, MAX_IMAGE_SIDE, "an image")?;
     }
+    Ok((size, head))
+}
+
+/// Runs job `i`; errors complete a sentence whose subject is the image's path.
+pub(super) fn process_image(
+    i: usize,
+    job: &ImgJob,
+    known: &HashSet<String>,
+    staging: &Path,
+    syncer: &Syncer,
+    budget: &Budget,
+) -> Result<ImgDone, String> {
+    let (size, head) = checked_head(&job.path, job.grid)?;
     let _lease = budget.take(estimate(size, &head, job.grid));
     let bytes = read_bounded(&job.path, MAX_IMAGE_BYTES, "an image file")?;
     let sha = super::sha256_hex(&bytes);

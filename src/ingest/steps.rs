@@ -6,7 +6,7 @@ use super::decode::ImgDone;
 use super::files::{Syncer, write_file};
 use crate::calib::grid::Grid;
 use crate::images::{self, ImageInfo, render};
-use crate::run_format::{Episode, Occupancy, Problem, Signal};
+use crate::run_format::{Episode, Frontier, Occupancy, Problem, Signal};
 use crate::store::import::{DistanceSource, EpisodeRecord, FrontierRecord, StepRecord};
 use std::path::{Path, PathBuf};
 
@@ -52,7 +52,34 @@ pub(super) struct StepRefs {
     pub(super) frontiers: Vec<Option<usize>>,
 }
 
-pub(super) fn outside(cell: (usize, usize), (rows, cols): (usize, usize)) -> Option<String> {
+/// Problems of the cells of a step (at JSON path `path` of `file`) that lie outside its grid of
+/// `size` (rows, cols): the agent, the trajectory, the frontiers.
+pub(super) fn check_cells(
+    (agent, trajectory, frontiers): (Option<(usize, usize)>, &[(usize, usize)], &[Frontier]),
+    size: (usize, usize),
+    file: &str,
+    path: &str,
+    problems: &mut Vec<Problem>,
+) {
+    let mut check = |cell: (usize, usize), at: String| {
+        if let Some(m) = outside(cell, size) {
+            problems.push(Problem::at(file, at, m));
+        }
+    };
+    if let Some(a) = agent {
+        check(a, format!("{path}.agent"));
+    }
+    for (k, c) in trajectory.iter().enumerate() {
+        check(*c, format!("{path}.trajectory[{k}]"));
+    }
+    for (j, f) in frontiers.iter().enumerate() {
+        if let Some(c) = f.cell {
+            check(c, format!("{path}.frontiers[{j}].cell"));
+        }
+    }
+}
+
+fn outside(cell: (usize, usize), (rows, cols): (usize, usize)) -> Option<String> {
     (cell.0 >= rows || cell.1 >= cols).then(|| {
         format!(
             "[{}, {}] is outside the occupancy grid ({rows} rows × {cols} cols)",
@@ -107,22 +134,8 @@ pub(super) fn check_episode(
             }
         };
         if let Some(size) = size {
-            let mut check = |cell: (usize, usize), at: String| {
-                if let Some(m) = outside(cell, size) {
-                    problems.push(Problem::at(ep.file.clone(), at, m));
-                }
-            };
-            if let Some(a) = st.agent {
-                check(a, format!("{path}.agent"));
-            }
-            for (k, c) in st.trajectory.iter().enumerate() {
-                check(*c, format!("{path}.trajectory[{k}]"));
-            }
-            for (j, f) in st.frontiers.iter().enumerate() {
-                if let Some(c) = f.cell {
-                    check(c, format!("{path}.frontiers[{j}].cell"));
-                }
-            }
+            let cells = (st.agent, st.trajectory.as_slice(), st.frontiers.as_slice());
+            check_cells(cells, size, &ep.file, &path, &mut problems);
         }
         let frontiers = st
             .frontiers

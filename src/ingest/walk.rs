@@ -9,15 +9,13 @@
 //! decoded (nothing here looks at them; `import` decodes every one).
 
 use super::budget::{self, Budget};
-use super::decode::read_bounded;
+use super::decode::{checked_head, read_bounded};
 use super::files::resolve_path;
 use super::folder;
-use super::steps::outside;
+use super::steps::check_cells;
 use crate::calib::grid::Grid;
 use crate::images;
-use crate::run_format::limits::{
-    MAX_EPISODE_JSON_BYTES, MAX_GRID_SIDE, MAX_IMAGE_BYTES, MAX_IMAGE_SIDE, mib,
-};
+use crate::run_format::limits::{MAX_EPISODE_JSON_BYTES, MAX_IMAGE_BYTES};
 use crate::run_format::{Episode, ImageRef, Occupancy, Problem, RunMeta, Step};
 use anyhow::Context;
 use std::borrow::Cow;
@@ -203,23 +201,8 @@ impl RunReader {
                 },
             };
             if let Some(g) = &grid {
-                let size = (g.rows(), g.cols());
-                let mut check = |cell: (usize, usize), at: String| {
-                    if let Some(m) = outside(cell, size) {
-                        problems.push(Problem::at(ep.file.clone(), at, m));
-                    }
-                };
-                if let Some(a) = st.agent {
-                    check(a, format!("{path}.agent"));
-                }
-                for (k, c) in st.trajectory.iter().enumerate() {
-                    check(*c, format!("{path}.trajectory[{k}]"));
-                }
-                for (j, fr) in st.frontiers.iter().enumerate() {
-                    if let Some(c) = fr.cell {
-                        check(c, format!("{path}.frontiers[{j}].cell"));
-                    }
-                }
+                let cells = (st.agent, st.trajectory.as_slice(), st.frontiers.as_slice());
+                check_cells(cells, (g.rows(), g.cols()), &ep.file, &path, &mut problems);
             }
             let mut check_image = |r: &ImageRef, hash: bool| -> Option<String> {
                 let known = seen.get(r.rel.as_str());
@@ -271,8 +254,7 @@ impl RunReader {
                 format!("{:?}: {m}", r.rel),
             )
         };
-        let head = images::file_header(&file).map_err(problem)?;
-        images::within(&head, MAX_GRID_SIDE as u32, "an occupancy grid").map_err(problem)?;
+        let (_, head) = checked_head(&file, true).map_err(problem)?;
         let _lease = self
             .budget
             .take(head.width as u64 * head.height as u64 * 4 + (1 << 16));
@@ -298,18 +280,7 @@ impl RunReader {
 /// A resolved snapshot or map file checked (see [`RunReader::check_image`]); errors complete a
 /// sentence whose subject is the file.
 fn check_file(file: &Path, hash: bool) -> Result<Option<String>, String> {
-    let size = std::fs::metadata(file)
-        .map_err(|e| format!("cannot be read: {e}"))?
-        .len();
-    if size > MAX_IMAGE_BYTES {
-        return Err(format!(
-            "is {}; an image file has at most {}",
-            mib(size),
-            mib(MAX_IMAGE_BYTES)
-        ));
-    }
-    let head = images::file_header(file)?;
-    images::within(&head, MAX_IMAGE_SIDE, "an image")?;
+    checked_head(file, false)?;
     if !hash {
         return Ok(None);
     }
