@@ -183,21 +183,32 @@ impl Grid {
         if pixels.len() != width * height {
             return Err(GridError::BadBuffer);
         }
-        let mut cells = Vec::with_capacity(pixels.len());
-        for (i, &v) in pixels.iter().enumerate() {
-            cells.push(match v {
-                255 => Cell::Free,
-                0 => Cell::Occupied,
-                127 => Cell::Unknown,
-                _ => {
-                    return Err(GridError::BadPixel {
-                        row: i / width.max(1),
-                        col: i % width.max(1),
-                        value: v,
-                    });
-                }
+        // Checked first, a block at a time without a branch per pixel, then mapped in one pass
+        // (both loops vectorise; grids are read at every step of a run).
+        let odd = |v: u8| ((v != 0) & (v != 127) & (v != 255)) as u8;
+        let bad_block = pixels
+            .chunks(64)
+            .position(|b| b.iter().fold(0u8, |acc, v| acc | odd(*v)) != 0);
+        if let Some(block) = bad_block {
+            let i = block * 64
+                + pixels[block * 64..]
+                    .iter()
+                    .position(|v| odd(*v) != 0)
+                    .expect("the block holds one");
+            return Err(GridError::BadPixel {
+                row: i / width.max(1),
+                col: i % width.max(1),
+                value: pixels[i],
             });
         }
+        let cells = pixels
+            .iter()
+            .map(|v| match v {
+                255 => Cell::Free,
+                0 => Cell::Occupied,
+                _ => Cell::Unknown,
+            })
+            .collect();
         Grid::new(height, width, cells, resolution_m)
     }
 

@@ -47,6 +47,10 @@ pub struct BenchCompareArgs {
     /// Report the targets without failing when one is missed (smoke runs, debug builds).
     #[arg(long)]
     pub ignore_targets: bool,
+    /// Write the two generated runs into this folder (must not exist) and keep them, for
+    /// profiling `compare-runs` on them; nothing is timed.
+    #[arg(long)]
+    pub keep: Option<std::path::PathBuf>,
 }
 
 /// One generated walk: per step the agent's cell and the grid's PNG.
@@ -244,6 +248,20 @@ fn generate(dir: &Path, episodes: u32, steps: usize, turny: bool, seed: u64) -> 
     Ok(())
 }
 
+/// User + system CPU seconds of every child this process has waited for
+/// (`getrusage(RUSAGE_CHILDREN)`).
+fn children_cpu_s() -> Option<f64> {
+    let mut usage = std::mem::MaybeUninit::<libc::rusage>::zeroed();
+    // SAFETY: getrusage writes a `struct rusage` into the pointer it is given and nothing else.
+    if unsafe { libc::getrusage(libc::RUSAGE_CHILDREN, usage.as_mut_ptr()) } != 0 {
+        return None;
+    }
+    // SAFETY: getrusage returned 0, so it filled the struct.
+    let u = unsafe { usage.assume_init() };
+    let secs = |t: libc::timeval| t.tv_sec as f64 + t.tv_usec as f64 / 1e6;
+    Some(secs(u.ru_utime) + secs(u.ru_stime))
+}
+
 /// Runs this binary with `args`, timed; fails on a non-zero exit.
 fn child(args: &[&std::ffi::OsStr]) -> anyhow::Result<f64> {
     let exe = std::env::current_exe().context("cannot find this binary")?;
@@ -272,9 +290,16 @@ fn truth_ecdf(run: &Path) -> anyhow::Result<Ecdf> {
 /// Runs the bench in a scratch folder (removed afterwards) and prints its figures, the last
 /// line as JSON on stdout.
 pub fn run(args: &BenchCompareArgs) -> anyhow::Result<()> {
+    let steps = args.steps as usize;
+    if let Some(keep) = &args.keep {
+        anyhow::ensure!(!keep.exists(), "{}: already exists", keep.display());
+        generate(&keep.join("vlm"), args.episodes, steps, true, 1)?;
+        generate(&keep.join("ptp"), args.episodes, steps, false, 2)?;
+        eprintln!("wrote {}/vlm and {}/ptp", keep.display(), keep.display());
+        return Ok(());
+    }
     let scratch = super::bench_scratch("compare")?;
     let dir = scratch.path();
-    let steps = args.steps as usize;
     let t = Instant::now();
     generate(&dir.join("vlm"), args.episodes, steps, true, 1)?;
     generate(&dir.join("ptp"), args.episodes, steps, false, 2)?;
@@ -292,8 +317,10 @@ pub fn run(args: &BenchCompareArgs) -> anyhow::Result<()> {
         dir.join("out").as_os_str(),
     ])?;
     let peak_mib = children_peak_rss_kib().context("getrusage failed")? as f64 / 1024.0;
+    let compare_cpu = children_cpu_s();
     eprintln!(
-        "compare-runs: {compare_s:.3} s wall (process start included), peak RSS {peak_mib:.1} MiB"
+        "compare-runs: {compare_s:.3} s wall (process start included), {} CPU, peak RSS {peak_mib:.1} MiB",
+        compare_cpu.map_or("?".into(), |c| format!("{c:.2} s"))
     );
 
     // The demo's closed loop, one child per planner.
@@ -355,6 +382,7 @@ pub fn run(args: &BenchCompareArgs) -> anyhow::Result<()> {
             "frontiers": FRONTIERS,
             "grid_side": SIDE,
             "compare_s": compare_s,
+            "compare_cpu_s": compare_cpu,
             "compare_peak_rss_mib": peak_mib,
             "demo_episodes": args.demo_episodes,
             "demo_vlm_s": vlm_s,

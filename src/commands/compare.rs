@@ -9,7 +9,7 @@ use crate::calib::closed_loop::{
 use crate::calib::grid::Cell;
 use crate::eval_report::compare::{RunInfo, compare_output};
 use crate::ingest::walk::{RunReader, Visit};
-use crate::run_format::Problem;
+use crate::run_format::{Key, Problem};
 use clap::Args;
 use indicatif::ProgressBar;
 use rayon::prelude::*;
@@ -84,7 +84,12 @@ fn observe(v: Visit<'_>) -> StepObs {
     let st = v.step;
     let seen = v.grid.map(|g| Seen {
         resolution_m: g.resolution_m(),
-        known_cells: g.cells().iter().filter(|c| **c != Cell::Unknown).count() as u64,
+        // Counted in blocks of 255 into bytes: one vectorised pass.
+        known_cells: g
+            .cells()
+            .chunks(255)
+            .map(|b| b.iter().map(|c| (*c != Cell::Unknown) as u8).sum::<u8>() as u64)
+            .sum(),
     });
     let choice = match &st.chosen {
         None => Choice::NotLogged,
@@ -100,10 +105,16 @@ fn observe(v: Visit<'_>) -> StepObs {
         agent: st.agent.map(|(r, c)| [r as i64, c as i64]),
         seen,
         choice,
+        // Keys only need to compare equal: an integer and a string never do.
         keys: st
             .frontiers
             .iter()
-            .map(|f| f.key.as_ref().map(|k| k.canonical_json()))
+            .map(|f| {
+                f.key.as_ref().map(|k| match k {
+                    Key::Int(i) => format!("i{i}"),
+                    Key::Text(t) => format!("s{t}"),
+                })
+            })
             .collect(),
         images: v.images,
     }

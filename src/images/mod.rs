@@ -218,7 +218,16 @@ pub fn grid_size(bytes: &[u8]) -> Result<(usize, usize), String> {
     if format != image::ImageFormat::Png {
         return Err(format!("must be a PNG image, got {format:?}"));
     }
-    let info = header(bytes)?;
+    // A PNG's first chunk is its IHDR: width and height are read from it directly (a grid is
+    // read at every step of a run); anything else gets the decoder's own word.
+    let info = match bytes.get(8..24) {
+        Some(h) if &h[4..8] == b"IHDR" => ImageInfo {
+            mime: "image/png",
+            width: u32::from_be_bytes([h[8], h[9], h[10], h[11]]),
+            height: u32::from_be_bytes([h[12], h[13], h[14], h[15]]),
+        },
+        _ => header(bytes)?,
+    };
     within(&info, MAX_GRID_SIDE as u32, "an occupancy grid")?;
     Ok((info.height as usize, info.width as usize))
 }

@@ -19,9 +19,12 @@ use crate::run_format::limits::{MAX_EPISODE_JSON_BYTES, MAX_IMAGE_BYTES};
 use crate::run_format::{Episode, ImageRef, Occupancy, Problem, RunMeta, Step};
 use anyhow::Context;
 use std::borrow::Cow;
-use std::collections::HashMap;
+use std::collections::{HashMap, HashSet};
 use std::fmt;
 use std::path::{Path, PathBuf};
+
+/// Occupancy files larger than this have their header checked before they are read.
+const HEADER_FIRST_BYTES: u64 = 1 << 20;
 
 /// How many problems a refusal lists before summarising the rest.
 const MAX_LISTED: usize = 50;
@@ -159,14 +162,64 @@ impl RunReader {
 
     /// The file an image path of `ep` names, resolved inside the run folder as `import` does.
     pub fn resolve(&self, ep: &Episode, r: &ImageRef) -> Result<PathBuf, Problem> {
+        self.locate(ep, &r.rel, &mut HashSet::new())
+            .map(|(p, _)| p)
+            .map_err(|m| Problem::at(ep.file.clone(), r.json_path.clone(), m))
+    }
+
+    /// [`Self::resolve`] with the file's size when it was read on the way; errors name the path
+    /// as `import` does. A path of plain folders and a plain file in a plain episode folder is
+    /// walked with one `lstat` per component (a step's grid is located at every step); anything
+    /// else (a link, a missing file, `.` components) is resolved by `import`'s own rule.
+    /// `dirs` remembers the folders already found plain.
+    fn locate(
+        &self,
+        ep: &Episode,
+        rel: &str,
+        dirs: &mut HashSet<PathBuf>,
+    ) -> Result<(PathBuf, Option<u64>), String> {
         let dir = self.root.join("episodes").join(&ep.episode_id);
-        resolve_path(&self.root, &dir, &r.rel).map_err(|m| {
-            Problem::at(
-                ep.file.clone(),
-                r.json_path.clone(),
-                format!("{:?} {m}", r.rel),
-            )
-        })
+        if let Some((p, size)) = self.plain_file(&dir, rel, dirs) {
+            return Ok((p, Some(size)));
+        }
+        resolve_path(&self.root, &dir, rel)
+            .map(|p| (p, None))
+            .map_err(|m| format!("{rel:?} {m}"))
+    }
+
+    fn plain_file(
+        &self,
+        dir: &Path,
+        rel: &str,
+        dirs: &mut HashSet<PathBuf>,
+    ) -> Option<(PathBuf, u64)> {
+        let mut plain_dir = |p: &Path| {
+            dirs.contains(p)
+                || (std::fs::symlink_metadata(p).is_ok_and(|m| m.is_dir())
+                    && dirs.insert(p.to_path_buf()))
+        };
+        let names: Vec<&str> = rel.split('/').collect();
+        if names
+            .iter()
+            .any(|n| n.is_empty() || *n == "." || *n == "..")
+        {
+            return None;
+        }
+        if !plain_dir(&self.root.join("episodes")) || !plain_dir(dir) {
+            return None;
+        }
+        let mut p = dir.to_path_buf();
+        for (i, n) in names.iter().enumerate() {
+            p.push(n);
+            if i + 1 == names.len() {
+                let m = std::fs::symlink_metadata(&p).ok()?;
+                return m.is_file().then(|| (p, m.len()));
+            }
+            if !plain_dir(&p) {
+                return None;
+            }
+        }
+        None
     }
 
     /// Visits the steps of `ep` in step order, one grid in memory at a time, checking each
@@ -183,6 +236,7 @@ impl RunReader {
         order.sort_by_key(|&i| ep.steps[i].step);
         // A snapshot file reused by later steps is checked (and hashed) once.
         let mut seen: HashMap<String, Result<Option<String>, String>> = HashMap::new();
+        let mut dirs = HashSet::new();
         for si in order {
             let st = &ep.steps[si];
             let path = format!("steps[{si}]");
@@ -192,7 +246,7 @@ impl RunReader {
                 Some(Occupancy::Image {
                     image,
                     resolution_m,
-                }) => match self.read_grid(ep, image, *resolution_m) {
+                }) => match self.read_grid(ep, image, *resolution_m, &mut dirs) {
                     Ok(g) => Some(Cow::Owned(g)),
                     Err(p) => {
                         problems.push(p);
@@ -210,7 +264,7 @@ impl RunReader {
                     Some(Ok(Some(sha))) => Ok(Some(sha.clone())),
                     Some(Ok(None)) if !hash => Ok(None),
                     Some(Err(m)) => Err(m.clone()),
-                    _ => self.check_image(ep, r, hash),
+                    _ => self.check_image(ep, r, hash, &mut dirs),
                 };
                 if known.is_none() || matches!(known, Some(Ok(None)) if hash) {
                     seen.insert(r.rel.clone(), result.clone());
@@ -244,9 +298,19 @@ impl RunReader {
         }
     }
 
-    /// An occupancy PNG: resolved, read within the limits, decoded and checked as a grid.
-    fn read_grid(&self, ep: &Episode, r: &ImageRef, resolution_m: f64) -> Result<Grid, Problem> {
-        let file = self.resolve(ep, r)?;
+    /// An occupancy PNG: resolved, read within the limits, decoded and checked as a grid. A
+    /// large file's header is checked before it is read; a small one is read once and its
+    /// header checked from the bytes (a grid is read at every step: two opens fewer).
+    fn read_grid(
+        &self,
+        ep: &Episode,
+        r: &ImageRef,
+        resolution_m: f64,
+        dirs: &mut HashSet<PathBuf>,
+    ) -> Result<Grid, Problem> {
+        let (file, size) = self
+            .locate(ep, &r.rel, dirs)
+            .map_err(|m| Problem::at(ep.file.clone(), r.json_path.clone(), m))?;
         let problem = |m: String| {
             Problem::at(
                 ep.file.clone(),
@@ -254,11 +318,14 @@ impl RunReader {
                 format!("{:?}: {m}", r.rel),
             )
         };
-        let (_, head) = checked_head(&file, true).map_err(problem)?;
-        let _lease = self
-            .budget
-            .take(head.width as u64 * head.height as u64 * 4 + (1 << 16));
+        if size.is_none_or(|n| n > HEADER_FIRST_BYTES) {
+            checked_head(&file, true).map_err(problem)?;
+        }
         let bytes = read_bounded(&file, MAX_IMAGE_BYTES, "an image file").map_err(problem)?;
+        // The decoded pixels and the grid's cells; `grid_from_png` refuses an oversized grid
+        // from its header before decoding.
+        let cells = images::grid_size(&bytes).map_or(0, |(r, c)| r as u64 * c as u64);
+        let _lease = self.budget.take(bytes.len() as u64 + cells * 2);
         images::grid_from_png(&bytes, resolution_m).map_err(problem)
     }
 
@@ -269,10 +336,9 @@ impl RunReader {
         ep: &Episode,
         r: &ImageRef,
         hash: bool,
+        dirs: &mut HashSet<PathBuf>,
     ) -> Result<Option<String>, String> {
-        let dir = self.root.join("episodes").join(&ep.episode_id);
-        let file =
-            resolve_path(&self.root, &dir, &r.rel).map_err(|m| format!("{:?} {m}", r.rel))?;
+        let (file, _) = self.locate(ep, &r.rel, dirs)?;
         check_file(&file, hash).map_err(|m| format!("{:?}: {m}", r.rel))
     }
 }
