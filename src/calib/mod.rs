@@ -14,6 +14,7 @@
 #![deny(missing_docs)]
 
 pub mod agreement;
+pub mod closed_loop;
 pub mod distribution;
 pub mod drift;
 pub mod ecdf;

@@ -9,8 +9,10 @@ use annotators::AnnotatorsCmd;
 use bench::BenchCmd;
 use clap::{Parser, Subcommand};
 use demo::DemoArgs;
+use demo_labels::DemoLabelsArgs;
 use ecdf::EcdfCmd;
 use eval::ablate::AblateArgs;
+use eval::compare::CompareArgs;
 use eval::replay::ReplayArgs;
 use eval::sweep::SweepArgs;
 use export::ExportArgs;
@@ -28,6 +30,7 @@ pub mod agreement;
 pub mod annotators;
 pub mod bench;
 pub mod demo;
+pub mod demo_labels;
 pub mod ecdf;
 pub mod eval;
 pub mod export;
@@ -60,6 +63,8 @@ pub enum Command {
     Status(StatusArgs),
     /// Write a realistic demo run folder (OpenEQA questions, generated houses).
     Demo(DemoArgs),
+    /// Labels CSV for a demo run from its ground truth, by simulated annotators.
+    DemoLabels(DemoLabelsArgs),
     /// Start the annotation web app and JSON API.
     Serve(ServeArgs),
     /// Manage annotator, adjudicator and admin accounts.
@@ -86,6 +91,8 @@ pub enum Command {
     SweepAlpha(SweepArgs),
     /// Label-noise ablation: invert a share of labels and measure what changes.
     AblateNoise(AblateArgs),
+    /// Closed loop: path, curvature, coverage and stability of run folders, one per planner.
+    CompareRuns(CompareArgs),
     /// Consistent copy of the database and image store, safe while the server runs.
     Backup(BackupArgs),
     /// Restore a backup into an empty data folder.
@@ -128,6 +135,9 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
     };
     match cli.command {
         Command::Prune(args) => prune::run(&args),
+        Command::CompareRuns(args) => eval::compare::run(&args),
+        Command::DemoLabels(args) => demo_labels::run(&args),
+        Command::Bench(BenchCmd::Compare(args)) => bench::compare::run(&args),
         Command::Ecdf(EcdfCmd::Build { scores, out }) => ecdf::build(&scores, &out),
         Command::Bench(BenchCmd::Prune { lines }) => bench::prune::run(lines),
         other => {
@@ -191,7 +201,12 @@ async fn run_async(command: Command, ctx: Ctx) -> anyhow::Result<()> {
             seconds,
             ignore_targets,
         }) => bench::precision::run(steps, seconds, !ignore_targets).await,
-        Command::Prune(_) | Command::Ecdf(_) | Command::Bench(BenchCmd::Prune { .. }) => {
+        Command::Prune(_)
+        | Command::Ecdf(_)
+        | Command::CompareRuns(_)
+        | Command::DemoLabels(_)
+        | Command::Bench(BenchCmd::Compare(_))
+        | Command::Bench(BenchCmd::Prune { .. }) => {
             unreachable!("pure commands run in `run`, without a runtime")
         }
     }

@@ -28,6 +28,7 @@ mod decode;
 mod files;
 mod folder;
 mod steps;
+pub mod walk;
 
 /// The exclusive file lock imports take turns on (`serve` holds one too).
 pub(crate) use files::try_lock;

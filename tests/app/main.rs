@@ -11,6 +11,7 @@ mod browser_review;
 mod browser_screen;
 mod browser_session;
 mod claims;
+mod closed_loop;
 mod concurrency;
 mod demo;
 mod docs;

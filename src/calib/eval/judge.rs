@@ -8,7 +8,7 @@ use super::judgement::{
     EcdfMode, ErrorKind, EvalError, PlannerStep, PoolId, Settings, StepJudgement,
 };
 use super::metrics::Summary;
-use super::stability::angle_deg;
+use super::stability::{angle_deg, oscillation, switch};
 use super::trace::CellPos;
 use crate::calib::holm::{Alpha, OnEmpty};
 use crate::calib::prune::{StepOutcome, prune_step_into};
@@ -276,7 +276,7 @@ fn fill_stability(p: &Prepared, records: &mut [StepJudgement], rec_of_pos: &[Opt
             let c2 = ps.choice;
             if let (Some(q), Some(c2)) = (prev, c2) {
                 if let Some(c1) = records[q].planners[k].choice {
-                    ps.switch = next_of(records, q, c1).map(|m| c2 != m);
+                    ps.switch = switch(next_of(records, q, c1), c2);
                 }
             }
             if let (Some(q1), Some(q0), Some(c2)) = (prev, prev2, c2) {
@@ -285,11 +285,13 @@ fn fill_stability(p: &Prepared, records: &mut [StepJudgement], rec_of_pos: &[Opt
                     records[q1].planners[k].choice,
                 );
                 if let (Some(c0), Some(c1)) = (c0, c1) {
-                    let m1 = next_of(records, q0, c0);
-                    let m2 = m1.and_then(|m1| next_of(records, q1, m1));
-                    if let (Some(m1), Some(m2)) = (m1, m2) {
-                        ps.oscillation = Some(c1 != m1 && c2 == m2);
-                    }
+                    ps.oscillation = oscillation(
+                        c0,
+                        c1,
+                        c2,
+                        |c| next_of(records, q0, c),
+                        |m| next_of(records, q1, m),
+                    );
                 }
             }
             if let (Some(d), Some(a), Some(c2)) = (moved, agent, c2) {

@@ -87,3 +87,42 @@ pub fn angle_deg(u: [i64; 2], v: [i64; 2]) -> Option<f64> {
         (cross as f64).atan2(dot as f64).to_degrees()
     })
 }
+
+/// The switch rule for a pair of consecutive steps with non-null choices: `m` is the frontier of
+/// the second step that the first step's choice matches, `c2` the second step's choice. A switch
+/// when `c2 ≠ m`; `None` (the pair does not count) when the first choice has no match.
+///
+/// ```
+/// use ptp_calib::calib::eval::stability::switch;
+/// assert_eq!(switch(Some(2), 2), Some(false));
+/// assert_eq!(switch(Some(2), 0), Some(true));
+/// assert_eq!(switch(None, 0), None);
+/// ```
+pub fn switch(m: Option<usize>, c2: usize) -> Option<bool> {
+    m.map(|m| c2 != m)
+}
+
+/// The A → B → A rule for a triple of consecutive steps with non-null choices `c0`, `c1`, `c2`:
+/// `next0(i)` is the frontier of the second step that frontier `i` of the first matches, `next1`
+/// the same from the second step to the third. With m′ = next0(c0) and m″ = next1(m′) both
+/// defined, an oscillation when `c1 ≠ m′` and `c2 = m″`; otherwise the triple does not count.
+///
+/// ```
+/// use ptp_calib::calib::eval::stability::oscillation;
+/// let same = |i: usize| Some(i); // every frontier matches the one at its own position
+/// assert_eq!(oscillation(0, 1, 0, same, same), Some(true)); // A → B → A
+/// assert_eq!(oscillation(0, 0, 0, same, same), Some(false)); // stayed
+/// assert_eq!(oscillation(0, 1, 2, same, same), Some(false)); // A → B → C
+/// assert_eq!(oscillation(0, 1, 0, |_| None, same), None); // A left the map
+/// ```
+pub fn oscillation(
+    c0: usize,
+    c1: usize,
+    c2: usize,
+    next0: impl Fn(usize) -> Option<usize>,
+    next1: impl Fn(usize) -> Option<usize>,
+) -> Option<bool> {
+    let m1 = next0(c0)?;
+    let m2 = next1(m1)?;
+    Some(c1 != m1 && c2 == m2)
+}

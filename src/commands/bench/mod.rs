@@ -4,6 +4,7 @@
 use clap::Subcommand;
 
 pub mod ablate;
+pub mod compare;
 pub mod export;
 pub mod import;
 pub mod precision;
@@ -79,6 +80,8 @@ pub enum BenchCmd {
         #[arg(long)]
         ignore_targets: bool,
     },
+    /// `compare-runs` over two generated runs (time, peak RSS) and the demo with each planner.
+    Compare(compare::BenchCompareArgs),
     /// The noise ablation on generated labels.
     Ablate {
         /// Repetitions per level.

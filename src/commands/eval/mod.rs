@@ -18,6 +18,7 @@ use std::io::IsTerminal;
 use std::path::{Path, PathBuf};
 
 pub mod ablate;
+pub mod compare;
 pub mod replay;
 pub mod sweep;
 
