@@ -17,9 +17,9 @@ pub const PALETTE: [[u8; 3]; 3] = [FREE, OCCUPIED, UNKNOWN];
 /// A free cell's colour.
 pub const FREE: [u8; 3] = [246, 243, 233];
 /// An occupied cell's colour.
-pub const OCCUPIED: [u8; 3] = [51, 61, 78];
+pub const OCCUPIED: [u8; 3] = [31, 38, 51];
 /// An unknown cell's colour.
-pub const UNKNOWN: [u8; 3] = [184, 190, 201];
+pub const UNKNOWN: [u8; 3] = [123, 132, 148];
 
 /// Rows and columns `[r0, r1) × [c0, c1)` of the explored (not unknown) cells.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]

@@ -634,6 +634,17 @@ mod tests {
             ids.push(t.account_by_token(&token).await.unwrap().unwrap().id);
         }
         let engine = Engine::start(&t.data().db_path()).unwrap();
+        // Saves follow the queue: each step is given to the annotators saving it first.
+        let given = [(1, ids[0]), (1, ids[1]), (1, ids[2]), (2, ids[2])];
+        engine
+            .write(move |c, now| {
+                for (step, annotator) in given {
+                    crate::store::queue::mark_seen(c, step, annotator, now)?;
+                }
+                Ok::<_, StoreError>(())
+            })
+            .await
+            .unwrap();
         let reqs = [
             req(1, ids[0], &["A"]),
             req(1, ids[1], &["Z"]), // unknown frontier: rolled back alone

@@ -232,7 +232,7 @@ async fn serve_gated(
                     .and_then(|r| r.split('/').next())
                     .and_then(|n| n.parse().ok());
                 if req.method() == axum::http::Method::GET {
-                    if step.is_some() && !path.ends_with("/prefetch") {
+                    if step.is_some() {
                         gate.pages.lock().unwrap().push(path);
                     }
                 } else if path.ends_with("/lease") {
@@ -312,9 +312,11 @@ async fn a_change_made_while_a_save_is_retrying_is_saved_too() {
     let first = s["path"].as_str().unwrap().to_string();
     let first_id: i64 = first.trim_start_matches("/steps/").parse().unwrap();
     gate.first.set(first_id).unwrap();
-    // The next step is fetched ahead before the server goes (so moving on needs no server).
-    until("the next step's page fetched ahead", || {
-        gate.pages.lock().unwrap().iter().any(|p| *p != first)
+    // The next step's pictures are fetched ahead before the server goes (its page is served
+    // only once this step is saved).
+    let ahead = format!("{first}/prefetch");
+    until("the next step fetched ahead", || {
+        gate.pages.lock().unwrap().contains(&ahead)
     })
     .await;
 

@@ -85,10 +85,11 @@ async fn signed_in_page(
         .unwrap();
     let script = Shared::default();
     let layer_script = script.clone();
-    let app =
-        web::router(AppState::new(t.store.clone(), WebConfig::per_step(2))).layer(axum::middleware::from_fn(
-            move |req: Request<Body>, next: Next| refusing(layer_script.clone(), req, next),
-        ));
+    let app = web::router(AppState::new(t.store.clone(), WebConfig::per_step(2))).layer(
+        axum::middleware::from_fn(move |req: Request<Body>, next: Next| {
+            refusing(layer_script.clone(), req, next)
+        }),
+    );
     let (base, _server) = crate::helpers::serve_loopback(app).await;
     let c = driver.session(name).await;
     crate::browser::sign_in(&c, &format!("{base}/login?token={token}")).await;
@@ -97,13 +98,15 @@ async fn signed_in_page(
     })
     .await;
     // Watch the page's timers: the delays it waits while it says it is retrying (run at once
-    // when a test sets `ptpFast`, the delay asked still recorded).
+    // when a test sets `ptpFast`, the delay asked still recorded; kept in the tab's
+    // sessionStorage, so a full page load onto the next step keeps them readable).
     c.execute(
         "window.ptpDelays = []; var orig = window.setTimeout; \
          window.setTimeout = function (f, ms) { \
            var s = document.getElementById('status'); \
            var retrying = s && s.textContent.indexOf('retrying') >= 0; \
-           if (retrying) window.ptpDelays.push(ms); \
+           if (retrying) { window.ptpDelays.push(ms); \
+             sessionStorage.setItem('ptpDelays', JSON.stringify(window.ptpDelays)); } \
            return orig.call(window, f, retrying && window.ptpFast ? 0 : ms); };",
         vec![],
     )
@@ -118,7 +121,7 @@ async fn page(c: &Client) -> Value {
         "var s = document.getElementById('status'); var m = document.getElementById('step'); \
          return { path: location.pathname, status: s ? s.textContent : null, \
            ready: m && !m.dataset.ready ? 'guarded' : document.readyState, \
-           delays: window.ptpDelays || null };",
+           delays: window.ptpDelays || JSON.parse(sessionStorage.getItem('ptpDelays') || 'null') };",
         vec![],
     )
     .await

@@ -59,6 +59,14 @@ async fn disputed(steps: u32, frontiers: u32, seed: u64, ana: &[&str], ben: &[&s
             .await
             .unwrap();
         for &step in &ids {
+            // Saves follow the queue: the step is handed to them first (as `next` does).
+            t.store
+                .raw_execute(
+                    "INSERT OR IGNORE INTO step_work (step_id, annotator_id, opened_at_ms) VALUES (?, ?, 0)",
+                    (step, who),
+                )
+                .await
+                .unwrap();
             t.store
                 .save_labels(SaveRequest {
                     step_id: step,
@@ -83,7 +91,11 @@ async fn disputed(steps: u32, frontiers: u32, seed: u64, ana: &[&str], ben: &[&s
 }
 
 async fn start(t: &TestData) -> (String, tokio::task::JoinHandle<std::io::Result<()>>) {
-    serve_loopback(web::router(AppState::new(t.store.clone(), WebConfig::per_step(2)))).await
+    serve_loopback(web::router(AppState::new(
+        t.store.clone(),
+        WebConfig::per_step(2),
+    )))
+    .await
 }
 
 async fn judge(driver: &Driver, t: &TestData, base: &str, name: &str, w: u32, h: u32) -> Client {

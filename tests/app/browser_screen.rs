@@ -83,7 +83,10 @@ async fn start(
     per_step: u32,
     stall: Option<Arc<AtomicBool>>,
 ) -> (String, tokio::task::JoinHandle<std::io::Result<()>>) {
-    let mut app = web::router(AppState::new(t.store.clone(), WebConfig::per_step(per_step)));
+    let mut app = web::router(AppState::new(
+        t.store.clone(),
+        WebConfig::per_step(per_step),
+    ));
     if let Some(flag) = stall {
         // A server that stalls step saves while the flag is up (a slow disk, a lock).
         app = app.layer(axum::middleware::from_fn(
@@ -410,7 +413,10 @@ async fn the_status_on_the_first_screen_reacts_to_a_refusal_and_to_a_stalled_sav
     })
     .await;
     assert!(
-        s["status"].as_str().unwrap().contains("all the annotators"),
+        s["status"]
+            .as_str()
+            .unwrap()
+            .contains("this step is not open to you"),
         "{s}"
     );
     assert!(on_screen(&c).await, "the refusal is on the first screen");

@@ -618,6 +618,9 @@ async fn abuse_over_loopback() {
         }
     }
 
+    // Both are handed step 1 first (saves follow the queue).
+    assert_eq!(next_step(&base, &ben).await, Some(1));
+    assert_eq!(next_step(&base, &ana).await, Some(1));
     // A's token cannot read or write as B: writes land on the token's owner by construction.
     let put = |token: String, step: i64, bad: Vec<&'static str>| {
         let http = http.clone();
@@ -747,7 +750,11 @@ async fn abuse_over_loopback() {
         assert!(t0.elapsed() < Duration::from_secs(5));
     }
 
-    // HTML in the question and in a flag reason renders as text.
+    // HTML in the question and in a flag reason renders as text. Step 3 is handed to ana
+    // first (saves follow the queue: step 2 before it, labelled none bad).
+    assert_eq!(next_step(&base, &ana).await, Some(2));
+    assert!(put(ana.clone(), 2, vec![]).await.is_success());
+    assert_eq!(next_step(&base, &ana).await, Some(3));
     hostile.push("HTML in a flag reason");
     let r = http
         .put(format!("{base}/api/steps/3/labels"))
@@ -791,6 +798,7 @@ async fn abuse_over_loopback() {
     // Issue 13 #2: the adjudicator opens a step ana alone labelled (refused, nothing shown),
     // then tries to label it like her (refused on every labelling route).
     hostile.push("an adjudicator opening a step before it has its annotators");
+    assert_eq!(next_step(&base, &ana).await, Some(4));
     assert!(put(ana.clone(), 4, vec!["A"]).await.is_success());
     let judge_cookie = session_cookie(&base, &judge).await;
     let r = http
@@ -948,6 +956,7 @@ async fn sigterm_shuts_down_cleanly() {
     let (_dir, data) = synthetic_store(4, 3).await;
     let ana = add_account(data.root(), "ana", "annotator");
     let mut server = Server::start(data.root(), &[]);
+    assert_eq!(next_step(&server.base, &ana).await, Some(1));
     let r = client()
         .put(format!("{}/api/steps/1/labels", server.base))
         .bearer_auth(&ana)
@@ -956,6 +965,7 @@ async fn sigterm_shuts_down_cleanly() {
         .await
         .unwrap();
     assert!(r.status().is_success());
+    assert_eq!(next_step(&server.base, &ana).await, Some(2));
     // A second save is in flight when the signal arrives: its headers and half its body are
     // sent, the rest only once the server has stopped accepting connections.
     let addr = server.base.trim_start_matches("http://").to_string();
@@ -1812,4 +1822,18 @@ async fn sigterm_exits_within_the_grace_period_with_stalled_connections_open() {
         "the grace period was not given: {took:?}"
     );
     assert!(took < Duration::from_secs(5), "exit took {took:?}");
+}
+
+/// `GET /api/next` as `token`: the step the queue hands out (saves follow the queue).
+async fn next_step(base: &str, token: &str) -> Option<i64> {
+    let v: serde_json::Value = client()
+        .get(format!("{base}/api/next"))
+        .bearer_auth(token)
+        .send()
+        .await
+        .unwrap()
+        .json()
+        .await
+        .unwrap();
+    v["step_id"].as_i64()
 }

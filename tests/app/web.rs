@@ -1098,15 +1098,30 @@ async fn progress_page_for_admin() {
     assert!(html.contains("<td id=\"steps-done\">1</td>"));
     assert!(html.contains("<td id=\"steps-partial\">1</td>"));
     assert!(html.contains("<td id=\"steps-untouched\">1</td>"));
-    assert!(
-        html.contains("<td>ana</td><td>annotator</td>\n        <td>1</td><td>3</td>"),
-        "{html}"
-    );
-    assert!(html.contains("<td>ben</td><td>annotator</td>\n        <td>2</td><td>6</td>"));
+    // Each annotator's row: name, role, steps done, … and frontier labels last.
+    let row = |name: &str| {
+        let start = html
+            .find(&format!("<tr data-annotator=\"{name}\">"))
+            .unwrap_or_else(|| panic!("no row for {name}: {html}"));
+        let end = start + html[start..].find("</tr>").unwrap();
+        html[start..end].to_string()
+    };
+    for (name, steps, labels) in [("ana", 1, 3), ("ben", 2, 6)] {
+        let r = row(name);
+        assert!(
+            r.contains(&format!("<td><bdi>{name}</bdi></td><td>annotator</td>"))
+                && r.contains(&format!("<td class=\"steps-done\">{steps}</td>"))
+                && r.ends_with(&format!("<td>{labels}</td>")),
+            "{r}"
+        );
+    }
     assert!(
         html.contains("unclear &lt;question&gt;") || html.contains("unclear &#60;question&#62;")
     );
-    assert!(!html.contains("<td>root</td>"));
+    assert!(
+        !html.contains("data-annotator=\"root\""),
+        "an admin is not an annotator row"
+    );
 }
 
 #[tokio::test]
