@@ -1,4 +1,4 @@
-//! Criterion benches of the pruning core (issue 2's targets; figures in the README).
+//! Criterion benches of the pruning core (figures: docs/src/benchmarks.md).
 //!
 //! `cargo bench --bench core`
 

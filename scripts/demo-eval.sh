@@ -1,9 +1,9 @@
 #!/usr/bin/env bash
-# The README's worked evaluation example on the demo dataset: a 40-episode demo run, two
+# The worked evaluation example on the demo dataset: a 40-episode demo run, two
 # simulated annotators (`ptp-calib demo-labels`: ana inverts 8 % of her labels of the demo's
 # ground truth, ben 12 %), then agreement, export, replay,
 # sweep-alpha and ablate-noise. Everything goes under OUT (default ./demo-eval). The replay prints
-# its metrics, planners and validity tables (SPEC sections 9 and 12); the sweep its metrics and
+# its metrics, planners and validity tables (docs: evaluation outputs); the sweep its metrics and
 # its validity and stability against α; each OUT/<command>/report.md has them all.
 set -euo pipefail
 out=${1:-demo-eval}

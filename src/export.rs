@@ -1,9 +1,10 @@
-//! The calibration export (SPEC section 8): from the labelled steps to the folder the agent uses.
+//! The calibration export (docs: export folder): from the labelled steps to the folder the agent
+//! uses.
 //!
 //! `exports/NAME/` holds
 //!
 //! - `pool.csv` — `episode_id,step,frontier,score,category`, one row per pooled bad frontier;
-//! - `ecdf.json` — the section 3 artifact built from exactly those scores, with provenance;
+//! - `ecdf.json` — the ECDF artifact built from exactly those scores, with provenance;
 //! - `excluded.csv` — `episode_id,step,frontier,score,category,reason`, the bad frontiers left
 //!   out because s = 1 (a per-step argmax, ties included);
 //! - `ecdf.svg` — the pool's ECDF as a step plot with its 95 % DKW band, N and the policy in the
@@ -24,10 +25,10 @@
 //!
 //! ## `labels_sha256`: the annotator-labels hash
 //!
-//! (Written under the SPEC's field name `labels_sha256`; computed by
+//! (Written under the documented field name `labels_sha256`; computed by
 //! [`annotator_labels_sha256`]. Not the offline evaluation's final-labels hash, which hashes
 //! the labels after the merge policy.) The SHA-256 (lowercase hex) of a canonical serialisation of the labels the pool was built
-//! from: the labels CSV of SPEC section 5 (header `episode_id,step,frontier,annotator,label`,
+//! from: the labels CSV (docs: labels CSV; header `episode_id,step,frontier,annotator,label`,
 //! LF line endings, quoting as the `csv` crate writes it) holding every annotator label of every
 //! frontier that has a final label under the policy in a non-flagged step; under `adjudicated`
 //! each adjudication of such a frontier adds a row whose annotator is `@adjudication`. Rows are

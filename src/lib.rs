@@ -42,7 +42,7 @@ internal! {
     mod eval_report;
 }
 internal! {
-    /// The calibration export (SPEC section 8): one path for the CLI and the web page.
+    /// The calibration export (docs: export folder): one path for the CLI and the web page.
     mod export;
 }
 internal! {
@@ -57,9 +57,9 @@ internal! {
     /// Tool name and version, the clock and RFC 3339 formatting (injectable for reproducible outputs).
     mod provenance;
 }
-/// The `prune` line protocol (SPEC section 4).
+/// The `prune` line protocol (docs: prune, JSON Lines).
 pub mod prune_line;
-/// The run folder format (SPEC section 2): types and validation.
+/// The run folder format (docs: run folder format): types and validation.
 pub mod run_format;
 internal! {
     /// The only place with SQL: one `Store`, every statement on its engine.

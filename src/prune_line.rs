@@ -1,4 +1,4 @@
-//! The JSON contract of one pruning step (SPEC section 4), shared by `ptp-calib prune` (JSON
+//! The JSON contract of one pruning step (docs: prune), shared by `ptp-calib prune` (JSON
 //! Lines on stdin/stdout) and `POST /api/prune`.
 
 use crate::calib::ecdf::Ecdf;
@@ -89,7 +89,7 @@ pub struct FrontierIn<'a> {
     pub cell: Option<[i64; 2]>,
 }
 
-/// An occupancy grid in either form of SPEC section 2.
+/// An occupancy grid in either form of the run folder format.
 #[derive(Debug, Deserialize)]
 pub struct OccupancyIn {
     /// Text rows: `.` free, `#` occupied, `?` unknown.
@@ -549,7 +549,7 @@ mod tests {
         }
 
         /// A valid step with one field of one frontier broken: the refusal names exactly that
-        /// field (issue 16: not just a non-empty message).
+        /// field (not just a non-empty message).
         #[test]
         fn a_broken_field_is_named_exactly(
             k in 1usize..8,

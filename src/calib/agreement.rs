@@ -1,4 +1,4 @@
-//! Inter-annotator agreement (SPEC section 7): percent agreement, Cohen's κ with a seeded
+//! Inter-annotator agreement (docs: agreement JSON): percent agreement, Cohen's κ with a seeded
 //! bootstrap 95 % interval over steps, Krippendorff's α (nominal, every annotator, missing labels
 //! allowed), confusion counts, every pair, every category, and the prevalence of *bad* that κ
 //! has to be read against.
@@ -442,7 +442,7 @@ pub struct VersusAdjudicated {
     pub figures: PairFigures,
 }
 
-/// The full agreement report, serialised as SPEC section 7's JSON (with extra fields).
+/// The full agreement report, serialised as the agreement JSON (docs: labels CSV).
 ///
 /// The top-level figures (`items` … `confusion`, `by_category`) describe the pair named in
 /// `annotators`: the pair with the most shared items (ties: the first by name). `pairs` holds

@@ -1,4 +1,4 @@
-//! The bad-frontier pool's empirical CDF and its smoothed right-tail p-values (SPEC sections 1, 3).
+//! The bad-frontier pool's empirical CDF and its smoothed right-tail p-values (docs: the method).
 
 use serde::{Deserialize, Serialize};
 use std::fmt;
@@ -110,7 +110,7 @@ impl Ecdf {
         Ok(Ecdf { sorted: scores })
     }
 
-    /// Loads and validates a section 3 artifact from its JSON text.
+    /// Loads and validates an ECDF artifact from its JSON text.
     ///
     /// ```
     /// use ptp_calib::calib::ecdf::Ecdf;
@@ -260,7 +260,7 @@ impl Ecdf {
     }
 }
 
-/// The ECDF artifact of SPEC section 3, as written to and read from `ecdf.json`.
+/// The ECDF artifact (docs/src/formats/ecdf.md), as written to and read from `ecdf.json`.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct EcdfArtifact {
     /// Always `"ptp-ecdf"`.
@@ -354,7 +354,7 @@ mod tests {
 
     #[test]
     fn dkw_n_for_answers_at_once_for_the_worst_targets() {
-        // Each of these once cast to usize::MAX and then counted towards 2⁶⁴ (issue 13).
+        // Each of these once cast to usize::MAX and then counted towards 2⁶⁴.
         let started = std::time::Instant::now();
         for t in [1e-10, 1e-100, 1e-300, 5e-324, f64::MIN_POSITIVE / 3.0] {
             assert_eq!(dkw_n_for(t), usize::MAX, "{t}");

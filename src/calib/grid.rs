@@ -1,4 +1,4 @@
-//! Occupancy grids and the geodesic distance on them (SPEC section 1).
+//! Occupancy grids and the geodesic distance on them (docs: the method).
 //!
 //! Cells are free, occupied or unknown; only free cells (and the agent's own cell) are walkable.
 //! Moves are 8-connected: orthogonal cost 1, diagonal cost √2, and a diagonal move is allowed
@@ -452,7 +452,7 @@ impl DistanceField {
         self.cost(cell).map(|c| c * self.resolution_m)
     }
 
-    /// The cost of reaching a frontier at `cell` (SPEC section 1, "Frontier cells on the
+    /// The cost of reaching a frontier at `cell` (docs: the method, "Frontier cells on the
     /// boundary"): at the cell itself when it is walkable (free, or the agent's own); otherwise
     /// from the best reachable walkable 8-neighbour, plus 1 for an orthogonal neighbour or √2
     /// for a diagonal one (no corner rule on this last step). `None` when unreachable or outside.

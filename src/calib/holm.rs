@@ -1,4 +1,4 @@
-//! Holm–Bonferroni step-down over one step's p-values (SPEC section 1).
+//! Holm–Bonferroni step-down over one step's p-values (docs: the method).
 //!
 //! Sort the K p-values ascending (stable: ties keep input order) and find the largest m with
 //! `p_(j) ≤ α / (K − j + 1)` for every j ≤ m. Frontiers (1)..(m) are *kept* (their null

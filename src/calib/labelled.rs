@@ -1,5 +1,5 @@
 //! Labelled steps as plain values: what the store hands the core for agreement, pooling and
-//! evaluation, and the bad pool of SPEC sections 1 and 6.
+//! evaluation, and the bad pool (docs: the method).
 
 use super::policy::{Label, Policy};
 

@@ -1,4 +1,4 @@
-//! Merge policies: which frontiers count as bad, from the annotators' labels (SPEC section 6).
+//! Merge policies: which frontiers count as bad, from the annotators' labels (docs: labels CSV).
 
 /// One annotator's (or an adjudicator's) judgement of a frontier. Spelt `bad` / `not_bad`
 /// everywhere: CSV, JSON (serde), the database (mapped once, in `store`), the pages.

@@ -1,4 +1,4 @@
-//! One step of Prune-Then-Plan: scores → p-values → kept / pruned → chosen (SPEC section 1).
+//! One step of Prune-Then-Plan: scores → p-values → kept / pruned → chosen (docs: the method).
 
 use super::ecdf::Ecdf;
 use super::holm::{Alpha, OnEmpty, step_down_into};
@@ -67,7 +67,7 @@ pub struct StepOutcome {
     order: Vec<usize>,
 }
 
-/// Prunes one step and plans: see the module docs and SPEC section 1.
+/// Prunes one step and plans: see the module docs and docs/src/method.md.
 ///
 /// `distances[i]` is frontier `i`'s geodesic distance in metres, `None` when unreachable.
 ///

@@ -1,4 +1,4 @@
-//! Step scores and confidences (SPEC section 1).
+//! Step scores and confidences (docs: the method).
 //!
 //! A step's frontiers carry either next-token logits `z` or confidences `c`. The *step score* of
 //! frontier `i` is `s_i = c_i / max_j c_j`, which lies in (0, 1] and is exactly 1 for every

@@ -1,4 +1,4 @@
-//! `ptp-calib agreement [--json]`: inter-annotator agreement (SPEC section 7).
+//! `ptp-calib agreement [--json]`: inter-annotator agreement (docs: agreement JSON).
 
 use super::{Ctx, open_existing};
 use crate::calib::agreement::{Agreement, AgreementOptions, agreement};
@@ -8,7 +8,7 @@ use std::fmt::Write;
 /// `agreement`.
 #[derive(Debug, Args)]
 pub struct AgreementArgs {
-    /// Print JSON (SPEC section 7).
+    /// Print JSON.
     #[arg(long)]
     pub json: bool,
     /// Seed of the bootstrap.

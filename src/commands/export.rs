@@ -1,4 +1,4 @@
-//! `ptp-calib export --policy P --out exports/NAME [--by-category]` (SPEC section 8).
+//! `ptp-calib export --policy P --out exports/NAME [--by-category]` (docs: export).
 
 use super::{Ctx, open_existing};
 use crate::calib::policy::Policy;
@@ -9,7 +9,7 @@ use std::path::PathBuf;
 /// `export`.
 #[derive(Debug, Args)]
 pub struct ExportArgs {
-    /// Which frontiers count as bad: both, either or adjudicated (SPEC section 6).
+    /// Which frontiers count as bad: both, either or adjudicated.
     #[arg(long, default_value_t = Policy::Both)]
     pub policy: Policy,
     /// Output folder (must not exist).

@@ -1,4 +1,4 @@
-//! `ptp-calib labels import FILE` / `labels export FILE`: labels as CSV (SPEC section 5).
+//! `ptp-calib labels import FILE` / `labels export FILE`: labels as CSV (docs: labels CSV).
 
 use super::{Ctx, open_existing};
 use crate::atomic;

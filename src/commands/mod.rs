@@ -57,7 +57,7 @@ pub struct Cli {
 /// Every subcommand.
 #[derive(Debug, Subcommand)]
 pub enum Command {
-    /// Import a logged run folder (SPEC section 2), all or nothing.
+    /// Import a logged run folder, all or nothing.
     Import(ImportArgs),
     /// Counts of runs, steps, frontiers, labels and labelling progress.
     Status(StatusArgs),
@@ -70,7 +70,7 @@ pub enum Command {
     /// Manage annotator, adjudicator and admin accounts.
     #[command(subcommand)]
     Annotators(AnnotatorsCmd),
-    /// Import or export labels as CSV (SPEC section 5).
+    /// Import or export labels as CSV.
     #[command(subcommand)]
     Labels(LabelsCmd),
     /// Inter-annotator agreement: percent, Cohen's kappa with CI, Krippendorff's alpha.
@@ -78,12 +78,12 @@ pub enum Command {
     /// Export adjudication decisions.
     #[command(subcommand)]
     Adjudications(AdjudicationsCmd),
-    /// Export the bad-frontier pool and its ECDF artifact (SPEC section 8).
+    /// Export the bad-frontier pool and its ECDF artifact.
     Export(ExportArgs),
     /// Build ECDF artifacts.
     #[command(subcommand)]
     Ecdf(EcdfCmd),
-    /// Prune steps read as JSON Lines on stdin (SPEC section 4).
+    /// Prune steps read as JSON Lines on stdin.
     Prune(PruneArgs),
     /// Offline replay of the pruning core over labelled steps at one alpha.
     Replay(ReplayArgs),
@@ -99,7 +99,7 @@ pub enum Command {
     Restore(RestoreArgs),
     /// Verify the database and every stored image against its hash.
     Check(CheckArgs),
-    /// Benchmarks of the hot paths (figures quoted in the README).
+    /// Benchmarks of the hot paths (figures in docs/src/benchmarks.md).
     #[command(subcommand)]
     Bench(BenchCmd),
 }

@@ -1,4 +1,4 @@
-//! The demo dataset: a realistic run folder (SPEC section 2) with real OpenEQA questions
+//! The demo dataset: a realistic run folder with real OpenEQA questions
 //! (the A-EQA subset, MIT, see `src/demo/openeqa/`) asked in procedurally generated houses.
 //!
 //! Each episode is a simulated exploration: the agent starts in a room that is not the one the

@@ -1,4 +1,4 @@
-//! The files of the offline evaluations (SPEC sections 9 and 12): `results.csv`,
+//! The files of the offline evaluations (docs: evaluation outputs): `results.csv`,
 //! `summary.json`, `report.md` and the SVG plots, built as bytes from the core's results (no
 //! clock, no randomness: the same inputs give the same bytes) and written into `--out`
 //! atomically. [`replay`] writes `replay` and `sweep-alpha`, [`ablate`] `ablate-noise`,
@@ -21,7 +21,7 @@ pub mod replay;
 pub use ablate::ablation_output;
 pub use replay::replay_output;
 
-/// The metrics of `replay` and `sweep-alpha`, in column order (SPEC names first).
+/// The metrics of `replay` and `sweep-alpha`, in column order (the documented names first).
 pub const REPLAY_METRICS: [Metric; 8] = [
     Metric::KeptMean,
     Metric::ChosenBadRate,
@@ -33,7 +33,7 @@ pub const REPLAY_METRICS: [Metric; 8] = [
     Metric::FallbackRate,
 ];
 
-/// The metrics of `ablate-noise`, in column order (SPEC names first).
+/// The metrics of `ablate-noise`, in column order (the documented names first).
 pub const ABLATE_METRICS: [Metric; 9] = [
     Metric::KeptMean,
     Metric::ChosenBadRate,
@@ -385,7 +385,8 @@ pub(super) fn metric_pos(m: Metric) -> usize {
     Metric::ALL.iter().position(|x| *x == m).expect("listed")
 }
 
-/// A section 12 figure as JSON: value, interval, count and how the interval was computed.
+/// A stability, planner or validity figure as JSON: value, interval, count and how the
+/// interval was computed.
 pub(super) fn est_json(e: &Estimate) -> Value {
     let (lo, hi) = match e.interval {
         Some((lo, hi)) => (json!(lo), json!(hi)),
@@ -394,7 +395,7 @@ pub(super) fn est_json(e: &Estimate) -> Value {
     json!({"value": e.value, "lo": lo, "hi": hi, "n": e.n, "interval": e.kind.as_str()})
 }
 
-/// A section 12 figure as a table cell: `value [lo, hi]`, `–` when undefined.
+/// A stability, planner or validity figure as a table cell: `value [lo, hi]`, `–` when undefined.
 pub(super) fn est_cell(e: &Estimate, digits: usize) -> String {
     match (e.value, e.interval) {
         (None, _) => "–".into(),

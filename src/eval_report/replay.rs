@@ -1,6 +1,6 @@
-//! The files of `replay` and `sweep-alpha`: `results.csv` (section 9 metrics and every section
-//! 12 figure), `steps.csv` (replay), `summary.json`, `report.md` (the metrics table, the planners
-//! table and the validity table) and the plots.
+//! The files of `replay` and `sweep-alpha`: `results.csv` (the metrics and every stability, planner
+//! and validity figure), `steps.csv` (replay), `summary.json`, `report.md` (the metrics table,
+//! the planners table and the validity table) and the plots.
 
 use super::{
     Inputs, Output, REPLAY_INTERVAL, REPLAY_METRICS, TABLE_METRICS, cell, data_line, ecdf_overlap,
@@ -17,7 +17,7 @@ use crate::csv_cell::text;
 use serde_json::{Value, json};
 use std::fmt::Write as _;
 
-/// How the section 12 intervals are computed (written into `summary.json` and `report.md`).
+/// How the figures' intervals are computed (written into `summary.json` and `report.md`).
 pub const FIGURE_INTERVALS: &str = "means over steps (chosen bad, distance, turn, false keep, single kept): the normal approximation above; rates over pairs, triples or p-values (switch, oscillation, bad p ≤ α): Wilson score 95 %; bad_p_ks and auroc: none (compare bad_p_ks with bad_p_dkw95, the 95 % DKW half-width for its n)";
 
 fn metric_json(s: &Summary, m: Metric) -> Value {
@@ -199,7 +199,7 @@ fn steps_csv(p: &Prepared, steps: &[StepRecord], r: &Replay) -> anyhow::Result<V
     Ok(w.into_inner()?)
 }
 
-/// The section 9 metrics table (one row per replay × category, or with `with_alpha` one row
+/// The per-step metrics table (one row per replay × category, or with `with_alpha` one row
 /// per α for `all`).
 pub(super) fn replay_table(p: &Prepared, replays: &[Replay], with_alpha: bool) -> String {
     let (lead, seps) = if with_alpha {

@@ -286,7 +286,7 @@ pub fn grid_from_png(bytes: &[u8], resolution_m: f64) -> Result<Grid, String> {
     Grid::from_gray(w as usize, h as usize, grey.as_raw(), resolution_m).map_err(|e| e.to_string())
 }
 
-/// The occupancy grid as the 8-bit grey PNG of SPEC section 2 (the inverse of
+/// The occupancy grid as the 8-bit grey PNG of the run folder format (the inverse of
 /// [`grid_from_png`]); deterministic bytes for equal grids.
 ///
 /// ```

@@ -1,4 +1,4 @@
-//! Ingest: a run folder (SPEC section 2) into the store, all or nothing.
+//! Ingest: a run folder (docs: run folder format) into the store, all or nothing.
 //!
 //! The phases, and why they are in this order:
 //!

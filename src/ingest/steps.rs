@@ -199,7 +199,7 @@ pub(super) fn compute_distances(step: &mut StepRecord, grid: &Grid) {
             continue;
         }
         if let (Some(cell), Some(field)) = (f.cell, &field) {
-            // The core's rule, the same function `prune` uses (SPEC section 1).
+            // The core's rule, the same function `prune` uses (docs: the method).
             f.distance_m = field.frontier_distance_m((cell[0], cell[1]));
             f.distance_source = Some(DistanceSource::Computed);
         }

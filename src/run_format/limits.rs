@@ -1,4 +1,4 @@
-//! What a run folder may hold at most (README, "Security and limits"). Every number a run
+//! What a run folder may hold at most (docs: run folder format). Every number a run
 //! supplies is checked against these before anything is allocated for it, so no run, however
 //! hostile, makes an import hold more than a bounded amount of memory.
 

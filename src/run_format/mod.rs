@@ -1,5 +1,5 @@
-//! The run folder of SPEC section 2: serde types for writing it, and a validating reader that
-//! reports every problem with the file and the JSON path it sits at.
+//! The run folder (docs: run folder format): serde types for writing it, and a validating reader
+//! that reports every problem with the file and the JSON path it sits at.
 //!
 //! Reading is done on a `serde_json::Value` rather than through `#[derive(Deserialize)]` so that
 //! one pass can collect *all* problems of an episode (serde stops at the first), and so that the
@@ -207,7 +207,7 @@ pub struct Frontier {
     pub key: Option<Key>,
 }
 
-/// A frontier's `key`: a string or an integer (SPEC section 2). The integer 7 and the string
+/// A frontier's `key`: a string or an integer. The integer 7 and the string
 /// `"7"` are different keys.
 ///
 /// ```

@@ -420,7 +420,7 @@ pub fn parse_episode(folder: &str, text: &str) -> Result<Episode, Vec<Problem>> 
             "category",
             format!(
                 "{:?} is reserved: it names the overall row of the evaluation \
-                 tables (SPEC section 9); use another name",
+                 tables (docs/src/formats/evaluation.md); use another name",
                 crate::calib::eval::ALL
             ),
         );
@@ -969,7 +969,7 @@ mod tests {
         assert_eq!(
             errs(text),
             [
-                "category: \"all\" is reserved: it names the overall row of the evaluation tables (SPEC section 9); use another name"
+                "category: \"all\" is reserved: it names the overall row of the evaluation tables (docs/src/formats/evaluation.md); use another name"
             ]
         );
         let ok = text.replace(r#""all""#, r#""All rooms""#);

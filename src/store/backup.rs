@@ -1,4 +1,4 @@
-//! Backups, restores and integrity checks of a data folder (SPEC section 10).
+//! Backups, restores and integrity checks of a data folder (docs: operations).
 //!
 //! A backup is a folder: `ptp.sqlite` (a consistent online snapshot made with `VACUUM INTO`,
 //! safe while the server writes), the image store (`images/`, `thumbs/`), and `manifest.json`

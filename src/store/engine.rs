@@ -8,7 +8,7 @@
 //! Why not an async driver here: sqlx's SQLite driver runs every connection on its own worker
 //! thread and sends it each statement over a channel, so a save of ~10 statements costs ~20
 //! thread hand-offs, and the single writer spends most of its time waiting for wake-ups
-//! (measured with `bench serve`: ~390 label PUTs/s with the server on about one core). Here a
+//! (`bench serve` shows it). Here a
 //! whole batch of writes, or a whole page's reads, runs on one thread with rusqlite (the same
 //! bundled SQLite), with one hand-off per request. Only the migrations run before the engine
 //! starts, on their own connection (`migrate.rs`).

@@ -1,4 +1,4 @@
-//! Labels as CSV (SPEC section 5): `episode_id,step,frontier,annotator,label`, one row per
+//! Labels as CSV (docs: labels CSV): `episode_id,step,frontier,annotator,label`, one row per
 //! annotator per frontier, `label` in {`bad`, `not_bad`}.
 //!
 //! Import validates every row before touching anything (unknown episode, step, frontier or

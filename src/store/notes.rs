@@ -1,4 +1,4 @@
-//! What reviewers see of the annotators' unsure marks, notes, skips and late edits (issue 15):
+//! What reviewers see of the annotators' unsure marks, notes, skips and late edits:
 //! per step for the adjudicator, counted per annotator for the agreement page, and the order in
 //! which each annotator finished their steps (agreement over time). Reviewers only: nothing
 //! here is ever shown to an annotator.

@@ -1,9 +1,9 @@
-//! `ptp-calib status`: counts of what is stored and how far labelling has come (SPEC section 10).
+//! `ptp-calib status`: counts of what is stored and how far labelling has come.
 
 use super::sql_types::columns;
 use serde::Serialize;
 
-/// The store's counts, serialised exactly as `status --json` (SPEC section 10).
+/// The store's counts, serialised exactly as `status --json` (docs: administration).
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize)]
 pub struct Status {
     /// Imported runs.
@@ -29,7 +29,7 @@ pub struct Status {
 }
 
 /// Reads the counts. A step counts as labelled by an annotator when that annotator has a label
-/// for each of its frontiers (SPEC section 5); it is done when `per_step` annotators have.
+/// for each of its frontiers; it is done when `per_step` annotators have.
 /// Runs inside the caller's read transaction.
 pub(super) fn status(c: &rusqlite::Connection, per_step: u32) -> rusqlite::Result<Status> {
     // One statement, so the counts come from one consistent snapshot.

@@ -61,7 +61,7 @@ fn tiny_png() -> Vec<u8> {
 /// often bad), like real ones; the result is the same for the same spec. One transaction: one
 /// write of the engine of a store opened on `data` for it.
 ///
-/// Each episode also gets a trace (SPEC section 2's optional fields, for the offline evaluation's
+/// Each episode also gets a trace (the run format's optional fields, for the offline evaluation's
 /// stability figures): frontiers keep their `key` and cell from one step to the next with
 /// probability 0.7 (otherwise a new key at a new cell near the agent), the logged agent goes to
 /// the VLM's argmax (`chosen`; null one step in ten, a memory snapshot) and moves up to 8 cells

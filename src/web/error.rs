@@ -294,7 +294,7 @@ pub fn shaped(e: AppError, json: bool) -> Response {
 /// Most bytes of a framework refusal's text read back to reshape it.
 const REFUSAL_TEXT_LIMIT: usize = 4096;
 
-/// Middleware giving every error answer of the app one shape (issue 13 #10): an error status
+/// Middleware giving every error answer of the app one shape: an error status
 /// whose body is neither the app's JSON nor its HTML page (axum's plain-text rejections of a
 /// path, query, form or body that does not parse, an empty 404 or 405, the body limit's 413, a
 /// timeout's 408) is answered again as [`ErrorBody`] JSON for the API and script requests and as

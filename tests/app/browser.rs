@@ -212,7 +212,7 @@ async fn press_sign_in(c: &Client, link: &str) {
 }
 
 /// The page's state as the test reads it. `ready` is `guarded` while a step page does not take
-/// Enter yet (until its images are painted and 250 ms have passed, issue 15), so a test presses
+/// Enter yet (until its images are painted and 250 ms have passed), so a test presses
 /// Enter when a person's Enter would be taken.
 async fn state(c: &Client) -> Value {
     let v = c

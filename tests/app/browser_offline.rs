@@ -1,5 +1,5 @@
-//! Real-browser tests of issue 7: a save made while the server is down is kept in the page and
-//! sent when the server returns; HTML in a question and in a flag reason renders as text.
+//! Real-browser tests of saving offline: a save made while the server is down is kept in the page
+//! and sent when the server returns; HTML in a question and in a flag reason renders as text.
 
 use crate::browser::{driver, poll, press};
 use crate::helpers::unlabelled_store;
@@ -272,7 +272,7 @@ async fn until(what: &str, ok: impl Fn() -> bool) {
     }
 }
 
-/// Issue 16's lost change: a label toggled while a save is retrying, or while a save is on its
+/// The lost change: a label toggled while a save is retrying, or while a save is on its
 /// way to the server, must be saved too, and the page must not move on (or say "saved ✓")
 /// before the server holds it. The server holds each save until the test lets it through, so
 /// the page's state is read while the catch-up save is held — the database then has only the

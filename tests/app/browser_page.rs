@@ -1,4 +1,4 @@
-//! Real-browser tests of the annotator's page (issue 15): a held Enter saves one step at most,
+//! Real-browser tests of the annotator's page: a held Enter saves one step at most,
 //! a letter key toggles its frontier even when it is F, skip brings the step back later, unsure
 //! and a note reach the adjudicator, the zoom works by keyboard, Enter on a focused button does
 //! what the button says, and the client-side swap keeps Back and reload right.

@@ -213,7 +213,7 @@ fn closest_and_vlm_demo_choose_like_the_reference_planners() {
 }
 
 /// The default demo (the VLM's pick) writes exactly the bytes it wrote before the planners
-/// existed: `serve --demo`, the README's figures and many tests rest on it.
+/// existed: `serve --demo`, the docs' figures and many tests rest on it.
 #[test]
 fn the_default_demo_is_unchanged() {
     let tmp = tempfile::tempdir().unwrap();

@@ -161,7 +161,7 @@ async fn sixteen_tasks_eight_annotators_nothing_lost_or_duplicated() {
     assert_eq!(ok, "ok");
 }
 
-/// `bench serve` itself (the load command behind the README's web figures) keeps working: a
+/// `bench serve` itself (the load command behind the web figures) keeps working: a
 /// short run with a few clients verifies its writes and prints every figure.
 #[test]
 fn bench_serve_runs_and_verifies_its_writes() {
@@ -175,7 +175,7 @@ fn bench_serve_runs_and_verifies_its_writes() {
         "--ignore-targets",
     ]);
     for want in [
-        // The step page three ways (issue 16): never served before, again, and by an account
+        // The step page three ways: never served before, again, and by an account
         // with labelled steps.
         "step page server time, 3000 steps in store, cold (pages never served before, an account with no labels): median",
         "step page server time, 3000 steps in store, warm (the same pages a second time): median",

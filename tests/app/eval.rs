@@ -71,7 +71,7 @@ fn files(dir: &Path) -> Vec<(String, Vec<u8>)> {
     v
 }
 
-const SPEC_COLUMNS: &str = "level,rep,category,n_inverted,pool_n,ks,steps,kept_mean,chosen_bad_rate,bad_pruned_rate,good_kept_rate,same_as_clean_rate";
+const DOC_COLUMNS: &str = "level,rep,category,n_inverted,pool_n,ks,steps,kept_mean,chosen_bad_rate,bad_pruned_rate,good_kept_rate,same_as_clean_rate";
 
 #[tokio::test]
 async fn ablation_files_are_reproducible_whatever_the_threads() {
@@ -116,10 +116,10 @@ async fn ablation_files_are_reproducible_whatever_the_threads() {
     assert_ne!(get(&fa, "results.csv"), get(&fc, "results.csv"));
     assert_ne!(get(&fa, "summary.json"), get(&fc, "summary.json"));
 
-    // The SPEC columns come first, in order.
+    // The documented columns come first, in order.
     let text = String::from_utf8(get(&fa, "results.csv")).unwrap();
     assert!(
-        text.starts_with(SPEC_COLUMNS),
+        text.starts_with(DOC_COLUMNS),
         "{}",
         text.lines().next().unwrap()
     );
@@ -391,7 +391,7 @@ async fn evaluation_refuses_an_empty_store() {
     assert!(!t.dir.path().join("x").exists());
 }
 
-/// Every section 12 figure name, as SPEC gives it.
+/// Every stability, planner and validity figure name, as the docs give it.
 fn figure_names() -> Vec<String> {
     ptp_calib::calib::eval::Figure::all()
         .iter()
@@ -472,7 +472,7 @@ async fn replay_writes_every_section_12_figure_and_steps_csv_audits_them() {
             "{name} is empty on the synthetic store"
         );
     }
-    // ptp's chosen-bad rate is section 9's, row for row.
+    // ptp's chosen-bad rate is the metric's, row for row.
     for r in &rows {
         assert_eq!(r["ptp_chosen_bad_rate"], r["chosen_bad_rate"]);
     }
@@ -877,7 +877,7 @@ async fn the_store_hands_over_traces_and_labels_in_order() {
     assert!(shared > 20, "{shared}");
 }
 
-/// Issue 13 #9: the evaluation's CSV files quote text cells a spreadsheet would run as
+/// The evaluation's CSV files quote text cells a spreadsheet would run as
 /// formulas (categories, run names, episode ids), and write numbers as they are.
 #[tokio::test]
 async fn evaluation_csv_cells_are_neutralised() {

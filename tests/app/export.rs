@@ -1,4 +1,4 @@
-//! `export` (SPEC sections 6 and 8): policies row by row on a hand-built label set, argmax
+//! `export` (docs: export folder): policies row by row on a hand-built label set, argmax
 //! exclusion with ties, the artifact read back and fed to `prune`, atomic failure.
 //!
 //! Also holds the hand-built store the labels CSV and agreement tests share.

@@ -855,7 +855,7 @@ fn cli_import_prints_all_problems_and_status_json_follows_the_spec() {
     assert_eq!(v["frontiers"], 5);
     let (_, out, _) = cli(&data, &["status", "--json"]);
     let v: Value = serde_json::from_str(&out).unwrap();
-    // The keys, in the order SPEC section 10 prints them.
+    // The keys, in the order `status` prints them.
     let keys = [
         "runs",
         "episodes",
@@ -925,7 +925,7 @@ async fn status_counts_done_partial_and_untouched_steps() {
 }
 
 // ---------------------------------------------------------------------------------------------
-// Identity and behaviour fields (SPEC section 2): `key` per frontier, `chosen` per step.
+// Identity and behaviour fields (docs: run folder format): `key` per frontier, `chosen` per step.
 
 /// `episode(id)` with keys (an integer, a string, none) and `chosen` (a letter, null).
 fn episode_with_identity(id: &str) -> Value {

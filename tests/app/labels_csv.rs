@@ -1,4 +1,4 @@
-//! `labels import` / `labels export` (SPEC section 5): round trip, history, every malformed row.
+//! `labels import` / `labels export` (docs: labels CSV): round trip, history, every malformed row.
 
 use crate::export::{Fx, build_store, policy_store};
 use crate::helpers::bin;
@@ -334,7 +334,7 @@ fn assert_no_formula(name: &str, csv: &[u8]) {
     }
 }
 
-/// Issue 13 #9: episode ids, frontier letters, names, categories and notes that a spreadsheet
+/// Episode ids, frontier letters, names, categories and notes that a spreadsheet
 /// would run as formulas are written with a leading `'` in every CSV export, numbers as they
 /// are; the labels CSV reads its own export back unchanged. Mutation checked: `excluded.csv`
 /// written with its cells as they are (no `text()`) fails it, on a row, not only the header.

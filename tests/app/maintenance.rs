@@ -1,4 +1,4 @@
-//! `backup`, `restore` and `check` (issue 7).
+//! `backup`, `restore` and `check`.
 
 use crate::helpers::{bin, fresh_data};
 use ptp_calib::store::{DataDir, Store, synth};

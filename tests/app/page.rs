@@ -1,4 +1,4 @@
-//! The annotator's page and the queue's blindness (issues 13 and 15), through `web::router`:
+//! The annotator's page and the queue's blindness, through `web::router`:
 //! leases only the queue gives (at most two per annotator), steps of an episode in order, skip,
 //! unsure and notes stored with history, late edits marked, continuity hints from the
 //! annotator's own labels only, and the agent's choice never on anything an annotator reaches.

@@ -1,4 +1,4 @@
-//! The `prune` and `ecdf build` command lines on the JSON Lines contract (SPEC section 4).
+//! The `prune` and `ecdf build` command lines on the JSON Lines contract (docs: prune).
 
 use crate::helpers::bin;
 use std::io::Write;
@@ -626,7 +626,7 @@ fn import_stores_the_clamped_score_and_the_boundary_distance() {
 proptest::proptest! {
     #![proptest_config(proptest::prelude::ProptestConfig { cases: 300, ..Default::default() })]
 
-    /// Issue 16: a stream of good steps (blank lines and CRLF among them) with one broken field
+    /// A stream of good steps (blank lines and CRLF among them) with one broken field
     /// on one line stops at that line, and the refusal names its physical line number and the
     /// field, whatever the number of workers; the lines before it are answered, in order.
     /// Mutation checked: a block's answers written in reverse fails it.

@@ -1,4 +1,4 @@
-//! Issue 7's fault and load suite, black-box against the real binary over loopback:
+//! The fault and load suite, black-box against the real binary over loopback:
 //! SIGKILL mid-stream, import killed half-way, 64 concurrent clients, abuse.
 //!
 //! Each test appends its figures as one line to `target/ptp-reliability.txt`, which `.ci/run`
@@ -444,7 +444,7 @@ async fn sixty_four_clients_on_a_few_steps() {
     assert_eq!((lost, dup, over), (0, 0, 0));
 }
 
-/// SIGKILL lands deliberately in each phase of an import (issue 16: timed kills never showed
+/// SIGKILL lands deliberately in each phase of an import (timed kills never show
 /// which phase they hit): the import stops at a test-only pause point (`PTP_TEST_PAUSE_AT`,
 /// debug builds), says so on stderr, and is killed there. Before the commit the store holds
 /// nothing of the run; after it, all of it; `check` passes every time.
@@ -559,7 +559,7 @@ async fn abuse_over_loopback() {
         pool.raw_execute("UPDATE episodes SET question = '<script>alert(1)</script><img src=x onerror=alert(2)> where?'", ())
             .await
             .unwrap();
-        // An episode id a spreadsheet would run (issue 13 #9).
+        // An episode id a spreadsheet would run.
         pool.raw_execute(
             "UPDATE episodes SET episode_id = '=HYPERLINK(\"http://evil.example\")'",
             (),
@@ -788,7 +788,7 @@ async fn abuse_over_loopback() {
         "flag reason rendered as HTML"
     );
 
-    // Issue 13 #2: the adjudicator opens a step ana alone labelled (refused, nothing shown),
+    // The adjudicator opens a step ana alone labelled (refused, nothing shown),
     // then tries to label it like her (refused on every labelling route).
     hostile.push("an adjudicator opening a step before it has its annotators");
     assert!(put(ana.clone(), 4, vec!["A"]).await.is_success());
@@ -822,7 +822,7 @@ async fn abuse_over_loopback() {
             .contains_key(&(4, "judge".to_string()))
     );
 
-    // Issue 13 #10: a login link opens no session by itself (a colleague's link cannot switch
+    // A login link opens no session by itself (a colleague's link cannot switch
     // this browser), and path-parse failures answer in the app's error shape.
     hostile.push("a GET of a login link");
     let r = http
@@ -865,7 +865,7 @@ async fn abuse_over_loopback() {
     }
     server.kill();
 
-    // Issue 13 #9: the labels export quotes the formula, and reads back unchanged.
+    // The labels export quotes the formula, and reads back unchanged.
     let csv = data.root().join("labels.csv");
     ptp_ok(
         data.root(),
@@ -1043,7 +1043,7 @@ async fn sigterm_shuts_down_cleanly() {
 }
 
 // ---------------------------------------------------------------------------------------------
-// Hostile runs (issue 13, #3 and #8): each import limit refuses its attack with the file and
+// Hostile runs: each import limit refuses its attack with the file and
 // field, and the import process's peak memory stays bounded.
 
 /// Peak resident memory the import may reach on a refused hostile run: each is refused from a
@@ -1285,7 +1285,7 @@ fn hostile_runs_are_refused_by_the_import_limits_with_bounded_memory() {
 }
 
 // ---------------------------------------------------------------------------------------------
-// Issue 13 #1 and #5: no request can stall the server.
+// No request can stall the server.
 
 /// A labelled synthetic store in a fresh folder, closed again so a server process can own it.
 pub(crate) async fn labelled_store(steps: u32) -> (tempfile::TempDir, DataDir) {
@@ -1503,7 +1503,7 @@ pub(crate) fn connect(base: &str) -> std::net::TcpStream {
     std::net::TcpStream::connect(base.trim_start_matches("http://")).unwrap()
 }
 
-/// Issue 13 #5: 40 idle, 40 slow-header and 40 slow-body connections once stayed open 105 s
+/// 40 idle, 40 slow-header and 40 slow-body connections once stayed open 105 s
 /// (and 300 idle sockets locked real users out). Now a new connection must send its request
 /// head within the header timeout (counted from its first byte: trickling does not help), a
 /// kept-alive one may idle only the idle timeout, and a request must be done within the
@@ -1658,7 +1658,7 @@ async fn slow_and_idle_connections_are_closed_after_their_timeouts() {
     );
 }
 
-/// Issue 13 #5: beyond `--max-connections` a connection gets a clear 503 (the app's JSON error
+/// Beyond `--max-connections` a connection gets a clear 503 (the app's JSON error
 /// body, `Retry-After`) instead of a file descriptor when every connection is signed in; a
 /// connection that is not (it sent no valid session or token) gives way to a new one instead;
 /// a freed slot serves again.
@@ -1738,7 +1738,7 @@ async fn connections_beyond_the_cap_get_a_clear_503() {
     ));
 }
 
-/// Issue 13 #5: three half-sent headers (and a stalled body) once kept the server from ever
+/// Three half-sent headers (and a stalled body) once kept the server from ever
 /// exiting on SIGTERM. Now it stops accepting at once and drops what is still open after the
 /// grace period, exits 0 and leaves the database checkpointed and whole.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]

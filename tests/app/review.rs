@@ -369,7 +369,7 @@ async fn agreement_page_with_no_labels_says_undefined() {
     assert!(body.contains("id=\"no-pair\""));
 }
 
-/// Issue 13 #2: an adjudicator sees a step's labels only once it has all its annotators. The
+/// An adjudicator sees a step's labels only once it has all its annotators. The
 /// attack: the adjudicator opened a step ana alone had labelled, read her labels, and could have
 /// labelled it the same (labelling is refused to adjudicators too: `web::accounts_that_see_...`).
 #[tokio::test]

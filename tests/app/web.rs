@@ -283,7 +283,7 @@ async fn wrong_role_is_403() {
     );
 }
 
-/// Issue 13 #2: the roles that see others' labels (adjudicator, admin) never label, on the API
+/// The roles that see others' labels (adjudicator, admin) never label, on the API
 /// and on the pages alike (403), and their `/` leads to their own pages, not to a step.
 #[tokio::test]
 async fn accounts_that_see_labels_cannot_label() {
@@ -350,8 +350,8 @@ async fn login_link_sets_a_strict_httponly_cookie_storing_only_a_hash() {
         .create_account("ana", Role::Annotator)
         .await
         .unwrap();
-    // The link shows whose account it opens and a button; it starts no session (issue 13 #10:
-    // a GET could be a colleague's link, an image or a prefetch).
+    // The link shows whose account it opens and a button; it starts no session (a GET
+    // could be a colleague's link, an image or a prefetch).
     for _ in 0..3 {
         let (s, h, body) = app.open_login_link(&token).await;
         assert_eq!(s, StatusCode::OK);
@@ -580,7 +580,7 @@ async fn step_page_and_api_are_blind() {
         .map(|(i, m)| &html[i + m.len()..i + m.len() + 1])
         .collect();
     assert_eq!(order, ["A", "B", "C"]);
-    // The API shape of SPEC section 11, with ana's own (empty) labels.
+    // The API shape of docs/src/formats/http-api.md, with ana's own (empty) labels.
     let keys: Vec<&str> = api
         .as_object()
         .unwrap()
@@ -1699,7 +1699,7 @@ async fn refusals_answer_in_the_route_s_format_and_bad_bodies_get_the_error_body
     }
 }
 
-/// Issue 13 #10: every error answer has the app's shape, the framework's own refusals (a path
+/// Every error answer has the app's shape, the framework's own refusals (a path
 /// that does not parse, an unknown route, a wrong method, a body limit, a form without its
 /// content type) included: `{"error": ...}` JSON on `/api/*` and for scripts, the app's error
 /// page on pages, with the framework's status.
@@ -1862,7 +1862,7 @@ async fn every_error_answer_has_the_app_shape() {
     }
 }
 
-/// Issue 13 #10: expired sessions are deleted (at each login and when the server starts), and
+/// Expired sessions are deleted (at each login and when the server starts), and
 /// one account keeps at most `MAX_SESSIONS_PER_ACCOUNT` live sessions (the oldest go first).
 #[tokio::test]
 async fn sessions_are_pruned_and_bounded() {

@@ -1,6 +1,6 @@
 //! `ptp-calib bench export [--steps N]`: `agreement` and `export` on a synthetic store of N steps
 //! × 6 frontiers with two annotators, timed end to end (store read included, process start
-//! excluded). The figures the README quotes come from this command in a release build.
+//! excluded). The figures of the docs come from this command in a release build.
 
 use super::{cpu_seconds, cpu_since, fmt_cpu};
 use crate::calib::agreement::{AgreementOptions, agreement};

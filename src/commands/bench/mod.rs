@@ -12,7 +12,7 @@ pub mod prune;
 pub mod replay;
 pub mod serve;
 
-/// `bench ...`: reproducible measurements whose figures the README quotes.
+/// `bench ...`: reproducible measurements whose figures docs/src/benchmarks.md quotes.
 #[derive(Debug, Subcommand)]
 pub enum BenchCmd {
     /// Import throughput against the decode + thumbnail floor, and `status` latency.
@@ -71,7 +71,7 @@ pub enum BenchCmd {
         #[arg(long, default_value_t = 10_000)]
         steps: u32,
     },
-    /// `replay` (all of SPEC section 12) and `sweep-alpha` over 10 αs on a generated store.
+    /// `replay` (all its figures) and `sweep-alpha` over 10 αs on a generated store.
     Replay {
         /// Steps in the generated store (6 frontiers each).
         #[arg(long, default_value_t = 10_000)]

@@ -1,9 +1,9 @@
-//! `ptp-calib bench replay [--steps N]`: `replay` (with every SPEC section 12 figure, pooled and
+//! `ptp-calib bench replay [--steps N]`: `replay` (with every figure of its results, pooled and
 //! `--by-category`) and `sweep-alpha` over 10 αs on a synthetic store of N steps × 6 frontiers
 //! with two annotators, keys, cells, agent positions and logged choices. Each is timed as the
 //! command runs it: read the store, lay out, judge, build every file, write the folder (process
-//! start excluded; the store generation is not counted). Targets (SPEC'd for 10,000 steps on
-//! this project's 2-core machine): replay ≤ 1 s, sweep ≤ 3 s; a miss exits non-zero unless
+//! start excluded; the store generation is not counted). Targets (for 10,000 steps on this
+//! project's 2-core machine): replay ≤ 1 s, sweep ≤ 3 s; a miss exits non-zero unless
 //! `--ignore-targets`.
 
 use super::{cpu_seconds, cpu_since, fmt_cpu};

@@ -271,7 +271,7 @@ pub async fn run(load: &Load, enforce: bool) -> anyhow::Result<()> {
     // 1. Step page server time on the synthetic store: cold, warm, and with history.
     let (probe_id, probe_token, cookie) = annotator(&store, "probe").await?;
     // Pages as the queue hands them out (a step opened by id that the queue did not give is
-    // refused, issue 13): `next` leases a step, its page is timed, and the step is skipped so the
+    // refused): `next` leases a step, its page is timed, and the step is skipped so the
     // queue moves on; skipped steps come back only once no untouched step is left, so every
     // sample is a page never served before.
     let samples = 2000usize.min(steps as usize / 5).max(1);

@@ -1,5 +1,5 @@
 //! `ptp-calib ablate-noise`: invert a share of the labels, rebuild the pools, judge against the
-//! clean labels (SPEC section 9).
+//! clean labels (docs: evaluation outputs).
 
 use super::EvalArgs;
 use super::{default_out, finish, inputs, load, progress};
