@@ -25,19 +25,10 @@ fn repo() -> &'static Path {
     Path::new(env!("CARGO_MANIFEST_DIR"))
 }
 
-/// Pages of the book that other work in progress is writing: a link to one may dangle until
-/// it lands (its anchors are checked once it exists). Empty this list when they have landed.
+/// Files that other work in progress is writing: a link to one may dangle until it lands (its
+/// anchors are checked once it exists). Empty this list when they have landed.
 const PENDING: &[&str] = &[
-    "docs/src/formats/evaluation.md",
-    "docs/src/formats/compare-runs.md",
-    "docs/src/guide/labelling.md",
-    "docs/src/agent/python.md",
-    "docs/src/agent/3d-mem.md",
-    "docs/src/evaluation/offline.md",
     "docs/src/evaluation/closed-loop.md",
-    "docs/src/operations.md",
-    "docs/src/security.md",
-    "docs/src/design.md",
     "docs/src/images/step-1440x900.png",
 ];
 
@@ -52,6 +43,8 @@ const EXAMPLE_PAGES: &[&str] = &[
     "docs/src/formats/labels-csv.md",
     "docs/src/formats/export.md",
     "docs/src/formats/http-api.md",
+    "docs/src/formats/evaluation.md",
+    "docs/src/formats/compare-runs.md",
 ];
 
 // ---------------------------------------------------------------------------------------------
@@ -449,12 +442,13 @@ fn quick_start_commands_run() {
         ran >= 6 && skipped >= 1,
         "ran {ran} blocks, skipped {skipped}"
     );
-    // The walk really went from a demo run to an export and a replay.
+    // The walk really went from a demo run to an export, a replay and a closed-loop comparison.
     for f in [
         "ptp-data/ptp.sqlite",
         "exports/demo-v1/ecdf.json",
         "exports/replay-demo/summary.json",
         "backups/demo/manifest.json",
+        "exports/compare-demo/summary.json",
     ] {
         assert!(
             dir.path().join(f).exists(),
@@ -477,8 +471,17 @@ struct Fixture {
     pool_header: String,
     excluded_header: String,
     adjudications_header: String,
+    /// The folder `replay --alpha 0.5` wrote from the fixture's labels.
+    replay: PathBuf,
+    /// The folder `ablate-noise --levels 0,0.1 --reps 2` wrote.
+    ablate: PathBuf,
+    /// The folder `compare-runs` wrote for the demo run (`vlm`) and a `--planner ptp` run.
+    compare: PathBuf,
     server: Server,
+    /// An annotator's token (`dora`).
     token: String,
+    /// An adjudicator's token (`cleo`).
+    reviewer_token: String,
 }
 
 fn ptp(dir: &Path, args: &[&str]) -> std::process::Output {
@@ -520,13 +523,10 @@ impl Fixture {
         let d = dir.path();
         ptp(d, &["demo", "--out", "run", "--episodes", "2"]);
         let import = json_out(d, &["import", "run", "--json"]);
-        for (name, role) in [
-            ("ana", "annotator"),
-            ("ben", "annotator"),
-            ("cleo", "adjudicator"),
-        ] {
+        for (name, role) in [("ana", "annotator"), ("ben", "annotator")] {
             add_account(&d.join("ptp-data"), name, role);
         }
+        let reviewer_token = add_account(&d.join("ptp-data"), "cleo", "adjudicator");
         let mut csv = String::from("episode_id,step,frontier,annotator,label\n");
         for entry in std::fs::read_dir(d.join("run/episodes")).unwrap() {
             let ep: Value = serde_json::from_str(
@@ -553,6 +553,51 @@ impl Fixture {
         let agreement = json_out(d, &["agreement", "--json", "--bootstrap", "50"]);
         let manifest = json_out(d, &["export", "--out", "export", "--by-category", "--json"]);
         ptp(d, &["adjudications", "export", "adjudications.csv"]);
+        // The evaluation outputs of those labels, and the closed loop: the demo's default run
+        // (the VLM's pick) against the same houses explored by Prune-Then-Plan with the export.
+        ptp(d, &["replay", "--alpha", "0.5", "--out", "replay"]);
+        ptp(
+            d,
+            &[
+                "ablate-noise",
+                "--levels",
+                "0,0.1",
+                "--reps",
+                "2",
+                "--out",
+                "ablate",
+            ],
+        );
+        ptp(
+            d,
+            &[
+                "demo",
+                "--out",
+                "run-ptp",
+                "--episodes",
+                "2",
+                "--planner",
+                "ptp",
+                "--ecdf",
+                "export/ecdf.json",
+                "--alpha",
+                "0.5",
+            ],
+        );
+        ptp(
+            d,
+            &[
+                "compare-runs",
+                "run",
+                "run-ptp",
+                "--names",
+                "vlm,ptp",
+                "--reps",
+                "50",
+                "--out",
+                "compare",
+            ],
+        );
         let server = Server::start(
             &d.join("ptp-data"),
             &[
@@ -567,6 +612,9 @@ impl Fixture {
             pool_header: first_line(&d.join("export/pool.csv")),
             excluded_header: first_line(&d.join("export/excluded.csv")),
             adjudications_header: first_line(&d.join("adjudications.csv")),
+            replay: d.join("replay"),
+            ablate: d.join("ablate"),
+            compare: d.join("compare"),
             dir,
             import,
             status,
@@ -574,13 +622,34 @@ impl Fixture {
             manifest,
             server,
             token,
+            reviewer_token,
         }
     }
 
+    /// A file the fixture's commands wrote, as text.
+    fn written(&self, folder: &Path, file: &str) -> String {
+        std::fs::read_to_string(folder.join(file)).unwrap()
+    }
+
+    /// A JSON file the fixture's commands wrote.
+    fn written_json(&self, folder: &Path, file: &str) -> Value {
+        serde_json::from_str(&self.written(folder, file)).expect("the binary writes JSON")
+    }
+
     async fn api(&self, method: reqwest::Method, path: &str, body: Option<&str>) -> (u16, Value) {
+        self.api_as(&self.token, method, path, body).await
+    }
+
+    async fn api_as(
+        &self,
+        token: &str,
+        method: reqwest::Method,
+        path: &str,
+        body: Option<&str>,
+    ) -> (u16, Value) {
         let mut req = reqwest::Client::new()
             .request(method, format!("{}{path}", self.server.base))
-            .bearer_auth(&self.token);
+            .bearer_auth(token);
         if let Some(b) = body {
             req = req
                 .header("Content-Type", "application/json")
@@ -634,6 +703,52 @@ fn same_shape(example: &Value, real: &Value, maps: &[&str]) -> Result<(), String
         a.difference(&b).collect::<Vec<_>>(),
         b.difference(&a).collect::<Vec<_>>()
     ))
+}
+
+/// `Ok` when every key path of the example is one the binary writes and the example has every
+/// top-level key: for outputs too long to show whole, so a cut example still cannot name a
+/// field that does not exist, or leave out a section.
+fn shape_within(example: &Value, real: &Value) -> Result<(), String> {
+    let (mut a, mut b) = (BTreeSet::new(), BTreeSet::new());
+    shape(example, "", &[], &mut a);
+    shape(real, "", &[], &mut b);
+    let unknown: Vec<&String> = a.difference(&b).collect();
+    let top_missing: Vec<&String> = b
+        .iter()
+        .filter(|p| !p.contains(['.', '[']) && !a.contains(*p))
+        .collect();
+    if unknown.is_empty() && top_missing.is_empty() {
+        return Ok(());
+    }
+    Err(format!(
+        "not within what the binary writes: unknown key paths {unknown:?}; top-level keys missing {top_missing:?}"
+    ))
+}
+
+/// `Ok` when the block's header names columns of `real_header` in the file's order (a cut of
+/// the file's columns) and each row has as many fields as that header.
+fn columns_within(text: &str, real_header: &str) -> Result<(), String> {
+    let real: Vec<&str> = real_header.split(',').collect();
+    let header = text.lines().next().unwrap_or("");
+    let mut at = 0;
+    for col in header.split(',') {
+        match real[at..].iter().position(|c| *c == col) {
+            Some(i) => at += i + 1,
+            None if real.contains(&col) => {
+                return Err(format!("column {col:?} is out of the file's order"));
+            }
+            None => return Err(format!("the binary writes no column {col:?}")),
+        }
+    }
+    let n = header.split(',').count();
+    let mut r = csv::ReaderBuilder::new().from_reader(text.as_bytes());
+    for rec in r.records() {
+        let rec = rec.map_err(|e| e.to_string())?;
+        if rec.len() != n {
+            return Err(format!("a row of {} fields: {rec:?}", rec.len()));
+        }
+    }
+    Ok(())
 }
 
 /// The JSON values of a block, one after the other (one per line, or wrapped over lines), as
@@ -749,7 +864,14 @@ fn prune_one(ecdf: &Ecdf, alpha: Alpha, on_empty: OnEmpty, line: &str) -> Result
 ///   row as many fields;
 /// - `import.json`, `status.json`, `agreement.json`, `manifest.json`: the key paths of what the
 ///   binary prints;
-/// - `api-next`, `api-step`, `api-progress`: the key paths of the server's answers;
+/// - `replay-steps.csv`, `ablate-results.csv`, `compare-results.csv`, `compare-episodes.csv`: the
+///   header of the file the command wrote on the fixture, and every row as many fields;
+///   `replay-results.csv columns`: a cut of that file's columns, in its order;
+/// - `compare-summary.json`: the key paths of the `summary.json` `compare-runs` wrote;
+///   `eval-summary.json`: only key paths `replay`'s `summary.json` has, and all its top-level
+///   keys (a cut example);
+/// - `api-next`, `api-step`, `api-progress` (an annotator), `api-progress-reviewer` (an
+///   adjudicator): the key paths of the server's answers;
 ///   `api-labels`: the server saves it (200), and `api-put` has the key paths of that answer;
 ///   `api-error`: an `error` sentence and at most a `field`.
 async fn check_example(
@@ -898,6 +1020,21 @@ async fn check_example(
         "excluded.csv" => csv_header(&fx.excluded_header),
         "adjudications.csv" => csv_header(&fx.adjudications_header),
         "agreement.csv" => csv_header(&ptp_calib::web::agreement::CSV_HEADER.join(",")),
+        "replay-results.csv" if rest.trim() == "columns" => {
+            columns_within(text, &first_line(&fx.replay.join("results.csv")))
+        }
+        "replay-steps.csv" => csv_header(&first_line(&fx.replay.join("steps.csv"))),
+        "ablate-results.csv" => csv_header(&first_line(&fx.ablate.join("results.csv"))),
+        "eval-summary.json" => {
+            shape_within(&parse()?, &fx.written_json(&fx.replay, "summary.json"))
+        }
+        "compare-results.csv" => csv_header(&first_line(&fx.compare.join("results.csv"))),
+        "compare-episodes.csv" => csv_header(&first_line(&fx.compare.join("episodes.csv"))),
+        "compare-summary.json" => same_shape(
+            &parse()?,
+            &fx.written_json(&fx.compare, "summary.json"),
+            &[],
+        ),
         "import.json" => same_shape(&parse()?, &fx.import, &[]),
         "status.json" => same_shape(&parse()?, &fx.status, &[]),
         "agreement.json" => same_shape(&parse()?, &fx.agreement, &["by_category"]),
@@ -957,8 +1094,15 @@ async fn check_example(
                 .ok_or("no api-labels example before it")?;
             same_shape(&parse()?, &real, &["labels"])
         }
-        "api-progress" => {
-            let (code, real) = fx.api(reqwest::Method::GET, "/api/progress", None).await;
+        "api-progress" | "api-progress-reviewer" => {
+            let token = if kind == "api-progress" {
+                &fx.token
+            } else {
+                &fx.reviewer_token
+            };
+            let (code, real) = fx
+                .api_as(token, reqwest::Method::GET, "/api/progress", None)
+                .await;
             if code != 200 {
                 return Err(format!("the server answered {code} {real}"));
             }
@@ -1032,6 +1176,11 @@ async fn format_examples_parse_with_the_readers() {
         "labels.csv",
         "manifest.json",
         "api-labels",
+        "api-progress-reviewer",
+        "replay-steps.csv",
+        "eval-summary.json",
+        "compare-summary.json",
+        "compare-results.csv",
     ] {
         assert!(
             checked.contains_key(kind),
