@@ -638,7 +638,7 @@ fn category_row(
         },
         n,
     );
-    let mut resampled: Vec<Vec<f64>> = vec![Vec::with_capacity(reps as usize); 8];
+    let mut resampled: Vec<Vec<f64>> = (0..8).map(|_| Vec::with_capacity(reps as usize)).collect();
     for _ in 0..reps {
         let (rn, rd) = sums(&mut || rng.random_range(0..n as u64) as usize, n);
         for f in Figure::ALL {

@@ -52,10 +52,13 @@ pub(super) struct StepRefs {
     pub(super) frontiers: Vec<Option<usize>>,
 }
 
+/// The cells of a step: the agent's, the trajectory's, the frontiers (with theirs).
+pub(super) type StepCells<'a> = (Option<(usize, usize)>, &'a [(usize, usize)], &'a [Frontier]);
+
 /// Problems of the cells of a step (at JSON path `path` of `file`) that lie outside its grid of
 /// `size` (rows, cols): the agent, the trajectory, the frontiers.
 pub(super) fn check_cells(
-    (agent, trajectory, frontiers): (Option<(usize, usize)>, &[(usize, usize)], &[Frontier]),
+    (agent, trajectory, frontiers): StepCells<'_>,
     size: (usize, usize),
     file: &str,
     path: &str,

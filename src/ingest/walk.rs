@@ -213,7 +213,7 @@ impl RunReader {
             p.push(n);
             if i + 1 == names.len() {
                 let m = std::fs::symlink_metadata(&p).ok()?;
-                return m.is_file().then(|| (p, m.len()));
+                return m.is_file().then_some((p, m.len()));
             }
             if !plain_dir(&p) {
                 return None;

@@ -283,7 +283,11 @@ async fn adjudicate_page(
             user,
             map,
             // Without a grid, the map rendered at import, if any (a logged map image never).
-            map_url: view.header.map_sha256.as_ref().map(|s| format!("/images/{s}")),
+            map_url: view
+                .header
+                .map_sha256
+                .as_ref()
+                .map(|s| format!("/images/{s}")),
             position: step_map.position,
             episode: short_episode(&view.header.episode_id),
             view,

@@ -259,7 +259,11 @@ async fn step_page(
     };
     // Without a grid, the map rendered at import, if any; a logged `map_image` never (3D-Mem's
     // own map can mark the frontier the VLM picked).
-    let map_url = view.header.map_sha256.as_ref().map(|s| format!("/images/{s}"));
+    let map_url = view
+        .header
+        .map_sha256
+        .as_ref()
+        .map(|s| format!("/images/{s}"));
     let page = StepPage {
         cards: cards(&view),
         map,

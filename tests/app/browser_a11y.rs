@@ -123,7 +123,11 @@ pub(crate) async fn axe_violations(c: &Client, page_name: &str) -> Option<Vec<Va
 async fn the_axe_check_finds_what_is_wrong() {
     let driver = driver();
     let t = unlabelled_store(1, 2, 30).await;
-    let (base, server) = serve_loopback(web::router(AppState::new(t.store.clone(), WebConfig::per_step(2)))).await;
+    let (base, server) = serve_loopback(web::router(AppState::new(
+        t.store.clone(),
+        WebConfig::per_step(2),
+    )))
+    .await;
     let c = driver.session("axe-self-test").await;
     c.goto(&format!("{base}/login")).await.unwrap();
     assert_eq!(

@@ -631,30 +631,32 @@ async fn start_gated(
     name: &str,
     gate: Arc<Gate>,
 ) -> (Client, tokio::task::JoinHandle<std::io::Result<()>>) {
-    let app = web::router(AppState::new(store.clone(), WebConfig::per_step(2))).layer(axum::middleware::from_fn(
-        move |req: axum::extract::Request, next: axum::middleware::Next| {
-            let gate = gate.clone();
-            async move {
-                let path = req.uri().path().to_string();
-                let get = req.method() == axum::http::Method::GET;
-                let step = path.starts_with("/steps/");
-                if get && step && !path.ends_with("/prefetch") {
-                    gate.pages.lock().unwrap().push(path.clone());
+    let app = web::router(AppState::new(store.clone(), WebConfig::per_step(2))).layer(
+        axum::middleware::from_fn(
+            move |req: axum::extract::Request, next: axum::middleware::Next| {
+                let gate = gate.clone();
+                async move {
+                    let path = req.uri().path().to_string();
+                    let get = req.method() == axum::http::Method::GET;
+                    let step = path.starts_with("/steps/");
+                    if get && step && !path.ends_with("/prefetch") {
+                        gate.pages.lock().unwrap().push(path.clone());
+                    }
+                    let held = if get && path.starts_with("/images/") {
+                        &gate.pictures_held
+                    } else if !get && step && !path.ends_with("/lease") {
+                        &gate.saves_held
+                    } else {
+                        return next.run(req).await;
+                    };
+                    while held.load(Ordering::SeqCst) {
+                        tokio::time::sleep(Duration::from_millis(20)).await;
+                    }
+                    next.run(req).await
                 }
-                let held = if get && path.starts_with("/images/") {
-                    &gate.pictures_held
-                } else if !get && step && !path.ends_with("/lease") {
-                    &gate.saves_held
-                } else {
-                    return next.run(req).await;
-                };
-                while held.load(Ordering::SeqCst) {
-                    tokio::time::sleep(Duration::from_millis(20)).await;
-                }
-                next.run(req).await
-            }
-        },
-    ));
+            },
+        ),
+    );
     let (base, server) = serve_loopback(app).await;
     let token = store.create_account(name, Role::Annotator).await.unwrap();
     let c = driver.session_eager(name).await;

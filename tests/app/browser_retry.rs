@@ -85,10 +85,11 @@ async fn signed_in_page(
         .unwrap();
     let script = Shared::default();
     let layer_script = script.clone();
-    let app =
-        web::router(AppState::new(t.store.clone(), WebConfig::per_step(2))).layer(axum::middleware::from_fn(
-            move |req: Request<Body>, next: Next| refusing(layer_script.clone(), req, next),
-        ));
+    let app = web::router(AppState::new(t.store.clone(), WebConfig::per_step(2))).layer(
+        axum::middleware::from_fn(move |req: Request<Body>, next: Next| {
+            refusing(layer_script.clone(), req, next)
+        }),
+    );
     let (base, _server) = crate::helpers::serve_loopback(app).await;
     let c = driver.session(name).await;
     crate::browser::sign_in(&c, &format!("{base}/login?token={token}")).await;

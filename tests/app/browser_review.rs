@@ -83,7 +83,11 @@ async fn disputed(steps: u32, frontiers: u32, seed: u64, ana: &[&str], ben: &[&s
 }
 
 async fn start(t: &TestData) -> (String, tokio::task::JoinHandle<std::io::Result<()>>) {
-    serve_loopback(web::router(AppState::new(t.store.clone(), WebConfig::per_step(2)))).await
+    serve_loopback(web::router(AppState::new(
+        t.store.clone(),
+        WebConfig::per_step(2),
+    )))
+    .await
 }
 
 async fn judge(driver: &Driver, t: &TestData, base: &str, name: &str, w: u32, h: u32) -> Client {

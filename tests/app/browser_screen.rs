@@ -83,7 +83,10 @@ async fn start(
     per_step: u32,
     stall: Option<Arc<AtomicBool>>,
 ) -> (String, tokio::task::JoinHandle<std::io::Result<()>>) {
-    let mut app = web::router(AppState::new(t.store.clone(), WebConfig::per_step(per_step)));
+    let mut app = web::router(AppState::new(
+        t.store.clone(),
+        WebConfig::per_step(per_step),
+    ));
     if let Some(flag) = stall {
         // A server that stalls step saves while the flag is up (a slow disk, a lock).
         app = app.layer(axum::middleware::from_fn(

@@ -81,10 +81,11 @@ fn template(rng: &mut ChaCha8Rng, steps: usize, turny: bool) -> Template {
         for dr in -rad..=rad {
             for dc in -rad..=rad {
                 let (y, x) = (r + dr, c + dc);
-                if dr * dr + dc * dc <= rad * rad && (0..SIDE as i64).contains(&y) {
-                    if (0..SIDE as i64).contains(&x) {
-                        known[y as usize * SIDE + x as usize] = true;
-                    }
+                if dr * dr + dc * dc <= rad * rad
+                    && (0..SIDE as i64).contains(&y)
+                    && (0..SIDE as i64).contains(&x)
+                {
+                    known[y as usize * SIDE + x as usize] = true;
                 }
             }
         }
@@ -390,7 +391,7 @@ pub fn run(args: &BenchCompareArgs) -> anyhow::Result<()> {
             "demo_ptp_s": ptp_s,
         })
     );
-    if !args.ignore_targets && !(compare_ok && demo_ok) {
+    if !(args.ignore_targets || compare_ok && demo_ok) {
         anyhow::bail!(
             "bench compare: a target was missed (compare-runs {compare_s:.3} s, {peak_mib:.1} MiB; slowest demo {demo_max:.2} s); --ignore-targets only reports"
         );

@@ -88,7 +88,11 @@ fn observe(v: Visit<'_>) -> StepObs {
         known_cells: g
             .cells()
             .chunks(255)
-            .map(|b| b.iter().map(|c| (*c != CellKind::Unknown) as u8).sum::<u8>() as u64)
+            .map(|b| {
+                b.iter()
+                    .map(|c| (*c != CellKind::Unknown) as u8)
+                    .sum::<u8>() as u64
+            })
             .sum(),
     });
     let choice = match &st.chosen {

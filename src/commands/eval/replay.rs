@@ -48,10 +48,7 @@ pub async fn run(args: &ReplayArgs, ctx: &Ctx) -> anyhow::Result<()> {
             Some((ecdf, _)) => FoldPools::fixed(ecdf.clone()),
             None => prepared.fold_pools(None, *mode),
         };
-        replays.push(
-            prepared
-                .judge(&pools, settings)?,
-        );
+        replays.push(prepared.judge(&pools, settings)?);
         bar.inc(1);
     }
     bar.finish_and_clear();

@@ -39,8 +39,7 @@ pub async fn run(args: &SweepArgs, ctx: &Ctx) -> anyhow::Result<()> {
         None => prepared.fold_pools(None, EcdfMode::Pooled),
     };
     let bar = progress(args.alphas.len() as u64, "sweep-alpha");
-    let replays = prepared
-        .sweep_with(&pools, &args.alphas, args.eval.on_empty, &|| bar.inc(1))?;
+    let replays = prepared.sweep_with(&pools, &args.alphas, args.eval.on_empty, &|| bar.inc(1))?;
     bar.finish_and_clear();
     let mut inputs = inputs(
         "sweep-alpha",
