@@ -15,8 +15,7 @@
 # driven over WebDriver by scripts/screenshots.py (python3, standard library only) at device
 # pixel ratio 1; the server and chromedriver listen on free loopback ports and are stopped at
 # the end. Needs the release binary (cargo build --release; PTP_CALIB names another), chromium
-# and chromedriver (CHROMIUM and CHROMEDRIVER name others). Takes a few minutes: most of it is
-# demo-eval.sh's noise ablation.
+# and chromedriver (CHROMIUM and CHROMEDRIVER name others). Takes a minute or two.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 images=${1:-docs/src/images}
