@@ -27,10 +27,7 @@ fn repo() -> &'static Path {
 
 /// Files that other work in progress is writing: a link to one may dangle until it lands (its
 /// anchors are checked once it exists). Empty this list when they have landed.
-const PENDING: &[&str] = &[
-    "docs/src/evaluation/closed-loop.md",
-    "docs/src/images/step-1440x900.png",
-];
+const PENDING: &[&str] = &[];
 
 /// Pages whose every `json` and `csv` block must be a marked example (or say why not with
 /// `<!-- not checked: REASON -->`).
