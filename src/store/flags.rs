@@ -150,8 +150,11 @@ pub(super) fn set_aside_left_for(
     annotator: i64,
     per_step: u32,
 ) -> rusqlite::Result<i64> {
+    // CROSS JOIN keeps the set-aside steps (a handful) as the outer loop: left to itself the
+    // planner walks every unfinished step by `step_fill_by_done` and looks each one up, which
+    // made this count most of the step page's time on a large store.
     c.prepare_cached(
-        "SELECT count(*) FROM set_aside_steps x JOIN step_fill f ON f.step_id = x.step_id \
+        "SELECT count(*) FROM set_aside_steps x CROSS JOIN step_fill f ON f.step_id = x.step_id \
          WHERE f.done < ?2 AND NOT EXISTS (SELECT 1 FROM step_label_counts c \
            WHERE c.step_id = x.step_id AND c.annotator_id = ?1 AND c.n >= c.needed)",
     )?
