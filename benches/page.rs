@@ -288,7 +288,13 @@ async fn label_with_disputes(store: &Store) -> anyhow::Result<usize> {
         .await?;
     let mut disputed = 0;
     for name in ["ana", "ben"] {
-        store.create_account(name, Role::Annotator).await?;
+        // The demo's own annotators when it has them (serve --demo makes ana and ben).
+        let known: Vec<i64> = store
+            .raw_column("SELECT id FROM annotators WHERE name = ?", (name,))
+            .await?;
+        if known.is_empty() {
+            store.create_account(name, Role::Annotator).await?;
+        }
         let who: i64 = store
             .raw_scalar("SELECT id FROM annotators WHERE name = ?", (name,))
             .await?;
