@@ -70,6 +70,9 @@
     b.append("note", s.note);
     b.append("flag", s.flag);
     b.append("then", then);
+    // The step fetched ahead: a save or skip that moves on gets its page in the answer.
+    var p = prefetched;
+    if (then !== "stay" && p && page && p.from === page.id && p.id) b.append("ahead", p.id);
     return b;
   }
 
@@ -239,12 +242,16 @@
     return p;
   }
 
-  // The prefetched step's page, once the step on screen is saved.
-  function loadNext(p) {
+  // The prefetched step's page, once the step on screen is saved: the save's answer carries it
+  // (`html`), or it is fetched now.
+  function loadNext(p, html) {
     return (async function () {
-      var h = await fetch(p.url, { credentials: "same-origin" });
-      if (!h.ok) return;
-      var doc = new DOMParser().parseFromString(await h.text(), "text/html");
+      if (html === undefined) {
+        var h = await fetch(p.url, { credentials: "same-origin" });
+        if (!h.ok) return;
+        html = await h.text();
+      }
+      var doc = new DOMParser().parseFromString(html, "text/html");
       var main = doc.getElementById("step");
       if (!main || main.dataset.step !== p.id) return;
       p.title = doc.title;
@@ -265,7 +272,8 @@
     var p = prefetched;
     if (p && p.from === from.id && Date.now() - p.at < PREFETCH_MAX_AGE_MS) {
       await Promise.race([p.promise, sleep(2000)]);
-      if (p.url) await Promise.race([loadNext(p), sleep(2000)]);
+      var carried = answer.ahead && String(answer.ahead.step_id) === p.id ? answer.ahead.html : undefined;
+      if (p.url) await Promise.race([loadNext(p, carried), sleep(2000)]);
       if (p.main) { swap(p, from, answer, msg); return; }
     }
     leaving = true;

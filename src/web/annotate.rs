@@ -233,13 +233,23 @@ pub(super) fn refuse(access: Access) -> Result<(), AppError> {
     }
 }
 
-/// `GET /steps/{step_id}`: the step page (also what the page's script prefetches).
+/// `GET /steps/{step_id}`: the step page.
 async fn step_page(
     State(state): State<AppState>,
     user: Annotator<Page>,
     Path(step_id): Path<i64>,
 ) -> Result<Response, PageError> {
-    let user = user.into_account();
+    let page = step_page_of(&state, user.into_account(), step_id).await?;
+    Ok(([(header::CACHE_CONTROL, "no-store")], page).into_response())
+}
+
+/// The step page of `step_id` for `user`, when the queue lets them open it (the rule of
+/// [`refuse`]): what `GET /steps/{id}` serves and a save's answer carries for the step ahead.
+async fn step_page_of(
+    state: &AppState,
+    user: crate::store::Account,
+    step_id: i64,
+) -> Result<StepPage, AppError> {
     let (access, page) = state
         .store()
         .open_step_page(step_id, user.id, state.per_step())
@@ -264,7 +274,7 @@ async fn step_page(
         .map_sha256
         .as_ref()
         .map(|s| format!("/images/{s}"));
-    let page = StepPage {
+    Ok(StepPage {
         cards: cards(&view),
         map,
         map_url,
@@ -274,8 +284,7 @@ async fn step_page(
         mine: page.mine,
         user,
         view,
-    };
-    Ok(([(header::CACHE_CONTROL, "no-store")], page).into_response())
+    })
 }
 
 /// What the step form's script gets back from a save or a skip.
@@ -288,6 +297,18 @@ struct SavedJson {
     state: Saved,
     next: String,
     progress: MyProgress,
+    /// The page of the step the script fetched ahead (its `ahead` field), rendered once this
+    /// step is saved or skipped — when the queue opens it — so the page swaps it in without
+    /// another round trip. Absent when none was named or it cannot be opened.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    ahead: Option<AheadPage>,
+}
+
+/// The step page a save's answer carries for the step ahead.
+#[derive(Serialize)]
+struct AheadPage {
+    step_id: i64,
+    html: String,
 }
 
 /// The values of a repeated form field.
@@ -364,12 +385,27 @@ async fn save(
                 Err(e) => return AppError::from(e).into_response(),
             };
             let skipped = saved.is_none();
+            // The step ahead opens only now, this one saved or skipped (never before: a label
+            // is not made after its later step could be seen).
+            let ahead = match one(&fields, "ahead").and_then(|a| a.parse::<i64>().ok()) {
+                Some(id) if go_on && id != step_id => {
+                    match step_page_of(&state, user.clone(), id).await {
+                        Ok(page) => page
+                            .render()
+                            .ok()
+                            .map(|html| AheadPage { step_id: id, html }),
+                        Err(_) => None,
+                    }
+                }
+                _ => None,
+            };
             AppJson(SavedJson {
                 saved: !skipped,
                 skipped,
                 state: saved.unwrap_or_default(),
                 next,
                 progress,
+                ahead,
             })
             .into_response()
         }

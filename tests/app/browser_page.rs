@@ -808,6 +808,13 @@ async fn enter_waits_for_the_painted_step_plus_250_ms_and_an_early_one_is_droppe
     assert!(ready_at >= 250.0, "the guard lifted {ready_at} ms in");
     let second = watched["to"].as_str().unwrap().parse::<i64>().unwrap();
     assert_eq!(labelled_steps(&t.store, "ana").await, vec![first]);
+    // The second step's page came in the first step's save answer (its `ahead`): the page never
+    // fetched it (mutation: `ahead` left out of the form, the page GETs it after the save).
+    assert!(
+        !gate.pages().contains(&format!("/steps/{second}")),
+        "the next step's page was fetched: {:?}",
+        gate.pages()
+    );
     // Once it lifts, Enter is taken.
     press(&c, &[Key::Enter.into()]).await;
     let s = wait(&c, "the third step", |s| {

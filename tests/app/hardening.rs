@@ -117,6 +117,74 @@ async fn a_prefetched_step_opens_only_once_the_current_one_is_saved_or_skipped()
     );
 }
 
+/// A save that moves on carries the page of the step fetched ahead (the form's `ahead`), so
+/// the script swaps it in without another round trip — rendered only once the step on screen
+/// is saved or skipped, exactly the page `GET /steps/{id}` then serves, and never for a step the
+/// queue would not open (or for a save that stays). Mutations: rendering `ahead` before the
+/// save (it would be the view of a waiting step: the blindness check above and the
+/// `after_later` count here fail); dropping the field (the carried page is missing).
+#[tokio::test]
+async fn a_save_that_moves_on_carries_the_page_ahead_and_only_then() {
+    let app = app_with(8, 2, None).await;
+    let ana = app.user("ana", Role::Annotator).await;
+    let s1 = app.next(&ana).await.unwrap();
+    let s2 = prefetched(&app, &ana, s1).await;
+    // Staying on the step: nothing ahead is rendered.
+    let (st, _, body) = app
+        .script_form(
+            &format!("/steps/{s1}"),
+            &ana,
+            &format!("bad=A&then=stay&ahead={s2}"),
+        )
+        .await;
+    assert_eq!(st, StatusCode::OK, "{body}");
+    let v: Value = serde_json::from_str(&body).unwrap();
+    assert!(v.get("ahead").is_none(), "{v}");
+    assert_eq!(
+        shown_count(&app, &ana, s2).await,
+        0,
+        "s2 not shown by a save that stays"
+    );
+    // Moving on: the answer carries s2's page, the same the server then serves.
+    let (st, _, body) = app
+        .script_form(
+            &format!("/steps/{s1}"),
+            &ana,
+            &format!("bad=A&then=next&ahead={s2}"),
+        )
+        .await;
+    assert_eq!(st, StatusCode::OK, "{body}");
+    let v: Value = serde_json::from_str(&body).unwrap();
+    assert_eq!(v["ahead"]["step_id"], s2, "{v}");
+    let html = v["ahead"]["html"].as_str().unwrap();
+    assert!(
+        html.contains(&format!("id=\"step\" data-step=\"{s2}\"")),
+        "{html}"
+    );
+    assert!(html.contains("id=\"cards\""), "{html}");
+    assert_eq!(
+        app.count("SELECT count(*) FROM label_history WHERE after_later = 1")
+            .await,
+        0,
+        "the save was made before the step ahead was shown"
+    );
+    // A step the queue has not opened to her is never carried.
+    let last: i64 = app.count("SELECT max(id) FROM steps").await;
+    let s3 = prefetched(&app, &ana, s2).await;
+    assert_ne!(s3, last);
+    let (st, _, body) = app
+        .script_form(
+            &format!("/steps/{s2}"),
+            &ana,
+            &format!("bad=B&then=next&ahead={last}"),
+        )
+        .await;
+    assert_eq!(st, StatusCode::OK, "{body}");
+    let v: Value = serde_json::from_str(&body).unwrap();
+    assert!(v.get("ahead").is_none(), "a step never given: {v}");
+    assert_eq!(shown_count(&app, &ana, last).await, 0);
+}
+
 /// `PUT /api/steps/8/labels` on the last step of an episode, never handed out, answered 200 and
 /// then its view opened before steps 1–7; a form-post skip of a step never given answered 200.
 /// Now saves and skips follow the rule of opening a step: given before (or leased), else 409,
