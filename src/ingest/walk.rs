@@ -160,15 +160,8 @@ impl RunReader {
         .map_err(|m| Problem::at(format!("episodes/{folder}/{name}"), "", m))
     }
 
-    /// The file an image path of `ep` names, resolved inside the run folder as `import` does.
-    pub fn resolve(&self, ep: &Episode, r: &ImageRef) -> Result<PathBuf, Problem> {
-        self.locate(ep, &r.rel, &mut HashSet::new())
-            .map(|(p, _)| p)
-            .map_err(|m| Problem::at(ep.file.clone(), r.json_path.clone(), m))
-    }
-
-    /// [`Self::resolve`] with the file's size when it was read on the way; errors name the path
-    /// as `import` does. A path of plain folders and a plain file in a plain episode folder is
+    /// The file an image path of `ep` names, resolved inside the run folder as `import` does,
+    /// with the file's size when it was read on the way; errors name the path as `import` does. A path of plain folders and a plain file in a plain episode folder is
     /// walked with one `lstat` per component (a step's grid is located at every step); anything
     /// else (a link, a missing file, `.` components) is resolved by `import`'s own rule.
     /// `dirs` remembers the folders already found plain.

@@ -200,6 +200,18 @@ impl StepPage {
     fn is_bad(&self, letter: &str) -> bool {
         self.cards.iter().any(|c| c.letter == letter && c.bad)
     }
+    /// A map badge's extra classes (the shared map partial): a card marked bad marks its badge.
+    fn marker_class(&self, letter: &str) -> &'static str {
+        if self.is_bad(letter) { " is-bad" } else { "" }
+    }
+    /// What a badge is, and what a click on it does.
+    fn marker_legend(&self) -> &'static str {
+        "frontier (click: bad)"
+    }
+    /// No further badge styles on the annotator's map.
+    fn legend_extra(&self) -> [(&'static str, &'static str); 0] {
+        []
+    }
     /// How many cards are marked bad as served.
     fn bad_count(&self) -> usize {
         self.cards.iter().filter(|c| c.bad).count()
