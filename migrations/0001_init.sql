@@ -2,7 +2,7 @@
 -- Times are integer Unix milliseconds (UTC): durations (seconds per step, labels per hour) are
 -- plain subtraction, and ordering is exact.
 
--- One row per imported run folder (SPEC section 2). A run is named by its folder name; its
+-- One row per imported run folder (docs: run folder format). A run is named by its folder name; its
 -- run.json is hashed so a re-import of the same folder can be recognised.
 CREATE TABLE runs (
     id            INTEGER PRIMARY KEY,

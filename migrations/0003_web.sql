@@ -4,7 +4,7 @@
 
 -- Per (step, annotator): how many of the step's frontiers this annotator has a label for (n) and
 -- how many the step has (needed). n >= needed means "this annotator has labelled the step"
--- (SPEC section 5).
+-- (docs: labels CSV).
 CREATE TABLE step_label_counts (
     step_id      INTEGER NOT NULL REFERENCES steps(id),
     annotator_id INTEGER NOT NULL REFERENCES annotators(id),

@@ -1,4 +1,4 @@
--- Identity and behaviour fields of the run format (SPEC section 2, both optional in a run).
+-- Identity and behaviour fields of the run format (docs: run folder format; both optional in a run).
 -- A frontier's `key` names the same frontier across the steps of an episode; it is kept as its
 -- canonical JSON text (`7` or `"f7"`), so the integer 7 and the string "7" stay different keys.
 -- A step's `chosen` is the letter (`frontiers.letter`) of the frontier the logged agent went to;

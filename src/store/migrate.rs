@@ -12,6 +12,62 @@ use std::str::FromStr;
 /// The schema, embedded at compile time from `migrations/`.
 static MIGRATOR: sqlx::migrate::Migrator = sqlx::migrate!("./migrations");
 
+/// Migrations whose text changed after they shipped, in SQL comments only, with the SHA-384 of
+/// the text they were first applied with. A store that applied that text has its recorded
+/// checksum moved to the current file's before the migrator compares them; any other
+/// difference from what a store applied is still refused. (Applied migrations are otherwise
+/// never edited: see CONTRIBUTING.md.)
+const COMMENT_EDITS: [(i64, &str); 3] = [
+    (
+        1,
+        "de668b740b28698a81e1536dad05902dd033fb96c41b1420e8b8540948df912b7b1e9f205d6865d5ede1992583b2737a",
+    ),
+    (
+        3,
+        "9a7733a33f7c25e23d25dcafa565fdd5ab349edbc3773f8ec2d765682fba7d8137126bc882e1eeed43fab2175de4c4ba",
+    ),
+    (
+        5,
+        "e32056e554dd2f9dde560bdb8c2ba96f57d0b18a893d22235f40cfad20aea40b27af5ee075b16c143ecbc5721492fba4",
+    ),
+];
+
+/// Moves the recorded checksum of each of [`COMMENT_EDITS`] applied with its old text to the
+/// current one (nothing on a new database, or one that applied the current text).
+async fn accept_comment_edits(conn: &mut SqliteConnection) -> Result<(), Failure> {
+    let table: Option<String> = sqlx::query_scalar(
+        "SELECT name FROM sqlite_master WHERE type = 'table' AND name = '_sqlx_migrations'",
+    )
+    .fetch_optional(&mut *conn)
+    .await
+    .map_err(|e| ("cannot read the migration history of", e.into()))?;
+    if table.is_none() {
+        return Ok(());
+    }
+    for (version, old) in COMMENT_EDITS {
+        let Some(current) = MIGRATOR.iter().find(|m| m.version == version) else {
+            continue;
+        };
+        let old = hex_bytes(old);
+        sqlx::query("UPDATE _sqlx_migrations SET checksum = ? WHERE version = ? AND checksum = ?")
+            .bind(current.checksum.as_ref())
+            .bind(version)
+            .bind(&old)
+            .execute(&mut *conn)
+            .await
+            .map_err(|e| ("cannot update the migration history of", e.into()))?;
+    }
+    Ok(())
+}
+
+/// The bytes of a hex string (the constants above).
+fn hex_bytes(hex: &str) -> Vec<u8> {
+    (0..hex.len())
+        .step_by(2)
+        .map(|i| u8::from_str_radix(&hex[i..i + 2], 16).expect("a hex constant"))
+        .collect()
+}
+
 /// What a migration step failed at, and why (the cause's own message).
 pub(super) type Failure = (&'static str, Box<dyn std::error::Error + Send + Sync>);
 
@@ -36,6 +92,7 @@ pub(super) async fn run(db_path: &Path) -> Result<Option<i64>, Failure> {
         .connect()
         .await
         .map_err(|e| ("cannot open database", e.into()))?;
+    accept_comment_edits(&mut conn).await?;
     MIGRATOR
         .run(&mut conn)
         .await
@@ -52,4 +109,51 @@ pub(super) async fn run(db_path: &Path) -> Result<Option<i64>, Failure> {
         .await
         .map_err(|e| ("cannot close the migration connection to", e.into()))?;
     Ok(identity_since)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    async fn checksum(db: &Path, version: i64) -> Vec<u8> {
+        let mut c = options(db).unwrap().connect().await.unwrap();
+        sqlx::query_scalar("SELECT checksum FROM _sqlx_migrations WHERE version = ?")
+            .bind(version)
+            .fetch_one(&mut c)
+            .await
+            .unwrap()
+    }
+
+    async fn set_checksum(db: &Path, version: i64, bytes: &[u8]) {
+        let mut c = options(db).unwrap().connect().await.unwrap();
+        sqlx::query("UPDATE _sqlx_migrations SET checksum = ? WHERE version = ?")
+            .bind(bytes)
+            .bind(version)
+            .execute(&mut c)
+            .await
+            .unwrap();
+    }
+
+    /// A store that applied a migration's text from before its comment-only edit opens, its
+    /// recorded checksum moved to the current one; any other recorded checksum is refused as
+    /// before. Mutation: `accept_comment_edits` not called (the first open fails).
+    #[tokio::test]
+    async fn a_store_migrated_before_a_comment_edit_opens_and_a_tampered_one_does_not() {
+        let dir = tempfile::tempdir().unwrap();
+        let db = dir.path().join("ptp.sqlite");
+        run(&db).await.unwrap();
+        for (version, old) in COMMENT_EDITS {
+            let current = MIGRATOR.iter().find(|m| m.version == version).unwrap();
+            assert_ne!(hex_bytes(old), current.checksum.as_ref(), "version {version} is edited");
+            set_checksum(&db, version, &hex_bytes(old)).await;
+        }
+        run(&db).await.expect("a store of the old texts opens");
+        for (version, _) in COMMENT_EDITS {
+            let current = MIGRATOR.iter().find(|m| m.version == version).unwrap();
+            assert_eq!(checksum(&db, version).await, current.checksum.as_ref());
+        }
+        set_checksum(&db, 3, &[7u8; 48]).await;
+        let err = run(&db).await.expect_err("another text is refused");
+        assert_eq!(err.0, "cannot migrate database");
+    }
 }
