@@ -314,13 +314,8 @@ async fn label_with_disputes(store: &Store) -> anyhow::Result<usize> {
                 })
                 .map(|(_, letter, _)| letter.clone())
                 .collect();
-            // Saves follow the queue: the step is handed to them first (as `next` does).
-            store
-                .raw_execute(
-                    "INSERT OR IGNORE INTO step_work (step_id, annotator_id, opened_at_ms) VALUES (?, ?, 0)",
-                    (id, who),
-                )
-                .await?;
+            // Saves follow the queue: the step is handed to them first.
+            store.give_step(id, who).await?;
             store
                 .save_labels(SaveRequest {
                     step_id: id,

@@ -48,7 +48,7 @@ async fn accept_comment_edits(conn: &mut SqliteConnection) -> Result<(), Failure
         let Some(current) = MIGRATOR.iter().find(|m| m.version == version) else {
             continue;
         };
-        let old = hex_bytes(old);
+        let old = hex::decode(old).expect("a hex constant");
         sqlx::query("UPDATE _sqlx_migrations SET checksum = ? WHERE version = ? AND checksum = ?")
             .bind(current.checksum.as_ref())
             .bind(version)
@@ -58,14 +58,6 @@ async fn accept_comment_edits(conn: &mut SqliteConnection) -> Result<(), Failure
             .map_err(|e| ("cannot update the migration history of", e.into()))?;
     }
     Ok(())
-}
-
-/// The bytes of a hex string (the constants above).
-fn hex_bytes(hex: &str) -> Vec<u8> {
-    (0..hex.len())
-        .step_by(2)
-        .map(|i| u8::from_str_radix(&hex[i..i + 2], 16).expect("a hex constant"))
-        .collect()
 }
 
 /// What a migration step failed at, and why (the cause's own message).
@@ -144,8 +136,8 @@ mod tests {
         run(&db).await.unwrap();
         for (version, old) in COMMENT_EDITS {
             let current = MIGRATOR.iter().find(|m| m.version == version).unwrap();
-            assert_ne!(hex_bytes(old), current.checksum.as_ref(), "version {version} is edited");
-            set_checksum(&db, version, &hex_bytes(old)).await;
+            assert_ne!(hex::decode(old).unwrap(), current.checksum.as_ref(), "version {version} is edited");
+            set_checksum(&db, version, &hex::decode(old).unwrap()).await;
         }
         run(&db).await.expect("a store of the old texts opens");
         for (version, _) in COMMENT_EDITS {

@@ -52,6 +52,13 @@ fn decode<T: DeserializeOwned>(j: Json) -> Result<T, StoreError> {
 
 #[doc(hidden)]
 impl Store {
+    /// Test support: records that the queue gave `step` to `annotator` (the work row `next`
+    /// writes), so their saves of it follow the queue's rule without walking the queue there.
+    pub async fn give_step(&self, step: i64, annotator: i64) -> Result<(), StoreError> {
+        self.write(move |c, now| super::queue::mark_seen(c, step, annotator, now))
+            .await
+    }
+
     /// Test support: runs one statement; returns the rows it changed.
     pub async fn raw_execute(&self, sql: &str, p: impl Serialize) -> Result<usize, StoreError> {
         let (sql, p) = (sql.to_string(), params(p)?);

@@ -59,14 +59,8 @@ async fn disputed(steps: u32, frontiers: u32, seed: u64, ana: &[&str], ben: &[&s
             .await
             .unwrap();
         for &step in &ids {
-            // Saves follow the queue: the step is handed to them first (as `next` does).
-            t.store
-                .raw_execute(
-                    "INSERT OR IGNORE INTO step_work (step_id, annotator_id, opened_at_ms) VALUES (?, ?, 0)",
-                    (step, who),
-                )
-                .await
-                .unwrap();
+            // Saves follow the queue: the step is handed to them first.
+            t.store.give_step(step, who).await.unwrap();
             t.store
                 .save_labels(SaveRequest {
                     step_id: step,

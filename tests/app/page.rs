@@ -940,15 +940,8 @@ async fn an_annotator_far_ahead_still_gets_every_step() {
         .await
         .unwrap();
     assert!(!anas.contains(&last));
-    // Saves follow the queue: the step was handed to ben (a work row, as `next` writes it).
-    app.t
-        .store
-        .raw_execute(
-            "INSERT INTO step_work (step_id, annotator_id, opened_at_ms) VALUES (?, ?, 0)",
-            (last, ben.id),
-        )
-        .await
-        .unwrap();
+    // Saves follow the queue: the step was handed to ben.
+    app.t.store.give_step(last, ben.id).await.unwrap();
     app.t
         .store
         .save_labels(SaveRequest {

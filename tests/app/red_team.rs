@@ -122,16 +122,9 @@ async fn forty_eight_clients_on_the_largest_grid_leave_memory_bounded() {
     let mut grids = Vec::new();
     let mut steps = Vec::new();
     for _ in 0..2 {
-        let next: serde_json::Value = http
-            .get(format!("{base}/api/next"))
-            .bearer_auth(&ana)
-            .send()
+        let step = crate::reliability::next_step(&base, &ana)
             .await
-            .unwrap()
-            .json()
-            .await
-            .unwrap();
-        let step = next["step_id"].as_i64().expect("a step");
+            .expect("a step");
         let page = http
             .get(format!("{base}/steps/{step}"))
             .header("cookie", &cookie)

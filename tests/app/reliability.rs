@@ -1825,7 +1825,7 @@ async fn sigterm_exits_within_the_grace_period_with_stalled_connections_open() {
 }
 
 /// `GET /api/next` as `token`: the step the queue hands out (saves follow the queue).
-async fn next_step(base: &str, token: &str) -> Option<i64> {
+pub(crate) async fn next_step(base: &str, token: &str) -> Option<i64> {
     let v: serde_json::Value = client()
         .get(format!("{base}/api/next"))
         .bearer_auth(token)

@@ -802,15 +802,8 @@ async fn set_work(app: &App, step: i64, who: i64, at_ms: i64, seconds: f64) {
 
 async fn save(app: &App, step: i64, who: i64, bad: &[&str]) {
     use ptp_calib::store::save::{SaveRequest, Source};
-    // Saves follow the queue: the step is handed to `who` first (a work row, as `next` writes it).
-    app.t
-        .store
-        .raw_execute(
-            "INSERT OR IGNORE INTO step_work (step_id, annotator_id, opened_at_ms) VALUES (?, ?, 0)",
-            (step, who),
-        )
-        .await
-        .unwrap();
+    // Saves follow the queue: the step is handed to `who` first.
+    app.t.store.give_step(step, who).await.unwrap();
     app.t
         .store
         .save_labels(SaveRequest {
