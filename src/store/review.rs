@@ -3,7 +3,7 @@
 //! adjudication page draws its map from. Reviewers and admins only: nothing here is shown to an
 //! annotator.
 
-use super::step_view::{Continuity, FrontierView, GridView};
+use super::step_view::{FrontierView, GridView, grid_view, pair, step_frontiers};
 use super::{Store, StoreError};
 use crate::calib::throughput::WorkRecord;
 use rusqlite::{Connection, OptionalExtension};
@@ -48,10 +48,6 @@ pub struct StepMap {
     pub position: (i64, i64),
 }
 
-fn pair(a: Option<i64>, b: Option<i64>) -> Option<(i64, i64)> {
-    Some((a?, b?))
-}
-
 fn step_map(c: &Connection, step_id: i64) -> rusqlite::Result<Option<StepMap>> {
     type Head = (
         Option<String>,
@@ -85,36 +81,8 @@ fn step_map(c: &Connection, step_id: i64) -> rusqlite::Result<Option<StepMap>> {
     let Some((sha, w, h, res, agent, trajectory, position)) = head else {
         return Ok(None);
     };
-    let grid = match (sha, w, h, res) {
-        (Some(sha256), Some(w), Some(h), Some(resolution_m)) => Some(GridView {
-            sha256,
-            size: (h, w),
-            resolution_m,
-            agent,
-            trajectory: trajectory
-                .and_then(|t| serde_json::from_str::<Vec<(i64, i64)>>(&t).ok())
-                .unwrap_or_default(),
-        }),
-        _ => None,
-    };
-    let frontiers = c
-        .prepare_cached(
-            "SELECT f.id, f.letter, f.image_sha256, (i.thumb_sha256 IS NOT NULL), f.cell_row, \
-               f.cell_col \
-             FROM frontiers f LEFT JOIN images i ON i.sha256 = f.image_sha256 \
-             WHERE f.step_id = ? ORDER BY f.position",
-        )?
-        .query_map([step_id], |r| {
-            Ok(FrontierView {
-                id: r.get(0)?,
-                letter: r.get(1)?,
-                image_sha256: r.get(2)?,
-                has_thumb: r.get(3)?,
-                cell: pair(r.get(4)?, r.get(5)?),
-                seen: Continuity::default(),
-            })
-        })?
-        .collect::<rusqlite::Result<_>>()?;
+    let grid = grid_view(sha, w, h, res, agent, trajectory);
+    let frontiers = step_frontiers(c, step_id)?;
     Ok(Some(StepMap {
         grid,
         frontiers,

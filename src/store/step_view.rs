@@ -127,7 +127,54 @@ pub struct SeenBefore {
     pub label: Option<Label>,
 }
 
-fn pair(a: Option<i64>, b: Option<i64>) -> Option<(i64, i64)> {
+/// A step's occupancy grid as the map draws it, from its columns (`None` without a grid: any of
+/// the file, its size or the resolution missing).
+pub(super) fn grid_view(
+    sha256: Option<String>,
+    width: Option<i64>,
+    height: Option<i64>,
+    resolution_m: Option<f64>,
+    agent: Option<(i64, i64)>,
+    trajectory_json: Option<String>,
+) -> Option<GridView> {
+    let (Some(sha256), Some(w), Some(h), Some(resolution_m)) = (sha256, width, height, resolution_m)
+    else {
+        return None;
+    };
+    Some(GridView {
+        sha256,
+        size: (h, w),
+        resolution_m,
+        agent,
+        trajectory: trajectory_json
+            .and_then(|t| serde_json::from_str::<Vec<(i64, i64)>>(&t).ok())
+            .unwrap_or_default(),
+    })
+}
+
+/// A step's frontiers in position order, with their snapshots and cells (no annotator's
+/// continuity).
+pub(super) fn step_frontiers(c: &Connection, step_id: i64) -> rusqlite::Result<Vec<FrontierView>> {
+    c.prepare_cached(
+        "SELECT f.id, f.letter, f.image_sha256, (i.thumb_sha256 IS NOT NULL) AS has_thumb, \
+           f.cell_row, f.cell_col \
+         FROM frontiers f LEFT JOIN images i ON i.sha256 = f.image_sha256 \
+         WHERE f.step_id = ? ORDER BY f.position",
+    )?
+    .query_map([step_id], |r| {
+        Ok(FrontierView {
+            id: r.get(0)?,
+            letter: r.get(1)?,
+            image_sha256: r.get(2)?,
+            has_thumb: r.get(3)?,
+            cell: pair(r.get(4)?, r.get(5)?),
+            seen: Continuity::default(),
+        })
+    })?
+    .collect()
+}
+
+pub(super) fn pair(a: Option<i64>, b: Option<i64>) -> Option<(i64, i64)> {
     Some((a?, b?))
 }
 
@@ -182,36 +229,8 @@ fn annotator_view(
     else {
         return Ok(None);
     };
-    if let (Some(sha256), Some(w), Some(h), Some(resolution_m)) = (grid_sha, w, h, res) {
-        let trajectory: Vec<(i64, i64)> = trajectory
-            .and_then(|t| serde_json::from_str::<Vec<(i64, i64)>>(&t).ok())
-            .unwrap_or_default();
-        view.grid = Some(GridView {
-            sha256,
-            size: (h, w),
-            resolution_m,
-            agent,
-            trajectory,
-        });
-    }
-    view.frontiers = c
-        .prepare_cached(
-            "SELECT f.id, f.letter, f.image_sha256, (i.thumb_sha256 IS NOT NULL) AS has_thumb, \
-               f.cell_row, f.cell_col \
-             FROM frontiers f LEFT JOIN images i ON i.sha256 = f.image_sha256 \
-             WHERE f.step_id = ? ORDER BY f.position",
-        )?
-        .query_map([step_id], |r| {
-            Ok(FrontierView {
-                id: r.get(0)?,
-                letter: r.get(1)?,
-                image_sha256: r.get(2)?,
-                has_thumb: r.get(3)?,
-                cell: pair(r.get(4)?, r.get(5)?),
-                seen: Continuity::default(),
-            })
-        })?
-        .collect::<rusqlite::Result<_>>()?;
+    view.grid = grid_view(grid_sha, w, h, res, agent, trajectory);
+    view.frontiers = step_frontiers(c, step_id)?;
     let mine: Vec<(String, Label, bool)> = c
         .prepare_cached(
             // CROSS JOIN keeps the step's frontiers as the outer loop: the planner would otherwise
