@@ -1,4 +1,4 @@
-//! The occupancy map annotators see: free / occupied / unknown in a clear palette, the
+//! The occupancy map annotators see: free / occupied / unknown in the step page's palette, the
 //! trajectory, the agent, and every frontier with a cell marked by a lettered disc carrying the
 //! same letter as its snapshot card (ids longer than three characters in smaller type, longer
 //! than six cut with `…`, so a marker's size never depends on its id).
@@ -8,16 +8,16 @@
 //! returns where it put each marker, and every marker has a ring of [`MARKER_RING`], a colour
 //! used nowhere else, so tests can count markers in the pixels.
 
-use super::font;
+use super::{font, grid_colour};
 use crate::calib::grid::{CellKind, Grid};
 use image::{Rgb, RgbImage};
 
-/// Free cells.
-pub const FREE: Rgb<u8> = Rgb([246, 243, 233]);
+/// Free cells: the colour of the step page's map and legend (one palette for every map).
+pub const FREE: Rgb<u8> = Rgb(grid_colour::FREE);
 /// Occupied cells (walls, furniture).
-pub const OCCUPIED: Rgb<u8> = Rgb([51, 61, 78]);
+pub const OCCUPIED: Rgb<u8> = Rgb(grid_colour::OCCUPIED);
 /// Unknown cells and the margin.
-pub const UNKNOWN: Rgb<u8> = Rgb([184, 190, 201]);
+pub const UNKNOWN: Rgb<u8> = Rgb(grid_colour::UNKNOWN);
 /// The trajectory line.
 pub const TRAJECTORY: Rgb<u8> = Rgb([37, 99, 235]);
 /// The agent disc.
@@ -453,8 +453,10 @@ mod tests {
         let s = m.scale;
         let margin = (m.image.width() - 3 * s) / 2;
         let y = m.image.height() / 2;
-        assert_eq!(*m.image.get_pixel(margin + s / 2, y), FREE);
-        assert_eq!(*m.image.get_pixel(margin + s + s / 2, y), OCCUPIED);
-        assert_eq!(*m.image.get_pixel(margin + 2 * s + s / 2, y), UNKNOWN);
+        // The step page's palette (its map, its legend): one set of colours for every map.
+        let [free, occupied, unknown] = grid_colour::PALETTE.map(Rgb);
+        assert_eq!(*m.image.get_pixel(margin + s / 2, y), free);
+        assert_eq!(*m.image.get_pixel(margin + s + s / 2, y), occupied);
+        assert_eq!(*m.image.get_pixel(margin + 2 * s + s / 2, y), unknown);
     }
 }
