@@ -89,11 +89,15 @@ pub(crate) mod connection {
 
     /// Every connection's pragmas. WAL keeps readers from blocking the writer;
     /// `synchronous = FULL` makes every acknowledged commit durable even across power loss, not
-    /// just process crashes; SQLite leaves foreign keys off unless asked.
-    pub const PRAGMAS: [(&str, &str); 3] = [
+    /// just process crashes; SQLite leaves foreign keys off unless asked. `temp_store = MEMORY`
+    /// keeps the statement journals in memory: every save runs in a savepoint of a group commit,
+    /// and each page it touches was first copied into a temporary file (a write system call per
+    /// page, a sixth of the writer's time under load).
+    pub const PRAGMAS: [(&str, &str); 4] = [
         ("journal_mode", "WAL"),
         ("synchronous", "FULL"),
         ("foreign_keys", "ON"),
+        ("temp_store", "MEMORY"),
     ];
 
     /// A rusqlite connection to the (existing) database file, for the engine.
