@@ -27,6 +27,7 @@ mod content;
 mod decode;
 mod files;
 mod folder;
+mod pool;
 mod steps;
 pub mod walk;
 
@@ -151,7 +152,9 @@ pub async fn import_run(
         options.clone(),
     );
     let prepared =
-        tokio::task::spawn_blocking(move || prepare(&run_owned, &data_owned, &known2, &opts))
+        tokio::task::spawn_blocking(move || {
+            pool::run(|| prepare(&run_owned, &data_owned, &known2, &opts))
+        })
             .await
             .context("import worker panicked")??;
     tracing::debug!("import: read, validated and staged in {:?}", t0.elapsed());
@@ -219,7 +222,7 @@ pub async fn import_run(
             was.push(stored::stored_episode(store, &ep.record.episode_id).await?);
         }
         let data2 = data.clone();
-        tokio::task::spawn_blocking(move || recomputed_distances(&data2, recompute, &was))
+        tokio::task::spawn_blocking(move || pool::run(|| recomputed_distances(&data2, recompute, &was)))
             .await
             .context("import worker panicked")??
     };
@@ -244,7 +247,7 @@ pub async fn import_run(
         options.clone(),
     );
     let finished = tokio::task::spawn_blocking(move || {
-        let r = finish(&data2, &staging.dir, new_eps, staged, &known3, &opts);
+        let r = pool::run(|| finish(&data2, &staging.dir, new_eps, staged, &known3, &opts));
         drop(staging);
         r
     })
