@@ -911,6 +911,173 @@ async fn my_progress_agrees_with_counting_the_tables() {
     check(ana.id, (8, 4)).await;
 }
 
+/// The counters the triggers keep (each annotator's labels and frontiers per step, the
+/// annotators who finished each step, the histogram of those, each annotator's finished steps)
+/// equal a count of the tables after every kind of label write: first saves and re-saves on the
+/// page, a labels CSV import (new labels, changed ones, a step left partial), a label removed and
+/// a frontier added to a step already labelled.
+#[tokio::test]
+async fn the_counters_equal_a_count_of_the_tables_after_every_kind_of_write() {
+    let app = app_with(12, 2, None).await;
+    let ana = app.user("ana", Role::Annotator).await;
+    let ben = app.user("ben", Role::Annotator).await;
+    let store = &app.t.store;
+    let check = |when: &'static str| async move {
+        let kept: Vec<(i64, i64, i64, i64)> = store
+            .raw_rows(
+                "SELECT step_id, annotator_id, n, needed FROM step_label_counts WHERE n > 0 \
+                 ORDER BY 1, 2",
+                (),
+            )
+            .await
+            .unwrap();
+        let counted: Vec<(i64, i64, i64, i64)> = store
+            .raw_rows(
+                "SELECT f.step_id, l.annotator_id, count(*), \
+                        (SELECT count(*) FROM frontiers g WHERE g.step_id = f.step_id) \
+                 FROM labels l JOIN frontiers f ON f.id = l.frontier_id \
+                 GROUP BY 1, 2 ORDER BY 1, 2",
+                (),
+            )
+            .await
+            .unwrap();
+        assert_eq!(kept, counted, "labels per step and annotator, {when}");
+        let finished = "SELECT f.step_id, l.annotator_id FROM labels l \
+                        JOIN frontiers f ON f.id = l.frontier_id GROUP BY 1, 2 \
+                        HAVING count(*) >= (SELECT count(*) FROM frontiers g \
+                                            WHERE g.step_id = f.step_id)";
+        let fill: Vec<(i64, i64)> = store
+            .raw_rows("SELECT step_id, done FROM step_fill ORDER BY 1", ())
+            .await
+            .unwrap();
+        let fill_counted: Vec<(i64, i64)> = store
+            .raw_rows(
+                &format!(
+                    "SELECT s.id, (SELECT count(*) FROM ({finished}) d WHERE d.step_id = s.id) \
+                     FROM steps s ORDER BY 1"
+                ),
+                (),
+            )
+            .await
+            .unwrap();
+        assert_eq!(fill, fill_counted, "finished annotators per step, {when}");
+        let histogram: Vec<(i64, i64)> = store
+            .raw_rows(
+                "SELECT done, steps FROM fill_histogram WHERE steps > 0 ORDER BY 1",
+                (),
+            )
+            .await
+            .unwrap();
+        let histogram_counted: Vec<(i64, i64)> = store
+            .raw_rows(
+                "SELECT done, count(*) FROM step_fill GROUP BY 1 ORDER BY 1",
+                (),
+            )
+            .await
+            .unwrap();
+        assert_eq!(histogram, histogram_counted, "fill histogram, {when}");
+        let done: Vec<(i64, i64)> = store
+            .raw_rows(
+                "SELECT annotator_id, steps FROM annotator_done WHERE steps > 0 ORDER BY 1",
+                (),
+            )
+            .await
+            .unwrap();
+        let done_counted: Vec<(i64, i64)> = store
+            .raw_rows(
+                &format!("SELECT annotator_id, count(*) FROM ({finished}) GROUP BY 1 ORDER BY 1"),
+                (),
+            )
+            .await
+            .unwrap();
+        assert_eq!(done, done_counted, "finished steps per annotator, {when}");
+        kept.len()
+    };
+    // First saves, then one re-saved with other labels.
+    let mut anas = Vec::new();
+    for k in 0..6 {
+        let s = app.next(&ana).await.unwrap();
+        let bad: &[&str] = if k % 2 == 0 { &["A"] } else { &[] };
+        assert_eq!(app.put(&ana, s, bad, None).await.0, StatusCode::OK);
+        anas.push(s);
+    }
+    for _ in 0..2 {
+        let s = app.next(&ben).await.unwrap();
+        assert_eq!(app.put(&ben, s, &["B"], None).await.0, StatusCode::OK);
+    }
+    assert_eq!(
+        app.put(&ana, anas[1], &["A", "C"], None).await.0,
+        StatusCode::OK
+    );
+    assert!(check("after the page's saves").await > 0);
+    // A labels CSV: ana's rows given to ben as well (new labels for him, the last frontier of one
+    // step left out, so it stays partial) and one of ana's own labels changed.
+    let (csv, _) = store.labels_csv().await.unwrap();
+    let text = String::from_utf8(csv).unwrap();
+    let mut lines: Vec<String> = text.lines().map(str::to_string).collect();
+    let header = lines.remove(0);
+    // episode,step of the steps ben labelled himself.
+    let step_of = |l: &str| l.splitn(3, ',').take(2).collect::<Vec<_>>().join(",");
+    let bens: std::collections::BTreeSet<String> = lines
+        .iter()
+        .filter(|l| l.contains(",ben,"))
+        .map(|l| step_of(l))
+        .collect();
+    let mut out = vec![header];
+    let mut left_out = false;
+    for l in &lines {
+        out.push(l.clone());
+        if bens.contains(&step_of(l)) {
+            continue;
+        }
+        if let Some(rest) = l.strip_suffix(",bad").or(l.strip_suffix(",not_bad")) {
+            let label = &l[rest.len() + 1..];
+            if let Some(key) = rest.strip_suffix(",ana") {
+                if !left_out && key.ends_with(",C") {
+                    left_out = true;
+                    continue;
+                }
+                out.push(format!("{key},ben,{label}"));
+            }
+        }
+    }
+    let flip = out
+        .iter()
+        .position(|l| l.ends_with(",ana,not_bad"))
+        .expect("ana has a not-bad label");
+    out[flip] = out[flip].replace(",ana,not_bad", ",ana,bad");
+    let mut csv = out.join("\n");
+    csv.push('\n');
+    store.import_labels(csv.as_bytes()).await.unwrap();
+    check("after a labels CSV import").await;
+    // A label removed, and a frontier added to a step both annotators labelled.
+    store
+        .raw_execute(
+            "DELETE FROM labels WHERE id = (SELECT min(id) FROM labels WHERE annotator_id = ?)",
+            (ben.id,),
+        )
+        .await
+        .unwrap();
+    check("after a label was removed").await;
+    store
+        .raw_execute(
+            "INSERT INTO frontiers (step_id, position, letter, image_sha256, score, logit) \
+             SELECT step_id, 99, 'Z', image_sha256, score, logit FROM frontiers WHERE id = \
+               (SELECT min(l.frontier_id) FROM labels l WHERE l.annotator_id = ?)",
+            (ana.id,),
+        )
+        .await
+        .unwrap();
+    check("after a frontier was added").await;
+    // Saved once more on the page: the new frontier labelled, the step finished again.
+    let step: i64 = store
+        .raw_scalar("SELECT step_id FROM frontiers WHERE letter = 'Z'", ())
+        .await
+        .unwrap();
+    assert_eq!(app.put(&ana, step, &["Z"], None).await.0, StatusCode::OK);
+    check("after the step was saved again").await;
+}
+
 /// An annotator far ahead of the others: rule 2 ("steps others started first") looks at the
 /// first `STARTED_WINDOW` partly filled steps while untouched steps remain, so her `next` does
 /// not walk all of her own finished steps; a step another annotator started beyond that window
