@@ -7,17 +7,24 @@
 //! The server runs in this process on loopback (release build, the demo's 96 steps in a fresh
 //! data folder); one annotator labels by keyboard: it waits until the page takes Enter (images
 //! painted, 250 ms guard), marks nothing or one frontier, and presses Enter. The page itself
-//! records, for every step, the keydown event's time and the time the next step is painted
-//! (every image of it decoded, then two animation frames), so the figure is what the annotator
-//! waits for: the save's round trip (the next step is shown only once the save is durable) plus
-//! the client-side swap. Targets: median ≤ 50 ms, max ≤ 100 ms; the run exits non-zero when one
-//! is missed (unless `--ignore-targets`).
+//! records, for every step, the keydown event's time and the time the next step is on screen,
+//! so the figure is what the annotator waits for: the save's round trip (the next step is shown
+//! only once the save is durable) plus the client-side swap. Targets: median ≤ 50 ms,
+//! max ≤ 100 ms; the run exits non-zero when one is missed (unless `--ignore-targets`).
+//!
+//! "On screen" (both pages, `static/swap.js`): the new step is in the document, every picture of
+//! it decoded (before the swap: the pictures are decoded ahead and moved into the new page; or
+//! after it, waited for), and then the first frame that holds it has been produced — the next
+//! animation frame's callback, then a task posted from it, which runs once that frame's style,
+//! layout and paint are done. Until 2026-12-20 the mark was two animation frames after the
+//! pictures were decoded: the start of the frame after that one, one frame interval later than
+//! the frame that shows the step. The pages record both; the bench prints both and judges the
+//! targets on the first.
 //!
 //! The adjudication bench: the demo labelled by two annotators who disagree on one frontier of
 //! every other step; an adjudicator at 1440 × 900 presses `1` (bad) on the disputed frontier and
-//! Enter. The page records Enter's keydown and the next disputed step painted (every picture
-//! decoded, then two frames): the save's round trip plus the swap of the prefetched next step.
-//! Same targets.
+//! Enter. The page records Enter's keydown and the next disputed step on screen (the same mark):
+//! the save's round trip plus the swap of the prefetched next step. Same targets.
 
 use fantoccini::actions::{InputSource, KeyAction, KeyActions};
 use fantoccini::key::Key;
@@ -177,6 +184,46 @@ fn spans(paints: &Value, from: &str, to: &str) -> Vec<f64> {
     v
 }
 
+/// The parts of Enter → on screen, and the earlier mark (two animation frames after the
+/// pictures were decoded) for comparison.
+struct Parts {
+    save: Vec<f64>,
+    swap: Vec<f64>,
+    decode: Vec<f64>,
+    paint: Vec<f64>,
+    two_frames: Vec<f64>,
+}
+
+impl Parts {
+    fn of(paints: &Value) -> Parts {
+        Parts {
+            save: spans(paints, "enter", "saved"),
+            swap: spans(paints, "saved", "swapped"),
+            decode: spans(paints, "swapped", "decoded"),
+            paint: spans(paints, "decoded", "painted"),
+            two_frames: spans(paints, "enter", "frames2"),
+        }
+    }
+
+    fn describe(&self) -> String {
+        let m = |v: &[f64]| percentile(v, 0.5);
+        let t = &self.two_frames;
+        format!(
+            "medians of its parts: Enter → save answered {:.1} ms, → next step in the document \
+             {:.1} ms, → its pictures decoded {:.1} ms, → the frame holding it produced {:.1} ms; \
+             the earlier mark (two animation frames after the decoding): median {:.1} ms, p90 \
+             {:.1} ms, max {:.1} ms",
+            m(&self.save),
+            m(&self.swap),
+            m(&self.decode),
+            m(&self.paint),
+            m(t),
+            percentile(t, 0.9),
+            t.last().copied().unwrap_or(f64::NAN),
+        )
+    }
+}
+
 /// The verdict of one bench: its median and max against the targets.
 fn verdict(ms: &[f64]) -> (f64, f64, f64, bool) {
     let (median, p90, max) = (percentile(ms, 0.5), percentile(ms, 0.9), ms[ms.len() - 1]);
@@ -236,12 +283,7 @@ async fn bench_step(steps: usize) -> anyhow::Result<bool> {
     )
     .await;
     let ms = spans(&paints, "enter", "painted");
-    let (save, swap, decode, paint) = (
-        spans(&paints, "enter", "saved"),
-        spans(&paints, "saved", "swapped"),
-        spans(&paints, "swapped", "decoded"),
-        spans(&paints, "decoded", "painted"),
-    );
+    let parts = Parts::of(&paints);
     drop(b);
     server.abort();
 
@@ -258,16 +300,11 @@ async fn bench_step(steps: usize) -> anyhow::Result<bool> {
     );
     let (median, p90, max, met) = verdict(&ms);
     println!(
-        "bench page: Enter → next step painted over {steps} steps of the demo (headless chromium, \
-         1440×900, server in process): median {median:.1} ms, p90 {p90:.1} ms, max {max:.1} ms \
-         (targets: median ≤ {MEDIAN_TARGET_MS} ms, max ≤ {MAX_TARGET_MS} ms); {full_loads} full \
-         page loads, {labelled} steps stored; medians of its parts: Enter → save answered \
-         {:.1} ms, → next step in the document {:.1} ms, → its images decoded {:.1} ms, → two \
-         frames painted {:.1} ms",
-        percentile(&save, 0.5),
-        percentile(&swap, 0.5),
-        percentile(&decode, 0.5),
-        percentile(&paint, 0.5),
+        "bench page: Enter → next step on screen over {steps} steps of the demo (headless \
+         chromium, 1440×900, server in process): median {median:.1} ms, p90 {p90:.1} ms, max \
+         {max:.1} ms (targets: median ≤ {MEDIAN_TARGET_MS} ms, max ≤ {MAX_TARGET_MS} ms); \
+         {full_loads} full page loads, {labelled} steps stored; {}",
+        parts.describe()
     );
     anyhow::ensure!(
         labelled == steps as i64,
@@ -380,12 +417,7 @@ async fn bench_adjudication(wanted: usize) -> anyhow::Result<bool> {
     drop(b);
     server.abort();
     let ms = spans(&paints, "enter", "painted");
-    let (save, swap, decode, paint) = (
-        spans(&paints, "enter", "saved"),
-        spans(&paints, "saved", "swapped"),
-        spans(&paints, "swapped", "decoded"),
-        spans(&paints, "decoded", "painted"),
-    );
+    let parts = Parts::of(&paints);
     let loads = paints
         .as_array()
         .map_or(0, |a| a.iter().filter(|p| p["swap"] != true).count());
@@ -399,17 +431,12 @@ async fn bench_adjudication(wanted: usize) -> anyhow::Result<bool> {
     );
     let (median, p90, max, met) = verdict(&ms);
     println!(
-        "bench page (adjudication): Save & next → next disputed step painted over {steps} of the \
-         demo's {disputed} disputed steps (headless chromium, 1440×900, server in process): \
+        "bench page (adjudication): Save & next → next disputed step on screen over {steps} of \
+         the demo's {disputed} disputed steps (headless chromium, 1440×900, server in process): \
          median {median:.1} ms, p90 {p90:.1} ms, max {max:.1} ms (targets: median ≤ \
          {MEDIAN_TARGET_MS} ms, max ≤ {MAX_TARGET_MS} ms); {loads} page loads instead of a swap, \
-         {decided} decisions stored; medians of its parts: Enter → save answered {:.1} ms, → next \
-         step in the document {:.1} ms, → its pictures decoded {:.1} ms, → two frames painted \
-         {:.1} ms",
-        percentile(&save, 0.5),
-        percentile(&swap, 0.5),
-        percentile(&decode, 0.5),
-        percentile(&paint, 0.5),
+         {decided} decisions stored; {}",
+        parts.describe()
     );
     anyhow::ensure!(
         decided == steps as i64,

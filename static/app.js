@@ -15,7 +15,8 @@
 //   every few seconds and when the tab gets focus). Backspace never saves a half-labelled
 //   step: its marks stay kept and come back when the step is opened again.
 // - The next step: while the annotator works, the page asks the queue for the next step (leased
-//   to them), loads its page and images hidden, and shows it only once this step is saved (the
+//   to them) and loads and decodes its pictures hidden; the save's answer carries its page, into
+//   which the decoded pictures are moved, and it is shown only once this step is saved (the
 //   history API keeps Back and reload right); focus moves to the new question.
 // - A flag needs its own confirmation (a dialog; Esc cancels it). The guidelines open on the
 //   first visit and then with `?`.
@@ -28,17 +29,12 @@
   var page = null; // the step on screen
   var prefetched = null; // {from, id, url, promise, main, title, at}
   var heartbeat = null;
-  var decoded = {}; // image URLs the page has decoded already (the prefetch's)
+  var swapKit = window.ptpSwap; // static/swap.js: pictures decoded ahead, the bench's marks
   var wake = null; // resolves the wait of a save whose session ended
 
   function $(id) { return document.getElementById(id); }
   function all(sel, root) { return Array.prototype.slice.call((root || document).querySelectorAll(sel)); }
   function sleep(ms) { return new Promise(function (r) { setTimeout(r, ms); }); }
-  function frames(n) {
-    return new Promise(function (r) {
-      (function next(i) { if (i === 0) r(); else requestAnimationFrame(function () { next(i - 1); }); })(n);
-    });
-  }
   function anyDialog() { return all("dialog").some(function (d) { return d.open; }); }
 
   // ---- the form's state ----
@@ -221,11 +217,12 @@
   }
 
   // ---- the next step ----
-  // While a step is on screen only the next one's images are fetched (decoded, so the swap
-  // paints them at once): the server serves the next step's page only once this one is saved
-  // or skipped, so a label is never made after its later step could be seen.
+  // While a step is on screen only the next one's pictures are fetched (decoded, and held as
+  // elements the swap moves into its page, so it paints them at once): the server serves the
+  // next step's page only once this one is saved or skipped, so a label is never made after its
+  // later step could be seen.
   function prefetch(from) {
-    var p = { from: from.id, at: Date.now(), main: null };
+    var p = { from: from.id, at: Date.now(), main: null, pics: null };
     p.promise = (async function () {
       var r = await fetch(from.url + "/prefetch", { credentials: "same-origin", headers: { "Accept": "application/json" } });
       if (!r.ok) return;
@@ -233,11 +230,8 @@
       if (!j.url) return;
       p.id = String(j.step_id);
       p.url = j.url;
-      await Promise.all(j.urls.map(function (u) {
-        var i = new Image();
-        i.src = u;
-        return i.decode().then(function () { decoded[u] = true; }, function () {});
-      }));
+      p.pics = swapKit.preload(j.urls, j.grid ? [j.grid] : []);
+      await p.pics.done;
     })().catch(function () {});
     return p;
   }
@@ -256,14 +250,9 @@
       if (!main || main.dataset.step !== p.id) return;
       p.title = doc.title;
       main = document.adoptNode(main);
-      // The page's own pictures, decoded now (hidden: the page is not in the document), so
-      // the swap has nothing left to decode.
-      await Promise.all(all("img", main).map(function (img) {
-        var twin = new Image();
-        Array.prototype.forEach.call(img.attributes, function (a) { twin.setAttribute(a.name, a.value); });
-        img.replaceWith(twin);
-        return twin.decode().catch(function () {});
-      }));
+      // The pictures decoded ahead take their places; any other is decoded now (hidden: the
+      // page is not in the document), so the swap has nothing left to decode.
+      await swapKit.usePictures(main, p.pics);
       p.main = main;
     })().catch(function () {});
   }
@@ -282,10 +271,13 @@
 
   function swap(p, from, answer, msg) {
     prefetched = null;
+    // Read before the new step is in the document (reading it after would lay the page out
+    // once more, in the middle of the swap).
+    var scrolled = window.scrollY;
     $("step").replaceWith(p.main);
     document.title = p.title;
     history.pushState({ step: p.id }, "", p.url);
-    if (window.scrollY) window.scrollTo(0, 0);
+    if (scrolled) window.scrollTo(0, 0);
     init({ msg: msg, from: from, answer: answer });
   }
 
@@ -536,14 +528,15 @@
   }
 
   // Enter → painted, for `cargo bench --bench page`: the keydown's time, when the save was
-  // answered, when the new step was in the document, when it was painted.
-  function paintRecord(enterAt, savedAt, swappedAt, decodedAt) {
+  // answered, when the new step was in the document, when its pictures were decoded, when the
+  // first frame holding it was produced, and two animation frames after the decoding (the
+  // earlier mark; static/swap.js says both).
+  function paintRecord(enterAt, savedAt, swappedAt, m) {
     if (!enterAt) return;
     try {
       var list = JSON.parse(sessionStorage.getItem("ptp.paints") || "[]");
       list.push({ step: page.id, enter: enterAt, saved: savedAt || null, swapped: swappedAt || null,
-        decoded: decodedAt,
-        painted: performance.timeOrigin + performance.now() });
+        decoded: m.decoded, painted: m.painted, frames2: m.frames2 });
       sessionStorage.setItem("ptp.paints", JSON.stringify(list.slice(-500)));
     } catch (e) { /* storage off */ }
   }
@@ -607,23 +600,15 @@
     var me = page;
     var enterAt = null;
     var savedAt = carry ? carry.from.savedAt : null;
-    var swappedAt = carry ? performance.timeOrigin + performance.now() : null;
+    var swappedAt = carry ? swapKit.now() : null;
     try { enterAt = carry ? carry.from.enterAt : Number(sessionStorage.getItem("ptp.enterAt")) || null; sessionStorage.removeItem("ptp.enterAt"); } catch (e) { /* storage off */ }
-    // Ready for Enter once every image of the step is decoded and painted (two frames).
-    var pics = all("img", main).map(function (i) {
-      return i.complete && i.naturalWidth ? null : i.decode().catch(function () {});
-    });
-    var grid = main.querySelector("svg image");
-    if (grid && !decoded[grid.getAttribute("href")]) {
-      var gi = new Image();
-      gi.src = grid.getAttribute("href");
-      pics.push(gi.decode().catch(function () {}));
-    }
-    var decodedAt = null;
-    Promise.all(pics).then(function () { decodedAt = performance.timeOrigin + performance.now(); return frames(2); }).then(function () {
+    // Ready for Enter once every picture of the step is decoded and on screen. A swapped-in
+    // step's pictures were decoded before the swap; a loaded page's are decoded now.
+    var pics = carry ? [] : swapKit.decodeAll(main);
+    swapKit.marks(Promise.all(pics)).then(function (m) {
       if (page !== me) return;
       me.readyAt = performance.now();
-      paintRecord(enterAt, savedAt, swappedAt, decodedAt);
+      paintRecord(enterAt, savedAt, swappedAt, m);
       // Says when Enter is taken (tests wait for it rather than for a time).
       setTimeout(function () { me.ready = true; main.dataset.ready = "1"; }, Math.max(0, me.shownAt + GUARD_MS - performance.now()));
     });

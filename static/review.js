@@ -8,17 +8,14 @@
   // Keys: a letter or ←/→ select a disputed frontier (its card scrolled into view), 1 / 2 decide
   // it, Enter saves and shows the next step of the queue. Enter belongs to the page only: on a
   // focused link or button it does what that says; arrow keys on a focused control (a radio, a
-  // note) are the control's. The next step is prefetched (its page and pictures) while the
-  // adjudicator works and swapped in once the save is answered; without it, a page load.
+  // note) are the control's. The next step is prefetched (its page, and its pictures decoded
+  // and held as elements the swap moves into that page: static/swap.js) while the adjudicator
+  // works and swapped in once the save is answered; without it, a page load.
   function all(sel, root) { return Array.prototype.slice.call((root || document).querySelectorAll(sel)); }
+  var swapKit = window.ptpSwap;
   function now() { return performance.timeOrigin + performance.now(); }
-  function frames(n) {
-    return new Promise(function (done) {
-      (function tick(k) { if (k <= 0) done(); else requestAnimationFrame(function () { tick(k - 1); }); })(n);
-    });
-  }
   var adj = null; // the step on screen
-  var prefetched = null; // { url, doc (a promise of the parsed page or null) }
+  var prefetched = null; // { url, doc (a promise of {doc: the parsed page, pics} or null) }
 
   function adjStatus(cls, text, link) {
     var s = document.getElementById("status");
@@ -48,12 +45,12 @@
         if (!html) return null;
         var d = new DOMParser().parseFromString(html, "text/html");
         if (!d.getElementById("adjudicate")) return null;
-        // Its pictures, decoded now so the swap paints them at once.
-        var pics = all("#adjudicate img", d).map(function (i) { return i.getAttribute("src"); });
-        all("#adjudicate svg image", d).forEach(function (i) { pics.push(i.getAttribute("href")); });
-        return Promise.all(pics.map(function (src) {
-          var im = new Image(); im.src = src; return im.decode().catch(function () {});
-        })).then(function () { return d; });
+        // Its pictures, decoded now (elements of this document: the parsed page's own do not
+        // load), so the swap paints them at once.
+        var pics = swapKit.preload(
+          all("#adjudicate img", d).map(function (i) { return i.getAttribute("src"); }),
+          all("#adjudicate svg image", d).map(function (i) { return i.getAttribute("href"); }));
+        return pics.done.then(function () { return { doc: d, pics: pics }; });
       })
       .catch(function () { return null; });
     return { url: url, doc: doc };
@@ -82,15 +79,14 @@
     if (!carry) {
       try { enterAt = Number(sessionStorage.getItem("ptp.adj.enterAt")) || null; sessionStorage.removeItem("ptp.adj.enterAt"); } catch (e) { /* storage off */ }
     }
-    var pics = all("img", main).map(function (i) { return i.complete && i.naturalWidth ? null : i.decode().catch(function () {}); });
-    var grid = main.querySelector("svg image");
-    if (grid) { var gi = new Image(); gi.src = grid.getAttribute("href"); pics.push(gi.decode().catch(function () {})); }
-    var decodedAt = null;
-    Promise.all(pics).then(function () { decodedAt = now(); return frames(2); }).then(function () {
+    // A swapped-in step's pictures were decoded before the swap; a loaded page's are now.
+    var pics = carry ? [] : swapKit.decodeAll(main);
+    swapKit.marks(Promise.all(pics)).then(function (m) {
       if (adj !== me) return;
       if (enterAt) {
         adjPaint({ step: main.dataset.step, enter: enterAt, saved: carry ? carry.savedAt : null,
-          swapped: carry ? carry.swappedAt : null, decoded: decodedAt, painted: now(), swap: !!carry });
+          swapped: carry ? carry.swappedAt : null, decoded: m.decoded, painted: m.painted,
+          frames2: m.frames2, swap: !!carry });
       }
       main.dataset.ready = "1";
     });
@@ -165,15 +161,23 @@
         location.href = next;
       };
       if (!p || p.url !== next) { load(); return; }
-      p.doc.then(function (d) {
+      p.doc.then(function (got) {
         if (adj !== me) return;
-        var fresh = d && d.getElementById("adjudicate");
+        var fresh = got && got.doc.getElementById("adjudicate");
         if (!fresh) { load(); return; }
-        me.main.replaceWith(document.adoptNode(fresh));
-        document.title = d.title;
-        history.pushState({ adjudicate: 1 }, "", next);
-        window.scrollTo(0, 0);
-        adjInit({ enterAt: enterAt, savedAt: savedAt, swappedAt: now(), changed: a.j.changed });
+        fresh = document.adoptNode(fresh);
+        // The pictures decoded ahead take their places; any other is decoded first.
+        return swapKit.usePictures(fresh, got.pics).then(function () {
+          if (adj !== me) return;
+          // Read before the new step is in the document (after, it would lay the page out
+          // once more in the middle of the swap).
+          var scrolled = window.scrollY;
+          me.main.replaceWith(fresh);
+          document.title = got.doc.title;
+          history.pushState({ adjudicate: 1 }, "", next);
+          if (scrolled) window.scrollTo(0, 0);
+          adjInit({ enterAt: enterAt, savedAt: savedAt, swappedAt: now(), changed: a.j.changed });
+        });
       });
     }).catch(function () {
       if (adj !== me) return;

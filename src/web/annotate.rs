@@ -453,13 +453,14 @@ async fn heartbeat(
 
 /// `GET /steps/{step_id}/prefetch`: the step the annotator gets after this one, leased to them
 /// (see [`crate::store::Store::next_after`]), and its image URLs, so the script can load them
-/// (hidden) while they work. The step's own page and view are served only once this step is
-/// saved or skipped ([`Access::Waiting`]).
+/// (hidden) while they work; `grid` is the one of them its map draws as an SVG image. The step's
+/// own page and view are served only once this step is saved or skipped ([`Access::Waiting`]).
 #[derive(Serialize)]
 struct Prefetch {
     step_id: Option<i64>,
     url: Option<String>,
     urls: Vec<String>,
+    grid: Option<String>,
 }
 
 async fn prefetch(
@@ -473,10 +474,15 @@ async fn prefetch(
         .next_after(me, state.per_step(), step_id)
         .await?;
     let mut urls = Vec::new();
+    let mut grid = None;
     if let Some(next) = next {
         if let Some(images) = state.store().step_images(next).await? {
             match (&images.grid_sha256, &images.map_sha256) {
-                (Some(g), _) => urls.push(format!("/grids/{g}")),
+                (Some(g), _) => {
+                    let url = format!("/grids/{g}");
+                    grid = Some(url.clone());
+                    urls.push(url);
+                }
                 (None, Some(m)) => urls.push(format!("/images/{m}")),
                 (None, None) => {}
             }
@@ -487,6 +493,7 @@ async fn prefetch(
         step_id: next,
         url: next.map(|n| format!("/steps/{n}")),
         urls,
+        grid,
     }))
 }
 

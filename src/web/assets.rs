@@ -14,6 +14,7 @@ const CSS: &str = include_str!("../../static/app.css");
 const JS: &str = include_str!("../../static/app.js");
 const REVIEW_CSS: &str = include_str!("../../static/review.css");
 const REVIEW_JS: &str = include_str!("../../static/review.js");
+const SWAP_JS: &str = include_str!("../../static/swap.js");
 const FAVICON: &[u8] = include_bytes!("../../static/favicon.ico");
 
 /// Routes of this area.
@@ -36,6 +37,10 @@ pub fn router() -> Router<AppState> {
         .route(
             "/static/review.js",
             get(|| async { static_file(REVIEW_JS, "text/javascript; charset=utf-8") }),
+        )
+        .route(
+            "/static/swap.js",
+            get(|| async { static_file(SWAP_JS, "text/javascript; charset=utf-8") }),
         )
         // Asked for by every browser on every page, signed in or not.
         .route(

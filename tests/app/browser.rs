@@ -178,6 +178,72 @@ impl Driver {
     }
 }
 
+/// Watches, in the page, every picture decoded (`decode()` of an `<img>` or an SVG `<image>`):
+/// when each element's decoding settled, and how many are under way. It lives as long as the
+/// document does (a swap keeps it).
+pub(crate) async fn watch_decodes(c: &Client) {
+    c.execute(
+        "if (!window.ptpDecodes) { \
+           var w = window.ptpDecodes = { at: new WeakMap(), pending: 0, done: 0 }; \
+           [HTMLImageElement, SVGImageElement].forEach(function (C) { \
+             var d = C.prototype.decode; \
+             C.prototype.decode = function () { \
+               var el = this; w.pending += 1; \
+               return d.call(this).then(function (v) { \
+                 w.at.set(el, performance.timeOrigin + performance.now()); w.pending -= 1; w.done += 1; return v; \
+               }, function (e) { w.pending -= 1; w.done += 1; throw e; }); \
+             }; \
+           }); \
+         }",
+        vec![],
+    )
+    .await
+    .unwrap();
+}
+
+/// Waits until the page has fetched a URL ending in `fetched` (resource timing) and no picture
+/// has been decoding for a moment since (see [`watch_decodes`]): the step ahead is ready.
+pub(crate) async fn until_fetched_and_decoded(c: &Client, fetched: &str) {
+    let script = format!(
+        "var w = window.ptpDecodes; \
+         var got = performance.getEntriesByType('resource').some(function (e) {{ return e.name.endsWith({fetched:?}); }}); \
+         return {{ got: got, pending: w.pending, done: w.done }};"
+    );
+    let mut last = Value::Null;
+    let mut quiet = 0;
+    let start = Instant::now();
+    while quiet < 3 {
+        assert!(
+            start.elapsed() < TIMEOUT,
+            "{fetched} not fetched and decoded: {last}"
+        );
+        tokio::time::sleep(Duration::from_millis(100)).await;
+        let now = c.execute(&script, vec![]).await.unwrap();
+        let settled = now["got"] == true && now["pending"] == 0 && now["done"].as_u64() > Some(0);
+        quiet = if settled && now == last { quiet + 1 } else { 0 };
+        last = now;
+    }
+}
+
+/// The pictures of the element `root` that were not decoded before the Enter of the page's last
+/// paint record (`records`: its sessionStorage key), by URL, with the record's step and the
+/// number of pictures.
+pub(crate) async fn pictures_decoded_after_enter(c: &Client, root: &str, records: &str) -> Value {
+    c.execute(
+        &format!(
+            "var list = JSON.parse(sessionStorage.getItem({records:?}) || '[]'); var r = list[list.length - 1]; \
+             var m = document.getElementById({root:?}); var w = window.ptpDecodes; \
+             var pics = Array.prototype.slice.call(m.querySelectorAll('img, svg image')); \
+             return {{ step: m.dataset.step, recorded: r ? r.step : null, pictures: pics.length, \
+               late: pics.filter(function (el) {{ var t = w.at.get(el); return !(r && t < r.enter); }}) \
+                 .map(function (el) {{ return el.getAttribute('src') || el.getAttribute('href'); }}) }};"
+        ),
+        vec![],
+    )
+    .await
+    .unwrap()
+}
+
 /// Opens a login link and presses its confirm page's "Sign in" button (a plain form POST, with
 /// or without JavaScript): the session starts with that POST, never with the link's GET. The
 /// browser has seen the guidelines before (they open by themselves on a first visit only; see

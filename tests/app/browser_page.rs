@@ -608,6 +608,52 @@ async fn the_client_side_swap_keeps_back_and_reload_right() {
     server.abort();
 }
 
+/// The swap moves in the pictures decoded ahead: every picture of the swapped-in step (its
+/// snapshots and the map's grid) is an element whose decoding settled before Enter, so nothing
+/// is left to decode between the save's answer and the step on screen.
+///
+/// Mutations in `static/app.js` / `static/swap.js`, each failing here: `usePictures` leaving
+/// the parsed page's own pictures in place (the grid and snapshots decoded after Enter, or never);
+/// the prefetch preloading no grid (`j.grid` ignored: the grid decoded after Enter).
+#[cfg_attr(
+    ptp_no_browser,
+    ignore = "needs chromium and chromedriver (apt-get install chromium chromium-driver)"
+)]
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_swapped_in_step_shows_the_pictures_decoded_before_enter() {
+    let driver = driver();
+    let t = unlabelled_store(4, 3, 17).await;
+    with_maps(&t).await;
+    let (c, _, first, server) = start(&driver, &t.store, "ana").await;
+    let first = step_id(&first);
+    wait(&c, "the first step taking Enter", |s| {
+        step_id(s) == first && s["ready"] == "complete"
+    })
+    .await;
+    crate::browser::watch_decodes(&c).await;
+    c.execute("window.ptpTestMark = 1;", vec![]).await.unwrap();
+    // The first swap: the step ahead of the second is fetched while the watch runs.
+    press(&c, &[Key::Enter.into()]).await;
+    let s = wait(&c, "the second step", |s| {
+        step_id(s) != first && s["ready"] == "complete"
+    })
+    .await;
+    let second = step_id(&s);
+    crate::browser::until_fetched_and_decoded(&c, &format!("/steps/{second}/prefetch")).await;
+    press(&c, &[Key::Enter.into()]).await;
+    let s = wait(&c, "the third step", |s| {
+        step_id(s) != first && step_id(s) != second && s["ready"] == "complete"
+    })
+    .await;
+    assert_eq!(s["swapped"], true, "shown without a page load");
+    let got = crate::browser::pictures_decoded_after_enter(&c, "step", "ptp.paints").await;
+    assert_eq!(got["step"], got["recorded"], "{got}");
+    assert_eq!(got["pictures"], 4, "three snapshots and the grid: {got}");
+    assert_eq!(got["late"], json!([]), "decoded after Enter: {got}");
+    c.close().await.ok();
+    server.abort();
+}
+
 /// A test server's hand on the page's requests: pictures (`/images/…`) and step saves
 /// (`POST /steps/{id}`) wait while their flag is up, and the step pages it serves are noted.
 #[derive(Default)]

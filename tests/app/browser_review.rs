@@ -370,6 +370,64 @@ async fn adjudication_keys_scroll_the_card_leave_links_and_radios_alone_and_swap
     server.abort();
 }
 
+/// The swap moves in the pictures decoded ahead: every picture of the swapped-in disputed step
+/// (its snapshots and the map's grid) is an element whose decoding settled before Enter, so
+/// nothing is left to decode between the save's answer and the step on screen.
+///
+/// Mutations in `static/review.js` / `static/swap.js`, each failing here: the prefetch decoding
+/// copies and the swap adopting the parsed page's own pictures (the grid and snapshots decoded
+/// after Enter, or never); `usePictures` leaving the parsed pictures in place.
+#[cfg_attr(
+    ptp_no_browser,
+    ignore = "needs chromium and chromedriver (apt-get install chromium chromium-driver)"
+)]
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_swapped_in_disputed_step_shows_the_pictures_decoded_before_enter() {
+    let driver = driver();
+    let t = disputed(4, 3, 53, &["A"], &[]).await;
+    let (base, server) = start(&t).await;
+    let step = first_step(&t).await;
+    let c = judge(&driver, &t, &base, "judy", 1440, 900).await;
+    c.goto(&format!("{base}/adjudicate/steps/{step}")).await.unwrap();
+    wait(&c, "the step painted", |s| {
+        s["current"] == "A" && s["ready"] == "complete"
+    })
+    .await;
+    crate::browser::watch_decodes(&c).await;
+    c.execute("window.ptpMarker = 'kept';", vec![]).await.unwrap();
+    // The first swap: the step ahead of the second is fetched while the watch runs.
+    press(&c, &['1', Key::Enter.into()]).await;
+    let s = wait(&c, "the second step", |s| {
+        s["step"] != step.to_string() && s["ready"] == "complete"
+    })
+    .await;
+    let second = s["step"].as_str().unwrap().to_string();
+    let ahead = c
+        .execute(
+            "return document.getElementById('adjudicate').dataset.next;",
+            vec![],
+        )
+        .await
+        .unwrap();
+    let ahead = ahead.as_str().expect("a step ahead").to_string();
+    crate::browser::until_fetched_and_decoded(&c, &ahead).await;
+    press(&c, &['1', Key::Enter.into()]).await;
+    let s = wait(&c, "the third step", |s| {
+        s["step"] != step.to_string() && s["step"] != second.as_str() && s["ready"] == "complete"
+    })
+    .await;
+    assert_eq!(s["marker"], "kept", "a page load instead of a swap");
+    assert_eq!(s["path"], ahead);
+    let got =
+        crate::browser::pictures_decoded_after_enter(&c, "adjudicate", "ptp.adj.paints").await;
+    assert_eq!(got["step"], got["recorded"], "{got}");
+    assert_eq!(got["pictures"], 4, "three snapshots and the grid: {got}");
+    assert_eq!(got["late"], json!([]), "decoded after Enter: {got}");
+    assert_eq!(adjudications(&t).await.len(), 2);
+    c.close().await.ok();
+    server.abort();
+}
+
 #[cfg_attr(
     ptp_no_browser,
     ignore = "needs chromium and chromedriver (apt-get install chromium chromium-driver)"
