@@ -55,13 +55,14 @@
     return Promise.all(rest);
   }
 
-  // A page as loaded: every picture of `root` not loaded yet, decoded.
+  // A page as loaded: the decoding of every picture of `root` not loaded yet (a list of
+  // promises; null for a loaded one).
   function decodeAll(root) {
-    return Promise.all(pictures(root).map(function (p) {
+    return pictures(root).map(function (p) {
       var el = p[0];
       if (p[1] === "img" && el.complete && el.naturalWidth) return null;
       return el.decode().catch(function () {});
-    }));
+    });
   }
 
   function presented() {
