@@ -189,6 +189,7 @@ fn spans(paints: &Value, from: &str, to: &str) -> Vec<f64> {
 struct Parts {
     save: Vec<f64>,
     swap: Vec<f64>,
+    setup: Vec<f64>,
     decode: Vec<f64>,
     paint: Vec<f64>,
     two_frames: Vec<f64>,
@@ -199,7 +200,8 @@ impl Parts {
         Parts {
             save: spans(paints, "enter", "saved"),
             swap: spans(paints, "saved", "swapped"),
-            decode: spans(paints, "swapped", "decoded"),
+            setup: spans(paints, "swapped", "setup"),
+            decode: spans(paints, "setup", "decoded"),
             paint: spans(paints, "decoded", "painted"),
             two_frames: spans(paints, "enter", "frames2"),
         }
@@ -210,11 +212,13 @@ impl Parts {
         let t = &self.two_frames;
         format!(
             "medians of its parts: Enter → save answered {:.1} ms, → next step in the document \
-             {:.1} ms, → its pictures decoded {:.1} ms, → the frame holding it produced {:.1} ms; \
+             {:.1} ms, → set up by the page (its state, the focus on its question) {:.1} ms, → its \
+             pictures decoded {:.1} ms, → the frame holding it produced {:.1} ms; \
              the earlier mark (two animation frames after the decoding): median {:.1} ms, p90 \
              {:.1} ms, max {:.1} ms",
             m(&self.save),
             m(&self.swap),
+            m(&self.setup),
             m(&self.decode),
             m(&self.paint),
             m(t),

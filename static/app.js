@@ -275,10 +275,11 @@
     // once more, in the middle of the swap).
     var scrolled = window.scrollY;
     $("step").replaceWith(p.main);
+    var swappedAt = swapKit.now();
     document.title = p.title;
     history.pushState({ step: p.id }, "", p.url);
     if (scrolled) window.scrollTo(0, 0);
-    init({ msg: msg, from: from, answer: answer });
+    init({ msg: msg, from: from, answer: answer, swappedAt: swappedAt });
   }
 
   // ---- zoom (a modal dialog: focus stays inside, Esc closes, focus goes back) ----
@@ -528,15 +529,16 @@
   }
 
   // Enter → painted, for `cargo bench --bench page`: the keydown's time, when the save was
-  // answered, when the new step was in the document, when its pictures were decoded, when the
-  // first frame holding it was produced, and two animation frames after the decoding (the
-  // earlier mark; static/swap.js says both).
-  function paintRecord(enterAt, savedAt, swappedAt, m) {
+  // answered, when the new step was in the document, when the page had set it up (its state,
+  // the focus on the question), when its pictures were decoded, when the first frame holding it
+  // was produced, and two animation frames after the decoding (the earlier mark; static/swap.js
+  // says both).
+  function paintRecord(enterAt, savedAt, swappedAt, setUpAt, m) {
     if (!enterAt) return;
     try {
       var list = JSON.parse(sessionStorage.getItem("ptp.paints") || "[]");
       list.push({ step: page.id, enter: enterAt, saved: savedAt || null, swapped: swappedAt || null,
-        decoded: m.decoded, painted: m.painted, frames2: m.frames2 });
+        setup: setUpAt || null, decoded: m.decoded, painted: m.painted, frames2: m.frames2 });
       sessionStorage.setItem("ptp.paints", JSON.stringify(list.slice(-500)));
     } catch (e) { /* storage off */ }
   }
@@ -600,7 +602,8 @@
     var me = page;
     var enterAt = null;
     var savedAt = carry ? carry.from.savedAt : null;
-    var swappedAt = carry ? swapKit.now() : null;
+    var swappedAt = carry ? carry.swappedAt : null;
+    var setUpAt = carry ? swapKit.now() : null;
     try { enterAt = carry ? carry.from.enterAt : Number(sessionStorage.getItem("ptp.enterAt")) || null; sessionStorage.removeItem("ptp.enterAt"); } catch (e) { /* storage off */ }
     // Ready for Enter once every picture of the step is decoded and on screen. A swapped-in
     // step's pictures were decoded before the swap; a loaded page's are decoded now.
@@ -608,7 +611,7 @@
     swapKit.marks(Promise.all(pics)).then(function (m) {
       if (page !== me) return;
       me.readyAt = performance.now();
-      paintRecord(enterAt, savedAt, swappedAt, m);
+      paintRecord(enterAt, savedAt, swappedAt, setUpAt, m);
       // Says when Enter is taken (tests wait for it rather than for a time).
       setTimeout(function () { me.ready = true; main.dataset.ready = "1"; }, Math.max(0, me.shownAt + GUARD_MS - performance.now()));
     });

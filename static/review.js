@@ -81,11 +81,12 @@
     }
     // A swapped-in step's pictures were decoded before the swap; a loaded page's are now.
     var pics = carry ? [] : swapKit.decodeAll(main);
+    var setUpAt = carry ? now() : null;
     swapKit.marks(Promise.all(pics)).then(function (m) {
       if (adj !== me) return;
       if (enterAt) {
         adjPaint({ step: main.dataset.step, enter: enterAt, saved: carry ? carry.savedAt : null,
-          swapped: carry ? carry.swappedAt : null, decoded: m.decoded, painted: m.painted,
+          swapped: carry ? carry.swappedAt : null, setup: setUpAt, decoded: m.decoded, painted: m.painted,
           frames2: m.frames2, swap: !!carry });
       }
       main.dataset.ready = "1";
@@ -173,10 +174,11 @@
           // once more in the middle of the swap).
           var scrolled = window.scrollY;
           me.main.replaceWith(fresh);
+          var swappedAt = now();
           document.title = got.doc.title;
           history.pushState({ adjudicate: 1 }, "", next);
           if (scrolled) window.scrollTo(0, 0);
-          adjInit({ enterAt: enterAt, savedAt: savedAt, swappedAt: now(), changed: a.j.changed });
+          adjInit({ enterAt: enterAt, savedAt: savedAt, swappedAt: swappedAt, changed: a.j.changed });
         });
       });
     }).catch(function () {

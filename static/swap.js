@@ -17,16 +17,16 @@
   function now() { return performance.timeOrigin + performance.now(); }
   function all(sel, root) { return Array.prototype.slice.call(root.querySelectorAll(sel)); }
 
-  // `imgs` as <img>, `svgs` as SVG <image> (the map's grid). Answers {img: {url: element},
-  // svg: {url: element}, done}: an element is listed once it is decoded; `done` settles when
-  // every one has been tried.
+  // `imgs` as <img>, `svgs` as SVG <image> (the map's grid), one element for each entry (a
+  // URL twice on a page is two elements). Answers {img: {url: [element]}, svg: {url: [element]},
+  // done}: an element is listed once it is decoded; `done` settles when every one has been tried.
   function preload(imgs, svgs) {
     var pics = { img: {}, svg: {} };
     function one(kind, url) {
       var el;
       if (kind === "img") { el = new Image(); el.src = url; }
       else { el = document.createElementNS(SVG, "image"); el.setAttribute("href", url); }
-      return el.decode().then(function () { pics[kind][url] = el; }, function () {});
+      return el.decode().then(function () { (pics[kind][url] = pics[kind][url] || []).push(el); }, function () {});
     }
     pics.done = Promise.all(imgs.map(function (u) { return one("img", u); })
       .concat(svgs.map(function (u) { return one("svg", u); })));
@@ -44,9 +44,8 @@
   function usePictures(root, pics) {
     var rest = [];
     pictures(root).forEach(function (p) {
-      var el = p[0], twin = pics && pics[p[1]][p[2]];
+      var el = p[0], ready = pics && pics[p[1]][p[2]], twin = ready && ready.shift();
       if (!twin) { rest.push(el.decode().catch(function () {})); return; }
-      delete pics[p[1]][p[2]];
       Array.prototype.forEach.call(el.attributes, function (a) {
         if (a.name !== "src" && a.name !== "href") twin.setAttribute(a.name, a.value);
       });

@@ -388,13 +388,17 @@ async fn the_swapped_in_disputed_step_shows_the_pictures_decoded_before_enter() 
     let (base, server) = start(&t).await;
     let step = first_step(&t).await;
     let c = judge(&driver, &t, &base, "judy", 1440, 900).await;
-    c.goto(&format!("{base}/adjudicate/steps/{step}")).await.unwrap();
+    c.goto(&format!("{base}/adjudicate/steps/{step}"))
+        .await
+        .unwrap();
     wait(&c, "the step painted", |s| {
         s["current"] == "A" && s["ready"] == "complete"
     })
     .await;
     crate::browser::watch_decodes(&c).await;
-    c.execute("window.ptpMarker = 'kept';", vec![]).await.unwrap();
+    c.execute("window.ptpMarker = 'kept';", vec![])
+        .await
+        .unwrap();
     // The first swap: the step ahead of the second is fetched while the watch runs.
     press(&c, &['1', Key::Enter.into()]).await;
     let s = wait(&c, "the second step", |s| {
