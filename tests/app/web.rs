@@ -1006,7 +1006,8 @@ async fn step_form_needs_same_origin_and_works_without_js() {
 }
 
 /// The step page's prefetch names exactly the map and thumbnail URLs of the step `next` gives
-/// after this one, and nothing else (the old check ran `.all()` over an empty list).
+/// after this one, and nothing else (the old check ran `.all()` over an empty list), and which
+/// of them is the grid its map draws.
 #[tokio::test]
 async fn prefetch_names_the_next_steps_images() {
     let app = app_with(3, 2, None).await;
@@ -1021,6 +1022,7 @@ async fn prefetch_names_the_next_steps_images() {
         .iter()
         .map(|u| u.as_str().unwrap().to_string())
         .collect();
+    let named_grid = v["grid"].clone();
     let s2 = v["step_id"].as_i64().expect("a next step");
     assert_ne!(s2, s1);
     assert_eq!(v["url"], format!("/steps/{s2}"));
@@ -1037,9 +1039,13 @@ async fn prefetch_names_the_next_steps_images() {
         .raw_scalar("SELECT occupancy_sha256 FROM steps WHERE id = ?", (s2,))
         .await
         .unwrap();
-    let map = grid
-        .map(|g| format!("/grids/{g}"))
-        .or(v["map_url"].as_str().map(str::to_string));
+    let grid_url = grid.map(|g| format!("/grids/{g}"));
+    assert_eq!(
+        named_grid,
+        grid_url.as_ref().map_or(Value::Null, |g| Value::from(g.as_str())),
+        "the grid its map draws"
+    );
+    let map = grid_url.or(v["map_url"].as_str().map(str::to_string));
     let mut want: Vec<String> = map.into_iter().collect();
     want.extend(
         v["frontiers"]
