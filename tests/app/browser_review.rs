@@ -387,6 +387,7 @@ async fn the_swapped_in_disputed_step_shows_the_pictures_decoded_before_enter() 
     let t = disputed(4, 3, 53, &["A"], &[]).await;
     let (base, server) = start(&t).await;
     let step = first_step(&t).await;
+    let first = step.to_string();
     let c = judge(&driver, &t, &base, "judy", 1440, 900).await;
     c.goto(&format!("{base}/adjudicate/steps/{step}"))
         .await
@@ -402,7 +403,7 @@ async fn the_swapped_in_disputed_step_shows_the_pictures_decoded_before_enter() 
     // The first swap: the step ahead of the second is fetched while the watch runs.
     press(&c, &['1', Key::Enter.into()]).await;
     let s = wait(&c, "the second step", |s| {
-        s["step"] != step.to_string() && s["ready"] == "complete"
+        s["step"] != first.as_str() && s["ready"] == "complete"
     })
     .await;
     let second = s["step"].as_str().unwrap().to_string();
@@ -417,7 +418,7 @@ async fn the_swapped_in_disputed_step_shows_the_pictures_decoded_before_enter() 
     crate::browser::until_fetched_and_decoded(&c, &ahead).await;
     press(&c, &['1', Key::Enter.into()]).await;
     let s = wait(&c, "the third step", |s| {
-        s["step"] != step.to_string() && s["step"] != second.as_str() && s["ready"] == "complete"
+        s["step"] != first.as_str() && s["step"] != second.as_str() && s["ready"] == "complete"
     })
     .await;
     assert_eq!(s["marker"], "kept", "a page load instead of a swap");

@@ -1042,7 +1042,9 @@ async fn prefetch_names_the_next_steps_images() {
     let grid_url = grid.map(|g| format!("/grids/{g}"));
     assert_eq!(
         named_grid,
-        grid_url.as_ref().map_or(Value::Null, |g| Value::from(g.as_str())),
+        grid_url
+            .as_ref()
+            .map_or(Value::Null, |g| Value::from(g.as_str())),
         "the grid its map draws"
     );
     let map = grid_url.or(v["map_url"].as_str().map(str::to_string));
