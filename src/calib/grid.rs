@@ -264,6 +264,24 @@ impl Grid {
         &self.cells
     }
 
+    /// The cells that are not unknown (free or occupied).
+    ///
+    /// ```
+    /// # use ptp_calib::calib::grid::Grid;
+    /// assert_eq!(Grid::from_rows(&[".#?", "??."], 1.0).unwrap().known_cells(), 3);
+    /// ```
+    pub fn known_cells(&self) -> u64 {
+        // Counted in blocks of 255 into bytes: one vectorised pass.
+        self.cells
+            .chunks(255)
+            .map(|b| {
+                b.iter()
+                    .map(|c| (*c != CellKind::Unknown) as u8)
+                    .sum::<u8>() as u64
+            })
+            .sum()
+    }
+
     /// True when `[row, col]` (signed, may be outside) lies in the grid.
     ///
     /// ```

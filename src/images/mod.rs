@@ -60,15 +60,24 @@ pub fn header(bytes: &[u8]) -> Result<ImageInfo, String> {
 
 /// [`header`] of an image file, reading no more of it than the header.
 pub fn file_header(path: &std::path::Path) -> Result<ImageInfo, String> {
-    use std::io::Read;
-    let open = || std::fs::File::open(path).map_err(|e| format!("cannot be read: {e}"));
+    let mut file = std::fs::File::open(path).map_err(|e| format!("cannot be read: {e}"))?;
+    opened_header(&mut file)
+}
+
+/// [`header`] of an opened image file, reading no more of it than the header (from its start,
+/// wherever the handle stood).
+pub fn opened_header(file: &mut std::fs::File) -> Result<ImageInfo, String> {
+    use std::io::{Read, Seek};
     let mut start = Vec::with_capacity(16);
-    open()?
+    let read = |e: std::io::Error| format!("cannot be read: {e}");
+    file.rewind().map_err(read)?;
+    file.by_ref()
         .take(16)
         .read_to_end(&mut start)
-        .map_err(|e| format!("cannot be read: {e}"))?;
+        .map_err(read)?;
     let (format, mime) = sniff(&start)?;
-    dimensions(std::io::BufReader::new(open()?), format, mime)
+    file.rewind().map_err(read)?;
+    dimensions(std::io::BufReader::new(file), format, mime)
 }
 
 fn dimensions<R: std::io::BufRead + std::io::Seek>(
@@ -284,6 +293,98 @@ pub fn grid_from_png(bytes: &[u8], resolution_m: f64) -> Result<Grid, String> {
     };
     let (w, h) = grey.dimensions();
     Grid::from_gray(w as usize, h as usize, grey.as_raw(), resolution_m).map_err(|e| e.to_string())
+}
+
+/// What an occupancy PNG gives without its grid being built: its size and how many of its
+/// cells are known (free or occupied).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct GridCount {
+    /// Rows (the image's height).
+    pub rows: usize,
+    /// Columns (the image's width).
+    pub cols: usize,
+    /// Cells that are not unknown.
+    pub known_cells: u64,
+}
+
+/// Decoder memory allowed, as `image`'s default limits allow it (the quick path of
+/// [`grid_count`] takes no file [`grid_from_png`] would refuse).
+const DECODE_LIMIT_BYTES: usize = 512 << 20;
+
+/// An occupancy PNG's size and known cells, with every pixel checked as [`grid_from_png`]
+/// checks it, decoded into `buf` (reused from call to call: a grid is read at every step of a
+/// run). Only an 8-bit grey PNG whose pixels are all 0, 127 or 255 takes the quick path;
+/// anything else is decoded by [`grid_from_png`], so a refusal is worded exactly as there.
+///
+/// ```
+/// use ptp_calib::calib::grid::Grid;
+/// use ptp_calib::images::{grid_count, grid_to_png};
+/// let png = grid_to_png(&Grid::from_rows(&[".#?", "?.."], 0.1).unwrap());
+/// let count = grid_count(&png, 0.1, &mut Vec::new()).unwrap();
+/// assert_eq!((count.rows, count.cols, count.known_cells), (2, 3, 4));
+/// ```
+pub fn grid_count(bytes: &[u8], resolution_m: f64, buf: &mut Vec<u8>) -> Result<GridCount, String> {
+    let (rows, cols) = grid_size(bytes)?;
+    let resolution_ok = resolution_m.is_finite() && resolution_m > 0.0;
+    if resolution_ok && rows > 0 && cols > 0 && decode_grey8(bytes, buf) && buf.len() == rows * cols
+    {
+        if let Some(known_cells) = known_grey_cells(buf) {
+            return Ok(GridCount {
+                rows,
+                cols,
+                known_cells,
+            });
+        }
+    }
+    let grid = grid_from_png(bytes, resolution_m)?;
+    Ok(GridCount {
+        rows: grid.rows(),
+        cols: grid.cols(),
+        known_cells: grid.known_cells(),
+    })
+}
+
+/// Decodes a PNG into `buf` as `image` does (the same decoder, limits and expansion of low bit
+/// depths); true when that gave 8-bit grey pixels.
+fn decode_grey8(bytes: &[u8], buf: &mut Vec<u8>) -> bool {
+    let mut decoder = png::Decoder::new_with_limits(
+        Cursor::new(bytes),
+        png::Limits {
+            bytes: DECODE_LIMIT_BYTES,
+        },
+    );
+    decoder.set_ignore_text_chunk(false);
+    decoder.set_transformations(png::Transformations::EXPAND);
+    let Ok(mut reader) = decoder.read_info() else {
+        return false;
+    };
+    if reader.output_color_type() != (png::ColorType::Grayscale, png::BitDepth::Eight) {
+        return false;
+    }
+    let Some(n) = reader.output_buffer_size() else {
+        return false;
+    };
+    buf.clear();
+    buf.resize(n, 0);
+    reader.next_frame(buf).is_ok()
+}
+
+/// The pixels that are not 127 (unknown), or `None` when one is not 0, 127 or 255. Counted a
+/// block at a time into bytes, without a branch per pixel (the loop vectorises).
+fn known_grey_cells(pixels: &[u8]) -> Option<u64> {
+    let mut known = 0u64;
+    for block in pixels.chunks(255) {
+        let (mut odd, mut n) = (0u8, 0u8);
+        for &v in block {
+            odd |= ((v != 0) & (v != 127) & (v != 255)) as u8;
+            n += (v != 127) as u8;
+        }
+        if odd != 0 {
+            return None;
+        }
+        known += n as u64;
+    }
+    Some(known)
 }
 
 /// The occupancy grid as the 8-bit grey PNG of the run folder format (the inverse of

@@ -71,6 +71,25 @@ pub(super) fn checked_head(path: &Path, grid: bool) -> Result<(u64, ImageInfo), 
     let size = std::fs::metadata(path)
         .map_err(|e| format!("cannot be read: {e}"))?
         .len();
+    size_within(size)?;
+    let head = images::file_header(path)?;
+    head_within(&head, grid)?;
+    Ok((size, head))
+}
+
+/// [`checked_head`] of an opened file of `size` bytes.
+pub(super) fn checked_opened_head(
+    file: &mut std::fs::File,
+    size: u64,
+    grid: bool,
+) -> Result<ImageInfo, String> {
+    size_within(size)?;
+    let head = images::opened_header(file)?;
+    head_within(&head, grid)?;
+    Ok(head)
+}
+
+fn size_within(size: u64) -> Result<(), String> {
     if size > MAX_IMAGE_BYTES {
         return Err(format!(
             "is {}; an image file has at most {}",
@@ -78,13 +97,15 @@ pub(super) fn checked_head(path: &Path, grid: bool) -> Result<(u64, ImageInfo), 
             mib(MAX_IMAGE_BYTES)
         ));
     }
-    let head = images::file_header(path)?;
+    Ok(())
+}
+
+fn head_within(head: &ImageInfo, grid: bool) -> Result<(), String> {
     if grid {
-        images::within(&head, MAX_GRID_SIDE as u32, "an occupancy grid")?;
+        images::within(head, MAX_GRID_SIDE as u32, "an occupancy grid")
     } else {
-        images::within(&head, MAX_IMAGE_SIDE, "an image")?;
+        images::within(head, MAX_IMAGE_SIDE, "an image")
     }
-    Ok((size, head))
 }
 
 /// Runs job `i`; errors complete a sentence whose subject is the image's path.

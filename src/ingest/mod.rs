@@ -421,7 +421,7 @@ fn prepare(
                         Err(m) => {
                             problems.push(Problem::at(
                                 ep.file.clone(),
-                                r.json_path.clone(),
+                                r.json_path.to_string(),
                                 format!("{:?} {m}", r.rel),
                             ));
                             None
@@ -467,7 +467,7 @@ fn prepare(
                 if let Some(Err(m)) = job.map(|j| &results[j]) {
                     problems.push(Problem::at(
                         ep.file.clone(),
-                        r.json_path.clone(),
+                        r.json_path.to_string(),
                         format!("{:?}: {m}", r.rel),
                     ));
                 }

@@ -55,29 +55,30 @@ pub(super) struct StepRefs {
 /// A step's cells: the agent's, the trajectory's and the frontiers'.
 pub(super) type StepCells<'a> = (Option<(usize, usize)>, &'a [(usize, usize)], &'a [Frontier]);
 
-/// Problems of the cells of a step (at JSON path `path` of `file`) that lie outside its grid of
-/// `size` (rows, cols): the agent, the trajectory, the frontiers.
+/// Problems of the cells of step `si` of `file` (at JSON path `steps[si]`) that lie outside its
+/// grid of `size` (rows, cols): the agent, the trajectory, the frontiers. A cell's path is
+/// written only for a problem.
 pub(super) fn check_cells(
     (agent, trajectory, frontiers): StepCells<'_>,
     size: (usize, usize),
     file: &str,
-    path: &str,
+    si: usize,
     problems: &mut Vec<Problem>,
 ) {
-    let mut check = |cell: (usize, usize), at: String| {
+    let mut check = |cell: (usize, usize), at: &dyn Fn() -> String| {
         if let Some(m) = outside(cell, size) {
-            problems.push(Problem::at(file, at, m));
+            problems.push(Problem::at(file, at(), m));
         }
     };
     if let Some(a) = agent {
-        check(a, format!("{path}.agent"));
+        check(a, &|| format!("steps[{si}].agent"));
     }
     for (k, c) in trajectory.iter().enumerate() {
-        check(*c, format!("{path}.trajectory[{k}]"));
+        check(*c, &|| format!("steps[{si}].trajectory[{k}]"));
     }
     for (j, f) in frontiers.iter().enumerate() {
         if let Some(c) = f.cell {
-            check(c, format!("{path}.frontiers[{j}].cell"));
+            check(c, &|| format!("steps[{si}].frontiers[{j}].cell"));
         }
     }
 }
@@ -111,7 +112,6 @@ pub(super) fn check_episode(
     for &si in &order {
         let st = by_index[si].take().expect("each step once");
         let sr = &refs[si];
-        let path = format!("steps[{si}]");
         let (grid, size, resolution, occ_sha) = match st.occupancy {
             None => (None, None, None, None),
             Some(Occupancy::Rows { grid }) => {
@@ -138,7 +138,7 @@ pub(super) fn check_episode(
         };
         if let Some(size) = size {
             let cells = (st.agent, st.trajectory.as_slice(), st.frontiers.as_slice());
-            check_cells(cells, size, &ep.file, &path, &mut problems);
+            check_cells(cells, size, &ep.file, si, &mut problems);
         }
         let frontiers = st
             .frontiers

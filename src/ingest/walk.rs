@@ -9,7 +9,7 @@
 //! decoded (nothing here looks at them; `import` decodes every one).
 
 use super::budget::{self, Budget};
-use super::decode::{checked_head, read_bounded};
+use super::decode::{checked_head, checked_opened_head, read_bounded};
 use super::files::resolve_path;
 use super::folder;
 use super::steps::check_cells;
@@ -18,9 +18,9 @@ use crate::images;
 use crate::run_format::limits::{MAX_EPISODE_JSON_BYTES, MAX_IMAGE_BYTES};
 use crate::run_format::{Episode, ImageRef, Occupancy, Problem, RunMeta, Step};
 use anyhow::Context;
-use std::borrow::Cow;
 use std::collections::{HashMap, HashSet};
 use std::fmt;
+use std::io::{Read, Seek};
 use std::path::{Path, PathBuf};
 
 /// Occupancy files larger than this have their header checked before they are read.
@@ -69,15 +69,47 @@ pub struct RunReader {
     budget: Budget,
 }
 
-/// One step as visited: the step, its grid (decoded, when it logs occupancy and the grid could
+/// One step as visited: the step, what its grid holds (when it logs occupancy and the grid could
 /// be read) and, when asked for, the SHA-256 of each frontier's image.
 pub struct Visit<'a> {
     /// The step.
     pub step: &'a Step,
-    /// Its occupancy grid.
-    pub grid: Option<&'a Grid>,
+    /// Its occupancy grid's size, resolution and known cells.
+    pub grid: Option<GridFacts>,
     /// Per frontier, the SHA-256 of its image file (`None` when not asked for or unreadable).
     pub images: Vec<Option<String>>,
+}
+
+/// What a visited step's occupancy grid holds: every pixel was decoded and checked, every cell
+/// of the step checked against its size; the grid itself is not kept.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct GridFacts {
+    /// Rows.
+    pub rows: usize,
+    /// Columns.
+    pub cols: usize,
+    /// Metres per cell.
+    pub resolution_m: f64,
+    /// Cells that are not unknown (free or occupied).
+    pub known_cells: u64,
+}
+
+impl GridFacts {
+    fn of(grid: &Grid) -> GridFacts {
+        GridFacts {
+            rows: grid.rows(),
+            cols: grid.cols(),
+            resolution_m: grid.resolution_m(),
+            known_cells: grid.known_cells(),
+        }
+    }
+}
+
+/// Buffers a visit reuses from step to step: an occupancy file's bytes and its pixels.
+#[derive(Default)]
+struct Buffers {
+    file: Vec<u8>,
+    pixels: Vec<u8>,
 }
 
 impl RunReader {
@@ -167,17 +199,21 @@ impl RunReader {
     /// `dirs` remembers the folders already found plain.
     fn locate(
         &self,
-        ep: &Episode,
+        dir: &Path,
         rel: &str,
         dirs: &mut HashSet<PathBuf>,
     ) -> Result<(PathBuf, Option<u64>), String> {
-        let dir = self.root.join("episodes").join(&ep.episode_id);
-        if let Some((p, size)) = self.plain_file(&dir, rel, dirs) {
+        if let Some((p, size)) = self.plain_file(dir, rel, dirs) {
             return Ok((p, Some(size)));
         }
-        resolve_path(&self.root, &dir, rel)
+        resolve_path(&self.root, dir, rel)
             .map(|p| (p, None))
             .map_err(|m| format!("{rel:?} {m}"))
+    }
+
+    /// The episode folder of `ep`.
+    fn episode_dir(&self, ep: &Episode) -> PathBuf {
+        self.root.join("episodes").join(&ep.episode_id)
     }
 
     fn plain_file(
@@ -186,6 +222,46 @@ impl RunReader {
         rel: &str,
         dirs: &mut HashSet<PathBuf>,
     ) -> Option<(PathBuf, u64)> {
+        let p = self.plain_path(dir, rel, dirs)?;
+        let m = std::fs::symlink_metadata(&p).ok()?;
+        m.is_file().then_some((p, m.len()))
+    }
+
+    /// The file `rel` of `dir` opened as a plain file (see [`RunReader::locate`]) with one
+    /// lookup of its path: the open follows no link in the last component (`O_NOFOLLOW`; the
+    /// folders before it were found plain), does not wait on a FIFO (`O_NONBLOCK`), and the
+    /// handle is checked to be a regular file. `None` sends the caller to [`RunReader::locate`].
+    #[cfg(unix)]
+    fn open_plain(
+        &self,
+        dir: &Path,
+        rel: &str,
+        dirs: &mut HashSet<PathBuf>,
+    ) -> Option<(std::fs::File, u64)> {
+        use std::os::unix::fs::OpenOptionsExt;
+        let p = self.plain_path(dir, rel, dirs)?;
+        let file = std::fs::OpenOptions::new()
+            .read(true)
+            .custom_flags(libc::O_NOFOLLOW | libc::O_NONBLOCK)
+            .open(&p)
+            .ok()?;
+        let m = file.metadata().ok()?;
+        m.is_file().then_some((file, m.len()))
+    }
+
+    #[cfg(not(unix))]
+    fn open_plain(
+        &self,
+        _dir: &Path,
+        _rel: &str,
+        _dirs: &mut HashSet<PathBuf>,
+    ) -> Option<(std::fs::File, u64)> {
+        None
+    }
+
+    /// The path of `rel` in `dir` when its names are plain (no `.`, `..` or empty one) and every
+    /// folder on the way, `dir` and `episodes/` included, is a plain folder (not a link).
+    fn plain_path(&self, dir: &Path, rel: &str, dirs: &mut HashSet<PathBuf>) -> Option<PathBuf> {
         let mut plain_dir = |p: &Path| {
             dirs.contains(p)
                 || (std::fs::symlink_metadata(p).is_ok_and(|m| m.is_dir())
@@ -205,8 +281,7 @@ impl RunReader {
         for (i, n) in names.iter().enumerate() {
             p.push(n);
             if i + 1 == names.len() {
-                let m = std::fs::symlink_metadata(&p).ok()?;
-                return m.is_file().then_some((p, m.len()));
+                return Some(p);
             }
             if !plain_dir(&p) {
                 return None;
@@ -230,17 +305,19 @@ impl RunReader {
         // A snapshot file reused by later steps is checked (and hashed) once.
         let mut seen: HashMap<String, Result<Option<String>, String>> = HashMap::new();
         let mut dirs = HashSet::new();
+        let dir = self.episode_dir(ep);
+        let mut buffers = Buffers::default();
         for si in order {
             let st = &ep.steps[si];
-            let path = format!("steps[{si}]");
-            let grid: Option<Cow<'_, Grid>> = match &st.occupancy {
+            let grid = match &st.occupancy {
                 None => None,
-                Some(Occupancy::Rows { grid }) => Some(Cow::Borrowed(grid)),
+                Some(Occupancy::Rows { grid }) => Some(GridFacts::of(grid)),
                 Some(Occupancy::Image {
                     image,
                     resolution_m,
-                }) => match self.read_grid(ep, image, *resolution_m, &mut dirs) {
-                    Ok(g) => Some(Cow::Owned(g)),
+                }) => match self.read_grid(ep, &dir, image, *resolution_m, &mut dirs, &mut buffers)
+                {
+                    Ok(g) => Some(g),
                     Err(p) => {
                         problems.push(p);
                         None
@@ -249,7 +326,7 @@ impl RunReader {
             };
             if let Some(g) = &grid {
                 let cells = (st.agent, st.trajectory.as_slice(), st.frontiers.as_slice());
-                check_cells(cells, (g.rows(), g.cols()), &ep.file, &path, &mut problems);
+                check_cells(cells, (g.rows, g.cols), &ep.file, si, &mut problems);
             }
             let mut check_image = |r: &ImageRef, hash: bool| -> Option<String> {
                 let known = seen.get(r.rel.as_str());
@@ -257,7 +334,7 @@ impl RunReader {
                     Some(Ok(Some(sha))) => Ok(Some(sha.clone())),
                     Some(Ok(None)) if !hash => Ok(None),
                     Some(Err(m)) => Err(m.clone()),
-                    _ => self.check_image(ep, r, hash, &mut dirs),
+                    _ => self.check_image(&dir, r, hash, &mut dirs),
                 };
                 if known.is_none() || matches!(known, Some(Ok(None)) if hash) {
                     seen.insert(r.rel.clone(), result.clone());
@@ -265,7 +342,7 @@ impl RunReader {
                 match result {
                     Ok(sha) => sha,
                     Err(m) => {
-                        problems.push(Problem::at(ep.file.clone(), r.json_path.clone(), m));
+                        problems.push(Problem::at(ep.file.clone(), r.json_path.to_string(), m));
                         None
                     }
                 }
@@ -280,7 +357,7 @@ impl RunReader {
                 .collect();
             f(Visit {
                 step: st,
-                grid: grid.as_deref(),
+                grid,
                 images,
             });
         }
@@ -292,48 +369,99 @@ impl RunReader {
     }
 
     /// An occupancy PNG: resolved, read within the limits, decoded and checked as a grid. A
-    /// large file's header is checked before it is read; a small one is read once and its
-    /// header checked from the bytes (a grid is read at every step: two opens fewer).
+    /// large file's header is checked before it is read; a small plain one is opened once, read
+    /// into `buffers` and its header checked from the bytes (a grid is read at every step).
     fn read_grid(
         &self,
         ep: &Episode,
+        dir: &Path,
         r: &ImageRef,
         resolution_m: f64,
         dirs: &mut HashSet<PathBuf>,
-    ) -> Result<Grid, Problem> {
-        let (file, size) = self
-            .locate(ep, &r.rel, dirs)
-            .map_err(|m| Problem::at(ep.file.clone(), r.json_path.clone(), m))?;
+        buffers: &mut Buffers,
+    ) -> Result<GridFacts, Problem> {
         let problem = |m: String| {
             Problem::at(
                 ep.file.clone(),
-                r.json_path.clone(),
+                r.json_path.to_string(),
                 format!("{:?}: {m}", r.rel),
             )
         };
-        if size.is_none_or(|n| n > HEADER_FIRST_BYTES) {
-            checked_head(&file, true).map_err(problem)?;
+        match self.open_plain(dir, &r.rel, dirs) {
+            Some((mut file, size)) if size <= HEADER_FIRST_BYTES => {
+                read_opened(&mut file, size, &mut buffers.file).map_err(problem)?
+            }
+            _ => {
+                let (file, size) = self
+                    .locate(dir, &r.rel, dirs)
+                    .map_err(|m| Problem::at(ep.file.clone(), r.json_path.to_string(), m))?;
+                if size.is_none_or(|n| n > HEADER_FIRST_BYTES) {
+                    checked_head(&file, true).map_err(problem)?;
+                }
+                buffers.file =
+                    read_bounded(&file, MAX_IMAGE_BYTES, "an image file").map_err(problem)?;
+            }
         }
-        let bytes = read_bounded(&file, MAX_IMAGE_BYTES, "an image file").map_err(problem)?;
-        // The decoded pixels and the grid's cells; `grid_from_png` refuses an oversized grid
-        // from its header before decoding.
-        let cells = images::grid_size(&bytes).map_or(0, |(r, c)| r as u64 * c as u64);
+        let bytes = &buffers.file;
+        // The decoded pixels and the grid's cells; `grid_count` refuses an oversized grid from
+        // its header before decoding.
+        let cells = images::grid_size(bytes).map_or(0, |(r, c)| r as u64 * c as u64);
         let _lease = self.budget.take(bytes.len() as u64 + cells * 2);
-        images::grid_from_png(&bytes, resolution_m).map_err(problem)
+        let count = images::grid_count(bytes, resolution_m, &mut buffers.pixels).map_err(problem)?;
+        Ok(GridFacts {
+            rows: count.rows,
+            cols: count.cols,
+            resolution_m,
+            known_cells: count.known_cells,
+        })
     }
 
     /// A snapshot or map file: inside the run folder, within the size limits, a PNG or JPEG
     /// header; with `hash`, the SHA-256 of its bytes. Errors are worded as `import` words them.
     fn check_image(
         &self,
-        ep: &Episode,
+        dir: &Path,
         r: &ImageRef,
         hash: bool,
         dirs: &mut HashSet<PathBuf>,
     ) -> Result<Option<String>, String> {
-        let (file, _) = self.locate(ep, &r.rel, dirs)?;
+        if let Some((mut file, size)) = self.open_plain(dir, &r.rel, dirs) {
+            return check_opened(&mut file, size, hash).map_err(|m| format!("{:?}: {m}", r.rel));
+        }
+        let (file, _) = self.locate(dir, &r.rel, dirs)?;
         check_file(&file, hash).map_err(|m| format!("{:?}: {m}", r.rel))
     }
+}
+
+/// [`check_file`] of a plain file opened by [`RunReader::open_plain`], `size` bytes long.
+fn check_opened(file: &mut std::fs::File, size: u64, hash: bool) -> Result<Option<String>, String> {
+    checked_opened_head(file, size, false)?;
+    if !hash {
+        return Ok(None);
+    }
+    file.rewind().map_err(|e| format!("cannot be read: {e}"))?;
+    let mut bytes = Vec::new();
+    read_opened(file, size, &mut bytes)?;
+    Ok(Some(super::sha256_hex(&bytes)))
+}
+
+/// The `size` bytes of an opened file into `buf` (fewer if it shrank; never more, so memory stays
+/// within the size its handle gave). Errors complete a sentence whose subject is the file.
+fn read_opened(file: &mut std::fs::File, size: u64, buf: &mut Vec<u8>) -> Result<(), String> {
+    let size = usize::try_from(size).map_err(|_| "cannot be read: too large".to_string())?;
+    buf.clear();
+    buf.resize(size, 0);
+    let mut n = 0;
+    while n < size {
+        match file.read(&mut buf[n..]) {
+            Ok(0) => break,
+            Ok(k) => n += k,
+            Err(e) if e.kind() == std::io::ErrorKind::Interrupted => {}
+            Err(e) => return Err(format!("cannot be read: {e}")),
+        }
+    }
+    buf.truncate(n);
+    Ok(())
 }
 
 /// A resolved snapshot or map file checked (see [`RunReader::check_image`]); errors complete a

@@ -175,7 +175,49 @@ pub struct ImageRef {
     /// free of `..`).
     pub rel: String,
     /// Where it was written (`steps[0].frontiers[1].image`).
-    pub json_path: String,
+    pub json_path: ImageAt,
+}
+
+/// Where in `episode.json` an image path was written: the step (its index in the file) and the
+/// field. Its `Display` is the JSON path.
+///
+/// ```
+/// use ptp_calib::run_format::ImageAt;
+/// assert_eq!(ImageAt::Frontier { step: 3, frontier: 1 }.to_string(), "steps[3].frontiers[1].image");
+/// assert_eq!(ImageAt::Occupancy { step: 0 }.to_string(), "steps[0].occupancy.image");
+/// assert_eq!(ImageAt::Map { step: 2 }.to_string(), "steps[2].map_image");
+/// ```
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum ImageAt {
+    /// A step's `map_image`.
+    Map {
+        /// The step's index in `steps`.
+        step: usize,
+    },
+    /// A step's `occupancy.image`.
+    Occupancy {
+        /// The step's index in `steps`.
+        step: usize,
+    },
+    /// A frontier's `image`.
+    Frontier {
+        /// The step's index in `steps`.
+        step: usize,
+        /// The frontier's index in the step's `frontiers`.
+        frontier: usize,
+    },
+}
+
+impl fmt::Display for ImageAt {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        match self {
+            ImageAt::Map { step } => write!(f, "steps[{step}].map_image"),
+            ImageAt::Occupancy { step } => write!(f, "steps[{step}].occupancy.image"),
+            ImageAt::Frontier { step, frontier } => {
+                write!(f, "steps[{step}].frontiers[{frontier}].image")
+            }
+        }
+    }
 }
 
 /// The VLM's signal for a frontier, exactly as logged.

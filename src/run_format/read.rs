@@ -1,19 +1,19 @@
 //! The validating reader: one pass over the JSON value, every problem collected.
 
-use super::json::{self, NONFINITE};
+use super::json::{self, Fields, Json, NONFINITE};
 use super::limits::{
     self, MAX_ANSWER_CHARS, MAX_CATEGORY_CHARS, MAX_DATASET_CHARS, MAX_EPISODE_ID_CHARS,
     MAX_FRONTIERS, MAX_GRID_SIDE, MAX_ID_CHARS, MAX_KEY_CHARS, MAX_NOTES_CHARS, MAX_QUESTION_CHARS,
     MAX_RESOLUTION_M, MAX_SCENE_ID_CHARS, MAX_TRAJECTORY_POINTS,
 };
 use super::{
-    Episode, FORMAT_TAG, FORMAT_VERSION, Frontier, ImageRef, Key, Occupancy, Problem, RunMeta,
-    SCORE_TOLERANCE, Signal, Step,
+    Episode, FORMAT_TAG, FORMAT_VERSION, Frontier, ImageAt, ImageRef, Key, Occupancy, Problem,
+    RunMeta, SCORE_TOLERANCE, Signal, Step,
 };
 use crate::calib::grid::Grid;
 use crate::calib::score;
-use serde_json::{Map, Value};
 use std::collections::HashMap;
+use std::fmt;
 
 /// Collects problems of one file.
 struct Problems {
@@ -28,43 +28,78 @@ impl Problems {
             list: Vec::new(),
         }
     }
-    fn add(&mut self, path: &str, message: impl Into<String>) {
+    /// A problem at `path` (an [`At`], or a field of the top level by name): the path is
+    /// written out only here, when there is something to report.
+    fn add(&mut self, path: impl fmt::Display, message: impl Into<String>) {
         self.list
-            .push(Problem::at(self.file.clone(), path, message));
+            .push(Problem::at(self.file.clone(), path.to_string(), message));
     }
 }
 
-fn kind(v: &Value) -> String {
+/// Where a value sits in its file: `steps[3].frontiers[1].logit` as a chain of keys and
+/// indices borrowed from the caller, so that no text is made for a value that is fine.
+#[derive(Clone, Copy)]
+enum At<'a> {
+    /// The file's top-level value (written as nothing).
+    Root,
+    /// A field of the value at the parent path.
+    Key(&'a At<'a>, &'a str),
+    /// An element of the array at the parent path.
+    Index(&'a At<'a>, usize),
+}
+
+/// The top-level value.
+const ROOT: At<'static> = At::Root;
+
+impl<'a> At<'a> {
+    /// Field `key` of a top-level object.
+    fn top(key: &'a str) -> At<'a> {
+        At::Key(&ROOT, key)
+    }
+    /// Field `key` of the object here.
+    fn key(&'a self, key: &'a str) -> At<'a> {
+        At::Key(self, key)
+    }
+    /// Element `i` of the array here.
+    fn index(&'a self, i: usize) -> At<'a> {
+        At::Index(self, i)
+    }
+}
+
+impl fmt::Display for At<'_> {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        match self {
+            At::Root => Ok(()),
+            At::Key(At::Root, key) => f.write_str(key),
+            At::Key(parent, key) => write!(f, "{parent}.{key}"),
+            At::Index(parent, i) => write!(f, "{parent}[{i}]"),
+        }
+    }
+}
+
+fn kind(v: &Json<'_>) -> String {
     match v {
-        Value::Null => "null".into(),
-        Value::Bool(_) => "a boolean".into(),
-        Value::Number(_) => "a number".into(),
-        Value::String(s) if s.starts_with(NONFINITE) => s[1..].to_string(),
-        Value::String(_) => "a string".into(),
-        Value::Array(_) => "an array".into(),
-        Value::Object(_) => "an object".into(),
-    }
-}
-
-fn join(path: &str, key: &str) -> String {
-    if path.is_empty() {
-        key.to_string()
-    } else {
-        format!("{path}.{key}")
+        Json::Null => "null".into(),
+        Json::Bool(_) => "a boolean".into(),
+        Json::Number(_) => "a number".into(),
+        Json::String(s) if s.starts_with(NONFINITE) => s[1..].to_string(),
+        Json::String(_) => "a string".into(),
+        Json::Array(_) => "an array".into(),
+        Json::Object(_) => "an object".into(),
     }
 }
 
 /// A finite number, or a problem.
-fn number(v: &Value, path: &str, p: &mut Problems) -> Option<f64> {
+fn number(v: &Json<'_>, path: &At<'_>, p: &mut Problems) -> Option<f64> {
     match v {
-        Value::Number(n) => match n.as_f64() {
+        Json::Number(n) => match n.as_f64() {
             Some(x) if x.is_finite() => Some(x),
             _ => {
                 p.add(path, format!("must be a finite number, got {n}"));
                 None
             }
         },
-        Value::String(s) if s.starts_with(NONFINITE) => {
+        Json::String(s) if s.starts_with(NONFINITE) => {
             p.add(path, format!("must be a finite number, got {}", &s[1..]));
             None
         }
@@ -77,8 +112,8 @@ fn number(v: &Value, path: &str, p: &mut Problems) -> Option<f64> {
 
 /// A finite number that must also satisfy `ok`; `rule` completes "must be …, got x".
 fn number_in(
-    v: &Value,
-    path: &str,
+    v: &Json<'_>,
+    path: &At<'_>,
     p: &mut Problems,
     ok: impl Fn(f64) -> bool,
     rule: &str,
@@ -93,7 +128,7 @@ fn number_in(
 }
 
 /// A non-negative integer (integral floats such as `12.0` are accepted, as numpy writes them).
-fn index(v: &Value, path: &str, p: &mut Problems) -> Option<u64> {
+fn index(v: &Json<'_>, path: &At<'_>, p: &mut Problems) -> Option<u64> {
     if let Some(u) = v.as_u64() {
         return Some(u);
     }
@@ -106,17 +141,17 @@ fn index(v: &Value, path: &str, p: &mut Problems) -> Option<u64> {
     None
 }
 
-fn show(v: &Value) -> String {
+fn show(v: &Json<'_>) -> String {
     match v {
-        Value::Number(n) => n.to_string(),
-        Value::String(s) if s.starts_with(NONFINITE) => s[1..].to_string(),
-        Value::String(s) if s.chars().count() <= 40 => format!("{s:?}"),
+        Json::Number(n) => n.to_string(),
+        Json::String(s) if s.starts_with(NONFINITE) => s[1..].to_string(),
+        Json::String(s) if s.chars().count() <= 40 => format!("{s:?}"),
         other => kind(other),
     }
 }
 
 /// A `[row, col]` pair.
-fn cell(v: &Value, path: &str, p: &mut Problems) -> Option<(usize, usize)> {
+fn cell(v: &Json<'_>, path: &At<'_>, p: &mut Problems) -> Option<(usize, usize)> {
     let Some(a) = v.as_array().filter(|a| a.len() == 2) else {
         p.add(
             path,
@@ -124,25 +159,25 @@ fn cell(v: &Value, path: &str, p: &mut Problems) -> Option<(usize, usize)> {
         );
         return None;
     };
-    let mut coordinate = |v: &Value, at: String| {
-        let x = index(v, &at, p)?;
+    fn coordinate(v: &Json<'_>, at: &At<'_>, p: &mut Problems) -> Option<usize> {
+        let x = index(v, at, p)?;
         if x >= MAX_GRID_SIDE as u64 {
             p.add(
-                &at,
+                at,
                 format!("{x} is beyond the largest grid ({MAX_GRID_SIDE} cells a side)"),
             );
             return None;
         }
         Some(x as usize)
-    };
-    let r = coordinate(&a[0], format!("{path}[0]"));
-    let c = coordinate(&a[1], format!("{path}[1]"));
+    }
+    let r = coordinate(&a[0], &path.index(0), p);
+    let c = coordinate(&a[1], &path.index(1), p);
     Some((r?, c?))
 }
 
-fn string(v: &Value, path: &str, p: &mut Problems) -> Option<String> {
+fn string(v: &Json<'_>, path: &At<'_>, p: &mut Problems) -> Option<String> {
     match v {
-        Value::String(s) if !s.starts_with(NONFINITE) => Some(s.clone()),
+        Json::String(s) if !s.starts_with(NONFINITE) => Some(s.to_string()),
         other => {
             p.add(path, format!("must be a string, got {}", kind(other)));
             None
@@ -150,33 +185,23 @@ fn string(v: &Value, path: &str, p: &mut Problems) -> Option<String> {
     }
 }
 
-fn optional_string(
-    obj: &Map<String, Value>,
-    key: &str,
-    path: &str,
-    p: &mut Problems,
-) -> Option<String> {
+fn optional_string(obj: &Fields<'_>, key: &str, path: &At<'_>, p: &mut Problems) -> Option<String> {
     match obj.get(key) {
-        None | Some(Value::Null) => None,
-        Some(v) => string(v, &join(path, key), p),
+        None | Some(Json::Null) => None,
+        Some(v) => string(v, &path.key(key), p),
     }
 }
 
-fn required_string(
-    obj: &Map<String, Value>,
-    key: &str,
-    path: &str,
-    p: &mut Problems,
-) -> Option<String> {
+fn required_string(obj: &Fields<'_>, key: &str, path: &At<'_>, p: &mut Problems) -> Option<String> {
     match obj.get(key) {
-        None | Some(Value::Null) => {
-            p.add(&join(path, key), "is required");
+        None | Some(Json::Null) => {
+            p.add(&path.key(key), "is required");
             None
         }
         Some(v) => {
-            let s = string(v, &join(path, key), p)?;
+            let s = string(v, &path.key(key), p)?;
             if s.trim().is_empty() {
-                p.add(&join(path, key), "must not be empty");
+                p.add(&path.key(key), "must not be empty");
                 return None;
             }
             Some(s)
@@ -188,7 +213,7 @@ fn required_string(
 /// {subject} at most MAX", e.g. subject "a question has").
 fn bounded(
     s: Option<String>,
-    path: &str,
+    path: &At<'_>,
     max: usize,
     subject: &str,
     p: &mut Problems,
@@ -278,12 +303,12 @@ pub(crate) fn check_relative(rel: &str) -> Result<(), String> {
     Ok(())
 }
 
-fn image_ref(v: &Value, path: &str, p: &mut Problems) -> Option<ImageRef> {
+fn image_ref(v: &Json<'_>, path: &At<'_>, at: ImageAt, p: &mut Problems) -> Option<ImageRef> {
     let s = string(v, path, p)?;
     match check_relative(&s) {
         Ok(()) => Some(ImageRef {
             rel: s,
-            json_path: path.to_string(),
+            json_path: at,
         }),
         Err(m) => {
             p.add(path, m);
@@ -292,15 +317,18 @@ fn image_ref(v: &Value, path: &str, p: &mut Problems) -> Option<ImageRef> {
     }
 }
 
-fn parse_json(text: &str, p: &mut Problems) -> Option<Map<String, Value>> {
+fn parse_json<'a>(text: &'a str, p: &mut Problems) -> Option<Fields<'a>> {
     match json::parse(text) {
-        Ok(Value::Object(m)) => Some(m),
+        Ok(Json::Object(m)) => Some(m),
         Ok(other) => {
-            p.add("", format!("must be a JSON object, got {}", kind(&other)));
+            p.add(
+                &ROOT,
+                format!("must be a JSON object, got {}", kind(&other)),
+            );
             None
         }
         Err(e) => {
-            p.add("", format!("invalid JSON: {e}"));
+            p.add(&ROOT, format!("invalid JSON: {e}"));
             None
         }
     }
@@ -322,7 +350,7 @@ pub fn parse_run_json(text: &str) -> Result<RunMeta, Vec<Problem>> {
     };
     match obj.get("format") {
         None => p.add("format", format!("is required (must be {FORMAT_TAG:?})")),
-        Some(Value::String(s)) if s == FORMAT_TAG => {}
+        Some(Json::String(s)) if s == FORMAT_TAG => {}
         Some(v) => p.add("format", format!("must be {FORMAT_TAG:?}, got {}", show(v))),
     }
     match obj.get("version") {
@@ -339,18 +367,24 @@ pub fn parse_run_json(text: &str) -> Result<RunMeta, Vec<Problem>> {
             ),
         },
     }
-    let dataset = optional_string(&obj, "dataset", "", &mut p);
-    let notes = optional_string(&obj, "notes", "", &mut p);
+    let dataset = optional_string(&obj, "dataset", &ROOT, &mut p);
+    let notes = optional_string(&obj, "notes", &ROOT, &mut p);
     let meta = RunMeta {
-        source: optional_string(&obj, "source", "", &mut p),
+        source: optional_string(&obj, "source", &ROOT, &mut p),
         dataset: bounded(
             dataset,
-            "dataset",
+            &At::top("dataset"),
             MAX_DATASET_CHARS,
             "a dataset name has",
             &mut p,
         ),
-        notes: bounded(notes, "notes", MAX_NOTES_CHARS, "notes have", &mut p),
+        notes: bounded(
+            notes,
+            &At::top("notes"),
+            MAX_NOTES_CHARS,
+            "notes have",
+            &mut p,
+        ),
     };
     if p.list.is_empty() {
         Ok(meta)
@@ -366,14 +400,15 @@ pub fn parse_episode(folder: &str, text: &str) -> Result<Episode, Vec<Problem>> 
     let Some(obj) = parse_json(text, &mut p) else {
         return Err(p.list);
     };
-    let episode_id =
-        required_string(&obj, "episode_id", "", &mut p).filter(|id| match episode_id_problem(id) {
+    let episode_id = required_string(&obj, "episode_id", &ROOT, &mut p).filter(|id| {
+        match episode_id_problem(id) {
             Some(m) => {
                 p.add("episode_id", m);
                 false
             }
             None => true,
-        });
+        }
+    });
     if let Some(id) = &episode_id {
         if id != folder {
             p.add(
@@ -382,36 +417,48 @@ pub fn parse_episode(folder: &str, text: &str) -> Result<Episode, Vec<Problem>> 
             );
         }
     }
-    let question = required_string(&obj, "question", "", &mut p);
+    let question = required_string(&obj, "question", &ROOT, &mut p);
     let question = bounded(
         question,
-        "question",
+        &At::top("question"),
         MAX_QUESTION_CHARS,
         "a question has",
         &mut p,
     );
-    let scene_id = optional_string(&obj, "scene_id", "", &mut p);
+    let scene_id = optional_string(&obj, "scene_id", &ROOT, &mut p);
     let scene_id = bounded(
         scene_id,
-        "scene_id",
+        &At::top("scene_id"),
         MAX_SCENE_ID_CHARS,
         "a scene id has",
         &mut p,
     );
-    let answer = optional_string(&obj, "answer", "", &mut p);
-    let answer = bounded(answer, "answer", MAX_ANSWER_CHARS, "an answer has", &mut p);
-    let category = optional_string(&obj, "category", "", &mut p);
+    let answer = optional_string(&obj, "answer", &ROOT, &mut p);
+    let answer = bounded(
+        answer,
+        &At::top("answer"),
+        MAX_ANSWER_CHARS,
+        "an answer has",
+        &mut p,
+    );
+    let category = optional_string(&obj, "category", &ROOT, &mut p);
     let category = bounded(
         category,
-        "category",
+        &At::top("category"),
         MAX_CATEGORY_CHARS,
         "a category has",
         &mut p,
     );
     // The scene's floor area, the denominator of coverage as a fraction (compare-runs).
     let scene_area_m2 = match obj.get("scene_area_m2") {
-        None | Some(Value::Null) => None,
-        Some(v) => number_in(v, "scene_area_m2", &mut p, |a| a > 0.0, "> 0 square metres"),
+        None | Some(Json::Null) => None,
+        Some(v) => number_in(
+            v,
+            &At::top("scene_area_m2"),
+            &mut p,
+            |a| a > 0.0,
+            "> 0 square metres",
+        ),
     };
     // The overall row of the evaluation tables is named `all`: a category of that name would
     // be indistinguishable from it.
@@ -427,12 +474,13 @@ pub fn parse_episode(folder: &str, text: &str) -> Result<Episode, Vec<Problem>> 
     }
     let mut steps = Vec::new();
     match obj.get("steps") {
-        None | Some(Value::Null) => p.add("steps", "is required"),
-        Some(Value::Array(a)) if a.is_empty() => p.add("steps", "must hold at least one step"),
-        Some(Value::Array(a)) => {
+        None | Some(Json::Null) => p.add("steps", "is required"),
+        Some(Json::Array(a)) if a.is_empty() => p.add("steps", "must hold at least one step"),
+        Some(Json::Array(a)) => {
             let mut seen: HashMap<u64, usize> = HashMap::new();
+            let steps_at = At::top("steps");
             for (i, v) in a.iter().enumerate() {
-                let path = format!("steps[{i}]");
+                let path = steps_at.index(i);
                 if let Some(s) = parse_step(v, &path, &mut p, &mut seen, i) {
                     steps.push(s);
                 }
@@ -456,8 +504,8 @@ pub fn parse_episode(folder: &str, text: &str) -> Result<Episode, Vec<Problem>> 
 }
 
 fn parse_step(
-    v: &Value,
-    path: &str,
+    v: &Json<'_>,
+    path: &At<'_>,
     p: &mut Problems,
     seen: &mut HashMap<u64, usize>,
     i: usize,
@@ -468,18 +516,18 @@ fn parse_step(
     };
     let before = p.list.len();
     let step = match obj.get("step") {
-        None | Some(Value::Null) => {
-            p.add(&join(path, "step"), "is required");
+        None | Some(Json::Null) => {
+            p.add(&path.key("step"), "is required");
             None
         }
-        Some(v) => index(v, &join(path, "step"), p).and_then(|n| {
+        Some(v) => index(v, &path.key("step"), p).and_then(|n| {
             if n > u32::MAX as u64 {
-                p.add(&join(path, "step"), format!("{n} is too large"));
+                p.add(&path.key("step"), format!("{n} is too large"));
                 return None;
             }
             if let Some(first) = seen.get(&n) {
                 p.add(
-                    &join(path, "step"),
+                    &path.key("step"),
                     format!("step {n} appears twice (also at steps[{first}])"),
                 );
             } else {
@@ -489,62 +537,63 @@ fn parse_step(
         }),
     };
     let agent = match obj.get("agent") {
-        None | Some(Value::Null) => None,
-        Some(v) => cell(v, &join(path, "agent"), p),
+        None | Some(Json::Null) => None,
+        Some(v) => cell(v, &path.key("agent"), p),
     };
     let mut trajectory = Vec::new();
     match obj.get("trajectory") {
-        None | Some(Value::Null) => {}
-        Some(Value::Array(a)) if a.len() > MAX_TRAJECTORY_POINTS => p.add(
-            &join(path, "trajectory"),
+        None | Some(Json::Null) => {}
+        Some(Json::Array(a)) if a.len() > MAX_TRAJECTORY_POINTS => p.add(
+            &path.key("trajectory"),
             format!(
                 "has {} points; a trajectory has at most {MAX_TRAJECTORY_POINTS}",
                 a.len()
             ),
         ),
-        Some(Value::Array(a)) => {
+        Some(Json::Array(a)) => {
             trajectory.reserve(a.len());
             for (k, c) in a.iter().enumerate() {
-                if let Some(c) = cell(c, &format!("{path}.trajectory[{k}]"), p) {
+                if let Some(c) = cell(c, &path.key("trajectory").index(k), p) {
                     trajectory.push(c);
                 }
             }
         }
         Some(v) => p.add(
-            &join(path, "trajectory"),
+            &path.key("trajectory"),
             format!("must be an array of [row, col] pairs, got {}", kind(v)),
         ),
     }
     let occupancy = match obj.get("occupancy") {
-        None | Some(Value::Null) => None,
-        Some(v) => parse_occupancy(v, &join(path, "occupancy"), p),
+        None | Some(Json::Null) => None,
+        Some(v) => parse_occupancy(v, &path.key("occupancy"), i, p),
     };
     let map_image = match obj.get("map_image") {
-        None | Some(Value::Null) => None,
-        Some(v) => image_ref(v, &join(path, "map_image"), p),
+        None | Some(Json::Null) => None,
+        Some(v) => image_ref(v, &path.key("map_image"), ImageAt::Map { step: i }, p),
     };
     let mut frontiers = Vec::new();
-    let fpath = join(path, "frontiers");
-    let mut ids: HashMap<String, usize> = HashMap::new();
+    let fpath = path.key("frontiers");
+    // A step has at most MAX_FRONTIERS frontiers: their ids and keys are looked up in lists.
+    let mut ids: Vec<String> = Vec::new();
     // Whether the frontiers were read, so `chosen` can be checked against their ids.
     let mut listed = false;
     match obj.get("frontiers") {
-        None | Some(Value::Null) => p.add(&fpath, "is required"),
-        Some(Value::Array(a)) if a.is_empty() => p.add(&fpath, "must hold at least one frontier"),
-        Some(Value::Array(a)) if a.len() > MAX_FRONTIERS => p.add(
+        None | Some(Json::Null) => p.add(&fpath, "is required"),
+        Some(Json::Array(a)) if a.is_empty() => p.add(&fpath, "must hold at least one frontier"),
+        Some(Json::Array(a)) if a.len() > MAX_FRONTIERS => p.add(
             &fpath,
             format!(
                 "has {} frontiers; a step has at most {MAX_FRONTIERS}",
                 a.len()
             ),
         ),
-        Some(Value::Array(a)) => {
+        Some(Json::Array(a)) => {
             listed = true;
-            let mut keys: HashMap<Key, usize> = HashMap::new();
+            let mut keys: Vec<(Key, usize)> = Vec::new();
             let mut parsed: Vec<(Option<Frontier>, Option<f64>)> = Vec::new();
             for (j, f) in a.iter().enumerate() {
-                let at = format!("{fpath}[{j}]");
-                parsed.push(parse_frontier(f, &at, p, (&mut ids, &mut keys), j));
+                let at = fpath.index(j);
+                parsed.push(parse_frontier(f, &at, p, (&mut ids, &mut keys), (i, j)));
             }
             if parsed.iter().all(|(f, _)| f.is_some()) {
                 let fs: Vec<(Frontier, Option<f64>)> =
@@ -556,22 +605,22 @@ fn parse_step(
     }
     let chosen = match obj.get("chosen") {
         None => None,
-        Some(Value::Null) => Some(None),
-        Some(Value::String(id)) if !id.starts_with(NONFINITE) => {
-            if listed && !ids.contains_key(id) {
+        Some(Json::Null) => Some(None),
+        Some(Json::String(id)) if !id.starts_with(NONFINITE) => {
+            if listed && !ids.iter().any(|known| known == id) {
                 p.add(
-                    &join(path, "chosen"),
+                    &path.key("chosen"),
                     format!(
                         "{} is not the id of a frontier of this step",
-                        show(&Value::String(id.clone()))
+                        show(&Json::String(id.clone()))
                     ),
                 );
             }
-            Some(Some(id.clone()))
+            Some(Some(id.to_string()))
         }
         Some(v) => {
             p.add(
-                &join(path, "chosen"),
+                &path.key("chosen"),
                 format!(
                     "must be the id of a frontier of this step or null, got {}",
                     kind(v)
@@ -594,19 +643,24 @@ fn parse_step(
     })
 }
 
-fn parse_occupancy(v: &Value, path: &str, p: &mut Problems) -> Option<Occupancy> {
+fn parse_occupancy(
+    v: &Json<'_>,
+    path: &At<'_>,
+    step: usize,
+    p: &mut Problems,
+) -> Option<Occupancy> {
     let Some(obj) = v.as_object() else {
         p.add(path, format!("must be an object, got {}", kind(v)));
         return None;
     };
     let resolution_m = match obj.get("resolution_m") {
-        None | Some(Value::Null) => {
-            p.add(&join(path, "resolution_m"), "is required");
+        None | Some(Json::Null) => {
+            p.add(&path.key("resolution_m"), "is required");
             None
         }
         Some(v) => number_in(
             v,
-            &join(path, "resolution_m"),
+            &path.key("resolution_m"),
             p,
             |r| r > 0.0,
             "> 0 metres per cell",
@@ -614,7 +668,7 @@ fn parse_occupancy(v: &Value, path: &str, p: &mut Problems) -> Option<Occupancy>
         .and_then(|r| {
             if r > MAX_RESOLUTION_M {
                 p.add(
-                    &join(path, "resolution_m"),
+                    &path.key("resolution_m"),
                     format!("must be at most {MAX_RESOLUTION_M} metres per cell, got {r}"),
                 );
                 return None;
@@ -634,7 +688,7 @@ fn parse_occupancy(v: &Value, path: &str, p: &mut Problems) -> Option<Occupancy>
             None
         }
         (Some(img), None) => {
-            let image = image_ref(img, &join(path, "image"), p)?;
+            let image = image_ref(img, &path.key("image"), ImageAt::Occupancy { step }, p)?;
             Some(Occupancy::Image {
                 image,
                 resolution_m: resolution_m?,
@@ -643,25 +697,25 @@ fn parse_occupancy(v: &Value, path: &str, p: &mut Problems) -> Option<Occupancy>
         (None, Some(rows)) => {
             let Some(a) = rows.as_array() else {
                 p.add(
-                    &join(path, "rows"),
+                    &path.key("rows"),
                     format!("must be an array of strings, got {}", kind(rows)),
                 );
                 return None;
             };
             if a.len() > MAX_GRID_SIDE {
                 p.add(
-                    &join(path, "rows"),
+                    &path.key("rows"),
                     format!("has {} rows; a grid has at most {MAX_GRID_SIDE}", a.len()),
                 );
                 return None;
             }
             let mut lines = Vec::with_capacity(a.len());
             for (k, r) in a.iter().enumerate() {
-                let line = string(r, &format!("{path}.rows[{k}]"), p)?;
+                let line = string(r, &path.key("rows").index(k), p)?;
                 let n = line.chars().count();
                 if n > MAX_GRID_SIDE {
                     p.add(
-                        &format!("{path}.rows[{k}]"),
+                        &path.key("rows").index(k),
                         format!("has {n} cells; a grid row has at most {MAX_GRID_SIDE}"),
                     );
                     return None;
@@ -676,9 +730,9 @@ fn parse_occupancy(v: &Value, path: &str, p: &mut Problems) -> Option<Occupancy>
                     let msg = e.to_string();
                     match msg.split_once(": ") {
                         Some((field, rest)) if field.starts_with("rows[") => {
-                            p.add(&join(path, field), rest)
+                            p.add(&path.key(field), rest)
                         }
-                        _ => p.add(&join(path, "rows"), msg),
+                        _ => p.add(&path.key("rows"), msg),
                     }
                     None
                 }
@@ -688,9 +742,9 @@ fn parse_occupancy(v: &Value, path: &str, p: &mut Problems) -> Option<Occupancy>
 }
 
 /// A frontier's `key`: a string or a 64-bit integer.
-fn parse_key(v: &Value, path: &str, p: &mut Problems) -> Option<Key> {
+fn parse_key(v: &Json<'_>, path: &At<'_>, p: &mut Problems) -> Option<Key> {
     match v {
-        Value::String(s) if !s.starts_with(NONFINITE) => {
+        Json::String(s) if !s.starts_with(NONFINITE) => {
             let n = s.chars().count();
             if s.is_empty() {
                 p.add(path, "must not be empty");
@@ -702,10 +756,10 @@ fn parse_key(v: &Value, path: &str, p: &mut Problems) -> Option<Key> {
                 );
                 None
             } else {
-                Some(Key::Text(s.clone()))
+                Some(Key::Text(s.to_string()))
             }
         }
-        Value::Number(n) => match n.as_i64() {
+        Json::Number(n) => match n.as_i64() {
             Some(i) => Some(Key::Int(i)),
             None => {
                 p.add(
@@ -726,11 +780,11 @@ fn parse_key(v: &Value, path: &str, p: &mut Problems) -> Option<Key> {
 }
 
 fn parse_frontier(
-    v: &Value,
-    path: &str,
+    v: &Json<'_>,
+    path: &At<'_>,
     p: &mut Problems,
-    (ids, keys): (&mut HashMap<String, usize>, &mut HashMap<Key, usize>),
-    j: usize,
+    (ids, keys): (&mut Vec<String>, &mut Vec<(Key, usize)>),
+    (step, j): (usize, usize),
 ) -> (Option<Frontier>, Option<f64>) {
     let Some(obj) = v.as_object() else {
         p.add(path, format!("must be an object, got {}", kind(v)));
@@ -739,27 +793,32 @@ fn parse_frontier(
     let before = p.list.len();
     let id = required_string(obj, "id", path, p).filter(|id| match frontier_id_problem(id) {
         Some(m) => {
-            p.add(&join(path, "id"), m);
+            p.add(&path.key("id"), m);
             false
         }
         None => true,
     });
     if let Some(id) = &id {
-        if ids.contains_key(id) {
+        if ids.contains(id) {
             p.add(
-                &join(path, "id"),
+                &path.key("id"),
                 format!("{id:?} is used twice in this step"),
             );
         } else {
-            ids.insert(id.clone(), j);
+            ids.push(id.clone());
         }
     }
     let image = match obj.get("image") {
-        None | Some(Value::Null) => {
-            p.add(&join(path, "image"), "is required");
+        None | Some(Json::Null) => {
+            p.add(&path.key("image"), "is required");
             None
         }
-        Some(v) => image_ref(v, &join(path, "image"), p),
+        Some(v) => image_ref(
+            v,
+            &path.key("image"),
+            ImageAt::Frontier { step, frontier: j },
+            p,
+        ),
     };
     let logit = obj.get("logit").filter(|v| !v.is_null());
     let confidence = obj.get("confidence").filter(|v| !v.is_null());
@@ -772,10 +831,10 @@ fn parse_frontier(
             p.add(path, "needs exactly one of logit, confidence (has neither)");
             None
         }
-        (Some(z), None) => number(z, &join(path, "logit"), p).map(Signal::Logit),
+        (Some(z), None) => number(z, &path.key("logit"), p).map(Signal::Logit),
         (None, Some(c)) => number_in(
             c,
-            &join(path, "confidence"),
+            &path.key("confidence"),
             p,
             |c| c > 0.0 && c <= 1.0,
             "in (0, 1]",
@@ -783,33 +842,31 @@ fn parse_frontier(
         .map(Signal::Confidence),
     };
     let cell_v = match obj.get("cell") {
-        None | Some(Value::Null) => None,
-        Some(v) => cell(v, &join(path, "cell"), p),
+        None | Some(Json::Null) => None,
+        Some(v) => cell(v, &path.key("cell"), p),
     };
     let distance_m = match obj.get("distance_m") {
-        None | Some(Value::Null) => None,
-        Some(v) => number_in(v, &join(path, "distance_m"), p, |d| d >= 0.0, ">= 0 metres"),
+        None | Some(Json::Null) => None,
+        Some(v) => number_in(v, &path.key("distance_m"), p, |d| d >= 0.0, ">= 0 metres"),
     };
     let score = match obj.get("score") {
-        None | Some(Value::Null) => None,
-        Some(v) => number(v, &join(path, "score"), p),
+        None | Some(Json::Null) => None,
+        Some(v) => number(v, &path.key("score"), p),
     };
     let key = match obj.get("key") {
-        None | Some(Value::Null) => None,
-        Some(v) => parse_key(v, &join(path, "key"), p),
+        None | Some(Json::Null) => None,
+        Some(v) => parse_key(v, &path.key("key"), p),
     };
     if let Some(k) = &key {
-        match keys.get(k) {
+        match keys.iter().find(|(known, _)| known == k).map(|(_, j)| j) {
             Some(first) => p.add(
-                &join(path, "key"),
+                &path.key("key"),
                 format!(
                     "{} is used twice in this step (also at frontiers[{first}])",
                     k.canonical_json()
                 ),
             ),
-            None => {
-                keys.insert(k.clone(), j);
-            }
+            None => keys.push((k.clone(), j)),
         }
     }
     if p.list.len() > before {
@@ -832,8 +889,8 @@ fn parse_frontier(
 /// Recomputes the step scores and checks any logged `score` against them.
 fn score_step(
     fs: Vec<(Frontier, Option<f64>)>,
-    fpath: &str,
-    step_path: &str,
+    fpath: &At<'_>,
+    step_path: &At<'_>,
     p: &mut Problems,
 ) -> Vec<Frontier> {
     let logits: Vec<f64> = fs
@@ -873,7 +930,7 @@ fn score_step(
         if let Some(l) = logged {
             if (l - s).abs() > SCORE_TOLERANCE {
                 p.add(
-                    &format!("{fpath}[{j}].score"),
+                    &fpath.index(j).key("score"),
                     format!(
                         "{l} does not match the recomputed step score {s:.9} (tolerance {SCORE_TOLERANCE:e})"
                     ),

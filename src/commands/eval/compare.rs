@@ -6,7 +6,6 @@ use super::{finish, progress};
 use crate::calib::closed_loop::{
     self, Choice, EpisodeFigures, MAX_BUDGET, MAX_REPS, Seen, StepObs, compare,
 };
-use crate::calib::grid::CellKind;
 use crate::eval_report::compare::{RunInfo, compare_output};
 use crate::ingest::walk::{RunReader, Visit};
 use crate::run_format::{Key, Problem};
@@ -83,17 +82,8 @@ fn names(args: &CompareArgs, readers: &[RunReader]) -> anyhow::Result<Vec<String
 fn observe(v: Visit<'_>) -> StepObs {
     let st = v.step;
     let seen = v.grid.map(|g| Seen {
-        resolution_m: g.resolution_m(),
-        // Counted in blocks of 255 into bytes: one vectorised pass.
-        known_cells: g
-            .cells()
-            .chunks(255)
-            .map(|b| {
-                b.iter()
-                    .map(|c| (*c != CellKind::Unknown) as u8)
-                    .sum::<u8>() as u64
-            })
-            .sum(),
+        resolution_m: g.resolution_m,
+        known_cells: g.known_cells,
     });
     let choice = match &st.chosen {
         None => Choice::NotLogged,
@@ -124,42 +114,58 @@ fn observe(v: Visit<'_>) -> StepObs {
     }
 }
 
-/// Every episode's figures, or every problem of the run.
-fn read_run(reader: &RunReader, bar: &ProgressBar) -> anyhow::Result<Vec<EpisodeFigures>> {
-    let results: Vec<Result<EpisodeFigures, Vec<Problem>>> = reader
-        .episodes()
+/// One episode's figures, or its problems.
+fn read_episode(reader: &RunReader, folder: &str) -> Result<EpisodeFigures, Vec<Problem>> {
+    let ep = reader.episode(folder)?;
+    // Images are hashed only where frontiers are matched by image, not by key.
+    let keyed = ep
+        .steps
+        .iter()
+        .all(|s| s.frontiers.iter().all(|f| f.key.is_some()));
+    let mut steps = Vec::with_capacity(ep.steps.len());
+    reader.visit(&ep, !keyed, |v| steps.push(observe(v)))?;
+    Ok(closed_loop::episode_figures(
+        &ep.episode_id,
+        ep.category.as_deref(),
+        ep.scene_area_m2,
+        &steps,
+    ))
+}
+
+/// Every run's episode figures, in the runs' order, or the problems of the first run that has
+/// any. The episodes of all runs are read in one parallel pass (no run waits for the last
+/// episodes of the one before).
+fn read_runs(readers: &[RunReader], bar: &ProgressBar) -> anyhow::Result<Vec<Vec<EpisodeFigures>>> {
+    let jobs: Vec<(usize, &str)> = readers
+        .iter()
+        .enumerate()
+        .flat_map(|(i, r)| r.episodes().iter().map(move |f| (i, f.as_str())))
+        .collect();
+    let results: Vec<Result<EpisodeFigures, Vec<Problem>>> = jobs
         .par_iter()
-        .map(|folder| {
-            let ep = reader.episode(folder);
+        .map(|&(i, folder)| {
+            let figures = read_episode(&readers[i], folder);
             bar.inc(1);
-            let ep = ep?;
-            // Images are hashed only where frontiers are matched by image, not by key.
-            let keyed = ep
-                .steps
-                .iter()
-                .all(|s| s.frontiers.iter().all(|f| f.key.is_some()));
-            let mut steps = Vec::with_capacity(ep.steps.len());
-            reader.visit(&ep, !keyed, |v| steps.push(observe(v)))?;
-            Ok(closed_loop::episode_figures(
-                &ep.episode_id,
-                ep.category.as_deref(),
-                ep.scene_area_m2,
-                &steps,
-            ))
+            figures
         })
         .collect();
-    let mut problems = Vec::new();
-    let mut episodes = Vec::new();
-    for r in results {
-        match r {
-            Ok(e) => episodes.push(e),
-            Err(p) => problems.extend(p),
+    let mut results = results.into_iter();
+    let mut runs = Vec::with_capacity(readers.len());
+    for reader in readers {
+        let mut problems = Vec::new();
+        let mut episodes = Vec::with_capacity(reader.episodes().len());
+        for r in results.by_ref().take(reader.episodes().len()) {
+            match r {
+                Ok(e) => episodes.push(e),
+                Err(p) => problems.extend(p),
+            }
         }
+        if !problems.is_empty() {
+            return Err(reader.refuse(problems).into());
+        }
+        runs.push(episodes);
     }
-    if !problems.is_empty() {
-        return Err(reader.refuse(problems).into());
-    }
-    Ok(episodes)
+    Ok(runs)
 }
 
 /// Runs `compare-runs`.
@@ -178,10 +184,11 @@ pub fn run(args: &CompareArgs) -> anyhow::Result<()> {
     let names = names(args, &readers)?;
     let total: usize = readers.iter().map(|r| r.episodes().len()).sum();
     let bar = progress(total as u64, "compare-runs");
-    let mut runs = Vec::with_capacity(readers.len());
-    for (reader, name) in readers.iter().zip(&names) {
-        runs.push((name.clone(), read_run(reader, &bar)?));
-    }
+    let runs: Vec<(String, Vec<EpisodeFigures>)> = names
+        .iter()
+        .cloned()
+        .zip(read_runs(&readers, &bar)?)
+        .collect();
     bar.finish_and_clear();
     let comparison = compare(runs, args.budget.map(|b| b as usize), args.reps, args.seed)
         .map_err(|e| anyhow::anyhow!("{e}"))?;
