@@ -445,4 +445,58 @@ mod tests {
         let e = grid_from_png(&png, 0.1).unwrap_err();
         assert!(e.contains("grey value 37"), "{e}");
     }
+
+    /// `grid_count` answers what `grid_from_png` answers, grid or refusal, for every kind of
+    /// PNG: the quick path takes only what the full decode takes.
+    #[test]
+    fn grid_count_agrees_with_the_full_decode() {
+        use png::{BitDepth, ColorType};
+        let encode = |colour: ColorType, depth: BitDepth, trns: Option<Vec<u8>>, data: &[u8]| {
+            let mut out = Vec::new();
+            let mut e = png::Encoder::new(&mut out, 4, 2);
+            e.set_color(colour);
+            e.set_depth(depth);
+            if let Some(t) = trns {
+                e.set_trns(t);
+            }
+            if colour == ColorType::Indexed {
+                e.set_palette(vec![0, 0, 0, 255, 255, 255]);
+            }
+            let mut w = e.write_header().unwrap();
+            w.write_image_data(data).unwrap();
+            w.finish().unwrap();
+            out
+        };
+        let grey = [255, 0, 127, 127, 0, 0, 255, 127];
+        let good = encode(ColorType::Grayscale, BitDepth::Eight, None, &grey);
+        let cases = [
+            good.clone(),
+            encode(ColorType::Grayscale, BitDepth::Eight, None, &[255, 37, 0, 0, 0, 0, 0, 0]),
+            encode(ColorType::Grayscale, BitDepth::Eight, Some(vec![0, 0]), &grey),
+            encode(ColorType::Grayscale, BitDepth::One, None, &[0b1010_0000, 0b0110_0000]),
+            encode(ColorType::Grayscale, BitDepth::Two, None, &[0b1100_0100, 0]),
+            encode(ColorType::Grayscale, BitDepth::Sixteen, None, &[255; 16]),
+            encode(ColorType::Rgb, BitDepth::Eight, None, &[255; 24]),
+            encode(ColorType::GrayscaleAlpha, BitDepth::Eight, None, &[255; 16]),
+            encode(ColorType::Indexed, BitDepth::Eight, None, &[0, 1, 0, 1, 0, 1, 0, 1]),
+            good[..good.len() - 16].to_vec(),
+            b"not a png".to_vec(),
+        ];
+        let mut buf = vec![9; 3];
+        for (i, png) in cases.iter().enumerate() {
+            let full = grid_from_png(png, 0.1).map(|g| GridCount {
+                rows: g.rows(),
+                cols: g.cols(),
+                known_cells: g.known_cells(),
+            });
+            assert_eq!(grid_count(png, 0.1, &mut buf), full, "case {i}");
+        }
+        let count = grid_count(&good, 0.1, &mut buf).unwrap();
+        assert_eq!((count.rows, count.cols, count.known_cells), (2, 4, 5));
+        // A resolution the grid refuses is refused here too.
+        assert_eq!(
+            grid_count(&good, 0.0, &mut buf),
+            Err(grid_from_png(&good, 0.0).unwrap_err())
+        );
+    }
 }

@@ -899,3 +899,179 @@ fn a_run_with_no_usable_path_is_reported_not_a_crash() {
     );
     assert_eq!(summary["runs"][1]["path_gaps"][0]["gap"], "no_agent");
 }
+
+// ---------------------------------------------------------------------------------------------
+// compare-runs reading occupancy PNGs and image files in place.
+
+/// A PNG of `w` × `h` pixels of `colour` type and bit `depth`, with `trns` as its tRNS chunk.
+fn raw_png(
+    (w, h): (u32, u32),
+    (colour, depth): (png::ColorType, png::BitDepth),
+    trns: Option<&[u8]>,
+    data: &[u8],
+) -> Vec<u8> {
+    let mut out = Vec::new();
+    let mut e = png::Encoder::new(&mut out, w, h);
+    e.set_color(colour);
+    e.set_depth(depth);
+    if let Some(t) = trns {
+        e.set_trns(t.to_vec());
+    }
+    let mut w = e.write_header().unwrap();
+    w.write_image_data(data).unwrap();
+    w.finish().unwrap();
+    out
+}
+
+/// An 8-bit grey 4 × 4 PNG of these rows of pixels.
+fn grey_png(rows: [[u8; 4]; 4]) -> Vec<u8> {
+    let eight = (png::ColorType::Grayscale, png::BitDepth::Eight);
+    raw_png((4, 4), eight, None, rows.as_flattened())
+}
+
+/// One episode `id` in `run` whose single step's grid is `maps/0.png` and whose frontier's
+/// snapshot is `a.png`; the caller puts those files in place.
+fn grid_episode(run: &Path, id: &str) -> PathBuf {
+    let dir = run.join("episodes").join(id);
+    std::fs::create_dir_all(dir.join("maps")).unwrap();
+    let ep = json!({"episode_id": id, "question": "q?", "steps": [{"step": 0, "agent": [0, 0],
+        "occupancy": {"image": "maps/0.png", "resolution_m": 0.5},
+        "frontiers": [{"id": "A", "image": "a.png", "logit": 1.0, "key": 1}], "chosen": "A"}]});
+    std::fs::write(dir.join("episode.json"), ep.to_string()).unwrap();
+    dir
+}
+
+/// Grids and snapshots are read from the run folder as `import` resolves them: a link that
+/// stays inside the run is followed, one that leaves it, a broken link, a folder or a FIFO in a
+/// file's place is refused by name (the FIFO without waiting on it), and a grid PNG that is not
+/// 8-bit grey, has a pixel other than 0, 127 or 255 or is cut short gets the decoder's words;
+/// a 1-bit grey PNG (0 and 255 once expanded) is a grid.
+#[cfg(unix)]
+#[test]
+fn compare_runs_reads_grids_and_links_in_place_as_import_resolves_them() {
+    use std::os::unix::fs::symlink;
+    let tmp = tempfile::tempdir().unwrap();
+    let outside = tmp.path().join("outside");
+    std::fs::create_dir_all(&outside).unwrap();
+    std::fs::write(outside.join("grid.png"), grey_png([[255; 4]; 4])).unwrap();
+    std::fs::write(outside.join("snap.png"), png([200, 10, 10])).unwrap();
+
+    // A good run: step 0's grid and the snapshot are links inside the episode, step 1's grid
+    // is named through `./`; 8 + 12 of the 16 cells are known.
+    let good = tmp.path().join("good");
+    let dir = grid_episode(&good, "e1");
+    std::fs::write(
+        good.join("run.json"),
+        r#"{"format": "ptp-run", "version": 1}"#,
+    )
+    .unwrap();
+    std::fs::create_dir_all(dir.join("store")).unwrap();
+    std::fs::write(dir.join("store/a.png"), png([200, 10, 10])).unwrap();
+    symlink("store/a.png", dir.join("a.png")).unwrap();
+    std::fs::write(dir.join("store/0.png"), grey_png([[255, 0, 127, 127]; 4])).unwrap();
+    symlink("../store/0.png", dir.join("maps/0.png")).unwrap();
+    std::fs::write(dir.join("maps/1.png"), grey_png([[255, 0, 255, 127]; 4])).unwrap();
+    let mut ep: Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.join("episode.json")).unwrap()).unwrap();
+    let mut second = ep["steps"][0].clone();
+    second["step"] = json!(1);
+    second["agent"] = json!([1, 1]);
+    second["occupancy"]["image"] = json!("./maps/1.png");
+    ep["steps"].as_array_mut().unwrap().push(second);
+    std::fs::write(dir.join("episode.json"), ep.to_string()).unwrap();
+    let out = tmp.path().join("out-good");
+    let (code, _, err) = compare(&[good.to_str().unwrap(), "--out", out.to_str().unwrap()]);
+    assert_eq!(code, 0, "{err}");
+    let rows = table(&out.join("episodes.csv"));
+    let row = &rows[&("good".to_string(), "e1".to_string())];
+    // Coverage 8 then 12 cells of 0.25 m²: 2 m² then 3 m², AUC the sum over the two steps.
+    assert!(close(&row["coverage_at_budget"], 3.0), "{row:?}");
+    assert!(close(&row["coverage_auc"], 2.5), "{row:?}");
+
+    // A bad run: one episode per problem.
+    let bad = tmp.path().join("bad");
+    std::fs::create_dir_all(&bad).unwrap();
+    std::fs::write(
+        bad.join("run.json"),
+        r#"{"format": "ptp-run", "version": 1}"#,
+    )
+    .unwrap();
+    let snap = |d: &Path| std::fs::write(d.join("a.png"), png([200, 10, 10])).unwrap();
+    let grid = |d: &Path, bytes: &[u8]| std::fs::write(d.join("maps/0.png"), bytes).unwrap();
+    let d = grid_episode(&bad, "e1");
+    snap(&d);
+    symlink(outside.join("grid.png"), d.join("maps/0.png")).unwrap();
+    let d = grid_episode(&bad, "e2");
+    grid(&d, &grey_png([[255; 4]; 4]));
+    symlink(outside.join("snap.png"), d.join("a.png")).unwrap();
+    let d = grid_episode(&bad, "e3");
+    snap(&d);
+    let fifo = Command::new("mkfifo")
+        .arg(d.join("maps/0.png"))
+        .status()
+        .unwrap();
+    assert!(fifo.success());
+    let d = grid_episode(&bad, "e4");
+    snap(&d);
+    grid(
+        &d,
+        &crate::helpers::encoded(
+            &image::RgbImage::from_pixel(4, 4, image::Rgb([255, 255, 255])),
+            image::ImageFormat::Png,
+        ),
+    );
+    let d = grid_episode(&bad, "e5");
+    snap(&d);
+    let mut pixels = [[255; 4]; 4];
+    pixels[2][1] = 37;
+    grid(&d, &grey_png(pixels));
+    let d = grid_episode(&bad, "e6");
+    snap(&d);
+    symlink("nothing.png", d.join("maps/0.png")).unwrap();
+    let d = grid_episode(&bad, "e7");
+    snap(&d);
+    std::fs::create_dir_all(d.join("maps/0.png")).unwrap();
+    let d = grid_episode(&bad, "e8");
+    snap(&d);
+    let whole = grey_png([[255; 4]; 4]);
+    grid(&d, &whole[..whole.len() - 20]);
+    let d = grid_episode(&bad, "e9");
+    snap(&d);
+    // 1-bit grey, each row one byte: 1011 → 255, 0, 255, 255.
+    let one_bit = (png::ColorType::Grayscale, png::BitDepth::One);
+    grid(&d, &raw_png((4, 4), one_bit, None, &[0b1011_0000; 4]));
+    let d = grid_episode(&bad, "e10");
+    snap(&d);
+    let eight = (png::ColorType::Grayscale, png::BitDepth::Eight);
+    grid(&d, &raw_png((4, 4), eight, Some(&[0, 0]), &[255; 16]));
+
+    let out = tmp.path().join("out-bad");
+    let (code, _, err) = compare(&[bad.to_str().unwrap(), "--out", out.to_str().unwrap()]);
+    assert_eq!(code, 1, "{err}");
+    let grid_at = "steps[0].occupancy.image";
+    let want = [
+        "the run folder was refused: 9 problems found".to_string(),
+        format!(
+            "episodes/e1/episode.json: {grid_at}: \"maps/0.png\" leads outside the run folder through a link"
+        ),
+        format!(
+            "episodes/e10/episode.json: {grid_at}: \"maps/0.png\": must be an 8-bit greyscale PNG, got La8"
+        ),
+        "episodes/e2/episode.json: steps[0].frontiers[0].image: \"a.png\" leads outside the run folder through a link".to_string(),
+        format!("episodes/e3/episode.json: {grid_at}: \"maps/0.png\" is not a file"),
+        format!(
+            "episodes/e4/episode.json: {grid_at}: \"maps/0.png\": must be an 8-bit greyscale PNG, got Rgb8"
+        ),
+        format!(
+            "episodes/e5/episode.json: {grid_at}: \"maps/0.png\": pixel (row 2, col 1) has grey value 37; use 255 free, 0 occupied, 127 unknown"
+        ),
+        format!("episodes/e6/episode.json: {grid_at}: \"maps/0.png\" is a broken link"),
+        format!("episodes/e7/episode.json: {grid_at}: \"maps/0.png\" is not a file"),
+        format!("episodes/e8/episode.json: {grid_at}: \"maps/0.png\": cannot decode PNG: "),
+    ];
+    for w in &want {
+        assert!(err.contains(w.as_str()), "missing {w:?} in {err}");
+    }
+    assert!(!err.contains("episodes/e9/"), "{err}");
+    assert!(!out.exists());
+}
