@@ -196,7 +196,8 @@ impl<'de: 'a, 'a> Deserialize<'de> for Json<'a> {
                 Ok(Json::Array(a))
             }
             fn visit_map<A: MapAccess<'de>>(self, mut map: A) -> Result<Json<'de>, A::Error> {
-                let mut fields = Vec::new();
+                // The objects of a run folder have a handful of fields: one allocation.
+                let mut fields = Vec::with_capacity(map.size_hint().unwrap_or(8).min(64));
                 while let Some(Text(k)) = map.next_key()? {
                     let v = map.next_value()?;
                     fields.push((k, v));

@@ -590,7 +590,7 @@ fn parse_step(
         Some(Json::Array(a)) => {
             listed = true;
             let mut keys: Vec<(Key, usize)> = Vec::new();
-            let mut parsed: Vec<(Option<Frontier>, Option<f64>)> = Vec::new();
+            let mut parsed: Vec<(Option<Frontier>, Option<f64>)> = Vec::with_capacity(a.len());
             for (j, f) in a.iter().enumerate() {
                 let at = fpath.index(j);
                 parsed.push(parse_frontier(f, &at, p, (&mut ids, &mut keys), (i, j)));
