@@ -195,13 +195,13 @@ fn optional_string(obj: &Fields<'_>, key: &str, path: &At<'_>, p: &mut Problems)
 fn required_string(obj: &Fields<'_>, key: &str, path: &At<'_>, p: &mut Problems) -> Option<String> {
     match obj.get(key) {
         None | Some(Json::Null) => {
-            p.add(&path.key(key), "is required");
+            p.add(path.key(key), "is required");
             None
         }
         Some(v) => {
             let s = string(v, &path.key(key), p)?;
             if s.trim().is_empty() {
-                p.add(&path.key(key), "must not be empty");
+                p.add(path.key(key), "must not be empty");
                 return None;
             }
             Some(s)
@@ -321,14 +321,11 @@ fn parse_json<'a>(text: &'a str, p: &mut Problems) -> Option<Fields<'a>> {
     match json::parse(text) {
         Ok(Json::Object(m)) => Some(m),
         Ok(other) => {
-            p.add(
-                &ROOT,
-                format!("must be a JSON object, got {}", kind(&other)),
-            );
+            p.add(ROOT, format!("must be a JSON object, got {}", kind(&other)));
             None
         }
         Err(e) => {
-            p.add(&ROOT, format!("invalid JSON: {e}"));
+            p.add(ROOT, format!("invalid JSON: {e}"));
             None
         }
     }
@@ -517,17 +514,17 @@ fn parse_step(
     let before = p.list.len();
     let step = match obj.get("step") {
         None | Some(Json::Null) => {
-            p.add(&path.key("step"), "is required");
+            p.add(path.key("step"), "is required");
             None
         }
         Some(v) => index(v, &path.key("step"), p).and_then(|n| {
             if n > u32::MAX as u64 {
-                p.add(&path.key("step"), format!("{n} is too large"));
+                p.add(path.key("step"), format!("{n} is too large"));
                 return None;
             }
             if let Some(first) = seen.get(&n) {
                 p.add(
-                    &path.key("step"),
+                    path.key("step"),
                     format!("step {n} appears twice (also at steps[{first}])"),
                 );
             } else {
@@ -544,7 +541,7 @@ fn parse_step(
     match obj.get("trajectory") {
         None | Some(Json::Null) => {}
         Some(Json::Array(a)) if a.len() > MAX_TRAJECTORY_POINTS => p.add(
-            &path.key("trajectory"),
+            path.key("trajectory"),
             format!(
                 "has {} points; a trajectory has at most {MAX_TRAJECTORY_POINTS}",
                 a.len()
@@ -559,7 +556,7 @@ fn parse_step(
             }
         }
         Some(v) => p.add(
-            &path.key("trajectory"),
+            path.key("trajectory"),
             format!("must be an array of [row, col] pairs, got {}", kind(v)),
         ),
     }
@@ -578,10 +575,10 @@ fn parse_step(
     // Whether the frontiers were read, so `chosen` can be checked against their ids.
     let mut listed = false;
     match obj.get("frontiers") {
-        None | Some(Json::Null) => p.add(&fpath, "is required"),
-        Some(Json::Array(a)) if a.is_empty() => p.add(&fpath, "must hold at least one frontier"),
+        None | Some(Json::Null) => p.add(fpath, "is required"),
+        Some(Json::Array(a)) if a.is_empty() => p.add(fpath, "must hold at least one frontier"),
         Some(Json::Array(a)) if a.len() > MAX_FRONTIERS => p.add(
-            &fpath,
+            fpath,
             format!(
                 "has {} frontiers; a step has at most {MAX_FRONTIERS}",
                 a.len()
@@ -601,7 +598,7 @@ fn parse_step(
                 frontiers = score_step(fs, &fpath, path, p);
             }
         }
-        Some(v) => p.add(&fpath, format!("must be an array, got {}", kind(v))),
+        Some(v) => p.add(fpath, format!("must be an array, got {}", kind(v))),
     }
     let chosen = match obj.get("chosen") {
         None => None,
@@ -609,7 +606,7 @@ fn parse_step(
         Some(Json::String(id)) if !id.starts_with(NONFINITE) => {
             if listed && !ids.iter().any(|known| known == id) {
                 p.add(
-                    &path.key("chosen"),
+                    path.key("chosen"),
                     format!(
                         "{} is not the id of a frontier of this step",
                         show(&Json::String(id.clone()))
@@ -620,7 +617,7 @@ fn parse_step(
         }
         Some(v) => {
             p.add(
-                &path.key("chosen"),
+                path.key("chosen"),
                 format!(
                     "must be the id of a frontier of this step or null, got {}",
                     kind(v)
@@ -655,7 +652,7 @@ fn parse_occupancy(
     };
     let resolution_m = match obj.get("resolution_m") {
         None | Some(Json::Null) => {
-            p.add(&path.key("resolution_m"), "is required");
+            p.add(path.key("resolution_m"), "is required");
             None
         }
         Some(v) => number_in(
@@ -668,7 +665,7 @@ fn parse_occupancy(
         .and_then(|r| {
             if r > MAX_RESOLUTION_M {
                 p.add(
-                    &path.key("resolution_m"),
+                    path.key("resolution_m"),
                     format!("must be at most {MAX_RESOLUTION_M} metres per cell, got {r}"),
                 );
                 return None;
@@ -697,14 +694,14 @@ fn parse_occupancy(
         (None, Some(rows)) => {
             let Some(a) = rows.as_array() else {
                 p.add(
-                    &path.key("rows"),
+                    path.key("rows"),
                     format!("must be an array of strings, got {}", kind(rows)),
                 );
                 return None;
             };
             if a.len() > MAX_GRID_SIDE {
                 p.add(
-                    &path.key("rows"),
+                    path.key("rows"),
                     format!("has {} rows; a grid has at most {MAX_GRID_SIDE}", a.len()),
                 );
                 return None;
@@ -715,7 +712,7 @@ fn parse_occupancy(
                 let n = line.chars().count();
                 if n > MAX_GRID_SIDE {
                     p.add(
-                        &path.key("rows").index(k),
+                        path.key("rows").index(k),
                         format!("has {n} cells; a grid row has at most {MAX_GRID_SIDE}"),
                     );
                     return None;
@@ -730,9 +727,9 @@ fn parse_occupancy(
                     let msg = e.to_string();
                     match msg.split_once(": ") {
                         Some((field, rest)) if field.starts_with("rows[") => {
-                            p.add(&path.key(field), rest)
+                            p.add(path.key(field), rest)
                         }
-                        _ => p.add(&path.key("rows"), msg),
+                        _ => p.add(path.key("rows"), msg),
                     }
                     None
                 }
@@ -793,24 +790,21 @@ fn parse_frontier(
     let before = p.list.len();
     let id = required_string(obj, "id", path, p).filter(|id| match frontier_id_problem(id) {
         Some(m) => {
-            p.add(&path.key("id"), m);
+            p.add(path.key("id"), m);
             false
         }
         None => true,
     });
     if let Some(id) = &id {
         if ids.contains(id) {
-            p.add(
-                &path.key("id"),
-                format!("{id:?} is used twice in this step"),
-            );
+            p.add(path.key("id"), format!("{id:?} is used twice in this step"));
         } else {
             ids.push(id.clone());
         }
     }
     let image = match obj.get("image") {
         None | Some(Json::Null) => {
-            p.add(&path.key("image"), "is required");
+            p.add(path.key("image"), "is required");
             None
         }
         Some(v) => image_ref(
@@ -860,7 +854,7 @@ fn parse_frontier(
     if let Some(k) = &key {
         match keys.iter().find(|(known, _)| known == k).map(|(_, j)| j) {
             Some(first) => p.add(
-                &path.key("key"),
+                path.key("key"),
                 format!(
                     "{} is used twice in this step (also at frontiers[{first}])",
                     k.canonical_json()
@@ -930,7 +924,7 @@ fn score_step(
         if let Some(l) = logged {
             if (l - s).abs() > SCORE_TOLERANCE {
                 p.add(
-                    &fpath.index(j).key("score"),
+                    fpath.index(j).key("score"),
                     format!(
                         "{l} does not match the recomputed step score {s:.9} (tolerance {SCORE_TOLERANCE:e})"
                     ),
