@@ -424,7 +424,7 @@ fn prepare(
                         Err(m) => {
                             problems.push(Problem::at(
                                 ep.file.clone(),
-                                r.json_path.clone(),
+                                r.json_path.to_string(),
                                 format!("{:?} {m}", r.rel),
                             ));
                             None
@@ -470,7 +470,7 @@ fn prepare(
                 if let Some(Err(m)) = job.map(|j| &results[j]) {
                     problems.push(Problem::at(
                         ep.file.clone(),
-                        r.json_path.clone(),
+                        r.json_path.to_string(),
                         format!("{:?}: {m}", r.rel),
                     ));
                 }
