@@ -38,7 +38,9 @@
 //! file's sync) never runs inside a group commit, where it held up every write waiting behind
 //! it. The checkpointer runs a `PASSIVE` checkpoint (it never blocks the writer or a reader) a
 //! moment after writes were committed; should the WAL still pass [`WAL_LIMIT_PAGES`] (the
-//! checkpointer stopped), the writer checkpoints itself.
+//! checkpointer stopped), the writer checkpoints itself. Once the WAL is long and all copied
+//! back, the checkpointer also makes the next write start it over (`restart`): reads that never
+//! pause would otherwise keep it growing.
 //!
 //! Since every write of the process goes through the one writer thread, writes queue in FIFO
 //! order in its channel, never in SQLite's busy handler; only another process (a CLI command
@@ -456,13 +458,42 @@ fn wal_pages(conn: &Connection) -> Option<i64> {
 }
 
 /// A `PASSIVE` checkpoint: copies what it can of the WAL into the database file without
-/// waiting for any reader or writer.
-fn checkpoint(conn: &Connection) -> rusqlite::Result<()> {
-    conn.query_row("PRAGMA wal_checkpoint(PASSIVE)", [], |_| Ok(()))
+/// waiting for any reader or writer. Answers (frames in the WAL, frames copied back).
+fn checkpoint(conn: &Connection) -> rusqlite::Result<(i64, i64)> {
+    conn.query_row("PRAGMA wal_checkpoint(PASSIVE)", [], |r| {
+        Ok((r.get(1)?, r.get(2)?))
+    })
 }
 
-/// The checkpoint thread: a moment after writes were committed, one `PASSIVE` checkpoint; stops
-/// when its channel's sender is dropped.
+/// Frames in the WAL past which the checkpointer, once everything is copied back, makes the
+/// next write start the WAL over (see [`restart`]).
+pub(super) const RESTART_FRAMES: i64 = 4096;
+
+/// How long a restart waits for the reads still using the old WAL (writers wait meanwhile).
+const RESTART_WAIT: std::time::Duration = std::time::Duration::from_millis(5);
+
+/// Lets the next write start the WAL from its beginning. SQLite does so by itself only when,
+/// as a write begins, everything is copied back *and* no read is using the WAL; under a steady
+/// stream of reads that never happens and the WAL grows for as long as the stream lasts (to
+/// gigabytes under `bench serve`). A `RESTART` checkpoint waits for those reads to finish
+/// (new ones read the database file); called once a passive one has copied everything, it has
+/// next to nothing left to copy, so writers are held up for at most [`RESTART_WAIT`].
+fn restart(conn: &Connection) {
+    if conn.busy_timeout(RESTART_WAIT).is_err() {
+        return;
+    }
+    // Busy (a read outlived the wait) is an answer, not an error: tried again next time.
+    if let Err(e) = conn.query_row("PRAGMA wal_checkpoint(RESTART)", [], |_| Ok(())) {
+        tracing::debug!("WAL restart not done (retried later): {e}");
+    }
+    if let Err(e) = conn.busy_timeout(super::connection::BUSY_TIMEOUT) {
+        tracing::warn!("cannot restore the checkpointer's busy timeout: {e}");
+    }
+}
+
+/// The checkpoint thread: a moment after writes were committed, one `PASSIVE` checkpoint, and
+/// a restart of the WAL once it is long and all copied back; stops when its channel's sender is
+/// dropped.
 fn checkpointer(conn: Connection, stop: std::sync::mpsc::Receiver<()>, batches: Arc<AtomicU64>) {
     use std::sync::mpsc::RecvTimeoutError;
     let mut seen = batches.load(Ordering::Relaxed);
@@ -474,8 +505,10 @@ fn checkpointer(conn: Connection, stop: std::sync::mpsc::Receiver<()>, batches: 
         let now = batches.load(Ordering::Relaxed);
         if now != seen {
             seen = now;
-            if let Err(e) = checkpoint(&conn) {
-                tracing::warn!("checkpoint failed (retried later): {e}");
+            match checkpoint(&conn) {
+                Ok((log, done)) if log > RESTART_FRAMES && done == log => restart(&conn),
+                Ok(_) => {}
+                Err(e) => tracing::warn!("checkpoint failed (retried later): {e}"),
             }
         }
     }
@@ -612,6 +645,64 @@ mod tests {
             );
             tokio::time::sleep(std::time::Duration::from_millis(20)).await;
         }
+    }
+
+    /// Reads that never pause (two threads, one read right after another) do not keep the WAL
+    /// growing: once it passes [`RESTART_FRAMES`] and is all copied back, the checkpointer makes
+    /// the next write start it over. (Without the restart the WAL held every frame written.)
+    #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+    async fn the_wal_starts_over_while_reads_never_pause() {
+        let (_dir, t) = fresh().await;
+        let db = t.data().db_path();
+        let engine = Engine::start(&db).unwrap();
+        let stop = Arc::new(std::sync::atomic::AtomicBool::new(false));
+        let readers: Vec<_> = (0..2)
+            .map(|_| {
+                let (db, stop) = (db.clone(), stop.clone());
+                std::thread::spawn(move || {
+                    let c = connect_reader(&db).unwrap();
+                    let mut reads = 0u64;
+                    while !stop.load(Ordering::Relaxed) {
+                        c.query_row("SELECT count(*) FROM runs", [], |r| r.get::<_, i64>(0))
+                            .unwrap();
+                        reads += 1;
+                    }
+                    reads
+                })
+            })
+            .collect();
+        let probe = connection::rusqlite(&db).unwrap();
+        let frames = |c: &Connection| -> i64 {
+            c.query_row("PRAGMA wal_checkpoint(NOOP)", [], |r| r.get(1))
+                .unwrap()
+        };
+        // Rows of 64 KiB: 16 or 17 pages a write, about five times RESTART_FRAMES in all.
+        let blob = "x".repeat(64 * 1024);
+        let (mut most, mut written) = (0, 0);
+        for i in 0..1300 {
+            let blob = blob.clone();
+            engine
+                .write(move |c, now| {
+                    c.execute(
+                        "INSERT INTO runs (name, run_json_sha256, imported_at_ms, notes) \
+                         VALUES (?, 'x', ?, ?)",
+                        rusqlite::params![format!("r{i}"), now, blob],
+                    )
+                    .map_err(StoreError::from)
+                })
+                .await
+                .unwrap();
+            written += 16;
+            most = most.max(frames(&probe));
+        }
+        stop.store(true, Ordering::Relaxed);
+        let reads: u64 = readers.into_iter().map(|r| r.join().unwrap()).sum();
+        assert!(reads > 1000, "the reads kept going ({reads})");
+        assert!(written > 4 * RESTART_FRAMES);
+        assert!(
+            most < 3 * RESTART_FRAMES,
+            "the WAL grew to {most} frames ({written} pages written)"
+        );
     }
 
     #[tokio::test]
