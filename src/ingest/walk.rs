@@ -192,9 +192,10 @@ impl RunReader {
         .map_err(|m| Problem::at(format!("episodes/{folder}/{name}"), "", m))
     }
 
-    /// The file an image path of `ep` names, resolved inside the run folder as `import` does,
-    /// with the file's size when it was read on the way; errors name the path as `import` does. A path of plain folders and a plain file in a plain episode folder is
-    /// walked with one `lstat` per component (a step's grid is located at every step); anything
+    /// The file an image path names (`rel`, in the episode folder `dir`), resolved inside the
+    /// run folder as `import` does, with the file's size when it was read on the way; errors
+    /// name the path as `import` does. A path of plain folders and a plain file in a plain
+    /// episode folder is walked with one `lstat` per component (a step's grid is located at every step); anything
     /// else (a link, a missing file, `.` components) is resolved by `import`'s own rule.
     /// `dirs` remembers the folders already found plain.
     fn locate(
@@ -448,19 +449,13 @@ fn check_opened(file: &mut std::fs::File, size: u64, hash: bool) -> Result<Optio
 /// The `size` bytes of an opened file into `buf` (fewer if it shrank; never more, so memory stays
 /// within the size its handle gave). Errors complete a sentence whose subject is the file.
 fn read_opened(file: &mut std::fs::File, size: u64, buf: &mut Vec<u8>) -> Result<(), String> {
-    let size = usize::try_from(size).map_err(|_| "cannot be read: too large".to_string())?;
+    let want = usize::try_from(size).map_err(|_| "cannot be read: too large".to_string())?;
     buf.clear();
-    buf.resize(size, 0);
-    let mut n = 0;
-    while n < size {
-        match file.read(&mut buf[n..]) {
-            Ok(0) => break,
-            Ok(k) => n += k,
-            Err(e) if e.kind() == std::io::ErrorKind::Interrupted => {}
-            Err(e) => return Err(format!("cannot be read: {e}")),
-        }
-    }
-    buf.truncate(n);
+    buf.reserve_exact(want);
+    // `take` stops at `size` without asking the file for more.
+    file.take(size)
+        .read_to_end(buf)
+        .map_err(|e| format!("cannot be read: {e}"))?;
     Ok(())
 }
 
