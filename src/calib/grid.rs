@@ -99,6 +99,13 @@ pub struct Grid {
     resolution_m: f64,
 }
 
+/// True for a grey value an occupancy PNG may not hold: anything but 0 (occupied), 127
+/// (unknown) and 255 (free). Branch-free, so loops over a grid's pixels vectorise.
+#[inline]
+pub fn odd_grey(v: u8) -> bool {
+    (v != 0) & (v != 127) & (v != 255)
+}
+
 impl Grid {
     /// Builds a grid from cells in row-major order.
     ///
@@ -185,7 +192,7 @@ impl Grid {
         }
         // Checked first, a block at a time without a branch per pixel, then mapped in one pass
         // (both loops vectorise; grids are read at every step of a run).
-        let odd = |v: u8| ((v != 0) & (v != 127) & (v != 255)) as u8;
+        let odd = |v: u8| odd_grey(v) as u8;
         let bad_block = pixels
             .chunks(64)
             .position(|b| b.iter().fold(0u8, |acc, v| acc | odd(*v)) != 0);

@@ -376,7 +376,7 @@ fn known_grey_cells(pixels: &[u8]) -> Option<u64> {
     for block in pixels.chunks(255) {
         let (mut odd, mut n) = (0u8, 0u8);
         for &v in block {
-            odd |= ((v != 0) & (v != 127) & (v != 255)) as u8;
+            odd |= crate::calib::grid::odd_grey(v) as u8;
             n += (v != 127) as u8;
         }
         if odd != 0 {
