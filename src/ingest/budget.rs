@@ -14,8 +14,18 @@ pub(super) const IMPORT_BUDGET_BYTES: u64 = 256 << 20;
 /// The shared budget.
 pub(super) struct Budget {
     limit: u64,
-    used: Mutex<u64>,
+    state: Mutex<State>,
     freed: Condvar,
+}
+
+/// What the budget's lock guards.
+#[derive(Default)]
+struct State {
+    /// Bytes held by leases.
+    used: u64,
+    /// Workers waiting for bytes to be given back: a lease given back wakes them only when
+    /// there are some (a wake-up is a system call; a run reader gives back a lease per grid).
+    waiting: u32,
 }
 
 /// A share of the budget, given back when dropped.
@@ -28,7 +38,7 @@ impl Budget {
     pub(super) fn new(limit: u64) -> Self {
         Budget {
             limit,
-            used: Mutex::new(0),
+            state: Mutex::new(State::default()),
             freed: Condvar::new(),
         }
     }
@@ -36,11 +46,13 @@ impl Budget {
     /// Waits until `bytes` (at most the whole budget) fit, and takes them.
     pub(super) fn take(&self, bytes: u64) -> Lease<'_> {
         let bytes = bytes.min(self.limit);
-        let mut used = self.used.lock().unwrap_or_else(|e| e.into_inner());
-        while *used + bytes > self.limit {
-            used = self.freed.wait(used).unwrap_or_else(|e| e.into_inner());
+        let mut state = self.state.lock().unwrap_or_else(|e| e.into_inner());
+        while state.used + bytes > self.limit {
+            state.waiting += 1;
+            state = self.freed.wait(state).unwrap_or_else(|e| e.into_inner());
+            state.waiting -= 1;
         }
-        *used += bytes;
+        state.used += bytes;
         Lease {
             budget: self,
             bytes,
@@ -49,15 +61,17 @@ impl Budget {
 
     #[cfg(test)]
     fn used(&self) -> u64 {
-        *self.used.lock().unwrap()
+        self.state.lock().unwrap().used
     }
 }
 
 impl Drop for Lease<'_> {
     fn drop(&mut self) {
-        let mut used = self.budget.used.lock().unwrap_or_else(|e| e.into_inner());
-        *used -= self.bytes;
-        self.budget.freed.notify_all();
+        let mut state = self.budget.state.lock().unwrap_or_else(|e| e.into_inner());
+        state.used -= self.bytes;
+        if state.waiting > 0 {
+            self.budget.freed.notify_all();
+        }
     }
 }
 

@@ -26,6 +26,33 @@ use std::path::{Path, PathBuf};
 /// Occupancy files larger than this have their header checked before they are read.
 const HEADER_FIRST_BYTES: u64 = 1 << 20;
 
+/// What one episode's visit has learnt of its folders.
+#[derive(Default)]
+struct Folders {
+    /// Folders found plain (not links).
+    plain: HashSet<PathBuf>,
+    /// Per folder of an image path (the path up to its last `/`, empty for the episode folder
+    /// itself): that folder opened, when every folder on the way is plain.
+    #[cfg(unix)]
+    opened: HashMap<String, Option<std::fs::File>>,
+}
+
+/// An image path split into its folder (empty for none) and its file name, when the file name
+/// is plain and the path does not start with `/`.
+fn split_rel(rel: &str) -> Option<(&str, &str)> {
+    let (folder, name) = match rel.rsplit_once('/') {
+        Some(("", _)) => return None,
+        Some(split) => split,
+        None => ("", rel),
+    };
+    plain_name(name).then_some((folder, name))
+}
+
+/// A name in an image path that is walked as it is: not empty, `.` or `..`.
+fn plain_name(n: &str) -> bool {
+    !n.is_empty() && n != "." && n != ".."
+}
+
 /// How many problems a refusal lists before summarising the rest.
 const MAX_LISTED: usize = 50;
 
@@ -202,7 +229,7 @@ impl RunReader {
         &self,
         dir: &Path,
         rel: &str,
-        dirs: &mut HashSet<PathBuf>,
+        dirs: &mut Folders,
     ) -> Result<(PathBuf, Option<u64>), String> {
         if let Some((p, size)) = self.plain_file(dir, rel, dirs) {
             return Ok((p, Some(size)));
@@ -221,31 +248,62 @@ impl RunReader {
         &self,
         dir: &Path,
         rel: &str,
-        dirs: &mut HashSet<PathBuf>,
+        dirs: &mut Folders,
     ) -> Option<(PathBuf, u64)> {
         let p = self.plain_path(dir, rel, dirs)?;
         let m = std::fs::symlink_metadata(&p).ok()?;
         m.is_file().then_some((p, m.len()))
     }
 
-    /// The file `rel` of `dir` opened as a plain file (see [`RunReader::locate`]) with one
-    /// lookup of its path: the open follows no link in the last component (`O_NOFOLLOW`; the
-    /// folders before it were found plain), does not wait on a FIFO (`O_NONBLOCK`), and the
-    /// handle is checked to be a regular file. `None` sends the caller to [`RunReader::locate`].
+    /// The file `rel` of `dir` opened as a plain file (see [`RunReader::locate`]): the folder
+    /// it is in is opened once per episode, when every folder on the way is plain, and the file
+    /// is opened relative to it (no walk of the whole path per file); the open follows no link
+    /// in the last component (`O_NOFOLLOW`; the folders before it were found plain and the
+    /// folder itself is opened with `O_NOFOLLOW` too), does not wait on a FIFO (`O_NONBLOCK`),
+    /// and the handle is checked to be a regular file. `None` sends the caller to
+    /// [`RunReader::locate`].
     #[cfg(unix)]
     fn open_plain(
         &self,
         dir: &Path,
         rel: &str,
-        dirs: &mut HashSet<PathBuf>,
+        dirs: &mut Folders,
     ) -> Option<(std::fs::File, u64)> {
+        use std::os::fd::{AsRawFd, FromRawFd};
         use std::os::unix::fs::OpenOptionsExt;
-        let p = self.plain_path(dir, rel, dirs)?;
-        let file = std::fs::OpenOptions::new()
-            .read(true)
-            .custom_flags(libc::O_NOFOLLOW | libc::O_NONBLOCK)
-            .open(&p)
-            .ok()?;
+        let (folder, name) = split_rel(rel)?;
+        if !dirs.opened.contains_key(folder) {
+            let opened = self.plain_folder(dir, folder, dirs).and_then(|p| {
+                std::fs::OpenOptions::new()
+                    .read(true)
+                    .custom_flags(libc::O_DIRECTORY | libc::O_NOFOLLOW)
+                    .open(p)
+                    .ok()
+            });
+            dirs.opened.insert(folder.to_string(), opened);
+        }
+        let parent = dirs.opened.get(folder)?.as_ref()?;
+        // The name with its terminating NUL, on the stack (a name is at most 255 bytes).
+        let mut c_name = [0u8; 256];
+        c_name.get_mut(..name.len())?.copy_from_slice(name.as_bytes());
+        let c_name = std::ffi::CStr::from_bytes_until_nul(&c_name).ok()?;
+        if c_name.to_bytes().len() != name.len() {
+            return None; // a NUL inside the name
+        }
+        // SAFETY: `parent` is an open folder for the whole call and `c_name` a NUL-terminated
+        // string; the descriptor returned, if any, is owned by nothing else.
+        let fd = unsafe {
+            libc::openat(
+                parent.as_raw_fd(),
+                c_name.as_ptr(),
+                libc::O_RDONLY | libc::O_NOFOLLOW | libc::O_NONBLOCK | libc::O_CLOEXEC,
+            )
+        };
+        if fd < 0 {
+            return None;
+        }
+        // SAFETY: `fd` was just opened and is owned by this `File` alone.
+        let file = unsafe { std::fs::File::from_raw_fd(fd) };
         let m = file.metadata().ok()?;
         m.is_file().then_some((file, m.len()))
     }
@@ -255,40 +313,46 @@ impl RunReader {
         &self,
         _dir: &Path,
         _rel: &str,
-        _dirs: &mut HashSet<PathBuf>,
+        _dirs: &mut Folders,
     ) -> Option<(std::fs::File, u64)> {
         None
     }
 
     /// The path of `rel` in `dir` when its names are plain (no `.`, `..` or empty one) and every
     /// folder on the way, `dir` and `episodes/` included, is a plain folder (not a link).
-    fn plain_path(&self, dir: &Path, rel: &str, dirs: &mut HashSet<PathBuf>) -> Option<PathBuf> {
+    fn plain_path(&self, dir: &Path, rel: &str, dirs: &mut Folders) -> Option<PathBuf> {
+        let (folder, name) = split_rel(rel)?;
+        Some(self.plain_folder(dir, folder, dirs)?.join(name))
+    }
+
+    /// The folder `folder` (names joined by `/`; empty for `dir` itself) of `dir` when its names
+    /// are plain and it and every folder on the way, `dir` and `episodes/` included, is a plain
+    /// folder (not a link).
+    fn plain_folder(&self, dir: &Path, folder: &str, dirs: &mut Folders) -> Option<PathBuf> {
         let mut plain_dir = |p: &Path| {
-            dirs.contains(p)
+            dirs.plain.contains(p)
                 || (std::fs::symlink_metadata(p).is_ok_and(|m| m.is_dir())
-                    && dirs.insert(p.to_path_buf()))
+                    && dirs.plain.insert(p.to_path_buf()))
         };
-        let names: Vec<&str> = rel.split('/').collect();
-        if names
-            .iter()
-            .any(|n| n.is_empty() || *n == "." || *n == "..")
-        {
+        let names: Vec<&str> = if folder.is_empty() {
+            Vec::new()
+        } else {
+            folder.split('/').collect()
+        };
+        if !names.iter().all(|n| plain_name(n)) {
             return None;
         }
         if !plain_dir(&self.root.join("episodes")) || !plain_dir(dir) {
             return None;
         }
         let mut p = dir.to_path_buf();
-        for (i, n) in names.iter().enumerate() {
+        for n in names {
             p.push(n);
-            if i + 1 == names.len() {
-                return Some(p);
-            }
             if !plain_dir(&p) {
                 return None;
             }
         }
-        None
+        Some(p)
     }
 
     /// Visits the steps of `ep` in step order, one grid in memory at a time, checking each
@@ -305,7 +369,7 @@ impl RunReader {
         order.sort_by_key(|&i| ep.steps[i].step);
         // A snapshot file reused by later steps is checked (and hashed) once.
         let mut seen: HashMap<String, Result<Option<String>, String>> = HashMap::new();
-        let mut dirs = HashSet::new();
+        let mut dirs = Folders::default();
         let dir = self.episode_dir(ep);
         let mut buffers = Buffers::default();
         for si in order {
@@ -378,7 +442,7 @@ impl RunReader {
         dir: &Path,
         r: &ImageRef,
         resolution_m: f64,
-        dirs: &mut HashSet<PathBuf>,
+        dirs: &mut Folders,
         buffers: &mut Buffers,
     ) -> Result<GridFacts, Problem> {
         let problem = |m: String| {
@@ -424,7 +488,7 @@ impl RunReader {
         dir: &Path,
         r: &ImageRef,
         hash: bool,
-        dirs: &mut HashSet<PathBuf>,
+        dirs: &mut Folders,
     ) -> Result<Option<String>, String> {
         if let Some((mut file, size)) = self.open_plain(dir, &r.rel, dirs) {
             return check_opened(&mut file, size, hash).map_err(|m| format!("{:?}: {m}", r.rel));
@@ -468,4 +532,68 @@ fn check_file(file: &Path, hash: bool) -> Result<Option<String>, String> {
     }
     let bytes = read_bounded(file, MAX_IMAGE_BYTES, "an image file")?;
     Ok(Some(super::sha256_hex(&bytes)))
+}
+
+#[cfg(all(test, unix))]
+mod tests {
+    use super::*;
+    use std::os::unix::fs::symlink;
+
+    /// A run folder with one episode folder `ep` holding `maps/0.png`, `top.png`, a folder
+    /// that is a link (`linked` → `maps`), a link to a file (`maps/link.png` → `0.png`) and a
+    /// FIFO (`maps/fifo.png`).
+    fn run() -> (tempfile::TempDir, RunReader, PathBuf) {
+        let t = tempfile::tempdir().unwrap();
+        let root = t.path().join("run");
+        let ep = root.join("episodes/ep");
+        std::fs::create_dir_all(ep.join("maps")).unwrap();
+        std::fs::write(root.join("run.json"), r#"{"format": "ptp-run", "version": 1}"#).unwrap();
+        std::fs::write(ep.join("maps/0.png"), b"grid bytes").unwrap();
+        std::fs::write(ep.join("top.png"), b"top").unwrap();
+        symlink("maps", ep.join("linked")).unwrap();
+        symlink("0.png", ep.join("maps/link.png")).unwrap();
+        let fifo = std::ffi::CString::new(ep.join("maps/fifo.png").to_str().unwrap()).unwrap();
+        // SAFETY: a NUL-terminated path.
+        assert_eq!(unsafe { libc::mkfifo(fifo.as_ptr(), 0o600) }, 0);
+        let reader = RunReader::open(&root).unwrap();
+        let dir = reader.root.join("episodes/ep");
+        (t, reader, dir)
+    }
+
+    #[test]
+    fn only_plain_paths_of_plain_folders_are_opened_directly() {
+        let (_t, reader, dir) = run();
+        let mut folders = Folders::default();
+        let mut open = |rel: &str| reader.open_plain(&dir, rel, &mut folders).map(|(_, n)| n);
+        assert_eq!(open("maps/0.png"), Some(10));
+        assert_eq!(open("top.png"), Some(3));
+        // The folder is opened once and kept for the episode's later files.
+        assert_eq!(open("maps/0.png"), Some(10));
+        // Everything else goes to `locate`, which resolves it by the import's rule.
+        for rel in [
+            "/top.png",
+            "/maps/0.png",
+            "maps//0.png",
+            "maps/./0.png",
+            "./maps/0.png",
+            "maps/../maps/0.png",
+            "maps/",
+            "linked/0.png",
+            "maps/link.png",
+            "maps/fifo.png",
+            "maps/missing.png",
+            "maps",
+            "maps/0.png\0x",
+        ] {
+            assert_eq!(open(rel), None, "{rel:?} was opened directly");
+        }
+        // And the plain path agrees on what is plain.
+        assert_eq!(
+            reader.plain_path(&dir, "maps/0.png", &mut folders),
+            Some(dir.join("maps/0.png"))
+        );
+        for rel in ["/top.png", "/maps/0.png", "maps//0.png", "linked/0.png", "maps/.."] {
+            assert_eq!(reader.plain_path(&dir, rel, &mut folders), None, "{rel:?}");
+        }
+    }
 }
