@@ -32,6 +32,7 @@ use fantoccini::{Client, ClientBuilder};
 use ptp_calib::store::{DataDir, Role, Store};
 use ptp_calib::web::{self, AppState, WebConfig};
 use serde_json::{Value, json};
+use std::os::unix::process::CommandExt;
 use std::path::PathBuf;
 use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
@@ -85,6 +86,13 @@ struct Browser {
 
 impl Drop for Browser {
     fn drop(&mut self) {
+        // chromedriver leads a process group of its own that its browser joins: end them all
+        // (a browser whose chromedriver is killed alone keeps running). Its pid stays reserved
+        // until the wait, so the group cannot be another's.
+        if let Ok(pgid) = i32::try_from(self.driver.id()) {
+            // SAFETY: a plain system call on a process group this bench started.
+            unsafe { libc::kill(-pgid, libc::SIGKILL) };
+        }
         let _ = self.driver.kill();
         let _ = self.driver.wait();
     }
@@ -104,6 +112,7 @@ async fn browser(profile: &std::path::Path) -> anyhow::Result<Browser> {
         .arg(format!("--port={port}"))
         .stdout(Stdio::null())
         .stderr(Stdio::null())
+        .process_group(0)
         .spawn()?;
     let caps: serde_json::Map<String, Value> = serde_json::from_value(json!({
         "goog:chromeOptions": {

@@ -11,6 +11,7 @@ use fantoccini::{Client, ClientBuilder};
 use ptp_calib::store::Role;
 use ptp_calib::web::{self, AppState, WebConfig};
 use serde_json::{Value, json};
+use std::os::unix::process::CommandExt;
 use std::path::PathBuf;
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
@@ -39,9 +40,22 @@ pub(crate) struct Driver {
 
 impl Drop for Driver {
     fn drop(&mut self) {
-        let _ = self.child.kill();
-        let _ = self.child.wait();
+        // chromedriver runs in a process group of its own, with every browser it started: end
+        // the whole group (a browser whose chromedriver is killed alone keeps running, and a
+        // whole test run would leave one behind per test). Its pid stays reserved until the
+        // wait below, so the group cannot be another's.
+        end_group(&mut self.child);
     }
+}
+
+/// Kills the process group led by `child` (started with `process_group(0)`) and reaps `child`.
+pub(crate) fn end_group(child: &mut Child) {
+    if let Ok(pgid) = i32::try_from(child.id()) {
+        // SAFETY: a plain system call on a process group we started.
+        unsafe { libc::kill(-pgid, libc::SIGKILL) };
+    }
+    let _ = child.kill();
+    let _ = child.wait();
 }
 
 fn free_port() -> u16 {
@@ -77,6 +91,8 @@ pub(crate) fn driver() -> Driver {
         .arg(format!("--port={port}"))
         .stdout(Stdio::null())
         .stderr(Stdio::null())
+        // Its own process group, which its browsers join: see `Drop for Driver`.
+        .process_group(0)
         .spawn()
         .expect("start chromedriver");
     Driver {
@@ -339,6 +355,59 @@ fn step_of(path: &Value) -> i64 {
         .and_then(|p| p.strip_prefix("/steps/"))
         .and_then(|s| s.parse().ok())
         .unwrap_or_else(|| panic!("not a step page: {path}"))
+}
+
+/// The live processes (not zombies) of process group `pgid`, by name.
+fn group_members(pgid: u32) -> Vec<String> {
+    let mut names = Vec::new();
+    for entry in std::fs::read_dir("/proc").unwrap().flatten() {
+        let Ok(stat) = std::fs::read_to_string(entry.path().join("stat")) else {
+            continue;
+        };
+        // "pid (name) state ppid pgrp ...": the name may hold spaces, so read after its ')'.
+        let (Some(open), Some(close)) = (stat.find('('), stat.rfind(')')) else {
+            continue;
+        };
+        let rest: Vec<&str> = stat[close + 1..].split_whitespace().collect();
+        if rest.len() > 2 && rest[0] != "Z" && rest[2] == pgid.to_string() {
+            names.push(stat[open + 1..close].to_string());
+        }
+    }
+    names
+}
+
+#[cfg_attr(
+    ptp_no_browser,
+    ignore = "needs chromium and chromedriver (apt-get install chromium chromium-driver)"
+)]
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_dropped_driver_leaves_no_browser_running() {
+    let driver = driver();
+    let pgid = driver.child.id();
+    let c = driver.session("left-open").await;
+    c.goto("about:blank").await.unwrap();
+    // The session is never closed (as when a test fails half-way).
+    let running = group_members(pgid);
+    assert!(
+        running
+            .iter()
+            .any(|n| n.contains("chrom") && n != "chromedriver"),
+        "the browser is not in chromedriver's process group: {running:?}"
+    );
+    drop(c);
+    drop(driver);
+    let deadline = Instant::now() + Duration::from_secs(10);
+    loop {
+        let left = group_members(pgid);
+        if left.is_empty() {
+            break;
+        }
+        assert!(
+            Instant::now() < deadline,
+            "still running 10 s after the driver was dropped: {left:?}"
+        );
+        tokio::time::sleep(Duration::from_millis(100)).await;
+    }
 }
 
 #[cfg_attr(
