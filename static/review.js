@@ -70,10 +70,11 @@
     main.dataset.live = "1";
     if (me.disputed.length) adjSelect(0, false);
     if (carry) {
-      // The new question, announced: the focus on it (screen readers read it).
-      document.getElementById("question").focus({ preventScroll: true });
       var n = carry.changed;
       adjStatus("saved", "previous step saved ✓ (" + n + " decision" + (n === 1 ? "" : "s") + " changed)");
+      // The new question, announced: the focus on it (screen readers read it). Last, once
+      // the step's text is all set: the focus lays the page out.
+      document.getElementById("question").focus({ preventScroll: true });
     }
     var enterAt = carry ? carry.enterAt : null;
     if (!carry) {
