@@ -364,8 +364,12 @@ fn decode_grey8(bytes: &[u8], buf: &mut Vec<u8>) -> bool {
     let Some(n) = reader.output_buffer_size() else {
         return false;
     };
-    buf.clear();
-    buf.resize(n, 0);
+    // The frame overwrites every byte: a buffer already that long is not cleared first (a run
+    // reader decodes one small grid per step into the same buffer).
+    if buf.len() != n {
+        buf.clear();
+        buf.resize(n, 0);
+    }
     reader.next_frame(buf).is_ok()
 }
 
