@@ -263,6 +263,19 @@ fn children_cpu_s() -> Option<f64> {
     Some(secs(u.ru_utime) + secs(u.ru_stime))
 }
 
+/// Writes back every dirty page of the file system holding `dir` (the generated runs, still in
+/// the page cache afterwards), so the timed run does not share the machine with the kernel
+/// writing the generator's ~85 MB.
+fn write_back(dir: &Path) -> std::io::Result<()> {
+    use std::os::fd::AsRawFd;
+    let folder = std::fs::File::open(dir)?;
+    // SAFETY: a plain system call on a descriptor open for the whole call.
+    if unsafe { libc::syncfs(folder.as_raw_fd()) } != 0 {
+        return Err(std::io::Error::last_os_error());
+    }
+    Ok(())
+}
+
 /// Runs this binary with `args`, timed; fails on a non-zero exit.
 fn child(args: &[&std::ffi::OsStr]) -> anyhow::Result<f64> {
     let exe = std::env::current_exe().context("cannot find this binary")?;
@@ -304,9 +317,10 @@ pub fn run(args: &BenchCompareArgs) -> anyhow::Result<()> {
     let t = Instant::now();
     generate(&dir.join("vlm"), args.episodes, steps, true, 1)?;
     generate(&dir.join("ptp"), args.episodes, steps, false, 2)?;
+    write_back(dir).context("cannot write the generated runs back to disk")?;
     let generate_s = t.elapsed().as_secs_f64();
     eprintln!(
-        "generated 2 runs × {} episodes × {steps} steps × {FRONTIERS} frontiers ({SIDE}×{SIDE} grids) in {generate_s:.1} s (not counted)",
+        "generated 2 runs × {} episodes × {steps} steps × {FRONTIERS} frontiers ({SIDE}×{SIDE} grids) and wrote them back to disk in {generate_s:.1} s (not counted)",
         args.episodes
     );
     let os = |s: &str| std::ffi::OsString::from(s);
