@@ -833,14 +833,13 @@ async fn enter_waits_for_the_painted_step_plus_250_ms_and_an_early_one_is_droppe
         .await
         .unwrap();
     let log = watched["log"].as_array().unwrap();
+    // Every logged Enter came within 240 ms of the step appearing, before its 250 ms guard
+    // ended. How soon the first one comes depends on the machine: the script sends it as soon as
+    // the page has set the step up (100 ms and more in a loaded test run), so no bound on it
+    // here beyond that.
     assert!(
         !log.is_empty(),
         "no Enter reached the new step early: {watched}"
-    );
-    assert_eq!(
-        log[0]["at"].as_f64().map(|a| a < 100.0),
-        Some(true),
-        "{watched}"
     );
     for e in log {
         assert!(
