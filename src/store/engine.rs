@@ -711,6 +711,61 @@ mod tests {
     }
 
     #[tokio::test]
+    async fn the_wal_file_shrinks_back_after_one_large_transaction() {
+        let (_dir, t) = fresh().await;
+        let db = t.data().db_path();
+        let engine = Engine::start(&db).unwrap();
+        let wal = PathBuf::from(format!("{}-wal", db.display()));
+        let limit = connection::WAL_FILE_LIMIT_BYTES;
+        assert_eq!(
+            connection::PRAGMAS
+                .iter()
+                .find(|(k, _)| *k == "journal_size_limit")
+                .map(|(_, v)| v.parse::<u64>().unwrap()),
+            Some(limit)
+        );
+        let blob = "x".repeat(64 * 1024);
+        let insert = |c: &Connection, name: String, now: i64, blob: &str| {
+            c.execute(
+                "INSERT INTO runs (name, run_json_sha256, imported_at_ms, notes) \
+                 VALUES (?, 'x', ?, ?)",
+                rusqlite::params![name, now, blob],
+            )
+            .map_err(StoreError::from)
+        };
+        // One write of 48 MiB: the WAL file grows past the limit.
+        let big = blob.clone();
+        engine
+            .write(move |c, now| {
+                (0..768).try_for_each(|i| insert(c, format!("big{i}"), now, &big).map(|_| ()))
+            })
+            .await
+            .unwrap();
+        let grown = std::fs::metadata(&wal).unwrap().len();
+        assert!(grown > limit, "the WAL file only reached {grown} bytes");
+        // Small writes after it: the checkpointer copies it back and starts it over, and the
+        // file is cut back to the limit.
+        let deadline = std::time::Instant::now() + std::time::Duration::from_secs(20);
+        let mut i = 0;
+        let size = loop {
+            let size = std::fs::metadata(&wal).unwrap().len();
+            if size <= limit || std::time::Instant::now() > deadline {
+                break size;
+            }
+            engine
+                .write(move |c, now| insert(c, format!("small{i}"), now, "y").map(|_| ()))
+                .await
+                .unwrap();
+            i += 1;
+            tokio::time::sleep(std::time::Duration::from_millis(20)).await;
+        };
+        assert!(
+            size <= limit,
+            "the WAL file stayed at {size} bytes (limit {limit}, {grown} after the large write)"
+        );
+    }
+
+    #[tokio::test]
     async fn a_failing_save_does_not_take_the_batch_down_and_caps_hold_inside_a_batch() {
         let (_dir, t) = fresh().await;
         synth::generate(
