@@ -716,7 +716,7 @@ mod tests {
         let db = t.data().db_path();
         let engine = Engine::start(&db).unwrap();
         let wal = PathBuf::from(format!("{}-wal", db.display()));
-        let limit = connection::WAL_FILE_LIMIT_BYTES;
+        let limit: u64 = 32 << 20;
         assert_eq!(
             connection::PRAGMAS
                 .iter()

@@ -93,8 +93,9 @@ pub(crate) mod connection {
     /// keeps the statement journals in memory: every save runs in a savepoint of a group commit,
     /// and each page it touches was first copied into a temporary file (a write system call per
     /// page, a sixth of the writer's time under load). `journal_size_limit`: once the WAL starts
-    /// over, its file is cut back to [`WAL_FILE_LIMIT_BYTES`] (one large transaction, such as a
-    /// big import, otherwise leaves it at its largest size for good).
+    /// over, its file is cut back to 32 MiB, twice what the checkpointer lets it reach before it
+    /// starts it over (one large transaction, such as a big import, otherwise leaves it at its
+    /// largest size for good).
     pub const PRAGMAS: [(&str, &str); 5] = [
         ("journal_mode", "WAL"),
         ("synchronous", "FULL"),
@@ -102,10 +103,6 @@ pub(crate) mod connection {
         ("temp_store", "MEMORY"),
         ("journal_size_limit", "33554432"),
     ];
-
-    /// The WAL file's size once it starts over (`journal_size_limit` in [`PRAGMAS`]): 32 MiB,
-    /// twice what the checkpointer lets it reach before it starts it over.
-    pub const WAL_FILE_LIMIT_BYTES: u64 = 32 << 20;
 
     /// A rusqlite connection to the (existing) database file, for the engine.
     pub fn rusqlite(db_path: &Path) -> rusqlite::Result<rusqlite::Connection> {
