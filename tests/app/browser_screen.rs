@@ -641,3 +641,80 @@ async fn backspace_saves_nothing_a_marker_click_toggles_and_an_early_enter_shows
     c.close().await.ok();
     server.abort();
 }
+
+/// Every box of the step page, rounded to a tenth of a pixel: the page, the question, the map,
+/// the work area, each card and its parts, the bar.
+async fn boxes(c: &Client) -> Value {
+    c.execute(
+        "window.scrollTo(0, 0); \
+         var r = function (e) { var b = e.getBoundingClientRect(); \
+           return [b.x, b.y, b.width, b.height].map(function (v) { return Math.round(v * 10) / 10; }); }; \
+         var q = function (s) { return Array.prototype.map.call(document.querySelectorAll(s), r); }; \
+         return { page: document.documentElement.scrollHeight, \
+           boxes: ['main.step', '#step-form', '.question', '.map-svg', '.work', '.cards', '.card', \
+                   '.card .pick', '.card .shot', '.card img', '.card .foot', '.bar'].map(q) };",
+        vec![],
+    )
+    .await
+    .unwrap()
+}
+
+/// The step page's desk layout gives the screen-sized parts (the page, the form, the work area,
+/// a card's picture area) a flex basis of 0, which spares the browser measuring their content
+/// first. It must give the same sizes as `auto`: every box is compared with the one `auto`
+/// gives, for 1 to 13 frontiers, on a desk screen, a short one and a phone.
+#[cfg_attr(
+    ptp_no_browser,
+    ignore = "needs chromium and chromedriver (apt-get install chromium chromium-driver)"
+)]
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_flex_basis_of_the_desk_layout_moves_no_box() {
+    let driver = driver();
+    for frontiers in [1, 3, 8, 10, 13] {
+        let t = unlabelled_store(1, frontiers, 60 + u64::from(frontiers)).await;
+        crate::browser_page::with_maps(&t).await;
+        // Three annotators a step: one account for each screen gets the same step.
+        let (base, server) = start(&t, 3, None).await;
+        for (w, h) in [(1440, 900), (853, 480), (390, 844)] {
+            let name = format!("basis-{frontiers}-{w}");
+            let token = t
+                .store
+                .create_account(&name, Role::Annotator)
+                .await
+                .unwrap();
+            let c = sized(&driver, &name, w, h, 1.0).await;
+            sign_in(&c, &format!("{base}/login?token={token}")).await;
+            wait(&c, "the first step", |s| {
+                s["step"].is_string() && s["ready"] == "complete"
+            })
+            .await;
+            let ours = boxes(&c).await;
+            // Through the style sheet's object model: the page's content security policy
+            // refuses a <style> element added by a script.
+            let rule = c
+                .execute(
+                    "var sheet = Array.prototype.find.call(document.styleSheets, \
+                       function (s) { return s.href && s.href.indexOf('/static/app.css') >= 0; }); \
+                     sheet.insertRule('main.step, #step-form, .work, .card .pick, .card .shot \
+                       { flex-basis: auto !important; }', sheet.cssRules.length); \
+                     return sheet.cssRules[sheet.cssRules.length - 1].cssText;",
+                    vec![],
+                )
+                .await
+                .unwrap();
+            assert!(
+                rule.as_str()
+                    .unwrap()
+                    .contains("flex-basis: auto !important"),
+                "{rule}"
+            );
+            let auto = boxes(&c).await;
+            assert_eq!(
+                ours, auto,
+                "{frontiers} frontiers at {w} × {h}: a box moved with flex-basis auto"
+            );
+            c.close().await.ok();
+        }
+        server.abort();
+    }
+}
