@@ -608,6 +608,16 @@ mod tests {
 
     /// The writer never checkpoints in a group commit (its auto-checkpoint is off); the
     /// checkpoint thread copies the WAL back a moment after writes, so the WAL does not grow.
+    /// A row of `runs` named `name` whose notes are `notes` (the WAL tests' way to write pages).
+    fn insert_run(c: &Connection, name: &str, now: i64, notes: &str) -> Result<(), StoreError> {
+        c.execute(
+            "INSERT INTO runs (name, run_json_sha256, imported_at_ms, notes) \
+             VALUES (?, 'x', ?, ?)",
+            rusqlite::params![name, now, notes],
+        )?;
+        Ok(())
+    }
+
     #[tokio::test]
     async fn checkpoints_run_on_their_own_thread_and_keep_the_wal_small() {
         let (_dir, t) = fresh().await;
@@ -683,14 +693,7 @@ mod tests {
         for i in 0..1300 {
             let blob = blob.clone();
             engine
-                .write(move |c, now| {
-                    c.execute(
-                        "INSERT INTO runs (name, run_json_sha256, imported_at_ms, notes) \
-                         VALUES (?, 'x', ?, ?)",
-                        rusqlite::params![format!("r{i}"), now, blob],
-                    )
-                    .map_err(StoreError::from)
-                })
+                .write(move |c, now| insert_run(c, &format!("r{i}"), now, &blob))
                 .await
                 .unwrap();
             written += 16;
@@ -725,19 +728,10 @@ mod tests {
             Some(limit)
         );
         let blob = "x".repeat(64 * 1024);
-        let insert = |c: &Connection, name: String, now: i64, blob: &str| {
-            c.execute(
-                "INSERT INTO runs (name, run_json_sha256, imported_at_ms, notes) \
-                 VALUES (?, 'x', ?, ?)",
-                rusqlite::params![name, now, blob],
-            )
-            .map_err(StoreError::from)
-        };
         // One write of 48 MiB: the WAL file grows past the limit.
-        let big = blob.clone();
         engine
             .write(move |c, now| {
-                (0..768).try_for_each(|i| insert(c, format!("big{i}"), now, &big).map(|_| ()))
+                (0..768).try_for_each(|i| insert_run(c, &format!("big{i}"), now, &blob))
             })
             .await
             .unwrap();
@@ -753,7 +747,7 @@ mod tests {
                 break size;
             }
             engine
-                .write(move |c, now| insert(c, format!("small{i}"), now, "y").map(|_| ()))
+                .write(move |c, now| insert_run(c, &format!("small{i}"), now, "y"))
                 .await
                 .unwrap();
             i += 1;
