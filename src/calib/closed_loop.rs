@@ -54,6 +54,7 @@ use super::eval::Spread;
 use super::eval::stability::{angle_deg, match_frontiers, oscillation, switch};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
+use rayon::prelude::*;
 use sha2::{Digest, Sha256};
 use std::collections::BTreeMap;
 use std::fmt;
@@ -686,20 +687,16 @@ fn run_result(
         groups.entry(&e.figures.category).or_default().push(e);
     }
     let all: Vec<&EpisodeRow> = episodes.iter().collect();
-    let mut rows = vec![category_row(
-        ALL,
-        &all,
-        reps,
-        &mut stream(seed, "row", index, ALL),
-    )];
-    for (c, eps) in &groups {
-        rows.push(category_row(
-            c,
-            eps,
-            reps,
-            &mut stream(seed, "row", index, c),
-        ));
-    }
+    // `all` first, then the categories in name order. Each row resamples from its own stream,
+    // so the rows are computed in parallel with the same bytes as one after the other.
+    let parts: Vec<(&str, &[&EpisodeRow])> = std::iter::once((ALL, &all[..]))
+        .chain(groups.iter().map(|(c, eps)| (*c, &eps[..])))
+        .collect();
+    let rows: Vec<CategoryRow> = parts
+        .par_iter()
+        .with_max_len(1)
+        .map(|&(c, eps)| category_row(c, eps, reps, &mut stream(seed, "row", index, c)))
+        .collect();
     let mean_curve: Vec<f64> = (0..budget)
         .map(|t| {
             episodes.iter().map(|e| e.coverage_at(t, unit)).sum::<f64>() / episodes.len() as f64
@@ -867,16 +864,18 @@ pub fn compare(
             "--budget must be between 1 and {MAX_BUDGET} steps, got {budget}"
         )));
     }
+    // Every run and every pair resamples from streams of its own: computed in parallel, the
+    // same bytes as in order.
     let runs: Vec<RunResult> = runs
-        .into_iter()
+        .into_par_iter()
+        .with_max_len(1)
         .enumerate()
         .map(|(i, (name, eps))| run_result(i, name, eps, budget, reps, seed))
         .collect();
-    let paired = runs
-        .iter()
-        .enumerate()
-        .skip(1)
-        .map(|(i, r)| paired(i, &runs[0], r, reps, seed))
+    let paired = (1..runs.len())
+        .into_par_iter()
+        .with_max_len(1)
+        .map(|i| paired(i, &runs[0], &runs[i], reps, seed))
         .collect();
     Ok(Comparison {
         budget,

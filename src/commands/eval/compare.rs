@@ -141,8 +141,11 @@ fn read_runs(readers: &[RunReader], bar: &ProgressBar) -> anyhow::Result<Vec<Vec
         .enumerate()
         .flat_map(|(i, r)| r.episodes().iter().map(move |f| (i, f.as_str())))
         .collect();
+    // One episode per job: rayon would otherwise hand a thread a sequential run of hundreds of
+    // episodes that the other, once idle, cannot steal from (the last 0.3 s on one core).
     let results: Vec<Result<EpisodeFigures, Vec<Problem>>> = jobs
         .par_iter()
+        .with_max_len(1)
         .map(|&(i, folder)| {
             let figures = read_episode(&readers[i], folder);
             bar.inc(1);
