@@ -9,6 +9,7 @@ use image::{DynamicImage, ImageEncoder, ImageFormat, ImageReader, Limits, RgbIma
 use std::io::Cursor;
 
 pub mod font;
+pub mod grey_png;
 pub mod grid_colour;
 pub mod render;
 
@@ -311,23 +312,38 @@ pub struct GridCount {
 /// [`grid_count`] takes no file [`grid_from_png`] would refuse).
 const DECODE_LIMIT_BYTES: usize = 512 << 20;
 
+/// Buffers [`grid_count`] reuses from one grid to the next (a grid is read at every step of a
+/// run): the pixels and the grid decoder's own.
+#[derive(Default)]
+pub struct GridScratch {
+    pixels: Vec<u8>,
+    grey: grey_png::GreyPngDecoder,
+}
+
 /// An occupancy PNG's size and known cells, with every pixel checked as [`grid_from_png`]
-/// checks it, decoded into `buf` (reused from call to call: a grid is read at every step of a
-/// run). Only an 8-bit grey PNG whose pixels are all 0, 127 or 255 takes the quick path;
-/// anything else is decoded by [`grid_from_png`], so a refusal is worded exactly as there.
+/// checks it, decoded with `scratch`'s buffers. Only an 8-bit grey PNG whose pixels are all 0,
+/// 127 or 255 takes the quick path; anything else is decoded by [`grid_from_png`], so a refusal
+/// is worded exactly as there.
 ///
 /// ```
 /// use ptp_calib::calib::grid::Grid;
-/// use ptp_calib::images::{grid_count, grid_to_png};
+/// use ptp_calib::images::{grid_count, grid_to_png, GridScratch};
 /// let png = grid_to_png(&Grid::from_rows(&[".#?", "?.."], 0.1).unwrap());
-/// let count = grid_count(&png, 0.1, &mut Vec::new()).unwrap();
+/// let count = grid_count(&png, 0.1, &mut GridScratch::default()).unwrap();
 /// assert_eq!((count.rows, count.cols, count.known_cells), (2, 3, 4));
 /// ```
-pub fn grid_count(bytes: &[u8], resolution_m: f64, buf: &mut Vec<u8>) -> Result<GridCount, String> {
+pub fn grid_count(
+    bytes: &[u8],
+    resolution_m: f64,
+    scratch: &mut GridScratch,
+) -> Result<GridCount, String> {
     let (rows, cols) = grid_size(bytes)?;
     let resolution_ok = resolution_m.is_finite() && resolution_m > 0.0;
-    if resolution_ok && rows > 0 && cols > 0 && decode_grey8(bytes, buf) && buf.len() == rows * cols
-    {
+    if resolution_ok && rows > 0 && cols > 0 && decode_grey8(bytes, scratch) {
+        let buf = &scratch.pixels;
+        if buf.len() != rows * cols {
+            return grid_count_slowly(bytes, resolution_m);
+        }
         if let Some(known_cells) = known_grey_cells(buf) {
             return Ok(GridCount {
                 rows,
@@ -336,6 +352,11 @@ pub fn grid_count(bytes: &[u8], resolution_m: f64, buf: &mut Vec<u8>) -> Result<
             });
         }
     }
+    grid_count_slowly(bytes, resolution_m)
+}
+
+/// [`grid_count`] through the grid itself, by [`grid_from_png`].
+fn grid_count_slowly(bytes: &[u8], resolution_m: f64) -> Result<GridCount, String> {
     let grid = grid_from_png(bytes, resolution_m)?;
     Ok(GridCount {
         rows: grid.rows(),
@@ -344,9 +365,18 @@ pub fn grid_count(bytes: &[u8], resolution_m: f64, buf: &mut Vec<u8>) -> Result<
     })
 }
 
-/// Decodes a PNG into `buf` as `image` does (the same decoder, limits and expansion of low bit
-/// depths); true when that gave 8-bit grey pixels.
-fn decode_grey8(bytes: &[u8], buf: &mut Vec<u8>) -> bool {
+/// Decodes a PNG into `scratch.pixels`, true when that gave 8-bit grey pixels: by the grid
+/// decoder when the file is of the one kind it takes (it then gives what `image` would), else as
+/// `image` does (the same decoder, limits and expansion of low bit depths).
+fn decode_grey8(bytes: &[u8], scratch: &mut GridScratch) -> bool {
+    if scratch
+        .grey
+        .decode(bytes, MAX_GRID_SIDE, &mut scratch.pixels)
+        .is_some()
+    {
+        return true;
+    }
+    let buf = &mut scratch.pixels;
     let mut decoder = png::Decoder::new_with_limits(
         Cursor::new(bytes),
         png::Limits {
@@ -486,7 +516,7 @@ mod tests {
             good[..good.len() - 16].to_vec(),
             b"not a png".to_vec(),
         ];
-        let mut buf = vec![9; 3];
+        let mut buf = GridScratch::default();
         for (i, png) in cases.iter().enumerate() {
             let full = grid_from_png(png, 0.1).map(|g| GridCount {
                 rows: g.rows(),

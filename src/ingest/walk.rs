@@ -132,11 +132,11 @@ impl GridFacts {
     }
 }
 
-/// Buffers a visit reuses from step to step: an occupancy file's bytes and its pixels.
+/// Buffers a visit reuses from step to step: an occupancy file's bytes and its decoding's.
 #[derive(Default)]
 struct Buffers {
     file: Vec<u8>,
-    pixels: Vec<u8>,
+    grid: images::GridScratch,
 }
 
 impl RunReader {
@@ -472,7 +472,7 @@ impl RunReader {
         // its header before decoding.
         let cells = images::grid_size(bytes).map_or(0, |(r, c)| r as u64 * c as u64);
         let _lease = self.budget.take(bytes.len() as u64 + cells * 2);
-        let count = images::grid_count(bytes, resolution_m, &mut buffers.pixels).map_err(problem)?;
+        let count = images::grid_count(bytes, resolution_m, &mut buffers.grid).map_err(problem)?;
         Ok(GridFacts {
             rows: count.rows,
             cols: count.cols,
