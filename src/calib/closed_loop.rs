@@ -95,6 +95,22 @@ impl Choice {
     }
 }
 
+/// A frontier's `key` as the figures compare it across steps: an integer key never equals a
+/// text one.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum FrontierKey {
+    /// An integer key (3D-Mem's frontier id).
+    Int(i64),
+    /// A text key.
+    Text(String),
+}
+
+impl From<&str> for FrontierKey {
+    fn from(t: &str) -> Self {
+        FrontierKey::Text(t.to_string())
+    }
+}
+
 /// One logged step, as the figures read it.
 #[derive(Debug, Clone, PartialEq)]
 pub struct StepObs {
@@ -104,8 +120,8 @@ pub struct StepObs {
     pub seen: Option<Seen>,
     /// The logged choice.
     pub choice: Choice,
-    /// Per frontier, its `key` as canonical JSON, if logged.
-    pub keys: Vec<Option<String>>,
+    /// Per frontier, its `key`, if logged.
+    pub keys: Vec<Option<FrontierKey>>,
     /// Per frontier, the SHA-256 of its image, when read (needed only where keys are missing).
     pub images: Vec<Option<String>>,
 }
@@ -958,6 +974,21 @@ mod tests {
         assert_eq!((e.switches, e.pairs), (2, 3));
         assert_eq!((e.oscillations, e.triples), (1, 2));
         assert_eq!(e.answered, Some(true));
+    }
+
+    #[test]
+    fn an_integer_key_is_not_the_text_of_its_digits() {
+        // Step 1 keys its frontiers 1 and 2, step 2 "1" and "2": the first choice has no
+        // match in the second step, so the pair of steps is not compared at all; with the same
+        // keys it is, and choosing the first frontier both times is no switch.
+        let mut second = step(None, None, Choice::Frontier(0));
+        let mut first = second.clone();
+        first.keys = vec![Some(FrontierKey::Int(1)), Some(FrontierKey::Int(2))];
+        let e = episode_figures("e", None, None, &[first.clone(), second.clone()]);
+        assert_eq!((e.switches, e.pairs), (0, 0));
+        second.keys = first.keys.clone();
+        let e = episode_figures("e", None, None, &[first, second]);
+        assert_eq!((e.switches, e.pairs), (0, 1));
     }
 
     #[test]

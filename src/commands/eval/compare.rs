@@ -4,7 +4,7 @@
 
 use super::{finish, progress};
 use crate::calib::closed_loop::{
-    self, Choice, EpisodeFigures, MAX_BUDGET, MAX_REPS, Seen, StepObs, compare,
+    self, Choice, EpisodeFigures, FrontierKey, MAX_BUDGET, MAX_REPS, Seen, StepObs, compare,
 };
 use crate::eval_report::compare::{RunInfo, compare_output};
 use crate::ingest::walk::{RunReader, Visit};
@@ -99,14 +99,13 @@ fn observe(v: Visit<'_>) -> StepObs {
         agent: st.agent.map(|(r, c)| [r as i64, c as i64]),
         seen,
         choice,
-        // Keys only need to compare equal: an integer and a string never do.
         keys: st
             .frontiers
             .iter()
             .map(|f| {
                 f.key.as_ref().map(|k| match k {
-                    Key::Int(i) => format!("i{i}"),
-                    Key::Text(t) => format!("s{t}"),
+                    Key::Int(i) => FrontierKey::Int(*i),
+                    Key::Text(t) => FrontierKey::Text(t.clone()),
                 })
             })
             .collect(),
