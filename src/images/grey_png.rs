@@ -3,8 +3,9 @@
 //!
 //! A run reader decodes one small grid per step (100,000 of them when `compare-runs` reads two
 //! runs of 1,000 episodes). For a 120 × 120 grid the `png` crate spends about a fifth of its time
-//! building a decoder and its buffers; this one keeps its buffers from grid to grid and writes
-//! the pixels straight into the caller's.
+//! building a decoder and its buffers, and its inflate builds a 4,096-entry table for every
+//! stream. This decoder keeps its buffers and its inflate state (zlib-rs, reset per grid) from
+//! grid to grid and writes the pixels straight into the caller's.
 //!
 //! It is strict on purpose. Any other chunk, a wrong checksum (a chunk's CRC or the zlib
 //! stream's Adler-32), bytes after `IEND`, or a zlib stream that gives more or fewer bytes than
@@ -18,6 +19,8 @@ const SIGNATURE: [u8; 8] = [0x89, b'P', b'N', b'G', 0x0d, 0x0a, 0x1a, 0x0a];
 /// Buffers kept from one grid to the next.
 #[derive(Default)]
 pub struct GreyPngDecoder {
+    /// The inflate state, made on the first grid and reset for each.
+    inflate: Option<zlib_rs::Inflate>,
     /// The zlib stream, when it is split over several `IDAT` chunks.
     joined: Vec<u8>,
     /// The inflated rows, each with its filter byte.
@@ -113,9 +116,20 @@ impl GreyPngDecoder {
         // Every byte is overwritten below (the whole stream must fill it): a buffer already the
         // right length is not cleared first.
         resize(&mut self.inflated, total);
-        let mut inflate = fdeflate::Decompressor::new();
-        let (used, wrote) = inflate.read(stream, &mut self.inflated, 0, true).ok()?;
-        if !inflate.is_done() || used != stream.len() || wrote != total {
+        // A zlib stream (header and Adler-32 checked) that ends exactly where the data does and
+        // fills exactly the rows.
+        let inflate = self
+            .inflate
+            .get_or_insert_with(|| zlib_rs::Inflate::new(true, 15));
+        inflate.reset(true);
+        let status = inflate
+            .decompress(stream, &mut self.inflated, zlib_rs::InflateFlush::Finish)
+            .ok()?;
+        let (used, wrote) = (inflate.total_in(), inflate.total_out());
+        if status != zlib_rs::Status::StreamEnd
+            || used != stream.len() as u64
+            || wrote != total as u64
+        {
             return None;
         }
         resize(pixels, cols * rows);
@@ -344,13 +358,9 @@ mod tests {
         // An unknown filter type byte in an otherwise valid stream.
         let mut raw = vec![5u8, 1, 2, 3];
         raw.extend([0u8, 4, 5, 6]);
-        let z = {
-            let mut z = Vec::new();
-            let mut c = fdeflate::Compressor::new(&mut z).unwrap();
-            c.write_data(&raw).unwrap();
-            c.finish().unwrap();
-            z
-        };
+        let mut z = [0u8; 64];
+        let (z, rc) = zlib_rs::compress_slice(&mut z, &raw, zlib_rs::DeflateConfig::default());
+        assert_eq!(rc, zlib_rs::ReturnCode::Ok);
         let mut bad = good[..33].to_vec();
         let mut chunk = |kind: &[u8], data: &[u8]| {
             bad.extend((data.len() as u32).to_be_bytes());
@@ -361,7 +371,7 @@ mod tests {
             h.update(data);
             bad.extend(h.finalize().to_be_bytes());
         };
-        chunk(b"IDAT", &z);
+        chunk(b"IDAT", z);
         chunk(b"IEND", &[]);
         assert_eq!(by_png_crate(&bad[..]), None);
         assert_eq!(d.decode(&bad, 8, &mut out), None);
