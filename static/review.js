@@ -13,7 +13,7 @@
   // works and swapped in once the save is answered; without it, a page load.
   function all(sel, root) { return Array.prototype.slice.call((root || document).querySelectorAll(sel)); }
   var swapKit = window.ptpSwap;
-  function now() { return performance.timeOrigin + performance.now(); }
+  var now = swapKit.now;
   var adj = null; // the step on screen
   var prefetched = null; // { url, doc (a promise of {doc: the parsed page, pics} or null) }
 
