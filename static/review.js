@@ -13,7 +13,8 @@
   // works and swapped in once the save is answered; without it, a page load.
   function all(sel, root) { return Array.prototype.slice.call((root || document).querySelectorAll(sel)); }
   var swapKit = window.ptpSwap;
-  var now = swapKit.now;
+  // Its own clock, not swapKit.now: the calibration page loads this script without swap.js.
+  function now() { return performance.timeOrigin + performance.now(); }
   var adj = null; // the step on screen
   var prefetched = null; // { url, doc (a promise of {doc: the parsed page, pics} or null) }
 
