@@ -606,8 +606,6 @@ mod tests {
         want(&e.0)
     }
 
-    /// The writer never checkpoints in a group commit (its auto-checkpoint is off); the
-    /// checkpoint thread copies the WAL back a moment after writes, so the WAL does not grow.
     /// A row of `runs` named `name` whose notes are `notes` (the WAL tests' way to write pages).
     fn insert_run(c: &Connection, name: &str, now: i64, notes: &str) -> Result<(), StoreError> {
         c.execute(
@@ -618,6 +616,8 @@ mod tests {
         Ok(())
     }
 
+    /// The writer never checkpoints in a group commit (its auto-checkpoint is off); the
+    /// checkpoint thread copies the WAL back a moment after writes, so the WAL does not grow.
     #[tokio::test]
     async fn checkpoints_run_on_their_own_thread_and_keep_the_wal_small() {
         let (_dir, t) = fresh().await;
