@@ -73,9 +73,23 @@ fn within(r: &Value, vh: f64, vw: f64) -> bool {
     f("top") >= -0.5 && f("bottom") <= vh + 0.5 && f("left") >= -0.5 && f("right") <= vw + 0.5
 }
 
-/// A browser session at `width` × `height` CSS pixels and `scale` device pixels per CSS pixel.
-async fn sized(driver: &Driver, name: &str, width: u32, height: u32, scale: f64) -> Client {
-    driver.session_scaled(name, width, height, scale).await
+/// A new annotator `name` signed in to `base` in a browser session at `width` × `height` CSS
+/// pixels and `scale` device pixels per CSS pixel, once their first step is on screen and set up.
+async fn on_first_step(
+    driver: &Driver,
+    t: &TestData,
+    base: &str,
+    name: &str,
+    (width, height, scale): (u32, u32, f64),
+) -> Client {
+    let token = t.store.create_account(name, Role::Annotator).await.unwrap();
+    let c = driver.session_scaled(name, width, height, scale).await;
+    sign_in(&c, &format!("{base}/login?token={token}")).await;
+    wait(&c, "the first step", |s| {
+        s["step"].is_string() && s["ready"] == "complete"
+    })
+    .await;
+    c
 }
 
 async fn start(
@@ -122,13 +136,7 @@ async fn the_map_and_eight_cards_fit_the_first_screen_with_the_bar_at_the_bottom
         ("desk-1280", 1280, 720, 1.0),
         ("desk-1280-150", 853, 480, 1.5),
     ] {
-        let token = t.store.create_account(name, Role::Annotator).await.unwrap();
-        let c = sized(&driver, name, w, h, scale).await;
-        sign_in(&c, &format!("{base}/login?token={token}")).await;
-        wait(&c, "the first step", |s| {
-            s["step"].is_string() && s["ready"] == "complete"
-        })
-        .await;
+        let c = on_first_step(&driver, &t, &base, name, (w, h, scale)).await;
         let r = rects(&c).await;
         screenshot(&c, name).await;
         let (vw, vh) = (r["vw"].as_f64().unwrap(), r["vh"].as_f64().unwrap());
@@ -677,17 +685,7 @@ async fn the_flex_basis_of_the_desk_layout_moves_no_box() {
         let (base, server) = start(&t, 3, None).await;
         for (w, h) in [(1440, 900), (853, 480), (390, 844)] {
             let name = format!("basis-{frontiers}-{w}");
-            let token = t
-                .store
-                .create_account(&name, Role::Annotator)
-                .await
-                .unwrap();
-            let c = sized(&driver, &name, w, h, 1.0).await;
-            sign_in(&c, &format!("{base}/login?token={token}")).await;
-            wait(&c, "the first step", |s| {
-                s["step"].is_string() && s["ready"] == "complete"
-            })
-            .await;
+            let c = on_first_step(&driver, &t, &base, &name, (w, h, 1.0)).await;
             let ours = boxes(&c).await;
             // Through the style sheet's object model: the page's content security policy
             // refuses a <style> element added by a script.
